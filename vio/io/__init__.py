@@ -1,0 +1,1 @@
+"""Sequence and file I/O: ASL folders, bags, calibration, track files, covariance files."""

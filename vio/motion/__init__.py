@@ -1,0 +1,1 @@
+"""Motion models of the lecture: interpolation, extrapolation, latency compensation, splines."""
