@@ -216,8 +216,15 @@ def _check_times(t_ns: NDArray[np.int64], lines: list[int], path: Path, duplicat
             keep = ~dup
             t_ns = t_ns[keep]
             lines = [ln for ln, k in zip(lines, keep) if k]
+    elif duplicates == "keep":  # as evo does: repeated timestamps stay, decreasing ones still raise
+        bad = np.flatnonzero(np.diff(t_ns) < 0)
+        if bad.size:
+            i = int(bad[0]) + 1
+            raise InputError(f"non-monotonic timestamp: {t_ns[i]} ns comes before {t_ns[i - 1]} ns "
+                             f"(line {lines[i - 1]})", file=path, line=lines[i], field="timestamp")
+        return None
     elif duplicates != "error":
-        raise ValueError(f"duplicates must be 'error' or 'drop', not '{duplicates}'")
+        raise ValueError(f"duplicates must be 'error', 'drop' or 'keep', not '{duplicates}'")
     bad = np.flatnonzero(np.diff(t_ns) <= 0)
     if bad.size:
         i = int(bad[0]) + 1
@@ -241,7 +248,8 @@ _TUM_NAMES = ["timestamp", "px", "py", "pz", "qx", "qy", "qz", "qw"]
 def read_tum(path: str | Path, duplicates: str = "error") -> Trajectory:
     """Read a TUM file (``t[s] px py pz qx qy qz qw``, space separated, ``#`` comments).
 
-    Repeated timestamps raise, or are dropped with ``duplicates="drop"`` (some estimators write them).
+    Repeated timestamps raise, or are dropped with ``duplicates="drop"`` (some estimators write them),
+    or are kept with ``duplicates="keep"`` (what evo does; the trajectory then fails :meth:`Trajectory.check`).
     """
     path = Path(path)
     t, vals, lines = [], [], []
