@@ -1,0 +1,81 @@
+"""``vio run SEQ --out RUN_DIR``: the pipeline on a recording."""
+
+from __future__ import annotations
+
+import argparse
+
+COMMAND = "run"
+HELP = "run visual-inertial odometry on a sequence (ASL folder or ROS bag)"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("sequence", help="ASL folder (EuRoC/TUM-VI layout, or one written by `vio simulate`) or bag")
+    p.add_argument("--out", required=True, help="run directory to write (must not exist unless --force)")
+    p.add_argument("--config", default=None, help="preset name (see `vio config list`) or YAML file")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--mono", action="store_true", help="use cam0 only")
+    g.add_argument("--stereo", action="store_true", help="use cam0 and cam1")
+    p.add_argument("--tracks", default=None, help="external track file (#timestamp [ns],cam_id,feature_id,u,v) "
+                   "instead of the front end")
+    p.add_argument("--tracks-normalized", action="store_true",
+                   help="the track file holds undistorted normalised coordinates, not pixels")
+    p.add_argument("--start", type=float, default=None, help="skip this many seconds at the start")
+    p.add_argument("--duration", type=float, default=None, help="process only this many seconds")
+    p.add_argument("--force", action="store_true", help="replace an existing run directory")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--rerun", metavar="OUT.rrd", default=None, help="write a rerun recording")
+    p.add_argument("--rerun-connect", metavar="ADDR", nargs="?", const="", default=None,
+                   help="stream to a running rerun viewer (optionally its address)")
+    p.add_argument("--rerun-serve", action="store_true", help="serve a rerun web viewer while running")
+
+
+def make_rerun_logger(args, calib, image_every: int):
+    if not (args.rerun or args.rerun_connect is not None or args.rerun_serve):
+        return None
+    from vio.viz.rerun_log import RunLogger
+
+    return RunLogger(calib, save=args.rerun, connect=args.rerun_connect, serve=args.rerun_serve,
+                     image_every=image_every)
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from vio.config import load_config
+    from vio.io.sequence import open_sequence
+    from vio.pipeline import _select_calib
+    from vio.pipeline import run as run_pipeline
+
+    cfg = load_config(args.config)
+    over = {}
+    if args.mono:
+        over["cameras"] = "mono"
+    elif args.stereo:
+        over["cameras"] = "stereo"
+    if args.start is not None:
+        over["start_s"] = args.start
+    if args.duration is not None:
+        over["duration_s"] = args.duration
+    if args.no_progress:
+        over["progress"] = False
+    if over:
+        cfg = cfg.replace(pipeline=over)
+    seq = open_sequence(args.sequence, cameras=[0] if cfg.pipeline.cameras == "mono" else None)
+    logger = make_rerun_logger(args, _select_calib(seq, cfg.pipeline.cameras), cfg.pipeline.rerun_image_every)
+    if logger is not None and seq.groundtruth is not None:
+        logger.log_reference(seq.groundtruth)
+    try:
+        res = run_pipeline(seq, cfg, args.out, force=args.force, tracks_file=args.tracks,
+                           tracks_normalized=args.tracks_normalized, rerun=logger)
+    finally:
+        if logger is not None:
+            logger.close()
+    s = res.summary
+    print(f"{s['frames']} frames, {s['duration_s']:.1f} s of data in {s['wall_time_s']:.1f} s "
+          f"({s['real_time_factor'] or 0:.2f}x real time; median frame {s['frame_time_median_ms']:.1f} ms, "
+          f"p95 {s['frame_time_p95_ms']:.1f} ms); status: {s['status']}")
+    for ev in s["events"]:
+        if ev["kind"] != "initialised":
+            print(f"  t={ev['t_ns'] * 1e-9:.3f} s {ev['kind']}: {ev['message']}", file=sys.stderr)
+    print(f"results in {args.out}")
+    return 0 if s["status"] == "finished" else 1

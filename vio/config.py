@@ -1,0 +1,229 @@
+"""Typed configuration: YAML mapped onto frozen dataclasses, unknown keys rejected.
+
+A configuration has three sections whose YAML keys equal the dataclass field names::
+
+    pipeline:  {...}   # PipelineOptions (this module)
+    frontend:  {...}   # frontend.TrackerConfig
+    backend:   {...}   # backend.estimator.EstimatorConfig
+
+Presets (``euroc-mono``, ``euroc-stereo``, ``tumvi-stereo``, ``sim``) are YAML files in
+``vio/data/presets``; a user file may start from one with ``preset: NAME`` and override fields.
+"""
+
+from __future__ import annotations
+
+import types
+import typing
+from dataclasses import dataclass, field, fields, is_dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from vio.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class PipelineOptions:
+    """Options of the pipeline itself (not of the front end or back end)."""
+
+    #: Cameras to use: "mono" (cam0), "stereo" (cam0+cam1) or "auto" (stereo when the sequence has two).
+    cameras: Literal["auto", "mono", "stereo"] = "auto"
+    #: Skip this many seconds at the start of the sequence / stop after this many (0: all).
+    start_s: float = 0.0
+    duration_s: float = 0.0
+    #: Write IMU-rate poses (trajectory_imu_rate.txt) propagated from the latest estimate.
+    imu_rate_output: bool = True
+    #: What to do when the filter diverges or tracking is lost for too long: stop, or reset and go on.
+    on_failure: Literal["stop", "reset"] = "reset"
+    #: Tracking counts as lost after this many seconds with fewer than ``min_tracks`` features.
+    max_lost_s: float = 3.0
+    min_tracks: int = 10
+    #: Give up when the filter has not initialised after this many seconds (0: never give up).
+    max_init_s: float = 30.0
+    #: Write the tracks (tracks.csv) and per-feature filter status (feature_status.csv) of the run.
+    save_tracks: bool = True
+    #: rerun: send images every k frames (1: all).
+    rerun_image_every: int = 2
+    #: Show a progress bar on stderr.
+    progress: bool = True
+
+
+def _load_sections() -> dict[str, type]:
+    from backend.estimator import EstimatorConfig
+    from frontend import TrackerConfig
+
+    return {"pipeline": PipelineOptions, "frontend": TrackerConfig, "backend": EstimatorConfig}
+
+
+@dataclass(frozen=True)
+class VioConfig:
+    pipeline: PipelineOptions = field(default_factory=PipelineOptions)
+    frontend: Any = None
+    backend: Any = None
+    #: The preset this configuration started from (informational).
+    preset: str = ""
+
+    def __post_init__(self) -> None:
+        secs = _load_sections()
+        if self.frontend is None:
+            object.__setattr__(self, "frontend", secs["frontend"]())
+        if self.backend is None:
+            object.__setattr__(self, "backend", secs["backend"]())
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"preset": self.preset, "pipeline": _asdict(self.pipeline), "frontend": _asdict(self.frontend),
+                "backend": _asdict(self.backend)}
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+    def replace(self, **sections: dict[str, Any]) -> VioConfig:
+        """A copy with fields of sections overridden, e.g. ``cfg.replace(pipeline={"cameras": "mono"})``."""
+        d = self.to_dict()
+        for name, over in sections.items():
+            if name not in ("pipeline", "frontend", "backend"):
+                raise ConfigError(f"unknown configuration section '{name}'")
+            d[name] = {**d[name], **over}
+        return from_dict(d)
+
+
+def _asdict(obj: Any) -> dict[str, Any]:
+    out = {}
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        if is_dataclass(v):
+            v = _asdict(v)
+        elif isinstance(v, tuple):
+            v = list(v)
+        out[f.name] = v
+    return out
+
+
+def _coerce(value: Any, tp: Any, where: str) -> Any:
+    """Check/convert a YAML value to the annotated type ``tp``; raise ConfigError naming ``where``."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is Any:
+        return value
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{where}: expected one of {', '.join(map(repr, args))}, got {value!r}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, where)
+            except ConfigError as e:
+                errors.append(str(e))
+        raise ConfigError(errors[0] if errors else f"{where}: bad value {value!r}")
+    if origin in (tuple, list):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        if origin is tuple and len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value))
+        if origin is tuple and args:
+            if len(args) != len(value):
+                raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+            return tuple(_coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+        conv = [_coerce(v, args[0], f"{where}[{i}]") for i, v in enumerate(value)] if args else list(value)
+        return tuple(conv) if origin is tuple else conv
+    if is_dataclass(tp):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {value!r}")
+        return _build(tp, value, where)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in fields(cls) if f.init}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; "
+                          f"known keys: {', '.join(sorted(names))}")
+    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"{where}: {e}") from None
+
+
+def from_dict(data: dict[str, Any], source: str = "config") -> VioConfig:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping at the top level, got {type(data).__name__}")
+    data = dict(data)
+    base: dict[str, Any] = {}
+    preset = data.pop("preset", "") or ""
+    if preset:
+        base = _preset_dict(preset)
+    unknown = sorted(set(data) - {"pipeline", "frontend", "backend"})
+    if unknown:
+        raise ConfigError(f"{source}: unknown section(s) {', '.join(unknown)}; "
+                          "known sections: pipeline, frontend, backend, preset")
+    secs = _load_sections()
+    built = {}
+    for name, cls in secs.items():
+        merged = {**(base.get(name) or {}), **(data.get(name) or {})}
+        built[name] = _build(cls, merged, f"{source}: {name}")
+    return VioConfig(pipeline=built["pipeline"], frontend=built["frontend"], backend=built["backend"],
+                     preset=preset)
+
+
+PRESETS = ("euroc-mono", "euroc-stereo", "tumvi-stereo", "sim")
+
+
+def _preset_text(name: str) -> str:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset '{name}' (presets: {', '.join(PRESETS)})")
+    return resources.files("vio").joinpath("data", "presets", f"{name}.yaml").read_text()
+
+
+def _preset_dict(name: str) -> dict[str, Any]:
+    d = yaml.safe_load(_preset_text(name)) or {}
+    d.pop("preset", None)
+    return d
+
+
+def load_config(spec: str | Path | None = None) -> VioConfig:
+    """A preset name, a YAML file path, or None (the defaults)."""
+    if spec is None or spec == "":
+        return from_dict({})
+    s = str(spec)
+    if s in PRESETS:
+        return from_dict({"preset": s}, source=f"preset {s}")
+    path = Path(s)
+    if not path.is_file():
+        raise ConfigError(f"'{s}' is neither a preset ({', '.join(PRESETS)}) nor a YAML file")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f"{path}, line {mark.line + 1}" if mark is not None else str(path)
+        raise ConfigError(f"{where}: malformed YAML ({getattr(e, 'problem', e)})") from None
+    return from_dict(data, source=str(path))
+
+
+__all__ = ["PipelineOptions", "VioConfig", "load_config", "from_dict", "PRESETS"]

@@ -1,0 +1,3 @@
+# EuRoC MAV, cam0 + cam1
+pipeline:
+  cameras: stereo

@@ -1,0 +1,541 @@
+"""The end-to-end pipeline: sequence -> front end -> back end -> outputs.
+
+Two forms with the same power:
+
+* :func:`run` processes a whole sequence (a path or an opened :class:`vio.io.sequence.Sequence`) and
+  writes a run directory incrementally (an interrupted run keeps what it did);
+* :class:`Pipeline` is the streaming form: feed IMU samples and camera frames one by one, get
+  :class:`vio.types.Estimate` s back.
+
+Run directory::
+
+    trajectory.txt            TUM, estimated IMU pose per camera frame
+    trajectory_imu_rate.txt   TUM, IMU-rate poses propagated from the latest estimate
+    covariance.csv            per-frame 6x6 pose covariance (vio.io.covariance)
+    timing.csv                per-frame seconds: tracking, propagation, update, total; number of tracks
+    tracks.csv                the front end's tracks (external track format), if save_tracks
+    feature_status.csv        what the filter did with each feature per frame, if save_tracks
+    events.csv                initialisation, resets, tracking loss, divergence (time and message)
+    summary.json              frames, durations, real-time factor, frame-time statistics, config, versions
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import platform
+import shutil
+import sys
+import time
+from collections import deque
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from vio.calib import Calibration
+from vio.config import VioConfig, load_config
+from vio.errors import EstimationError, InputError, VioError
+from vio.io.covariance import covariance_line, write_covariance_header
+from vio.trajectory import tum_line
+from vio.types import CameraFrame, Estimate, FrameTracks, ImuData, ImuSample
+
+log = logging.getLogger(__name__)
+
+TIMING_HEADER = "t_ns,frame,tracking_s,propagation_s,update_s,total_s,num_tracks"
+
+
+@dataclass
+class FrameResult:
+    """What the pipeline produced for one camera frame."""
+
+    t_ns: int
+    frame_index: int
+    tracks: FrameTracks
+    estimate: Estimate | None
+    feature_status: dict[int, str]
+    timing: dict[str, float]
+
+
+@dataclass
+class RunEvent:
+    t_ns: int
+    kind: str  # "initialised", "reset", "tracking_lost", "diverged", "not_initialised"
+    message: str
+
+
+class Pipeline:
+    """Streaming pipeline: ``feed(ImuSample | CameraFrame)``; frames return a :class:`FrameResult`.
+
+    ``calib`` must hold the cameras to use (``Calibration.mono()`` for a mono run).
+    """
+
+    def __init__(self, calib: Calibration, config: VioConfig | None = None,
+                 tracks_source: Iterable[FrameTracks] | None = None) -> None:
+        from backend.estimator import Estimator
+        from frontend import Tracker
+
+        self.calib = calib
+        self.config = config or load_config(None)
+        self._Estimator = Estimator
+        self.tracker = None if tracks_source is not None else Tracker(calib, self.config.frontend)
+        self._external = iter(tracks_source) if tracks_source is not None else None
+        self._pending_external: FrameTracks | None = None
+        self.estimator = Estimator(calib, self.config.backend)
+        self._gyro_t: list[int] = []
+        self._gyro: list[np.ndarray] = []
+        self._imu_history: deque[ImuSample] = deque(maxlen=4000)
+        self.events: list[RunEvent] = []
+        self.initialised_at_ns: int | None = None
+        self._first_frame_ns: int | None = None
+        self._low_tracks_since: int | None = None
+        self.resets = 0
+
+    # -- input -------------------------------------------------------------------------------------
+    def feed(self, item: ImuSample | CameraFrame) -> FrameResult | None:
+        if isinstance(item, ImuSample):
+            self.feed_imu(item)
+            return None
+        return self.feed_frame(item)
+
+    def feed_imu(self, sample: ImuSample) -> None:
+        self.estimator.feed_imu(sample)
+        self._imu_history.append(sample)
+        self._gyro_t.append(sample.t_ns)
+        self._gyro.append(sample.gyro)
+
+    def _take_gyro(self) -> ImuData | None:
+        if not self._gyro_t:
+            return None
+        d = ImuData(np.array(self._gyro_t, dtype=np.int64), np.array(self._gyro),
+                    np.zeros((len(self._gyro), 3)))
+        # keep the last sample: the next interval starts from it
+        self._gyro_t, self._gyro = self._gyro_t[-1:], self._gyro[-1:]
+        return d
+
+    def _next_external(self, t_ns: int) -> FrameTracks:
+        """The external tracks of frame time ``t_ns`` (empty when the file has none for it)."""
+        while True:
+            if self._pending_external is None:
+                self._pending_external = next(self._external, None)
+            ft = self._pending_external
+            if ft is None or ft.t_ns > t_ns:
+                return FrameTracks(t_ns, {})
+            self._pending_external = None
+            if ft.t_ns == t_ns:
+                return ft
+
+    def feed_frame(self, frame: CameraFrame) -> FrameResult:
+        t0 = time.perf_counter()
+        if self._first_frame_ns is None:
+            self._first_frame_ns = frame.t_ns
+        gyro = self._take_gyro()
+        if self.tracker is not None:
+            tracks = self.tracker.track(frame, gyro)
+        else:
+            tracks = self._next_external(frame.t_ns)
+        t1 = time.perf_counter()
+        estimate = self._update_backend(tracks)
+        t2 = time.perf_counter()
+        btiming = dict(getattr(self.estimator, "timing", {}) or {})
+        timing = {"tracking_s": t1 - t0, "propagation_s": float(btiming.get("propagation", 0.0)),
+                  "update_s": float(btiming.get("update", (t2 - t1))), "total_s": t2 - t0}
+        status = {}
+        try:
+            status = dict(self.estimator.last_feature_status())
+        except (AttributeError, EstimationError):
+            status = {}
+        self._watch(frame.t_ns, tracks, estimate)
+        return FrameResult(frame.t_ns, frame.index, tracks, estimate, status, timing)
+
+    # -- back end, failure policy ------------------------------------------------------------------
+    def _update_backend(self, tracks: FrameTracks) -> Estimate | None:
+        try:
+            est = self.estimator.feed_tracks(tracks)
+        except EstimationError as e:
+            self._event(tracks.t_ns, "diverged", str(e))
+            if self.config.pipeline.on_failure == "stop":
+                raise
+            self.reset(tracks.t_ns, f"filter diverged: {e}")
+            return None
+        if est is not None and not np.all(np.isfinite(est.p_IinG)):
+            msg = "non-finite position estimate"
+            self._event(tracks.t_ns, "diverged", msg)
+            if self.config.pipeline.on_failure == "stop":
+                raise EstimationError(msg, t_ns=tracks.t_ns)
+            self.reset(tracks.t_ns, msg)
+            return None
+        if est is not None and self.initialised_at_ns is None:
+            self.initialised_at_ns = tracks.t_ns
+            self._event(tracks.t_ns, "initialised", "filter initialised")
+        return est
+
+    def _watch(self, t_ns: int, tracks: FrameTracks, estimate: Estimate | None) -> None:
+        opts = self.config.pipeline
+        if estimate is None and self.initialised_at_ns is None and opts.max_init_s > 0:
+            if (t_ns - (self._first_frame_ns or t_ns)) * 1e-9 > opts.max_init_s:
+                msg = (f"the filter could not initialise within {opts.max_init_s:g} s "
+                       "(static initialisation needs the device to stand still for a moment)")
+                self._event(t_ns, "not_initialised", msg)
+                raise EstimationError(msg, t_ns=t_ns)
+        n = tracks.num_features
+        if n < opts.min_tracks:
+            if self._low_tracks_since is None:
+                self._low_tracks_since = t_ns
+            elif (t_ns - self._low_tracks_since) * 1e-9 > opts.max_lost_s:
+                msg = f"tracking lost: fewer than {opts.min_tracks} features for {opts.max_lost_s:g} s"
+                self._event(t_ns, "tracking_lost", msg)
+                self._low_tracks_since = None
+                if opts.on_failure == "stop":
+                    raise EstimationError(msg, t_ns=t_ns)
+                # The filter keeps propagating on the IMU; it is reset only if it diverges.
+        else:
+            self._low_tracks_since = None
+
+    def reset(self, t_ns: int, why: str) -> None:
+        """Start a new filter (it re-initialises from the following IMU data)."""
+        self.resets += 1
+        self._event(t_ns, "reset", why)
+        self.estimator = self._Estimator(self.calib, self.config.backend)
+        for s in self._imu_history:
+            if s.t_ns <= t_ns:
+                self.estimator.feed_imu(s)
+        self.initialised_at_ns = None
+        self._first_frame_ns = t_ns
+
+    def _event(self, t_ns: int, kind: str, message: str) -> None:
+        self.events.append(RunEvent(int(t_ns), kind, message))
+        level = logging.INFO if kind == "initialised" else logging.WARNING
+        log.log(level, "t=%.3f s: %s", t_ns * 1e-9, message)
+
+    def predict(self, t_ns: int) -> Estimate | None:
+        if self.initialised_at_ns is None:
+            return None
+        try:
+            return self.estimator.predict(t_ns)
+        except EstimationError:
+            return None
+
+
+# ----------------------------------------------------------------------------------------------
+# run directory writer
+# ----------------------------------------------------------------------------------------------
+class RunWriter:
+    """Writes the run directory line by line (flushed), so an interrupted run keeps its results."""
+
+    def __init__(self, out_dir: str | Path, force: bool = False, save_tracks: bool = True) -> None:
+        self.dir = Path(out_dir)
+        if self.dir.exists() and any(self.dir.iterdir()):
+            if not force:
+                raise InputError("run directory exists and is not empty; choose another or pass --force "
+                                 "(force=True) to replace it", file=self.dir)
+            marker = self.dir / "summary.json"
+            if not marker.exists():
+                raise InputError("refusing to replace a non-empty directory that is not a vio run "
+                                 "(no summary.json)", file=self.dir)
+            shutil.rmtree(self.dir)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.traj = open(self.dir / "trajectory.txt", "w", buffering=1)  # noqa: SIM115
+        self.traj.write("# timestamp(s) tx ty tz qx qy qz qw  (IMU/body pose in the world frame)\n")
+        self.imu_rate = open(self.dir / "trajectory_imu_rate.txt", "w", buffering=1)  # noqa: SIM115
+        self.imu_rate.write("# timestamp(s) tx ty tz qx qy qz qw  (IMU-rate poses)\n")
+        self.cov = open(self.dir / "covariance.csv", "w", buffering=1)  # noqa: SIM115
+        write_covariance_header(self.cov)
+        self.timing = open(self.dir / "timing.csv", "w", buffering=1)  # noqa: SIM115
+        self.timing.write(TIMING_HEADER + "\n")
+        self.events = open(self.dir / "events.csv", "w", buffering=1)  # noqa: SIM115
+        self.events.write("t_ns,kind,message\n")
+        self.tracks = self.status = None
+        if save_tracks:
+            self.tracks = open(self.dir / "tracks.csv", "w")  # noqa: SIM115
+            self.tracks.write("#timestamp [ns],cam_id,feature_id,u,v\n")
+            self.status = open(self.dir / "feature_status.csv", "w")  # noqa: SIM115
+            self.status.write("t_ns,feature_id,status\n")
+        self._n_events = 0
+
+    def write_frame(self, r: FrameResult) -> None:
+        self.timing.write(f"{r.t_ns},{r.frame_index},{r.timing['tracking_s']:.6f},{r.timing['propagation_s']:.6f},"
+                          f"{r.timing['update_s']:.6f},{r.timing['total_s']:.6f},{r.tracks.num_features}\n")
+        if r.estimate is not None:
+            e = r.estimate
+            self.traj.write(tum_line(r.t_ns, e.p_IinG, e.quat_xyzw) + "\n")
+            if e.cov_pose is not None:
+                self.cov.write(covariance_line(r.t_ns, e.cov_pose) + "\n")
+        if self.tracks is not None:
+            rows = []
+            for cam_id, ct in r.tracks.cameras.items():
+                for fid, (u, v) in zip(ct.ids, ct.uv):
+                    rows.append(f"{r.t_ns},{cam_id},{int(fid)},{u:.3f},{v:.3f}\n")
+            self.tracks.writelines(rows)
+            self.status.writelines(f"{r.t_ns},{int(fid)},{s}\n" for fid, s in r.feature_status.items())
+
+    def write_imu_rate(self, e: Estimate) -> None:
+        self.imu_rate.write(tum_line(e.t_ns, e.p_IinG, e.quat_xyzw) + "\n")
+
+    def write_events(self, events: list[RunEvent]) -> None:
+        for ev in events[self._n_events:]:
+            msg = ev.message.replace('"', "'")
+            self.events.write(f'{ev.t_ns},{ev.kind},"{msg}"\n')
+        self._n_events = len(events)
+
+    def write_summary(self, summary: dict[str, Any]) -> None:
+        tmp = self.dir / "summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2, default=_json_default))
+        tmp.replace(self.dir / "summary.json")
+
+    def close(self) -> None:
+        for fh in (self.traj, self.imu_rate, self.cov, self.timing, self.events, self.tracks, self.status):
+            if fh is not None:
+                fh.close()
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.integer,)):
+        return int(o)
+    if isinstance(o, (np.floating,)):
+        return float(o)
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    return str(o)
+
+
+# ----------------------------------------------------------------------------------------------
+# whole-sequence runs
+# ----------------------------------------------------------------------------------------------
+@dataclass
+class RunResult:
+    out_dir: Path | None
+    summary: dict[str, Any]
+    estimates: list[Estimate] = field(default_factory=list)
+
+    def trajectory(self):
+        """The per-frame estimates as a :class:`vio.trajectory.Trajectory`."""
+        from vio.trajectory import Trajectory
+
+        es = self.estimates
+        traj = Trajectory(np.array([e.t_ns for e in es], dtype=np.int64),
+                          np.array([e.p_IinG for e in es]).reshape(-1, 3),
+                          np.array([e.quat_xyzw for e in es]).reshape(-1, 4))
+        covs = [e.cov_pose for e in es]
+        if es and all(c is not None for c in covs):
+            traj.covariances = np.array(covs)
+        return traj
+
+
+def package_versions() -> dict[str, str]:
+    import importlib.metadata as md
+
+    out = {"python": platform.python_version()}
+    for name in ("vio", "numpy", "scipy", "opencv-python-headless", "pycolmap", "open3d", "rerun-sdk"):
+        try:
+            out[name] = md.version(name)
+        except md.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
+
+
+def input_fingerprint(path: Path) -> dict[str, Any]:
+    """SHA-256 over the sequence's index and calibration files (not the images: they are listed by
+    name and time in the index), or over the first 16 MiB and size of a bag."""
+    h = hashlib.sha256()
+    files: list[Path] = []
+    if path.is_dir():
+        root = path / "mav0" if (path / "mav0").is_dir() else path
+        files = sorted(p for p in root.rglob("*") if p.is_file() and p.suffix in (".csv", ".yaml", ".txt"))
+        for p in files:
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    elif path.is_file():
+        files = [path]
+        with open(path, "rb") as fh:
+            h.update(fh.read(16 << 20))
+        h.update(str(path.stat().st_size).encode())
+    return {"sha256": h.hexdigest(), "files": len(files), "path": str(path)}
+
+
+def _select_calib(seq, mode: str) -> Calibration:
+    calib: Calibration = seq.calib
+    if mode == "mono" or (mode == "auto" and not calib.is_stereo):
+        return calib.mono(calib.cam_ids[0])
+    if mode == "stereo" and not calib.is_stereo:
+        raise InputError("stereo requested, but the sequence has only one camera", file=seq.path)
+    return calib
+
+
+def run(sequence: Any, config: VioConfig | str | Path | None = None, out_dir: str | Path | None = None, *,
+        force: bool = False, tracks_file: str | Path | None = None, tracks_normalized: bool = False,
+        rerun: Any = None, keep_estimates: bool = True) -> RunResult:
+    """Run vio on a sequence (path or opened Sequence); write ``out_dir`` if given.
+
+    ``rerun``: a :class:`vio.viz.rerun_log.RunLogger` (or None). ``tracks_file``: use these tracks
+    (external track format) instead of the front end.
+    """
+    from vio.io.sequence import open_sequence
+
+    cfg = config if isinstance(config, VioConfig) else load_config(config)
+    opts = cfg.pipeline
+    seq = sequence if hasattr(sequence, "events") else None
+    if seq is None:
+        cams = [0] if opts.cameras == "mono" else None
+        seq = open_sequence(sequence, cameras=cams)
+    calib = _select_calib(seq, opts.cameras)
+    tracks_source = None
+    if tracks_file is not None:
+        from vio.io.tracks import read_tracks
+
+        tracks_source = read_tracks(tracks_file, calib, normalized=tracks_normalized)
+    pipe = Pipeline(calib, cfg, tracks_source=tracks_source)
+    writer = RunWriter(out_dir, force=force, save_tracks=opts.save_tracks) if out_dir is not None else None
+
+    t_first = int(seq.frame_times_ns[0]) if len(seq.frame_times_ns) else 0
+    t_start = t_first + int(opts.start_s * 1e9)
+    t_stop = t_start + int(opts.duration_s * 1e9) if opts.duration_s > 0 else None
+    frames_total = int(np.sum((seq.frame_times_ns >= t_start) & ((seq.frame_times_ns <= t_stop)
+                                                                 if t_stop is not None else True)))
+    summary: dict[str, Any] = {
+        "status": "running", "sequence": str(getattr(seq, "path", sequence)), "cameras": calib.cam_ids,
+        "config": cfg.to_dict(), "versions": package_versions(),
+        "input_fingerprint": input_fingerprint(Path(getattr(seq, "path", sequence))),
+        "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+    if writer:
+        writer.write_summary(summary)
+    frame_times: list[float] = []
+    tracks_per_frame: list[int] = []
+    estimates: list[Estimate] = []
+    n_frames = 0
+    t_seq0 = t_seq1 = None
+    wall0 = time.perf_counter()
+    bar = _progress(frames_total, opts.progress)
+    last_frame_ns = None
+    imu_rate_pending: list[int] = []
+    status = "finished"
+    error: str | None = None
+    try:
+        for item in _events_window(seq, calib.cam_ids, t_start, t_stop):
+            if isinstance(item, ImuSample):
+                pipe.feed_imu(item)
+                if writer and opts.imu_rate_output and last_frame_ns is not None:
+                    imu_rate_pending.append(item.t_ns)
+                continue
+            if writer and imu_rate_pending:
+                for t in imu_rate_pending:
+                    e = pipe.predict(t)
+                    if e is not None:
+                        writer.write_imu_rate(e)
+                imu_rate_pending.clear()
+            r = pipe.feed_frame(item)
+            last_frame_ns = r.t_ns
+            n_frames += 1
+            t_seq0 = r.t_ns if t_seq0 is None else t_seq0
+            t_seq1 = r.t_ns
+            frame_times.append(r.timing["total_s"])
+            tracks_per_frame.append(r.tracks.num_features)
+            if r.estimate is not None and keep_estimates:
+                estimates.append(r.estimate)
+            if writer:
+                writer.write_frame(r)
+                writer.write_events(pipe.events)
+            if rerun is not None:
+                rerun.log_frame(item, r.tracks, r.estimate, r.feature_status, r.timing)
+            if bar is not None:
+                wall = time.perf_counter() - wall0
+                seq_s = (t_seq1 - t_seq0) * 1e-9
+                bar.update(1)
+                if n_frames % 10 == 0:
+                    bar.set_postfix_str(f"{n_frames / wall:.1f} frames/s, {seq_s / wall:.2f}x real time")
+    except KeyboardInterrupt:
+        status = "interrupted"
+        error = "interrupted by the user"
+        log.warning("interrupted after %d frames; the run directory keeps what was done", n_frames)
+    except VioError as e:
+        status = "failed"
+        error = str(e)
+        if writer is None:
+            raise
+        log.error("%s", e)
+    finally:
+        if bar is not None:
+            bar.close()
+        wall = time.perf_counter() - wall0
+        duration = (t_seq1 - t_seq0) * 1e-9 if t_seq0 is not None else 0.0
+        ft = np.array(frame_times) if frame_times else np.zeros(1)
+        summary.update({
+            "status": status, "error": error, "frames": n_frames, "frames_with_estimate": len(estimates),
+            "duration_s": duration, "wall_time_s": wall,
+            "real_time_factor": duration / wall if wall > 0 else None,
+            "frame_time_median_ms": float(np.median(ft) * 1e3),
+            "frame_time_p95_ms": float(np.percentile(ft, 95) * 1e3),
+            "tracks_per_frame_mean": float(np.mean(tracks_per_frame)) if tracks_per_frame else 0.0,
+            "initialised_at_s": (pipe.initialised_at_ns - t_seq0) * 1e-9
+            if pipe.initialised_at_ns is not None and t_seq0 is not None else None,
+            "resets": pipe.resets,
+            "events": [{"t_ns": e.t_ns, "kind": e.kind, "message": e.message} for e in pipe.events],
+            "skipped_frames": getattr(seq, "skipped", None),
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        })
+        if writer:
+            writer.write_events(pipe.events)
+            writer.write_summary(summary)
+            writer.close()
+    if status == "interrupted":
+        raise KeyboardInterrupt
+    return RunResult(Path(out_dir) if out_dir is not None else None, summary, estimates)
+
+
+def _events_window(seq, cam_ids: list[int], t_start: int, t_stop: int | None
+                   ) -> Iterator[ImuSample | CameraFrame]:
+    """The sequence's time-ordered stream limited to [t_start - 1 s of IMU, t_stop]."""
+    imu_from = t_start - 1_000_000_000
+    for item in seq.events():
+        t = item.t_ns
+        if t_stop is not None and t > t_stop:
+            break
+        if isinstance(item, ImuSample):
+            if t >= imu_from:
+                yield item
+        elif t >= t_start:
+            yield item
+
+
+def _progress(total: int, enabled: bool):
+    if not enabled or not sys.stderr.isatty() and not _force_progress():
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit="frame", file=sys.stderr, dynamic_ncols=True, mininterval=0.5)
+
+
+def _force_progress() -> bool:
+    import os
+
+    return os.environ.get("VIO_PROGRESS", "") == "1"
+
+
+def run_and_evaluate(sequence: str | Path, config: VioConfig | str | Path | None, seed: int | None,
+                     out_dir: str | Path, reference: str | Path | None = None, align: str = "se3"
+                     ) -> dict[str, Any]:
+    """One batch task: run vio on ``sequence`` into ``out_dir`` and evaluate against ``reference``
+    (default: the sequence's own ground truth). Returns a flat dict of figures (for ``vio bench``)."""
+    from vio.eval import evaluate
+    from vio.io.sequence import open_sequence
+    from vio.trajectory import read_trajectory
+
+    seq = open_sequence(sequence)
+    res = run(seq, config, out_dir, force=True)
+    ref = read_trajectory(reference) if reference is not None else seq.groundtruth
+    out = {"sequence": str(sequence), "seed": seed, "frames": res.summary["frames"],
+           "real_time_factor": res.summary["real_time_factor"],
+           "frame_time_median_ms": res.summary["frame_time_median_ms"], "status": res.summary["status"]}
+    if ref is None or not res.estimates:
+        return out
+    ev = evaluate(res.trajectory(), ref, align=align)
+    d = ev.to_dict() if hasattr(ev, "to_dict") else dict(ev)
+    for k in ("ate_trans_rmse_m", "ate_rot_rmse_deg", "nees_pos", "nees_rot"):
+        out[k] = d.get(k)
+    return out
