@@ -1,0 +1,429 @@
+"""Recorded sequences as one time-ordered stream: :func:`open_sequence` and :class:`Sequence`.
+
+``open_sequence(path)`` dispatches on what ``path`` is:
+
+* a folder with ``mav0/`` (or the ``mav0`` folder itself): an ASL (EuRoC / TUM-VI) sequence,
+  :class:`vio.io.asl.AslSequence`;
+* a ``.bag`` file (ROS 1), a ``.db3`` / ``.mcap`` file or a ROS 2 bag folder (``metadata.yaml``):
+  :class:`vio.io.bag.BagSequence`.
+
+Every sequence holds all IMU samples in memory (they are small) and streams camera frames: a
+:class:`vio.types.CameraFrame` carries ``loaders`` that decode its images on first use, so memory stays flat.
+
+Policies (see docs/io.md):
+
+* frames hold every requested camera; stereo images are matched on equal timestamps (or within
+  ``stereo_tolerance_ns``); the unmatched ones are counted in ``unmatched`` and :meth:`Sequence.info`;
+* a listed image that is missing raises :class:`InputError` at open (``missing_images="skip"`` skips the frame);
+* a truncated or undecodable image: the frame is skipped, counted in ``skipped`` and logged (warning);
+  with lazy loading (the default) the cheap integrity check (file header and trailer) runs while streaming,
+  and a decoder failure found later by a loader raises :class:`vio.io.sequence.CorruptImageError`
+  (an :class:`InputError`) and is counted too; ``frames(decode=True)`` decodes while streaming and skips those;
+* IMU gaps longer than ``GAP_FACTOR`` x the nominal (median) period are logged and listed in ``info()``;
+  ``max_imu_gap_s`` turns a longer gap into an :class:`InputError`.
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vio.calib import Calibration
+from vio.errors import InputError
+from vio.trajectory import Trajectory
+from vio.types import CameraFrame, ImuData, ImuSample
+
+log = logging.getLogger(__name__)
+
+#: An IMU gap longer than this many nominal periods is reported.
+GAP_FACTOR = 5.0
+
+
+class CorruptImageError(InputError):
+    """An image file that cannot be decoded (truncated, wrong format, corrupt)."""
+
+
+@dataclass
+class SkippedFrame:
+    t_ns: int
+    cam_id: int
+    path: str
+    reason: str
+
+
+@dataclass
+class SkipReport:
+    """Frames skipped while streaming (corrupt or missing images), in the order they were met."""
+
+    frames: list[SkippedFrame] = field(default_factory=list)
+
+    @property
+    def count(self) -> int:
+        return len(self.frames)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def add(self, t_ns: int, cam_id: int, path: str, reason: str) -> None:
+        if any(f.t_ns == t_ns and f.cam_id == cam_id for f in self.frames[-4:]):
+            return
+        self.frames.append(SkippedFrame(int(t_ns), int(cam_id), str(path), reason))
+        log.warning("skipping frame t=%d ns (cam%d): %s: %s", t_ns, cam_id, path, reason)
+
+    def summary(self) -> str:
+        if not self.frames:
+            return "no frames skipped"
+        first = self.frames[0]
+        return f"{self.count} frame(s) skipped; first: t={first.t_ns} ns cam{first.cam_id} {first.path}: {first.reason}"
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"count": self.count, "frames": [vars(f).copy() for f in self.frames]}
+
+
+def imu_gaps(t_ns: NDArray[np.int64], factor: float = GAP_FACTOR) -> tuple[float, list[tuple[int, float]]]:
+    """Nominal period [s] (median) and the gaps ``(t_ns before the gap, gap_s)`` longer than ``factor`` periods."""
+    if len(t_ns) < 2:
+        return float("nan"), []
+    dt = np.diff(t_ns)
+    period = float(np.median(dt))
+    idx = np.flatnonzero(dt > factor * period)
+    return period * 1e-9, [(int(t_ns[i]), float(dt[i]) * 1e-9) for i in idx]
+
+
+def check_imu(imu: ImuData, source: str, lines: NDArray[np.int64] | None = None,
+              max_gap_s: float | None = None) -> list[tuple[int, float]]:
+    """Validate IMU arrays (finite, strictly increasing time); return the gaps. Raises :class:`InputError`."""
+    def line(i: int) -> int | None:
+        return None if lines is None else int(lines[i])
+
+    if len(imu) == 0:
+        raise InputError("no IMU samples", file=source)
+    for name, a in (("gyro", imu.gyro), ("accel", imu.accel)):
+        bad = ~np.isfinite(a)
+        if bad.any():
+            i, j = (int(x) for x in np.argwhere(bad)[0])
+            raise InputError(f"expected a finite number, found {a[i, j]}", file=source, line=line(i),
+                             field=f"{name}_{'xyz'[j]}")
+    d = np.diff(imu.t_ns)
+    bad = np.flatnonzero(d <= 0)
+    if bad.size:
+        i = int(bad[0]) + 1
+        kind = "duplicate" if d[i - 1] == 0 else "non-monotonic"
+        raise InputError(f"{kind} timestamp: {imu.t_ns[i]} ns does not come after {imu.t_ns[i - 1]} ns "
+                         "(expected strictly increasing times)", file=source, line=line(i), field="timestamp")
+    period, gaps = imu_gaps(imu.t_ns)
+    if gaps:
+        worst = max(gaps, key=lambda g: g[1])
+        msg = (f"{len(gaps)} IMU gap(s) longer than {GAP_FACTOR:g}x the nominal period {period * 1e3:.3f} ms; "
+               f"longest {worst[1]:.4f} s after t={worst[0]} ns")
+        if max_gap_s is not None and worst[1] > max_gap_s:
+            i = int(np.searchsorted(imu.t_ns, worst[0])) + 1
+            raise InputError(msg + f" (max_imu_gap_s={max_gap_s:g})", file=source, line=line(i), field="timestamp")
+        log.warning("%s: %s", source, msg)
+    return gaps
+
+
+def match_stereo(times: dict[int, NDArray[np.int64]], tolerance_ns: int = 0
+                 ) -> tuple[NDArray[np.int64], dict[int, NDArray[np.int64]], dict[int, NDArray[np.int64]]]:
+    """Frames seen by every camera: ``(frame_times, index_per_cam, unmatched_times_per_cam)``.
+
+    Frame time is the first camera's time; another camera matches when its time is within ``tolerance_ns``
+    (0: exactly equal, as in EuRoC / TUM-VI).
+    """
+    cams = sorted(times)
+    ref = cams[0]
+    t_ref = times[ref]
+    keep = np.ones(len(t_ref), dtype=bool)
+    idx: dict[int, NDArray[np.int64]] = {ref: np.arange(len(t_ref))}
+    for k in cams[1:]:
+        t = times[k]
+        if len(t) == 0:
+            keep[:] = False
+            idx[k] = np.zeros(len(t_ref), dtype=np.int64)
+            continue
+        j = np.clip(np.searchsorted(t, t_ref), 0, len(t) - 1)
+        jm = np.clip(j - 1, 0, len(t) - 1)
+        best = np.where(np.abs(t[jm] - t_ref) < np.abs(t[j] - t_ref), jm, j)
+        ok = np.abs(t[best] - t_ref) <= tolerance_ns
+        keep &= ok
+        idx[k] = best
+    out_idx = {k: v[keep].astype(np.int64) for k, v in idx.items()}
+    unmatched = {}
+    for k in cams:
+        used = np.zeros(len(times[k]), dtype=bool)
+        used[out_idx[k]] = True
+        unmatched[k] = times[k][~used]
+    return t_ref[keep].astype(np.int64), out_idx, unmatched
+
+
+class Sequence:
+    """A recorded sequence. Subclasses fill the attributes and implement :meth:`_frame`.
+
+    Attributes: ``path``, ``calib`` (:class:`vio.calib.Calibration` of the requested cameras), ``cam_ids``,
+    ``imu`` (all samples), ``groundtruth`` (or None), ``frame_times_ns`` (frames holding every requested
+    camera), ``unmatched`` (``{cam_id: times}`` of images without partner), ``skipped`` (:class:`SkipReport`),
+    ``imu_gaps`` (``[(t_ns, gap_s)]``), ``format``.
+    """
+
+    format: str = "?"
+
+    def __init__(self, path: Path, calib: Calibration, cam_ids: list[int], imu: ImuData,
+                 frame_times_ns: NDArray[np.int64], groundtruth: Trajectory | None = None,
+                 unmatched: dict[int, NDArray[np.int64]] | None = None,
+                 gaps: list[tuple[int, float]] | None = None) -> None:
+        self.path = Path(path)
+        self.calib = calib
+        self.cam_ids = list(cam_ids)
+        self.imu = imu
+        self.frame_times_ns = np.asarray(frame_times_ns, dtype=np.int64)
+        self.groundtruth = groundtruth
+        self.unmatched = unmatched or {k: np.zeros(0, dtype=np.int64) for k in cam_ids}
+        self.skipped = SkipReport()
+        self.imu_gaps = gaps if gaps is not None else imu_gaps(imu.t_ns)[1]
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def num_frames(self) -> int:
+        return int(self.frame_times_ns.shape[0])
+
+    @property
+    def is_stereo(self) -> bool:
+        return len(self.cam_ids) >= 2
+
+    def __len__(self) -> int:
+        return self.num_frames
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}({str(self.path)!r}, cams={self.cam_ids}, frames={self.num_frames}, "
+                f"imu={len(self.imu)})")
+
+    def frames(self, start: int = 0, stop: int | None = None, *, decode: bool = False) -> Iterator[CameraFrame]:
+        """Frames ``start:stop`` in time order. Images load lazily (``frame.image(k)``) unless ``decode``;
+        frames with a corrupt image are skipped and counted in ``skipped`` (see the module policy)."""
+        n = self.num_frames
+        start, stop, _ = slice(start, stop).indices(n)
+        yield from self._iter_frames(start, stop, decode)
+
+    def _iter_frames(self, start: int, stop: int, decode: bool) -> Iterator[CameraFrame]:
+        for i in range(start, stop):
+            f = self._frame(i)
+            if f is None:
+                continue
+            if decode and not self._decode(f):
+                continue
+            yield f
+
+    def _decode(self, f: CameraFrame) -> bool:
+        for k in list(f.loaders):
+            try:
+                f.image(k)
+            except CorruptImageError:
+                return False  # the loader counted it
+        return True
+
+    def _frame(self, i: int) -> CameraFrame | None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def events(self, *, decode: bool = False) -> Iterator[ImuSample | CameraFrame]:
+        """IMU samples and frames merged by timestamp (IMU first when times are equal).
+
+        Raw timestamps are used; the calibration's ``time_offset_s`` is not applied."""
+        imu = self.imu
+
+        def imu_iter() -> Iterator[tuple[int, int, ImuSample | CameraFrame]]:
+            for i in range(len(imu)):
+                yield int(imu.t_ns[i]), 0, ImuSample(int(imu.t_ns[i]), imu.gyro[i], imu.accel[i])
+
+        def cam_iter() -> Iterator[tuple[int, int, ImuSample | CameraFrame]]:
+            for f in self.frames(decode=decode):
+                yield f.t_ns, 1, f
+
+        for _, _, ev in heapq.merge(imu_iter(), cam_iter(), key=lambda e: (e[0], e[1])):
+            yield ev
+
+    # ------------------------------------------------------------------------------------------
+    def info(self) -> dict[str, Any]:
+        """What the sequence holds: sensors, rates, durations, gaps, calibration summary."""
+        t = self.frame_times_ns
+        cams: dict[str, Any] = {}
+        for k in self.cam_ids:
+            c = self.calib.cameras[k]
+            cams[f"cam{k}"] = {"model": f"{c.model_name}/{c.distortion_name}", "resolution": [c.width, c.height],
+                               "unmatched": int(len(self.unmatched.get(k, ()))),
+                               "summary": c.summary()}
+        imu = self.imu
+        period, _ = imu_gaps(imu.t_ns)
+        out: dict[str, Any] = {
+            "path": str(self.path),
+            "format": self.format,
+            "cameras": cams,
+            "stereo": self.is_stereo,
+            "frames": self.num_frames,
+            "frame_rate_hz": _rate(t),
+            "frames_t0_ns": int(t[0]) if len(t) else None,
+            "frames_t1_ns": int(t[-1]) if len(t) else None,
+            "frames_duration_s": float((t[-1] - t[0]) * 1e-9) if len(t) > 1 else 0.0,
+            "frame_gaps": [(int(t0), g) for t0, g in imu_gaps(t)[1]],
+            "imu": {"samples": len(imu), "rate_hz": (1.0 / period) if period == period and period > 0 else None,
+                    "t0_ns": int(imu.t_ns[0]) if len(imu) else None,
+                    "t1_ns": int(imu.t_ns[-1]) if len(imu) else None,
+                    "duration_s": float((imu.t_ns[-1] - imu.t_ns[0]) * 1e-9) if len(imu) > 1 else 0.0,
+                    "gaps": [(int(t0), g) for t0, g in self.imu_gaps]},
+            "groundtruth": None,
+            "calibration": self.calib.summary(),
+            "time_offset_s": self.calib.time_offset_s,
+            "skipped": self.skipped.as_dict(),
+        }
+        gt = self.groundtruth
+        if gt is not None and len(gt):
+            out["groundtruth"] = {"poses": len(gt), "rate_hz": _rate(gt.t_ns), "t0_ns": int(gt.t_ns[0]),
+                                  "t1_ns": int(gt.t_ns[-1]), "duration_s": gt.duration_s,
+                                  "path_length_m": gt.path_length(),
+                                  "velocities": gt.velocities is not None}
+        return out
+
+
+def _rate(t: NDArray[np.int64]) -> float | None:
+    if len(t) < 2:
+        return None
+    return 1e9 / float(np.median(np.diff(t)))
+
+
+def open_sequence(path: str | Path, cameras: list[int] | None = None, **opts: Any) -> Sequence:
+    """Open an ASL folder or a ROS 1 / ROS 2 bag (see the module docstring).
+
+    ``cameras``: ``[0]``, ``[0, 1]`` or None (every camera found). Options (all keyword):
+
+    * ``calib``: a :class:`Calibration`, an ASL folder or a Kalibr camchain file (overrides the sequence's own);
+    * ``imu_calib``: Kalibr ``imu.yaml`` to go with a camchain;
+    * ``groundtruth``: a trajectory file (any format :func:`vio.trajectory.read_trajectory` reads);
+    * ``stereo_tolerance_ns`` (0), ``missing_images`` (``"error"`` or ``"skip"``), ``max_imu_gap_s`` (None),
+      ``check_image_size`` (True: the first image of each camera must match the calibration);
+    * bags only: ``image_topics`` (``{cam_id: topic}`` or a list), ``imu_topic``, ``require_calib`` (True).
+    """
+    p = Path(path)
+    if not p.exists():
+        raise InputError("sequence not found (expected an ASL folder with mav0/, a .bag, .db3 or .mcap)", file=p)
+    if p.is_dir():
+        if (p / "mav0").is_dir() or p.name == "mav0" or (p / "cam0").is_dir() or (p / "imu0").is_dir():
+            from vio.io.asl import AslSequence
+
+            return AslSequence(p, cameras, **opts)
+        if (p / "metadata.yaml").exists() or any(p.glob("*.db3")) or any(p.glob("*.mcap")):
+            from vio.io.bag import BagSequence
+
+            return BagSequence(p, cameras, **opts)
+        raise InputError("folder is neither an ASL sequence (mav0/cam0, mav0/imu0) nor a ROS 2 bag "
+                         "(metadata.yaml)", file=p)
+    if p.suffix.lower() in (".bag", ".db3", ".mcap"):
+        from vio.io.bag import BagSequence
+
+        return BagSequence(p, cameras, **opts)
+    raise InputError(f"unknown sequence type '{p.suffix}' (expected an ASL folder, .bag, .db3 or .mcap)", file=p)
+
+
+# ----------------------------------------------------------------------------------------------
+# image files: cheap integrity check and decoding (shared by the folder and bag readers)
+# ----------------------------------------------------------------------------------------------
+_PNG_SIG = b"\x89PNG\r\n\x1a\n"
+_PNG_END = b"IEND\xaeB`\x82"
+
+
+def _jpeg_size(head: bytes) -> tuple[int, int] | None:
+    i = 2
+    n = len(head)
+    while i + 4 <= n:
+        if head[i] != 0xFF:
+            return None
+        marker = head[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:
+            i += 2
+            continue
+        seg = int.from_bytes(head[i + 2:i + 4], "big")
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if i + 9 > n:
+                return None
+            h = int.from_bytes(head[i + 5:i + 7], "big")
+            w = int.from_bytes(head[i + 7:i + 9], "big")
+            return w, h
+        i += 2 + seg
+    return None
+
+
+def image_check(data: bytes | memoryview | NDArray[np.uint8]) -> tuple[str, tuple[int, int] | None, str | None]:
+    """Inspect encoded image bytes without decoding: ``(kind, (w, h) or None, problem or None)``.
+
+    PNG and JPEG are checked for their signature and their end marker (a truncated file fails); other
+    formats pass (``kind='other'``) and are only checked when decoded."""
+    b = bytes(data[:65536]) if not isinstance(data, bytes) else data[:65536]
+    tail = bytes(data[-32:]) if len(data) >= 32 else bytes(data)
+    if len(data) == 0:
+        return "empty", None, "empty file"
+    if b.startswith(_PNG_SIG):
+        size = None
+        if len(b) >= 24 and b[12:16] == b"IHDR":
+            size = (int.from_bytes(b[16:20], "big"), int.from_bytes(b[20:24], "big"))
+        if not tail.endswith(_PNG_END):
+            return "png", size, "truncated PNG (no IEND chunk at the end)"
+        return "png", size, None
+    if b.startswith(b"\xff\xd8"):
+        if b"\xff\xd9" not in tail:
+            return "jpeg", _jpeg_size(b), "truncated JPEG (no end-of-image marker)"
+        return "jpeg", _jpeg_size(b), None
+    return "other", None, None
+
+
+def decode_image(data: NDArray[np.uint8] | bytes, source: str) -> NDArray[np.uint8]:
+    """Decode encoded image bytes to uint8 grayscale; :class:`CorruptImageError` when it cannot be."""
+    import cv2
+
+    _, _, problem = image_check(data)
+    if problem:
+        raise CorruptImageError(problem, file=source)
+    buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data
+    img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise CorruptImageError("cannot decode image (corrupt or unsupported format)", file=source)
+    return img
+
+
+def read_image_file(path: str) -> NDArray[np.uint8]:
+    """Read and decode one image file (grayscale uint8)."""
+    try:
+        data = np.fromfile(path, dtype=np.uint8)
+    except FileNotFoundError:
+        raise InputError("image file not found", file=path) from None
+    except OSError as e:
+        raise InputError(f"cannot read image: {e.strerror}", file=path) from None
+    return decode_image(data, path)
+
+
+def file_image_check(path: str) -> tuple[str, tuple[int, int] | None, str | None]:
+    """:func:`image_check` reading only the head and the tail of a file."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(65536)
+            if len(head) < 65536:
+                return image_check(head)
+            fh.seek(-32, 2)
+            tail = fh.read(32)
+    except FileNotFoundError:
+        return "missing", None, "image file not found"
+    except OSError as e:
+        return "error", None, f"cannot read image: {e.strerror}"
+    kind, size, problem = image_check(head + tail)  # head's end marker cannot be seen: use the tail
+    if kind == "png" and problem and tail.endswith(_PNG_END):
+        problem = None
+    if kind == "jpeg" and problem and b"\xff\xd9" in tail:
+        problem = None
+    return kind, size, problem
