@@ -1,0 +1,273 @@
+"""Trajectory error metrics, vectorised over poses: ATE, RPE and NEES.
+
+All functions take *associated* trajectories (``est[k]`` and ``ref[k]`` at the same time), the
+estimate already aligned into the reference frame.
+
+* ATE: ``e_p = p_est - p_ref`` and the angle of ``R_estᵀ R_ref`` (evo's APE "translation part" and
+  "rotation angle").
+* RPE over index pairs ``(i, j)``: ``E = (Q_i⁻¹ Q_j)⁻¹ (P_i⁻¹ P_j)`` with reference poses ``Q`` and
+  estimated ``P`` (evo's ``rpe_base``; the KITTI devkit's ``P_rel⁻¹ Q_rel`` has the same translation
+  norm and angle). Pairs come by frame delta (evo), time delta, or path distance on the reference
+  (KITTI: the first frame whose distance exceeds the start's plus the segment length).
+* NEES: the estimate's 6x6 covariance is over ``[δp in G, δθ right/body]`` with
+  ``p_true = p_est + δp`` and ``R_true = R_est Exp(δθ)``, so ``δp = p_ref - p_est`` and
+  ``δθ = Log(R_estᵀ R_ref)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from vio.geometry import quat_conjugate, quat_multiply, quat_to_rot, quat_to_rotvec
+from vio.trajectory import Trajectory
+
+STAT_KEYS = ("rmse", "mean", "median", "std", "min", "max")
+
+
+def error_stats(err: ArrayLike) -> dict[str, float]:
+    """RMSE, mean, median, std (population, as evo), min, max and the count ``n``."""
+    e = np.asarray(err, dtype=float).reshape(-1)
+    if e.size == 0:
+        return {k: float("nan") for k in STAT_KEYS} | {"n": 0}
+    return {"rmse": float(np.sqrt(np.mean(e * e))), "mean": float(np.mean(e)), "median": float(np.median(e)),
+            "std": float(np.std(e)), "min": float(np.min(e)), "max": float(np.max(e)), "n": int(e.size)}
+
+
+def _unit_quats(traj: Trajectory) -> NDArray[np.float64]:
+    q = traj.quat_xyzw
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def quat_angle(q: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation angle (rad, in ``[0, π]``) of unit quaternions; accurate for small angles."""
+    return 2.0 * np.arctan2(np.linalg.norm(q[..., :3], axis=-1), np.abs(q[..., 3]))
+
+
+def yaw_of(R: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Heading about the z axis of G (ZYX Euler yaw) of ``R_GI``."""
+    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
+
+
+def wrap_angle(a: NDArray[np.float64]) -> NDArray[np.float64]:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def ate_errors(est: Trajectory, ref: Trajectory) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Per-pose translation error (m) and rotation error (deg)."""
+    trans = np.linalg.norm(est.positions_xyz - ref.positions_xyz, axis=1)
+    q_err = quat_multiply(quat_conjugate(_unit_quats(est)), _unit_quats(ref))
+    return trans, np.degrees(quat_angle(q_err))
+
+
+def accumulated_distances(positions: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Path length from the first position to each one."""
+    if len(positions) == 0:
+        return np.zeros(0)
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(positions, axis=0), axis=1))])
+
+
+# -- pair selection -----------------------------------------------------------------------------
+def pairs_by_frames(n: int, delta: int, all_pairs: bool = False) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """``(i, i + delta)``: consecutive non-overlapping pairs (evo's default) or every start."""
+    delta = int(delta)
+    if delta < 1:
+        raise ValueError("frame delta must be >= 1")
+    i = np.arange(0, max(n - delta, 0)) if all_pairs else np.arange(0, n, delta)[:-1]
+    i = i[i + delta < n]
+    return i.astype(np.int64), (i + delta).astype(np.int64)
+
+
+def pairs_by_time(t_ns: NDArray[np.int64], delta_s: float, rel_tol: float = 0.1
+                  ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Every start ``i`` with the pose nearest to ``t_i + delta`` as ``j`` when within ``rel_tol * delta``."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    d = int(round(delta_s * 1e9))
+    if d <= 0:
+        raise ValueError("time delta must be > 0")
+    if t.size < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    target = t + d
+    hi = np.minimum(np.searchsorted(t, target), t.size - 1)
+    lo = np.maximum(hi - 1, 0)
+    j = np.where(np.abs(t[lo] - target) <= np.abs(t[hi] - target), lo, hi)
+    i = np.arange(t.size)
+    ok = (j > i) & (np.abs(t[j] - target) <= rel_tol * d)
+    return i[ok].astype(np.int64), j[ok].astype(np.int64)
+
+
+def pairs_by_distance(dist: NDArray[np.float64], length_m: float, step: int = 1
+                      ) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """KITTI devkit rule: from every ``step``-th start, the first pose farther along the (reference)
+    path than ``length_m``."""
+    if length_m <= 0:
+        raise ValueError("segment length must be > 0")
+    i = np.arange(0, len(dist), max(int(step), 1))
+    j = np.searchsorted(dist, dist[i] + length_m, side="right")
+    ok = j < len(dist)
+    return i[ok].astype(np.int64), j[ok].astype(np.int64)
+
+
+# -- RPE ------------------------------------------------------------------------------------------
+@dataclass
+class RpeSet:
+    """Relative errors of one pair set (one segment length, time or frame delta)."""
+
+    kind: str  # "distance", "time" or "frames"
+    delta: float
+    unit: str  # "m", "s" or "frames"
+    i: NDArray[np.int64]
+    j: NDArray[np.int64]
+    trans_m: NDArray[np.float64]
+    rot_deg: NDArray[np.float64]
+    yaw_deg: NDArray[np.float64]
+    length_m: NDArray[np.float64]  # path length on the reference between i and j (nominal for distance)
+    fraction: float | None = None  # for distance segments given as a fraction of the path
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def trans_pct(self) -> NDArray[np.float64]:
+        ok = self.length_m > 0
+        return 100.0 * self.trans_m[ok] / self.length_m[ok]
+
+    @property
+    def rot_deg_per_m(self) -> NDArray[np.float64]:
+        ok = self.length_m > 0
+        return self.rot_deg[ok] / self.length_m[ok]
+
+    @property
+    def label(self) -> str:
+        if self.kind == "distance":
+            return f"{self.delta:g} m"
+        return f"{self.delta:g} s" if self.kind == "time" else f"{int(self.delta)} fr"
+
+    def to_dict(self) -> dict:
+        d = {"kind": self.kind, "delta": float(self.delta), "unit": self.unit, "pairs": int(self.i.size),
+             "trans_m": error_stats(self.trans_m), "trans_pct": error_stats(self.trans_pct),
+             "rot_deg": error_stats(self.rot_deg), "rot_deg_per_m": error_stats(self.rot_deg_per_m),
+             "yaw_deg": error_stats(self.yaw_deg)}
+        if self.fraction is not None:
+            d["fraction"] = float(self.fraction)
+        return d | self.extra
+
+
+def relative_errors(est: Trajectory, ref: Trajectory, i: NDArray[np.int64], j: NDArray[np.int64]
+                    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Translation norm (m), rotation angle (deg) and heading drift (deg, signed) of ``E`` per pair."""
+    qe, qr = _unit_quats(est), _unit_quats(ref)
+    Re, Rr = quat_to_rot(qe), quat_to_rot(qr)
+    pe, pr = est.positions_xyz, ref.positions_xyz
+    # translations of P_i⁻¹ P_j and Q_i⁻¹ Q_j, both in their own frame i
+    tP = np.einsum("nji,nj->ni", Re[i], pe[j] - pe[i])
+    tQ = np.einsum("nji,nj->ni", Rr[i], pr[j] - pr[i])
+    # E = Q_rel⁻¹ P_rel: translation R_Qrelᵀ (tP - tQ), whose norm is |tP - tQ|
+    trans = np.linalg.norm(tP - tQ, axis=1)
+    q_P = quat_multiply(quat_conjugate(qe[i]), qe[j])
+    q_Q = quat_multiply(quat_conjugate(qr[i]), qr[j])
+    rot = np.degrees(quat_angle(quat_multiply(quat_conjugate(q_Q), q_P)))
+    ye, yr = yaw_of(Re), yaw_of(Rr)
+    yaw = np.degrees(wrap_angle((ye[j] - ye[i]) - (yr[j] - yr[i])))
+    return trans, rot, yaw
+
+
+def rpe(est: Trajectory, ref: Trajectory, *, distances_m: ArrayLike | None = None,
+        distance_fractions: ArrayLike | None = (0.1, 0.2, 0.3, 0.4, 0.5), distance_step: int = 1,
+        time_deltas_s: ArrayLike = (), frame_deltas: ArrayLike = (1,), all_pairs: bool = False,
+        time_rel_tol: float = 0.1) -> list[RpeSet]:
+    """RPE sets over distance segments (metres, or fractions of the reference path length when
+    ``distances_m`` is None), time deltas and frame deltas (``all_pairs`` as evo's option)."""
+    dist = accumulated_distances(ref.positions_xyz)
+    total = float(dist[-1]) if dist.size else 0.0
+    out: list[RpeSet] = []
+    seg: list[tuple[float, float | None]] = []
+    if distances_m is not None:
+        seg = [(float(d), None) for d in np.atleast_1d(distances_m)]
+    elif distance_fractions is not None and total > 0:
+        seg = [(float(f) * total, float(f)) for f in np.atleast_1d(distance_fractions)]
+    for length, frac in seg:
+        i, j = pairs_by_distance(dist, length, distance_step)
+        tr, rot, yaw = relative_errors(est, ref, i, j)
+        out.append(RpeSet("distance", length, "m", i, j, tr, rot, yaw, np.full(i.size, length), frac))
+    for dt in np.atleast_1d(np.asarray(time_deltas_s, dtype=float)):
+        i, j = pairs_by_time(est.t_ns, float(dt), time_rel_tol)
+        tr, rot, yaw = relative_errors(est, ref, i, j)
+        out.append(RpeSet("time", float(dt), "s", i, j, tr, rot, yaw, dist[j] - dist[i]))
+    for df in np.atleast_1d(np.asarray(frame_deltas, dtype=int)):
+        i, j = pairs_by_frames(len(est), int(df), all_pairs)
+        tr, rot, yaw = relative_errors(est, ref, i, j)
+        out.append(RpeSet("frames", int(df), "frames", i, j, tr, rot, yaw, dist[j] - dist[i],
+                          extra={"all_pairs": bool(all_pairs)}))
+    return out
+
+
+# -- NEES -----------------------------------------------------------------------------------------
+def pose_errors_right(est: Trajectory, ref: Trajectory) -> NDArray[np.float64]:
+    """``[δp, δθ]`` per pose with ``p_ref = p_est + δp`` and ``R_ref = R_est Exp(δθ)``."""
+    dp = ref.positions_xyz - est.positions_xyz
+    dth = quat_to_rotvec(quat_multiply(quat_conjugate(_unit_quats(est)), _unit_quats(ref)))
+    return np.concatenate([dp, dth], axis=1)
+
+
+def _quad_forms(P: NDArray[np.float64], e: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``eᵀ P⁻¹ e`` per row; NaN where ``P`` is not finite and positive definite."""
+    out = np.full(len(e), np.nan)
+    finite = np.all(np.isfinite(P.reshape(len(P), -1)), axis=1)
+    if not finite.any():
+        return out
+    Pf = 0.5 * (P[finite] + np.swapaxes(P[finite], 1, 2))
+    w = np.linalg.eigvalsh(Pf)
+    pd = w[:, 0] > 1e-300 * np.maximum(w[:, -1], 1.0)
+    idx = np.flatnonzero(finite)[pd]
+    x = np.linalg.solve(Pf[pd], e[idx][..., None])[..., 0]
+    out[idx] = np.sum(e[idx] * x, axis=1)
+    return out
+
+
+@dataclass
+class Nees:
+    """Per-frame NEES (NaN where no usable covariance) and their averages."""
+
+    pos: NDArray[np.float64]
+    rot: NDArray[np.float64]
+    pose: NDArray[np.float64]
+
+    @staticmethod
+    def _mean(a: NDArray[np.float64]) -> float | None:
+        ok = np.isfinite(a)
+        return float(a[ok].mean()) if ok.any() else None
+
+    @property
+    def frames(self) -> int:
+        return int(np.count_nonzero(np.isfinite(self.pose) | np.isfinite(self.pos) | np.isfinite(self.rot)))
+
+    @staticmethod
+    def bounds95(n: int, dof: int) -> list[float] | None:
+        """Two-sided 95 % interval of the mean of ``n`` independent χ²(dof) NEES values."""
+        if n == 0:
+            return None
+        from scipy.stats import chi2
+
+        return [float(chi2.ppf(0.025, n * dof) / n), float(chi2.ppf(0.975, n * dof) / n)]
+
+    def to_dict(self) -> dict:
+        d: dict = {"frames": self.frames}
+        for name, a, dof in (("pos", self.pos, 3), ("rot", self.rot, 3), ("pose", self.pose, 6)):
+            n = int(np.count_nonzero(np.isfinite(a)))
+            d[name] = {"mean": self._mean(a), "dof": dof, "frames": n, "bounds95": self.bounds95(n, dof),
+                       "median": float(np.median(a[np.isfinite(a)])) if n else None}
+        return d
+
+
+def nees(est: Trajectory, ref: Trajectory) -> Nees | None:
+    """NEES of position (3 dof), orientation (3) and pose (6) where ``est.covariances`` are usable."""
+    if est.covariances is None:
+        return None
+    P = est.covariances
+    e = pose_errors_right(est, ref)
+    return Nees(_quad_forms(P[:, :3, :3], e[:, :3]), _quad_forms(P[:, 3:, 3:], e[:, 3:]), _quad_forms(P, e))
+
+
+__all__ = ["Nees", "RpeSet", "accumulated_distances", "ate_errors", "error_stats", "nees", "pairs_by_distance",
+           "pairs_by_frames", "pairs_by_time", "pose_errors_right", "relative_errors", "rpe"]
