@@ -1,0 +1,455 @@
+"""Log a VIO run to rerun (https://rerun.io), live or to an ``.rrd`` file.
+
+:class:`RunLogger` is what the pipeline and ``vio play`` call once per camera frame. Everything is logged on
+two timelines: ``sensor_time`` (the frame's timestamp: an absolute timestamp for epoch-based clocks such as
+EuRoC's, a duration since zero for simulated clocks that start near 0) and ``frame`` (the frame index).
+
+Entity layout (see :data:`ENTITY_PATHS`):
+
+* ``world`` — the global frame G (z up). ``world/trajectory/estimate/seg_NNNN`` the estimated IMU path as
+  line strips of at most :data:`SEGMENT_POINTS` points (the last segment is re-logged each frame, finished
+  segments stay, so each frame costs O(segment) and the viewer shows the path so far at any time);
+  ``world/reference/<name>`` a reference trajectory (static line) and ``.../<name>/pose`` its position over
+  time; ``world/reference/points`` the reference point cloud; ``world/landmarks`` SLAM landmarks;
+  ``world/covariance`` the 3-sigma position ellipsoid.
+* ``world/body`` — the current IMU pose ``T_GI`` (Transform3D + axes); ``world/body/cam<k>`` the extrinsic
+  ``T_IC`` (static); ``world/body/cam<k>/image`` the pinhole (real intrinsics and resolution) with the image
+  and ``.../image/features`` the tracked features coloured by what the filter did with them
+  (:data:`STATUS_COLORS`; class ids with an annotation context, so the viewer shows the status as a label).
+* ``plots/...`` — time series: velocity, gyro/accel biases, position sigma, NEES (when truth is known),
+  tracks per frame (total and per status) and per-stage timing in milliseconds.
+
+Logging is cheap when off (``enabled=False`` makes every method return at once and rerun is never imported)
+and rate-limited when on: images (and the features drawn on them) every ``image_every`` frames, JPEG-encoded
+unless ``jpeg_quality=None``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from vio.errors import ConfigError
+
+if TYPE_CHECKING:
+    from vio.calib import Calibration
+    from vio.trajectory import Trajectory
+    from vio.types import CameraFrame, Estimate, FrameTracks
+
+log = logging.getLogger(__name__)
+
+#: Timelines every time-varying entity is logged on.
+TIMELINE_SENSOR = "sensor_time"
+TIMELINE_FRAME = "frame"
+
+#: Points per trajectory line-strip segment (the last one is re-logged every frame).
+SEGMENT_POINTS = 100
+
+#: Sensor times at or above this many nanoseconds (~11.6 days) are treated as epoch timestamps.
+EPOCH_THRESHOLD_NS = 10**15
+
+#: Feature status -> (class id, RGB colour). "tracked" is the default for features without a status.
+STATUS_COLORS: dict[str, tuple[int, tuple[int, int, int]]] = {
+    "tracked": (1, (255, 220, 0)),
+    "msckf": (2, (0, 220, 0)),
+    "slam": (3, (0, 160, 255)),
+    "rejected_chi2": (4, (255, 0, 0)),
+    "rejected_triangulation": (5, (255, 120, 0)),
+    "lost": (6, (200, 0, 200)),
+}
+UNKNOWN_STATUS = (0, (255, 255, 255))
+ESTIMATE_COLOR = (255, 80, 80)
+
+ENTITY_PATHS = {
+    "world": "world",
+    "body": "world/body",
+    "estimate": "world/trajectory/estimate",
+    "reference": "world/reference",
+    "points": "world/reference/points",
+    "landmarks": "world/landmarks",
+    "covariance": "world/covariance",
+    "velocity": "plots/velocity",
+    "bias_gyro": "plots/bias_gyro",
+    "bias_accel": "plots/bias_accel",
+    "sigma_pos": "plots/sigma_pos",
+    "nees": "plots/nees",
+    "tracks": "plots/tracks",
+    "timing": "plots/timing_ms",
+}
+
+_SERIES_NAMES = {
+    "velocity": ["vx [m/s]", "vy [m/s]", "vz [m/s]"],
+    "bias_gyro": ["bg x [rad/s]", "bg y [rad/s]", "bg z [rad/s]"],
+    "bias_accel": ["ba x [m/s²]", "ba y [m/s²]", "ba z [m/s²]"],
+    "sigma_pos": ["σx [m]", "σy [m]", "σz [m]"],
+    "nees": ["NEES position", "NEES rotation"],
+}
+
+
+def cam_entity(cam_id: int) -> str:
+    return f"world/body/cam{cam_id}"
+
+
+def image_entity(cam_id: int) -> str:
+    return f"{cam_entity(cam_id)}/image"
+
+
+def features_entity(cam_id: int) -> str:
+    return f"{image_entity(cam_id)}/features"
+
+
+def default_blueprint(cam_ids: Sequence[int] = (0, 1)) -> Any:
+    """The default layout: 3D view over camera views on the left, time-series panels on the right."""
+    import rerun.blueprint as rrb
+
+    cams = [rrb.Spatial2DView(origin=image_entity(k), name=f"cam{k}") for k in cam_ids]
+    left = [rrb.Spatial3DView(origin="world", name="3D")]
+    if cams:
+        left.append(rrb.Horizontal(*cams))
+    plots = [
+        rrb.TimeSeriesView(origin=ENTITY_PATHS["tracks"], name="tracks per frame"),
+        rrb.TimeSeriesView(origin=ENTITY_PATHS["timing"], name="timing [ms]"),
+        rrb.TimeSeriesView(origin=ENTITY_PATHS["velocity"], name="velocity"),
+        rrb.TimeSeriesView(origin=ENTITY_PATHS["sigma_pos"], name="position σ"),
+        rrb.TimeSeriesView(origin=ENTITY_PATHS["nees"], name="NEES"),
+        rrb.Tabs(rrb.TimeSeriesView(origin=ENTITY_PATHS["bias_gyro"], name="gyro bias"),
+                 rrb.TimeSeriesView(origin=ENTITY_PATHS["bias_accel"], name="accel bias")),
+    ]
+    return rrb.Blueprint(
+        rrb.Horizontal(rrb.Vertical(*left, row_shares=[3, 2][: len(left)]), rrb.Vertical(*plots),
+                       column_shares=[3, 2]),
+        rrb.TimePanel(timeline=TIMELINE_SENSOR, expanded=True),
+        collapse_panels=True,
+    )
+
+
+def ellipsoid_from_covariance(cov: ArrayLike, n_sigma: float = 3.0) -> tuple[NDArray[np.float64],
+                                                                              NDArray[np.float64]]:
+    """Half sizes and rotation quaternion (xyzw) of the ``n_sigma`` ellipsoid of a 3x3 covariance.
+
+    The ellipsoid's axes are the eigenvectors, its half sizes ``n_sigma * sqrt(eigenvalue)``.
+    """
+    from vio.geometry import rot_to_quat
+
+    C = np.asarray(cov, dtype=float).reshape(3, 3)
+    vals, vecs = np.linalg.eigh(0.5 * (C + C.T))
+    if np.linalg.det(vecs) < 0:
+        vecs[:, 2] = -vecs[:, 2]
+    return n_sigma * np.sqrt(np.clip(vals, 0.0, None)), rot_to_quat(vecs)
+
+
+class RunLogger:
+    """Send a VIO run to rerun. See the module docstring for what goes where.
+
+    ``save`` writes an ``.rrd`` file, ``connect`` streams to a running viewer (a ``rerun+http://.../proxy``
+    URL, or ``""`` for the default local viewer), ``serve`` hosts a gRPC server plus a web viewer on
+    ``web_port`` (open ``http://localhost:9090``); several may be combined. With none of them, a native
+    viewer is spawned (as rerun's own scripts do). ``calib`` gives the camera frusta and extrinsics; with
+    ``None`` images are still logged, just not placed in 3D.
+    """
+
+    def __init__(self, calib: Calibration | None, *, save: str | Path | None = None, connect: str | None = None,
+                 serve: bool = False, image_every: int = 1, app_id: str = "vio", enabled: bool = True,
+                 jpeg_quality: int | None = 80, grpc_port: int = 9876, web_port: int = 9090,
+                 recording_id: str | None = None, image_plane_distance: float = 0.15) -> None:
+        self.enabled = bool(enabled)
+        if image_every < 1:
+            raise ConfigError(f"image_every must be >= 1, got {image_every}")
+        self.calib = calib
+        self.image_every = int(image_every)
+        self.jpeg_quality = jpeg_quality
+        self.image_plane_distance = float(image_plane_distance)
+        self.frames_logged = 0
+        self._rec = None
+        if not self.enabled:
+            return
+        import rerun as rr
+
+        self._rr = rr
+        self._rec = rr.RecordingStream(app_id, recording_id=recording_id)
+        self._time_kind: str | None = None
+        self._traj_pts: list[NDArray[np.float64]] = []
+        self._traj_seg = 0
+        self._last_uv: dict[int, dict[int, NDArray[np.float64]]] = {}
+        self._cams_set_up: set[int] = set()
+        self._series_set_up: set[str] = set()
+        self._frame_counter = 0
+        cam_ids = calib.cam_ids if calib is not None else [0, 1]
+        blueprint = default_blueprint(cam_ids)
+        sinks = []
+        if save is not None:
+            Path(save).parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(str(save)))
+        if connect is not None:
+            sinks.append(rr.GrpcSink(connect or None))
+        if serve:
+            server = rr.GrpcServerSink(port=grpc_port)
+            sinks.append(server)
+        if sinks:
+            self._rec.set_sinks(*sinks, default_blueprint=blueprint)
+        else:
+            self._rec.spawn(default_blueprint=blueprint)
+        if serve:
+            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=server.uri)
+            log.info("rerun web viewer on http://localhost:%d (data at %s)", web_port, server.uri)
+        self._log_static()
+        for k in cam_ids if calib is not None else []:
+            self._setup_camera(k)
+
+    # ------------------------------------------------------------------------------------------
+    # helpers
+    # ------------------------------------------------------------------------------------------
+    @property
+    def recording(self) -> Any:
+        """The underlying ``rerun.RecordingStream`` (``None`` when disabled)."""
+        return self._rec
+
+    def _log(self, path: str, *archetypes: Any, static: bool = False) -> None:
+        self._rec.log(path, *archetypes, static=static)
+
+    def _log_static(self) -> None:
+        rr = self._rr
+        self._log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        infos = [rr.AnnotationInfo(id=cid, label=name, color=col) for name, (cid, col) in STATUS_COLORS.items()]
+        infos.append(rr.AnnotationInfo(id=UNKNOWN_STATUS[0], label="unknown", color=UNKNOWN_STATUS[1]))
+        self._log("/", rr.AnnotationContext(infos), static=True)
+        self._log(ENTITY_PATHS["body"], rr.TransformAxes3D(0.3), static=True)
+
+    def _setup_camera(self, cam_id: int) -> None:
+        if cam_id in self._cams_set_up:
+            return
+        self._cams_set_up.add(cam_id)
+        if self.calib is None or cam_id not in self.calib.cameras:
+            return
+        rr = self._rr
+        cam = self.calib.cameras[cam_id]
+        T = np.asarray(self.calib.T_IC[cam_id], dtype=float)
+        self._log(cam_entity(cam_id), rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]), static=True)
+        self._log(image_entity(cam_id),
+                  rr.Pinhole(image_from_camera=cam.K, resolution=[cam.width, cam.height],
+                             camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=self.image_plane_distance),
+                  static=True)
+
+    def _series(self, key: str, path: str, values: ArrayLike, names: list[str] | None = None) -> None:
+        rr = self._rr
+        if path not in self._series_set_up:
+            self._series_set_up.add(path)
+            names = names if names is not None else _SERIES_NAMES.get(key)
+            if names is not None:
+                self._log(path, rr.SeriesLines(names=names), static=True)
+        self._log(path, rr.Scalars(np.atleast_1d(np.asarray(values, dtype=float))))
+
+    def _time_kwargs(self, t_ns: int) -> dict[str, Any]:
+        if self._time_kind is None:
+            self._time_kind = "timestamp" if t_ns >= EPOCH_THRESHOLD_NS else "duration"
+        if self._time_kind == "timestamp":
+            return {"timestamp": np.datetime64(int(t_ns), "ns")}
+        return {"duration": np.timedelta64(int(t_ns), "ns")}
+
+    def _time_column(self, t_ns: NDArray[np.int64]) -> Any:
+        t_ns = np.asarray(t_ns, dtype=np.int64)
+        if self._time_kind is None:
+            self._time_kind = "timestamp" if t_ns.size and t_ns[0] >= EPOCH_THRESHOLD_NS else "duration"
+        if self._time_kind == "timestamp":
+            return self._rr.TimeColumn(TIMELINE_SENSOR, timestamp=t_ns.astype("datetime64[ns]"))
+        return self._rr.TimeColumn(TIMELINE_SENSOR, duration=t_ns.astype("timedelta64[ns]"))
+
+    def set_time(self, t_ns: int, frame_index: int | None = None) -> None:
+        """Set the current time on both timelines (``frame`` only when ``frame_index`` is given)."""
+        if not self.enabled:
+            return
+        self._rec.set_time(TIMELINE_SENSOR, **self._time_kwargs(int(t_ns)))
+        if frame_index is not None:
+            self._rec.set_time(TIMELINE_FRAME, sequence=int(frame_index))
+
+    # ------------------------------------------------------------------------------------------
+    # per frame
+    # ------------------------------------------------------------------------------------------
+    def log_frame(self, frame: CameraFrame | None, tracks: FrameTracks | None, estimate: Estimate | None,
+                  feature_status: Mapping[int, str] | None = None, timing: Mapping[str, float] | None = None,
+                  *, t_ns: int | None = None, frame_index: int | None = None, num_tracks: int | None = None
+                  ) -> None:
+        """Log one camera frame: images + features (every ``image_every`` frames), pose, trajectory,
+        covariance, velocity/biases and the per-frame counters.
+
+        ``frame`` may be ``None`` (replaying a run without images); the time is then taken from ``tracks``,
+        ``estimate`` or ``t_ns``. ``feature_status`` maps feature id to one of :data:`STATUS_COLORS`;
+        ``timing`` maps stage name to seconds. ``num_tracks`` is logged as the track count when ``tracks``
+        is not given (a replayed run with timing.csv but no tracks.csv).
+        """
+        if not self.enabled:
+            return
+        if t_ns is None:
+            for src in (frame, tracks, estimate):
+                if src is not None:
+                    t_ns = src.t_ns
+                    break
+            else:
+                raise ValueError("log_frame needs a frame, tracks, an estimate or t_ns")
+        if frame_index is None:
+            frame_index = frame.index if frame is not None else (
+                tracks.frame_index if tracks is not None else self._frame_counter)
+        self._frame_counter += 1
+        self.set_time(int(t_ns), frame_index)
+        status = dict(feature_status or {})
+        draw = (self.frames_logged % self.image_every) == 0
+        self.frames_logged += 1
+
+        if draw and frame is not None:
+            for k in frame.cam_ids:
+                self._log_image(k, frame.image(k))
+        if tracks is not None:
+            for k, ct in tracks.cameras.items():
+                self._setup_camera(k)
+                uv = np.asarray(ct.uv, dtype=float).reshape(-1, 2)
+                ids = np.asarray(ct.ids, dtype=np.int64).reshape(-1)
+                if draw:
+                    self._log_features(k, ids, uv, status)
+                self._last_uv[k] = dict(zip(ids.tolist(), uv))
+            counts: dict[str, int] = {"total": tracks.num_features}
+        else:
+            counts = {} if num_tracks is None else {"total": int(num_tracks)}
+        for s in status.values():
+            counts[s] = counts.get(s, 0) + 1
+        for name, n in counts.items():
+            self._series("tracks", f"{ENTITY_PATHS['tracks']}/{name}", [n], names=[name])
+        if timing:
+            for name, sec in timing.items():
+                label = name[:-2] if name.endswith("_s") else name
+                self._series("timing", f"{ENTITY_PATHS['timing']}/{label}", [1e3 * float(sec)], names=[label])
+        if estimate is not None:
+            self._log_estimate(estimate)
+
+    def _log_image(self, cam_id: int, img: NDArray) -> None:
+        rr = self._rr
+        self._setup_camera(cam_id)
+        if self.jpeg_quality is not None:
+            import cv2
+
+            ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(img), [cv2.IMWRITE_JPEG_QUALITY,
+                                                                        int(self.jpeg_quality)])
+            if ok:
+                self._log(image_entity(cam_id), rr.EncodedImage(contents=buf.tobytes(), media_type="image/jpeg"))
+                return
+        self._log(image_entity(cam_id), rr.Image(img))
+
+    def _log_features(self, cam_id: int, ids: NDArray[np.int64], uv: NDArray[np.float64],
+                      status: Mapping[int, str]) -> None:
+        rr = self._rr
+        # features the filter used or dropped this frame but that are no longer tracked: last known position
+        prev = self._last_uv.get(cam_id, {})
+        current = set(ids.tolist())
+        extra = [i for i in status if i not in current and i in prev]
+        if extra:
+            ids = np.concatenate([ids, np.asarray(extra, dtype=np.int64)])
+            uv = np.vstack([uv, np.array([prev[i] for i in extra])])
+        cls = np.array([STATUS_COLORS.get(status.get(int(i), "tracked"), UNKNOWN_STATUS)[0] for i in ids],
+                       dtype=np.uint16)
+        self._log(features_entity(cam_id), rr.Points2D(uv, class_ids=cls, radii=[3.0] if len(uv) else None))
+
+    def _log_estimate(self, est: Estimate) -> None:
+        rr = self._rr
+        p = np.asarray(est.p_IinG, dtype=float).reshape(3)
+        q = np.asarray(est.quat_xyzw, dtype=float).reshape(4)
+        self._log(ENTITY_PATHS["body"], rr.Transform3D(translation=p, quaternion=rr.Quaternion(xyzw=q)))
+        self._append_trajectory(p)
+        for key, val in (("velocity", est.v_IinG), ("bias_gyro", est.bg), ("bias_accel", est.ba)):
+            if val is not None and np.any(np.isfinite(val)):  # replayed runs may not know them (NaN)
+                self._series(key, ENTITY_PATHS[key], val)
+        if est.cov_pose is not None:
+            P = np.asarray(est.cov_pose, dtype=float)[:3, :3]
+            if np.all(np.isfinite(P)):
+                half, quat = ellipsoid_from_covariance(P)
+                self._log(ENTITY_PATHS["covariance"],
+                          rr.Ellipsoids3D(centers=[p], half_sizes=[half], quaternions=[rr.Quaternion(xyzw=quat)],
+                                          colors=[(*ESTIMATE_COLOR, 140)], line_radii=[0.003]))
+                self._series("sigma_pos", ENTITY_PATHS["sigma_pos"], np.sqrt(np.clip(np.diag(P), 0.0, None)))
+
+    def _append_trajectory(self, p: NDArray[np.float64]) -> None:
+        rr = self._rr
+        self._traj_pts.append(p)
+        path = f"{ENTITY_PATHS['estimate']}/seg_{self._traj_seg:04d}"
+        self._log(path, rr.LineStrips3D([np.array(self._traj_pts)], colors=[ESTIMATE_COLOR], radii=[0.008]))
+        if len(self._traj_pts) >= SEGMENT_POINTS:
+            # start the next segment at the last point so the strips join up
+            self._traj_seg += 1
+            self._traj_pts = [p]
+
+    # ------------------------------------------------------------------------------------------
+    # occasional
+    # ------------------------------------------------------------------------------------------
+    def log_landmarks(self, ids: ArrayLike, points_G: ArrayLike) -> None:
+        """SLAM landmarks (positions in G) at the current time."""
+        if not self.enabled:
+            return
+        pts = np.asarray(points_G, dtype=float).reshape(-1, 3)
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        self._log(ENTITY_PATHS["landmarks"],
+                  self._rr.Points3D(pts, colors=[STATUS_COLORS["slam"][1]], radii=[0.03],
+                                    labels=None if len(ids) > 50 else [str(i) for i in ids]))
+
+    def log_reference(self, traj: Trajectory, name: str = "groundtruth", color: tuple[int, int, int] = (80, 200, 80)
+                      ) -> None:
+        """A reference trajectory: the whole path (static) and its position over time (a moving marker)."""
+        if not self.enabled or len(traj) == 0:
+            return
+        rr = self._rr
+        base = f"{ENTITY_PATHS['reference']}/{name}"
+        pos = np.asarray(traj.positions_xyz, dtype=float)
+        self._log(base, rr.LineStrips3D([pos], colors=[color], radii=[0.006]), static=True)
+        self._rec.send_columns(f"{base}/pose", indexes=[self._time_column(traj.t_ns)],
+                               columns=rr.Points3D.columns(positions=pos))
+        self._log(f"{base}/pose", rr.Points3D.from_fields(colors=[color], radii=[0.04]), static=True)
+
+    def log_point_cloud(self, points: ArrayLike, colors: ArrayLike | None = None) -> None:
+        """The reference point cloud (static), optionally with per-point RGB colours (0..255 or 0..1)."""
+        if not self.enabled:
+            return
+        pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        cols = None
+        if colors is not None:
+            c = np.asarray(colors)
+            if c.dtype.kind == "f" and c.size and c.max() <= 1.0:
+                c = np.round(255 * c)
+            cols = c.astype(np.uint8).reshape(len(pts), -1)
+        self._log(ENTITY_PATHS["points"], self._rr.Points3D(pts, colors=cols, radii=[0.01]), static=True)
+
+    def log_truth_at(self, t_ns: int, nees_pos: float | None = None, nees_rot: float | None = None) -> None:
+        """NEES of position and rotation against the truth at ``t_ns`` (3-DoF each)."""
+        if not self.enabled:
+            return
+        self._rec.set_time(TIMELINE_SENSOR, **self._time_kwargs(int(t_ns)))
+        vals = [np.nan if v is None else float(v) for v in (nees_pos, nees_rot)]
+        self._series("nees", ENTITY_PATHS["nees"], vals)
+
+    def log_text(self, text: str, level: str = "INFO") -> None:
+        """A line in the viewer's text log (initialisation, resets, warnings)."""
+        if not self.enabled:
+            return
+        self._log("log", self._rr.TextLog(text, level=level))
+
+    def flush(self) -> None:
+        if self.enabled and self._rec is not None:
+            self._rec.flush()
+
+    def close(self) -> None:
+        """Flush and disconnect (closes the ``.rrd`` file). Safe to call twice."""
+        if not self.enabled or self._rec is None:
+            return
+        try:
+            self._rec.flush()
+        finally:
+            self._rec.disconnect()
+            self._rec = None
+            self.enabled = False
+
+    def __enter__(self) -> RunLogger:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
