@@ -8,7 +8,9 @@ estimate already aligned into the reference frame.
 * RPE over index pairs ``(i, j)``: ``E = (Q_i⁻¹ Q_j)⁻¹ (P_i⁻¹ P_j)`` with reference poses ``Q`` and
   estimated ``P`` (evo's ``rpe_base``; the KITTI devkit's ``P_rel⁻¹ Q_rel`` has the same translation
   norm and angle). Pairs come by frame delta (evo), time delta, or path distance on the reference
-  (KITTI: the first frame whose distance exceeds the start's plus the segment length).
+  (KITTI: the first frame whose distance exceeds the start's plus the segment length). Percentages and
+  deg/m divide by the reference path length actually covered by the pair (the devkit divides by the
+  nominal length, which is up to one frame spacing shorter).
 * NEES: the estimate's 6x6 covariance is over ``[δp in G, δθ right/body]`` with
   ``p_true = p_est + δp`` and ``R_true = R_est Exp(δθ)``, so ``δp = p_ref - p_est`` and
   ``δθ = Log(R_estᵀ R_ref)``.
@@ -123,7 +125,7 @@ class RpeSet:
     trans_m: NDArray[np.float64]
     rot_deg: NDArray[np.float64]
     yaw_deg: NDArray[np.float64]
-    length_m: NDArray[np.float64]  # path length on the reference between i and j (nominal for distance)
+    length_m: NDArray[np.float64]  # path length on the reference between i and j (the % and /m divide by it)
     fraction: float | None = None  # for distance segments given as a fraction of the path
     extra: dict = field(default_factory=dict)
 
@@ -140,7 +142,7 @@ class RpeSet:
     @property
     def label(self) -> str:
         if self.kind == "distance":
-            return f"{self.delta:g} m"
+            return f"{self.delta:.3g} m" + (f" ({100 * self.fraction:.0f} %)" if self.fraction is not None else "")
         return f"{self.delta:g} s" if self.kind == "time" else f"{int(self.delta)} fr"
 
     def to_dict(self) -> dict:
@@ -189,7 +191,7 @@ def rpe(est: Trajectory, ref: Trajectory, *, distances_m: ArrayLike | None = Non
     for length, frac in seg:
         i, j = pairs_by_distance(dist, length, distance_step)
         tr, rot, yaw = relative_errors(est, ref, i, j)
-        out.append(RpeSet("distance", length, "m", i, j, tr, rot, yaw, np.full(i.size, length), frac))
+        out.append(RpeSet("distance", length, "m", i, j, tr, rot, yaw, dist[j] - dist[i], frac))
     for dt in np.atleast_1d(np.asarray(time_deltas_s, dtype=float)):
         i, j = pairs_by_time(est.t_ns, float(dt), time_rel_tol)
         tr, rot, yaw = relative_errors(est, ref, i, j)

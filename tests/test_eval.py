@@ -1,0 +1,376 @@
+"""Evaluation: alignments recover known transforms, association, ATE/RPE/NEES on constructed cases, CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from vio.errors import InputError
+from vio.eval import AlignmentError, align, align_posyaw, associate, evaluate, umeyama
+from vio.eval.associate import matching_indices
+from vio.eval.metrics import (
+    accumulated_distances,
+    pairs_by_distance,
+    pairs_by_frames,
+    pairs_by_time,
+    pose_errors_right,
+)
+from vio.geometry import quat_from_rotvec, quat_multiply, so3_exp
+from vio.io.covariance import HEADER, covariance_line
+from vio.trajectory import Trajectory, write_tum
+
+
+def random_rotation(rng) -> np.ndarray:
+    return so3_exp(rng.normal(size=3) * 1.5)
+
+
+def random_trajectory(rng, n: int = 400, dt_ns: int = 50_000_000) -> Trajectory:
+    pos = np.cumsum(rng.normal(size=(n, 3)) * 0.1, axis=0)
+    q = quat_from_rotvec(np.cumsum(rng.normal(size=(n, 3)) * 0.05, axis=0))
+    return Trajectory(np.arange(n, dtype=np.int64) * dt_ns + 1_000_000_000, pos, q, name="rand")
+
+
+def yaw_rot(yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def T_of(R, t):
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+# -- alignment ---------------------------------------------------------------------------------
+def test_known_sim3_is_recovered_exactly(rng):
+    est = random_trajectory(rng)
+    R, t, s = random_rotation(rng), rng.normal(size=3) * 10, 0.37
+    ref = est.transformed(T_of(R, t), s)
+    R_, t_, s_ = umeyama(est.positions_xyz, ref.positions_xyz, with_scale=True)
+    np.testing.assert_allclose(R_, R, atol=1e-12)
+    np.testing.assert_allclose(t_, t, atol=1e-10)
+    assert s_ == pytest.approx(s, rel=1e-12)
+    res = evaluate(est, ref, align_method="sim3")
+    assert res.ate_trans_rmse_m < 1e-10
+    assert res.ate_rot_rmse_deg < 1e-6
+    assert res.alignment.scale == pytest.approx(s, rel=1e-12)
+    assert res.scale_error_pct == pytest.approx(100 * (1 / s - 1), rel=1e-9)
+    for st in res.rpe:
+        assert np.max(st.trans_m) < 1e-9 and np.max(st.rot_deg) < 1e-6
+
+
+def test_se3_alignment_does_not_fix_scale(rng):
+    est = random_trajectory(rng)
+    ref = est.transformed(T_of(random_rotation(rng), rng.normal(size=3)), 0.5)
+    assert evaluate(est, ref, align_method="se3").ate_trans_rmse_m > 0.05
+    assert evaluate(est, ref, align_method="sim3").ate_trans_rmse_m < 1e-10
+
+
+def test_posyaw_recovers_yaw_and_translation(rng):
+    est = random_trajectory(rng)
+    R, t = yaw_rot(2.5), np.array([3.0, -4.0, 1.5])
+    ref = est.transformed(T_of(R, t))
+    R_, t_, s_ = align_posyaw(est.positions_xyz, ref.positions_xyz)
+    np.testing.assert_allclose(R_, R, atol=1e-12)
+    np.testing.assert_allclose(t_, t, atol=1e-10)
+    assert s_ == 1.0
+    res = evaluate(est, ref, align_method="posyaw")
+    assert res.alignment.yaw_deg == pytest.approx(np.degrees(2.5), abs=1e-9)
+    assert res.ate_trans_rmse_m < 1e-10 and res.ate_rot_rmse_deg < 1e-6
+
+
+def test_posyaw_cannot_absorb_roll(rng):
+    est = random_trajectory(rng)
+    ref = est.transformed(T_of(so3_exp([0.2, 0.0, 1.0]), np.zeros(3)))
+    assert evaluate(est, ref, align_method="posyaw").ate_trans_rmse_m > 0.01
+    assert evaluate(est, ref, align_method="se3").ate_trans_rmse_m < 1e-10
+
+
+def test_posyaw_is_the_least_squares_optimum(rng):
+    est = random_trajectory(rng, 200)
+    ref = est.transformed(T_of(yaw_rot(-1.0), [1, 2, 3]))
+    noisy = ref.positions_xyz + rng.normal(size=ref.positions_xyz.shape) * 0.2
+    R, t, _ = align_posyaw(est.positions_xyz, noisy)
+
+    def cost(yaw):
+        Ry = yaw_rot(yaw)
+        x = est.positions_xyz @ Ry.T
+        tt = noisy.mean(0) - x.mean(0)
+        return np.sum((x + tt - noisy) ** 2)
+
+    yaw = np.arctan2(R[1, 0], R[0, 0])
+    c0 = cost(yaw)
+    assert c0 == pytest.approx(np.sum((est.positions_xyz @ R.T + t - noisy) ** 2), rel=1e-12)
+    for d in (1e-3, -1e-3, 0.1, -0.1):
+        assert cost(yaw + d) > c0
+
+
+def test_posyaw_with_scale(rng):
+    est = random_trajectory(rng)
+    ref = est.transformed(T_of(yaw_rot(0.7), [1, 0, -2]), 2.0)
+    R, t, s = align_posyaw(est.positions_xyz, ref.positions_xyz, with_scale=True)
+    assert s == pytest.approx(2.0, rel=1e-12)
+    np.testing.assert_allclose(R, yaw_rot(0.7), atol=1e-12)
+
+
+def test_alignment_on_first_frames(rng):
+    est = random_trajectory(rng)
+    ref = est.transformed(T_of(random_rotation(rng), [1, 2, 3]))
+    # corrupt the second half of the reference: alignment on the first 100 frames is unaffected
+    pos = ref.positions_xyz.copy()
+    pos[200:] += 5.0
+    ref2 = Trajectory(ref.t_ns, pos, ref.quat_xyzw)
+    res = evaluate(est, ref2, align_method="se3", align_frames=100)
+    assert res.alignment.frames == 100
+    assert np.max(res.trans_err_m[:200]) < 1e-10
+    assert res.trans_err_m[250] == pytest.approx(np.sqrt(75.0), rel=1e-9)
+
+
+def test_alignment_degenerate_and_unknown():
+    x = np.outer(np.arange(10.0), [1, 0, 0])
+    with pytest.raises(AlignmentError):
+        umeyama(x, x)
+    with pytest.raises(AlignmentError):
+        align(x, x, "affine")
+    with pytest.raises(AlignmentError):
+        align_posyaw(np.outer(np.arange(5.0), [0, 0, 1]), np.outer(np.arange(5.0), [0, 0, 1]))
+    a = align(x, x + 1, "none")
+    assert a.method == "none" and np.allclose(a.rotation, np.eye(3)) and a.scale == 1.0
+
+
+# -- association --------------------------------------------------------------------------------
+def test_matching_indices_brute_force(rng):
+    t_long = np.cumsum(rng.integers(3_000_000, 7_000_000, size=500)).astype(np.int64)
+    t_short = np.sort(rng.integers(int(t_long[0]) - 50_000_000, int(t_long[-1]) + 50_000_000, size=120))
+    tol = 2_000_000
+    i_s, i_l = matching_indices(t_short, t_long, tol)
+    exp_s, exp_l = [], []
+    for k, t in enumerate(t_short):
+        d = np.abs(t_long - t)
+        j = int(np.argmin(d))  # argmin takes the first (earlier) on ties, as evo
+        if d[j] <= tol:
+            exp_s.append(k)
+            exp_l.append(j)
+    assert i_s.tolist() == exp_s and i_l.tolist() == exp_l
+    assert 0 < len(exp_s) < len(t_short)
+
+
+def test_association_tolerance_and_tie():
+    ref = Trajectory(np.array([0, 10, 20, 30]) * 1_000_000, np.zeros((4, 3)), np.tile([0, 0, 0, 1.0], (4, 1)))
+    est = Trajectory(np.array([5, 14, 27, 45]) * 1_000_000, np.zeros((4, 3)), np.tile([0, 0, 0, 1.0], (4, 1)))
+    a = associate(est, ref, max_dt_s=0.005)
+    assert a.est_index.tolist() == [0, 1, 2]
+    assert a.ref_index.tolist() == [0, 1, 3]  # 5 ms is a tie between 0 and 10: the earlier wins
+    assert associate(est, ref, max_dt_s=0.0035).est_index.tolist() == [2]
+    with pytest.raises(Exception, match="no matching timestamps"):
+        associate(est, ref, max_dt_s=0.001)
+
+
+def test_interpolated_association_is_exact_for_linear_motion():
+    t_ref = np.arange(0, 101) * 10_000_000  # 100 Hz, 1 s
+    s = t_ref * 1e-9
+    pos = np.stack([s, 2 * s, -s], axis=1)
+    q = quat_from_rotvec(np.outer(s, [0, 0, 0.5]))  # constant rate about one axis: slerp is exact
+    ref = Trajectory(t_ref, pos, q, name="ref")
+    t_est = np.arange(1, 40) * 23_000_000 + 3_000_000
+    se = t_est * 1e-9
+    est = Trajectory(t_est, np.stack([se, 2 * se, -se], axis=1), quat_from_rotvec(np.outer(se, [0, 0, 0.5])))
+    r_int = evaluate(est, ref, align_method="none", association="interpolate")
+    r_near = evaluate(est, ref, align_method="none", association="nearest")
+    assert r_int.ate_trans_rmse_m < 1e-12 and r_int.ate_rot_rmse_deg < 1e-9
+    assert r_near.ate_trans_rmse_m > 1e-3
+    assert r_int.to_dict()["association"]["method"] == "interpolate:linear"
+
+
+# -- RPE ------------------------------------------------------------------------------------------
+def test_pairs_by_distance_matches_kitti_devkit_loop(rng):
+    est = random_trajectory(rng, 300)
+    dist = accumulated_distances(est.positions_xyz)
+    for length in (0.5, 3.0, 10.0):
+        i, j = pairs_by_distance(dist, length, step=3)
+        exp = []
+        for first in range(0, len(dist), 3):  # devkit: lastFrameFromSegmentLength
+            last = next((k for k in range(first, len(dist)) if dist[k] > dist[first] + length), -1)
+            if last != -1:
+                exp.append((first, last))
+        assert list(zip(i.tolist(), j.tolist())) == exp
+
+
+def test_pairs_by_frames_and_time():
+    i, j = pairs_by_frames(10, 3)
+    assert list(zip(i, j)) == [(0, 3), (3, 6), (6, 9)]
+    i, j = pairs_by_frames(10, 3, all_pairs=True)
+    assert list(zip(i, j)) == [(k, k + 3) for k in range(7)]
+    t = np.array([0, 100, 200, 310, 400, 520]) * 1_000_000
+    i, j = pairs_by_time(t, 0.2, rel_tol=0.1)
+    assert list(zip(i, j)) == [(0, 2), (1, 3), (2, 4), (3, 5)]
+
+
+def straight_line(n=201, speed=1.0, yaw_rate=0.0, scale=1.0):
+    t = np.arange(n) * 100_000_000
+    s = t * 1e-9
+    pos = np.stack([scale * speed * s, np.zeros(n), np.zeros(n)], axis=1)
+    q = quat_from_rotvec(np.outer(s * yaw_rate, [0, 0, 1.0]))
+    return Trajectory(t, pos, q)
+
+
+def test_rpe_of_scale_drift_and_yaw_drift():
+    ref = straight_line()
+    est = straight_line(scale=1.02)
+    res = evaluate(est, ref, align_method="none", rpe_time_deltas_s=[2.0])
+    for st in res.rpe:
+        np.testing.assert_allclose(st.trans_pct, 2.0, rtol=1e-9)
+        assert np.max(st.rot_deg) < 1e-9
+    assert res.to_dict()["rpe_trans_pct"] == pytest.approx(2.0, rel=1e-9)
+    d = res.to_dict()["rpe"]["distance"]
+    assert [s["fraction"] for s in d] == [0.1, 0.2, 0.3, 0.4, 0.5]
+    assert d[0]["delta"] == pytest.approx(2.0)  # 10 % of 20 m
+    est = straight_line(yaw_rate=0.01)
+    res = evaluate(est, ref, align_method="none", rpe_time_deltas_s=[2.0], rpe_fractions=None)
+    (tset,) = [s for s in res.rpe if s.kind == "time"]
+    dt = (ref.t_ns[tset.j] - ref.t_ns[tset.i]) * 1e-9  # 2 s, within 10 % near the end
+    assert np.all(np.abs(dt - 2.0) <= 0.2) and np.count_nonzero(dt == 2.0) > 170
+    np.testing.assert_allclose(tset.yaw_deg, np.degrees(0.01 * dt), rtol=1e-9)
+    np.testing.assert_allclose(tset.rot_deg, np.degrees(0.01 * dt), rtol=1e-9)
+    np.testing.assert_allclose(tset.rot_deg_per_m, np.degrees(0.01 * dt) / dt, rtol=1e-9)
+
+
+def test_rpe_given_metres():
+    res = evaluate(straight_line(), straight_line(), align_method="none", rpe_distances_m=[1.0, 5.0])
+    d = res.to_dict()["rpe"]["distance"]
+    assert [s["delta"] for s in d] == [1.0, 5.0]
+    assert "fraction" not in d[0]
+    assert d[0]["pairs"] > 150
+
+
+# -- NEES -----------------------------------------------------------------------------------------
+def perturbed_with_covariance(rng, truth: Trajectory, sig=(0.05, 0.2, 0.01, 0.002, 0.03, 0.001)):
+    """An estimate whose errors are drawn from its own (anisotropic, correlated) covariances."""
+    n = len(truth)
+    A = rng.normal(size=(n, 6, 6)) * np.array(sig)[None, :, None]
+    P = A @ np.swapaxes(A, 1, 2) + 1e-8 * np.eye(6)
+    e = np.einsum("nij,nj->ni", np.linalg.cholesky(P), rng.normal(size=(n, 6)))
+    # p_true = p_est + δp, R_true = R_est Exp(δθ)
+    pos = truth.positions_xyz - e[:, :3]
+    q = quat_multiply(truth.quat_xyzw, quat_from_rotvec(-e[:, 3:]))
+    return Trajectory(truth.t_ns, pos, q, covariances=P, name="est"), e
+
+
+def test_nees_is_consistent_for_correct_covariances(rng):
+    truth = random_trajectory(rng, 3000)
+    est, e = perturbed_with_covariance(rng, truth)
+    np.testing.assert_allclose(pose_errors_right(est, truth), e, atol=1e-12)
+    res = evaluate(est, truth, align_method="none")
+    d = res.to_dict()
+    for key, dof in (("pos", 3), ("rot", 3), ("pose", 6)):
+        lo, hi = d["nees"][key]["bounds95"]
+        assert lo < d[f"nees_{key}"] < hi, key
+        assert lo < dof < hi
+    assert d["counts"]["with_covariance"] == 3000
+    # over-confident covariances are detected
+    bad = Trajectory(est.t_ns, est.positions_xyz, est.quat_xyzw, covariances=est.covariances / 4)
+    assert evaluate(bad, truth, align_method="none").to_dict()["nees_pos"] > 10
+
+
+def test_nees_after_alignment_rotates_position_covariance(rng):
+    truth = random_trajectory(rng, 3000)
+    # small position noise, so that the alignment itself is accurate to well below the rotation noise
+    est, _ = perturbed_with_covariance(rng, truth, (0.005, 0.02, 0.001, 0.02, 0.05, 0.01))
+    base = evaluate(est, truth, align_method="none").to_dict()
+    # the estimate lives in another world frame; SE(3) alignment brings it (and its covariance) back
+    T = T_of(random_rotation(rng), [5, -3, 2])
+    est_other = est.transformed(np.linalg.inv(T))
+    res = evaluate(est_other, truth, align_method="se3").to_dict()
+    np.testing.assert_allclose(res["alignment"]["rotation"], T[:3, :3], atol=1e-3)
+    assert res["nees_pos"] == pytest.approx(base["nees_pos"], rel=0.05)
+    assert res["nees_rot"] == pytest.approx(base["nees_rot"], rel=0.05)
+
+
+def test_nees_skips_frames_without_covariance(rng):
+    truth = random_trajectory(rng, 200)
+    est, _ = perturbed_with_covariance(rng, truth)
+    P = est.covariances.copy()
+    P[::2] = np.nan
+    est2 = Trajectory(est.t_ns, est.positions_xyz, est.quat_xyzw, covariances=P)
+    d = evaluate(est2, truth, align_method="none").to_dict()
+    assert d["counts"]["with_covariance"] == 100
+    assert d["nees"]["pos"]["frames"] == 100
+    assert evaluate(random_trajectory(rng, 50), random_trajectory(rng, 50), align_method="se3").to_dict()[
+        "nees_pos"] is None
+
+
+# -- files and CLI --------------------------------------------------------------------------------
+def write_run_dir(path, est: Trajectory) -> None:
+    path.mkdir(parents=True, exist_ok=True)
+    write_tum(est, path / "trajectory.txt")
+    with open(path / "covariance.csv", "w") as fh:
+        fh.write(HEADER + "\n")
+        for t, P in zip(est.t_ns, est.covariances):
+            fh.write(covariance_line(int(t), P) + "\n")
+
+
+REQUIRED_KEYS = {"ate_trans_rmse_m", "ate_trans_mean_m", "ate_trans_median_m", "ate_trans_max_m", "ate_trans_std_m",
+                 "ate_rot_rmse_deg", "rpe", "nees_pos", "nees_rot", "alignment", "counts", "association_max_dt_s",
+                 "scale_error_pct", "schema"}
+
+
+def test_cli_eval_run_dir_posyaw_json_and_plots(tmp_path, rng):
+    from vio.cli import main
+
+    truth = random_trajectory(rng, 600)
+    est, _ = perturbed_with_covariance(rng, truth)
+    est = est.transformed(T_of(yaw_rot(0.4), [1, 2, 0]))  # unobservable yaw + translation offset
+    write_run_dir(tmp_path / "run", est)
+    write_tum(truth, tmp_path / "groundtruth.txt")
+    rc = main(["eval", str(tmp_path / "run"), str(tmp_path / "groundtruth.txt"), "--align", "posyaw",
+               "--json", str(tmp_path / "e.json"), "--plot", str(tmp_path / "p"), "--markdown", str(tmp_path / "e.md")])
+    assert rc == 0
+    d = json.loads((tmp_path / "e.json").read_text())
+    assert REQUIRED_KEYS <= d.keys()
+    assert d["alignment"]["method"] == "posyaw"
+    assert d["alignment"]["yaw_deg"] == pytest.approx(-np.degrees(0.4), abs=0.5)
+    assert set(d["alignment"]) >= {"rotation", "translation", "scale", "frames"}
+    assert d["nees_pos"] is not None and 1.0 < d["nees_pos"] < 6.0
+    assert d["counts"]["matched"] == 600 and d["association_max_dt_s"] == 0.01
+    for name in ("top_view", "error_over_time", "rpe_box", "nees"):
+        png = tmp_path / "p" / f"{name}.png"
+        assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "ATE translation" in (tmp_path / "e.md").read_text()
+
+
+def test_cli_compare_and_nonmetric_reference(tmp_path, rng, capsys):
+    from vio.cli import main
+
+    truth = random_trajectory(rng, 300)
+    refdir = tmp_path / "ref"
+    refdir.mkdir()
+    write_tum(truth, refdir / "trajectory.txt")
+    (refdir / "report.json").write_text(json.dumps({"metric_scale": False}))
+    runs = []
+    for k, s in enumerate((0.5, 2.0)):
+        est = truth.transformed(T_of(random_rotation(rng), rng.normal(size=3)), s)
+        write_tum(est, tmp_path / f"run{k}.txt")
+        runs.append(str(tmp_path / f"run{k}.txt"))
+    rc = main(["eval", "--compare", *runs, "--ref", str(refdir), "--json", str(tmp_path / "c.json"),
+               "--plot", str(tmp_path / "cp")])
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "| run0 |" in out and "| run1 |" in out and "metric_scale=false" in out
+    d = json.loads((tmp_path / "c.json").read_text())
+    assert [r["alignment"]["method"] for r in d] == ["sim3", "sim3"]
+    assert all(r["ate_trans_rmse_m"] < 1e-9 for r in d)
+    assert d[0]["scale_error_pct"] == pytest.approx(-50.0, rel=1e-9)
+    assert (tmp_path / "cp" / "top_view.png").is_file()
+
+
+def test_cli_errors(tmp_path):
+    from vio.cli import main
+
+    assert main(["eval", str(tmp_path / "missing.txt"), str(tmp_path / "gt.txt")]) == 2
+    assert main(["eval", "--compare", "a"]) == 2
+    bad = tmp_path / "bad.txt"
+    bad.write_text("0.0 1 2 3 0 0 0 1\n0.1 1 2 x 0 0 0 1\n")
+    with pytest.raises(InputError, match="line 2"):
+        evaluate(bad, bad)

@@ -1,0 +1,102 @@
+"""``vio eval``: errors of an estimated trajectory against a reference (ATE, RPE, NEES)."""
+
+from __future__ import annotations
+
+import argparse
+
+COMMAND = "eval"
+HELP = "evaluate trajectories against a reference: ATE, RPE, NEES; JSON, Markdown and plots"
+DESCRIPTION = """Evaluate EST against REF (TUM/ASL/KITTI files, run directories with covariance.csv, or a
+`vio reference` directory). Examples:
+  vio eval run/ groundtruth.txt --align posyaw --json e.json --plot plots/
+  vio eval --compare runA/ runB/ runC/ --ref V1_02/ --markdown table.md --plot cmp/"""
+
+
+def _floats(text: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got '{text}'") from None
+
+
+def _ints(text: str) -> list[int]:
+    try:
+        return [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got '{text}'") from None
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.add_argument("paths", nargs="*", metavar="EST REF", help="estimate and reference")
+    p.add_argument("--compare", nargs="+", metavar="RUN", help="several estimates side by side (with --ref)")
+    p.add_argument("--ref", help="reference for --compare")
+    p.add_argument("--align", default="auto", choices=["auto", "se3", "sim3", "posyaw", "none"],
+                   help="alignment (auto: posyaw, or sim3 when the reference has no metric scale)")
+    p.add_argument("--align-frames", type=int, default=None, metavar="N",
+                   help="align on the first N associated poses (default: all)")
+    p.add_argument("--max-dt", type=float, default=0.01, metavar="S",
+                   help="association tolerance in seconds (default 0.01)")
+    p.add_argument("--interpolate", nargs="?", const="linear", default=None, metavar="METHOD",
+                   help="interpolate the reference at the estimate times (default method: linear)")
+    p.add_argument("--rpe-distances", type=_floats, default=None, metavar="M,M,...",
+                   help="RPE segment lengths in metres (default: 10,20,30,40,50 %% of the path)")
+    p.add_argument("--rpe-fractions", type=_floats, default=[0.1, 0.2, 0.3, 0.4, 0.5], metavar="F,F,...",
+                   help="RPE segment lengths as fractions of the reference path length")
+    p.add_argument("--rpe-times", type=_floats, default=[1.0], metavar="S,S,...", help="RPE time deltas (s)")
+    p.add_argument("--rpe-frames", type=_ints, default=[1], metavar="N,N,...", help="RPE frame deltas")
+    p.add_argument("--all-pairs", action="store_true", help="RPE by frames over all pairs (evo's --all_pairs)")
+    p.add_argument("--duplicates", choices=["keep", "drop", "error"], default="keep",
+                   help="repeated timestamps in a file (keep: as evo)")
+    p.add_argument("--json", metavar="OUT", help="write the result as JSON (a list with --compare)")
+    p.add_argument("--markdown", metavar="OUT", help="write the Markdown table")
+    p.add_argument("--plot", metavar="DIR", help="write PNG plots into DIR")
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+    from pathlib import Path
+
+    from vio.errors import InputError
+    from vio.eval import evaluate
+    from vio.eval.report import markdown
+
+    if args.compare:
+        if not args.ref:
+            raise InputError("--compare needs --ref REF")
+        if args.paths:
+            raise InputError("give either EST REF or --compare RUN... --ref REF, not both")
+        ests, ref = list(args.compare), args.ref
+    else:
+        if len(args.paths) != 2:
+            raise InputError(f"expected EST REF (two paths), got {len(args.paths)}")
+        ests, ref = [args.paths[0]], args.paths[1]
+    kw = dict(align_method=args.align, align_frames=args.align_frames, max_dt_s=args.max_dt,
+              association="nearest" if args.interpolate is None else f"interpolate:{args.interpolate}",
+              rpe_distances_m=args.rpe_distances, rpe_fractions=args.rpe_fractions, rpe_time_deltas_s=args.rpe_times,
+              rpe_frame_deltas=args.rpe_frames, rpe_all_pairs=args.all_pairs, duplicates=args.duplicates)
+    results = []
+    names = set()
+    for e in ests:
+        r = evaluate(e, ref, **kw)
+        base, k = r.name, 2
+        while r.name in names:  # keep names unique in tables and legends
+            r.name = f"{base}#{k}"
+            k += 1
+        names.add(r.name)
+        results.append(r)
+    md = markdown(results if args.compare else results[0])
+    print(md)
+    if args.json:
+        data = [r.to_dict() for r in results] if args.compare else results[0].to_dict()
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(data, indent=2, allow_nan=False) + "\n")
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(md + "\n")
+    if args.plot:
+        from vio.eval.plots import write_plots
+
+        for p in write_plots(results, args.plot):
+            print(f"wrote {p}")
+    return 0
