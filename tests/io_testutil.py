@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from vio.camera import PinholeRadtan
 from vio.calib import EUROC_T_IC0, EUROC_T_IC1
+from vio.camera import PinholeRadtan
 from vio.imu import ImuNoise
 from vio.io.asl_writer import AslWriter
 from vio.trajectory import Trajectory
