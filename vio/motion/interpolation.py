@@ -102,16 +102,17 @@ def interpolate_cubic(traj: Trajectory, t_ns: ArrayLike, extrapolate: bool = Fal
 
 
 def interpolate_bspline(traj: Trajectory, t_ns: ArrayLike, extrapolate: bool = False, **options) -> Trajectory:
-    """Smooth SE(3) cumulative cubic B-spline fitted to ``traj`` (:mod:`vio.motion.bspline`)."""
+    """Smooth SE(3) cumulative cubic B-spline fitted to ``traj``: delegates to
+    :func:`vio.motion.bspline.interpolate_bspline` (imported here, lazily; option ``knot_dt_s``, default the
+    median sample spacing, an almost interpolating C² fit)."""
     try:
-        from vio.motion.bspline import SE3BSpline
+        from vio.motion.bspline import interpolate_bspline as _bspline
     except ImportError as e:
         raise VioError(f"the SE(3) B-spline (vio.motion.bspline) is not available: {e}") from None
 
     t_q = np.asarray(t_ns, dtype=np.int64).reshape(-1)
     _check_range(traj.t_ns, t_q, extrapolate)
-    spline = SE3BSpline.fit(traj, **options)
-    return spline.trajectory(t_q)
+    return _bspline(traj, t_q, extrapolate=extrapolate, **options)
 
 
 METHODS = {"linear": interpolate_linear, "quadratic": interpolate_quadratic, "cubic": interpolate_cubic,
