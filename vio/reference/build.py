@@ -1,0 +1,417 @@
+"""``build_reference``: a sequence in, a reference directory out (trajectory, cloud, report, model).
+
+``REF_DIR`` layout::
+
+    trajectory.txt   TUM body (IMU) poses T_GI at the frames' timestamps
+    points.ply       sparse cloud after open3d statistical outlier removal + voxel down-sampling
+    report.json      images given / registered, reprojection error, track length, points, times,
+                     metric_scale, models found, cache use, motion extent, gravity alignment
+    sparse/          the chosen COLMAP model (binary: cameras, images, points3D, rigs, frames)
+    database.db      pycolmap features and matches (the cache), cache.json its keys
+    images/          only when the input's file names cannot be grouped by frame: symbolic links
+
+The world G of the trajectory is the model's world, rotated so that z points up (gravity measured by
+the accelerometer at the registered frames) when the sequence has IMU data (``report.json``
+``gravity.aligned``). With a stereo rig the model is metric; with one camera it is not
+(``metric_scale: false``) and evaluation must align with Sim(3).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vio.calib import Calibration
+from vio.errors import InputError
+from vio.reference.colmap import (
+    CacheState,
+    ColmapOptions,
+    ImageSet,
+    configure_rig,
+    consecutive_flow,
+    image_set,
+    match_pairs,
+    prepare_database,
+    run_mapping,
+)
+from vio.reference.errors import (
+    DegenerateMotionError,
+    DisconnectedModelsError,
+    ReferenceError,
+    TooFewRegisteredError,
+)
+from vio.reference.pairs import PairOptions, make_pairs
+from vio.reference.poses import (
+    body_from_camera_pose,
+    motion_extent,
+    rigid_to_matrix,
+    scale_from_baseline,
+    stereo_from_extrinsics,
+)
+from vio.trajectory import Trajectory, write_tum
+
+log = logging.getLogger(__name__)
+
+SCHEMA = "vio.reference/1"
+#: below this ratio of translation extent to median scene depth the motion is called degenerate
+DEGENERATE_PARALLAX = 0.02
+#: median feature displacement [px] between consecutive frames below which a camera is "still"
+STILL_FLOW_PX = 2.0
+
+
+@dataclass
+class ReferenceOptions:
+    """What to reconstruct and how; defaults suit 752x480 stereo at 20 Hz on 2 cores."""
+
+    every: int = 1                       #: keep every K-th frame
+    cameras: list[int] | None = None     #: camera ids (None: every camera of the sequence)
+    max_frames: int | None = None        #: at most N frames (after ``every``)
+    use_rig: bool = True                 #: stereo as a rig with fixed calibrated baseline (else Sim(3) from baseline)
+    pairs: PairOptions = field(default_factory=PairOptions)
+    colmap: ColmapOptions = field(default_factory=ColmapOptions)
+    min_registered_ratio: float = 0.5    #: below: TooFewRegisteredError / DisconnectedModelsError
+    outlier_neighbors: int = 20
+    outlier_std_ratio: float = 2.0
+    voxel_size: float | None = None      #: None: 0.5 % of the cloud's extent; 0: keep every point
+    gravity_align: bool = True
+    force: bool = False                  #: ignore the feature/match cache
+    keep_models: bool = False            #: keep every model mapping found under models/
+
+
+@dataclass
+class ReferenceResult:
+    out_dir: Path
+    trajectory: Trajectory
+    report: dict
+    reconstruction: object               #: the chosen pycolmap.Reconstruction (in G)
+
+
+@dataclass
+class _Input:
+    path: Path
+    calib: Calibration
+    cam_ids: list[int]
+    t_ns: NDArray[np.int64]
+    paths: dict[int, list[str]]
+    imu_t_ns: NDArray[np.int64] | None
+    imu_accel: NDArray[np.float64] | None
+    frames_total: int
+    skipped: int
+
+
+def select_frames(n: int, every: int = 1, max_frames: int | None = None) -> NDArray[np.int64]:
+    """Indices of the frames kept: ``0, K, 2K, ...`` then the first ``max_frames`` of them."""
+    if every < 1:
+        raise InputError(f"--every must be >= 1, got {every}", field="every")
+    if max_frames is not None and max_frames < 2:
+        raise InputError(f"--max-frames must be >= 2, got {max_frames}", field="max_frames")
+    idx = np.arange(0, n, every, dtype=np.int64)
+    return idx[:max_frames] if max_frames is not None else idx
+
+
+def _read_input(seq_path: Path, opts: ReferenceOptions) -> _Input:
+    from vio.io.sequence import open_sequence
+
+    seq = open_sequence(seq_path, cameras=opts.cameras, missing_images="skip")
+    cams = list(seq.cam_ids)
+    frames = list(seq.frames())
+    t_all = np.array([f.t_ns for f in frames], dtype=np.int64)
+    sel = select_frames(len(frames), opts.every, opts.max_frames)
+    if len(sel) < 2:
+        raise InputError(f"a reference needs at least 2 frames, the sequence gives {len(frames)} "
+                         f"({len(sel)} after --every {opts.every})", file=seq_path)
+    paths = {k: [str(frames[i].paths[k]) for i in sel] for k in cams}
+    imu = seq.imu
+    has_imu = imu is not None and len(imu) > 0
+    return _Input(Path(seq_path), seq.calib, cams, t_all[sel], paths,
+                  imu.t_ns if has_imu else None, imu.accel if has_imu else None, len(frames),
+                  int(seq.skipped.count) if hasattr(seq, "skipped") else 0)
+
+
+# ----------------------------------------------------------------------------------------------
+# poses of a model
+# ----------------------------------------------------------------------------------------------
+def _name_index(images: ImageSet) -> dict[str, tuple[int, int]]:
+    return {n: (i, k) for k in images.cam_ids for i, n in enumerate(images.names[k])}
+
+
+def model_frames(rec, images: ImageSet) -> dict[int, dict[int, NDArray[np.float64]]]:
+    """``{frame_index: {cam_id: T_CW}}`` of the images registered in ``rec``."""
+    where = _name_index(images)
+    out: dict[int, dict[int, NDArray[np.float64]]] = {}
+    for img in rec.images.values():
+        if not img.has_pose or img.name not in where:
+            continue
+        i, k = where[img.name]
+        out.setdefault(i, {})[k] = rigid_to_matrix(img.cam_from_world())
+    return out
+
+
+def body_poses(frames: dict[int, dict[int, NDArray[np.float64]]], T_IC: dict[int, NDArray[np.float64]]
+               ) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Frame indices and body poses ``T_GI``; each frame uses its lowest-id registered camera."""
+    idx = np.array(sorted(frames), dtype=np.int64)
+    T = np.empty((len(idx), 4, 4))
+    for n, i in enumerate(idx):
+        k = min(frames[int(i)])
+        T[n] = body_from_camera_pose(frames[int(i)][k], T_IC[k])
+    return idx, T
+
+
+def _median_depth(rec, max_images: int = 30) -> float:
+    depths = []
+    ids = list(rec.reg_image_ids())
+    for iid in ids[:: max(1, len(ids) // max_images)]:
+        img = rec.images[iid]
+        T = rigid_to_matrix(img.cam_from_world())
+        pts = [rec.points3D[p.point3D_id].xyz for p in img.points2D if p.has_point3D()]
+        if pts:
+            P = np.asarray(pts) @ T[:3, :3].T + T[:3, 3]
+            depths.append(float(np.median(P[:, 2])))
+    return float(np.median(depths)) if depths else float("nan")
+
+
+def gravity_up(T_GI: NDArray[np.float64], t_ns: NDArray[np.int64], imu_t_ns: NDArray[np.int64],
+               imu_accel: NDArray[np.float64], time_offset_s: float = 0.0, window_s: float = 0.05
+               ) -> tuple[NDArray[np.float64], float, int]:
+    """The up direction in G from the accelerometer: ``mean_k R_GI(t_k) · ā(t_k)`` normalised.
+
+    ``ā`` is the mean specific force within ``±window_s/2`` of each frame (``t_imu = t_cam + offset``);
+    accelerations of the motion average out, gravity does not. Returns ``(up_G, spread_deg, frames)``
+    with ``spread_deg`` the median angle between single frames' estimates and the mean.
+    """
+    half = int(window_s * 0.5e9)
+    off = int(round(time_offset_s * 1e9))
+    vs = []
+    for T, t in zip(T_GI, t_ns):
+        a, b = np.searchsorted(imu_t_ns, [t + off - half, t + off + half])
+        if b > a:
+            vs.append(T[:3, :3] @ imu_accel[a:b].mean(axis=0))
+    if not vs:
+        return np.array([np.nan] * 3), float("nan"), 0
+    V = np.asarray(vs)
+    m = V.mean(axis=0)
+    up = m / np.linalg.norm(m)
+    ang = np.degrees(np.arccos(np.clip((V / np.linalg.norm(V, axis=1, keepdims=True)) @ up, -1, 1)))
+    return up, float(np.median(ang)), len(vs)
+
+
+def rotation_to_z(up: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The smallest rotation ``R`` with ``R @ up = [0, 0, 1]``."""
+    from vio.geometry import so3_exp
+
+    up = np.asarray(up, dtype=float) / np.linalg.norm(up)
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(up, z)
+    s, c = np.linalg.norm(axis), float(up @ z)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    return so3_exp(axis / s * np.arctan2(s, c))
+
+
+# ----------------------------------------------------------------------------------------------
+def _write_report(out_dir: Path, report: dict) -> None:
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
+
+
+def _json_default(x):
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating,)):
+        return None if not np.isfinite(x) else float(x)
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(type(x))
+
+
+def _fail(out_dir: Path, report: dict, err: ReferenceError, t_start: float) -> ReferenceError:
+    report["status"] = "failed"
+    report["error"] = str(err)
+    report["time_s"]["total"] = time.perf_counter() - t_start
+    err.report = report
+    _write_report(out_dir, report)
+    return err
+
+
+def build_reference(seq_path: str | Path, out_dir: str | Path, options: ReferenceOptions | None = None
+                    ) -> ReferenceResult:
+    """Reconstruct ``seq_path`` with pycolmap and write the reference directory ``out_dir``.
+
+    Raises :class:`~vio.reference.errors.TooFewRegisteredError`, :class:`DisconnectedModelsError` or
+    :class:`DegenerateMotionError` (after writing ``report.json`` with what was built), or
+    :class:`vio.errors.InputError` for unreadable input.
+    """
+    import pycolmap
+
+    opts = options or ReferenceOptions()
+    t_start = time.perf_counter()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    inp = _read_input(Path(seq_path), opts)
+    cams = inp.cam_ids
+    n = len(inp.t_ns)
+    stereo = len(cams) > 1
+    rig = stereo and opts.use_rig
+    report: dict = {
+        "schema": SCHEMA, "status": "running", "error": None, "sequence": str(inp.path),
+        "cameras": [f"cam{k}" for k in cams], "every": opts.every, "max_frames": opts.max_frames,
+        "frames_in_sequence": inp.frames_total, "frames_skipped_by_reader": inp.skipped,
+        "frames_given": n, "images_given": n * len(cams),
+        "rig": "stereo rig, fixed calibrated sensor_from_rig" if rig else (
+            "independent cameras, scale from the stereo baseline" if stereo else "monocular"),
+        "metric_scale": False, "time_s": {}, "pycolmap": pycolmap.__version__,
+        "options": {"use_rig": opts.use_rig, "pairs": asdict(opts.pairs), "colmap": asdict(opts.colmap),
+                    "min_registered_ratio": opts.min_registered_ratio, "voxel_size": opts.voxel_size},
+    }
+    log.info("reference of %s: %d frames x %d cameras (every %d of %d)", inp.path, n, len(cams), opts.every,
+             inp.frames_total)
+
+    images = image_set(inp.paths, inp.t_ns, out / "images")
+    db_path, cache = prepare_database(out, images, inp.calib.cameras, opts.colmap, force=opts.force)
+    configure_rig(db_path, images, inp.calib.cameras, inp.calib.T_IC, rig)
+    idx_pairs = make_pairs(n, cams, opts.pairs)
+    name_pairs = [(images.names[ka][ia], images.names[kb][ib]) for (ia, ka), (ib, kb) in idx_pairs]
+    match_pairs(db_path, out, name_pairs, opts.colmap, cache)
+    report["pairs"] = len(name_pairs)
+
+    t0 = time.perf_counter()
+    work = out / "models"
+    if work.exists():
+        shutil.rmtree(work)
+    recs = run_mapping(db_path, images, work, opts.colmap)
+    cache.timings_s["mapping"] = time.perf_counter() - t0
+    report["cache"] = _cache_dict(cache)
+    report["time_s"].update(cache.timings_s)
+
+    per_model = {i: model_frames(r, images) for i, r in recs.items()}
+    sizes = sorted(((len(f), i) for i, f in per_model.items()), reverse=True)
+    report["models_found"] = len(recs)
+    report["model_sizes_frames"] = [s for s, _ in sizes]
+    flow, flow_pairs, configs = consecutive_flow(db_path, images.names[cams[0]])
+    report["consecutive_flow_px"] = {"median": flow, "pairs": flow_pairs, "configurations": configs}
+    if not keep_dir(opts) and work.exists():
+        shutil.rmtree(work)
+
+    if not sizes or sizes[0][0] == 0:
+        report.update(frames_registered=0, images_registered=0, registered_ratio=0.0)
+        still = flow_pairs > 0 and (flow < STILL_FLOW_PX or configs.get("PLANAR_OR_PANORAMIC", 0)
+                                    + configs.get("PANORAMIC", 0) > flow_pairs / 2)
+        if still and not rig:
+            raise _fail(out, report, DegenerateMotionError(
+                flow, flow_pairs, "no model could be initialised: the camera is still or only rotates"),
+                t_start)
+        raise _fail(out, report, TooFewRegisteredError(0, n, opts.min_registered_ratio,
+                                                        hint="no model could be built"), t_start)
+
+    best = sizes[0][1]
+    rec = recs[best]
+    frames = per_model[best]
+    report["model_chosen"] = int(best)
+    report["frames_registered"] = len(frames)
+    report["images_registered"] = int(sum(len(v) for v in frames.values()))
+    report["registered_ratio"] = len(frames) / n
+    report["mean_reprojection_error_px"] = float(rec.compute_mean_reprojection_error())
+    report["mean_track_length"] = float(rec.compute_mean_track_length())
+    report["points"] = int(rec.num_points3D())
+    if len(frames) < opts.min_registered_ratio * n:
+        err: ReferenceError
+        if len(sizes) > 1:
+            err = DisconnectedModelsError([s for s, _ in sizes], n, opts.min_registered_ratio)
+        else:
+            err = TooFewRegisteredError(len(frames), n, opts.min_registered_ratio)
+        raise _fail(out, report, err, t_start)
+    if len(sizes) > 1:
+        log.warning("%d models found (frames: %s); keeping the largest", len(sizes), report["model_sizes_frames"])
+
+    # -- scale ---------------------------------------------------------------------------------
+    both = sorted(i for i, f in frames.items() if all(k in f for k in cams[:2])) if stereo else []
+    baseline: dict = {}
+    if stereo:
+        T_C1C0 = stereo_from_extrinsics(inp.calib.T_IC[cams[0]], inp.calib.T_IC[cams[1]])
+        b = float(np.linalg.norm(T_C1C0[:3, 3]))
+        baseline = {"calibrated_m": b, "pairs": len(both)}
+        if both:
+            s, spread, _ = scale_from_baseline([frames[i][cams[0]] for i in both],
+                                               [frames[i][cams[1]] for i in both], b)
+            baseline.update(model_scale=s, spread=spread)
+            if not rig:
+                rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(), np.zeros(3)))
+                frames = model_frames(rec, images)
+                baseline["scale_applied"] = s
+            report["metric_scale"] = True
+        report["scale_source"] = ("rig" if rig else "stereo baseline (Sim(3) applied)") if both else "none"
+    else:
+        report["scale_source"] = "none (monocular)"
+    report["baseline"] = baseline
+
+    # -- gravity ---------------------------------------------------------------------------------
+    idx, T_GI = body_poses(frames, inp.calib.T_IC)
+    gravity: dict = {"aligned": False}
+    if opts.gravity_align and inp.imu_t_ns is not None:
+        up, spread_deg, used = gravity_up(T_GI, inp.t_ns[idx], inp.imu_t_ns, inp.imu_accel,
+                                          inp.calib.time_offset_s)
+        if used >= 1 and np.all(np.isfinite(up)):
+            R = rotation_to_z(up)
+            rec.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(R), np.zeros(3)))
+            frames = model_frames(rec, images)
+            idx, T_GI = body_poses(frames, inp.calib.T_IC)
+            gravity = {"aligned": True, "tilt_corrected_deg": float(np.degrees(np.arccos(np.clip(up[2], -1, 1)))),
+                       "spread_deg": spread_deg, "frames": used}
+    report["gravity"] = gravity
+
+    # -- motion --------------------------------------------------------------------------------
+    dist, rot_deg = motion_extent(T_GI)
+    depth = _median_depth(rec)
+    ratio = dist / depth if depth > 0 else float("nan")
+    degenerate = bool(np.isfinite(ratio) and ratio < DEGENERATE_PARALLAX)
+    report["motion"] = {"translation_extent": dist, "rotation_extent_deg": rot_deg, "median_depth": depth,
+                        "parallax_ratio": ratio, "degenerate": degenerate,
+                        "units": "m" if report["metric_scale"] else "model units"}
+    if degenerate:
+        log.warning("degenerate motion: the body moves %.4f %s against a median scene depth of %.3f (%.2f %%)%s",
+                    dist, report["motion"]["units"], depth, 100 * ratio,
+                    "; the stereo rig still fixes the poses" if stereo else "; a monocular model is unreliable")
+
+    # -- outputs -------------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    traj = Trajectory.from_transforms(inp.t_ns[idx], T_GI, name="reference")
+    write_tum(traj, out / "trajectory.txt")
+    sparse = out / "sparse"
+    if sparse.exists():
+        shutil.rmtree(sparse)
+    sparse.mkdir()
+    rec.write(sparse)
+    from vio.reference.cloud import clean_cloud, reconstruction_points, write_cloud
+
+    xyz, rgb, _ = reconstruction_points(rec)
+    pcd, cloud = clean_cloud(xyz, rgb, nb_neighbors=opts.outlier_neighbors, std_ratio=opts.outlier_std_ratio,
+                             voxel_size=opts.voxel_size)
+    write_cloud(pcd, out / "points.ply")
+    report["cloud"] = cloud
+    report["time_s"]["output"] = time.perf_counter() - t0
+    total = time.perf_counter() - t_start
+    report["time_s"]["total"] = total
+    report["time_s"]["per_image"] = total / max(1, n * len(cams))
+    report["status"] = "ok"
+    _write_report(out, report)
+    log.info("reference: %d/%d frames registered, %.3f px reprojection error, %d points, %.1f s",
+             len(frames), n, report["mean_reprojection_error_px"], report["points"], total)
+    return ReferenceResult(out, traj, report, rec)
+
+
+def keep_dir(opts: ReferenceOptions) -> bool:
+    return opts.keep_models
+
+
+def _cache_dict(c: CacheState) -> dict:
+    return {"extraction": c.extraction, "extracted_images": c.extracted_images, "reused_images": c.reused_images,
+            "matching": c.matching, "matched_pairs": c.matched_pairs, "reused_pairs": c.reused_pairs}

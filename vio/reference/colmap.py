@@ -1,0 +1,352 @@
+"""The pycolmap side of a reference: database with a feature cache, rig set-up, matching, mapping.
+
+Written against pycolmap 4.2 (COLMAP with rigs and frames). The stereo pair is one rig whose
+``sensor_from_rig`` (``T_C1C0`` from the calibration) is held fixed in every bundle adjustment
+(``ba_refine_sensor_from_rig = False``), so the model comes out in metres. Intrinsics come from the
+calibration (COLMAP ``OPENCV`` for radial-tangential, ``OPENCV_FISHEYE`` for equidistant, ``PINHOLE``)
+and are held fixed too.
+
+Cache: ``database.db`` keeps keypoints and descriptors; ``cache.json`` next to it records the extraction
+key (extraction options + camera intrinsics + image root) and the images in the database. A later run
+with the same key extracts only the images the database does not hold yet; another key rebuilds the
+database. Matches are kept while the matching key (matcher and verification options) is unchanged;
+pairs already matched are not matched again.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vio.camera import CameraModel
+from vio.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+CACHE_VERSION = 1
+
+
+@dataclass(frozen=True)
+class ColmapOptions:
+    """Extraction, matching and mapping settings (only those vio exposes)."""
+
+    max_features: int = 2000
+    num_threads: int = 2
+    first_octave: int = -1
+    peak_threshold: float = 0.0066666666666666671
+    max_ratio: float = 0.8
+    max_distance: float = 0.7
+    min_num_inliers: int = 15
+    ransac_max_error: float = 4.0
+    refine_intrinsics: bool = False
+    seed: int = 0
+    extract_colors: bool = True
+
+    def extraction_dict(self) -> dict:
+        return {"max_features": self.max_features, "first_octave": self.first_octave,
+                "peak_threshold": self.peak_threshold}
+
+    def matching_dict(self) -> dict:
+        return {"max_ratio": self.max_ratio, "max_distance": self.max_distance,
+                "min_num_inliers": self.min_num_inliers, "ransac_max_error": self.ransac_max_error}
+
+
+def colmap_camera_params(cam: CameraModel) -> tuple[str, list[float]]:
+    """COLMAP model name and parameter list for a vio camera."""
+    fx, fy, cx, cy = (float(v) for v in cam.intrinsics)
+    d = [float(v) for v in cam.distortion]
+    if cam.distortion_name == "radtan":
+        return "OPENCV", [fx, fy, cx, cy, *d]
+    if cam.distortion_name == "equidistant":
+        return "OPENCV_FISHEYE", [fx, fy, cx, cy, *d]
+    if cam.distortion_name == "none":
+        return "PINHOLE", [fx, fy, cx, cy]
+    raise ConfigError(f"camera model {cam.model_name}/{cam.distortion_name} has no COLMAP equivalent")
+
+
+def _key(d: dict) -> str:
+    return hashlib.sha256(json.dumps(d, sort_keys=True).encode()).hexdigest()[:16]
+
+
+@dataclass
+class ImageSet:
+    """The images of a reference: ``root`` and per-frame names relative to it.
+
+    ``names[cam_id][i]`` is frame i's image of camera ``cam_id``; ``prefixes[cam_id]`` the common folder
+    prefix of that camera's names (what a COLMAP rig config matches on).
+    """
+
+    root: Path
+    names: dict[int, list[str]]
+    prefixes: dict[int, str]
+    linked: bool = False
+
+    @property
+    def cam_ids(self) -> list[int]:
+        return sorted(self.names)
+
+    def all_names(self) -> list[str]:
+        return [n for k in self.cam_ids for n in self.names[k]]
+
+
+def image_set(paths: dict[int, list[str]], t_ns: Sequence[int], link_dir: Path) -> ImageSet:
+    """Names for the images ``paths[cam_id][i]`` without copying them.
+
+    When every camera's images sit in one folder each and share file names frame by frame (as in ASL
+    folders), the names are taken relative to the common parent. Otherwise symbolic links
+    ``link_dir/cam{k}/{t_ns}{ext}`` are made (never copies) so that COLMAP can group each frame's images.
+    """
+    cams = sorted(paths)
+    real = {k: [os.path.realpath(p) for p in paths[k]] for k in cams}
+    dirs = {k: {os.path.dirname(p) for p in real[k]} for k in cams}
+    one_dir = all(len(dirs[k]) == 1 for k in cams) and len({next(iter(dirs[k])) for k in cams}) == len(cams)
+    same_names = all(len({os.path.basename(real[k][i]) for k in cams}) == 1 for i in range(len(t_ns)))
+    if one_dir and same_names:
+        cam_dirs = [next(iter(dirs[k])) for k in cams]
+        root = os.path.commonpath(cam_dirs)
+        if root in cam_dirs:  # one camera (or nested folders): keep a non-empty prefix per camera
+            root = os.path.dirname(root)
+        names = {k: [os.path.relpath(p, root) for p in real[k]] for k in cams}
+        prefixes = {k: os.path.relpath(next(iter(dirs[k])), root) + "/" for k in cams}
+        return ImageSet(Path(root), names, prefixes)
+    names = {}
+    for k in cams:
+        d = link_dir / f"cam{k}"
+        d.mkdir(parents=True, exist_ok=True)
+        names[k] = []
+        for p, t in zip(real[k], t_ns):
+            name = f"cam{k}/{int(t)}{os.path.splitext(p)[1]}"
+            link = link_dir / name
+            if link.is_symlink() and os.readlink(link) != p:
+                link.unlink()
+            if not link.exists():
+                link.symlink_to(p)
+            names[k].append(name)
+    return ImageSet(link_dir, names, {k: f"cam{k}/" for k in cams}, linked=True)
+
+
+@dataclass
+class CacheState:
+    """What :func:`prepare_database` found and did."""
+
+    extraction: str = "fresh"          #: fresh | reused | partial
+    extracted_images: int = 0
+    reused_images: int = 0
+    matching: str = "fresh"            #: fresh | reused (pairs kept from an earlier run)
+    matched_pairs: int = 0
+    reused_pairs: int = 0
+    timings_s: dict[str, float] = field(default_factory=dict)
+
+
+def _pycolmap():
+    import pycolmap
+
+    return pycolmap
+
+
+def _camera(pc, cam: CameraModel):
+    model, params = colmap_camera_params(cam)
+    c = pc.Camera.create_from_model_name(0, model, params[0], int(cam.width), int(cam.height))
+    c.params = np.asarray(params, dtype=float)
+    return c
+
+
+def prepare_database(out_dir: Path, images: ImageSet, cameras: dict[int, CameraModel], opts: ColmapOptions,
+                     force: bool = False) -> tuple[Path, CacheState]:
+    """Create or reuse ``out_dir/database.db`` holding features of every image in ``images``."""
+    pc = _pycolmap()
+    db_path = out_dir / "database.db"
+    cache_path = out_dir / "cache.json"
+    state = CacheState()
+    ext_key = _key({"v": CACHE_VERSION, "root": str(images.root), "extraction": opts.extraction_dict(),
+                    "cameras": {str(k): colmap_camera_params(cameras[k]) for k in images.cam_ids},
+                    "pycolmap": pc.__version__})
+    cache: dict = {}
+    if not force and db_path.exists() and cache_path.exists():
+        try:
+            cache = json.loads(cache_path.read_text())
+        except (OSError, json.JSONDecodeError):
+            cache = {}
+    if cache.get("extraction_key") != ext_key:
+        if db_path.exists():
+            log.info("feature cache %s does not match the options: rebuilding", db_path)
+        for p in (db_path, cache_path):
+            if p.exists():
+                p.unlink()
+        cache = {"extraction_key": ext_key, "camera_ids": {}, "images": []}
+    have = set(cache.get("images", []))
+    t0 = time.perf_counter()
+    ext = pc.FeatureExtractionOptions()
+    ext.num_threads = opts.num_threads
+    ext.sift.max_num_features = opts.max_features
+    ext.sift.first_octave = opts.first_octave
+    ext.sift.peak_threshold = opts.peak_threshold
+    for k in images.cam_ids:
+        todo = [n for n in images.names[k] if n not in have]
+        state.reused_images += len(images.names[k]) - len(todo)
+        if not todo:
+            continue
+        model, params = colmap_camera_params(cameras[k])
+        ro = pc.ImageReaderOptions()
+        ro.camera_model = model
+        ro.camera_params = ",".join(repr(p) for p in params)
+        if str(k) in cache["camera_ids"]:
+            ro.existing_camera_id = int(cache["camera_ids"][str(k)])
+        log.info("extracting SIFT features of %d cam%d images (max %d features)", len(todo), k, opts.max_features)
+        pc.extract_features(db_path, images.root, image_names=todo, camera_mode=pc.CameraMode.SINGLE,
+                            reader_options=ro, extraction_options=ext, device=pc.Device.cpu)
+        state.extracted_images += len(todo)
+        with pc.Database.open(db_path) as db:
+            img = db.read_image_with_name(todo[0])
+            if img is None:
+                raise ConfigError(f"pycolmap did not import {images.root / todo[0]}")
+            cache["camera_ids"][str(k)] = int(img.camera_id)
+        have.update(todo)
+        cache["images"] = sorted(have)
+        cache_path.write_text(json.dumps(cache, indent=1))
+    state.timings_s["extraction"] = time.perf_counter() - t0
+    if state.extracted_images == 0:
+        state.extraction = "reused"
+    elif state.reused_images:
+        state.extraction = "partial"
+    match_key = _key({"v": CACHE_VERSION, "matching": opts.matching_dict()})
+    if cache.get("matching_key") not in (None, match_key):
+        with pc.Database.open(db_path) as db:
+            db.clear_matches()
+            db.clear_two_view_geometries()
+        log.info("matching options changed: cleared the stored matches")
+    cache["matching_key"] = match_key
+    cache_path.write_text(json.dumps(cache, indent=1))
+    return db_path, state
+
+
+def configure_rig(db_path: Path, images: ImageSet, cameras: dict[int, CameraModel],
+                  T_IC: dict[int, NDArray[np.float64]], use_rig: bool) -> None:
+    """Rigs and frames in the database: one stereo rig (first camera = reference sensor, the others at
+    their calibrated ``sensor_from_rig``) or, with ``use_rig=False`` / one camera, a rig per camera."""
+    from vio.reference.poses import stereo_from_extrinsics
+
+    pc = _pycolmap()
+    cams = images.cam_ids
+    configs = []
+    groups = [cams] if use_rig and len(cams) > 1 else [[k] for k in cams]
+    for group in groups:
+        rcs = []
+        for k in group:
+            rc = pc.RigConfigCamera()
+            rc.image_prefix = images.prefixes[k]
+            rc.ref_sensor = k == group[0]
+            rc.camera = _camera(pc, cameras[k])
+            if k != group[0]:
+                T = stereo_from_extrinsics(T_IC[group[0]], T_IC[k])
+                rc.cam_from_rig = pc.Rigid3d(pc.Rotation3d(T[:3, :3]), T[:3, 3])
+            rcs.append(rc)
+        cfg = pc.RigConfig()
+        cfg.cameras = rcs
+        configs.append(cfg)
+    with pc.Database.open(db_path) as db:
+        pc.apply_rig_config(configs, db)
+
+
+def match_pairs(db_path: Path, out_dir: Path, pairs: list[tuple[str, str]], opts: ColmapOptions,
+                state: CacheState) -> None:
+    """Match (and geometrically verify) ``pairs`` of image names; pairs already in the database are kept."""
+    pc = _pycolmap()
+    t0 = time.perf_counter()
+    with pc.Database.open(db_path) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        todo = [p for p in pairs if not db.exists_two_view_geometry(ids[p[0]], ids[p[1]])]
+    state.reused_pairs = len(pairs) - len(todo)
+    state.matched_pairs = len(todo)
+    state.matching = "fresh" if not state.reused_pairs else ("reused" if not todo else "partial")
+    if todo:
+        pairs_path = out_dir / "pairs.txt"
+        pairs_path.write_text("".join(f"{a} {b}\n" for a, b in todo))
+        mo = pc.FeatureMatchingOptions()
+        mo.num_threads = opts.num_threads
+        mo.sift.max_ratio = opts.max_ratio
+        mo.sift.max_distance = opts.max_distance
+        po = pc.ImportedPairingOptions()
+        po.match_list_path = str(pairs_path)
+        vo = pc.TwoViewGeometryOptions()
+        vo.min_num_inliers = opts.min_num_inliers
+        vo.ransac.max_error = opts.ransac_max_error
+        vo.ransac.random_seed = opts.seed
+        log.info("matching %d image pairs (%d kept from an earlier run)", len(todo), state.reused_pairs)
+        pc.match_image_pairs(db_path, matching_options=mo, pairing_options=po, verification_options=vo,
+                             device=pc.Device.cpu)
+    state.timings_s["matching"] = time.perf_counter() - t0
+
+
+def run_mapping(db_path: Path, images: ImageSet, work_dir: Path, opts: ColmapOptions, num_reg_frames_hint: int = 0):
+    """Incremental mapping over ``images`` then a final global bundle adjustment of every model.
+
+    Returns ``{index: pycolmap.Reconstruction}``.
+    """
+    pc = _pycolmap()
+    pc.set_random_seed(opts.seed)
+    mo = pc.IncrementalPipelineOptions()
+    mo.num_threads = opts.num_threads
+    mo.random_seed = opts.seed
+    mo.mapper.random_seed = opts.seed
+    mo.triangulation.random_seed = opts.seed
+    mo.image_names = images.all_names()
+    mo.extract_colors = opts.extract_colors
+    refine = opts.refine_intrinsics
+    mo.ba_refine_focal_length = refine
+    mo.ba_refine_extra_params = refine
+    mo.ba_refine_principal_point = False
+    mo.ba_refine_sensor_from_rig = False
+    mo.mapper.abs_pose_refine_focal_length = refine
+    mo.mapper.abs_pose_refine_extra_params = refine
+    mo.min_model_size = 3
+    work_dir.mkdir(parents=True, exist_ok=True)
+    recs = pc.incremental_mapping(db_path, images.root, work_dir, mo)
+    ba = pc.BundleAdjustmentOptions()
+    ba.refine_focal_length = refine
+    ba.refine_extra_params = refine
+    ba.refine_principal_point = False
+    ba.refine_sensor_from_rig = False
+    ba.print_summary = False
+    for rec in recs.values():
+        if rec.num_reg_frames() >= 2:
+            pc.bundle_adjustment(rec, ba)
+    return dict(recs)
+
+
+def consecutive_flow(db_path: Path, names: list[str]) -> tuple[float, int, dict[str, int]]:
+    """Median pixel displacement of verified matches between consecutive images ``names``, the number
+    of pairs it was computed from and the counts of two-view configurations (``PLANAR_OR_PANORAMIC`` ...)."""
+    pc = _pycolmap()
+    flows: list[float] = []
+    configs: dict[str, int] = {}
+    with pc.Database.open(db_path) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        for a, b in zip(names[:-1], names[1:]):
+            ia, ib = ids.get(a), ids.get(b)
+            if ia is None or ib is None or not db.exists_two_view_geometry(ia, ib):
+                continue
+            g = db.read_two_view_geometry(ia, ib)
+            cfg = pc.TwoViewGeometryConfiguration(int(g.config)).name
+            configs[cfg] = configs.get(cfg, 0) + 1
+            m = np.asarray(g.inlier_matches)
+            if m.size == 0:
+                continue
+            ka = db.read_keypoints(ia)[:, :2]
+            kb = db.read_keypoints(ib)[:, :2]
+            # read_two_view_geometry(ia, ib) returns the matches in the order asked for
+            flows.append(float(np.median(np.linalg.norm(ka[m[:, 0]] - kb[m[:, 1]], axis=1))))
+    return (float(np.median(flows)) if flows else float("nan")), len(flows), configs
+
+
+def options_dict(opts: ColmapOptions) -> dict:
+    return asdict(opts)
