@@ -1,0 +1,84 @@
+"""``vio simulate``: write a simulated EuRoC-style sequence (images, IMU, exact ground truth)."""
+
+from __future__ import annotations
+
+import argparse
+
+COMMAND = "simulate"
+HELP = "simulate a stereo camera + IMU sequence (ASL folder with exact ground truth)"
+DESCRIPTION = (
+    "Render grayscale stereo images of a textured room and synthesise IMU readings (white noise, bias random "
+    "walk, scale/misalignment, g-sensitivity) along a built-in trajectory (figure8, handheld, drone) or a "
+    "recorded one (TUM or ASL file, fitted with a smooth SE(3) spline). Writes DIR/mav0 (cam0, cam1, imu0, "
+    "state_groundtruth_estimate0), DIR/groundtruth.txt (TUM) and DIR/landmarks.csv.")
+
+
+def _blank(text: str) -> tuple[float, float]:
+    try:
+        a, b = text.split(":")
+        s, d = float(a), float(b)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected START:DURATION in seconds, got '{text}'") from None
+    if d <= 0 or s < 0:
+        raise argparse.ArgumentTypeError("START must be >= 0 and DURATION > 0")
+    return s, d
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--trajectory", "-t", default="figure8",
+                   help="figure8, handheld, drone or a TUM/ASL trajectory file (default figure8)")
+    p.add_argument("--start", type=float, default=0.0, help="start in seconds after the file's first pose")
+    p.add_argument("--duration", type=float, default=None,
+                   help="duration in seconds (default: 30 for built-in shapes, the whole file otherwise)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (scene, noise); same seed, same output")
+    p.add_argument("--out", "-o", required=True, help="output folder")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing sequence in --out")
+    p.add_argument("--mono", action="store_true", help="cam0 only")
+    p.add_argument("--imu-rate", type=float, default=200.0, help="IMU rate in Hz (default 200)")
+    p.add_argument("--camera-rate", type=float, default=20.0, help="camera rate in Hz (default 20)")
+    p.add_argument("--imu-model", choices=["ideal", "biased", "full"], default="biased",
+                   help="deterministic IMU errors: ideal (none), biased (random initial biases; default), "
+                        "full (+ scale, misalignment, g-sensitivity)")
+    p.add_argument("--noise-scale", type=float, default=1.0,
+                   help="multiply the IMU noise densities (0 = noise-free IMU; default 1 = ADIS16448)")
+    p.add_argument("--real-imu", metavar="FILE", help="replay this recorded imu0/data.csv instead of synthesising")
+    p.add_argument("--time-offset", type=float, default=0.0,
+                   help="camera-IMU time offset in seconds (t_imu = t_cam + offset)")
+    p.add_argument("--features-only", action="store_true",
+                   help="no images: write noisy feature tracks (tracks.csv) of the scene's landmarks")
+    p.add_argument("--pixel-noise", type=float, default=0.5, help="features-only pixel noise sigma (default 0.5)")
+    p.add_argument("--blank", type=_blank, action="append", default=[], metavar="START:DUR",
+                   help="feature-poor images from START for DUR seconds (relative; repeatable)")
+    p.add_argument("--image-noise", type=float, default=2.0, help="image noise sigma in gray levels (default 2)")
+    p.add_argument("--exposure-variation", type=float, default=0.0,
+                   help="relative amplitude of slow exposure (gain) changes, e.g. 0.2")
+    p.add_argument("--motion-blur", type=float, default=0.0, metavar="EXPOSURE_S",
+                   help="motion blur over this exposure time (4 sub-renders per image; slower)")
+    p.add_argument("--static", type=float, default=0.0,
+                   help="built-in shapes: stand still for this many seconds at the start")
+    p.add_argument("--knot-dt", type=float, default=0.1, help="spline knot spacing for recorded trajectories [s]")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from vio.sim import SimConfig, TrackOptions, simulate
+    from vio.sim.trajectories import SHAPES
+
+    duration = args.duration
+    if duration is None and args.trajectory in SHAPES:
+        duration = 30.0
+    cfg = SimConfig(trajectory=args.trajectory, start_s=args.start, duration_s=duration, seed=args.seed,
+                    stereo=not args.mono, imu_rate_hz=args.imu_rate, camera_rate_hz=args.camera_rate,
+                    imu_model=args.imu_model, noise_scale=args.noise_scale, real_imu=args.real_imu,
+                    time_offset_s=args.time_offset, features_only=args.features_only, blank=list(args.blank),
+                    image_noise=args.image_noise, exposure_variation=args.exposure_variation,
+                    motion_blur_s=args.motion_blur, static_s=args.static, knot_dt_s=args.knot_dt,
+                    tracks=TrackOptions(pixel_sigma=args.pixel_noise), overwrite=args.overwrite)
+    res = simulate(cfg, args.out, progress=not args.no_progress and not args.features_only)
+    s = res.stats
+    print(f"wrote {args.out}: {s['duration_s']:.1f} s, {s['imu_samples']} IMU samples, "
+          f"{s['frames']} frames x {s['cameras']} camera(s), {s['landmarks']} landmarks, "
+          f"room {' x '.join(f'{v:.1f}' for v in s['room_size_m'])} m with {s['boxes']} boxes"
+          + (f"; rendering {s['render_fps_per_camera']:.1f} frames/s per camera" if "render_fps_per_camera" in s
+             else "") + f"; total {s['total_s']:.1f} s")
+    return 0

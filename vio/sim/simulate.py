@@ -1,0 +1,312 @@
+"""The simulator's orchestration: trajectory -> scene -> IMU + images (or tracks) -> ASL folder.
+
+``simulate(SimConfig(...), out_dir)`` writes::
+
+    out_dir/mav0/cam0, cam1 (data.csv, data/<t_ns>.png, sensor.yaml), imu0 (data.csv, sensor.yaml),
+    out_dir/mav0/state_groundtruth_estimate0/data.csv   (p, q, v, bg, ba at IMU rate)
+    out_dir/groundtruth.txt                              (TUM, IMU rate)
+    out_dir/landmarks.csv                                (the scene's corner landmarks)
+    out_dir/simulation.yaml                              (the configuration and the seed)
+    out_dir/tracks.csv, track_landmarks.csv              (features-only mode)
+
+Clocks: ground truth and IMU are on the IMU clock; an image stamped ``t`` was exposed at the true time
+``t + time_offset_s`` (``t_imu = t_cam + time_offset_s``, Kalibr's convention, as in :mod:`vio.calib`).
+Everything is deterministic for a seed (separate random streams for the scene, the IMU, the images and
+the tracks).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterator
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vio.calib import Calibration
+from vio.errors import ConfigError, InputError
+from vio.geometry import rot_to_quat
+from vio.imu import EUROC_ADIS16448, ImuErrorModel, ImuNoise, synthesize_imu
+from vio.motion.bspline import SE3BSpline
+from vio.sim.features import TrackOptions, simulate_tracks, write_tracks_csv
+from vio.sim.render import RenderOptions, StereoRenderer
+from vio.sim.scene import Scene, build_scene
+from vio.sim.trajectories import make_trajectory
+from vio.trajectory import Trajectory, write_tum
+from vio.types import CameraFrame, FrameTracks, ImuData
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class SimConfig:
+    """Everything that defines a simulated sequence (all times in seconds).
+
+    ``trajectory``: a built-in shape (``figure8``, ``handheld``, ``drone``) or a TUM/ASL file;
+    ``start_s``/``duration_s``: the window (for files: seconds after the first pose; ``None`` = all);
+    ``imu_model``: ``ideal``, ``biased`` (random initial biases; default) or ``full`` (+ T_a, T_ω, T_s);
+    ``noise_scale`` multiplies the IMU noise densities (0: noise-free); ``real_imu``: an ASL ``imu0/data.csv``
+    replayed instead of synthesising; ``blank``: ``(start, duration)`` windows (relative to the sequence
+    start) of feature-poor images; ``exposure_variation``: relative amplitude of slow gain changes;
+    ``motion_blur_s``: exposure time averaged over ``motion_blur_samples`` sub-renders (0: off).
+    """
+
+    trajectory: str = "figure8"
+    start_s: float = 0.0
+    duration_s: float | None = 30.0
+    seed: int = 0
+    stereo: bool = True
+    imu_rate_hz: float = 200.0
+    camera_rate_hz: float = 20.0
+    imu_noise: ImuNoise = field(default_factory=lambda: EUROC_ADIS16448)
+    imu_model: str = "biased"
+    noise_scale: float = 1.0
+    real_imu: str | None = None
+    time_offset_s: float = 0.0
+    features_only: bool = False
+    blank: list[tuple[float, float]] = field(default_factory=list)
+    image_noise: float = 2.0
+    exposure_variation: float = 0.0
+    motion_blur_s: float = 0.0
+    motion_blur_samples: int = 4
+    static_s: float = 0.0
+    knot_dt_s: float = 0.1
+    tracks: TrackOptions = field(default_factory=TrackOptions)
+    calibration: Calibration | None = None
+    overwrite: bool = False
+
+    def resolved_calibration(self) -> Calibration:
+        from vio.calib import euroc_calibration
+
+        cal = self.calibration or euroc_calibration(stereo=True)
+        if not self.stereo:
+            cal = cal.mono(cal.cam_ids[0])
+        noise = replace(self.imu_noise.scaled(self.noise_scale), rate_hz=self.imu_rate_hz)
+        return Calibration(dict(cal.cameras), dict(cal.T_IC), noise, self.time_offset_s, self.camera_rate_hz)
+
+
+@dataclass
+class SimResult:
+    """A simulated sequence in memory (images are rendered on demand by :meth:`frames`)."""
+
+    config: SimConfig
+    calibration: Calibration
+    spline: SE3BSpline
+    scene: Scene
+    imu: ImuData
+    groundtruth: Trajectory              # IMU rate, with velocities and biases
+    camera_times_ns: NDArray[np.int64]   # image stamps (camera clock)
+    tracks: list[FrameTracks] | None = None
+    track_landmarks: dict[int, int] | None = None
+    out_dir: Path | None = None
+    stats: dict = field(default_factory=dict)
+    _renderer: StereoRenderer | None = field(default=None, repr=False)
+
+    @property
+    def renderer(self) -> StereoRenderer:
+        if self._renderer is None:
+            self._renderer = StereoRenderer(self.scene, self.calibration.cameras, self.calibration.T_IC)
+        return self._renderer
+
+    def exposure_time_ns(self, k: int) -> int:
+        """True (IMU-clock) time of frame ``k``'s exposure."""
+        return int(self.camera_times_ns[k]) + int(round(self.config.time_offset_s * 1e9))
+
+    def render_frame(self, k: int) -> dict[int, NDArray[np.uint8]]:
+        return _render(self, k)
+
+    def frames(self, start: int = 0, stop: int | None = None) -> Iterator[CameraFrame]:
+        stop = len(self.camera_times_ns) if stop is None else stop
+        for k in range(start, stop):
+            yield CameraFrame(int(self.camera_times_ns[k]), k, self.render_frame(k))
+
+
+# ----------------------------------------------------------------------------------------------
+def _gain(config: SimConfig, t_rel_s: float) -> float:
+    if config.exposure_variation <= 0:
+        return 1.0
+    rng = np.random.default_rng([config.seed, 7])
+    f = rng.uniform(0.02, 0.2, 3)
+    ph = rng.uniform(0, 2 * np.pi, 3)
+    return float(1.0 + config.exposure_variation * np.mean(np.sin(2 * np.pi * f * t_rel_s + ph)) * np.sqrt(2))
+
+
+def _render(res: SimResult, k: int) -> dict[int, NDArray[np.uint8]]:
+    cfg = res.config
+    t_true = res.exposure_time_ns(k)
+    t_rel = (int(res.camera_times_ns[k]) - int(res.camera_times_ns[0])) * 1e-9
+    flat = any(s <= t_rel < s + d for s, d in cfg.blank)
+    opt = RenderOptions(noise_sigma=cfg.image_noise, gain=_gain(cfg, t_rel), flat=flat)
+    r = res.renderer
+    if cfg.motion_blur_s > 0 and cfg.motion_blur_samples > 1:
+        n = cfg.motion_blur_samples
+        offs = (np.arange(n) + 0.5) / n - 0.5
+        ts = np.clip(t_true + np.round(offs * cfg.motion_blur_s * 1e9).astype(np.int64),
+                     res.spline.t_min_ns, res.spline.t_max_ns)
+        R, p = res.spline.pose(ts)
+        acc: dict[int, NDArray[np.float32]] = {}
+        sub = replace(opt, noise_sigma=0.0)
+        for j in range(n):
+            for c, img in r.render(R[j], p[j], sub, seed=0).items():
+                acc[c] = acc.get(c, 0) + img.astype(np.float32)
+        out = {}
+        import cv2
+
+        for c, a in acc.items():
+            f = a / n
+            if opt.noise_sigma > 0:
+                noise = np.empty_like(f)
+                cv2.setRNGSeed((cfg.seed * 1_000_003 + k * 8 + c) & 0x7FFFFFFF)
+                cv2.randn(noise, 0.0, float(opt.noise_sigma))
+                f += noise
+            out[c] = np.clip(f + 0.5, 0, 255).astype(np.uint8)
+        return out
+    R, p = res.spline.pose([t_true])
+    return r.render(R[0], p[0], opt, seed=(cfg.seed * 1_000_003 + k) & 0x3FFFFFFF)
+
+
+def _imu_times(spline: SE3BSpline, rate_hz: float) -> NDArray[np.int64]:
+    if rate_hz <= 0:
+        raise ConfigError("the IMU rate must be positive")
+    return spline.sample_times(rate_hz)
+
+
+def _camera_times(spline: SE3BSpline, rate_hz: float, offset_ns: int) -> NDArray[np.int64]:
+    if rate_hz <= 0:
+        raise ConfigError("the camera rate must be positive")
+    step = int(round(1e9 / rate_hz))
+    t0 = spline.t_min_ns + max(0, -offset_ns)
+    t1 = spline.t_max_ns - max(0, offset_ns)
+    if t1 < t0:
+        raise ConfigError("the time offset is longer than the sequence")
+    return t0 + step * np.arange((t1 - t0) // step + 1, dtype=np.int64)
+
+
+def _read_real_imu(path: str, t0: int, t1: int) -> ImuData:
+    from vio.io.asl import read_imu_csv
+
+    imu, _ = read_imu_csv(path)
+    m = (imu.t_ns >= t0) & (imu.t_ns <= t1)
+    if m.sum() < 2:
+        raise InputError(f"the recorded IMU has no samples in the trajectory's window [{t0}, {t1}] ns "
+                         "(is it the IMU of the same recording as the trajectory?)", file=path)
+    return ImuData(imu.t_ns[m], imu.gyro[m], imu.accel[m])
+
+
+def make_sequence_in_memory(config: SimConfig) -> SimResult:
+    """Trajectory, scene, IMU (or tracks) in memory; images are rendered lazily by ``SimResult.frames``."""
+    cal = config.resolved_calibration()
+    if config.duration_s is not None and config.duration_s <= 0:
+        raise ConfigError("duration must be positive")
+    if config.duration_s is None and _is_shape(config.trajectory):
+        raise ConfigError("a built-in shape needs a duration")
+    spline = make_trajectory(config.trajectory, config.duration_s, config.start_s, config.seed, config.static_s,
+                             cal.T_IC[cal.cam_ids[0]], config.knot_dt_s)
+    offset_ns = int(round(config.time_offset_s * 1e9))
+    t_cam = _camera_times(spline, config.camera_rate_hz, offset_ns)
+    # scene around the cameras' path
+    t_path = spline.sample_times(10.0)
+    R, p = spline.pose(t_path)
+    cam_path = np.concatenate([R @ cal.T_IC[c][:3, 3] + p for c in cal.cam_ids])
+    scene = build_scene(cam_path, seed=config.seed)
+    # IMU
+    if config.real_imu:
+        imu = _read_real_imu(config.real_imu, spline.t_min_ns, spline.t_max_ns)
+        biases = np.zeros((len(imu), 6))
+        log.warning("replaying a recorded IMU: the ground-truth biases are unknown and written as zeros")
+    else:
+        t_imu = _imu_times(spline, config.imu_rate_hz)
+        k = spline.kinematics(t_imu)
+        model = ImuErrorModel.preset(config.imu_model, np.random.default_rng([config.seed, 3]))
+        imu, biases = synthesize_imu(k["omega_I"], k["a_G"], k["R_GI"], t_imu, cal.imu, model,
+                                     np.random.default_rng([config.seed, 4]))
+    Rg, pg = spline.pose(imu.t_ns)
+    gt = Trajectory(imu.t_ns, pg, rot_to_quat(Rg), velocities=spline.velocity(imu.t_ns), biases=biases,
+                    name="groundtruth")
+    res = SimResult(config, cal, spline, scene, imu, gt, t_cam)
+    if config.features_only:
+        tt = t_cam + offset_ns
+        tracks, truth = simulate_tracks(scene, cal, t_cam, spline.pose(tt), config.tracks,
+                                        np.random.default_rng([config.seed, 5]))
+        res.tracks, res.track_landmarks = tracks, truth
+    return res
+
+
+def _is_shape(name: str) -> bool:
+    from vio.sim.trajectories import SHAPES
+
+    return name in SHAPES
+
+
+def write_landmarks(path: str | Path, scene: Scene) -> None:
+    rows = ["#id,x [m],y [m],z [m],nx,ny,nz,surface,box"]
+    for i in range(scene.num_landmarks):
+        x, y, z = scene.landmarks[i]
+        nx, ny, nz = scene.landmark_normals[i]
+        rows.append(f"{i},{x:.6f},{y:.6f},{z:.6f},{nx:.6f},{ny:.6f},{nz:.6f},{int(scene.landmark_surface[i])},"
+                    f"{int(scene.landmark_box[i])}")
+    Path(path).write_text("\n".join(rows) + "\n")
+
+
+def _config_yaml(cfg: SimConfig) -> str:
+    import yaml
+
+    d = asdict(cfg)
+    d.pop("calibration", None)
+    d["blank"] = [list(b) for b in cfg.blank]
+    return yaml.safe_dump(d, sort_keys=False)
+
+
+def simulate(config: SimConfig, out_dir: str | Path, progress: bool = False) -> SimResult:
+    """Simulate and write an ASL sequence folder (see the module docstring); returns the in-memory result."""
+    from vio.io.asl_writer import AslWriter
+
+    out = Path(out_dir)
+    t_start = time.perf_counter()
+    res = make_sequence_in_memory(config)
+    res.out_dir = out
+    cal = res.calibration
+    out.mkdir(parents=True, exist_ok=True)
+    writer = AslWriter(out, overwrite=config.overwrite)
+    with writer:
+        writer.write_imu(res.imu, cal.imu)
+        for c in cal.cam_ids:
+            writer.write_camera_calibration(c, cal.cameras[c], cal.T_IC[c], config.camera_rate_hz)
+        writer.write_groundtruth(res.groundtruth)
+        n_frames = len(res.camera_times_ns)
+        t_render = 0.0
+        if config.features_only:
+            write_tracks_csv(out / "tracks.csv", res.tracks or [])
+            (out / "track_landmarks.csv").write_text(
+                "#feature_id,landmark_id\n" + "".join(f"{f},{lm}\n" for f, lm in (res.track_landmarks or {}).items()))
+        else:
+            bar = None
+            if progress:
+                from tqdm import tqdm
+
+                bar = tqdm(total=n_frames, unit="frame", desc="rendering")
+            for k in range(n_frames):
+                t0 = time.perf_counter()
+                imgs = res.render_frame(k)
+                t_render += time.perf_counter() - t0
+                for c, img in imgs.items():
+                    writer.add_image(c, int(res.camera_times_ns[k]), img)
+                if bar is not None:
+                    bar.update(1)
+                elif k % 100 == 0:
+                    log.info("frame %d / %d", k, n_frames)
+            if bar is not None:
+                bar.close()
+    write_tum(res.groundtruth, out / "groundtruth.txt")
+    write_landmarks(out / "landmarks.csv", res.scene)
+    (out / "simulation.yaml").write_text(_config_yaml(config))
+    res.stats = {"frames": n_frames, "cameras": len(cal.cam_ids), "imu_samples": len(res.imu),
+                 "duration_s": (res.spline.t_max_ns - res.spline.t_min_ns) * 1e-9,
+                 "render_s": t_render, "total_s": time.perf_counter() - t_start,
+                 "landmarks": res.scene.num_landmarks, **res.scene.info}
+    if t_render > 0:
+        res.stats["render_fps_per_camera"] = n_frames * len(cal.cam_ids) / t_render
+    return res
