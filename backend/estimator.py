@@ -1,0 +1,327 @@
+"""The visual-inertial estimator: static initialisation, IMU propagation, cloning, MSCKF updates, ZUPT.
+
+Per frame (``feed_tracks``):
+
+1. propagate the IMU state and covariance to the image time (``t_imu = t_cam + time_offset_s``);
+2. clone the IMU pose (a new :class:`~backend.state.PoseClone` keyed by the image time);
+3. zero-velocity update when the IMU and the image disparity both say "still";
+4. MSCKF update with the features that were lost in this frame and, when the window is full, with the
+   features seen in the oldest clone;
+5. marginalise the oldest clone (sliding window of ``window_size`` clones).
+
+Before initialisation IMU readings are buffered; static initialisation happens at the first frame for
+which the preceding ``init_window_s`` of IMU is still.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+
+from backend.features import FeatureDatabase
+from backend.init import imu_still_statistic, static_initialize
+from backend.msckf import REJ_CHI2, REJ_TRI, USED, Extrinsics, MsckfParams, msckf_update
+from backend.propagation import ImuBuffer, integrate_mean, propagate
+from backend.state import ImuState, StateManager
+from vio.calib import Calibration
+from vio.errors import ConfigError, EstimationError
+from vio.geometry import rot_to_quat
+from vio.imu import G_VEC
+from vio.types import Estimate, FrameTracks, ImuSample
+
+log = logging.getLogger(__name__)
+Array = NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Back-end settings; YAML keys are the field names."""
+
+    window_size: int = 11                 # m: number of clones kept
+    max_msckf_features: int = 80          # features per MSCKF update (longest tracks first)
+    min_track_length: int = 3             # distinct clones a feature needs for an update
+    pixel_noise: float = 1.0              # measurement std [px], converted with the focal length
+    chi2_multiplier: float = 1.0          # Mahalanobis gate = multiplier * chi2_95(dof)
+    imu_noise_inflation: float = 1.0      # multiplies every IMU noise density
+    use_fej: bool = True                  # first-estimate Jacobians (consistency)
+    min_depth: float = 0.2                # m
+    max_depth: float = 60.0               # m
+    min_parallax_deg: float = 0.3         # largest ray angle a feature must reach
+    max_reproj_px: float = 5.0            # triangulation reprojection gate [px]
+    # static initialisation
+    init_window_s: float = 1.0
+    init_max_accel_std: float = 0.15      # m/s², per axis over the window
+    init_max_gyro_std: float = 0.02       # rad/s, per axis
+    init_sigma_rollpitch: float = 0.01    # rad
+    init_sigma_yaw: float = 1e-4          # rad (gauge: yaw is unobservable)
+    init_sigma_p: float = 1e-4            # m (gauge)
+    init_sigma_v: float = 0.02            # m/s
+    init_sigma_bg: float = 2e-3           # rad/s
+    init_sigma_ba: float = 0.05           # m/s²
+    # zero-velocity update
+    zupt: bool = True
+    zupt_max_disparity_px: float = 0.5    # mean feature motion between consecutive frames
+    zupt_imu_threshold: float = 10.0      # imu_still_statistic (≈1 when still)
+    zupt_sigma_v: float = 0.01            # m/s
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> EstimatorConfig:
+        d = dict(d or {})
+        names = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(d) - set(names))
+        if unknown:
+            raise ConfigError(f"unknown back-end option(s): {', '.join(unknown)}; known: {', '.join(names)}")
+        out = {}
+        for k, v in d.items():
+            default = getattr(cls, k)
+            try:
+                if isinstance(default, bool):
+                    if not isinstance(v, bool):
+                        raise TypeError
+                    out[k] = v
+                elif isinstance(default, int):
+                    if isinstance(v, bool) or int(v) != v:
+                        raise TypeError
+                    out[k] = int(v)
+                else:
+                    out[k] = float(v)
+            except (TypeError, ValueError) as e:
+                raise ConfigError(f"back-end option '{k}': expected {type(default).__name__}, got {v!r}") from e
+        cfg = cls(**out)
+        cfg.validate()
+        return cfg
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> EstimatorConfig:
+        import yaml
+
+        with open(path) as f:
+            return cls.from_dict(yaml.safe_load(f) or {})
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def validate(self) -> None:
+        if self.window_size < 3:
+            raise ConfigError("window_size must be at least 3")
+        if self.min_track_length < 2:
+            raise ConfigError("min_track_length must be at least 2")
+        if self.pixel_noise <= 0 or self.chi2_multiplier <= 0 or self.imu_noise_inflation <= 0:
+            raise ConfigError("pixel_noise, chi2_multiplier and imu_noise_inflation must be positive")
+
+
+_STATUS = {USED: "msckf", REJ_TRI: "rejected_triangulation", REJ_CHI2: "rejected_chi2"}
+
+
+class Estimator:
+    """MSCKF visual-inertial odometry over a calibrated rig (mono or stereo)."""
+
+    def __init__(self, calib: Calibration, config: EstimatorConfig | None = None) -> None:
+        self.calib = calib
+        self.config = config or EstimatorConfig()
+        self.config.validate()
+        self.cam_ids = calib.cam_ids
+        self.ext = Extrinsics.from_T_IC([np.asarray(calib.T_IC[c], dtype=float) for c in self.cam_ids])
+        self.noise = calib.imu.scaled(self.config.imu_noise_inflation)
+        self.focal = float(np.mean([np.mean(calib.cameras[c].intrinsics[:2]) for c in self.cam_ids]))
+        c = self.config
+        self.params = MsckfParams(sigma_norm=c.pixel_noise / self.focal, chi2_multiplier=c.chi2_multiplier,
+                                  min_depth=c.min_depth, max_depth=c.max_depth,
+                                  min_parallax_rad=float(np.deg2rad(c.min_parallax_deg)),
+                                  max_reproj=c.max_reproj_px / self.focal, use_fej=c.use_fej)
+        self.offset_ns = int(round(calib.time_offset_s * 1e9))
+        self.imu_buf = ImuBuffer()
+        self.db = FeatureDatabase()
+        self.sm: StateManager | None = None
+        self.timing: dict[str, float] = {}
+        self._status: dict[int, str] = {}
+        self._last: Estimate | None = None
+        self.frames = 0
+        self.zupt_active = False
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def initialized(self) -> bool:
+        return self.sm is not None
+
+    def feed_imu(self, sample: ImuSample) -> None:
+        self.imu_buf.append(int(sample.t_ns), np.asarray(sample.gyro, dtype=float),
+                            np.asarray(sample.accel, dtype=float))
+
+    def last_feature_status(self) -> dict[int, str]:
+        return dict(self._status)
+
+    # ------------------------------------------------------------------------------------------
+    def _try_init(self, t_ns: int) -> bool:
+        c = self.config
+        first = self.imu_buf.first_t
+        if first is None or t_ns - first < c.init_window_s * 1e9 * 0.95:
+            return False
+        _, w, a = self.imu_buf.window(t_ns - int(c.init_window_s * 1e9), t_ns)
+        init = static_initialize(w, a, c.init_max_accel_std, c.init_max_gyro_std)
+        if init is None:
+            return False
+        imu = ImuState(t_ns, init.R_GI, np.zeros(3), np.zeros(3), init.bg, init.ba)
+        P = np.zeros((15, 15))
+        # roll/pitch/yaw in G, mapped to the body (right) perturbation: δθ = R_GIᵀ δθ_G
+        Sg = np.diag([c.init_sigma_rollpitch ** 2, c.init_sigma_rollpitch ** 2, c.init_sigma_yaw ** 2])
+        P[0:3, 0:3] = init.R_GI.T @ Sg @ init.R_GI
+        P[3:6, 3:6] = np.eye(3) * c.init_sigma_p ** 2
+        P[6:9, 6:9] = np.eye(3) * c.init_sigma_v ** 2
+        P[9:12, 9:12] = np.eye(3) * c.init_sigma_bg ** 2
+        P[12:15, 12:15] = np.eye(3) * c.init_sigma_ba ** 2
+        self.sm = StateManager(imu, P)
+        log.info("static initialisation at t=%.3f s (accel std %.3g, gyro std %.3g)", t_ns * 1e-9,
+                 init.accel_std, init.gyro_std)
+        return True
+
+    def _propagate_to(self, t_ns: int) -> None:
+        sm = self.sm
+        imu = sm.imu
+        if t_ns <= imu.t_ns:
+            return
+        last = self.imu_buf.last_t
+        if last is not None and last < t_ns - 0.1e9:
+            log.warning("IMU ends %.3f s before the image at t=%.3f s; holding the last reading",
+                        (t_ns - last) * 1e-9, t_ns * 1e-9)
+        dt, w, a = self.imu_buf.interval(imu.t_ns, t_ns)
+        res = propagate(imu, dt, w, a, self.noise, use_fej=self.config.use_fej)
+        sm.propagate(res.Phi, res.Q)
+        imu.R, imu.p, imu.v, imu.t_ns = res.R, res.p, res.v, int(t_ns)
+        imu.set_fej()
+
+    def _disparity_px(self, t_prev: int, t_cur: int) -> float:
+        a = self.db.frames.get(t_prev, {})
+        b = self.db.frames.get(t_cur, {})
+        vals = []
+        for cam in b:
+            if cam not in a:
+                continue
+            ia, xa = a[cam]
+            ib, xb = b[cam]
+            common, ka, kb = np.intersect1d(ia, ib, assume_unique=True, return_indices=True)
+            if common.size:
+                vals.append(np.linalg.norm(xa[ka] - xb[kb], axis=1))
+        if not vals:
+            return np.inf
+        v = np.concatenate(vals)
+        return float(np.median(v) * self.focal) if v.size >= 5 else np.inf
+
+    def _zupt(self, t_prev: int | None, t_ns: int) -> bool:
+        c = self.config
+        if not c.zupt or t_prev is None:
+            return False
+        imu = self.sm.imu
+        _, w, a = self.imu_buf.window(t_prev, t_ns)
+        stat = imu_still_statistic(w, a, imu.R, imu.bg, imu.ba, self.noise, G_VEC)
+        if stat > c.zupt_imu_threshold:
+            return False
+        if self._disparity_px(t_prev, t_ns) > c.zupt_max_disparity_px:
+            return False
+        H = np.zeros((3, 15))
+        H[:, 6:9] = np.eye(3)
+        self.sm.update([imu], H, -imu.v, c.zupt_sigma_v ** 2, t_ns=t_ns)
+        return True
+
+    def _select_features(self, t_ns: int, full: bool) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Feature ids to use now: lost in this frame, plus (window full) those seen in the oldest clone."""
+        current = self.db.frame_ids(t_ns)
+        all_ids = self.db.all_ids()
+        lost = np.setdiff1d(all_ids, current, assume_unique=True)
+        if full:
+            oldest = next(iter(self.sm.clones))
+            old_ids = np.intersect1d(self.db.frame_ids(oldest), current, assume_unique=True)
+        else:
+            old_ids = np.zeros(0, dtype=np.int64)
+        return lost, old_ids
+
+    def feed_tracks(self, tracks: FrameTracks) -> Estimate | None:
+        t_ns = int(tracks.t_ns) + self.offset_ns
+        t0 = time.perf_counter()
+        self.frames += 1
+        if self.sm is None:
+            if not self._try_init(t_ns):
+                self._status = {int(i): "tracked" for ct in tracks.cameras.values() for i in ct.ids}
+                return None
+        sm = self.sm
+        if sm.clones and t_ns <= next(reversed(sm.clones)):
+            log.warning("frame at t=%.3f s is not after the previous one; ignored", t_ns * 1e-9)
+            return self._last
+        t_prev = next(reversed(sm.clones)) if sm.clones else None
+        self._propagate_to(t_ns)
+        t1 = time.perf_counter()
+        sm.clone_imu(t_ns)
+        self.db.add_frame(t_ns, tracks)
+        self.zupt_active = self._zupt(t_prev, t_ns)
+        m = self.config.window_size
+        full = len(sm.clones) > m
+        lost, old_ids = self._select_features(t_ns, full)
+        status: dict[int, str] = {int(i): "tracked" for i in self.db.frame_ids(t_ns)}
+        cand = np.union1d(lost, old_ids)
+        clone_list = list(sm.clones.values())
+        stats: dict = {}
+        if cand.size:
+            obs = self.db.gather(cand, list(sm.clones), self.cam_ids)
+            enough = obs.n_clones >= self.config.min_track_length
+            for i in obs.ids[~enough & np.isin(obs.ids, lost)]:
+                status[int(i)] = "lost"
+            if np.any(enough):
+                use = obs.subset(enough)
+                if len(use) > self.config.max_msckf_features:
+                    order = np.argsort(-use.n_clones, kind="stable")[: self.config.max_msckf_features]
+                    keep = np.zeros(len(use), dtype=bool)
+                    keep[order] = True
+                    use = use.subset(keep)
+                outcome, stats = msckf_update(sm, clone_list, use, self.ext, self.params, t_ns=t_ns)
+                for i, o in zip(use.ids, outcome):
+                    status[int(i)] = _STATUS[int(o)]
+                self.db.remove_features(np.union1d(use.ids, lost))
+            else:
+                self.db.remove_features(lost)
+        if full:
+            oldest = next(iter(sm.clones))
+            sm.marginalize(sm.clones[oldest])
+            self.db.remove_frame(oldest)
+        self.imu_buf.discard_before(sm.imu.t_ns - int(2e9))
+        sm.check(t_ns)
+        t2 = time.perf_counter()
+        self.timing = {"propagation": t1 - t0, "update": t2 - t1, "total": t2 - t0,
+                       "features_used": stats.get("used", 0)}
+        self._status = status
+        self._last = self._estimate()
+        return self._last
+
+    # ------------------------------------------------------------------------------------------
+    def _estimate(self) -> Estimate:
+        sm = self.sm
+        imu = sm.imu
+        P = sm.cov([imu])
+        idx = np.r_[3:6, 0:3]
+        cov = P[np.ix_(idx, idx)]
+        return Estimate(imu.t_ns - self.offset_ns, rot_to_quat(imu.R), imu.p.copy(), imu.v.copy(), imu.bg.copy(),
+                        imu.ba.copy(), cov, {"zupt": self.zupt_active, "clones": len(sm.clones)})
+
+    def state_covariance(self) -> Array:
+        """The full IMU error covariance ``[δθ, δp, δv, δbg, δba]`` (15x15)."""
+        if self.sm is None:
+            raise EstimationError("not initialised")
+        return self.sm.cov([self.sm.imu]).copy()
+
+    def predict(self, t_ns: int) -> Estimate:
+        """Pose at camera-clock time ``t_ns`` propagated (mean only) from the latest estimate; the filter is
+        not modified. Needs IMU up to ``t_ns`` (the last reading is held beyond it)."""
+        if self.sm is None:
+            raise EstimationError("predict() before initialisation", t_ns=t_ns)
+        imu = self.sm.imu
+        t_imu = int(t_ns) + self.offset_ns
+        if t_imu <= imu.t_ns:
+            est = self._estimate()
+            return est
+        dt, w, a = self.imu_buf.interval(imu.t_ns, t_imu)
+        R, p, v = integrate_mean(imu.R, imu.p, imu.v, imu.bg, imu.ba, dt, w, a)
+        return Estimate(int(t_ns), rot_to_quat(R), p, v, imu.bg.copy(), imu.ba.copy(), None, {"predicted": True})

@@ -1,0 +1,119 @@
+"""Feature observations over the sliding window, stored per frame and gathered per feature.
+
+Each frame (keyed by its clone time ``t_ns``) keeps, per camera, the sorted feature ids and their
+undistorted normalised coordinates. :meth:`FeatureDatabase.gather` collects the observations of a set
+of feature ids over the window into padded arrays (:class:`FeatureObs`), vectorised with
+``searchsorted`` per (clone, camera) instead of Python loops over observations.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vio.types import FrameTracks
+
+Array = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
+
+@dataclass
+class FeatureObs:
+    """Padded observations of ``F`` features in ``M`` slots, packed left; slot 0 (oldest) is the anchor."""
+
+    ids: IntArray            # (F,)
+    clone_idx: IntArray      # (F, M) index into the clone list passed to gather
+    cam_idx: IntArray        # (F, M) index into the camera list passed to gather
+    xy: Array                # (F, M, 2)
+    mask: NDArray[np.bool_]  # (F, M)
+    n_clones: IntArray       # (F,) distinct clones observing the feature
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+    def subset(self, keep: NDArray[np.bool_]) -> FeatureObs:
+        m = max(int(self.mask[keep].sum(axis=1).max()), 1) if np.any(keep) else 1
+        return FeatureObs(self.ids[keep], self.clone_idx[keep, :m], self.cam_idx[keep, :m], self.xy[keep, :m],
+                          self.mask[keep, :m], self.n_clones[keep])
+
+
+class FeatureDatabase:
+    """Per-frame feature observations for the frames of the window."""
+
+    def __init__(self) -> None:
+        self.frames: OrderedDict[int, dict[int, tuple[IntArray, Array]]] = OrderedDict()
+
+    def add_frame(self, t_ns: int, tracks: FrameTracks) -> None:
+        rec: dict[int, tuple[IntArray, Array]] = {}
+        for cam_id, ct in tracks.cameras.items():
+            ids = np.asarray(ct.ids, dtype=np.int64)
+            xy = np.asarray(ct.xy, dtype=float).reshape(-1, 2)
+            finite = np.all(np.isfinite(xy), axis=1)
+            ids, xy = ids[finite], xy[finite]
+            order = np.argsort(ids, kind="stable")
+            ids, xy = ids[order], xy[order]
+            if ids.size > 1:  # duplicate ids in one camera: keep the first
+                first = np.concatenate([[True], ids[1:] != ids[:-1]])
+                ids, xy = ids[first], xy[first]
+            rec[int(cam_id)] = (ids, xy)
+        self.frames[int(t_ns)] = rec
+
+    def remove_frame(self, t_ns: int) -> None:
+        self.frames.pop(int(t_ns), None)
+
+    def frame_ids(self, t_ns: int) -> IntArray:
+        rec = self.frames.get(int(t_ns), {})
+        arrs = [ids for ids, _ in rec.values()]
+        return np.unique(np.concatenate(arrs)) if arrs else np.zeros(0, dtype=np.int64)
+
+    def all_ids(self) -> IntArray:
+        arrs = [ids for rec in self.frames.values() for ids, _ in rec.values()]
+        return np.unique(np.concatenate(arrs)) if arrs else np.zeros(0, dtype=np.int64)
+
+    def remove_features(self, ids: IntArray) -> None:
+        """Delete every observation of ``ids`` (after an update used or rejected them)."""
+        ids = np.unique(np.asarray(ids, dtype=np.int64))
+        if ids.size == 0:
+            return
+        for rec in self.frames.values():
+            for cam_id, (fid, xy) in list(rec.items()):
+                if fid.size == 0:
+                    continue
+                pos = np.minimum(np.searchsorted(ids, fid), ids.size - 1)
+                drop = ids[pos] == fid
+                if np.any(drop):
+                    rec[cam_id] = (fid[~drop], xy[~drop])
+
+    def gather(self, ids: IntArray, clone_times: list[int], cam_ids: list[int]) -> FeatureObs:
+        """Observations of ``ids`` (sorted, unique) in the frames ``clone_times`` and cameras ``cam_ids``."""
+        ids = np.asarray(ids, dtype=np.int64)
+        F, K, C = ids.shape[0], len(clone_times), len(cam_ids)
+        found = np.zeros((F, K, C), dtype=bool)
+        xy = np.zeros((F, K, C, 2))
+        for k, t in enumerate(clone_times):
+            rec = self.frames.get(int(t))
+            if rec is None:
+                continue
+            for c, cam in enumerate(cam_ids):
+                if cam not in rec:
+                    continue
+                fid, fxy = rec[cam]
+                if fid.size == 0:
+                    continue
+                pos = np.minimum(np.searchsorted(fid, ids), fid.size - 1)
+                hit = fid[pos] == ids
+                found[:, k, c] = hit
+                xy[hit, k, c] = fxy[pos[hit]]
+        n_clones = found.any(axis=2).sum(axis=1)
+        found2 = found.reshape(F, K * C)
+        xy2 = xy.reshape(F, K * C, 2)
+        order = np.argsort(~found2, axis=1, kind="stable")
+        M = max(int(found2.sum(axis=1).max()) if F else 1, 1)
+        order = order[:, :M]
+        mask = np.take_along_axis(found2, order, axis=1)
+        xy_p = np.take_along_axis(xy2, order[..., None], axis=1)
+        return FeatureObs(ids, (order // C).astype(np.int64), (order % C).astype(np.int64), xy_p, mask,
+                          n_clones.astype(np.int64))

@@ -1,0 +1,73 @@
+"""Static initialisation and stillness detection.
+
+Static initialisation (as soon as a still window exists — no jolt required, so gentle starts work):
+
+* stillness: over the last ``window_s`` of IMU, the standard deviation of each accelerometer axis and of
+  each gyroscope axis is below a threshold;
+* gravity alignment: at rest ``a_m = -R_GIᵀ g + b_a``; with ``b_a = 0`` the mean specific force gives the
+  body's up direction, hence roll and pitch; yaw is set to 0 (unobservable);
+* gyroscope bias: the mean gyroscope reading; accelerometer bias 0; velocity 0; position 0.
+
+Stillness after start is handled by the estimator's zero-velocity update, gated by
+:func:`imu_still_statistic` and the image disparity.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vio.imu import GRAVITY, ImuNoise
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class StaticInit:
+    R_GI: Array
+    bg: Array
+    ba: Array
+    accel_std: float
+    gyro_std: float
+
+
+def gravity_aligned_rotation(accel_mean: Array) -> Array:
+    """``R_GI`` with zero yaw such that ``R_GI @ accel_mean`` points along +z of G."""
+    z = np.asarray(accel_mean, dtype=float)
+    z = z / np.linalg.norm(z)
+    e = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    x = e - z * (z @ e)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return np.stack([x, y, z])  # rows: the axes of G expressed in I
+
+
+def static_initialize(gyro: Array, accel: Array, max_accel_std: float, max_gyro_std: float,
+                      gravity_tolerance: float = 0.5) -> StaticInit | None:
+    """Static initialisation from a window of readings, or None when the window is not still."""
+    if gyro.shape[0] < 10:
+        return None
+    a_std = float(np.max(np.std(accel, axis=0)))
+    w_std = float(np.max(np.std(gyro, axis=0)))
+    a_mean = accel.mean(axis=0)
+    if a_std > max_accel_std or w_std > max_gyro_std or abs(np.linalg.norm(a_mean) - GRAVITY) > gravity_tolerance:
+        return None
+    return StaticInit(gravity_aligned_rotation(a_mean), gyro.mean(axis=0), np.zeros(3), a_std, w_std)
+
+
+def imu_still_statistic(gyro: Array, accel: Array, R_GI: Array, bg: Array, ba: Array, noise: ImuNoise,
+                        g: Array) -> float:
+    """Normalised squared residual of the zero-motion model over a window, per degree of freedom.
+
+    At rest ``ω_m - b_g = 0`` and ``a_m - b_a + R_GIᵀ g = 0``; the window means are compared with their
+    white-noise standard deviations (``σ_d / √n``). About 1 when still, large when moving.
+    """
+    n = gyro.shape[0]
+    if n == 0:
+        return np.inf
+    d = noise.discrete()
+    rw = (gyro.mean(axis=0) - bg) / (d["gyro_noise"] / np.sqrt(n))
+    ra = (accel.mean(axis=0) - ba + R_GI.T @ g) / (d["accel_noise"] / np.sqrt(n))
+    return float((rw @ rw + ra @ ra) / 6.0)

@@ -1,0 +1,184 @@
+"""The MSCKF update (Mourikis & Roumeliotis 2007; OpenVINS's ``UpdaterMSCKF``), vectorised over features.
+
+For each feature with observations ``z_ij`` (undistorted normalised coordinates) in clones ``i`` and
+cameras ``j``:
+
+* triangulate ``p_f`` from the current clone estimates (:mod:`backend.triangulation`);
+* residual ``r = z - π(R_CI R_GIᵀ (p_f - p_IinG) + p_IinC)``;
+* Jacobians ``H_x`` (w.r.t. each clone's ``[δθ, δp]``) and ``H_f`` (w.r.t. ``p_f``) evaluated at the
+  clones' first estimates (FEJ), so that ``H [N_pos, N_yaw] = 0``;
+* left null-space projection ``r_o = Nᵀ r``, ``H_o = Nᵀ H_x`` with ``N`` the last columns of the full QR of
+  ``H_f`` — removes the feature from the problem;
+* Mahalanobis test ``r_oᵀ (H_o P H_oᵀ + σ² I)⁻¹ r_o < k χ²_{0.95}(2n - 3)``;
+* the accepted systems are stacked, compressed by QR when taller than the state they touch, and handed to
+  :meth:`backend.state.StateManager.update` with the clone blocks.
+
+Stereo observations (same feature id in two cameras) are just more rows of the same feature.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from backend.features import FeatureObs
+from backend.state import PoseClone, StateManager
+from backend.triangulation import triangulate
+from vio.geometry import hat
+
+Array = NDArray[np.float64]
+
+#: Per-feature outcome codes.
+USED, REJ_TRI, REJ_CHI2 = 0, 1, 2
+
+
+@lru_cache(maxsize=1)
+def _chi2_table(max_dof: int = 1000, p: float = 0.95) -> Array:
+    return chi2.ppf(p, np.arange(max_dof + 1)).astype(float)
+
+
+def chi2_95(dof: NDArray[np.int64]) -> Array:
+    """95 % quantile of χ²(dof), from a cached table."""
+    table = _chi2_table()
+    dof = np.asarray(dof)
+    out = np.empty(dof.shape)
+    small = dof < table.shape[0]
+    out[small] = table[dof[small]]
+    if np.any(~small):
+        out[~small] = chi2.ppf(0.95, dof[~small])
+    return out
+
+
+@dataclass
+class MsckfParams:
+    sigma_norm: float                # measurement noise std in normalised image coordinates
+    chi2_multiplier: float = 1.0
+    min_depth: float = 0.2
+    max_depth: float = 60.0
+    min_parallax_rad: float = float(np.deg2rad(0.3))
+    max_reproj: float = 0.02         # normalised units
+    use_fej: bool = True
+
+
+@dataclass
+class Extrinsics:
+    """Per-camera ``R_CI (C,3,3)`` and ``p_IinC (C,3)`` (the inverse of ``T_IC``)."""
+
+    R_CI: Array
+    p_IinC: Array
+
+    @classmethod
+    def from_T_IC(cls, T_IC: list[Array]) -> Extrinsics:
+        R_CI = np.stack([T[:3, :3].T for T in T_IC])
+        p_IinC = np.stack([-T[:3, :3].T @ T[:3, 3] for T in T_IC])
+        return cls(R_CI, p_IinC)
+
+
+def measurement_jacobians(R_GI: Array, p_IinG: Array, R_CI: Array, p_IinC: Array, p_f: Array,
+                          R_lin: Array | None = None, p_lin: Array | None = None
+                          ) -> tuple[Array, Array, Array, Array]:
+    """Batched projection of points ``p_f (..., 3)`` seen from IMU poses ``(R_GI, p_IinG)`` through camera
+    extrinsics ``(R_CI, p_IinC)`` (all broadcast over leading dims).
+
+    Returns ``z (..., 2)`` (at the estimate), ``H_th (..., 2, 3)``, ``H_p (..., 2, 3)``, ``H_f (..., 2, 3)``
+    w.r.t. the right-perturbed orientation, the position and the point; the state parts are evaluated
+    at ``(R_lin, p_lin)`` (first estimates) when given.
+    """
+    R_IG = np.swapaxes(R_GI, -1, -2)
+    P_I = np.einsum("...ij,...j->...i", R_IG, p_f - p_IinG)
+    P_C = np.einsum("...ij,...j->...i", R_CI, P_I) + p_IinC
+    Z = P_C[..., 2]
+    z = P_C[..., :2] / Z[..., None]
+    Jz = np.zeros(P_C.shape[:-1] + (2, 3))
+    Jz[..., 0, 0] = 1.0 / Z
+    Jz[..., 1, 1] = 1.0 / Z
+    Jz[..., 0, 2] = -P_C[..., 0] / Z ** 2
+    Jz[..., 1, 2] = -P_C[..., 1] / Z ** 2
+    if R_lin is not None:
+        R_IG_l = np.swapaxes(R_lin, -1, -2)
+        P_I_l = np.einsum("...ij,...j->...i", R_IG_l, p_f - p_lin)
+    else:
+        R_IG_l, P_I_l = R_IG, P_I
+    JR = Jz @ R_CI
+    H_th = JR @ hat(P_I_l)
+    H_f = JR @ R_IG_l
+    return z, H_th, -H_f, H_f
+
+
+def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext: Extrinsics,
+                 params: MsckfParams, t_ns: int | None = None) -> tuple[NDArray[np.int64], dict]:
+    """Run one MSCKF update with the features in ``obs`` (observed in ``clones``).
+
+    Returns a per-feature outcome code (``USED``, ``REJ_TRI``, ``REJ_CHI2``) and statistics.
+    """
+    F = len(obs)
+    outcome = np.full(F, REJ_TRI, dtype=np.int64)
+    stats = {"features": F, "used": 0, "rows": 0}
+    if F == 0:
+        return outcome, stats
+    K = len(clones)
+    R_GI = np.stack([c.R for c in clones])
+    p_I = np.stack([c.p for c in clones])
+    ci, cc, mask = obs.clone_idx, obs.cam_idx, obs.mask
+    R_IC = np.swapaxes(ext.R_CI, -1, -2)
+    p_CinI = -np.einsum("cij,cj->ci", R_IC, ext.p_IinC)
+    R_GC = R_GI[ci] @ R_IC[cc]
+    p_CinG = p_I[ci] + np.einsum("fmij,fmj->fmi", R_GI[ci], p_CinI[cc])
+    tri = triangulate(R_GC, p_CinG, obs.xy, mask, min_depth=params.min_depth, max_depth=params.max_depth,
+                      min_parallax_rad=params.min_parallax_rad, max_reproj=params.max_reproj)
+    good = tri.ok
+    if not np.any(good):
+        return outcome, stats
+    sub = obs.subset(good)
+    gidx = np.flatnonzero(good)
+    ci, cc, mask, xy = sub.clone_idx, sub.cam_idx, sub.mask, sub.xy
+    Fg, M = mask.shape
+    p_f = tri.p_G[good][:, None, :]
+    if params.use_fej:
+        R_lin = np.stack([c.R_fej for c in clones])[ci]
+        p_lin = np.stack([c.p_fej for c in clones])[ci]
+    else:
+        R_lin = p_lin = None
+    z, H_th, H_p, H_f = measurement_jacobians(R_GI[ci], p_I[ci], ext.R_CI[cc], ext.p_IinC[cc], p_f, R_lin, p_lin)
+    w = mask.astype(float)
+    r = ((xy - z) * w[..., None]).reshape(Fg, 2 * M)
+    H_f = (H_f * w[..., None, None]).reshape(Fg, 2 * M, 3)
+    Hc = np.concatenate([H_th, H_p], axis=-1) * w[..., None, None]          # (Fg, M, 2, 6)
+    Hx = np.zeros((Fg, M, 2, K, 6))
+    fi, mi = np.nonzero(mask)
+    Hx[fi, mi, :, ci[fi, mi], :] = Hc[fi, mi]
+    Hx = Hx.reshape(Fg, 2 * M, 6 * K)
+    # left null space of H_f
+    Qf, _ = np.linalg.qr(H_f, mode="complete")
+    N = Qf[:, :, 3:]
+    NT = np.swapaxes(N, 1, 2)
+    r_o = np.einsum("fij,fj->fi", NT, r)
+    H_o = NT @ Hx
+    # Mahalanobis gating per feature
+    sigma2 = params.sigma_norm ** 2
+    P_cc = sm.cov(clones)
+    S = H_o @ P_cc @ np.swapaxes(H_o, 1, 2)
+    n = S.shape[1]
+    S[:, np.arange(n), np.arange(n)] += sigma2
+    gamma = np.einsum("fi,fi->f", r_o, np.linalg.solve(S, r_o[..., None])[..., 0])
+    dof = 2 * mask.sum(axis=1) - 3
+    accept = gamma < params.chi2_multiplier * chi2_95(dof)
+    outcome[gidx] = np.where(accept, USED, REJ_CHI2)
+    stats["gamma"] = gamma
+    if not np.any(accept):
+        return outcome, stats
+    H = H_o[accept].reshape(-1, 6 * K)
+    res = r_o[accept].reshape(-1)
+    # QR compression of tall systems (isotropic noise is unchanged by the orthogonal transform)
+    if H.shape[0] > H.shape[1]:
+        Rq = np.linalg.qr(np.column_stack([H, res]), mode="r")
+        H = Rq[:6 * K, :6 * K]
+        res = Rq[:6 * K, 6 * K]
+    sm.update(clones, H, res, sigma2, t_ns=t_ns)
+    stats["used"] = int(accept.sum())
+    stats["rows"] = int(H.shape[0])
+    return outcome, stats

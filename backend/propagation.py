@@ -1,0 +1,223 @@
+"""IMU propagation: mean, error-state transition Φ and discrete noise Q over an interval.
+
+Kinematics (lecture, "Propagáció IMU mérések alapján"): ``Ṙ = R [ω_m - b_g]x``, ``ṗ = v``,
+``v̇ = R (a_m - b_a) + g``; biases are random walks. The IMU readings are linearly interpolated at
+the interval ends (the image times); each sub-interval uses the mean of its two end readings and is
+integrated with the midpoint rule for the rotation of the specific force:
+
+    ΔR = Exp(ω dt),  b = Exp(ω dt / 2) a,  v' = v + (R b + g) dt,  p' = p + v dt + ½ (R b + g) dt².
+
+The per-step transitions are built for all steps at once (vectorised) and composed over 15x15 blocks
+only; the caller (:class:`backend.state.StateManager`) applies the result to ``P`` once per
+interval. Error state ``[δθ, δp, δv, δbg, δba]``, right perturbation ``R = R̂ Exp(δθ)``.
+
+First-estimate Jacobians: with ``use_fej`` the orientation columns of Φ use the closed forms
+
+    Φ_θθ = R_1ᵀ R_0*,  Φ_vθ = -[v_1 - v_0* - g T]x R_0*,  Φ_pθ = -[p_1 - p_0* - v_0* T - ½ g T²]x R_0*,
+
+(``*``: first estimates of the interval start), which is exactly what the composed transition gives at
+the current estimate when no update happened in between, and which keeps global position and yaw in
+the null space of the linearised system.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from backend.state import ImuState
+from vio.errors import EstimationError
+from vio.geometry import hat, so3_exp, so3_right_jacobian
+from vio.imu import G_VEC, ImuNoise
+
+Array = NDArray[np.float64]
+
+
+class ImuBuffer:
+    """IMU readings in time order, as growing arrays; ``interval(t0, t1)`` slices with interpolation."""
+
+    def __init__(self, capacity: int = 4096) -> None:
+        self.t = np.zeros(capacity, dtype=np.int64)
+        self.w = np.zeros((capacity, 3))
+        self.a = np.zeros((capacity, 3))
+        self.n = 0
+
+    def __len__(self) -> int:
+        return self.n
+
+    def append(self, t_ns: int, gyro: Array, accel: Array) -> None:
+        if self.n and t_ns <= self.t[self.n - 1]:
+            if t_ns == self.t[self.n - 1]:
+                return
+            raise EstimationError(f"IMU sample out of order ({t_ns} after {self.t[self.n - 1]})", t_ns=t_ns)
+        if self.n == self.t.shape[0]:
+            self.t = np.concatenate([self.t, np.zeros_like(self.t)])
+            self.w = np.concatenate([self.w, np.zeros_like(self.w)])
+            self.a = np.concatenate([self.a, np.zeros_like(self.a)])
+        self.t[self.n] = t_ns
+        self.w[self.n] = gyro
+        self.a[self.n] = accel
+        self.n += 1
+
+    @property
+    def last_t(self) -> int | None:
+        return int(self.t[self.n - 1]) if self.n else None
+
+    @property
+    def first_t(self) -> int | None:
+        return int(self.t[0]) if self.n else None
+
+    def discard_before(self, t_ns: int) -> None:
+        """Drop readings older than the last one at or before ``t_ns`` (kept for interpolation)."""
+        k = int(np.searchsorted(self.t[:self.n], t_ns, side="right")) - 1
+        if k > 256:
+            m = self.n - k
+            self.t[:m] = self.t[k:self.n]
+            self.w[:m] = self.w[k:self.n]
+            self.a[:m] = self.a[k:self.n]
+            self.n = m
+
+    def window(self, t0_ns: int, t1_ns: int) -> tuple[Array, Array, Array]:
+        """Readings with ``t0 <= t <= t1`` (no interpolation): times [s], gyro, accel."""
+        t = self.t[:self.n]
+        i0 = int(np.searchsorted(t, t0_ns, side="left"))
+        i1 = int(np.searchsorted(t, t1_ns, side="right"))
+        return t[i0:i1], self.w[i0:i1], self.a[i0:i1]
+
+    def interval(self, t0_ns: int, t1_ns: int) -> tuple[Array, Array, Array]:
+        """Sub-interval lengths ``dt (N,)`` [s] and mean readings ``w (N,3)``, ``a (N,3)`` over [t0, t1].
+
+        The readings are interpolated linearly at ``t0`` and ``t1``; before the first / after the last
+        reading they are held constant.
+        """
+        if self.n == 0:
+            raise EstimationError("no IMU data to propagate with", t_ns=t1_ns)
+        t = self.t[:self.n]
+        i0 = int(np.searchsorted(t, t0_ns, side="right"))
+        i1 = int(np.searchsorted(t, t1_ns, side="left"))
+        inner_t = t[i0:i1]
+        nodes_t = np.concatenate([[t0_ns], inner_t, [t1_ns]]).astype(np.int64)
+        w0, a0 = self._interp(t0_ns)
+        w1, a1 = self._interp(t1_ns)
+        nodes_w = np.vstack([w0, self.w[i0:i1], w1])
+        nodes_a = np.vstack([a0, self.a[i0:i1], a1])
+        dt = np.diff(nodes_t) * 1e-9
+        keep = dt > 0
+        w = 0.5 * (nodes_w[1:] + nodes_w[:-1])
+        a = 0.5 * (nodes_a[1:] + nodes_a[:-1])
+        return dt[keep], w[keep], a[keep]
+
+    def _interp(self, t_ns: int) -> tuple[Array, Array]:
+        t = self.t[:self.n]
+        k = int(np.searchsorted(t, t_ns, side="right"))
+        if k == 0:
+            return self.w[0].copy(), self.a[0].copy()
+        if k >= self.n:
+            return self.w[self.n - 1].copy(), self.a[self.n - 1].copy()
+        s = (t_ns - t[k - 1]) / float(t[k] - t[k - 1])
+        return (1 - s) * self.w[k - 1] + s * self.w[k], (1 - s) * self.a[k - 1] + s * self.a[k]
+
+
+@dataclass
+class PropagationResult:
+    R: Array
+    p: Array
+    v: Array
+    Phi: Array
+    Q: Array
+
+
+def integrate_mean(R: Array, p: Array, v: Array, bg: Array, ba: Array, dt: Array, w: Array, a: Array,
+                   g: Array = G_VEC) -> tuple[Array, Array, Array]:
+    """Mean only (for IMU-rate prediction): returns ``R, p, v`` at the end of the interval."""
+    wh = (w - bg) * dt[:, None]
+    dR = so3_exp(wh)
+    half = so3_exp(0.5 * wh)
+    b = np.einsum("nij,nj->ni", half, a - ba)
+    for k in range(dt.shape[0]):
+        aG = R @ b[k] + g
+        p = p + v * dt[k] + 0.5 * aG * dt[k] ** 2
+        v = v + aG * dt[k]
+        R = R @ dR[k]
+    return R, p, v
+
+
+def propagate(imu: ImuState, dt: Array, w: Array, a: Array, noise: ImuNoise, use_fej: bool = True,
+              g: Array = G_VEC) -> PropagationResult:
+    """Propagate ``imu`` over sub-intervals ``dt`` with mean readings ``w, a``; Φ and Q of the interval.
+
+    The state itself is not modified; :meth:`backend.state.StateManager.propagate` takes ``Phi, Q``.
+    """
+    N = int(dt.shape[0])
+    Phi = np.eye(15)
+    Q = np.zeros((15, 15))
+    if N == 0:
+        return PropagationResult(imu.R.copy(), imu.p.copy(), imu.v.copy(), Phi, Q)
+    ah = a - imu.ba
+    wh = (w - imu.bg) * dt[:, None]
+    dR = so3_exp(wh)
+    Jr = so3_right_jacobian(wh)
+    half = so3_exp(0.5 * wh)
+    Jr_half = so3_right_jacobian(0.5 * wh)
+    b = np.einsum("nij,nj->ni", half, ah)
+    # rotations at the start of each step
+    Rk = np.empty((N + 1, 3, 3))
+    Rk[0] = imu.R
+    for k in range(N):
+        Rk[k + 1] = Rk[k] @ dR[k]
+    Rs = Rk[:-1]
+    aG = np.einsum("nij,nj->ni", Rs, b) + g
+    dt1 = dt[:, None]
+    v_steps = aG * dt1
+    v_cum = np.vstack([np.zeros(3), np.cumsum(v_steps, axis=0)])          # v_k - v_0
+    v_k = imu.v + v_cum
+    p_steps = v_k[:-1] * dt1 + 0.5 * aG * dt1 ** 2
+    p_end = imu.p + p_steps.sum(axis=0)
+    v_end = v_k[-1]
+    R_end = Rk[-1]
+
+    # per-step transitions, all at once
+    F = np.zeros((N, 15, 15))
+    eye = np.eye(3)
+    dtt = dt[:, None, None]
+    F[:, 0:3, 0:3] = np.swapaxes(dR, 1, 2)
+    F[:, 0:3, 9:12] = -Jr * dtt
+    RsB = Rs @ hat(b)                                   # R_k [b]x
+    Rh = Rs @ half                                      # R_k Exp(ω dt/2)
+    dv_dbg = (Rh @ hat(ah) @ Jr_half) * (0.5 * dtt ** 2)
+    F[:, 6:9, 0:3] = -RsB * dtt
+    F[:, 6:9, 6:9] = eye
+    F[:, 6:9, 9:12] = dv_dbg
+    F[:, 6:9, 12:15] = -Rh * dtt
+    F[:, 3:6, 0:3] = -0.5 * RsB * dtt ** 2
+    F[:, 3:6, 3:6] = eye
+    F[:, 3:6, 6:9] = eye * dtt
+    F[:, 3:6, 9:12] = 0.5 * dv_dbg * dtt
+    F[:, 3:6, 12:15] = -0.5 * Rh * dtt ** 2
+    F[:, 9:15, 9:15] = np.eye(6)
+    # discrete noise: white noise (σ_c² / dt per sample) through G, random walks σ_w² dt
+    G = np.zeros((N, 15, 12))
+    G[:, 0:3, 0:3] = -Jr * dtt
+    G[:, 3:6, 3:6] = -0.5 * Rh * dtt ** 2
+    G[:, 6:9, 3:6] = -Rh * dtt
+    G[:, 9:12, 6:9] = eye
+    G[:, 12:15, 9:12] = eye
+    qd = np.empty((N, 12))
+    qd[:, 0:3] = noise.gyro_noise ** 2 / dt1
+    qd[:, 3:6] = noise.accel_noise ** 2 / dt1
+    qd[:, 6:9] = noise.gyro_walk ** 2 * dt1
+    qd[:, 9:12] = noise.accel_walk ** 2 * dt1
+    Qk = np.einsum("nij,nj,nkj->nik", G, qd, G)
+    for k in range(N):
+        Phi = F[k] @ Phi
+        Q = F[k] @ Q @ F[k].T + Qk[k]
+    if use_fej:
+        T = float(dt.sum())
+        R0, p0, v0 = imu.R_fej, imu.p_fej, imu.v_fej
+        Phi[0:3, 0:3] = R_end.T @ R0
+        Phi[6:9, 0:3] = -hat(v_end - v0 - g * T) @ R0
+        Phi[3:6, 0:3] = -hat(p_end - p0 - v0 * T - 0.5 * g * T * T) @ R0
+    Q = 0.5 * (Q + Q.T)
+    return PropagationResult(R_end, p_end, v_end, Phi, Q)

@@ -1,0 +1,234 @@
+"""A small analytic visual-inertial world for testing the back end (no images).
+
+* Trajectory with exact derivatives: ``p(t) = c + A sin(ω τ(t) + φ)`` per axis and
+  ``R_GI(t) = R_0 Exp(B sin(ω_r τ(t) + ψ))``; the time warp ``τ(t)`` holds the device still for
+  ``still_s`` seconds and then accelerates smoothly (quintic smooth-step of the speed, so the
+  acceleration is continuous — a gentle start without a jolt).
+* IMU: ``ω_m = J_r(φ) φ̇ + b_g + n``, ``a_m = R_GIᵀ (p̈ - g) + b_a + n``, biases as random walks, all from
+  the continuous-time densities of an :class:`~vio.imu.ImuNoise`.
+* Landmarks on the walls, floor and ceiling of a room; every frame they are projected into the rig's
+  cameras, the visible ones (up to ``max_features``) become :class:`~vio.types.FrameTracks` with
+  noisy undistorted normalised coordinates; tracks end at random (a new id is drawn) to mimic a front end.
+
+Also: SE(3) trajectory alignment (Umeyama without scale), ATE, and the gauge alignment used for NEES.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from vio.calib import Calibration
+from vio.geometry import so3_exp, so3_log, so3_right_jacobian
+from vio.imu import G_VEC, ImuNoise
+from vio.types import CameraTracks, FrameTracks, ImuData
+
+Array = NDArray[np.float64]
+
+#: IMU axes in G at rest: IMU x up, IMU z (≈ the EuRoC cameras' optical axis) along +x of G.
+R_BASE = np.array([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]])
+
+
+def _warp(t: Array, still_s: float, ramp_s: float) -> tuple[Array, Array, Array]:
+    """Time warp τ(t), τ'(t), τ''(t): 0 before ``still_s``, smooth-step speed over ``ramp_s``, then 1."""
+    u = np.clip((t - still_s) / ramp_s, 0.0, 1.0) if ramp_s > 0 else (t >= still_s).astype(float)
+    s = 6 * u ** 5 - 15 * u ** 4 + 10 * u ** 3
+    ds = (30 * u ** 4 - 60 * u ** 3 + 30 * u ** 2) / max(ramp_s, 1e-9)
+    tau = np.where(t < still_s + ramp_s, ramp_s * (u ** 6 - 3 * u ** 5 + 2.5 * u ** 4),
+                   0.5 * ramp_s + (t - still_s - ramp_s))
+    inramp = (t >= still_s) & (t <= still_s + ramp_s)
+    return tau, s, np.where(inramp, ds, 0.0)
+
+
+@dataclass
+class AnalyticTrajectory:
+    center: Array = field(default_factory=lambda: np.array([0.0, 0.0, 1.5]))
+    amp: Array = field(default_factory=lambda: np.array([0.8, 1.0, 0.3]))
+    freq: Array = field(default_factory=lambda: np.array([0.11, 0.15, 0.19]))       # Hz
+    phase: Array = field(default_factory=lambda: np.array([0.0, 0.5, 1.0]))
+    rot_amp: Array = field(default_factory=lambda: np.array([0.35, 0.12, 0.12]))     # rad (body x = yaw)
+    rot_freq: Array = field(default_factory=lambda: np.array([0.13, 0.21, 0.17]))
+    rot_phase: Array = field(default_factory=lambda: np.array([0.2, 0.0, 0.7]))
+    still_s: float = 0.0
+    ramp_s: float = 0.0
+
+    def evaluate(self, t: Array) -> dict[str, Array]:
+        """Truth at times ``t`` [s]: ``R (N,3,3)``, ``p, v, a (N,3)`` (a = p̈), ``w`` body rate."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        tau, d1, d2 = _warp(t, self.still_s, self.ramp_s)
+        om = 2 * np.pi * self.freq
+        arg = om * tau[:, None] + self.phase
+        p = self.center + self.amp * np.sin(arg)
+        dp_dtau = self.amp * om * np.cos(arg)
+        d2p_dtau = -self.amp * om ** 2 * np.sin(arg)
+        v = dp_dtau * d1[:, None]
+        a = d2p_dtau * d1[:, None] ** 2 + dp_dtau * d2[:, None]
+        omr = 2 * np.pi * self.rot_freq
+        argr = omr * tau[:, None] + self.rot_phase
+        phi = self.rot_amp * np.sin(argr)
+        dphi = self.rot_amp * omr * np.cos(argr) * d1[:, None]
+        R = R_BASE @ so3_exp(phi)
+        w = np.einsum("nij,nj->ni", so3_right_jacobian(phi), dphi)
+        return {"R": R, "p": p, "v": v, "a": a, "w": w}
+
+
+@dataclass
+class SyntheticSequence:
+    imu: ImuData
+    frames: list[FrameTracks]
+    truth_t_ns: NDArray[np.int64]     # at the frame times
+    truth_R: Array
+    truth_p: Array
+    truth_v: Array
+    truth_bg: Array
+    truth_ba: Array
+    points: Array
+
+
+def room_points(n: int, rng: np.random.Generator, half: float = 5.0, height: float = 3.5) -> Array:
+    """Random points on the walls, floor and ceiling of a box room, with some relief."""
+    face = rng.integers(0, 6, n)
+    u = rng.uniform(-1, 1, (n, 2))
+    relief = rng.uniform(-0.5, 0.0, n)
+    P = np.zeros((n, 3))
+    for f in range(6):
+        k = face == f
+        if f < 4:
+            s = 1.0 if f % 2 == 0 else -1.0
+            ax = 0 if f < 2 else 1
+            P[k, ax] = s * (half + relief[k])
+            P[k, 1 - ax] = u[k, 0] * half
+            P[k, 2] = (u[k, 1] + 1) * 0.5 * height
+        else:
+            P[k, 0] = u[k, 0] * half
+            P[k, 1] = u[k, 1] * half
+            P[k, 2] = (0.0 - relief[k]) if f == 4 else (height + relief[k])
+    return P
+
+
+def generate(calib: Calibration, duration_s: float = 20.0, traj: AnalyticTrajectory | None = None,
+             noise: ImuNoise | None = None, pixel_noise: float = 1.0, max_features: int = 150,
+             n_points: int = 4000, track_end_prob: float = 0.04, bg0: ArrayLike | None = None,
+             ba0: ArrayLike | None = None, seed: int = 0, camera_rate_hz: float = 20.0,
+             t0_ns: int = 1_000_000_000, blank: tuple[float, float] | None = None) -> SyntheticSequence:
+    """Simulate IMU readings and feature tracks (see the module docstring).
+
+    ``blank=(t_start, t_end)`` [s] produces frames without any feature in that span.
+    """
+    rng = np.random.default_rng(seed)
+    traj = traj or AnalyticTrajectory()
+    noise = noise or calib.imu
+    f_imu = noise.rate_hz
+    n_imu = int(round(duration_s * f_imu)) + 1
+    t_imu = np.arange(n_imu) / f_imu
+    tr = traj.evaluate(t_imu)
+    d = noise.discrete()
+    bg = np.zeros((n_imu, 3)) + (np.array([0.003, -0.002, 0.004]) if bg0 is None else np.asarray(bg0))
+    ba = np.zeros((n_imu, 3)) + (np.array([0.05, -0.04, 0.03]) if ba0 is None else np.asarray(ba0))
+    bg += np.vstack([np.zeros(3), np.cumsum(rng.normal(0, d["gyro_walk"], (n_imu - 1, 3)), axis=0)])
+    ba += np.vstack([np.zeros(3), np.cumsum(rng.normal(0, d["accel_walk"], (n_imu - 1, 3)), axis=0)])
+    gyro = tr["w"] + bg + rng.normal(0, d["gyro_noise"], (n_imu, 3))
+    f_I = np.einsum("nji,nj->ni", tr["R"], tr["a"] - G_VEC)
+    accel = f_I + ba + rng.normal(0, d["accel_noise"], (n_imu, 3))
+    imu_t_ns = (t0_ns + np.round(t_imu * 1e9)).astype(np.int64)
+    imu = ImuData(imu_t_ns, gyro, accel)
+
+    pts = room_points(n_points, rng)
+    n_frames = int(np.floor(duration_s * camera_rate_hz)) + 1
+    t_cam = np.arange(n_frames) / camera_rate_hz
+    trc = traj.evaluate(t_cam)
+    track_id = np.full(n_points, -1, dtype=np.int64)
+    next_id = 0
+    frames: list[FrameTracks] = []
+    cam_ids = calib.cam_ids
+    sig = {c: pixel_noise / np.mean(calib.cameras[c].intrinsics[:2]) for c in cam_ids}
+    for k in range(n_frames):
+        R, p = trc["R"][k], trc["p"][k]
+        t_ns = int(t0_ns + round(t_cam[k] * 1e9))
+        if blank is not None and blank[0] <= t_cam[k] < blank[1]:
+            track_id[:] = -1
+            frames.append(FrameTracks(t_ns, {c: CameraTracks(c, np.zeros(0, np.int64), np.zeros((0, 2)),
+                                                             np.zeros((0, 2))) for c in cam_ids}, k))
+            continue
+        vis_all = {}
+        for c in cam_ids:
+            T = calib.T_IC[c]
+            R_GC = R @ T[:3, :3]
+            p_C = p + R @ T[:3, 3]
+            P_C = (pts - p_C) @ R_GC
+            ok = P_C[:, 2] > 0.3
+            uv = np.full((n_points, 2), -1.0)
+            uv[ok] = calib.cameras[c].project(P_C[ok])
+            ok &= calib.cameras[c].in_image(uv, border=5.0)
+            xy = np.where(ok[:, None], P_C[:, :2] / np.where(ok, P_C[:, 2], 1.0)[:, None], 0.0)
+            vis_all[c] = (ok, xy, uv)
+        vis0 = vis_all[cam_ids[0]][0]
+        # tracks end at random or when out of view of the first camera
+        ended = (track_id >= 0) & (~vis0 | (rng.random(n_points) < track_end_prob))
+        track_id[ended] = -1
+        tracked = np.flatnonzero(track_id >= 0)
+        room = max_features - tracked.size
+        if room > 0:
+            cand = np.flatnonzero(vis0 & (track_id < 0))
+            new = rng.permutation(cand)[:room]
+            track_id[new] = next_id + np.arange(new.size)
+            next_id += new.size
+        cams = {}
+        for c in cam_ids:
+            ok, xy, uv = vis_all[c]
+            sel = np.flatnonzero(ok & (track_id >= 0))
+            xy_n = xy[sel] + rng.normal(0, sig[c], (sel.size, 2))
+            uv_n = calib.cameras[c].normalized_to_pixel(xy_n)
+            cams[c] = CameraTracks(c, track_id[sel].copy(), uv_n, xy_n)
+        frames.append(FrameTracks(t_ns, cams, k))
+    idx = np.round(t_cam * f_imu).astype(int)
+    return SyntheticSequence(imu, frames, (t0_ns + np.round(t_cam * 1e9)).astype(np.int64), trc["R"], trc["p"],
+                             trc["v"], bg[idx], ba[idx], pts)
+
+
+# ----------------------------------------------------------------------------------------------
+def align_se3(p_est: Array, p_true: Array) -> tuple[Array, Array]:
+    """``(R, t)`` minimising ``Σ |R p_est + t - p_true|²`` (Umeyama, no scale)."""
+    mu_e, mu_t = p_est.mean(axis=0), p_true.mean(axis=0)
+    C = (p_true - mu_t).T @ (p_est - mu_e)
+    U, _, Vt = np.linalg.svd(C)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    return R, mu_t - R @ mu_e
+
+
+def ate(p_est: Array, p_true: Array, R_est: Array | None = None, R_true: Array | None = None
+        ) -> tuple[float, float]:
+    """ATE RMSE [m] after SE(3) alignment and the RMS rotation error [deg] (0 without rotations)."""
+    R, t = align_se3(p_est, p_true)
+    e = (p_est @ R.T + t) - p_true
+    pos = float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+    rot = 0.0
+    if R_est is not None and R_true is not None:
+        d = so3_log(np.swapaxes(R_true, 1, 2) @ (R @ R_est))
+        rot = float(np.rad2deg(np.sqrt(np.mean(np.sum(d * d, axis=1)))))
+    return pos, rot
+
+
+def gauge_align(R_true: Array, p_true: Array, R_est0: Array, p_est0: Array, R_true0: Array, p_true0: Array
+                ) -> tuple[Array, Array]:
+    """Express the truth in the filter's frame: a yaw rotation and a translation that map the truth at the
+    initialisation time onto the estimate there (roll and pitch errors stay, they are observable)."""
+    M = R_est0 @ R_true0.T
+    psi = np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1])
+    c, s = np.cos(psi), np.sin(psi)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return Rz @ R_true, (p_true - p_true0) @ Rz.T + p_est0
+
+
+def nees(R_est: Array, p_est: Array, R_true: Array, p_true: Array, cov_pose: Array) -> tuple[Array, Array]:
+    """Position and orientation NEES per sample; ``cov_pose (N,6,6)`` over ``[δp (G), δθ (right)]``."""
+    ep = p_true - p_est
+    et = so3_log(np.swapaxes(R_est, 1, 2) @ R_true)
+    Pp = cov_pose[:, 0:3, 0:3]
+    Pt = cov_pose[:, 3:6, 3:6]
+    n_p = np.einsum("ni,ni->n", ep, np.linalg.solve(Pp, ep[..., None])[..., 0])
+    n_t = np.einsum("ni,ni->n", et, np.linalg.solve(Pt, et[..., None])[..., 0])
+    return n_p, n_t
