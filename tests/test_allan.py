@@ -97,3 +97,26 @@ def test_euroc_static_start_white_noise_level():
     ref = ImuNoise()
     assert ref.gyro_noise < s["gyro_noise"] < 30 * ref.gyro_noise
     assert ref.accel_noise < s["accel_noise"] < 30 * ref.accel_noise
+
+
+def test_cli_imu_allan(tmp_path, capsys):
+    from vio.cli import main
+
+    rng = np.random.default_rng(3)
+    n = 20_000
+    t = 1_000_000_000 + np.arange(n, dtype=np.int64) * 5_000_000
+    g = 1e-3 * rng.normal(size=(n, 3))
+    a = 1e-2 * rng.normal(size=(n, 3)) + [0, 0, 9.81]
+    p = tmp_path / "imu0"
+    p.mkdir()
+    rows = "\n".join(f"{ti}," + ",".join(f"{v:.9e}" for v in (*x, *y)) for ti, x, y in zip(t, g, a))
+    (p / "data.csv").write_text("#timestamp [ns],w_x,w_y,w_z,a_x,a_y,a_z\n" + rows + "\n")
+    png = tmp_path / "allan.png"
+    assert main(["imu", "allan", str(p), "--plot", str(png)]) == 0
+    out = capsys.readouterr().out
+    assert "| gyro_x |" in out and png.stat().st_size > 1000
+    gyro_n = float(out.split("mean: gyro N ")[1].split()[0])
+    assert gyro_n == pytest.approx(1e-3 / np.sqrt(200), rel=0.05)
+    assert main(["imu", "allan", str(p), "--yaml", "--duration", "50"]) == 0
+    assert "gyroscope_noise_density" in capsys.readouterr().out
+    assert main(["imu", "allan", str(tmp_path / "nothing.csv")]) == 2

@@ -272,3 +272,40 @@ def test_two_samples_give_the_line_for_every_spline():
         out = interpolate(traj, [250_000_000], method)
         np.testing.assert_allclose(out.positions_xyz[0], [0.25, 0.5, 0.75], atol=1e-12)
         assert _rot_err_deg(out.quat_xyzw, quat_from_rotvec([0, 0, 0.25]))[0] < 1e-8
+
+
+# ----------------------------------------------------------------------------------------------
+# CLI: vio traj
+# ----------------------------------------------------------------------------------------------
+def test_cli_traj_resample_times_and_latency(tmp_path, rng, capsys):
+    from vio.cli import main
+    from vio.trajectory import read_tum, write_tum
+
+    t_ns = 1_403_715_273_262_140_000 + np.arange(0, 40) * 50_000_000
+    s = (t_ns - t_ns[0]) * 1e-9
+    traj = Trajectory(t_ns, np.c_[s, s**2, 0 * s], quat_from_rotvec(np.c_[0 * s, 0 * s, 0.5 * s]))
+    src = tmp_path / "in.txt"
+    write_tum(traj, src)
+    out = tmp_path / "out.txt"
+    assert main(["traj", str(src), str(out), "--method", "quadratic", "--closing", "not_a_knot", "--rate", "100"]) == 0
+    res = read_tum(out)
+    assert len(res) == 1 + (t_ns[-1] - t_ns[0]) // 10_000_000
+    sq = (res.t_ns - t_ns[0]) * 1e-9
+    np.testing.assert_allclose(res.positions_xyz[:, 1], sq**2, atol=1e-6)     # file precision
+    times = tmp_path / "times.txt"
+    times.write_text("# t\n1403715273.3\n1403715275.0\n")
+    assert main(["traj", str(src), str(out), "--times", str(times), "--method", "linear"]) == 0
+    assert len(read_tum(out)) == 2
+    times.write_text("1403715290.0\n")
+    assert main(["traj", str(src), str(out), "--times", str(times)]) == 2         # outside: error
+    assert "outside the samples" in capsys.readouterr().err
+    assert main(["traj", str(src), str(out), "--times", str(times), "--extrapolate"]) == 0
+    times.write_text("12x\n")
+    assert main(["traj", str(src), str(out), "--times", str(times)]) == 2
+    assert "line 1" in capsys.readouterr().err
+    assert main(["traj", str(src), str(out), "--latency", "0.1", "--model", "ca"]) == 0
+    lat = read_tum(out)
+    np.testing.assert_array_equal(lat.t_ns, t_ns[2:] + 100_000_000)
+    sl = (lat.t_ns - t_ns[0]) * 1e-9
+    np.testing.assert_allclose(lat.positions_xyz[:, :2], np.c_[sl, sl**2], atol=1e-5)
+    assert main(["traj", str(src), str(out)]) == 2                                # no times given
