@@ -26,6 +26,8 @@ log = logging.getLogger(__name__)
 
 #: Two timestamps closer than this are the same frame (camera vs IMU clocks, rounding in TUM files).
 MATCH_TOL_NS = 1_000_000
+#: The reference is shown over the run's time span plus this margin.
+REFERENCE_MARGIN_NS = 1_000_000_000
 
 
 @dataclass
@@ -125,6 +127,14 @@ def play_run(run_dir: str | Path, *, reference: str | Path | Trajectory | None =
                 res.alignment = comp.method
             else:
                 res.notes.append("estimate and reference could not be associated: shown unaligned")
+
+    if ref is not None:
+        # show the reference over the run's span only (a sequence's ground truth may cover much more)
+        span = data.frame_times()
+        if span.size:
+            cut = ref.time_slice(int(span[0]) - REFERENCE_MARGIN_NS, int(span[-1]) + REFERENCE_MARGIN_NS)
+            if len(cut) >= 2:
+                ref = cut
 
     own = logger is None
     if logger is None:

@@ -123,7 +123,7 @@ def default_blueprint(cam_ids: Sequence[int] = (0, 1)) -> Any:
     return rrb.Blueprint(
         rrb.Horizontal(rrb.Vertical(*left, row_shares=[3, 2][: len(left)]), rrb.Vertical(*plots),
                        column_shares=[3, 2]),
-        rrb.TimePanel(timeline=TIMELINE_SENSOR, expanded=True),
+        rrb.TimePanel(timeline=TIMELINE_SENSOR, state="collapsed"),
         collapse_panels=True,
     )
 
@@ -235,13 +235,14 @@ class RunLogger:
                              camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=self.image_plane_distance),
                   static=True)
 
-    def _series(self, key: str, path: str, values: ArrayLike, names: list[str] | None = None) -> None:
+    def _series(self, key: str, path: str, values: ArrayLike, names: list[str] | None = None,
+                colors: list[tuple[int, int, int]] | None = None) -> None:
         rr = self._rr
         if path not in self._series_set_up:
             self._series_set_up.add(path)
             names = names if names is not None else _SERIES_NAMES.get(key)
             if names is not None:
-                self._log(path, rr.SeriesLines(names=names), static=True)
+                self._log(path, rr.SeriesLines(names=names, colors=colors), static=True)
         self._log(path, rr.Scalars(np.atleast_1d(np.asarray(values, dtype=float))))
 
     def _time_kwargs(self, t_ns: int) -> dict[str, Any]:
@@ -317,7 +318,8 @@ class RunLogger:
         for s in status.values():
             counts[s] = counts.get(s, 0) + 1
         for name, n in counts.items():
-            self._series("tracks", f"{ENTITY_PATHS['tracks']}/{name}", [n], names=[name])
+            col = (200, 200, 200) if name == "total" else STATUS_COLORS.get(name, UNKNOWN_STATUS)[1]
+            self._series("tracks", f"{ENTITY_PATHS['tracks']}/{name}", [n], names=[name], colors=[col])
         if timing:
             for name, sec in timing.items():
                 label = name[:-2] if name.endswith("_s") else name

@@ -214,19 +214,26 @@ def compare_to_reference(est: Trajectory, ref: Trajectory, align: str = "posyaw"
     frame by ``align`` (``posyaw``, ``se3``, ``sim3``, ``none``) and compute errors and NEES. Returns None
     (and logs a warning) when they cannot be associated or aligned."""
     from vio.errors import VioError
-    from vio.eval.align import align as do_align
+    from vio.eval.align import align_posyaw, umeyama
     from vio.eval.associate import associate
     from vio.eval.metrics import nees, pose_errors_right
+    from vio.geometry import make_transform
 
+    if align not in ("posyaw", "se3", "sim3", "none"):
+        raise InputError(f"unknown alignment '{align}' (posyaw, se3, sim3, none)")
     try:
         asc = associate(est, ref, max_dt_s=max_dt_s, method="interpolate")
-        al = do_align(asc.est.positions_xyz, asc.ref.positions_xyz, align)
+        R, t, scale = np.eye(3), np.zeros(3), 1.0
+        if align == "posyaw":
+            R, t, scale = align_posyaw(asc.est.positions_xyz, asc.ref.positions_xyz)
+        elif align in ("se3", "sim3"):
+            R, t, scale = umeyama(asc.est.positions_xyz, asc.ref.positions_xyz, with_scale=align == "sim3")
     except VioError as e:
         log.warning("reference not compared: %s", e)
         return None
-    est_al = al.apply(est)
+    est_al = est.transformed(make_transform(R, t), scale)
     est_m = est_al.select(asc.est_index)
     e = pose_errors_right(est_m, asc.ref)
     n = nees(est_m, asc.ref)
-    return Comparison(est_al, al.method, est_m.t_ns, asc.est_index, asc.ref, e[:, :3], e[:, 3:],
+    return Comparison(est_al, align, est_m.t_ns, asc.est_index, asc.ref, e[:, :3], e[:, 3:],
                       None if n is None else n.pos, None if n is None else n.rot)
