@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from vio.errors import InputError
-from vio.eval import AlignmentError, align, align_posyaw, associate, evaluate, umeyama
+from vio.eval import AlignmentError, align_posyaw, associate, evaluate, fit_alignment, umeyama
 from vio.eval.associate import matching_indices
 from vio.eval.metrics import (
     accumulated_distances,
@@ -52,7 +52,7 @@ def test_known_sim3_is_recovered_exactly(rng):
     np.testing.assert_allclose(R_, R, atol=1e-12)
     np.testing.assert_allclose(t_, t, atol=1e-10)
     assert s_ == pytest.approx(s, rel=1e-12)
-    res = evaluate(est, ref, align_method="sim3")
+    res = evaluate(est, ref, align="sim3")
     assert res.ate_trans_rmse_m < 1e-10
     assert res.ate_rot_rmse_deg < 1e-6
     assert res.alignment.scale == pytest.approx(s, rel=1e-12)
@@ -64,8 +64,8 @@ def test_known_sim3_is_recovered_exactly(rng):
 def test_se3_alignment_does_not_fix_scale(rng):
     est = random_trajectory(rng)
     ref = est.transformed(T_of(random_rotation(rng), rng.normal(size=3)), 0.5)
-    assert evaluate(est, ref, align_method="se3").ate_trans_rmse_m > 0.05
-    assert evaluate(est, ref, align_method="sim3").ate_trans_rmse_m < 1e-10
+    assert evaluate(est, ref, align="se3").ate_trans_rmse_m > 0.05
+    assert evaluate(est, ref, align="sim3").ate_trans_rmse_m < 1e-10
 
 
 def test_posyaw_recovers_yaw_and_translation(rng):
@@ -76,7 +76,7 @@ def test_posyaw_recovers_yaw_and_translation(rng):
     np.testing.assert_allclose(R_, R, atol=1e-12)
     np.testing.assert_allclose(t_, t, atol=1e-10)
     assert s_ == 1.0
-    res = evaluate(est, ref, align_method="posyaw")
+    res = evaluate(est, ref, align="posyaw")
     assert res.alignment.yaw_deg == pytest.approx(np.degrees(2.5), abs=1e-9)
     assert res.ate_trans_rmse_m < 1e-10 and res.ate_rot_rmse_deg < 1e-6
 
@@ -84,8 +84,8 @@ def test_posyaw_recovers_yaw_and_translation(rng):
 def test_posyaw_cannot_absorb_roll(rng):
     est = random_trajectory(rng)
     ref = est.transformed(T_of(so3_exp([0.2, 0.0, 1.0]), np.zeros(3)))
-    assert evaluate(est, ref, align_method="posyaw").ate_trans_rmse_m > 0.01
-    assert evaluate(est, ref, align_method="se3").ate_trans_rmse_m < 1e-10
+    assert evaluate(est, ref, align="posyaw").ate_trans_rmse_m > 0.01
+    assert evaluate(est, ref, align="se3").ate_trans_rmse_m < 1e-10
 
 
 def test_posyaw_is_the_least_squares_optimum(rng):
@@ -122,7 +122,7 @@ def test_alignment_on_first_frames(rng):
     pos = ref.positions_xyz.copy()
     pos[200:] += 5.0
     ref2 = Trajectory(ref.t_ns, pos, ref.quat_xyzw)
-    res = evaluate(est, ref2, align_method="se3", align_frames=100)
+    res = evaluate(est, ref2, align="se3", align_frames=100)
     assert res.alignment.frames == 100
     assert np.max(res.trans_err_m[:200]) < 1e-10
     assert res.trans_err_m[250] == pytest.approx(np.sqrt(75.0), rel=1e-9)
@@ -133,10 +133,10 @@ def test_alignment_degenerate_and_unknown():
     with pytest.raises(AlignmentError):
         umeyama(x, x)
     with pytest.raises(AlignmentError):
-        align(x, x, "affine")
+        fit_alignment(x, x, "affine")
     with pytest.raises(AlignmentError):
         align_posyaw(np.outer(np.arange(5.0), [0, 0, 1]), np.outer(np.arange(5.0), [0, 0, 1]))
-    a = align(x, x + 1, "none")
+    a = fit_alignment(x, x + 1, "none")
     assert a.method == "none" and np.allclose(a.rotation, np.eye(3)) and a.scale == 1.0
 
 
@@ -177,8 +177,8 @@ def test_interpolated_association_is_exact_for_linear_motion():
     t_est = np.arange(1, 40) * 23_000_000 + 3_000_000
     se = t_est * 1e-9
     est = Trajectory(t_est, np.stack([se, 2 * se, -se], axis=1), quat_from_rotvec(np.outer(se, [0, 0, 0.5])))
-    r_int = evaluate(est, ref, align_method="none", association="interpolate")
-    r_near = evaluate(est, ref, align_method="none", association="nearest")
+    r_int = evaluate(est, ref, align="none", association="interpolate")
+    r_near = evaluate(est, ref, align="none", association="nearest")
     assert r_int.ate_trans_rmse_m < 1e-12 and r_int.ate_rot_rmse_deg < 1e-9
     assert r_near.ate_trans_rmse_m > 1e-3
     assert r_int.to_dict()["association"]["method"] == "interpolate:linear"
@@ -219,7 +219,7 @@ def straight_line(n=201, speed=1.0, yaw_rate=0.0, scale=1.0):
 def test_rpe_of_scale_drift_and_yaw_drift():
     ref = straight_line()
     est = straight_line(scale=1.02)
-    res = evaluate(est, ref, align_method="none", rpe_time_deltas_s=[2.0])
+    res = evaluate(est, ref, align="none", rpe_time_deltas_s=[2.0])
     for st in res.rpe:
         np.testing.assert_allclose(st.trans_pct, 2.0, rtol=1e-9)
         assert np.max(st.rot_deg) < 1e-9
@@ -228,7 +228,7 @@ def test_rpe_of_scale_drift_and_yaw_drift():
     assert [s["fraction"] for s in d] == [0.1, 0.2, 0.3, 0.4, 0.5]
     assert d[0]["delta"] == pytest.approx(2.0)  # 10 % of 20 m
     est = straight_line(yaw_rate=0.01)
-    res = evaluate(est, ref, align_method="none", rpe_time_deltas_s=[2.0], rpe_fractions=None)
+    res = evaluate(est, ref, align="none", rpe_time_deltas_s=[2.0], rpe_fractions=None)
     (tset,) = [s for s in res.rpe if s.kind == "time"]
     dt = (ref.t_ns[tset.j] - ref.t_ns[tset.i]) * 1e-9  # 2 s, within 10 % near the end
     assert np.all(np.abs(dt - 2.0) <= 0.2) and np.count_nonzero(dt == 2.0) > 170
@@ -238,7 +238,7 @@ def test_rpe_of_scale_drift_and_yaw_drift():
 
 
 def test_rpe_given_metres():
-    res = evaluate(straight_line(), straight_line(), align_method="none", rpe_distances_m=[1.0, 5.0])
+    res = evaluate(straight_line(), straight_line(), align="none", rpe_distances_m=[1.0, 5.0])
     d = res.to_dict()["rpe"]["distance"]
     assert [s["delta"] for s in d] == [1.0, 5.0]
     assert "fraction" not in d[0]
@@ -262,7 +262,7 @@ def test_nees_is_consistent_for_correct_covariances(rng):
     truth = random_trajectory(rng, 3000)
     est, e = perturbed_with_covariance(rng, truth)
     np.testing.assert_allclose(pose_errors_right(est, truth), e, atol=1e-12)
-    res = evaluate(est, truth, align_method="none")
+    res = evaluate(est, truth, align="none")
     d = res.to_dict()
     for key, dof in (("pos", 3), ("rot", 3), ("pose", 6)):
         lo, hi = d["nees"][key]["bounds95"]
@@ -271,18 +271,18 @@ def test_nees_is_consistent_for_correct_covariances(rng):
     assert d["counts"]["with_covariance"] == 3000
     # over-confident covariances are detected
     bad = Trajectory(est.t_ns, est.positions_xyz, est.quat_xyzw, covariances=est.covariances / 4)
-    assert evaluate(bad, truth, align_method="none").to_dict()["nees_pos"] > 10
+    assert evaluate(bad, truth, align="none").to_dict()["nees_pos"] > 10
 
 
 def test_nees_after_alignment_rotates_position_covariance(rng):
     truth = random_trajectory(rng, 3000)
     # small position noise, so that the alignment itself is accurate to well below the rotation noise
     est, _ = perturbed_with_covariance(rng, truth, (0.005, 0.02, 0.001, 0.02, 0.05, 0.01))
-    base = evaluate(est, truth, align_method="none").to_dict()
+    base = evaluate(est, truth, align="none").to_dict()
     # the estimate lives in another world frame; SE(3) alignment brings it (and its covariance) back
     T = T_of(random_rotation(rng), [5, -3, 2])
     est_other = est.transformed(np.linalg.inv(T))
-    res = evaluate(est_other, truth, align_method="se3").to_dict()
+    res = evaluate(est_other, truth, align="se3").to_dict()
     np.testing.assert_allclose(res["alignment"]["rotation"], T[:3, :3], atol=1e-3)
     assert res["nees_pos"] == pytest.approx(base["nees_pos"], rel=0.05)
     assert res["nees_rot"] == pytest.approx(base["nees_rot"], rel=0.05)
@@ -294,10 +294,10 @@ def test_nees_skips_frames_without_covariance(rng):
     P = est.covariances.copy()
     P[::2] = np.nan
     est2 = Trajectory(est.t_ns, est.positions_xyz, est.quat_xyzw, covariances=P)
-    d = evaluate(est2, truth, align_method="none").to_dict()
+    d = evaluate(est2, truth, align="none").to_dict()
     assert d["counts"]["with_covariance"] == 100
     assert d["nees"]["pos"]["frames"] == 100
-    assert evaluate(random_trajectory(rng, 50), random_trajectory(rng, 50), align_method="se3").to_dict()[
+    assert evaluate(random_trajectory(rng, 50), random_trajectory(rng, 50), align="se3").to_dict()[
         "nees_pos"] is None
 
 

@@ -99,7 +99,7 @@ def check_against_evo(name, method, res, e, r):
 @pytest.mark.parametrize("method", ["se3", "sim3"])
 def test_ape_and_rpe_agree_with_evo(case, method):
     name, est, ref, e_raw, r_raw = case
-    res = evaluate(est, ref, align_method=method, max_dt_s=0.01, rpe_fractions=None, rpe_time_deltas_s=(),
+    res = evaluate(est, ref, align=method, max_dt_s=0.01, rpe_fractions=None, rpe_time_deltas_s=(),
                    rpe_frame_deltas=FRAME_DELTAS)
     if name.startswith("KITTI"):
         # No timestamps: evo pairs poses by index; vio's reader gives both files the same 10 Hz times.

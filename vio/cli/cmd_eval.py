@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         if len(args.paths) != 2:
             raise InputError(f"expected EST REF (two paths), got {len(args.paths)}")
         ests, ref = [args.paths[0]], args.paths[1]
-    kw = dict(align_method=args.align, align_frames=args.align_frames, max_dt_s=args.max_dt,
+    kw = dict(align=args.align, align_frames=args.align_frames, max_dt_s=args.max_dt,
               association="nearest" if args.interpolate is None else f"interpolate:{args.interpolate}",
               rpe_distances_m=args.rpe_distances, rpe_fractions=args.rpe_fractions, rpe_time_deltas_s=args.rpe_times,
               rpe_frame_deltas=args.rpe_frames, rpe_all_pairs=args.all_pairs, duplicates=args.duplicates)

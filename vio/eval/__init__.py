@@ -5,11 +5,11 @@ The entry point is :func:`evaluate`; it returns an :class:`EvalResult` whose ``t
 stable JSON form (schema ``vio.eval/1``).
 """
 
-from vio.eval.align import Alignment, AlignmentError, align, align_posyaw, umeyama
+from vio.eval.align import Alignment, AlignmentError, align_posyaw, fit_alignment, umeyama
 from vio.eval.associate import Association, AssociationError, associate
 from vio.eval.evaluate import SCHEMA, EvalResult, evaluate, load_estimate, load_reference
 from vio.eval.metrics import Nees, RpeSet, ate_errors, error_stats, nees, rpe
 
 __all__ = ["Alignment", "AlignmentError", "Association", "AssociationError", "EvalResult", "Nees", "RpeSet",
-           "SCHEMA", "align", "align_posyaw", "associate", "ate_errors", "error_stats", "evaluate",
+           "SCHEMA", "align_posyaw", "fit_alignment", "associate", "ate_errors", "error_stats", "evaluate",
            "load_estimate", "load_reference", "nees", "rpe", "umeyama"]

@@ -111,7 +111,7 @@ def align_posyaw(x: ArrayLike, y: ArrayLike, with_scale: bool = False
     return R, t, s
 
 
-def align(est_positions: ArrayLike, ref_positions: ArrayLike, method: str, frames: int | None = None
+def fit_alignment(est_positions: ArrayLike, ref_positions: ArrayLike, method: str, frames: int | None = None
           ) -> Alignment:
     """Align associated positions (``est[k]`` with ``ref[k]``) by ``method`` on the first ``frames``
     pairs (all when ``None`` or ``<= 0``)."""
@@ -131,4 +131,4 @@ def align(est_positions: ArrayLike, ref_positions: ArrayLike, method: str, frame
     return Alignment(method, R, t, s, n)
 
 
-__all__ = ["Alignment", "AlignmentError", "METHODS", "align", "align_posyaw", "umeyama"]
+__all__ = ["Alignment", "AlignmentError", "METHODS", "align_posyaw", "fit_alignment", "umeyama"]

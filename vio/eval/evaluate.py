@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vio.errors import InputError
-from vio.eval.align import METHODS, Alignment, align
+from vio.eval.align import METHODS, Alignment, fit_alignment
 from vio.eval.associate import Association, associate
 from vio.eval.metrics import Nees, RpeSet, ate_errors, error_stats, nees, rpe
 from vio.trajectory import Trajectory, read_trajectory, resolve_trajectory_path
@@ -171,7 +171,7 @@ def _resolve_alignment(requested: str, metric: bool | None, notes: list[str]) ->
 
 
 def evaluate(estimate: Trajectory | str | Path, reference: Trajectory | str | Path, *,
-             align_method: str = "auto", align_frames: int | None = None, max_dt_s: float = 0.01,
+             align: str = "auto", align_frames: int | None = None, max_dt_s: float = 0.01,
              association: str = "nearest", rpe_distances_m: Sequence[float] | None = None,
              rpe_fractions: Sequence[float] | None = DEFAULT_FRACTIONS, rpe_distance_step: int = 1,
              rpe_time_deltas_s: Sequence[float] = (1.0,), rpe_frame_deltas: Sequence[int] = (1,),
@@ -181,7 +181,7 @@ def evaluate(estimate: Trajectory | str | Path, reference: Trajectory | str | Pa
 
     ``estimate``/``reference`` are trajectories or paths (TUM/ASL/KITTI files, run directories with
     ``covariance.csv``, ``vio reference`` directories whose ``report.json`` says ``metric_scale``).
-    ``align_method``: ``auto`` (posyaw, or sim3 for a non-metric reference), ``se3``, ``sim3``,
+    ``align``: ``auto`` (posyaw, or sim3 for a non-metric reference), ``se3``, ``sim3``,
     ``posyaw``, ``none``; on the first ``align_frames`` associated poses (all when None).
     ``association``: ``nearest`` or ``interpolate[:METHOD]`` with tolerance ``max_dt_s``.
     RPE segments: ``rpe_distances_m`` metres, else ``rpe_fractions`` of the reference path length;
@@ -205,9 +205,9 @@ def evaluate(estimate: Trajectory | str | Path, reference: Trajectory | str | Pa
     dup = int(np.count_nonzero(np.diff(est.t_ns) == 0))
     if dup:
         notes.append(f"estimate has {dup} repeated timestamps; kept (as evo does)")
-    method = _resolve_alignment(align_method, metric, notes)
+    method = _resolve_alignment(align, metric, notes)
     assoc = associate(est, ref, max_dt_s, association)
-    al = align(assoc.est.positions_xyz, assoc.ref.positions_xyz, method, align_frames)
+    al = fit_alignment(assoc.est.positions_xyz, assoc.ref.positions_xyz, method, align_frames)
     est_al = al.apply(assoc.est)
     trans, rot = ate_errors(est_al, assoc.ref)
     sets = rpe(est_al, assoc.ref, distances_m=rpe_distances_m, distance_fractions=rpe_fractions,
