@@ -81,7 +81,9 @@ def demo(out, trajectory: str, duration: float, seed: int, stereo: bool = True, 
     out = Path(out)
     t0 = time.perf_counter()
     print(f"[1/4] simulating {duration:g} s of {'stereo' if stereo else 'mono'} images + IMU -> {out / 'sequence'}")
-    simulate(SimConfig(trajectory=trajectory, duration_s=duration, seed=seed, stereo=stereo), out / "sequence",
+    # The device stands still for 2 s, then moves off smoothly (static initialisation).
+    simulate(SimConfig(trajectory=trajectory, duration_s=duration, seed=seed, stereo=stereo, static_s=2.0),
+             out / "sequence",
              progress=True)
     sim_s = time.perf_counter() - t0
 
@@ -103,7 +105,7 @@ def demo(out, trajectory: str, duration: float, seed: int, stereo: bool = True, 
             logger.close()
 
     print("[3/4] evaluating against the simulated truth")
-    ev = evaluate(out / "run", out / "sequence" / "groundtruth.txt", align_method="posyaw")
+    ev = evaluate(out / "run", out / "sequence" / "groundtruth.txt", align="posyaw")
     d = ev.to_dict()
     (out / "eval.json").write_text(json.dumps(d, indent=2))
     (out / "eval.md").write_text(markdown(ev))
