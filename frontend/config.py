@@ -1,0 +1,149 @@
+"""Options of the feature tracker: one frozen dataclass, YAML keys equal to the field names."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+from typing import Any, Literal
+
+from vio.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Front-end options (section ``frontend:`` of a vio YAML configuration).
+
+    Pixel thresholds refer to the raw image of the camera; geometric checks convert them to normalised
+    units with the camera's focal length.
+    """
+
+    # detection -------------------------------------------------------------------------------------
+    #: Features kept per frame (left camera); new ones are detected when tracks die.
+    num_features: int = 200
+    #: Detect only when fewer than ``redetect_ratio * num_features`` features remain (1.0: every frame
+    #: that misses a single feature).
+    redetect_ratio: float = 0.95
+    #: Minimum distance between features [px].
+    min_distance: float = 15.0
+    #: Detection grid: at most ``ceil(num_features / (rows * cols))`` features per cell.
+    grid_rows: int = 6
+    grid_cols: int = 8
+    #: Corner detector.
+    detector: Literal["fast", "shi-tomasi"] = "fast"
+    #: FAST intensity threshold; lowered automatically (down to ``fast_threshold_min``) when a frame has
+    #: too few corners.
+    fast_threshold: int = 20
+    fast_threshold_min: int = 7
+    #: Shi-Tomasi: minimum eigenvalue relative to the strongest corner of the frame, and block size.
+    shi_tomasi_quality: float = 0.01
+    shi_tomasi_block: int = 3
+    #: No detection closer than this to the image border [px].
+    border_px: int = 10
+    #: Optional detection mask per camera: an image file (nonzero = usable) for the left camera;
+    #: masks can also be passed to :class:`frontend.Tracker` as arrays.
+    mask_file: str | None = None
+
+    # temporal tracking (pyramidal Lucas-Kanade) ------------------------------------------------------
+    #: Pyramid levels above the full image (``maxLevel`` of OpenCV).
+    pyramid_levels: int = 3
+    #: LK window edge [px] (odd).
+    window: int = 13
+    #: LK termination: iterations and step size [px].
+    lk_iterations: int = 15
+    lk_epsilon: float = 0.03
+    #: Forward-backward check: a track is kept when tracking it back lands within this of its start [px]
+    #: (<= 0 disables the backward pass).
+    fb_threshold_px: float = 0.5
+    #: Reject tracks whose mean absolute patch difference (LK error, grey levels) exceeds this (0: off).
+    max_patch_error: float = 30.0
+    #: Use the gyroscope samples between frames to predict feature positions (initial flow of LK).
+    gyro_prediction: bool = True
+
+    # outlier rejection -------------------------------------------------------------------------------
+    #: "auto": 2-point RANSAC with the gyroscope rotation when gyro samples are given, else the
+    #: fundamental matrix (8-point RANSAC) on normalised coordinates; "essential": 5-point RANSAC.
+    ransac: Literal["auto", "2pt", "fundamental", "essential", "none"] = "auto"
+    #: Epipolar distance threshold of temporal RANSAC [px].
+    ransac_threshold_px: float = 1.0
+    ransac_confidence: float = 0.99
+    #: Iterations of the 2-point RANSAC (hypotheses drawn at once).
+    ransac_iterations: int = 64
+
+    # stereo ------------------------------------------------------------------------------------------
+    #: Match left-camera features into the right camera (when the calibration has two cameras).
+    stereo: bool = True
+    #: Epipolar distance threshold of left-right matches [px, right image].
+    stereo_epipolar_px: float = 1.5
+    #: Right-to-left check of stereo matches (a second LK pass) [px]; <= 0 disables it.
+    stereo_fb_threshold_px: float = 1.0
+    #: Minimum depth of a stereo match [m] (rejects matches on the wrong side of the epipole).
+    stereo_min_depth_m: float = 0.1
+    #: Depth assumed for the initial guess of a new feature's right position [m] (0: infinity).
+    stereo_init_depth_m: float = 0.0
+
+    # image pre-processing ----------------------------------------------------------------------------
+    #: Contrast-limited adaptive histogram equalisation of each image before tracking.
+    clahe: bool = False
+    clahe_clip: float = 2.0
+    clahe_tiles: int = 8
+    #: Track-history length kept for the debug image [frames].
+    history: int = 12
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.num_features >= 1, "num_features must be >= 1"),
+            (0.0 < self.redetect_ratio <= 1.0, "redetect_ratio must be in (0, 1]"),
+            (self.min_distance >= 0, "min_distance must be >= 0"),
+            (self.grid_rows >= 1 and self.grid_cols >= 1, "grid_rows and grid_cols must be >= 1"),
+            (1 <= self.fast_threshold_min <= self.fast_threshold, "need 1 <= fast_threshold_min <= fast_threshold"),
+            (self.shi_tomasi_quality > 0, "shi_tomasi_quality must be > 0"),
+            (self.shi_tomasi_block >= 3 and self.shi_tomasi_block % 2 == 1, "shi_tomasi_block must be odd, >= 3"),
+            (self.border_px >= 0, "border_px must be >= 0"),
+            (0 <= self.pyramid_levels <= 8, "pyramid_levels must be in 0..8"),
+            (self.window >= 5 and self.window % 2 == 1, "window must be odd and >= 5"),
+            (self.lk_iterations >= 1, "lk_iterations must be >= 1"),
+            (self.lk_epsilon > 0, "lk_epsilon must be > 0"),
+            (self.ransac_threshold_px > 0, "ransac_threshold_px must be > 0"),
+            (0.0 < self.ransac_confidence < 1.0, "ransac_confidence must be in (0, 1)"),
+            (self.ransac_iterations >= 1, "ransac_iterations must be >= 1"),
+            (self.stereo_epipolar_px > 0, "stereo_epipolar_px must be > 0"),
+            (self.stereo_init_depth_m >= 0, "stereo_init_depth_m must be >= 0"),
+            (self.clahe_clip > 0 and self.clahe_tiles >= 1, "clahe_clip must be > 0 and clahe_tiles >= 1"),
+            (self.history >= 2, "history must be >= 2"),
+            (self.detector in ("fast", "shi-tomasi"),
+             f"detector must be 'fast' or 'shi-tomasi', got {self.detector!r}"),
+            (self.ransac in ("auto", "2pt", "fundamental", "essential", "none"),
+             f"ransac must be auto, 2pt, fundamental, essential or none, got {self.ransac!r}"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise ConfigError(f"frontend: {msg}")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any] | None, source: str = "frontend") -> TrackerConfig:
+        """Build from a mapping (YAML section); unknown keys and wrong types raise :class:`ConfigError`."""
+        data = dict(data or {})
+        names = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(data) - set(names))
+        if unknown:
+            raise ConfigError(f"{source}: unknown key(s) {', '.join(unknown)}; known keys: {', '.join(sorted(names))}")
+        defaults = cls()
+        for k, v in data.items():
+            d = getattr(defaults, k)
+            if isinstance(d, bool):
+                ok = isinstance(v, bool)
+            elif isinstance(d, int):
+                ok = isinstance(v, int) and not isinstance(v, bool)
+            elif isinstance(d, float):
+                ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+            else:
+                ok = v is None or isinstance(v, str)
+            if not ok:
+                raise ConfigError(f"{source}.{k}: expected {type(d).__name__ if d is not None else 'a string'}, "
+                                  f"got {v!r}")
+        try:
+            return cls(**data)
+        except TypeError as e:  # pragma: no cover - guarded above
+            raise ConfigError(f"{source}: {e}") from None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}

@@ -1,0 +1,83 @@
+"""Pyramidal Lucas-Kanade tracking with a forward-backward check (OpenCV ``calcOpticalFlowPyrLK``).
+
+A note on pyramid reuse: OpenCV's C++ API accepts pyramids from ``buildOpticalFlowPyramid``, but its
+Python binding cannot pass them back to ``calcOpticalFlowPyrLK`` (opencv/opencv#4777, open since 2014:
+"prevImg is not a numpy array, neither a scalar"). Each call therefore builds its own pyramids; we
+measured that a hand-made coarse-to-fine loop over reused ``pyrDown`` levels (``maxLevel=0`` per level)
+is no faster, because at 200 features the cost is the per-feature window work, not the pyramids
+(see docs/frontend.md). The knobs that matter are the window, the levels and the iterations.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+
+@dataclass(frozen=True)
+class LKParams:
+    window: int = 13
+    levels: int = 3
+    iterations: int = 15
+    epsilon: float = 0.03
+    min_eig: float = 1e-4
+
+    @property
+    def criteria(self) -> tuple[int, int, float]:
+        return (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, self.iterations, self.epsilon)
+
+
+def lk(prev_img: NDArray[np.uint8], next_img: NDArray[np.uint8], pts: NDArray, init: NDArray | None,
+       params: LKParams) -> tuple[NDArray[np.float32], NDArray[np.bool_], NDArray[np.float32]]:
+    """One LK pass: positions in ``next_img``, success mask, mean absolute patch difference."""
+    p0 = np.ascontiguousarray(pts, dtype=np.float32).reshape(-1, 1, 2)
+    if len(p0) == 0:
+        return np.zeros((0, 2), np.float32), np.zeros(0, bool), np.zeros(0, np.float32)
+    flags = 0
+    p1 = None
+    if init is not None:
+        p1 = np.ascontiguousarray(init, dtype=np.float32).reshape(-1, 1, 2).copy()
+        flags = cv2.OPTFLOW_USE_INITIAL_FLOW
+    p1, st, err = cv2.calcOpticalFlowPyrLK(prev_img, next_img, p0, p1, winSize=(params.window, params.window),
+                                           maxLevel=params.levels, criteria=params.criteria, flags=flags,
+                                           minEigThreshold=params.min_eig)
+    p1 = p1.reshape(-1, 2)
+    ok = (st.ravel() == 1) & np.all(np.isfinite(p1), axis=1)
+    return p1, ok, err.ravel().astype(np.float32)
+
+
+def track_fb(prev_img: NDArray[np.uint8], next_img: NDArray[np.uint8], pts: NDArray, init: NDArray | None,
+             params: LKParams, fb_threshold: float, max_error: float = 0.0
+             ) -> tuple[NDArray[np.float32], NDArray[np.bool_], dict[str, int]]:
+    """Track ``pts`` from ``prev_img`` into ``next_img`` and back.
+
+    ``init``: predicted positions in ``next_img`` (initial flow), or None. The backward pass starts from
+    the forward result moved by the reverse of the predicted flow, so it is as independent of the
+    start point as the forward pass. A track is kept when both passes succeed, the backward pass lands
+    within ``fb_threshold`` px of the start (skipped when ``fb_threshold <= 0``), the patch error is at
+    most ``max_error`` (skipped when 0) and the result lies inside the image.
+
+    Returns ``(positions, keep mask, counts of rejections by reason)``.
+    """
+    pts = np.asarray(pts, dtype=np.float32).reshape(-1, 2)
+    p1, ok_f, err = lk(prev_img, next_img, pts, init, params)
+    h, w = next_img.shape[:2]
+    inside = (p1[:, 0] >= 0) & (p1[:, 0] <= w - 1) & (p1[:, 1] >= 0) & (p1[:, 1] <= h - 1)
+    keep = ok_f & inside
+    counts = {"lk_failed": int(np.sum(~ok_f)), "left_image": int(np.sum(ok_f & ~inside))}
+    if max_error > 0:
+        bad = keep & (err > max_error)
+        counts["patch_error"] = int(bad.sum())
+        keep &= ~bad
+    if fb_threshold > 0 and np.any(keep):
+        idx = np.flatnonzero(keep)
+        back_init = p1[idx] - (init[idx] - pts[idx]) if init is not None else None
+        p0b, ok_b, _ = lk(next_img, prev_img, p1[idx], back_init, params)
+        d = np.linalg.norm(p0b - pts[idx], axis=1)
+        good = ok_b & (d < fb_threshold)
+        counts["forward_backward"] = int(np.sum(~good))
+        keep[idx[~good]] = False
+    return p1, keep, counts

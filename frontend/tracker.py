@@ -1,0 +1,348 @@
+"""The feature tracker: CameraFrame (+ gyro) -> FrameTracks, mono or stereo.
+
+Per frame (left = first camera of the calibration, right = the second):
+
+1. pre-processing: grey conversion, optional CLAHE;
+2. prediction: the gyroscope rotation between the frames, ``R_{C_prev C_cur} = R_CI Exp(∫ω dt) R_IC``,
+   moves every feature as if it were at infinity (``b_cur ∝ R_{C_prev C_cur}ᵀ b_prev``, through the
+   camera model) and gives LK its initial flow (``OPTFLOW_USE_INITIAL_FLOW``);
+3. temporal tracking: pyramidal LK forward and backward, patch-error and border checks;
+4. outlier rejection: 2-point RANSAC with the gyro rotation, or the fundamental (8-point) or essential
+   (5-point) matrix on normalised coordinates;
+5. detection of new features on a grid when fewer than ``redetect_ratio * num_features`` remain;
+6. stereo: LK from left to right (initial guess from the last disparity of the feature, or from the
+   stereo extrinsics at a typical depth), right-to-left check, epipolar and depth checks with
+   ``E = [t]x R`` from ``T_C1C0 = T_IC1⁻¹ T_IC0``. Right observations carry the left feature's id.
+
+Ages count the frames a feature has been observed in, the current one included (1 = new).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from numpy.typing import NDArray
+
+from frontend.config import TrackerConfig
+from frontend.detection import detect_features
+from frontend.epipolar import (
+    camera_rotation,
+    integrate_gyro,
+    ransac_2pt,
+    ransac_essential,
+    ransac_fundamental,
+    rotate_normalized,
+    stereo_check,
+)
+from frontend.klt import LKParams, lk, track_fb
+from frontend.undistort import undistort_points
+from vio.calib import Calibration
+from vio.errors import ConfigError, InputError
+from vio.types import CameraFrame, CameraTracks, FrameTracks, ImuData
+
+log = logging.getLogger(__name__)
+
+
+class Tracker:
+    """KLT feature tracker for one rig (mono, or stereo when the calibration has two cameras).
+
+    ``masks``: optional ``{cam_id: uint8 image}``, nonzero where features may live (detection is
+    restricted to it and tracks that move outside are dropped); ``config.mask_file`` gives the left
+    camera's mask as an image file.
+
+    After each :meth:`track`, ``timing`` holds the seconds spent per stage and ``stats`` the counts of
+    the frame (tracked, rejections by reason, new features, stereo matches).
+    """
+
+    def __init__(self, calib: Calibration, config: TrackerConfig | None = None,
+                 masks: dict[int, NDArray[np.uint8]] | None = None) -> None:
+        self.calib = calib
+        self.config = config if config is not None else TrackerConfig()
+        cfg = self.config
+        if not calib.cam_ids:
+            raise ConfigError("frontend: the calibration has no camera")
+        self.cam0 = calib.cam_ids[0]
+        self.cam1 = calib.cam_ids[1] if (cfg.stereo and len(calib.cam_ids) >= 2) else None
+        self.lk_params = LKParams(cfg.window, cfg.pyramid_levels, cfg.lk_iterations, cfg.lk_epsilon)
+        self.masks: dict[int, NDArray[np.uint8]] = {}
+        if cfg.mask_file:
+            self.masks[self.cam0] = self._load_mask(cfg.mask_file, self.cam0)
+        for k, m in (masks or {}).items():
+            m = np.asarray(m)
+            cam = calib.cameras.get(k)
+            if cam is None:
+                raise ConfigError(f"frontend: mask for camera {k}, which the calibration does not have")
+            if m.shape[:2] != (cam.height, cam.width):
+                raise ConfigError(f"frontend: mask for camera {k} is {m.shape[1]}x{m.shape[0]}, "
+                                  f"the camera is {cam.width}x{cam.height}")
+            self.masks[k] = (m.reshape(cam.height, cam.width, -1)[..., 0] > 0).astype(np.uint8) * 255
+        self._clahe = cv2.createCLAHE(cfg.clahe_clip, (cfg.clahe_tiles, cfg.clahe_tiles)) if cfg.clahe else None
+        if self.cam1 is not None:
+            from vio.geometry import transform_inverse
+
+            T_10 = transform_inverse(calib.T_IC[self.cam1]) @ calib.T_IC[self.cam0]
+            self.R_10, self.t_10 = T_10[:3, :3].copy(), T_10[:3, 3].copy()
+        self.rng = np.random.default_rng(0)
+        self.timing: dict[str, float] = {}
+        self.stats: dict[str, int | str] = {}
+        self.reset()
+
+    # ------------------------------------------------------------------------------------------
+    def reset(self) -> None:
+        """Forget all tracks (the next frame starts from fresh detections); ids keep increasing."""
+        H = self.config.history
+        self._prev_img: NDArray[np.uint8] | None = None
+        self._prev_t: int | None = None
+        self.ids = np.zeros(0, np.int64)
+        self.uv = np.zeros((0, 2), np.float32)
+        self.xy = np.zeros((0, 2))
+        self.ages = np.zeros(0, np.int64)
+        self.hist = np.zeros((0, H, 2), np.float32)
+        self.stereo_offset = np.zeros((0, 2), np.float32)
+        self.has_offset = np.zeros(0, bool)
+        self._stereo_rho = 0.0  # median inverse depth of the last stereo matches
+        if not hasattr(self, "_next_id"):
+            self._next_id = 0
+
+    def _load_mask(self, path: str, cam_id: int) -> NDArray[np.uint8]:
+        if not Path(path).is_file():
+            raise InputError("mask image not found", file=path, field="mask_file")
+        m = cv2.imread(path, cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            raise InputError("cannot decode the mask image", file=path, field="mask_file")
+        self.calib.cameras[cam_id].check_image_size(m, source=path)
+        return (m > 0).astype(np.uint8) * 255
+
+    def _image(self, frame: CameraFrame, cam_id: int) -> NDArray[np.uint8]:
+        src = frame.paths.get(cam_id, f"frame {frame.index} (t={frame.t_ns}) cam{cam_id}")
+        try:
+            img = frame.image(cam_id)
+        except KeyError:
+            raise InputError(f"the frame has no image of camera {cam_id}", file=src) from None
+        if img is None:
+            raise InputError("no image", file=src)
+        img = np.asarray(img)
+        if img.ndim == 3:
+            img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+        if img.dtype != np.uint8:
+            if img.dtype == np.uint16:
+                img = (img >> 8).astype(np.uint8)
+            else:
+                raise InputError(f"image type {img.dtype} is not supported (expected 8-bit grey)", file=src)
+        self.calib.cameras[cam_id].check_image_size(img, source=src)
+        if self._clahe is not None:
+            img = self._clahe.apply(img)
+        return img
+
+    def _focal(self, cam_id: int) -> float:
+        return float(np.mean(self.calib.cameras[cam_id].intrinsics[:2]))
+
+    def _keep(self, m: NDArray[np.bool_]) -> None:
+        for name in ("ids", "uv", "xy", "ages", "hist", "stereo_offset", "has_offset"):
+            setattr(self, name, getattr(self, name)[m])
+
+    # ------------------------------------------------------------------------------------------
+    def track(self, frame: CameraFrame, gyro: ImuData | None = None) -> FrameTracks:
+        """Track the features into ``frame``; ``gyro``: IMU samples since the previous frame (or None)."""
+        cfg = self.config
+        tm: dict[str, float] = {}
+        st: dict[str, int | str] = {}
+        t_start = time.perf_counter()
+        cam = self.calib.cameras[self.cam0]
+        img = self._image(frame, self.cam0)
+        t = time.perf_counter()
+        tm["preprocess"] = t - t_start
+
+        if self._prev_t is not None and frame.t_ns <= self._prev_t:
+            raise InputError(f"frame time {frame.t_ns} ns is not after the previous frame ({self._prev_t} ns)",
+                             file=frame.paths.get(self.cam0))
+        R_cp = None  # rotation previous camera -> current camera (b_cur ∝ R_cp b_prev)
+        if gyro is not None and len(gyro) > 0 and self._prev_t is not None:
+            off = int(round(self.calib.time_offset_s * 1e9))
+            R_I = integrate_gyro(gyro, self._prev_t + off, frame.t_ns + off)
+            R_cp = camera_rotation(R_I, self.calib.T_IC[self.cam0]).T
+        n_prev = len(self.ids)
+        st["previous"] = n_prev
+
+        if self._prev_img is not None and n_prev:
+            # ---- prediction
+            init = None
+            if R_cp is not None and cfg.gyro_prediction:
+                xy_pred, front = rotate_normalized(self.xy, R_cp)
+                init = cam.normalized_to_pixel(xy_pred).astype(np.float32)
+                inside = front & cam.in_image(init)
+                st["predicted_out"] = int(np.sum(~inside))
+                if not np.all(inside):
+                    self._keep(inside)
+                    init = init[inside]
+            t1 = time.perf_counter()
+            tm["predict"] = t1 - t
+            # ---- KLT forward / backward
+            uv, keep, counts = track_fb(self._prev_img, img, self.uv, init, self.lk_params, cfg.fb_threshold_px,
+                                        cfg.max_patch_error)
+            st.update(counts)
+            mask = self.masks.get(self.cam0)
+            if mask is not None:
+                ui = np.clip(np.round(uv[:, 0]).astype(np.intp), 0, cam.width - 1)
+                vi = np.clip(np.round(uv[:, 1]).astype(np.intp), 0, cam.height - 1)
+                inm = mask[vi, ui] > 0
+                st["masked"] = int(np.sum(keep & ~inm))
+                keep &= inm
+            xy_prev = self.xy
+            self._keep(keep)
+            uv = uv[keep]
+            xy_prev = xy_prev[keep]
+            t2 = time.perf_counter()
+            tm["klt"] = t2 - t1
+            xy = undistort_points(cam, uv)
+            good = np.all(np.isfinite(xy), axis=1)
+            t3 = time.perf_counter()
+            tm["undistort"] = t3 - t2
+            # ---- RANSAC
+            method = cfg.ransac
+            if method == "auto":
+                method = "2pt" if R_cp is not None else "fundamental"
+            thr = cfg.ransac_threshold_px / self._focal(self.cam0)
+            if method == "2pt":
+                inl, _, _ = ransac_2pt(xy_prev, xy, R_cp if R_cp is not None else np.eye(3), thr,
+                                       cfg.ransac_iterations, self.rng)
+            elif method == "fundamental":
+                inl = ransac_fundamental(xy_prev, xy, thr, cfg.ransac_confidence)
+            elif method == "essential":
+                inl = ransac_essential(xy_prev, xy, thr, cfg.ransac_confidence)
+            else:
+                inl = np.ones(len(xy), bool)
+            inl = inl & good
+            st["ransac"] = int(np.sum(~inl))
+            st["ransac_method"] = method
+            self._keep(inl)
+            self.uv = uv[inl]
+            self.xy = xy[inl]
+            self.ages = self.ages + 1
+            self.hist = np.concatenate([self.uv[:, None, :], self.hist[:, :-1]], axis=1)
+            t = time.perf_counter()
+            tm["ransac"] = t - t3
+        st["tracked"] = len(self.ids)
+
+        # ---- detection
+        t_det = time.perf_counter()
+        need = cfg.num_features - len(self.ids)
+        st["new"] = 0
+        if len(self.ids) < cfg.redetect_ratio * cfg.num_features and need > 0:
+            new = detect_features(img, self.uv, need, cfg, self.masks.get(self.cam0))
+            if len(new):
+                xy_new = undistort_points(cam, new)
+                ok = np.all(np.isfinite(xy_new), axis=1)
+                new, xy_new = new[ok], xy_new[ok]
+                k = len(new)
+                ids = np.arange(self._next_id, self._next_id + k, dtype=np.int64)
+                self._next_id += k
+                H = cfg.history
+                hist = np.full((k, H, 2), np.nan, np.float32)
+                hist[:, 0] = new
+                self.ids = np.concatenate([self.ids, ids])
+                self.uv = np.concatenate([self.uv, new.astype(np.float32)])
+                self.xy = np.concatenate([self.xy, xy_new])
+                self.ages = np.concatenate([self.ages, np.ones(k, np.int64)])
+                self.hist = np.concatenate([self.hist, hist])
+                self.stereo_offset = np.concatenate([self.stereo_offset, np.zeros((k, 2), np.float32)])
+                self.has_offset = np.concatenate([self.has_offset, np.zeros(k, bool)])
+                st["new"] = k
+        t = time.perf_counter()
+        tm["detect"] = t - t_det
+
+        cameras = {self.cam0: CameraTracks(self.cam0, self.ids.copy(), self.uv.astype(np.float64),
+                                           self.xy.copy(), self.ages.copy())}
+        # ---- stereo
+        if self.cam1 is not None:
+            cameras[self.cam1] = self._stereo(frame, img, st)
+            tm["stereo"] = time.perf_counter() - t
+
+        self._prev_img = img
+        self._prev_t = int(frame.t_ns)
+        tm["total"] = time.perf_counter() - t_start
+        self.timing = tm
+        self.stats = st
+        return FrameTracks(int(frame.t_ns), cameras, frame_index=int(frame.index))
+
+    # ------------------------------------------------------------------------------------------
+    def _stereo(self, frame: CameraFrame, img0: NDArray[np.uint8], st: dict[str, int | str]) -> CameraTracks:
+        cfg = self.config
+        c1 = self.cam1
+        assert c1 is not None
+        cam1 = self.calib.cameras[c1]
+        img1 = self._image(frame, c1)
+        n = len(self.ids)
+        empty = CameraTracks(c1, np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, np.int64))
+        if n == 0:
+            st["stereo"] = 0
+            return empty
+        # initial guess: last disparity of the feature, else the extrinsics at the typical depth
+        b0 = np.concatenate([self.xy, np.ones((n, 1))], axis=1)
+        rho = 1.0 / cfg.stereo_init_depth_m if cfg.stereo_init_depth_m > 0 else self._stereo_rho
+        P1 = b0 @ self.R_10.T + rho * self.t_10
+        front = P1[:, 2] > 1e-6
+        guess = cam1.normalized_to_pixel(P1[:, :2] / np.where(front, P1[:, 2], 1.0)[:, None]).astype(np.float32)
+        guess = np.where(self.has_offset[:, None], self.uv + self.stereo_offset, guess).astype(np.float32)
+        usable = front & np.all(np.isfinite(guess), axis=1)
+        guess = np.where(usable[:, None], guess, self.uv)
+        uv1, ok, err = lk(img0, img1, self.uv, guess, self.lk_params)
+        h, w = img1.shape[:2]
+        ok &= usable & (uv1[:, 0] >= 0) & (uv1[:, 0] <= w - 1) & (uv1[:, 1] >= 0) & (uv1[:, 1] <= h - 1)
+        if cfg.max_patch_error > 0:
+            ok &= err <= cfg.max_patch_error
+        st["stereo_lk_failed"] = int(np.sum(~ok))
+        if cfg.stereo_fb_threshold_px > 0 and np.any(ok):
+            idx = np.flatnonzero(ok)
+            back, okb, _ = lk(img1, img0, uv1[idx], uv1[idx] - (guess[idx] - self.uv[idx]), self.lk_params)
+            good = okb & (np.linalg.norm(back - self.uv[idx], axis=1) < cfg.stereo_fb_threshold_px)
+            st["stereo_fb"] = int(np.sum(~good))
+            ok[idx[~good]] = False
+        mask1 = self.masks.get(c1)
+        if mask1 is not None:
+            ui = np.clip(np.round(uv1[:, 0]).astype(np.intp), 0, w - 1)
+            vi = np.clip(np.round(uv1[:, 1]).astype(np.intp), 0, h - 1)
+            ok &= mask1[vi, ui] > 0
+        idx = np.flatnonzero(ok)
+        xy1 = undistort_points(cam1, uv1[idx])
+        f1 = self._focal(c1)
+        geo = np.all(np.isfinite(xy1), axis=1)
+        geo[geo] = stereo_check(self.xy[idx[geo]], xy1[geo], self.R_10, self.t_10, cfg.stereo_epipolar_px / f1,
+                                cfg.stereo_min_depth_m, cfg.stereo_epipolar_px / f1)
+        st["stereo_epipolar"] = int(np.sum(~geo))
+        idx, xy1 = idx[geo], xy1[geo]
+        st["stereo"] = len(idx)
+        self.has_offset[:] = False
+        self.has_offset[idx] = True
+        self.stereo_offset[idx] = uv1[idx] - self.uv[idx]
+        if len(idx) >= 5:
+            from frontend.epipolar import inverse_depth
+
+            r = inverse_depth(self.xy[idx], xy1, self.R_10, self.t_10)
+            self._stereo_rho = float(max(np.median(r), 0.0))
+        return CameraTracks(c1, self.ids[idx].copy(), uv1[idx].astype(np.float64), xy1, self.ages[idx].copy())
+
+    # ------------------------------------------------------------------------------------------
+    def debug_image(self, frame: CameraFrame, tracks: FrameTracks, status: dict[int, str] | None = None
+                    ) -> NDArray[np.uint8]:
+        """BGR picture of ``tracks`` on the frame's images (left, and right beside it for stereo).
+
+        Colour by age (new: red -> yellow -> green: 10+ frames) or, when ``status`` maps feature ids to
+        strings (the back end's use of the feature), by status with a legend. Tails show the last
+        ``config.history`` positions of the features the tracker still holds.
+        """
+        from frontend.draw import draw_tracks
+
+        hist = {int(i): h for i, h in zip(self.ids, self.hist)}
+        images = {}
+        for k in tracks.cameras:
+            try:
+                images[k] = np.asarray(frame.image(k))
+            except KeyError:
+                continue
+        order = [self.cam0] + ([self.cam1] if self.cam1 is not None else [])
+        return draw_tracks(images, tracks, hist, status, order=order)
