@@ -1,0 +1,198 @@
+"""Motion-model benchmark on real high-rate ground truth (lecture sections 2-3).
+
+Interpolation: each trajectory (EuRoC 200 Hz, UZH-FPV 500 Hz) is subsampled to 20, 10 and 5 Hz and
+interpolated back to the dropped samples with every method; position RMSE [mm] and rotation RMSE [deg]
+against the dropped samples.
+
+Extrapolation: fixes at 20 Hz; from each fix ``n`` (using only fixes up to ``n``) the pose is predicted
+``h`` = 10, 50, 100, 200, 500 ms ahead (``extrapolate(..., latency_s=h)``, i.e. constant-latency
+compensation) and compared with the full-rate ground truth at ``t_n + h``.
+
+    .venv/bin/python benchmarks/motion_bench.py [--max-queries N] [--plot docs/img/motion_bench.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from vio.geometry import quat_to_rot, so3_log  # noqa: E402
+from vio.motion.extrapolation import extrapolate, min_samples  # noqa: E402
+from vio.motion.interpolation import interpolate  # noqa: E402
+from vio.trajectory import Trajectory, read_tum  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data" / "groundtruth"
+FILES = [
+    ("EuRoC V1_02_medium", DATA / "euroc_mav" / "V1_02_medium.txt"),
+    ("EuRoC V1_01_easy (orig. 200 Hz)", DATA / "euroc_mav" / "V1_01_easy_original.txt"),
+    ("UZH-FPV indoor_forward_3 (500 Hz)", DATA / "uzhfpv_indoor" / "indoor_forward_3_snapdragon_with_gt.txt"),
+]
+RATES = (20, 10, 5)
+HORIZONS_MS = (10, 50, 100, 200, 500)
+EXTRAP_RATE = 20
+
+INTERP = [
+    ("linear + slerp", "linear", {}),
+    ("quadratic, first_linear (lecture)", "quadratic", {"closing": "first_linear"}),
+    ("quadratic, not_a_knot", "quadratic", {"closing": "not_a_knot"}),
+    ("quadratic, min_curvature", "quadratic", {"closing": "min_curvature"}),
+    ("cubic, natural", "cubic", {"bc": "natural"}),
+    ("cubic, not-a-knot", "cubic", {"bc": "not-a-knot"}),
+    ("SE(3) B-spline", "bspline", {}),
+]
+EXTRAP = [
+    ("hold (zero order)", None, 1, "hold"),
+    ("cv, 1 step", "cv", 1, "constant_rate"),
+    ("cv, averaged 2 steps", "cv", 2, "constant_rate"),
+    ("cv, averaged 4 steps", "cv", 4, "constant_rate"),
+    ("ca, 1 step", "ca", 1, "constant_rate"),
+    ("ca, 2 steps", "ca", 2, "constant_rate"),
+]
+
+
+def errors(est: Trajectory, truth_p: np.ndarray, truth_q: np.ndarray) -> tuple[float, float]:
+    """Position RMSE [mm] and rotation RMSE [deg]."""
+    dp = np.linalg.norm(est.positions_xyz - truth_p, axis=1)
+    R_e, R_t = quat_to_rot(est.quat_xyzw), quat_to_rot(truth_q)
+    dr = np.linalg.norm(so3_log(np.swapaxes(R_t, -1, -2) @ R_e), axis=1)
+    return float(np.sqrt(np.mean(dp**2)) * 1e3), float(np.degrees(np.sqrt(np.mean(dr**2))))
+
+
+def subsample(traj: Trajectory, rate: float) -> tuple[Trajectory, np.ndarray]:
+    """Every k-th sample (k = native rate / rate) and the mask of the kept samples."""
+    native = 1e9 / np.median(np.diff(traj.t_ns))
+    k = max(1, int(round(native / rate)))
+    keep = np.zeros(len(traj), dtype=bool)
+    keep[::k] = True
+    return traj.select(keep), keep
+
+
+def bench_interpolation(traj: Trajectory, max_queries: int, methods) -> dict[tuple[str, int], tuple[float, float]]:
+    out = {}
+    for rate in RATES:
+        sub, keep = subsample(traj, rate)
+        drop = np.flatnonzero(~keep & (traj.t_ns > sub.t_ns[0]) & (traj.t_ns < sub.t_ns[-1]))
+        if drop.size > max_queries:
+            drop = drop[np.linspace(0, drop.size - 1, max_queries).astype(int)]
+        for label, method, opts in methods:
+            est = interpolate(sub, traj.t_ns[drop], method, **opts)
+            out[(label, rate)] = errors(est, traj.positions_xyz[drop], traj.quat_xyzw[drop])
+    return out
+
+
+def bench_extrapolation(traj: Trajectory) -> dict[tuple[str, int], tuple[float, float]]:
+    sub, _ = subsample(traj, EXTRAP_RATE)
+    out = {}
+    need = max(min_samples(m or "cv", s) for _, m, s, _ in EXTRAP)
+    for h_ms in HORIZONS_MS:
+        h_ns = h_ms * 1_000_000
+        anchors = np.arange(need - 1, len(sub))
+        t_q = sub.t_ns[anchors] + h_ns
+        ok = t_q <= traj.t_ns[-1]
+        anchors, t_q = anchors[ok], t_q[ok]
+        truth = interpolate(traj, t_q, "linear")          # full-rate truth (5 ms / 2 ms spacing) at t_n + h
+        for label, model, steps, rot in EXTRAP:
+            if model is None:
+                est = Trajectory(t_q, sub.positions_xyz[anchors], sub.quat_xyzw[anchors])
+            else:
+                est = extrapolate(sub, t_q, model, steps, rotation=rot, latency_s=h_ms * 1e-3)
+            out[(label, h_ms)] = errors(est, truth.positions_xyz, truth.quat_xyzw)
+    return out
+
+
+def table(results, rows, cols, col_name, col_unit) -> str:
+    head = "| method | " + " | ".join(f"{c} {col_unit}" for c in cols) + " |"
+    lines = [head, "|---|" + "---|" * len(cols)]
+    for r in rows:
+        cells = []
+        for c in cols:
+            p, q = results[(r, c)]
+            cells.append(f"{p:.3g} mm / {q:.3g}°")
+        lines.append(f"| {r} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--max-queries", type=int, default=20000, help="dropped samples evaluated per case")
+    ap.add_argument("--plot", default=str(ROOT / "docs" / "img" / "motion_bench.png"))
+    args = ap.parse_args(argv)
+
+    methods = list(INTERP)
+    if importlib.util.find_spec("vio.motion.bspline") is None:
+        print("note: vio.motion.bspline not available, the SE(3) B-spline is left out")
+        methods = [m for m in methods if m[1] != "bspline"]
+    all_interp, all_extrap, names = [], [], []
+    t_start = time.time()
+    for name, path in FILES:
+        if not path.exists():
+            print(f"skipping {name}: {path} not found")
+            continue
+        traj = read_tum(path)
+        rate = 1e9 / np.median(np.diff(traj.t_ns))
+        t0 = time.time()
+        ri = bench_interpolation(traj, args.max_queries, methods)
+        re = bench_extrapolation(traj)
+        print(f"\n### {name}: {len(traj)} poses at {rate:.0f} Hz over {traj.duration_s:.1f} s, "
+              f"path {traj.path_length():.1f} m ({time.time() - t0:.1f} s)\n")
+        print("Interpolation back to the dropped samples, position RMSE / rotation RMSE:\n")
+        print(table(ri, [m[0] for m in methods], RATES, "rate", "Hz"))
+        print(f"\nExtrapolation from {EXTRAP_RATE} Hz fixes over the horizon, position RMSE / rotation RMSE:\n")
+        print(table(re, [e[0] for e in EXTRAP], HORIZONS_MS, "horizon", "ms"))
+        all_interp.append(ri)
+        all_extrap.append(re)
+        names.append(name)
+    print(f"\n(total {time.time() - t_start:.1f} s)")
+    if names and args.plot:
+        plot(names, all_interp, all_extrap, methods, args.plot)
+        print(f"plot: {args.plot}")
+    return 0
+
+
+def plot(names, all_interp, all_extrap, methods, path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(len(names), 4, figsize=(18, 4.0 * len(names)), squeeze=False)
+    for i, (name, ri, re) in enumerate(zip(names, all_interp, all_extrap)):
+        for label, _, _ in methods:
+            ax[i, 0].semilogy(RATES, [ri[(label, r)][0] for r in RATES], "o-", label=label)
+            ax[i, 1].semilogy(RATES, [ri[(label, r)][1] for r in RATES], "o-", label=label)
+        for label, *_ in EXTRAP:
+            ax[i, 2].loglog(HORIZONS_MS, [re[(label, h)][0] for h in HORIZONS_MS], "o-", label=label)
+            ax[i, 3].loglog(HORIZONS_MS, [re[(label, h)][1] for h in HORIZONS_MS], "o-", label=label)
+        ax[i, 0].set_ylabel(f"{name}\nposition RMSE [mm]")
+        ax[i, 1].set_ylabel("rotation RMSE [deg]")
+        ax[i, 2].set_ylabel("position RMSE [mm]")
+        ax[i, 3].set_ylabel("rotation RMSE [deg]")
+        for j in (0, 1):
+            ax[i, j].set_xlabel("sample rate kept [Hz]")
+            ax[i, j].invert_xaxis()
+        for j in (2, 3):
+            ax[i, j].set_xlabel(f"horizon [ms] (fixes at {EXTRAP_RATE} Hz)")
+        for a in ax[i]:
+            a.grid(True, which="both", alpha=0.3)
+    ax[0, 0].set_title("interpolation: position")
+    ax[0, 1].set_title("interpolation: rotation")
+    ax[0, 2].set_title("extrapolation: position")
+    ax[0, 3].set_title("extrapolation: rotation")
+    ax[0, 1].legend(fontsize=7)
+    ax[0, 3].legend(fontsize=7)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
