@@ -1,0 +1,107 @@
+"""The external track file: round trip (pixels and normalised), ages, and bad input naming file/line/field."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from vio.calib import euroc_calibration
+from vio.errors import InputError
+from vio.io.tracks import HEADER_NORMALIZED, HEADER_PIXELS, TrackWriter, read_tracks, write_tracks
+from vio.types import CameraTracks, FrameTracks
+
+
+def make_frames(calib, n_frames=5, seed=0):
+    rng = np.random.default_rng(seed)
+    frames = []
+    ids = np.arange(30)
+    for k in range(n_frames):
+        ids = np.unique(np.concatenate([ids[rng.random(len(ids)) > 0.2], np.arange(30 + 10 * k, 35 + 10 * k)]))
+        cams = {}
+        for cam_id in (0, 1):
+            sel = ids if cam_id == 0 else ids[rng.random(len(ids)) > 0.3]
+            cam = calib.cameras[cam_id]
+            uv = rng.uniform([5, 5], [cam.width - 6, cam.height - 6], (len(sel), 2))
+            cams[cam_id] = CameraTracks(cam_id, sel.astype(np.int64), uv, cam.pixel_to_normalized(uv))
+        frames.append(FrameTracks(1_000_000_000 + k * 50_000_000, cams, k))
+    return frames
+
+
+@pytest.mark.parametrize("normalized", [False, True])
+def test_round_trip(tmp_path, normalized):
+    calib = euroc_calibration(True)
+    frames = make_frames(calib)
+    path = tmp_path / "tracks.csv"
+    rows = write_tracks(path, frames, normalized=normalized)
+    assert rows == sum(len(c) for f in frames for c in f.cameras.values())
+    assert path.read_text().splitlines()[0] == (HEADER_NORMALIZED if normalized else HEADER_PIXELS)
+    back = read_tracks(path, calib, normalized=normalized)
+    assert len(back) == len(frames)
+    seen: dict[int, int] = {}
+    for f, g in zip(frames, back):
+        assert g.t_ns == f.t_ns and set(g.cameras) == set(f.cameras)
+        for i in np.unique(np.concatenate([c.ids for c in f.cameras.values()])).tolist():
+            seen[i] = seen.get(i, 0) + 1
+        for k, c in f.cameras.items():
+            d = g.cameras[k]
+            np.testing.assert_array_equal(d.ids, c.ids)
+            np.testing.assert_allclose(d.uv, c.uv, atol=1e-4 if not normalized else 1e-6)
+            np.testing.assert_allclose(d.xy, c.xy, atol=1e-9 if normalized else 1e-6)  # 1e-4 px rounding
+            np.testing.assert_array_equal(d.ages, [seen[i] for i in c.ids.tolist()])
+
+
+def test_incremental_writer_and_tracker_output(tmp_path):
+    calib = euroc_calibration(False)
+    frames = make_frames(euroc_calibration(True), 3)
+    mono = [FrameTracks(f.t_ns, {0: f.cameras[0]}, f.frame_index) for f in frames]
+    path = tmp_path / "t.csv"
+    with TrackWriter(path) as w:
+        for f in mono:
+            w.write(f)
+            w.flush()
+        with pytest.raises(InputError, match="before the previous"):
+            w.write(mono[0])
+    assert len(read_tracks(path, calib)) == 3
+
+
+def write(tmp_path, text):
+    p = tmp_path / "bad.csv"
+    p.write_text(text)
+    return p
+
+
+@pytest.mark.parametrize("body, line, field, match", [
+    ("1000,0,1,10.0\n", 2, None, "expected 5"),
+    ("1000.5,0,1,10.0,20.0\n", 2, "timestamp", "integer"),
+    ("1000,cam0,1,10.0,20.0\n", 2, "cam_id", "integer"),
+    ("1000,3,1,10.0,20.0\n", 2, "cam_id", "not in the calibration"),
+    ("1000,0,-4,10.0,20.0\n", 2, "feature_id", ">= 0"),
+    ("1000,0,1,nan,20.0\n", 2, "u", "finite"),
+    ("1000,0,1,10.0,abc\n", 2, "v", "finite"),
+    ("1000,0,1,10.0,20.0\n900,0,2,10.0,20.0\n", 3, "timestamp", "time order"),
+    ("1000,0,1,10.0,20.0\n1000,0,1,11.0,20.0\n", 3, "feature_id", "twice"),
+    ("1000,0,1,10.0,20.0\n1000,0,2,900.0,20.0\n", 3, "u", "outside"),
+])
+def test_bad_input_names_file_line_field(tmp_path, body, line, field, match):
+    p = write(tmp_path, HEADER_PIXELS + "\n" + body)
+    with pytest.raises(InputError, match=match) as e:
+        read_tracks(p, euroc_calibration(False))
+    assert e.value.file == str(p) and e.value.line == line and e.value.field == field
+
+
+def test_wrong_form_and_missing_file(tmp_path):
+    calib = euroc_calibration(False)
+    p = write(tmp_path, HEADER_NORMALIZED + "\n1000,0,1,0.1,0.2\n")
+    with pytest.raises(InputError, match="normalized=True") as e:
+        read_tracks(p, calib)
+    assert e.value.line == 1
+    assert read_tracks(p, calib, normalized=True)[0].cameras[0].uv.shape == (1, 2)
+    p2 = write(tmp_path, HEADER_PIXELS + "\n1000,0,1,10,20\n")
+    with pytest.raises(InputError, match="normalized=False"):
+        read_tracks(p2, calib, normalized=True)
+    with pytest.raises(InputError, match="not found"):
+        read_tracks(tmp_path / "nope.csv", calib)
+    assert read_tracks(write(tmp_path, HEADER_PIXELS + "\n"), calib) == []
+    # no header, blank lines and comments between rows are fine
+    frames = read_tracks(write(tmp_path, "1000,0,1,10,20\n\n# note\n2000,0,1,11,20\n"), calib)
+    assert [f.cameras[0].ages.tolist() for f in frames] == [[1], [2]]

@@ -1,0 +1,228 @@
+"""The external track file: feature observations per frame, one per line (CSV, ASL style).
+
+Pixel form (default)::
+
+    #timestamp [ns],cam_id,feature_id,u,v
+    1403715273262142976,0,17,312.5310,208.0042
+    1403715273262142976,1,17,290.1183,207.6620
+
+``u, v`` are pixel coordinates of the raw (distorted) image. The normalised form
+(``normalized=True``) has the header ``#timestamp [ns],cam_id,feature_id,x,y`` with undistorted
+normalised coordinates ``x = X/Z, y = Y/Z``. Rows of one frame share the timestamp and are contiguous,
+timestamps never decrease, and a stereo observation is a second row with the same ``feature_id`` and
+another ``cam_id``. Reading computes the missing form (xy from uv or uv from xy) with the camera models
+of the calibration, and the ages (the number of frames the feature has been seen in so far).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from pathlib import Path
+from types import TracebackType
+
+import numpy as np
+
+from vio.calib import Calibration
+from vio.errors import InputError
+from vio.types import CameraTracks, FrameTracks
+
+HEADER_PIXELS = "#timestamp [ns],cam_id,feature_id,u,v"
+HEADER_NORMALIZED = "#timestamp [ns],cam_id,feature_id,x,y"
+
+
+class TrackWriter:
+    """Incremental writer: ``with TrackWriter(path) as w: w.write(frame_tracks)`` (one call per frame)."""
+
+    def __init__(self, path: str | Path, normalized: bool = False) -> None:
+        self.path = Path(path)
+        self.normalized = bool(normalized)
+        self.rows = 0
+        self._fh = open(self.path, "w")  # noqa: SIM115 - closed by close()/__exit__
+        self._fh.write((HEADER_NORMALIZED if self.normalized else HEADER_PIXELS) + "\n")
+        self._last_t: int | None = None
+
+    def write(self, frame: FrameTracks) -> None:
+        t = int(frame.t_ns)
+        if self._last_t is not None and t < self._last_t:
+            raise InputError(f"frame time {t} ns is before the previous frame ({self._last_t} ns)", file=self.path)
+        self._last_t = t
+        fmt = "{},{},{},{:.10f},{:.10f}\n" if self.normalized else "{},{},{},{:.4f},{:.4f}\n"
+        lines = []
+        for cam_id in sorted(frame.cameras):
+            ct = frame.cameras[cam_id]
+            vals = ct.xy if self.normalized else ct.uv
+            vals = np.asarray(vals, dtype=float).reshape(-1, 2)
+            lines.extend(fmt.format(t, int(cam_id), int(i), a, b) for i, (a, b) in zip(ct.ids.tolist(), vals.tolist()))
+        self._fh.writelines(lines)
+        self.rows += len(lines)
+
+    def flush(self) -> None:
+        self._fh.flush()
+
+    def close(self) -> None:
+        if not self._fh.closed:
+            self._fh.close()
+
+    def __enter__(self) -> TrackWriter:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        self.close()
+
+
+def write_tracks(path: str | Path, frames: Iterable[FrameTracks], normalized: bool = False) -> int:
+    """Write all ``frames`` to ``path``; returns the number of observation rows."""
+    with TrackWriter(path, normalized) as w:
+        for f in frames:
+            w.write(f)
+        return w.rows
+
+
+def _header_columns(line: str) -> list[str]:
+    return [c.strip().lower() for c in line.lstrip("#").split(",")]
+
+
+def read_tracks(path: str | Path, calib: Calibration, normalized: bool = False) -> list[FrameTracks]:
+    """Read a track file; every problem raises :class:`InputError` naming the file, line and field.
+
+    ``normalized``: the file holds ``x, y`` (undistorted normalised) instead of ``u, v`` (pixels).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("track file not found", file=path)
+    coord = ("x", "y") if normalized else ("u", "v")
+    t_list: list[int] = []
+    cam_list: list[int] = []
+    id_list: list[int] = []
+    a_list: list[float] = []
+    b_list: list[float] = []
+    line_list: list[int] = []
+    seen_frame: set[tuple[int, int]] = set()
+    last_t: int | None = None
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        for lineno, raw in enumerate(fh, start=1):
+            line = raw.strip()
+            if not line:
+                continue
+            if line.startswith("#"):
+                if t_list:
+                    continue  # a comment between data rows
+                cols = _header_columns(line)
+                if len(cols) == 5:
+                    names = tuple(c.split()[0] if c else c for c in cols[3:])
+                    if names == ("x", "y") and not normalized:
+                        raise InputError("the file holds normalised coordinates (x, y); read it with "
+                                         "normalized=True", file=path, line=lineno)
+                    if names == ("u", "v") and normalized:
+                        raise InputError("the file holds pixel coordinates (u, v); read it with normalized=False",
+                                         file=path, line=lineno)
+                continue
+            parts = line.split(",")
+            if len(parts) != 5:
+                raise InputError(f"expected 5 comma-separated values (timestamp [ns], cam_id, feature_id, "
+                                 f"{coord[0]}, {coord[1]}), got {len(parts)}", file=path, line=lineno)
+            try:
+                t = int(parts[0])
+            except ValueError:
+                raise InputError(f"timestamp must be an integer number of nanoseconds, got '{parts[0].strip()}'",
+                                 file=path, line=lineno, field="timestamp") from None
+            try:
+                cam = int(parts[1])
+            except ValueError:
+                raise InputError(f"cam_id must be an integer, got '{parts[1].strip()}'", file=path, line=lineno,
+                                 field="cam_id") from None
+            if cam not in calib.cameras:
+                raise InputError(f"camera {cam} is not in the calibration (cameras: "
+                                 f"{', '.join(map(str, calib.cam_ids))})", file=path, line=lineno, field="cam_id")
+            try:
+                fid = int(parts[2])
+            except ValueError:
+                raise InputError(f"feature_id must be an integer, got '{parts[2].strip()}'", file=path,
+                                 line=lineno, field="feature_id") from None
+            if fid < 0:
+                raise InputError(f"feature_id must be >= 0, got {fid}", file=path, line=lineno, field="feature_id")
+            vals = []
+            for k, name in ((3, coord[0]), (4, coord[1])):
+                try:
+                    v = float(parts[k])
+                except ValueError:
+                    v = math.nan
+                if not math.isfinite(v):
+                    raise InputError(f"{name} must be a finite number, got '{parts[k].strip()}'", file=path,
+                                     line=lineno, field=name)
+                vals.append(v)
+            if last_t is not None and t < last_t:
+                raise InputError(f"timestamp {t} is before the previous row's ({last_t}); rows must be in time "
+                                 "order", file=path, line=lineno, field="timestamp")
+            if last_t is None or t != last_t:
+                seen_frame.clear()
+            key = (cam, fid)
+            if key in seen_frame:
+                raise InputError(f"feature {fid} appears twice in camera {cam} at t={t}", file=path, line=lineno,
+                                 field="feature_id")
+            seen_frame.add(key)
+            last_t = t
+            t_list.append(t)
+            cam_list.append(cam)
+            id_list.append(fid)
+            a_list.append(vals[0])
+            b_list.append(vals[1])
+            line_list.append(lineno)
+
+    if not t_list:
+        return []
+    t_arr = np.array(t_list, dtype=np.int64)
+    cam_arr = np.array(cam_list, dtype=np.int64)
+    id_arr = np.array(id_list, dtype=np.int64)
+    ab = np.stack([np.array(a_list), np.array(b_list)], axis=1)
+    lines = np.array(line_list, dtype=np.int64)
+    uv = np.empty_like(ab)
+    xy = np.empty_like(ab)
+    for cam_id in np.unique(cam_arr):
+        m = cam_arr == cam_id
+        cam = calib.cameras[int(cam_id)]
+        if normalized:
+            xy[m] = ab[m]
+            with np.errstate(all="ignore"):
+                uv[m] = cam.normalized_to_pixel(ab[m])
+            bad = ~np.all(np.isfinite(uv[m]), axis=1)
+            if np.any(bad):
+                raise InputError("the point cannot be projected with the camera model", file=path,
+                                 line=int(lines[m][bad][0]), field="x")
+        else:
+            p = ab[m]
+            out = ((p[:, 0] < -1.0) | (p[:, 0] > cam.width) | (p[:, 1] < -1.0) | (p[:, 1] > cam.height))
+            if np.any(out):
+                k = int(np.flatnonzero(out)[0])
+                raise InputError(f"pixel ({p[k, 0]:g}, {p[k, 1]:g}) is outside the {cam.width}x{cam.height} image "
+                                 f"of camera {int(cam_id)}", file=path, line=int(lines[m][k]), field="u")
+            uv[m] = p
+            with np.errstate(all="ignore"):
+                try:
+                    xy[m] = cam.pixel_to_normalized(p)
+                except np.linalg.LinAlgError:
+                    xy[m] = np.nan
+            bad = ~np.all(np.isfinite(xy[m]), axis=1)
+            if np.any(bad):
+                raise InputError("the pixel cannot be undistorted with the camera model", file=path,
+                                 line=int(lines[m][bad][0]), field="u")
+
+    # frames: contiguous runs of equal timestamps
+    starts = np.flatnonzero(np.r_[True, t_arr[1:] != t_arr[:-1]])
+    ends = np.r_[starts[1:], len(t_arr)]
+    frames: list[FrameTracks] = []
+    count: dict[int, int] = {}
+    for k, (s, e) in enumerate(zip(starts, ends)):
+        ids_frame = np.unique(id_arr[s:e])
+        for i in ids_frame.tolist():
+            count[i] = count.get(i, 0) + 1
+        cams: dict[int, CameraTracks] = {}
+        for cam_id in np.unique(cam_arr[s:e]).tolist():
+            sel = np.flatnonzero(cam_arr[s:e] == cam_id) + s
+            ids = id_arr[sel].copy()
+            ages = np.array([count[i] for i in ids.tolist()], dtype=np.int64)
+            cams[int(cam_id)] = CameraTracks(int(cam_id), ids, uv[sel].copy(), xy[sel].copy(), ages)
+        frames.append(FrameTracks(int(t_arr[s]), cams, frame_index=k))
+    return frames
