@@ -8,6 +8,11 @@ Extrapolation: fixes at 20 Hz; from each fix ``n`` (using only fixes up to ``n``
 ``h`` = 10, 50, 100, 200, 500 ms ahead (``extrapolate(..., latency_s=h)``, i.e. constant-latency
 compensation) and compared with the full-rate ground truth at ``t_n + h``.
 
+Allan deviation (``--no-allan`` skips it): a synthetic 2-hour static recording at 200 Hz with the EuRoC
+ADIS16448 densities (white noise + bias random walk, ``ImuNoise.discrete``) and the densities recovered by
+``vio.allan`` (``fit`` and ``slope`` readings), plus the white-noise level of the static start of EuRoC
+V1_01_easy (first 4.5 s, before take-off) beside ``sensor.yaml``.
+
     .venv/bin/python benchmarks/motion_bench.py [--max-queries N] [--plot docs/img/motion_bench.png]
 """
 
@@ -108,6 +113,53 @@ def bench_extrapolation(traj: Trajectory) -> dict[tuple[str, int], tuple[float, 
     return out
 
 
+def bench_allan() -> None:
+    from vio.allan import analyse_imu, fit_allan, read_asl_imu_csv
+    from vio.imu import ImuNoise
+
+    noise = ImuNoise()
+    d = noise.discrete()
+    n = int(2 * 3600 * noise.rate_hz)
+    rng = np.random.default_rng(2026)
+    gyro = d["gyro_noise"] * rng.normal(size=(n, 3)) + np.cumsum(d["gyro_walk"] * rng.normal(size=(n, 3)), axis=0)
+    accel = d["accel_noise"] * rng.normal(size=(n, 3)) + np.cumsum(d["accel_walk"] * rng.normal(size=(n, 3)), axis=0)
+    t_ns = np.arange(n, dtype=np.int64) * int(round(1e9 / noise.rate_hz))
+    t0 = time.time()
+    res = analyse_imu(t_ns, gyro, accel)
+    dt = time.time() - t0
+    fit = res.summary()
+    sl = [fit_allan(res.tau, res.adev[:, k], method="slope") for k in range(6)]
+    slope = {"gyro_noise": np.mean([f.white_noise for f in sl[:3]]),
+             "gyro_walk": np.mean([f.random_walk for f in sl[:3]]),
+             "accel_noise": np.mean([f.white_noise for f in sl[3:]]),
+             "accel_walk": np.mean([f.random_walk for f in sl[3:]])}
+    print(f"\n### Allan deviation: synthetic 2 h static recording at 200 Hz ({n} samples/axis, analysis {dt:.1f} s)\n")
+    print("| density | true | fit (mean of 3 axes) | error | slope reading | error |")
+    print("|---|---|---|---|---|---|")
+    for key, unit in (("gyro_noise", "rad/s/√Hz"), ("gyro_walk", "rad/s²/√Hz"), ("accel_noise", "m/s²/√Hz"),
+                      ("accel_walk", "m/s³/√Hz")):
+        true = getattr(noise, key)
+        print(f"| {key} [{unit}] | {true:.4e} | {fit[key]:.4e} | {100 * (fit[key] / true - 1):+.1f} % "
+              f"| {slope[key]:.4e} | {100 * (slope[key] / true - 1):+.1f} % |")
+    path = ROOT.parent / "shared" / "data" / "euroc" / "V1_01_easy_micro" / "mav0" / "imu0" / "data.csv"
+    if path.exists():
+        t, g, a = read_asl_imu_csv(path)
+        sel = t < t[0] + 4_500_000_000
+        r = analyse_imu(t[sel], g[sel], a[sel])
+        s = r.summary()
+        print("\n### White-noise level of the static start of EuRoC V1_01_easy (first 4.5 s, rotors running)\n")
+        print("| axis | N (fit) | sensor.yaml | ratio |")
+        print("|---|---|---|---|")
+        names = ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")
+        for k, name in enumerate(names):
+            ref = noise.gyro_noise if k < 3 else noise.accel_noise
+            print(f"| {name} | {r.fits[k].white_noise:.3e} | {ref:.3e} | {r.fits[k].white_noise / ref:.1f} |")
+        print(f"| gyro mean | {s['gyro_noise']:.3e} rad/s/√Hz | {noise.gyro_noise:.3e} | "
+              f"{s['gyro_noise'] / noise.gyro_noise:.1f} |")
+        print(f"| accel mean | {s['accel_noise']:.3e} m/s²/√Hz | {noise.accel_noise:.3e} | "
+              f"{s['accel_noise'] / noise.accel_noise:.1f} |")
+
+
 def table(results, rows, cols, col_name, col_unit) -> str:
     head = "| method | " + " | ".join(f"{c} {col_unit}" for c in cols) + " |"
     lines = [head, "|---|" + "---|" * len(cols)]
@@ -124,6 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--max-queries", type=int, default=20000, help="dropped samples evaluated per case")
     ap.add_argument("--plot", default=str(ROOT / "docs" / "img" / "motion_bench.png"))
+    ap.add_argument("--no-allan", action="store_true", help="skip the Allan-deviation part")
     args = ap.parse_args(argv)
 
     methods = list(INTERP)
@@ -150,6 +203,8 @@ def main(argv: list[str] | None = None) -> int:
         all_interp.append(ri)
         all_extrap.append(re)
         names.append(name)
+    if not args.no_allan:
+        bench_allan()
     print(f"\n(total {time.time() - t_start:.1f} s)")
     if names and args.plot:
         plot(names, all_interp, all_extrap, methods, args.plot)
