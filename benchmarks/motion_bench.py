@@ -43,6 +43,7 @@ FILES = [
 RATES = (20, 10, 5)
 HORIZONS_MS = (10, 50, 100, 200, 500)
 EXTRAP_RATE = 20
+NOISY_FIX = (0.005, 0.2)            # m, deg: the extra noisy-fix extrapolation table (first file only)
 
 INTERP = [
     ("linear + slerp", "linear", {}),
@@ -93,8 +94,15 @@ def bench_interpolation(traj: Trajectory, max_queries: int, methods) -> dict[tup
     return out
 
 
-def bench_extrapolation(traj: Trajectory) -> dict[tuple[str, int], tuple[float, float]]:
+def bench_extrapolation(traj: Trajectory, fix_noise_m: float = 0.0, fix_noise_rad: float = 0.0, seed: int = 0
+                        ) -> dict[tuple[str, int], tuple[float, float]]:
     sub, _ = subsample(traj, EXTRAP_RATE)
+    if fix_noise_m > 0 or fix_noise_rad > 0:                # noisy fixes (e.g. radio positioning)
+        from vio.geometry import quat_from_rotvec, quat_multiply
+
+        rng = np.random.default_rng(seed)
+        sub = Trajectory(sub.t_ns, sub.positions_xyz + fix_noise_m * rng.normal(size=(len(sub), 3)),
+                         quat_multiply(sub.quat_xyzw, quat_from_rotvec(fix_noise_rad * rng.normal(size=(len(sub), 3)))))
     out = {}
     need = max(min_samples(m or "cv", s) for _, m, s, _ in EXTRAP)
     for h_ms in HORIZONS_MS:
@@ -200,6 +208,11 @@ def main(argv: list[str] | None = None) -> int:
         print(table(ri, [m[0] for m in methods], RATES, "rate", "Hz"))
         print(f"\nExtrapolation from {EXTRAP_RATE} Hz fixes over the horizon, position RMSE / rotation RMSE:\n")
         print(table(re, [e[0] for e in EXTRAP], HORIZONS_MS, "horizon", "ms"))
+        if name == FILES[0][0]:
+            rn = bench_extrapolation(traj, NOISY_FIX[0], np.radians(NOISY_FIX[1]))
+            print(f"\nThe same with noisy fixes (white noise {NOISY_FIX[0] * 1e3:.0f} mm per axis, "
+                  f"{NOISY_FIX[1]}° per axis):\n")
+            print(table(rn, [e[0] for e in EXTRAP], HORIZONS_MS, "horizon", "ms"))
         all_interp.append(ri)
         all_extrap.append(re)
         names.append(name)
