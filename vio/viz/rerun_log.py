@@ -50,6 +50,9 @@ TIMELINE_FRAME = "frame"
 #: Points per trajectory line-strip segment (the last one is re-logged every frame).
 SEGMENT_POINTS = 100
 
+#: Time series are buffered and sent as columns every this many frames (and on flush/close).
+SERIES_FLUSH_FRAMES = 10
+
 #: Sensor times at or above this many nanoseconds (~11.6 days) are treated as epoch timestamps.
 EPOCH_THRESHOLD_NS = 10**15
 
@@ -178,6 +181,9 @@ class RunLogger:
         self._last_uv: dict[int, dict[int, NDArray[np.float64]]] = {}
         self._cams_set_up: set[int] = set()
         self._series_set_up: set[str] = set()
+        self._series_buf: dict[str, tuple[list[int], list[int], list[NDArray[np.float64]]]] = {}
+        self._t_now = 0
+        self._frame_now = 0
         self._frame_counter = 0
         cam_ids = calib.cam_ids if calib is not None else [0, 1]
         blueprint = default_blueprint(cam_ids)
@@ -243,7 +249,23 @@ class RunLogger:
             names = names if names is not None else _SERIES_NAMES.get(key)
             if names is not None:
                 self._log(path, rr.SeriesLines(names=names, colors=colors), static=True)
-        self._log(path, rr.Scalars(np.atleast_1d(np.asarray(values, dtype=float))))
+        # buffered: sent as columns every SERIES_FLUSH_FRAMES frames (a few times cheaper than one log per value)
+        buf = self._series_buf.setdefault(path, ([], [], []))
+        buf[0].append(self._t_now)
+        buf[1].append(self._frame_now)
+        buf[2].append(np.atleast_1d(np.asarray(values, dtype=float)))
+
+    def _flush_series(self) -> None:
+        rr = self._rr
+        for path, (ts, fs, vals) in self._series_buf.items():
+            if not ts:
+                continue
+            self._rec.send_columns(path, indexes=[self._time_column(np.array(ts, dtype=np.int64)),
+                                                  rr.TimeColumn(TIMELINE_FRAME, sequence=np.array(fs, dtype=np.int64))],
+                                   columns=rr.Scalars.columns(scalars=np.array(vals)))
+            ts.clear()
+            fs.clear()
+            vals.clear()
 
     def _time_kwargs(self, t_ns: int) -> dict[str, Any]:
         if self._time_kind is None:
@@ -265,8 +287,10 @@ class RunLogger:
         if not self.enabled:
             return
         self._rec.set_time(TIMELINE_SENSOR, **self._time_kwargs(int(t_ns)))
+        self._t_now = int(t_ns)
         if frame_index is not None:
             self._rec.set_time(TIMELINE_FRAME, sequence=int(frame_index))
+            self._frame_now = int(frame_index)
 
     # ------------------------------------------------------------------------------------------
     # per frame
@@ -326,6 +350,8 @@ class RunLogger:
                 self._series("timing", f"{ENTITY_PATHS['timing']}/{label}", [1e3 * float(sec)], names=[label])
         if estimate is not None:
             self._log_estimate(estimate)
+        if self._frame_counter % SERIES_FLUSH_FRAMES == 0:
+            self._flush_series()
 
     def _log_image(self, cam_id: int, img: NDArray) -> None:
         rr = self._rr
@@ -426,6 +452,7 @@ class RunLogger:
         if not self.enabled:
             return
         self._rec.set_time(TIMELINE_SENSOR, **self._time_kwargs(int(t_ns)))
+        self._t_now = int(t_ns)
         vals = [np.nan if v is None else float(v) for v in (nees_pos, nees_rot)]
         self._series("nees", ENTITY_PATHS["nees"], vals)
 
@@ -436,7 +463,9 @@ class RunLogger:
         self._log("log", self._rr.TextLog(text, level=level))
 
     def flush(self) -> None:
+        """Send buffered time series and flush the stream."""
         if self.enabled and self._rec is not None:
+            self._flush_series()
             self._rec.flush()
 
     def close(self) -> None:
@@ -444,6 +473,7 @@ class RunLogger:
         if not self.enabled or self._rec is None:
             return
         try:
+            self._flush_series()
             self._rec.flush()
         finally:
             self._rec.disconnect()
