@@ -42,6 +42,23 @@ class RenderOptions:
     flat: bool = False
 
 
+_GRID_CACHE: dict[tuple, NDArray[np.float64]] = {}
+
+
+def _undistorted_grid(camera: CameraModel) -> NDArray[np.float64]:
+    """Undistorted normalised coordinates of every raw pixel (H, W, 2), cached per camera."""
+    key = (type(camera).__name__, camera.width, camera.height, tuple(camera.intrinsics), tuple(camera.distortion))
+    xy = _GRID_CACHE.get(key)
+    if xy is None:
+        u, v = np.meshgrid(np.arange(camera.width, dtype=float), np.arange(camera.height, dtype=float))
+        xy = camera.pixel_to_normalized(np.stack([u, v], axis=-1).reshape(-1, 2)).reshape(camera.height,
+                                                                                       camera.width, 2)
+        if len(_GRID_CACHE) > 8:
+            _GRID_CACHE.clear()
+        _GRID_CACHE[key] = xy
+    return xy
+
+
 class CameraRenderer:
     """Renders one camera. Build once per camera (the distortion maps are precomputed)."""
 
@@ -50,9 +67,7 @@ class CameraRenderer:
 
         self.scene = scene
         self.camera = camera
-        u, v = np.meshgrid(np.arange(camera.width, dtype=float), np.arange(camera.height, dtype=float))
-        xy = camera.pixel_to_normalized(np.stack([u, v], axis=-1).reshape(-1, 2)).reshape(camera.height,
-                                                                                       camera.width, 2)
+        xy = _undistorted_grid(camera)
         fx, fy = camera.intrinsics[:2]
         x0, x1 = float(xy[..., 0].min()), float(xy[..., 0].max())
         y0, y1 = float(xy[..., 1].min()), float(xy[..., 1].max())

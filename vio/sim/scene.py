@@ -159,8 +159,8 @@ def make_texture(h: int, w: int, texel_m: float, rng: np.random.Generator, base:
     """A ``h x w`` texture and its marker corners (K, 2) in edge coordinates ``(x, y)``.
 
     Layers: multi-octave smooth noise (1 m, 25 cm, 6 cm), random rectangles (2-40 cm), discs, and a top
-    layer of non-overlapping high-contrast squares (5-18 cm, one per ``marker_cell_m`` cell at most) whose
-    corners are returned.
+    layer of non-overlapping high-contrast squares (5-18 cm, one per ``marker_cell_m`` cell at most, each in a
+    3 cm quiet zone) whose corners are returned.
     """
     import cv2
 
@@ -188,7 +188,8 @@ def make_texture(h: int, w: int, texel_m: float, rng: np.random.Generator, base:
     corners = []
     cell = marker_cell_m / texel_m
     ny, nx = int(h // cell), int(w // cell)
-    margin = 0.02 / texel_m
+    margin = 0.04 / texel_m
+    quiet = 0.03 / texel_m
     for gy in range(ny):
         for gx in range(nx):
             if rng.random() > marker_prob:
@@ -201,7 +202,12 @@ def make_texture(h: int, w: int, texel_m: float, rng: np.random.Generator, base:
             x = int(gx * cell + margin + rng.uniform(0, cell - 2 * margin - sw))
             y = int(gy * cell + margin + rng.uniform(0, cell - 2 * margin - sh))
             local = float(img[min(h - 1, y + sh // 2), min(w - 1, x + sw // 2)])
-            val = rng.uniform(10, 50) if local > 128 else rng.uniform(205, 250)
+            dark = local > 128
+            val = rng.uniform(10, 50) if dark else rng.uniform(205, 250)
+            # a quiet zone around the marker keeps its corners clean L-corners
+            q = int(quiet)
+            img[max(0, y - q):y + sh + q, max(0, x - q):x + sw + q] = rng.uniform(150, 185) if dark else rng.uniform(
+                70, 105)
             img[y:y + sh, x:x + sw] = val
             corners += [(x, y), (x + sw, y), (x, y + sh), (x + sw, y + sh)]
     tex = np.clip(img, 0, 255).astype(np.uint8)

@@ -1,0 +1,90 @@
+"""Simulator benchmark: rendered frames/s per camera (one core) and KLT features kept between frames.
+
+Run: ``.venv/bin/python benchmarks/sim_bench.py [--frames N] [--shapes figure8,handheld,drone]``.
+Prints a Markdown table; wall-clock and CPU (process) time are both reported, because the machine may be
+shared (CPU time is what one core spends). Saves docs/img/sim_frame.png (a stereo pair) and
+docs/img/sim_klt.png (features tracked between two frames).
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from vio.sim import SimConfig, make_sequence_in_memory
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def klt_kept(a: np.ndarray, b: np.ndarray, max_corners: int = 400) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """Features detected in ``a`` (goodFeaturesToTrack) and tracked into ``b`` (pyramidal LK, forward-backward
+    check 1 px)."""
+    pts = cv2.goodFeaturesToTrack(a, max_corners, 0.01, 10)
+    if pts is None:
+        return 0, 0, np.zeros((0, 2)), np.zeros((0, 2))
+    nxt, st, _ = cv2.calcOpticalFlowPyrLK(a, b, pts, None, winSize=(21, 21), maxLevel=3)
+    back, st2, _ = cv2.calcOpticalFlowPyrLK(b, a, nxt, None, winSize=(21, 21), maxLevel=3)
+    fb = np.linalg.norm((back - pts).reshape(-1, 2), axis=1)
+    ok = (st.ravel() == 1) & (st2.ravel() == 1) & (fb < 1.0)
+    return int(len(pts)), int(ok.sum()), pts.reshape(-1, 2)[ok], nxt.reshape(-1, 2)[ok]
+
+
+def bench(shape: str, frames: int, seed: int) -> dict:
+    cfg = SimConfig(trajectory=shape, duration_s=frames / 20.0 + 0.2, seed=seed)
+    t0 = time.perf_counter()
+    res = make_sequence_in_memory(cfg)
+    _ = res.renderer
+    setup = time.perf_counter() - t0
+    n = min(frames, len(res.camera_times_ns))
+    w0, c0 = time.perf_counter(), time.process_time()
+    imgs = [res.render_frame(k) for k in range(n)]
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    ncam = len(res.calibration.cam_ids)
+    kept = [klt_kept(imgs[k - 1][0], imgs[k][0])[1] for k in range(1, n)]
+    return {"shape": shape, "frames": n, "cams": ncam, "setup_s": setup, "wall_fps": n * ncam / wall,
+            "cpu_fps": n * ncam / cpu, "klt_min": int(np.min(kept)), "klt_median": float(np.median(kept)),
+            "imgs": imgs}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--frames", type=int, default=100)
+    ap.add_argument("--shapes", default="figure8,handheld,drone")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--threads", type=int, default=1, help="OpenCV threads (1 = the one-core figure)")
+    args = ap.parse_args()
+    cv2.setNumThreads(args.threads)
+    rows = []
+    first = None
+    for shape in args.shapes.split(","):
+        r = bench(shape, args.frames, args.seed)
+        rows.append(r)
+        first = first or r
+    print(f"Simulator benchmark: {args.frames} stereo frames per shape, 752x480, OpenCV threads = {args.threads}\n")
+    print("| trajectory | frames x cams | set-up [s] | frames/s per camera (CPU) | frames/s per camera (wall) "
+          "| KLT kept min | KLT kept median |")
+    print("|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['shape']} | {r['frames']} x {r['cams']} | {r['setup_s']:.1f} | {r['cpu_fps']:.1f} | "
+              f"{r['wall_fps']:.1f} | {r['klt_min']} | {r['klt_median']:.0f} |")
+    img_dir = ROOT / "docs" / "img"
+    img_dir.mkdir(parents=True, exist_ok=True)
+    pair = first["imgs"][len(first["imgs"]) // 2]
+    cv2.imwrite(str(img_dir / "sim_frame.png"), np.hstack([pair[0], pair[min(1, len(pair) - 1)]]))
+    k = len(first["imgs"]) // 2
+    a, b = first["imgs"][k - 1][0], first["imgs"][k][0]
+    _, _, p0, p1 = klt_kept(a, b)
+    vis = cv2.cvtColor(b, cv2.COLOR_GRAY2BGR)
+    for (x0, y0), (x1, y1) in zip(p0, p1):
+        cv2.line(vis, (int(x0), int(y0)), (int(x1), int(y1)), (0, 255, 0), 1, cv2.LINE_AA)
+        cv2.circle(vis, (int(x1), int(y1)), 2, (0, 0, 255), -1, cv2.LINE_AA)
+    cv2.imwrite(str(img_dir / "sim_klt.png"), vis)
+    print(f"\nsaved {img_dir / 'sim_frame.png'} and {img_dir / 'sim_klt.png'}")
+
+
+if __name__ == "__main__":
+    main()
