@@ -81,6 +81,11 @@ def associate(est: Trajectory, ref: Trajectory, max_dt_s: float = 0.01, method: 
     base, _, interp = method.partition(":")
     if base not in ("nearest", "interpolate"):
         raise AssociationError(f"unknown association '{method}' (nearest, interpolate[:METHOD])")
+    if base == "interpolate":
+        dup = np.concatenate([[False], np.diff(ref.t_ns) == 0])
+        if dup.any():  # interpolation needs strictly increasing knots
+            log.warning("reference: dropped %d poses with a repeated timestamp before interpolating", int(dup.sum()))
+            ref = ref.select(~dup)
     est_shorter = len(est) <= len(ref)
     if est_shorter:
         i_est, i_ref = matching_indices(est.t_ns, ref.t_ns, max_dt_ns)

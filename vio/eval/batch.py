@@ -319,6 +319,9 @@ def run_bench(matrix: Matrix | str | Path, out_dir: str | Path, *, scheduler: st
     if todo:
         from dask.distributed import as_completed
 
+        if not log.isEnabledFor(logging.DEBUG):  # Dask logs every worker start and stop at INFO
+            logging.getLogger("distributed").setLevel(logging.WARNING)
+
         client, cluster = _client(scheduler, workers, processes)
         try:
             futures = {client.submit(execute_task, t, str(out), key=f"vio-bench-{t.task_id}-{time.time_ns()}",
@@ -381,8 +384,17 @@ def aggregate(records: list[dict]) -> list[dict]:
     return rows
 
 
-def markdown_table(records: list[dict], title: str = "Benchmark") -> str:
+def _table_keys(records: list[dict]) -> list[str]:
+    """The preferred figures that some record has a value for (all figures when none of them)."""
     keys = _scalar_keys(records)
+    has = {k for r in records for k, v in (r.get("result") or {}).items() if v is not None}
+    pref = [k for k in PREFERRED if k in keys and k in has]
+    return pref or [k for k in keys if k in has]
+
+
+def markdown_table(records: list[dict], title: str = "Benchmark") -> str:
+    """Per (sequence, config) mean ± std, then one row per task (the main figures; the CSV has all)."""
+    keys = _table_keys(records)
     lines = [f"## {title}", "", "Mean ± sample std over seeds (ok tasks):", ""]
     head = ["sequence", "config", "ok/runs"] + keys
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
