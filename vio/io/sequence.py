@@ -25,7 +25,6 @@ Policies (see docs/io.md):
 
 from __future__ import annotations
 
-import heapq
 import logging
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -236,17 +235,17 @@ class Sequence:
 
         Raw timestamps are used; the calibration's ``time_offset_s`` is not applied."""
         imu = self.imu
-
-        def imu_iter() -> Iterator[tuple[int, int, ImuSample | CameraFrame]]:
-            for i in range(len(imu)):
-                yield int(imu.t_ns[i]), 0, ImuSample(int(imu.t_ns[i]), imu.gyro[i], imu.accel[i])
-
-        def cam_iter() -> Iterator[tuple[int, int, ImuSample | CameraFrame]]:
-            for f in self.frames(decode=decode):
-                yield f.t_ns, 1, f
-
-        for _, _, ev in heapq.merge(imu_iter(), cam_iter(), key=lambda e: (e[0], e[1])):
-            yield ev
+        t = imu.t_ns.tolist()
+        gyro, accel = imu.gyro, imu.accel
+        n, i = len(t), 0
+        for f in self.frames(decode=decode):
+            while i < n and t[i] <= f.t_ns:
+                yield ImuSample(t[i], gyro[i], accel[i])
+                i += 1
+            yield f
+        while i < n:
+            yield ImuSample(t[i], gyro[i], accel[i])
+            i += 1
 
     # ------------------------------------------------------------------------------------------
     def info(self) -> dict[str, Any]:
@@ -365,21 +364,23 @@ def image_check(data: bytes | memoryview | NDArray[np.uint8]) -> tuple[str, tupl
 
     PNG and JPEG are checked for their signature and their end marker (a truncated file fails); other
     formats pass (``kind='other'``) and are only checked when decoded."""
-    b = bytes(data[:65536]) if not isinstance(data, bytes) else data[:65536]
-    tail = bytes(data[-32:]) if len(data) >= 32 else bytes(data)
-    if len(data) == 0:
+    n = len(data)
+    if n == 0:
         return "empty", None, "empty file"
-    if b.startswith(_PNG_SIG):
+    head = bytes(data[:24])
+    tail = bytes(data[-32:])
+    if head.startswith(_PNG_SIG):
         size = None
-        if len(b) >= 24 and b[12:16] == b"IHDR":
-            size = (int.from_bytes(b[16:20], "big"), int.from_bytes(b[20:24], "big"))
+        if len(head) >= 24 and head[12:16] == b"IHDR":
+            size = (int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big"))
         if not tail.endswith(_PNG_END):
             return "png", size, "truncated PNG (no IEND chunk at the end)"
         return "png", size, None
-    if b.startswith(b"\xff\xd8"):
+    if head.startswith(b"\xff\xd8"):
+        size = _jpeg_size(bytes(data[:65536]))
         if b"\xff\xd9" not in tail:
-            return "jpeg", _jpeg_size(b), "truncated JPEG (no end-of-image marker)"
-        return "jpeg", _jpeg_size(b), None
+            return "jpeg", size, "truncated JPEG (no end-of-image marker)"
+        return "jpeg", size, None
     return "other", None, None
 
 
@@ -391,9 +392,11 @@ def decode_image(data: NDArray[np.uint8] | bytes, source: str) -> NDArray[np.uin
     if problem:
         raise CorruptImageError(problem, file=source)
     buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data
-    img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
+    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)  # fastest for the usual 8-bit grayscale files
     if img is None:
         raise CorruptImageError("cannot decode image (corrupt or unsupported format)", file=source)
+    if img.ndim == 3 or img.dtype != np.uint8:
+        img = cv2.imdecode(buf, cv2.IMREAD_GRAYSCALE)
     return img
 
 
@@ -413,17 +416,11 @@ def file_image_check(path: str) -> tuple[str, tuple[int, int] | None, str | None
     try:
         with open(path, "rb") as fh:
             head = fh.read(65536)
-            if len(head) < 65536:
-                return image_check(head)
-            fh.seek(-32, 2)
-            tail = fh.read(32)
+            if len(head) == 65536:
+                fh.seek(-32, 2)
+                head += fh.read(32)  # the end marker is all image_check reads past the header
     except FileNotFoundError:
         return "missing", None, "image file not found"
     except OSError as e:
         return "error", None, f"cannot read image: {e.strerror}"
-    kind, size, problem = image_check(head + tail)  # head's end marker cannot be seen: use the tail
-    if kind == "png" and problem and tail.endswith(_PNG_END):
-        problem = None
-    if kind == "jpeg" and problem and b"\xff\xd9" in tail:
-        problem = None
-    return kind, size, problem
+    return image_check(head)
