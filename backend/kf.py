@@ -115,7 +115,8 @@ class KalmanFilter:
         self.P = np.asarray(P0, dtype=float).reshape(self.x.size, self.x.size).copy()
         self.joseph = joseph
         self.gate = gate
-        if not np.allclose(self.P, self.P.T) or np.any(np.linalg.eigvalsh(self.P) < 0):
+        tol = 1e-12 * max(1.0, float(np.max(np.abs(self.P))) if self.P.size else 1.0)
+        if not np.allclose(self.P, self.P.T) or np.any(np.linalg.eigvalsh(self.P) < -tol):
             raise VioError("P0 must be symmetric positive semi-definite")
 
     @property

@@ -175,6 +175,10 @@ def analyse_imu(t_ns: ArrayLike, gyro: ArrayLike, accel: ArrayLike, method: str 
     if np.any(dt <= 0):
         raise VioError("IMU timestamps must increase strictly")
     rate = 1e9 / float(np.median(dt))
+    gaps = int(np.count_nonzero(dt > 1.5 * np.median(dt)))
+    if gaps:
+        log.warning("%d gaps longer than 1.5 sample periods (longest %.3g s): the Allan deviation assumes "
+                    "uniform sampling", gaps, float(dt.max()) * 1e-9)
     y = np.hstack([np.asarray(gyro, dtype=float).reshape(-1, 3), np.asarray(accel, dtype=float).reshape(-1, 3)])
     tau, adev, _ = allan_deviation(y, rate, per_octave=per_octave)
     fits = tuple(fit_allan(tau, adev[:, i], y.shape[0], method, rate) for i in range(6))
