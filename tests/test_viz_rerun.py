@@ -288,7 +288,8 @@ def test_vio_play_default_output_and_no_tracks(tmp_path: Path) -> None:
 
     write_run_dir(tmp_path / "run", n=4)
     (tmp_path / "run" / "tracks.csv").unlink()
-    assert main(["play", str(tmp_path / "run"), "--max-frames", "3"]) == 0
+    assert main(["play", str(tmp_path / "run"), "--max-frames", "3", "--plot", str(tmp_path / "r.png")]) == 0
+    assert (tmp_path / "r.png").stat().st_size > 10_000
     d = read_rrd(tmp_path / "run" / "play.rrd")
     assert column(d["/world/body"], "frame") == [0, 1, 2]
     # without tracks.csv the count comes from timing.csv's num_tracks

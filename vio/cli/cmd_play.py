@@ -21,6 +21,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--points", default=None, help="reference point cloud (.ply/.pcd/.npy/.xyz) in the reference frame")
     p.add_argument("--image-every", type=int, default=1, metavar="K", help="log the images every K frames")
     p.add_argument("--max-frames", type=int, default=None, help="stop after this many frames")
+    p.add_argument("--plot", metavar="OUT.png", default=None,
+                   help="also draw the matplotlib report (top view, error/σ, NEES, tracks, timing)")
     p.add_argument("--save", metavar="OUT.rrd", default=None, help="write the recording to this .rrd file")
     p.add_argument("--connect", metavar="URL", nargs="?", const="", default=None,
                    help="stream to a running rerun viewer (default rerun+http://127.0.0.1:9876/proxy)")
@@ -54,6 +56,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"  note: {note}")
     if save:
         print(f"recording in {save} (open it with: rerun {save})")
+    if args.plot:
+        from vio.viz.plots import plot_run
+
+        plot_run(args.run_dir, reference=args.reference, out_png=args.plot, align=args.align)
+        print(f"report figure in {args.plot}")
     if logger is not None:
         print("serving the web viewer on http://localhost:9090 — Ctrl-C to stop")
         try:

@@ -146,8 +146,10 @@ def play_run(run_dir: str | Path, *, reference: str | Path | Trajectory | None =
             logger.log_point_cloud(*_load_points(points))
         if data.summary:
             cfg = data.summary.get("config")
+            preset = cfg.get("preset") if isinstance(cfg, dict) else cfg
             logger.log_text(f"run {data.path} ({', '.join(data.files)})"
-                            + (f"; config: {cfg}" if isinstance(cfg, str) else ""))
+                            + (f"; config: {preset}" if isinstance(preset, str) else "")
+                            + (f"; status: {data.summary['status']}" if "status" in data.summary else ""))
 
         times = data.frame_times()
         if times.size == 0:
