@@ -195,6 +195,12 @@ def test_so3_quadratic_hits_knots_and_has_continuous_angular_rate(closing, rng):
     assert np.max(_rot_err_deg(spl.quat(t), q)) < 1e-8
     inner = t[1:-1]
     np.testing.assert_allclose(spl.angular_velocity(inner - 1e-10), spl.angular_velocity(inner + 1e-10), atol=1e-6)
+    if closing == "first_linear":                       # θ_1 is linear in u: constant rate on segment 1
+        np.testing.assert_allclose(spl.a[0], 0.0, atol=1e-12)
+    if closing == "last_linear":
+        np.testing.assert_allclose(spl.a[-1], 0.0, atol=1e-9)
+    if closing == "not_a_knot":
+        np.testing.assert_allclose(spl.a[0], spl.a[1], atol=1e-9)
     # the analytic rate matches a numerical derivative, R(t+ε) ≈ R(t) Exp(ω ε)
     tq = rng.uniform(t[0], t[-1], 20)
     eps = 1e-6
