@@ -139,3 +139,26 @@ def test_memory_flat_over_frames(tmp_path):
             peaks.append(tracemalloc.get_traced_memory()[0])
     tracemalloc.stop()
     assert peaks[1] - peaks[0] < 200_000  # no per-frame growth (one image is 3 kB, 110 more frames)
+
+
+def test_tumvi_style_16bit_png_and_dso_camchain(tmp_path):
+    """TUM-VI: 16-bit PNGs (read as 8-bit gray) and the Kalibr calibration in ROOT/dso/camchain.yaml."""
+    import cv2
+
+    root = make_asl(tmp_path / "tumvi", n_frames=3, cams=(0,))
+    for p in sorted((root / "mav0" / "cam0" / "data").iterdir()):
+        img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED).astype(np.uint16) * 257
+        cv2.imwrite(str(p), img)
+    (root / "mav0" / "cam0" / "sensor.yaml").unlink()
+    (root / "dso").mkdir()
+    cam = small_camera(0)
+    (root / "dso" / "camchain.yaml").write_text(
+        f"cam0:\n  camera_model: pinhole\n  intrinsics: {cam.intrinsics.tolist()}\n  distortion_model: equidistant\n"
+        f"  distortion_coeffs: [0.01, 0.001, 0.0, 0.0]\n  resolution: [{cam.width}, {cam.height}]\n"
+        "  T_cam_imu: [[1, 0, 0, 0.05], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n")
+    seq = open_sequence(root)
+    assert seq.calib.cameras[0].distortion_name == "equidistant"
+    assert np.allclose(seq.calib.T_IC[0][:3, 3], [-0.05, 0, 0])
+    for i, f in enumerate(seq.frames()):
+        img = f.image(0)
+        assert img.dtype == np.uint8 and np.array_equal(img, synth_image(i, 0))

@@ -4,7 +4,8 @@ Layout read::
 
     ROOT/mav0/imu0/data.csv                       t[ns], ω_xyz [rad/s], a_xyz [m/s²]   (required)
     ROOT/mav0/cam{k}/data.csv + data/<file>       t[ns], filename                      (one per camera)
-    ROOT/mav0/cam{k}/sensor.yaml, imu0/sensor.yaml                                      (calibration)
+    ROOT/mav0/cam{k}/sensor.yaml, imu0/sensor.yaml                                      (calibration; or a
+    Kalibr *camchain*.yaml in mav0/, ROOT/ or ROOT/dso/ (TUM-VI) when a sensor.yaml is missing)
     ROOT/mav0/state_groundtruth_estimate0/data.csv or mocap0/data.csv                   (optional)
 
 ``ROOT`` may also be the ``mav0`` folder itself. See :mod:`vio.io.sequence` for the policies.
@@ -305,7 +306,12 @@ def _load_calib(calib: Calibration | str | Path | None, imu_calib: str | Path | 
     from vio.io.calib import read_calibration, read_euroc_calibration
 
     if calib is None:
-        c = read_euroc_calibration(mav0, cam_ids)
+        chains = [p for d in (mav0, mav0.parent, mav0.parent / "dso") for p in sorted(d.glob("*camchain*.yaml"))]
+        if chains and not all((mav0 / f"cam{k}" / "sensor.yaml").exists() for k in cam_ids):
+            log.info("no cam*/sensor.yaml: using the Kalibr calibration %s", chains[0])
+            c = read_calibration(chains[0], imu_calib, cam_ids)  # TUM-VI keeps it in dso/camchain.yaml
+        else:
+            c = read_euroc_calibration(mav0, cam_ids)
     elif isinstance(calib, Calibration):
         c = calib
     else:
