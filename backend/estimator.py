@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
@@ -65,7 +66,8 @@ class EstimatorConfig:
     init_sigma_ba: float = 0.05           # m/s²
     # zero-velocity update
     zupt: bool = True
-    zupt_max_disparity_px: float = 0.5    # mean feature motion between consecutive frames
+    zupt_max_disparity_px: float = 2.0    # median feature motion over zupt_disparity_frames frames [px]
+    zupt_disparity_frames: int = 5        # baseline of the disparity test (frame noise does not accumulate)
     zupt_imu_threshold: float = 10.0      # imu_still_statistic (≈1 when still)
     zupt_sigma_v: float = 0.01            # m/s
 
@@ -143,6 +145,8 @@ class Estimator:
         self._last: Estimate | None = None
         self.frames = 0
         self.zupt_active = False
+        self._history: deque[dict[int, tuple[NDArray[np.int64], Array]]] = deque(
+            maxlen=max(self.config.zupt_disparity_frames, 1) + 1)
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -195,9 +199,13 @@ class Estimator:
         imu.R, imu.p, imu.v, imu.t_ns = res.R, res.p, res.v, int(t_ns)
         imu.set_fej()
 
-    def _disparity_px(self, t_prev: int, t_cur: int) -> float:
-        a = self.db.frames.get(t_prev, {})
-        b = self.db.frames.get(t_cur, {})
+    def _disparity_px(self) -> float:
+        """Median feature displacement [px] between the newest frame and the one ``zupt_disparity_frames``
+        before it (first camera), inf when too few features are shared."""
+        if len(self._history) < 2:
+            return np.inf
+        a = self._history[0]
+        b = self._history[-1]
         vals = []
         for cam in b:
             if cam not in a:
@@ -221,7 +229,7 @@ class Estimator:
         stat = imu_still_statistic(w, a, imu.R, imu.bg, imu.ba, self.noise, G_VEC)
         if stat > c.zupt_imu_threshold:
             return False
-        if self._disparity_px(t_prev, t_ns) > c.zupt_max_disparity_px:
+        if self._disparity_px() > c.zupt_max_disparity_px:
             return False
         H = np.zeros((3, 15))
         H[:, 6:9] = np.eye(3)
@@ -257,6 +265,7 @@ class Estimator:
         t1 = time.perf_counter()
         sm.clone_imu(t_ns)
         self.db.add_frame(t_ns, tracks)
+        self._history.append(dict(self.db.frames[t_ns]))
         self.zupt_active = self._zupt(t_prev, t_ns)
         m = self.config.window_size
         full = len(sm.clones) > m

@@ -6,7 +6,8 @@ Static initialisation (as soon as a still window exists — no jolt required, so
   each gyroscope axis is below a threshold;
 * gravity alignment: at rest ``a_m = -R_GIᵀ g + b_a``; with ``b_a = 0`` the mean specific force gives the
   body's up direction, hence roll and pitch; yaw is set to 0 (unobservable);
-* gyroscope bias: the mean gyroscope reading; accelerometer bias 0; velocity 0; position 0.
+* gyroscope bias: the mean gyroscope reading; accelerometer bias along gravity from the magnitude of the
+  mean specific force (the horizontal part is indistinguishable from tilt and set to 0); velocity 0; position 0.
 
 Stillness after start is handled by the estimator's zero-velocity update, gated by
 :func:`imu_still_statistic` and the image disparity.
@@ -45,8 +46,13 @@ def gravity_aligned_rotation(accel_mean: Array) -> Array:
 
 
 def static_initialize(gyro: Array, accel: Array, max_accel_std: float, max_gyro_std: float,
-                      gravity_tolerance: float = 0.5) -> StaticInit | None:
-    """Static initialisation from a window of readings, or None when the window is not still."""
+                      gravity_tolerance: float = 0.5, bias_along_gravity: bool = True) -> StaticInit | None:
+    """Static initialisation from a window of readings, or None when the window is not still.
+
+    With ``bias_along_gravity`` the difference between the measured and the nominal gravity magnitude is
+    attributed to the accelerometer bias along the vertical (the horizontal bias components cannot be told
+    apart from tilt and stay 0), so that the zero-motion model holds exactly at the start.
+    """
     if gyro.shape[0] < 10:
         return None
     a_std = float(np.max(np.std(accel, axis=0)))
@@ -54,7 +60,9 @@ def static_initialize(gyro: Array, accel: Array, max_accel_std: float, max_gyro_
     a_mean = accel.mean(axis=0)
     if a_std > max_accel_std or w_std > max_gyro_std or abs(np.linalg.norm(a_mean) - GRAVITY) > gravity_tolerance:
         return None
-    return StaticInit(gravity_aligned_rotation(a_mean), gyro.mean(axis=0), np.zeros(3), a_std, w_std)
+    n = np.linalg.norm(a_mean)
+    ba = a_mean * (1.0 - GRAVITY / n) if bias_along_gravity else np.zeros(3)
+    return StaticInit(gravity_aligned_rotation(a_mean), gyro.mean(axis=0), ba, a_std, w_std)
 
 
 def imu_still_statistic(gyro: Array, accel: Array, R_GI: Array, bg: Array, ba: Array, noise: ImuNoise,

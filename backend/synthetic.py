@@ -232,3 +232,49 @@ def nees(R_est: Array, p_est: Array, R_true: Array, p_true: Array, cov_pose: Arr
     n_p = np.einsum("ni,ni->n", ep, np.linalg.solve(Pp, ep[..., None])[..., 0])
     n_t = np.einsum("ni,ni->n", et, np.linalg.solve(Pt, et[..., None])[..., 0])
     return n_p, n_t
+
+
+@dataclass
+class RunResult:
+    frame_idx: NDArray[np.int64]   # frames with an estimate
+    R: Array
+    p: Array
+    cov_pose: Array
+    ms_per_frame: Array
+    ate_m: float
+    ate_deg: float
+    nees_p: Array
+    nees_th: Array
+
+
+def run_synthetic(seq: SyntheticSequence, calib: Calibration, config=None) -> RunResult:
+    """Feed a :class:`SyntheticSequence` through :class:`backend.estimator.Estimator`; errors against truth."""
+    import time
+
+    from backend.estimator import Estimator, EstimatorConfig
+    from vio.geometry import quat_to_rot
+
+    est = Estimator(calib, config or EstimatorConfig())
+    imu = seq.imu
+    j, n_imu = 0, len(imu)
+    ks, Rs, ps, covs, tt = [], [], [], [], []
+    for k, fr in enumerate(seq.frames):
+        while j < n_imu and imu.t_ns[j] <= fr.t_ns:
+            est.feed_imu(imu[j])
+            j += 1
+        t0 = time.perf_counter()
+        e = est.feed_tracks(fr)
+        dt = time.perf_counter() - t0
+        if e is not None:
+            ks.append(k)
+            Rs.append(quat_to_rot(e.quat_xyzw))
+            ps.append(e.p_IinG)
+            covs.append(e.cov_pose)
+            tt.append(dt)
+    ks = np.asarray(ks, dtype=np.int64)
+    R, p, cov = np.stack(Rs), np.stack(ps), np.stack(covs)
+    Rt, pt = seq.truth_R[ks], seq.truth_p[ks]
+    a_m, a_d = ate(p, pt, R, Rt)
+    Rg, pg = gauge_align(Rt, pt, R[0], p[0], Rt[0], pt[0])
+    n_p, n_t = nees(R, p, Rg, pg, cov)
+    return RunResult(ks, R, p, cov, np.asarray(tt) * 1e3, a_m, a_d, n_p, n_t)

@@ -1,0 +1,131 @@
+"""IMU propagation: Φ against numerical Jacobians, FEJ closed forms, noise growth of the analytic model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from backend.propagation import ImuBuffer, integrate_mean, propagate
+from backend.state import ImuState, StateManager
+from vio.geometry import numerical_jacobian, so3_exp, so3_log
+from vio.imu import G_VEC, ImuNoise
+
+
+def _state(rng: np.random.Generator) -> ImuState:
+    return ImuState(0, so3_exp(rng.normal(0, 1, 3)), rng.normal(0, 1, 3), rng.normal(0, 1, 3),
+                    rng.normal(0, 0.01, 3), rng.normal(0, 0.1, 3))
+
+
+def _plus(x: ImuState, d: np.ndarray) -> ImuState:
+    y = x.copy()
+    y.apply(d)
+    y.set_fej()
+    return y
+
+
+def _minus(a: ImuState, b: ImuState) -> np.ndarray:
+    return np.concatenate([so3_log(b.R.T @ a.R), a.p - b.p, a.v - b.v, a.bg - b.bg, a.ba - b.ba])
+
+
+def _run(x: ImuState, dt, w, a) -> ImuState:
+    r = propagate(x, dt, w, a, ImuNoise())
+    return ImuState(0, r.R, r.p, r.v, x.bg, x.ba)
+
+
+@pytest.mark.parametrize("use_fej", [True, False])
+def test_transition_matches_numerical(rng, use_fej):
+    x = _state(rng)
+    n = 10
+    dt = np.full(n, 0.005)
+    w = rng.normal(0, 1.0, (n, 3))
+    a = rng.normal(0, 3.0, (n, 3)) - G_VEC
+    Phi = propagate(x, dt, w, a, ImuNoise(), use_fej=use_fej).Phi
+    x1 = _run(x, dt, w, a)
+    num = numerical_jacobian(lambda d: _minus(_run(_plus(x, d), dt, w, a), x1), np.zeros(15), eps=1e-6)
+    np.testing.assert_allclose(Phi, num, atol=1e-6)
+
+
+def test_fej_uses_first_estimates(rng):
+    """With first estimates that differ from the current ones, Φ keeps the null space (position, yaw)."""
+    x = _state(rng)
+    x.R_fej = x.R @ so3_exp(rng.normal(0, 0.05, 3))
+    x.p_fej = x.p + rng.normal(0, 0.1, 3)
+    x.v_fej = x.v + rng.normal(0, 0.1, 3)
+    n = 8
+    dt = np.full(n, 0.005)
+    w = rng.normal(0, 1.0, (n, 3))
+    a = rng.normal(0, 3.0, (n, 3)) - G_VEC
+    r = propagate(x, dt, w, a, ImuNoise(), use_fej=True)
+    g = G_VEC / np.linalg.norm(G_VEC)
+
+    def null(R, p, v):
+        from vio.geometry import hat
+        N = np.zeros((15, 4))
+        N[3:6, 0:3] = np.eye(3)
+        N[0:3, 3] = R.T @ g
+        N[3:6, 3] = -hat(p) @ g
+        N[6:9, 3] = -hat(v) @ g
+        return N
+
+    N0 = null(x.R_fej, x.p_fej, x.v_fej)
+    N1 = null(r.R, r.p, r.v)
+    np.testing.assert_allclose(r.Phi @ N0, N1, atol=1e-9)
+
+
+def test_integration_accuracy_constant_rates():
+    """Constant body rate and specific force (closed-form motion): the mean integrator is accurate."""
+    R0 = np.eye(3)
+    w = np.array([0.0, 0.0, 0.5])
+    f_I = -G_VEC  # hover: no acceleration in G if R stays... with rotation about z the gravity part stays
+    n = 200
+    dt = np.full(n, 0.005)
+    R, p, v = integrate_mean(R0, np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3), dt,
+                             np.tile(w, (n, 1)), np.tile(f_I, (n, 1)))
+    np.testing.assert_allclose(R, so3_exp(w * 1.0), atol=1e-12)
+    np.testing.assert_allclose(v, 0, atol=1e-12)
+    np.testing.assert_allclose(p, 0, atol=1e-12)
+
+
+def test_static_covariance_growth_matches_analytic_model():
+    """At rest, yaw and vertical velocity/position errors grow as the continuous model predicts."""
+    noise = ImuNoise()
+    P0 = np.zeros((15, 15))
+    s_bg, s_ba = 1e-3, 2e-2
+    P0[9:12, 9:12] = np.eye(3) * s_bg ** 2
+    P0[12:15, 12:15] = np.eye(3) * s_ba ** 2
+    imu = ImuState(0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
+    sm = StateManager(imu, P0)
+    buf = ImuBuffer()
+    f = noise.rate_hz
+    T = 10.0
+    for k in range(int(T * f) + 1):
+        buf.append(int(k * 1e9 / f), np.zeros(3), -G_VEC)
+    t_prev = 0
+    for k in range(1, int(T * 20) + 1):
+        t = int(k * 0.05e9)
+        dt, w, a = buf.interval(t_prev, t)
+        r = propagate(sm.imu, dt, w, a, noise)
+        sm.propagate(r.Phi, r.Q)
+        sm.imu.R, sm.imu.p, sm.imu.v, sm.imu.t_ns = r.R, r.p, r.v, t
+        sm.imu.set_fej()
+        t_prev = t
+    P = sm.P
+    yaw = s_bg ** 2 * T ** 2 + noise.gyro_noise ** 2 * T + noise.gyro_walk ** 2 * T ** 3 / 3
+    vz = s_ba ** 2 * T ** 2 + noise.accel_noise ** 2 * T + noise.accel_walk ** 2 * T ** 3 / 3
+    pz = s_ba ** 2 * T ** 4 / 4 + noise.accel_noise ** 2 * T ** 3 / 3 + noise.accel_walk ** 2 * T ** 5 / 20
+    assert P[2, 2] == pytest.approx(yaw, rel=0.01)
+    assert P[8, 8] == pytest.approx(vz, rel=0.01)
+    assert P[5, 5] == pytest.approx(pz, rel=0.01)
+    np.linalg.cholesky(P)
+    np.testing.assert_allclose(sm.imu.p, 0, atol=1e-9)
+
+
+def test_buffer_interpolates_at_interval_ends():
+    buf = ImuBuffer(capacity=4)
+    for k in range(10):
+        buf.append(k * 10, np.full(3, float(k)), np.full(3, 2.0 * k))
+    dt, w, a = buf.interval(15, 42)
+    np.testing.assert_allclose(dt.sum(), 27e-9)
+    # mean readings: trapezoid over [15,20],[20,30],[30,40],[40,42]
+    np.testing.assert_allclose(w[:, 0], [1.75, 2.5, 3.5, 4.1])
+    np.testing.assert_allclose(a[:, 0], 2 * w[:, 0])
