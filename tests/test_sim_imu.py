@@ -127,3 +127,18 @@ def test_determinism_and_bad_model() -> None:
         ImuErrorModel.preset("nonsense", np.random.default_rng(0))
     with pytest.raises(ConfigError):
         ImuErrorModel(T_a=np.eye(2))
+
+
+def test_recorded_trajectory_dead_reckoning() -> None:
+    """The same self-check on a spline fitted to real motion-capture ground truth (EuRoC V1_02)."""
+    from conftest import shared_path
+
+    from vio.sim.trajectories import recorded_trajectory
+
+    s = recorded_trajectory(shared_path("groundtruth", "euroc_mav", "V1_02_medium.txt"), 10.0, 10.0)
+    t = s.sample_times(200.0)
+    k = s.kinematics(t)
+    imu, _ = synthesize_imu(k["omega_I"], k["a_G"], k["R_GI"], t, EUROC_ADIS16448.scaled(0.0),
+                            ImuErrorModel.ideal(), np.random.default_rng(0))
+    _, P = rk4_integrate(imu.t_ns, imu.gyro, imu.accel, rot_to_quat(k["R_GI"][0]), k["p"][0], k["v"][0])
+    assert np.linalg.norm(P - k["p"], axis=1).max() < 0.01

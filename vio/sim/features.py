@@ -92,22 +92,8 @@ def simulate_tracks(scene, calibration, t_cam_ns: NDArray[np.int64], poses: tupl
     return out, truth
 
 
-def write_tracks_csv(path: str | Path, frames: list[FrameTracks]) -> None:
-    """Write tracks in the external format (``#timestamp [ns],cam_id,feature_id,u,v``)."""
-    try:
-        from vio.io.tracks import write_tracks  # the front end's writer, when present
-    except ImportError:
-        write_tracks = None
-    if write_tracks is not None:
-        try:
-            write_tracks(path, frames)
-            return
-        except TypeError:  # pragma: no cover - a different signature: fall back to the plain writer
-            pass
-    rows = [TRACKS_HEADER]
-    for f in frames:
-        for c in sorted(f.cameras):
-            ct = f.cameras[c]
-            for i in range(len(ct)):
-                rows.append(f"{f.t_ns},{c},{int(ct.ids[i])},{ct.uv[i, 0]:.4f},{ct.uv[i, 1]:.4f}")
-    Path(path).write_text("\n".join(rows) + "\n")
+def write_tracks_csv(path: str | Path, frames: list[FrameTracks]) -> int:
+    """Write tracks in the external format (``#timestamp [ns],cam_id,feature_id,u,v``, :mod:`vio.io.tracks`)."""
+    from vio.io.tracks import write_tracks
+
+    return write_tracks(path, frames)
