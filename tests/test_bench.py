@@ -150,3 +150,28 @@ def test_cli_bench_two_process_local_cluster(tmp_path, rng, capsys):
     pids = {r["pid"] for r in recs}
     assert os.getpid() not in pids and len(pids) == 2  # ran in both worker processes
     assert main(["bench", str(path), "--out", str(tmp_path / "bench"), "--collect"]) == 0
+
+
+def test_run_kind_calls_pipeline_with_matrix_entries(tmp_path, monkeypatch):
+    import types
+
+    calls = []
+
+    def fake_run_and_evaluate(sequence, config, seed, out_dir, reference=None, align="se3"):
+        calls.append((sequence, config, seed, out_dir, reference, align))
+        return {"ate_trans_rmse_m": 0.1 * seed, "frames": 10}
+
+    monkeypatch.setitem(sys.modules, "vio.pipeline", types.SimpleNamespace(run_and_evaluate=fake_run_and_evaluate))
+    p = tmp_path / "m.yaml"
+    p.write_text(yaml.safe_dump({"kind": "run", "options": {"align": "posyaw"},
+                                 "sequences": {"V1": {"path": "data/{sequence}", "reference": "gt/{sequence}.txt"}},
+                                 "configs": {"fast": {"path": "cfg/fast.yaml"}, "default": {}}, "seeds": 2}))
+    s = run_bench(p, tmp_path / "o", workers=2, processes=False)
+    assert s.failed == 0 and len(calls) == 4
+    by = {(c[1], c[2]): c for c in calls}
+    seq, cfg, seed, out_dir, ref, align = by[(tmp_path / "cfg" / "fast.yaml", 1)]
+    assert seq == tmp_path / "data" / "V1" and ref == tmp_path / "gt" / "V1.txt" and align == "posyaw"
+    assert out_dir == (tmp_path / "o").resolve() / "runs" / "V1__fast__s1"
+    assert by[(None, 0)][0] == tmp_path / "data" / "V1"
+    rec = json.loads((tmp_path / "o" / "tasks" / "V1__fast__s1.json").read_text())
+    assert rec["result"]["ate_trans_rmse_m"] == pytest.approx(0.1)

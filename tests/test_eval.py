@@ -374,3 +374,18 @@ def test_cli_errors(tmp_path):
     bad.write_text("0.0 1 2 3 0 0 0 1\n0.1 1 2 x 0 0 0 1\n")
     with pytest.raises(InputError, match="line 2"):
         evaluate(bad, bad)
+
+
+def test_cli_interpolate_flag(tmp_path):
+    from vio.cli import main
+
+    write_tum(straight_line(), tmp_path / "gt.txt")
+    est = straight_line(n=50)
+    est = Trajectory(est.t_ns + 30_000_000, est.positions_xyz + [0.03, 0, 0], est.quat_xyzw)  # 30 ms later
+    write_tum(est, tmp_path / "est.txt")
+    args = ["eval", str(tmp_path / "est.txt"), str(tmp_path / "gt.txt"), "--align", "none", "--max-dt", "0.05"]
+    assert main(args + ["--interpolate", "--json", str(tmp_path / "i.json")]) == 0
+    assert main(args + ["--json", str(tmp_path / "n.json")]) == 0
+    di, dn = (json.loads((tmp_path / f).read_text()) for f in ("i.json", "n.json"))
+    assert di["association"]["method"] == "interpolate:linear" and dn["association"]["method"] == "nearest"
+    assert di["ate_trans_rmse_m"] < 1e-9 < 0.02 < dn["ate_trans_rmse_m"]

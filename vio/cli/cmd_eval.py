@@ -37,8 +37,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="align on the first N associated poses (default: all)")
     p.add_argument("--max-dt", type=float, default=0.01, metavar="S",
                    help="association tolerance in seconds (default 0.01)")
-    p.add_argument("--interpolate", nargs="?", const="linear", default=None, metavar="METHOD",
-                   help="interpolate the reference at the estimate times (default method: linear)")
+    p.add_argument("--interpolate", action="store_true",
+                   help="interpolate the reference at the estimate times instead of taking the nearest pose")
+    p.add_argument("--interp-method", default="linear", metavar="METHOD",
+                   help="interpolation method of vio.motion.interpolation (default linear)")
     p.add_argument("--rpe-distances", type=_floats, default=None, metavar="M,M,...",
                    help="RPE segment lengths in metres (default: 10,20,30,40,50 %% of the path)")
     p.add_argument("--rpe-fractions", type=_floats, default=[0.1, 0.2, 0.3, 0.4, 0.5], metavar="F,F,...",
@@ -72,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
             raise InputError(f"expected EST REF (two paths), got {len(args.paths)}")
         ests, ref = [args.paths[0]], args.paths[1]
     kw = dict(align=args.align, align_frames=args.align_frames, max_dt_s=args.max_dt,
-              association="nearest" if args.interpolate is None else f"interpolate:{args.interpolate}",
+              association=f"interpolate:{args.interp_method}" if args.interpolate else "nearest",
               rpe_distances_m=args.rpe_distances, rpe_fractions=args.rpe_fractions, rpe_time_deltas_s=args.rpe_times,
               rpe_frame_deltas=args.rpe_frames, rpe_all_pairs=args.all_pairs, duplicates=args.duplicates)
     results = []
