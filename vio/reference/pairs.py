@@ -20,7 +20,7 @@ class PairOptions:
     loop_keyframes: int = 30         #: at most this many keyframes matched exhaustively (0: no loops)
     loop_min_gap: int = 0            #: keyframe pairs closer than this (in frames) are skipped; 0: overlap
     stereo: bool = True              #: match the cameras of one frame with each other
-    all_cameras_temporal: bool = True  #: sequential pairs for every camera (else only the first)
+    all_cameras_temporal: bool = False  #: sequential pairs for every camera (default: only the first)
 
 
 def sequential_offsets(n: int, overlap: int, quadratic: bool) -> list[int]:
