@@ -8,7 +8,9 @@ A model maps a point ``P_C = [X, Y, Z]`` in the camera frame (z forward, x right
   (EuRoC ``radial-tangential``, Kalibr ``radtan``, OpenCV's model with k3 = 0);
 * :class:`PinholeEquidistant` — pinhole with Kannala-Brandt equidistant distortion ``[k1..k4]``
   (Kalibr ``equidistant``, TUM-VI, OpenCV fisheye);
-* :class:`Pinhole` — no distortion.
+* :class:`Pinhole` — no distortion;
+* :class:`DoubleSphere` — the double sphere model (Usenko et al. 2018) ``[ξ, α]`` for wide-angle and fisheye
+  lenses (Kalibr / Basalt ``ds``); it projects points with ``Z <= 0`` too, within its valid region.
 
 Jacobians are analytic and tested against numerical ones.
 """
@@ -227,6 +229,121 @@ class PinholeEquidistant(CameraModel):
         J = s[..., None, None] * np.eye(2) + ds_dr[..., None, None] * outer
         return np.where(small[..., None, None], np.eye(2), J)
 
+    def undistort(self, xy_d: ArrayLike, iterations: int = 20) -> Array:
+        """Closed-form direction + scalar Newton on ``θ`` (robust for wide angles); NaN beyond 90°."""
+        xy_d = np.asarray(xy_d, dtype=float)
+        k1, k2, k3, k4 = self.distortion
+        thd = np.linalg.norm(xy_d, axis=-1)
+        th = np.minimum(thd, 1.5)
+        for _ in range(iterations):
+            t2 = th * th
+            f = th * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) - thd
+            df = 1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+            step = f / df
+            th = th - step
+            if np.max(np.abs(step), initial=0.0) < 1e-14:
+                break
+        small = thd < 1e-12
+        with np.errstate(invalid="ignore", divide="ignore"):
+            scale = np.where(small, 1.0, np.tan(th) / np.where(small, 1.0, thd))
+        scale = np.where((th >= 0) & (th < np.pi / 2), scale, np.nan)
+        return xy_d * scale[..., None]
+
+
+@dataclass
+class DoubleSphere(CameraModel):
+    """Double sphere model, ``distortion = [ξ, α]``: with ``d1 = |P|``, ``d2 = |(X, Y, ξ d1 + Z)|``,
+    ``uv = K [X, Y] / (α d2 + (1 - α)(ξ d1 + Z))``. Valid for ``Z > -w2 d1`` (see :meth:`valid`).
+
+    ``distort`` / ``undistort`` act on ``xy = X/Z`` (front hemisphere); :meth:`project`,
+    :meth:`project_jacobian` and :meth:`unproject` work on 3D points and bearings directly (closed form)."""
+
+    model_name: str = "ds"
+    distortion_name: str = "double-sphere"
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if self.distortion.size != 2:
+            raise InputError(f"double sphere needs 2 parameters [xi, alpha], got {self.distortion.size}",
+                             field="distortion_coefficients")
+        if not 0.0 <= self.distortion[1] <= 1.0:
+            raise InputError(f"double sphere alpha must be in [0, 1], got {self.distortion[1]}",
+                             field="distortion_coefficients")
+
+    def _denominator(self, P: Array) -> tuple[Array, Array, Array, Array]:
+        xi, a = self.distortion
+        x, y, z = P[..., 0], P[..., 1], P[..., 2]
+        d1 = np.sqrt(x * x + y * y + z * z)
+        e = xi * d1 + z
+        d2 = np.sqrt(x * x + y * y + e * e)
+        return a * d2 + (1.0 - a) * e, d1, d2, e
+
+    def _jac3(self, P: Array) -> Array:
+        """``∂(P_xy / D)/∂P`` (..., 2, 3)."""
+        xi, a = self.distortion
+        D, d1, d2, e = self._denominator(P)
+        dd1 = P / d1[..., None]
+        de = xi * dd1
+        de[..., 2] += 1.0
+        xy0 = P.copy()
+        xy0[..., 2] = 0.0
+        dd2 = (xy0 + e[..., None] * de) / d2[..., None]
+        dD = a * dd2 + (1.0 - a) * de
+        J = np.zeros(P.shape[:-1] + (2, 3))
+        J[..., 0, 0] = 1.0 / D
+        J[..., 1, 1] = 1.0 / D
+        return J - (P[..., :2] / (D * D)[..., None])[..., :, None] * dD[..., None, :]
+
+    def distort(self, xy: ArrayLike) -> Array:
+        xy = np.asarray(xy, dtype=float)
+        P = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+        return xy / self._denominator(P)[0][..., None]
+
+    def distort_jacobian(self, xy: ArrayLike) -> Array:
+        xy = np.asarray(xy, dtype=float)
+        P = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+        return self._jac3(P)[..., :2]
+
+    def undistort(self, xy_d: ArrayLike, iterations: int = 20) -> Array:
+        b = self._unproject_m(np.asarray(xy_d, dtype=float))
+        return b[..., :2] / b[..., 2:3]
+
+    def valid(self, P_C: ArrayLike) -> NDArray[np.bool_]:
+        """Points inside the model's valid projection region."""
+        P = np.asarray(P_C, dtype=float)
+        xi, a = self.distortion
+        w1 = a / (1.0 - a) if a <= 0.5 else (1.0 - a) / a
+        w2 = (w1 + xi) / np.sqrt(2.0 * w1 * xi + xi * xi + 1.0)
+        return P[..., 2] > -w2 * np.linalg.norm(P, axis=-1)
+
+    def project(self, P_C: ArrayLike) -> Array:
+        P = np.asarray(P_C, dtype=float)
+        fx, fy, cx, cy = self.intrinsics
+        m = P[..., :2] / self._denominator(P)[0][..., None]
+        return np.stack([fx * m[..., 0] + cx, fy * m[..., 1] + cy], axis=-1)
+
+    def project_jacobian(self, P_C: ArrayLike) -> Array:
+        P = np.asarray(P_C, dtype=float)
+        fx, fy = self.intrinsics[:2]
+        return np.array([[fx, 0.0], [0.0, fy]]) @ self._jac3(P)
+
+    def _unproject_m(self, m: Array) -> Array:
+        xi, a = self.distortion
+        mx, my = m[..., 0], m[..., 1]
+        r2 = mx * mx + my * my
+        with np.errstate(invalid="ignore"):
+            mz = (1.0 - a * a * r2) / (a * np.sqrt(1.0 - (2.0 * a - 1.0) * r2) + 1.0 - a)
+            k = (mz * xi + np.sqrt(mz * mz + (1.0 - xi * xi) * r2)) / (mz * mz + r2)
+        b = np.stack([k * mx, k * my, k * mz - xi], axis=-1)
+        return b / np.linalg.norm(b, axis=-1, keepdims=True)
+
+    def unproject(self, uv: ArrayLike) -> Array:
+        """Pixels -> unit bearings (NaN outside the valid image region when ``α > 0.5``)."""
+        uv = np.asarray(uv, dtype=float)
+        fx, fy, cx, cy = self.intrinsics
+        m = np.stack([(uv[..., 0] - cx) / fx, (uv[..., 1] - cy) / fy], axis=-1)
+        return self._unproject_m(m)
+
 
 _DISTORTIONS = {
     "radial-tangential": PinholeRadtan,
@@ -242,9 +359,26 @@ _DISTORTIONS = {
 def make_camera(camera_model: str, intrinsics: ArrayLike, width: int, height: int,
                 distortion_model: str = "none", distortion: ArrayLike = (), source: str | None = None
                 ) -> CameraModel:
-    """Build a camera from calibration-file names (EuRoC ``sensor.yaml``, Kalibr ``camchain.yaml``)."""
+    """Build a camera from calibration-file names (EuRoC ``sensor.yaml``, Kalibr ``camchain.yaml``).
+
+    Double sphere (``ds``): Kalibr's 6 intrinsics ``[ξ, α, fu, fv, cu, cv]``, or 4 intrinsics with
+    ``distortion = [ξ, α]`` (what :mod:`vio.io.asl_writer` writes)."""
+    if str(camera_model).lower() in ("ds", "double-sphere", "double_sphere"):
+        intr = np.asarray(intrinsics, dtype=float).reshape(-1)
+        dist = np.asarray(distortion, dtype=float).reshape(-1)
+        kalibr = intr.size == 6
+        if kalibr:
+            intr, dist = intr[2:], intr[:2]
+        elif intr.size != 4:
+            raise InputError(f"double sphere intrinsics need [xi, alpha, fu, fv, cu, cv] (6) or [fu, fv, cu, cv] "
+                             f"(4) with distortion [xi, alpha], got {intr.size}", file=source, field="intrinsics")
+        try:
+            return DoubleSphere(intr, int(width), int(height), dist)
+        except InputError as e:
+            raise InputError(e.reason, file=source, field="intrinsics" if kalibr
+                             else "distortion_coefficients") from None
     if str(camera_model).lower() != "pinhole":
-        raise InputError(f"unknown camera model '{camera_model}' (supported: pinhole)", file=source,
+        raise InputError(f"unknown camera model '{camera_model}' (supported: pinhole, ds)", file=source,
                          field="camera_model")
     key = str(distortion_model).lower()
     if key not in _DISTORTIONS:
