@@ -167,3 +167,14 @@ def test_writer_roundtrip_equidistant(tmp_path):
     c = read_euroc_calibration(tmp_path / "s")
     assert isinstance(c.cameras[0], PinholeEquidistant) and np.array_equal(c.cameras[0].distortion, cam.distortion)
     assert np.array_equal(c.T_IC[0], T) and c.imu == noise and c.camera_rate_hz == 30.0
+
+
+def test_kalibr_double_sphere(tmp_path):
+    from vio.camera import DoubleSphere
+
+    p = tmp_path / "camchain.yaml"
+    p.write_text("cam0:\n  camera_model: ds\n  intrinsics: [-0.17, 0.59, 158.3, 158.2, 255.0, 256.9]\n"
+                 "  distortion_model: none\n  distortion_coeffs: []\n  resolution: [512, 512]\n"
+                 "  T_cam_imu: [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n")
+    c = read_calibration(p)
+    assert isinstance(c.cameras[0], DoubleSphere) and np.allclose(c.cameras[0].distortion, [-0.17, 0.59])
