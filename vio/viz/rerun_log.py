@@ -19,6 +19,9 @@ Entity layout (see :data:`ENTITY_PATHS`):
 * ``plots/...`` — time series: velocity, gyro/accel biases, position sigma, NEES (when truth is known),
   tracks per frame (total and per status) and per-stage timing in milliseconds.
 
+Sizes of lines and markers are given in UI points (negative radii in rerun), so they look the same in a
+desk-sized simulation and a building-sized recording.
+
 Logging is cheap when off (``enabled=False`` makes every method return at once and rerun is never imported)
 and rate-limited when on: images (and the features drawn on them) every ``image_every`` frames, JPEG-encoded
 unless ``jpeg_quality=None``.
@@ -224,7 +227,7 @@ class RunLogger:
         infos = [rr.AnnotationInfo(id=cid, label=name, color=col) for name, (cid, col) in STATUS_COLORS.items()]
         infos.append(rr.AnnotationInfo(id=UNKNOWN_STATUS[0], label="unknown", color=UNKNOWN_STATUS[1]))
         self._log("/", rr.AnnotationContext(infos), static=True)
-        self._log(ENTITY_PATHS["body"], rr.TransformAxes3D(0.3), static=True)
+        self._log(ENTITY_PATHS["body"], rr.TransformAxes3D(0.15), static=True)
 
     def _setup_camera(self, cam_id: int) -> None:
         if cam_id in self._cams_set_up:
@@ -395,14 +398,14 @@ class RunLogger:
                 half, quat = ellipsoid_from_covariance(P)
                 self._log(ENTITY_PATHS["covariance"],
                           rr.Ellipsoids3D(centers=[p], half_sizes=[half], quaternions=[rr.Quaternion(xyzw=quat)],
-                                          colors=[(*ESTIMATE_COLOR, 140)], line_radii=[0.003]))
+                                          colors=[(*ESTIMATE_COLOR, 140)], line_radii=[-1.0]))
                 self._series("sigma_pos", ENTITY_PATHS["sigma_pos"], np.sqrt(np.clip(np.diag(P), 0.0, None)))
 
     def _append_trajectory(self, p: NDArray[np.float64]) -> None:
         rr = self._rr
         self._traj_pts.append(p)
         path = f"{ENTITY_PATHS['estimate']}/seg_{self._traj_seg:04d}"
-        self._log(path, rr.LineStrips3D([np.array(self._traj_pts)], colors=[ESTIMATE_COLOR], radii=[0.008]))
+        self._log(path, rr.LineStrips3D([np.array(self._traj_pts)], colors=[ESTIMATE_COLOR], radii=[-2.0]))
         if len(self._traj_pts) >= SEGMENT_POINTS:
             # start the next segment at the last point so the strips join up
             self._traj_seg += 1
@@ -418,7 +421,7 @@ class RunLogger:
         pts = np.asarray(points_G, dtype=float).reshape(-1, 3)
         ids = np.asarray(ids, dtype=np.int64).reshape(-1)
         self._log(ENTITY_PATHS["landmarks"],
-                  self._rr.Points3D(pts, colors=[STATUS_COLORS["slam"][1]], radii=[0.03],
+                  self._rr.Points3D(pts, colors=[STATUS_COLORS["slam"][1]], radii=[-3.0],
                                     labels=None if len(ids) > 50 else [str(i) for i in ids]))
 
     def log_reference(self, traj: Trajectory, name: str = "groundtruth", color: tuple[int, int, int] = (80, 200, 80)
@@ -429,10 +432,10 @@ class RunLogger:
         rr = self._rr
         base = f"{ENTITY_PATHS['reference']}/{name}"
         pos = np.asarray(traj.positions_xyz, dtype=float)
-        self._log(base, rr.LineStrips3D([pos], colors=[color], radii=[0.006]), static=True)
+        self._log(base, rr.LineStrips3D([pos], colors=[color], radii=[-1.5]), static=True)
         self._rec.send_columns(f"{base}/pose", indexes=[self._time_column(traj.t_ns)],
                                columns=rr.Points3D.columns(positions=pos))
-        self._log(f"{base}/pose", rr.Points3D.from_fields(colors=[color], radii=[0.04]), static=True)
+        self._log(f"{base}/pose", rr.Points3D.from_fields(colors=[color], radii=[-6.0]), static=True)
 
     def log_point_cloud(self, points: ArrayLike, colors: ArrayLike | None = None) -> None:
         """The reference point cloud (static), optionally with per-point RGB colours (0..255 or 0..1)."""
@@ -445,7 +448,7 @@ class RunLogger:
             if c.dtype.kind == "f" and c.size and c.max() <= 1.0:
                 c = np.round(255 * c)
             cols = c.astype(np.uint8).reshape(len(pts), -1)
-        self._log(ENTITY_PATHS["points"], self._rr.Points3D(pts, colors=cols, radii=[0.01]), static=True)
+        self._log(ENTITY_PATHS["points"], self._rr.Points3D(pts, colors=cols, radii=[-1.5]), static=True)
 
     def log_truth_at(self, t_ns: int, nees_pos: float | None = None, nees_rot: float | None = None) -> None:
         """NEES of position and rotation against the truth at ``t_ns`` (3-DoF each)."""
