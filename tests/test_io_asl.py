@@ -162,3 +162,11 @@ def test_tumvi_style_16bit_png_and_dso_camchain(tmp_path):
     for i, f in enumerate(seq.frames()):
         img = f.image(0)
         assert img.dtype == np.uint8 and np.array_equal(img, synth_image(i, 0))
+
+
+def test_frames_are_picklable(tmp_path):
+    import pickle
+
+    seq = open_sequence(make_asl(tmp_path / "s", n_frames=2))
+    f = pickle.loads(pickle.dumps(next(seq.frames())))
+    assert np.array_equal(f.image(1), synth_image(0, 1))

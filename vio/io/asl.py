@@ -13,6 +13,7 @@ Layout read::
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import warnings
@@ -27,6 +28,7 @@ from vio.errors import InputError
 from vio.io.sequence import (
     CorruptImageError,
     Sequence,
+    SkipReport,
     check_imu,
     file_image_check,
     match_stereo,
@@ -148,6 +150,23 @@ def read_camera_csv(path: str | Path) -> tuple[NDArray[np.int64], list[str], lis
     return ta, names, lines
 
 
+def load_checked_image(path: str, cam_id: int, t_ns: int, size: tuple[int, int],
+                       skipped: SkipReport | None = None) -> NDArray[np.uint8]:
+    """Decode one image and check its size (a picklable ``CameraFrame`` loader when wrapped in a partial).
+
+    A corrupt image is added to ``skipped`` and raises :class:`CorruptImageError`."""
+    try:
+        img = read_image_file(path)
+    except CorruptImageError as e:
+        if skipped is not None:
+            skipped.add(t_ns, cam_id, path, e.reason)
+        raise
+    if (img.shape[1], img.shape[0]) != tuple(size):
+        raise InputError(f"image is {img.shape[1]}x{img.shape[0]} but the calibration of cam{cam_id} says "
+                         f"{size[0]}x{size[1]}", file=path)
+    return img
+
+
 def find_mav0(path: str | Path) -> Path:
     p = Path(path)
     if not p.exists():
@@ -260,20 +279,7 @@ class AslSequence(Sequence):
 
     def _loader(self, k: int, path: str, t_ns: int):
         cam = self.calib.cameras[k]
-        skipped = self.skipped
-
-        def load() -> NDArray[np.uint8]:
-            try:
-                img = read_image_file(path)
-            except CorruptImageError as e:
-                skipped.add(t_ns, k, path, e.reason)
-                raise
-            if img.shape[1] != cam.width or img.shape[0] != cam.height:
-                raise InputError(f"image is {img.shape[1]}x{img.shape[0]} but the calibration of cam{k} says "
-                                 f"{cam.width}x{cam.height}", file=path)
-            return img
-
-        return load
+        return functools.partial(load_checked_image, path, k, t_ns, (cam.width, cam.height), self.skipped)
 
     def _frame(self, i: int) -> CameraFrame | None:
         t = int(self.frame_times_ns[i])
