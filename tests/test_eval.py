@@ -6,6 +6,8 @@ import json
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as hs
 
 from vio.errors import InputError
 from vio.eval import AlignmentError, align_posyaw, associate, evaluate, fit_alignment, umeyama
@@ -389,3 +391,16 @@ def test_cli_interpolate_flag(tmp_path):
     di, dn = (json.loads((tmp_path / f).read_text()) for f in ("i.json", "n.json"))
     assert di["association"]["method"] == "interpolate:linear" and dn["association"]["method"] == "nearest"
     assert di["ate_trans_rmse_m"] < 1e-9 < 0.02 < dn["ate_trans_rmse_m"]
+
+
+@settings(max_examples=40, deadline=None)
+@given(hs.integers(0, 2**32 - 1), hs.floats(0.05, 20.0), hs.integers(5, 60))
+def test_sim3_recovery_property(seed, scale, n):
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(n, 3)) * rng.uniform(0.1, 10, size=3)
+    R, t = random_rotation(rng), rng.normal(size=3) * 100
+    y = scale * x @ R.T + t
+    R_, t_, s_ = umeyama(x, y, with_scale=True)
+    assert s_ == pytest.approx(scale, rel=1e-9)
+    np.testing.assert_allclose(R_, R, atol=1e-9)
+    np.testing.assert_allclose(scale * x @ R_.T + t_, y, atol=1e-8 * (1 + np.abs(y).max()))
