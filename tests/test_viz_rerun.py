@@ -343,3 +343,38 @@ def test_run_dir_errors_name_file_and_line(tmp_path: Path) -> None:
         load_run(tmp_path / "run")
     with pytest.raises(InputError, match="not a run directory"):
         load_run(tmp_path / "nothing")
+
+
+def test_live_reference_aligned_to_first_estimate(tmp_path: Path) -> None:
+    """The reference's pose at the first estimate is moved onto it by yaw + translation."""
+    n = 10
+    t = T0 + np.arange(n) * DT
+    yaw = np.pi / 2
+    R = quat_to_rot(quat_from_rotvec([0, 0, yaw]))
+    p_g = np.c_[np.arange(n) * 0.1, np.zeros(n), np.zeros(n)]  # the truth in G
+    ref = Trajectory(t, p_g @ R.T + [5.0, 1.0, 0.0], np.tile(quat_from_rotvec([0, 0, yaw]), (n, 1)), name="gt")
+    path = tmp_path / "live.rrd"
+    with RunLogger(None, save=path) as lg:
+        lg.log_reference(ref)  # before any estimate: waits
+        lg.log_reference(ref, name="raw", align="none")
+        for i in range(2, 5):
+            est = Estimate(int(t[i]), np.array([0, 0, 0, 1.0]), p_g[i], np.zeros(3), np.zeros(3), np.zeros(3))
+            lg.log_frame(None, None, est)
+    d = read_rrd(path)
+    line = np.array(column(d["static:/world/reference/groundtruth"], "LineStrips3D:strips")[0][0])
+    np.testing.assert_allclose(line, p_g, atol=1e-6)
+    raw = np.array(column(d["static:/world/reference/raw"], "LineStrips3D:strips")[0][0])
+    np.testing.assert_allclose(raw, ref.positions_xyz, atol=1e-6)
+    assert "aligned to the first estimate" in column(d["/log"], "TextLog:text")[0][0]
+
+
+def test_reference_without_estimates_is_logged_on_close(tmp_path: Path) -> None:
+    path = tmp_path / "noest.rrd"
+    ref = Trajectory(T0 + np.arange(3) * DT, np.eye(3), np.tile([0, 0, 0, 1.0], (3, 1)))
+    with RunLogger(None, save=path) as lg:
+        lg.log_reference(ref)
+    d = read_rrd(path)
+    np.testing.assert_allclose(column(d["static:/world/reference/groundtruth"], "LineStrips3D:strips")[0][0],
+                               np.eye(3), atol=1e-7)
+    with pytest.raises(ConfigError):
+        RunLogger(None, save=tmp_path / "x.rrd").log_reference(ref, align="bogus")

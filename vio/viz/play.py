@@ -141,7 +141,8 @@ def play_run(run_dir: str | Path, *, reference: str | Path | Trajectory | None =
         logger = RunLogger(calib, save=save, connect=connect, serve=serve, image_every=image_every)
     try:
         if ref is not None:
-            logger.log_reference(ref, name="groundtruth" if reference is None else (ref.name or "reference"))
+            logger.log_reference(ref, name="groundtruth" if reference is None else (ref.name or "reference"),
+                                 align="none")
         if points is not None:
             logger.log_point_cloud(*_load_points(points))
         if data.summary:

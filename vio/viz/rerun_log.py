@@ -187,6 +187,8 @@ class RunLogger:
         self._series_buf: dict[str, tuple[list[int], list[int], list[NDArray[np.float64]]]] = {}
         self._t_now = 0
         self._frame_now = 0
+        self._first_estimate: Estimate | None = None
+        self._pending_refs: list[tuple[Trajectory, str, tuple[int, int, int]]] = []
         self._frame_counter = 0
         cam_ids = calib.cam_ids if calib is not None else [0, 1]
         blueprint = default_blueprint(cam_ids)
@@ -385,6 +387,11 @@ class RunLogger:
 
     def _log_estimate(self, est: Estimate) -> None:
         rr = self._rr
+        if self._first_estimate is None:
+            self._first_estimate = est
+            for traj, name, color in self._pending_refs:
+                self._send_reference(self._align_to_first_estimate(traj, name), name, color)
+            self._pending_refs.clear()
         p = np.asarray(est.p_IinG, dtype=float).reshape(3)
         q = np.asarray(est.quat_xyzw, dtype=float).reshape(4)
         self._log(ENTITY_PATHS["body"], rr.Transform3D(translation=p, quaternion=rr.Quaternion(xyzw=q)))
@@ -424,11 +431,27 @@ class RunLogger:
                   self._rr.Points3D(pts, colors=[STATUS_COLORS["slam"][1]], radii=[-3.0],
                                     labels=None if len(ids) > 50 else [str(i) for i in ids]))
 
-    def log_reference(self, traj: Trajectory, name: str = "groundtruth", color: tuple[int, int, int] = (80, 200, 80)
-                      ) -> None:
-        """A reference trajectory: the whole path (static) and its position over time (a moving marker)."""
+    def log_reference(self, traj: Trajectory, name: str = "groundtruth", color: tuple[int, int, int] = (80, 200, 80),
+                      *, align: str = "first_pose") -> None:
+        """A reference trajectory: the whole path (static) and its position over time (a moving marker).
+
+        ``align="first_pose"`` (default, for live runs, whose world frame G is not the reference's) expresses
+        the reference in G by the yaw + translation that puts its pose at the first estimate onto that
+        estimate; logged before any estimate, the reference waits for the first one. ``align="none"`` logs it
+        as given (``vio play`` aligns the estimate to the reference instead).
+        """
         if not self.enabled or len(traj) == 0:
             return
+        if align not in ("first_pose", "none"):
+            raise ConfigError(f"log_reference: align must be 'first_pose' or 'none', got '{align}'")
+        if align == "first_pose":
+            if self._first_estimate is None:
+                self._pending_refs.append((traj, name, color))
+                return
+            traj = self._align_to_first_estimate(traj, name)
+        self._send_reference(traj, name, color)
+
+    def _send_reference(self, traj: Trajectory, name: str, color: tuple[int, int, int]) -> None:
         rr = self._rr
         base = f"{ENTITY_PATHS['reference']}/{name}"
         pos = np.asarray(traj.positions_xyz, dtype=float)
@@ -436,6 +459,26 @@ class RunLogger:
         self._rec.send_columns(f"{base}/pose", indexes=[self._time_column(traj.t_ns)],
                                columns=rr.Points3D.columns(positions=pos))
         self._log(f"{base}/pose", rr.Points3D.from_fields(colors=[color], radii=[-6.0]), static=True)
+
+    def _align_to_first_estimate(self, traj: Trajectory, name: str) -> Trajectory:
+        from vio.geometry import make_transform, quat_to_rot
+        from vio.motion.interpolation import interpolate
+
+        est = self._first_estimate
+        if not (traj.t_ns[0] <= est.t_ns <= traj.t_ns[-1]) or len(traj) < 2:
+            log.warning("reference '%s' does not cover the first estimate: shown unaligned", name)
+            return traj
+        at = interpolate(traj, np.array([est.t_ns], dtype=np.int64))
+        R_ref = at.rotations[0]
+        R_est = quat_to_rot(np.asarray(est.quat_xyzw, dtype=float))
+        dyaw = np.arctan2(R_est[1, 0], R_est[0, 0]) - np.arctan2(R_ref[1, 0], R_ref[0, 0])
+        c, sn = np.cos(dyaw), np.sin(dyaw)
+        Rz = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
+        t = np.asarray(est.p_IinG, dtype=float) - Rz @ at.positions_xyz[0]
+        self._log("log", self._rr.TextLog(f"reference '{name}' aligned to the first estimate "
+                                          f"(yaw {np.degrees(dyaw):+.1f}°, translation {np.round(t, 3).tolist()} m)",
+                                          level="INFO"))
+        return traj.transformed(make_transform(Rz, t))
 
     def log_point_cloud(self, points: ArrayLike, colors: ArrayLike | None = None) -> None:
         """The reference point cloud (static), optionally with per-point RGB colours (0..255 or 0..1)."""
@@ -476,6 +519,9 @@ class RunLogger:
         if not self.enabled or self._rec is None:
             return
         try:
+            for traj, name, color in self._pending_refs:  # no estimate ever came: show as given
+                self._send_reference(traj, name, color)
+            self._pending_refs.clear()
             self._flush_series()
             self._rec.flush()
         finally:
