@@ -81,6 +81,30 @@ def main() -> None:
           "\nevo (ms): alignment, APE and RPE by 1 frame on evo's associated trajectories (association not timed);"
           "\nvio all metrics: plus RPE over 5 distance segments and 1 s, rotation ATE and yaw.")
 
+    scaling()
+
+
+def scaling() -> None:
+    """evaluate() on long synthetic trajectories with per-pose covariances (NEES included)."""
+    from vio.geometry import quat_from_rotvec, quat_multiply
+    from vio.trajectory import Trajectory
+
+    print("\n| poses | align | evaluate() incl. NEES and 7 RPE sets (s) | µs per pose | NEES pos |")
+    print("|---|---|---|---|---|")
+    rng = np.random.default_rng(0)
+    for n in (10_000, 100_000):
+        t = np.arange(n, dtype=np.int64) * 5_000_000
+        pos = np.cumsum(rng.normal(size=(n, 3)) * 0.1, axis=0)
+        q = quat_from_rotvec(np.cumsum(rng.normal(size=(n, 3)) * 0.05, axis=0))
+        A = rng.normal(size=(n, 6, 6)) * 0.02
+        P = A @ np.swapaxes(A, 1, 2) + 1e-6 * np.eye(6)
+        e = np.einsum("nij,nj->ni", np.linalg.cholesky(P), rng.normal(size=(n, 6)))
+        truth = Trajectory(t, pos, q)
+        est = Trajectory(t, pos - e[:, :3], quat_multiply(q, quat_from_rotvec(-e[:, 3:])), covariances=P)
+        for method in ("se3", "posyaw"):
+            dt, res = best_of(evaluate, est, truth, align=method, repeat=1)
+            print(f"| {n} | {method} | {dt:.2f} | {1e6 * dt / n:.0f} | {res.to_dict()['nees_pos']:.3f} |")
+
 
 if __name__ == "__main__":
     main()

@@ -155,22 +155,40 @@ class RpeSet:
         return d | self.extra
 
 
-def relative_errors(est: Trajectory, ref: Trajectory, i: NDArray[np.int64], j: NDArray[np.int64]
+@dataclass(frozen=True)
+class _Prepared:
+    """Per-pose quantities shared by all RPE pair sets of one trajectory pair."""
+
+    qe: NDArray[np.float64]
+    qr: NDArray[np.float64]
+    Re: NDArray[np.float64]
+    Rr: NDArray[np.float64]
+    pe: NDArray[np.float64]
+    pr: NDArray[np.float64]
+    ye: NDArray[np.float64]
+    yr: NDArray[np.float64]
+
+    @classmethod
+    def of(cls, est: Trajectory, ref: Trajectory) -> _Prepared:
+        qe, qr = _unit_quats(est), _unit_quats(ref)
+        Re, Rr = quat_to_rot(qe), quat_to_rot(qr)
+        return cls(qe, qr, Re, Rr, est.positions_xyz, ref.positions_xyz, yaw_of(Re), yaw_of(Rr))
+
+
+def relative_errors(est: Trajectory, ref: Trajectory, i: NDArray[np.int64], j: NDArray[np.int64],
+                    prepared: _Prepared | None = None
                     ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Translation norm (m), rotation angle (deg) and heading drift (deg, signed) of ``E`` per pair."""
-    qe, qr = _unit_quats(est), _unit_quats(ref)
-    Re, Rr = quat_to_rot(qe), quat_to_rot(qr)
-    pe, pr = est.positions_xyz, ref.positions_xyz
+    g = prepared if prepared is not None else _Prepared.of(est, ref)
     # translations of P_i⁻¹ P_j and Q_i⁻¹ Q_j, both in their own frame i
-    tP = np.einsum("nji,nj->ni", Re[i], pe[j] - pe[i])
-    tQ = np.einsum("nji,nj->ni", Rr[i], pr[j] - pr[i])
+    tP = np.einsum("nji,nj->ni", g.Re[i], g.pe[j] - g.pe[i])
+    tQ = np.einsum("nji,nj->ni", g.Rr[i], g.pr[j] - g.pr[i])
     # E = Q_rel⁻¹ P_rel: translation R_Qrelᵀ (tP - tQ), whose norm is |tP - tQ|
     trans = np.linalg.norm(tP - tQ, axis=1)
-    q_P = quat_multiply(quat_conjugate(qe[i]), qe[j])
-    q_Q = quat_multiply(quat_conjugate(qr[i]), qr[j])
+    q_P = quat_multiply(quat_conjugate(g.qe[i]), g.qe[j])
+    q_Q = quat_multiply(quat_conjugate(g.qr[i]), g.qr[j])
     rot = np.degrees(quat_angle(quat_multiply(quat_conjugate(q_Q), q_P)))
-    ye, yr = yaw_of(Re), yaw_of(Rr)
-    yaw = np.degrees(wrap_angle((ye[j] - ye[i]) - (yr[j] - yr[i])))
+    yaw = np.degrees(wrap_angle((g.ye[j] - g.ye[i]) - (g.yr[j] - g.yr[i])))
     return trans, rot, yaw
 
 
@@ -182,6 +200,7 @@ def rpe(est: Trajectory, ref: Trajectory, *, distances_m: ArrayLike | None = Non
     ``distances_m`` is None), time deltas and frame deltas (``all_pairs`` as evo's option)."""
     dist = accumulated_distances(ref.positions_xyz)
     total = float(dist[-1]) if dist.size else 0.0
+    g = _Prepared.of(est, ref)
     out: list[RpeSet] = []
     seg: list[tuple[float, float | None]] = []
     if distances_m is not None:
@@ -190,15 +209,15 @@ def rpe(est: Trajectory, ref: Trajectory, *, distances_m: ArrayLike | None = Non
         seg = [(float(f) * total, float(f)) for f in np.atleast_1d(distance_fractions)]
     for length, frac in seg:
         i, j = pairs_by_distance(dist, length, distance_step)
-        tr, rot, yaw = relative_errors(est, ref, i, j)
+        tr, rot, yaw = relative_errors(est, ref, i, j, g)
         out.append(RpeSet("distance", length, "m", i, j, tr, rot, yaw, dist[j] - dist[i], frac))
     for dt in np.atleast_1d(np.asarray(time_deltas_s, dtype=float)):
         i, j = pairs_by_time(est.t_ns, float(dt), time_rel_tol)
-        tr, rot, yaw = relative_errors(est, ref, i, j)
+        tr, rot, yaw = relative_errors(est, ref, i, j, g)
         out.append(RpeSet("time", float(dt), "s", i, j, tr, rot, yaw, dist[j] - dist[i]))
     for df in np.atleast_1d(np.asarray(frame_deltas, dtype=int)):
         i, j = pairs_by_frames(len(est), int(df), all_pairs)
-        tr, rot, yaw = relative_errors(est, ref, i, j)
+        tr, rot, yaw = relative_errors(est, ref, i, j, g)
         out.append(RpeSet("frames", int(df), "frames", i, j, tr, rot, yaw, dist[j] - dist[i],
                           extra={"all_pairs": bool(all_pairs)}))
     return out
@@ -218,12 +237,19 @@ def _quad_forms(P: NDArray[np.float64], e: NDArray[np.float64]) -> NDArray[np.fl
     finite = np.all(np.isfinite(P.reshape(len(P), -1)), axis=1)
     if not finite.any():
         return out
-    Pf = 0.5 * (P[finite] + np.swapaxes(P[finite], 1, 2))
-    w = np.linalg.eigvalsh(Pf)
-    pd = w[:, 0] > 1e-300 * np.maximum(w[:, -1], 1.0)
-    idx = np.flatnonzero(finite)[pd]
-    x = np.linalg.solve(Pf[pd], e[idx][..., None])[..., 0]
-    out[idx] = np.sum(e[idx] * x, axis=1)
+    idx = np.flatnonzero(finite)
+    Pf = 0.5 * (P[idx] + np.swapaxes(P[idx], 1, 2))
+    try:  # the common case: all positive definite, one batched Cholesky
+        L = np.linalg.cholesky(Pf)
+    except np.linalg.LinAlgError:
+        w = np.linalg.eigvalsh(Pf)
+        pd = w[:, 0] > 1e-12 * np.maximum(w[:, -1], 1e-300)
+        idx, Pf = idx[pd], Pf[pd]
+        if idx.size == 0:
+            return out
+        L = np.linalg.cholesky(Pf)
+    z = np.linalg.solve(L, e[idx][..., None])[..., 0]  # P = L Lᵀ, so eᵀ P⁻¹ e = |L⁻¹ e|²
+    out[idx] = np.sum(z * z, axis=1)
     return out
 
 
