@@ -378,3 +378,19 @@ def test_reference_without_estimates_is_logged_on_close(tmp_path: Path) -> None:
                                np.eye(3), atol=1e-7)
     with pytest.raises(ConfigError):
         RunLogger(None, save=tmp_path / "x.rrd").log_reference(ref, align="bogus")
+
+
+def test_recording_verifies_with_rerun_cli(recording: tuple[Path, int]) -> None:
+    """rerun's own checker loads and interprets every chunk (what the viewer will do)."""
+    import subprocess
+
+    from vio.viz.screenshot import _rerun_binary
+
+    try:
+        exe = _rerun_binary()
+    except RuntimeError:
+        pytest.skip("no rerun CLI binary")
+    path, _ = recording
+    r = subprocess.run([exe, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "verified without error" in (r.stdout + r.stderr)
