@@ -404,3 +404,17 @@ def test_sim3_recovery_property(seed, scale, n):
     assert s_ == pytest.approx(scale, rel=1e-9)
     np.testing.assert_allclose(R_, R, atol=1e-9)
     np.testing.assert_allclose(scale * x @ R_.T + t_, y, atol=1e-8 * (1 + np.abs(y).max()))
+
+
+def test_association_walks_the_shorter_trajectory():
+    """A 100 Hz estimate against a 10 Hz reference: one pair per reference pose (evo's rule)."""
+    ref = straight_line(n=21)  # 10 Hz, 2 s
+    t = np.arange(0, 201) * 10_000_000 + 2_000_000  # 100 Hz, 2 ms after the reference ticks
+    s = t * 1e-9
+    est = Trajectory(t, np.stack([s, 0 * s, 0 * s], axis=1), np.tile([0, 0, 0, 1.0], (t.size, 1)))
+    a = associate(est, ref, max_dt_s=0.005)
+    assert a.ref_index.tolist() == list(range(21))
+    assert a.est_index.tolist() == list(range(0, 201, 10))
+    with pytest.raises(Exception, match="no matching timestamps"):  # none within 1.5 ms
+        associate(est, ref, max_dt_s=0.0015)
+    np.testing.assert_array_equal(a.dt_ns, -2_000_000)
