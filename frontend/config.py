@@ -23,7 +23,7 @@ class TrackerConfig:
     #: that misses a single feature).
     redetect_ratio: float = 0.95
     #: Minimum distance between features [px].
-    min_distance: float = 15.0
+    min_distance: float = 12.0
     #: Detection grid: at most ``ceil(num_features / (rows * cols))`` features per cell.
     grid_rows: int = 6
     grid_cols: int = 8
@@ -46,7 +46,7 @@ class TrackerConfig:
     #: Pyramid levels above the full image (``maxLevel`` of OpenCV).
     pyramid_levels: int = 3
     #: LK window edge [px] (odd).
-    window: int = 13
+    window: int = 9
     #: LK termination: iterations and step size [px].
     lk_iterations: int = 15
     lk_epsilon: float = 0.03
@@ -57,6 +57,11 @@ class TrackerConfig:
     max_patch_error: float = 30.0
     #: Use the gyroscope samples between frames to predict feature positions (initial flow of LK).
     gyro_prediction: bool = True
+    #: Drift correction: align each feature's patch from its anchor frame to the current image and take
+    #: that position when it is within ``reference_max_shift_px`` of the frame-to-frame one (else the
+    #: feature is re-anchored). See ``frontend/reference.py``.
+    reference_patches: bool = False
+    reference_max_shift_px: float = 1.0
 
     # outlier rejection -------------------------------------------------------------------------------
     #: "auto": 2-point RANSAC with the gyroscope rotation when gyro samples are given, else the
@@ -73,6 +78,12 @@ class TrackerConfig:
     stereo: bool = True
     #: Epipolar distance threshold of left-right matches [px, right image].
     stereo_epipolar_px: float = 1.5
+    #: LK window of left-right matching [px] (odd; larger than the temporal one: left and right images
+    #: differ more than consecutive frames).
+    stereo_window: int = 15
+    #: Features the first left-right pass misses (and that had no match before) get a second attempt
+    #: from the position at this depth [m] (0: no retry): near objects have large disparities.
+    stereo_retry_depth_m: float = 0.7
     #: Right-to-left check of stereo matches (a second LK pass) [px]; <= 0 disables it.
     stereo_fb_threshold_px: float = 1.0
     #: Minimum depth of a stereo match [m] (rejects matches on the wrong side of the epipole).
@@ -107,8 +118,11 @@ class TrackerConfig:
             (self.ransac_iterations >= 1, "ransac_iterations must be >= 1"),
             (self.stereo_epipolar_px > 0, "stereo_epipolar_px must be > 0"),
             (self.stereo_init_depth_m >= 0, "stereo_init_depth_m must be >= 0"),
+            (self.stereo_retry_depth_m >= 0, "stereo_retry_depth_m must be >= 0"),
+            (self.stereo_window >= 5 and self.stereo_window % 2 == 1, "stereo_window must be odd and >= 5"),
             (self.clahe_clip > 0 and self.clahe_tiles >= 1, "clahe_clip must be > 0 and clahe_tiles >= 1"),
             (self.history >= 2, "history must be >= 2"),
+            (self.reference_max_shift_px > 0, "reference_max_shift_px must be > 0"),
             (self.detector in ("fast", "shi-tomasi"),
              f"detector must be 'fast' or 'shi-tomasi', got {self.detector!r}"),
             (self.ransac in ("auto", "2pt", "fundamental", "essential", "none"),

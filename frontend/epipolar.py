@@ -18,6 +18,13 @@ from vio.types import ImuData
 Array = NDArray[np.float64]
 
 
+def cross(a: Array, b: Array) -> Array:
+    """Row-wise cross product of ``(..., 3)`` arrays (``numpy.cross`` costs ~25 µs of overhead per call)."""
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-1)
+
+
 def homogeneous(x: NDArray) -> Array:
     x = np.asarray(x, dtype=np.float64).reshape(-1, 2)
     return np.concatenate([x, np.ones((len(x), 1))], axis=1)
@@ -80,10 +87,30 @@ def sampson_distance(E: Array, x0: NDArray, x1: NDArray) -> Array:
     ``E`` may be a stack ``(M, 3, 3)``, giving ``(M, N)``.
     """
     b0, b1 = homogeneous(x0), homogeneous(x1)
-    Ex0 = np.einsum("...ij,nj->...ni", E, b0)
-    Etx1 = np.einsum("...ji,nj->...ni", E, b1)
-    num = np.einsum("ni,...ni->...n", b1, Ex0)
+    E = np.asarray(E, dtype=np.float64)
+    Ex0 = b0 @ np.swapaxes(E, -1, -2)  # (..., N, 3)
+    Etx1 = b1 @ E
+    num = np.sum(Ex0 * b1, axis=-1)
     den = Ex0[..., 0] ** 2 + Ex0[..., 1] ** 2 + Etx1[..., 0] ** 2 + Etx1[..., 1] ** 2
+    return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
+
+
+def _sampson_translations(T: Array, a: Array, b1: Array, R: Array) -> Array:
+    """Sampson distances ``(M, N)`` of ``E_m = [t_m]x R`` for many unit translations ``T (M, 3)``.
+
+    ``a = R b0``. ``E b0 = t × a``, ``Eᵀ b1 = -Rᵀ (t × b1)``, ``b1ᵀ E b0 = t · (a × b1)``; written out
+    component-wise on ``(M, N)`` arrays (about 20x faster than stacked 3x3 products).
+    """
+    tx, ty, tz = (T[:, k:k + 1] for k in range(3))
+    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
+    bx, by, bz = b1[:, 0], b1[:, 1], b1[:, 2]
+    num = T @ cross(a, b1).T
+    e0 = ty * az - tz * ay
+    e1 = tz * ax - tx * az
+    cx, cy, cz = ty * bz - tz * by, tz * bx - tx * bz, tx * by - ty * bx
+    f0 = cx * R[0, 0] + cy * R[1, 0] + cz * R[2, 0]
+    f1 = cx * R[0, 1] + cy * R[1, 1] + cz * R[2, 1]
+    den = e0 * e0 + e1 * e1 + f0 * f0 + f1 * f1
     return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
 
 
@@ -127,17 +154,17 @@ def ransac_2pt(x0: NDArray, x1: NDArray, R_10: Array, threshold: float, iteratio
         return np.ones(N, bool), R_10, np.zeros(3)
     rng = np.random.default_rng(0) if rng is None else rng
     b0, b1 = homogeneous(x0), homogeneous(x1)
-    n = np.cross(b0 @ R_10.T, b1)
+    n = cross(b0 @ R_10.T, b1)
     i = rng.integers(0, N, iterations)
     j = (i + 1 + rng.integers(0, N - 1, iterations)) % N
-    T = np.cross(n[i], n[j])
+    T = cross(n[i], n[j])
     norm = np.linalg.norm(T, axis=1)
     valid = norm > 1e-12
     if not np.any(valid):  # no parallax at all: every point agrees with the rotation
         return rotation_residual(R_10, b0, x1) < threshold * rotation_slack, R_10, np.zeros(3)
     T = T[valid] / norm[valid, None]
     score_thr = threshold * (rotation_slack if refine_rotation else 1.0)
-    d = sampson_distance(np.einsum("mij,jk->mik", hat(T), R_10), x0, x1)
+    d = _sampson_translations(T, b0 @ R_10.T, b1, R_10)
     cost = np.minimum(d, score_thr) ** 2
     best = int(np.argmin(cost.sum(axis=1)))
     t = T[best]
@@ -154,11 +181,12 @@ def ransac_2pt(x0: NDArray, x1: NDArray, R_10: Array, threshold: float, iteratio
         # reprojection error) is preferred when it keeps nearly as many points
         R_rot = R_10
         near = rotation_residual(R_rot, b0, x1) < score_thr
-        if refine_rotation and near.sum() >= 3:
-            R_rot = _refine_rotation(b0[near], x1[near], R_rot, threshold)
-        inl_rot = rotation_residual(R_rot, b0, x1) < threshold
-        if inl_rot.sum() >= rotation_only_ratio * inl.sum():
-            return inl_rot, R_rot, np.zeros(3)
+        if near.sum() >= rotation_only_ratio * inl.sum():  # else it cannot win: skip the refinement
+            if refine_rotation and near.sum() >= 3:
+                R_rot = _refine_rotation(b0[near], x1[near], R_rot, threshold)
+            inl_rot = rotation_residual(R_rot, b0, x1) < threshold
+            if inl_rot.sum() >= rotation_only_ratio * inl.sum():
+                return inl_rot, R_rot, np.zeros(3)
     return inl, R, t
 
 
@@ -170,17 +198,15 @@ def rotation_residual(R_10: Array, b0: Array, x1: Array) -> Array:
     return np.where(np.isfinite(d), d, np.inf)
 
 
-def _refine_rotation(b0: Array, x1: Array, R: Array, k: float, iterations: int = 4) -> Array:
+def _refine_rotation(b0: Array, x1: Array, R: Array, k: float, iterations: int = 3) -> Array:
     """Gauss-Newton (Huber) on ``R ← R Exp(δ)`` minimising the pure-rotation reprojection error."""
+    Hb = hat(b0)
     for _ in range(iterations):
         p = b0 @ R.T
         z = p[:, 2]
         r = (p[:, :2] / z[:, None] - x1).reshape(-1)
-        dxdp = np.zeros((len(p), 2, 3))
-        dxdp[:, 0, 0] = dxdp[:, 1, 1] = 1.0 / z
-        dxdp[:, :, 2] = -p[:, :2] / (z * z)[:, None]
-        dpdd = -np.einsum("ij,njk->nik", R, hat(b0))  # ∂(R Exp(δ) b0)/∂δ = -R [b0]x
-        J = np.einsum("nij,njk->nik", dxdp, dpdd).reshape(-1, 3)
+        dp = -(R @ Hb)  # ∂(R Exp(δ) b0)/∂δ = -R [b0]x, (N, 3, 3)
+        J = ((dp[:, :2, :] - (p[:, :2] / z[:, None])[:, :, None] * dp[:, 2:3, :]) / z[:, None, None]).reshape(-1, 3)
         ra = np.abs(r)
         w = np.where(ra < k, 1.0, k / np.maximum(ra, 1e-300))
         H = J.T @ (J * w[:, None]) + 1e-12 * np.eye(3)
@@ -191,7 +217,7 @@ def _refine_rotation(b0: Array, x1: Array, R: Array, k: float, iterations: int =
     return R
 
 
-def _refine_pose(b0: Array, b1: Array, R: Array, t: Array, k: float, iterations: int = 6
+def _refine_pose(b0: Array, b1: Array, R: Array, t: Array, k: float, iterations: int = 4
                  ) -> tuple[Array, Array]:
     """Gauss-Newton (Huber, scale ``k``) on ``R ← R Exp(δ)``, ``t ← normalise(t + B w)``.
 
@@ -200,18 +226,18 @@ def _refine_pose(b0: Array, b1: Array, R: Array, t: Array, k: float, iterations:
     """
     for _ in range(iterations):
         a = b0 @ R.T
-        m = np.cross(a, b1)
+        m = cross(a, b1)
         e = m @ t
-        Eb0 = np.cross(t, a)  # E b0 = t × R b0
-        Etb1 = -(np.cross(t, b1) @ R)  # Eᵀ b1 = -Rᵀ (t × b1)
+        Eb0 = cross(t, a)  # E b0 = t × R b0
+        Etb1 = -(cross(t, b1) @ R)  # Eᵀ b1 = -Rᵀ (t × b1)
         s = np.sqrt(np.maximum(Eb0[:, 0] ** 2 + Eb0[:, 1] ** 2 + Etb1[:, 0] ** 2 + Etb1[:, 1] ** 2, 1e-18))
         r = e / s
         u = np.array([1.0, 0.0, 0.0]) if abs(t[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        B1 = np.cross(t, u)
+        B1 = cross(t, u)
         B1 /= np.linalg.norm(B1)
-        B = np.stack([B1, np.cross(t, B1)], axis=1)  # (3, 2)
-        g = np.cross(b1, t) @ R  # rows: Rᵀ (b1 × t)
-        J = np.concatenate([np.cross(b0, g), m @ B], axis=1) / s[:, None]
+        B = np.stack([B1, cross(t, B1)], axis=1)  # (3, 2)
+        g = cross(b1, t) @ R  # rows: Rᵀ (b1 × t)
+        J = np.concatenate([cross(b0, g), m @ B], axis=1) / s[:, None]
         w = np.where(np.abs(r) < k, 1.0, k / np.maximum(np.abs(r), 1e-300))
         H = J.T @ (J * w[:, None])
         H += np.eye(5) * (1e-9 + 1e-4 * np.max(np.diag(H)))
@@ -273,8 +299,8 @@ def inverse_depth(x0: NDArray, x1: NDArray, R_10: Array, t_10: Array) -> Array:
     ``ρ = -(m · k) / |k|²`` (stable at infinity, where ``m → 0``).
     """
     b0, b1 = homogeneous(x0), homogeneous(x1)
-    m = np.cross(b1, b0 @ np.asarray(R_10).T)
-    k = np.cross(b1, np.broadcast_to(np.asarray(t_10, dtype=np.float64), b1.shape))
+    m = cross(b1, b0 @ np.asarray(R_10).T)
+    k = cross(b1, np.broadcast_to(np.asarray(t_10, dtype=np.float64), b1.shape))
     return -np.sum(m * k, axis=1) / np.maximum(np.sum(k * k, axis=1), 1e-300)
 
 

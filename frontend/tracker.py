@@ -39,6 +39,7 @@ from frontend.epipolar import (
     stereo_check,
 )
 from frontend.klt import LKParams, lk, track_fb
+from frontend.reference import ReferencePatches
 from frontend.undistort import undistort_points
 from vio.calib import Calibration
 from vio.errors import ConfigError, InputError
@@ -68,6 +69,7 @@ class Tracker:
         self.cam0 = calib.cam_ids[0]
         self.cam1 = calib.cam_ids[1] if (cfg.stereo and len(calib.cam_ids) >= 2) else None
         self.lk_params = LKParams(cfg.window, cfg.pyramid_levels, cfg.lk_iterations, cfg.lk_epsilon)
+        self.stereo_params = LKParams(cfg.stereo_window, cfg.pyramid_levels, cfg.lk_iterations, cfg.lk_epsilon)
         self.masks: dict[int, NDArray[np.uint8]] = {}
         if cfg.mask_file:
             self.masks[self.cam0] = self._load_mask(cfg.mask_file, self.cam0)
@@ -104,6 +106,13 @@ class Tracker:
         self.hist = np.zeros((0, H, 2), np.float32)
         self.stereo_offset = np.zeros((0, 2), np.float32)
         self.has_offset = np.zeros(0, bool)
+        self.slots = np.zeros(0, np.intp)
+        cam0 = self.calib.cameras[self.cam0]
+        self.refs = (ReferencePatches((cam0.height, cam0.width), self.config.window)
+                     if self.config.reference_patches else None)
+        if self.refs is not None and self.refs.capacity < self.config.num_features:
+            log.warning("image too small for %d reference patches: drift correction off", self.config.num_features)
+            self.refs = None
         self._stereo_rho = 0.0  # median inverse depth of the last stereo matches
         if not hasattr(self, "_next_id"):
             self._next_id = 0
@@ -142,7 +151,9 @@ class Tracker:
         return float(np.mean(self.calib.cameras[cam_id].intrinsics[:2]))
 
     def _keep(self, m: NDArray[np.bool_]) -> None:
-        for name in ("ids", "uv", "xy", "ages", "hist", "stereo_offset", "has_offset"):
+        if self.refs is not None:
+            self.refs.release(self.slots[~m])
+        for name in ("ids", "uv", "xy", "ages", "hist", "stereo_offset", "has_offset", "slots"):
             setattr(self, name, getattr(self, name)[m])
 
     # ------------------------------------------------------------------------------------------
@@ -198,6 +209,14 @@ class Tracker:
             xy_prev = xy_prev[keep]
             t2 = time.perf_counter()
             tm["klt"] = t2 - t1
+            if self.refs is not None and len(uv):
+                q, agree = self.refs.refine(img, uv, self.slots, cfg.reference_max_shift_px)
+                uv = np.where(agree[:, None], q, uv)
+                self.refs.store(img, uv[~agree], self.slots[~agree])
+                st["reanchored"] = int(np.sum(~agree))
+                t2b = time.perf_counter()
+                tm["reference"] = t2b - t2
+                t2 = t2b
             xy = undistort_points(cam, uv)
             good = np.all(np.isfinite(xy), axis=1)
             t3 = time.perf_counter()
@@ -251,6 +270,12 @@ class Tracker:
                 self.hist = np.concatenate([self.hist, hist])
                 self.stereo_offset = np.concatenate([self.stereo_offset, np.zeros((k, 2), np.float32)])
                 self.has_offset = np.concatenate([self.has_offset, np.zeros(k, bool)])
+                if self.refs is not None:
+                    slots = self.refs.allocate(k)
+                    self.refs.store(img, new, slots)
+                    self.slots = np.concatenate([self.slots, slots])
+                else:
+                    self.slots = np.concatenate([self.slots, np.zeros(k, np.intp)])
                 st["new"] = k
         t = time.perf_counter()
         tm["detect"] = t - t_det
@@ -282,26 +307,24 @@ class Tracker:
             st["stereo"] = 0
             return empty
         # initial guess: last disparity of the feature, else the extrinsics at the typical depth
-        b0 = np.concatenate([self.xy, np.ones((n, 1))], axis=1)
         rho = 1.0 / cfg.stereo_init_depth_m if cfg.stereo_init_depth_m > 0 else self._stereo_rho
-        P1 = b0 @ self.R_10.T + rho * self.t_10
-        front = P1[:, 2] > 1e-6
-        guess = cam1.normalized_to_pixel(P1[:, :2] / np.where(front, P1[:, 2], 1.0)[:, None]).astype(np.float32)
+        guess, usable = self._stereo_guess(rho)
         guess = np.where(self.has_offset[:, None], self.uv + self.stereo_offset, guess).astype(np.float32)
-        usable = front & np.all(np.isfinite(guess), axis=1)
-        guess = np.where(usable[:, None], guess, self.uv)
-        uv1, ok, err = lk(img0, img1, self.uv, guess, self.lk_params)
+        usable |= self.has_offset
+        uv1, ok, n_lk, n_fb = self._stereo_pass(img0, img1, guess, usable)
+        st["stereo_lk_failed"], st["stereo_fb"] = n_lk, n_fb
+        if cfg.stereo_retry_depth_m > 0:
+            # near features (large disparity) that the first guess missed: one more hypothesis
+            retry = ~ok & ~self.has_offset
+            if np.any(retry):
+                g2, u2 = self._stereo_guess(1.0 / cfg.stereo_retry_depth_m)
+                idx_r = np.flatnonzero(retry & u2)
+                if len(idx_r):
+                    uv_r, ok_r, _, _ = self._stereo_pass(img0, img1, g2, u2, idx_r)
+                    uv1[idx_r[ok_r]] = uv_r[ok_r]
+                    ok[idx_r[ok_r]] = True
+                    st["stereo_retry"] = int(ok_r.sum())
         h, w = img1.shape[:2]
-        ok &= usable & (uv1[:, 0] >= 0) & (uv1[:, 0] <= w - 1) & (uv1[:, 1] >= 0) & (uv1[:, 1] <= h - 1)
-        if cfg.max_patch_error > 0:
-            ok &= err <= cfg.max_patch_error
-        st["stereo_lk_failed"] = int(np.sum(~ok))
-        if cfg.stereo_fb_threshold_px > 0 and np.any(ok):
-            idx = np.flatnonzero(ok)
-            back, okb, _ = lk(img1, img0, uv1[idx], uv1[idx] - (guess[idx] - self.uv[idx]), self.lk_params)
-            good = okb & (np.linalg.norm(back - self.uv[idx], axis=1) < cfg.stereo_fb_threshold_px)
-            st["stereo_fb"] = int(np.sum(~good))
-            ok[idx[~good]] = False
         mask1 = self.masks.get(c1)
         if mask1 is not None:
             ui = np.clip(np.round(uv1[:, 0]).astype(np.intp), 0, w - 1)
@@ -325,6 +348,38 @@ class Tracker:
             r = inverse_depth(self.xy[idx], xy1, self.R_10, self.t_10)
             self._stereo_rho = float(max(np.median(r), 0.0))
         return CameraTracks(c1, self.ids[idx].copy(), uv1[idx].astype(np.float64), xy1, self.ages[idx].copy())
+
+    def _stereo_guess(self, rho: float) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+        """Right-image positions of the left features at inverse depth ``rho`` (0: infinity)."""
+        cam1 = self.calib.cameras[self.cam1]
+        b0 = np.concatenate([self.xy, np.ones((len(self.xy), 1))], axis=1)
+        P1 = b0 @ self.R_10.T + rho * self.t_10
+        front = P1[:, 2] > 1e-6
+        g = cam1.normalized_to_pixel(P1[:, :2] / np.where(front, P1[:, 2], 1.0)[:, None]).astype(np.float32)
+        usable = front & np.all(np.isfinite(g), axis=1)
+        return np.where(usable[:, None], g, self.uv).astype(np.float32), usable
+
+    def _stereo_pass(self, img0: NDArray[np.uint8], img1: NDArray[np.uint8], guess: NDArray[np.float32],
+                     usable: NDArray[np.bool_], idx: NDArray[np.intp] | None = None
+                     ) -> tuple[NDArray[np.float32], NDArray[np.bool_], int, int]:
+        """LK left -> right from ``guess`` (features ``idx``, default all) and the right -> left check."""
+        cfg = self.config
+        idx = np.arange(len(self.uv)) if idx is None else idx
+        p0, g = self.uv[idx], guess[idx]
+        uv1, ok, err = lk(img0, img1, p0, g, self.stereo_params)
+        h, w = img1.shape[:2]
+        ok &= usable[idx] & (uv1[:, 0] >= 0) & (uv1[:, 0] <= w - 1) & (uv1[:, 1] >= 0) & (uv1[:, 1] <= h - 1)
+        if cfg.max_patch_error > 0:
+            ok &= err <= cfg.max_patch_error
+        n_lk = int(np.sum(~ok))
+        n_fb = 0
+        if cfg.stereo_fb_threshold_px > 0 and np.any(ok):
+            k = np.flatnonzero(ok)
+            back, okb, _ = lk(img1, img0, uv1[k], uv1[k] - (g[k] - p0[k]), self.stereo_params)
+            good = okb & (np.linalg.norm(back - p0[k], axis=1) < cfg.stereo_fb_threshold_px)
+            n_fb = int(np.sum(~good))
+            ok[k[~good]] = False
+        return uv1, ok, n_lk, n_fb
 
     # ------------------------------------------------------------------------------------------
     def debug_image(self, frame: CameraFrame, tracks: FrameTracks, status: dict[int, str] | None = None

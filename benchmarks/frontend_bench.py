@@ -1,0 +1,336 @@
+"""Front-end benchmark: accuracy against simulated truth, behaviour and speed on the real EuRoC slices.
+
+    .venv/bin/python benchmarks/frontend_bench.py [--sim-duration 10] [--repeats 3] [--no-sim]
+
+1. Simulated sequences (``vio.sim``, rendered images, exact poses): every track's first observation is
+   ray-cast onto the scene's textured surfaces at the true pose; later observations (left and right
+   camera) are compared with the projection of that 3D point. Reported: the share of observations
+   within 1 px of the true projection, the share beyond 3 px ("outliers"), mean track length,
+   features and stereo matches per frame.
+2. Real slices ``../shared/data/euroc/V1_01_easy_micro`` (95 stereo PNG frames, almost still) and
+   ``V1_01_easy_moving`` (10 JPEG stereo frames): features and stereo matches per frame, track survival
+   over the slice, mean track length, and a picture (docs/img/frontend_tracks.png).
+3. Speed: median ms per frame (752x480, 200 features), mono and stereo, with ``cv2.setNumThreads(1)``
+   and OpenCV's default. Wall-clock time and, for one thread, the thread's CPU time (``time.thread_time``)
+   — the machine is shared, so the CPU time is the figure that does not depend on the neighbours' load.
+
+Prints Markdown tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from frontend import Tracker, TrackerConfig  # noqa: E402
+from vio.calib import Calibration, euroc_calibration  # noqa: E402
+from vio.types import CameraFrame, FrameTracks, ImuData  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data" / "euroc"
+IMG = ROOT / "docs" / "img"
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers
+# ----------------------------------------------------------------------------------------------
+def gyro_between(imu: ImuData, t0: int | None, t1: int, offset_ns: int = 0) -> ImuData | None:
+    """IMU samples covering ``[t0, t1]`` (camera clock) plus one sample either side."""
+    if t0 is None:
+        return None
+    a, b = t0 + offset_ns, t1 + offset_ns
+    i0 = max(int(np.searchsorted(imu.t_ns, a, side="right")) - 1, 0)
+    i1 = min(int(np.searchsorted(imu.t_ns, b, side="left")) + 1, len(imu))
+    return ImuData(imu.t_ns[i0:i1], imu.gyro[i0:i1], imu.accel[i0:i1])
+
+
+def load_slice(path: Path) -> tuple[list[CameraFrame], ImuData, str]:
+    """Frames (decoded, stereo) and IMU of an ASL slice: ``vio.io`` when available, else cv2 directly."""
+    try:
+        from vio.io.sequence import open_sequence
+
+        seq = open_sequence(path, cameras=[0, 1])
+        frames = list(seq.frames(decode=True))
+        return frames, seq.imu, "vio.io.open_sequence"
+    except ImportError:  # pragma: no cover - fallback before vio.io existed
+        pass
+    mav0 = path / "mav0"
+    rows = {k: [ln.strip().split(",") for ln in open(mav0 / f"cam{k}" / "data.csv")
+                if ln.strip() and not ln.startswith("#")] for k in (0, 1)}
+    frames = []
+    for i, (r0, r1) in enumerate(zip(rows[0], rows[1])):
+        imgs = {k: cv2.imread(str(mav0 / f"cam{k}" / "data" / r[1].strip()), cv2.IMREAD_GRAYSCALE)
+                for k, r in ((0, r0), (1, r1))}
+        frames.append(CameraFrame(int(r0[0]), i, imgs))
+    a = np.loadtxt(mav0 / "imu0" / "data.csv", delimiter=",", comments="#")
+    imu = ImuData(a[:, 0].astype(np.int64), a[:, 1:4].copy(), a[:, 4:7].copy())
+    return frames, imu, "cv2 (data.csv)"
+
+
+def run_tracker(calib: Calibration, config: TrackerConfig, frames: list[CameraFrame], imu: ImuData | None
+                ) -> tuple[list[FrameTracks], list[dict], list[dict], list[float], Tracker]:
+    tr = Tracker(calib, config)
+    out, timings, stats, cpu = [], [], [], []
+    prev = None
+    off = int(round(calib.time_offset_s * 1e9))
+    for f in frames:
+        g = gyro_between(imu, prev, f.t_ns, off) if imu is not None else None
+        c0 = time.thread_time()
+        ft = tr.track(f, g)
+        cpu.append(time.thread_time() - c0)
+        prev = f.t_ns
+        out.append(ft)
+        timings.append(dict(tr.timing))
+        stats.append(dict(tr.stats))
+    return out, timings, stats, cpu, tr
+
+
+def track_lengths(tracks: list[FrameTracks], cam: int = 0) -> np.ndarray:
+    count: dict[int, int] = {}
+    for ft in tracks:
+        c = ft.cameras.get(cam)
+        if c is None:
+            continue
+        for i in c.ids.tolist():
+            count[i] = count.get(i, 0) + 1
+    return np.array(list(count.values()), dtype=float)
+
+
+def survival(tracks: list[FrameTracks]) -> float:
+    first = set(tracks[0].cameras[0].ids.tolist())
+    last = set(tracks[-1].cameras[0].ids.tolist())
+    return len(first & last) / max(len(first), 1)
+
+
+def table(header: list[str], rows: list[list]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    for r in rows:
+        lines.append("| " + " | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in r) + " |")
+    return "\n".join(lines)
+
+
+# ----------------------------------------------------------------------------------------------
+# simulated truth
+# ----------------------------------------------------------------------------------------------
+class RayCaster:
+    """Nearest intersection of rays with the scene's textured rectangles (tiles)."""
+
+    def __init__(self, scene) -> None:
+        C = np.array([t.corners for t in scene.tiles], dtype=float)  # (T, 4, 3)
+        self.C0 = C[:, 0]
+        self.eu = C[:, 1] - C[:, 0]
+        self.ev = C[:, 3] - C[:, 0]
+        n = np.cross(self.eu, self.ev)
+        self.n = n / np.linalg.norm(n, axis=1, keepdims=True)
+
+    def cast(self, p: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """Points ``(N, 3)`` where rays ``p + s d`` (s > 0) first hit a tile (NaN when none)."""
+        d = np.asarray(d, dtype=float).reshape(-1, 3)
+        denom = d @ self.n.T  # (N, T)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = ((self.C0 - p) * self.n).sum(axis=1)[None, :] / denom
+        X = p[None, None, :] + s[..., None] * d[:, None, :]  # (N, T, 3)
+        rel = X - self.C0[None]
+        u = (rel * self.eu[None]).sum(-1) / (self.eu * self.eu).sum(-1)[None]
+        v = (rel * self.ev[None]).sum(-1) / (self.ev * self.ev).sum(-1)[None]
+        ok = (s > 1e-3) & (u >= 0) & (u <= 1) & (v >= 0) & (v <= 1) & np.isfinite(s)
+        s = np.where(ok, s, np.inf)
+        k = np.argmin(s, axis=1)
+        best = s[np.arange(len(d)), k]
+        out = p[None, :] + best[:, None] * d
+        out[~np.isfinite(best)] = np.nan
+        return out
+
+
+def sim_case(name: str, trajectory: str, duration: float, stereo: bool, seed: int = 1) -> dict:
+    from vio.sim.simulate import SimConfig, make_sequence_in_memory
+
+    cfg = SimConfig(trajectory=trajectory, duration_s=duration, seed=seed, stereo=stereo)
+    res = make_sequence_in_memory(cfg)
+    calib = res.calibration
+    t0 = time.perf_counter()
+    frames = list(res.frames())
+    t_render = time.perf_counter() - t0
+    tracks, _, stats, _, _ = run_tracker(calib, TrackerConfig(), frames, res.imu)
+    caster = RayCaster(res.scene)
+    renderer = res.renderer
+    X_of: dict[int, np.ndarray] = {}
+    errs: dict[int, list[np.ndarray]] = {k: [] for k in calib.cam_ids}
+    ages_of: dict[int, list[np.ndarray]] = {}
+    for k, ft in enumerate(tracks):
+        R, p = res.spline.pose([res.exposure_time_ns(k)])
+        poses = {c: renderer.camera_pose(c, R[0], p[0]) for c in calib.cam_ids}
+        c0 = ft.cameras[calib.cam_ids[0]]
+        new = np.array([i not in X_of for i in c0.ids.tolist()], dtype=bool)
+        if np.any(new):
+            R_GC, p_GC = poses[calib.cam_ids[0]]
+            b = np.c_[c0.xy[new], np.ones(int(new.sum()))]
+            X = caster.cast(p_GC, b @ R_GC.T)
+            for i, x in zip(c0.ids[new].tolist(), X):
+                X_of[i] = x
+        for cam_id, ct in ft.cameras.items():
+            if len(ct) == 0:
+                continue
+            R_GC, p_GC = poses[cam_id]
+            X = np.array([X_of.get(i, np.full(3, np.nan)) for i in ct.ids.tolist()])
+            P_C = (X - p_GC) @ R_GC
+            with np.errstate(invalid="ignore"):
+                uv_true = calib.cameras[cam_id].project(P_C)
+            e = np.linalg.norm(ct.uv - uv_true, axis=1)
+            # first observations in the left camera are the ray-cast ones (zero by construction): skip
+            ages = ct.ages
+            if cam_id == calib.cam_ids[0]:
+                e, ages = e[ct.ages > 1], ages[ct.ages > 1]
+            fin = np.isfinite(e)
+            errs[cam_id].append(e[fin])
+            ages_of.setdefault(cam_id, []).append(ages[fin])
+    all_e = np.concatenate([np.concatenate(v) for v in errs.values() if v])
+    lengths = track_lengths(tracks)
+    n_feat = [len(ft.cameras[calib.cam_ids[0]]) for ft in tracks]
+    n_st = [len(ft.cameras[calib.cam_ids[1]]) for ft in tracks] if stereo else [0]
+    per_cam = {k: np.concatenate(v) for k, v in errs.items() if v}
+    return {
+        "name": name, "frames": len(frames), "render_s": t_render,
+        "within_1px": float(np.mean(all_e < 1.0)), "beyond_3px": float(np.mean(all_e > 3.0)),
+        "median_err": float(np.median(all_e)), "p98_err": float(np.percentile(all_e, 98)),
+        "within_1px_cam": {k: float(np.mean(v < 1.0)) for k, v in per_cam.items()},
+        "mean_track_len": float(lengths.mean()), "features": float(np.mean(n_feat)),
+        "stereo": float(np.mean(n_st)), "n_obs": int(all_e.size),
+        "ransac_rejected": float(np.mean([s.get("ransac", 0) for s in stats[1:]])),
+        "errors": all_e,
+        "ages": np.concatenate([np.concatenate(v) for v in ages_of.values() if v]),
+    }
+
+
+# ----------------------------------------------------------------------------------------------
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sim-duration", type=float, default=10.0, help="seconds per simulated sequence")
+    ap.add_argument("--repeats", type=int, default=3, help="passes over each slice for the timing")
+    ap.add_argument("--no-sim", action="store_true", help="skip the simulated part")
+    ap.add_argument("--no-plot", action="store_true")
+    args = ap.parse_args()
+    print(f"load average at start: {os.getloadavg()[0]:.2f} (2 cores, shared machine)\n")
+
+    # ---- real slices: behaviour
+    slices = {"V1_01_easy_micro": DATA / "V1_01_easy_micro", "V1_01_easy_moving": DATA / "V1_01_easy_moving"}
+    loaded = {}
+    for name, path in slices.items():
+        if not path.exists():
+            print(f"(skipping {name}: {path} not found)")
+            continue
+        loaded[name] = load_slice(path)
+    rows = []
+    picture = None
+    for name, (frames, imu, _reader) in loaded.items():
+        for stereo in (False, True):
+            calib = euroc_calibration(stereo)
+            tracks, timing, stats, _, tr = run_tracker(calib, TrackerConfig(), frames, imu)
+            feats = np.mean([len(t.cameras[0]) for t in tracks])
+            st = np.mean([len(t.cameras[1]) for t in tracks]) / feats if stereo else float("nan")
+            st_n = np.mean([len(t.cameras[1]) for t in tracks]) if stereo else float("nan")
+            rej = np.mean([s.get("ransac", 0) for s in stats[1:]])
+            fb = np.mean([s.get("forward_backward", 0) for s in stats[1:]])
+            new = np.mean([s.get("new", 0) for s in stats[1:]])
+            rows.append([name, "stereo" if stereo else "mono", len(frames), feats,
+                         st_n if stereo else "-", f"{st:.1%}" if stereo else "-",
+                         f"{survival(tracks):.1%}", float(track_lengths(tracks).mean()), new, fb, rej])
+            if stereo and name.endswith("moving"):
+                picture = tr.debug_image(frames[-1], tracks[-1])
+    print(f"## Real slices (reader: {next(iter(loaded.values()))[2] if loaded else '-'})\n")
+    print(table(["slice", "mode", "frames", "features/frame", "stereo matches/frame", "stereo share",
+                 "survival first->last", "mean track length", "new/frame", "FB rejected/frame",
+                 "RANSAC rejected/frame"], rows))
+    print()
+    if picture is not None and not args.no_plot:
+        IMG.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(IMG / "frontend_tracks.png"), picture)
+        print(f"picture: {IMG / 'frontend_tracks.png'} (V1_01_easy_moving, last frame, colour = track age)\n")
+
+    # ---- speed
+    speed_rows = []
+    stage_rows = []
+    default_threads = cv2.getNumThreads()
+    for name, (frames, imu, _) in loaded.items():
+        for stereo in (False, True):
+            calib = euroc_calibration(stereo)
+            for threads in (1, default_threads):
+                cv2.setNumThreads(threads)
+                wall, cpu, stages = [], [], {}
+                for _ in range(args.repeats):
+                    _, timing, _, c, _ = run_tracker(calib, TrackerConfig(), frames, imu)
+                    wall += [t["total"] for t in timing[1:]]
+                    cpu += c[1:]
+                    for t in timing[1:]:
+                        for k, v in t.items():
+                            stages.setdefault(k, []).append(v)
+                speed_rows.append([name, "stereo" if stereo else "mono", threads, len(wall),
+                                   1e3 * float(np.median(wall)), 1e3 * float(np.median(cpu)) if threads == 1 else "-",
+                                   1e3 * float(np.percentile(wall, 90))])
+                if threads == 1:
+                    order = ["preprocess", "predict", "klt", "undistort", "ransac", "detect", "stereo", "total"]
+                    stage_rows.append([name, "stereo" if stereo else "mono"]
+                                      + [1e3 * float(np.median(stages[k])) if k in stages else "-" for k in order])
+    cv2.setNumThreads(default_threads)
+    print("## Speed (752x480, 200 features; ms per frame, first frame excluded)\n")
+    print(table(["slice", "mode", "OpenCV threads", "frames timed", "median wall ms", "median CPU ms",
+                 "p90 wall ms"], speed_rows))
+    print(f"\nload average now: {os.getloadavg()[0]:.2f}\n")
+    print("Median wall ms per stage (1 thread):\n")
+    print(table(["slice", "mode", "preprocess", "predict", "klt", "undistort", "ransac", "detect", "stereo",
+                 "total"], stage_rows))
+    print()
+
+    # ---- simulated truth
+    if args.no_sim:
+        return 0
+    try:
+        import vio.sim.simulate  # noqa: F401
+    except ImportError:
+        print("(vio.sim not available: simulated part skipped)")
+        return 0
+    cases = [("figure8 stereo", "figure8", True), ("handheld stereo", "handheld", True),
+             ("drone mono", "drone", False)]
+    sims = [sim_case(n, tr, args.sim_duration, st) for n, tr, st in cases]
+    print(f"## Simulated sequences ({args.sim_duration:g} s each, EuRoC rig, rendered images, exact truth)\n")
+    srows = []
+    for r in sims:
+        cams = ", ".join(f"cam{k} {v:.1%}" for k, v in r["within_1px_cam"].items())
+        srows.append([r["name"], r["frames"], r["n_obs"], f"{r['within_1px']:.2%}", cams, f"{r['beyond_3px']:.2%}",
+                      r["median_err"], r["p98_err"], r["mean_track_len"], r["features"],
+                      r["stereo"] if r["stereo"] else "-", r["ransac_rejected"]])
+    print(table(["sequence", "frames", "observations", "within 1 px", "per camera", "beyond 3 px (outliers)",
+                 "median err px", "p98 err px", "mean track length", "features/frame", "stereo matches/frame",
+                 "RANSAC rejected/frame"], srows))
+    if not args.no_plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6, 3.2))
+        bins = np.logspace(-3, 2, 60)
+        for r in sims:
+            ax.hist(np.clip(r["errors"], 1e-3, 100), bins=bins, histtype="step", label=r["name"])
+        ax.axvline(1.0, color="k", ls="--", lw=0.8)
+        ax.set_xscale("log")
+        ax.set_xlabel("distance to the true projection [px]")
+        ax.set_ylabel("observations")
+        ax.set_title("Front end on simulated sequences")
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(IMG / "frontend_sim_errors.png", dpi=120)
+        print(f"\nplot: {IMG / 'frontend_sim_errors.png'}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
