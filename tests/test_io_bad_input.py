@@ -318,3 +318,16 @@ def test_bag_without_calibration(tmp_path, seq_root):
     y = seq_root / "mav0" / "cam0" / "sensor.yaml"
     y.write_text(y.read_text().replace("resolution: [64, 48]", "resolution: [640, 480]"))
     raises(bag, r"images on /cam0/image_raw are 64x48 but the calibration of cam0 says 640x480", calib=seq_root)
+
+
+def test_damaged_bag(tmp_path, seq_root):
+    from vio.io.bag import write_bag
+
+    bag = write_bag(open_sequence(seq_root), tmp_path / "x.bag")
+    data = bytearray(bag.read_bytes())
+    (tmp_path / "trunc.bag").write_bytes(bytes(data[: len(data) // 2]))  # recording killed: no index
+    raises(tmp_path / "trunc.bag", "cannot open bag", calib=seq_root)
+    mid = len(data) // 2
+    data[mid:mid + 2000] = bytes(2000)  # damaged chunk
+    (tmp_path / "mid.bag").write_bytes(bytes(data))
+    raises(tmp_path / "mid.bag", "damaged bag: cannot read message", calib=seq_root)

@@ -127,3 +127,36 @@ def test_open_sequence_with_one_random_file(tmp_path_factory, which, body):
         for k in f.loaders:
             f.image(k)
     shutil.rmtree(root)
+
+
+@settings(max_examples=max(N // 2, 10), deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(kind=st.sampled_from(["x.bag", "x.mcap"]), cuts=st.lists(st.tuples(st.floats(0, 1), st.binary(min_size=1,
+                                                                                                     max_size=64)),
+                                                               min_size=1, max_size=3), truncate=st.floats(0.0, 1.0))
+def test_damaged_bag_bytes(tmp_path_factory, kind, cuts, truncate):
+    """A valid bag with random bytes overwritten (and maybe truncated): InputError or a valid sequence."""
+    from vio.io.bag import write_bag
+
+    d = tmp_path_factory.mktemp("bag")
+    root = make_asl(d / "s", n_frames=2)
+    bag = write_bag(open_sequence(root), d / kind, storage="ros1" if kind.endswith(".bag") else "mcap")
+    f = bag if bag.is_file() else next(bag.glob("*.mcap"))
+    data = bytearray(f.read_bytes())
+    for pos, b in cuts:
+        i = int(pos * (len(data) - 1))
+        data[i:i + len(b)] = b
+    if truncate < 0.3:
+        data = data[: int(len(data) * (0.5 + truncate))]
+    f.write_bytes(bytes(data))
+    try:
+        seq = open_sequence(f, calib=root)
+        for fr in seq.frames():
+            for k in fr.loaders:
+                try:
+                    fr.image(k)
+                except InputError:
+                    pass
+    except InputError:
+        pass
+    finally:
+        shutil.rmtree(d)

@@ -59,6 +59,22 @@ def _open_reader(path: Path):
     return reader
 
 
+def _messages(reader: Any, path: Path, **kw: Any) -> Iterator[tuple[Any, int, bytes]]:
+    """``reader.messages(**kw)`` with read errors of a damaged bag turned into :class:`InputError`."""
+    it = reader.messages(**kw)
+    n = 0
+    while True:
+        try:
+            item = next(it)
+        except StopIteration:
+            return
+        except Exception as e:  # rosbags raises ReaderError, struct.error, sqlite3 errors, ... for damaged data
+            raise InputError(f"damaged bag: cannot read message {n + 1}: {type(e).__name__}: {e}",
+                             file=path) from None
+        n += 1
+        yield item
+
+
 def _stamp(msg: Any) -> int:
     s = msg.header.stamp
     return int(s.sec) * 1_000_000_000 + int(s.nanosec)
@@ -243,7 +259,7 @@ class BagSequence(Sequence):
         bag_t: dict[int, list[int]] = {k: [] for k in self.topics}
         sizes: dict[int, tuple[int, int] | None] = {k: None for k in self.topics}
         n_imu = 0
-        for conn, t_bag, raw in reader.messages(connections=[imu_conn, *cam_conns]):
+        for conn, t_bag, raw in _messages(reader, path, connections=[imu_conn, *cam_conns]):
             if conn.topic == self.imu_topic:
                 n_imu += 1
                 try:
@@ -312,7 +328,7 @@ class BagSequence(Sequence):
         try:
             conns = [c for c in reader.connections if c.topic in self._topic_cam and
                      self._topic_cam[c.topic] in self.cam_ids]
-            for conn, _, raw in reader.messages(connections=conns, start=lo, stop=hi + 1):
+            for conn, _, raw in _messages(reader, self.path, connections=conns, start=lo, stop=hi + 1):
                 k = self._topic_cam[conn.topic]
                 try:
                     m = reader.deserialize(raw, conn.msgtype)
