@@ -394,3 +394,18 @@ def test_recording_verifies_with_rerun_cli(recording: tuple[Path, int]) -> None:
     r = subprocess.run([exe, "rrd", "verify", str(path)], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert "verified without error" in (r.stdout + r.stderr)
+
+
+def test_vio_play_run_that_never_initialised(tmp_path: Path) -> None:
+    """Header-only trajectory/covariance files (no estimate yet): tracks and timing still play."""
+    from vio.viz.play import play_run
+
+    write_run_dir(tmp_path / "run", n=4)
+    (tmp_path / "run" / "trajectory.txt").write_text("# t px py pz qx qy qz qw\n")
+    with open(tmp_path / "run" / "covariance.csv", "w") as fh:
+        write_covariance_header(fh)
+    res = play_run(tmp_path / "run", save=tmp_path / "p.rrd")
+    assert res.frames == 4 and res.estimates == 0 and res.with_tracks == 4
+    d = read_rrd(tmp_path / "p.rrd")
+    assert "/world/body" not in d
+    assert len(column(d["/plots/tracks/total"], "frame")) == 4

@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
     if args.plot:
         from vio.viz.plots import plot_run
 
-        plot_run(args.run_dir, reference=args.reference, out_png=args.plot, align=args.align)
+        plot_run(args.run_dir, reference=res.reference_trajectory, out_png=args.plot, align=args.align)
         print(f"report figure in {args.plot}")
     if logger is not None:
         print("serving the web viewer on http://localhost:9090 — Ctrl-C to stop")

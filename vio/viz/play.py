@@ -40,6 +40,8 @@ class PlayResult:
     alignment: str | None = None
     sequence: str | None = None
     notes: list[str] = field(default_factory=list)
+    #: the reference that was used (given or the sequence's ground truth), for reports
+    reference_trajectory: Trajectory | None = field(default=None, repr=False)
 
 
 def _open_sequence(path: str | Path | None, notes: list[str]) -> Any:
@@ -120,6 +122,7 @@ def play_run(run_dir: str | Path, *, reference: str | Path | Trajectory | None =
     comp: Comparison | None = None
     if ref is not None:
         res.reference = ref.name or "reference"
+        res.reference_trajectory = ref
         if est is not None:
             comp = compare_to_reference(est, ref, align)
             if comp is not None:

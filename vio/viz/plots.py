@@ -83,8 +83,9 @@ def plot_run(run_dir: str | Path, reference: str | Path | Trajectory | None = No
     # -- top view ------------------------------------------------------------------------------
     if ref is not None:
         r = ref
-        if est is not None and len(est):
-            cut = ref.time_slice(int(est.t_ns[0]) - 10**9, int(est.t_ns[-1]) + 10**9)
+        span = est.t_ns if est is not None and len(est) else times
+        if len(span):  # the run's span (a sequence's ground truth may cover much more)
+            cut = ref.time_slice(int(span[0]) - 10**9, int(span[-1]) + 10**9)
             r = cut if len(cut) >= 2 else ref
         ax_top.plot(r.positions_xyz[:, 0], r.positions_xyz[:, 1], "-", color=_rgb((80, 200, 80)), lw=1.5,
                     label=f"reference ({ref.name or 'reference'})")
@@ -108,7 +109,11 @@ def plot_run(run_dir: str | Path, reference: str | Path | Trajectory | None = No
     ax_top.set_ylabel("y [m]")
     ax_top.set_title("top view")
     ax_top.grid(alpha=0.3)
-    ax_top.legend(loc="best", fontsize=8)
+    if ax_top.get_legend_handles_labels()[0]:
+        ax_top.legend(loc="best", fontsize=8)
+    else:
+        ax_top.text(0.5, 0.5, "no poses (the filter did not initialise?)", ha="center", va="center",
+                    transform=ax_top.transAxes)
 
     # -- error / uncertainty -------------------------------------------------------------------
     if comp is not None:
@@ -126,8 +131,9 @@ def plot_run(run_dir: str | Path, reference: str | Path | Trajectory | None = No
             ax_err.plot(ts, sig[:, k], lw=1.0, label=f"σ{name}")
         ax_err.set_title("position uncertainty (no reference)")
     else:
-        ax_err.text(0.5, 0.5, "no reference and no covariance.csv", ha="center", va="center",
-                    transform=ax_err.transAxes)
+        why = ("no poses in trajectory.txt" if est is None else
+               "no reference and no covariance.csv" if ref is None else "estimate and reference do not overlap")
+        ax_err.text(0.5, 0.5, why, ha="center", va="center", transform=ax_err.transAxes)
         ax_err.set_title("position error")
     ax_err.set_ylabel("m")
     ax_err.grid(alpha=0.3)

@@ -155,10 +155,17 @@ def load_run(run_dir: str | Path) -> RunData:
     if not run_dir.is_dir():
         raise InputError("not a run directory", file=run_dir)
     data = RunData(run_dir)
+
+    def tum_or_none(p: Path) -> Trajectory | None:
+        # a run that never initialised (or is still starting) has a header-only trajectory file
+        if not any(ln.strip() and not ln.lstrip().startswith("#") for ln in p.read_text().splitlines()):
+            return None
+        return read_tum(p, duplicates="drop")
+
     if (p := run_dir / "trajectory.txt").is_file():
-        data.trajectory = read_tum(p, duplicates="drop")
+        data.trajectory = tum_or_none(p)
     if (p := run_dir / "trajectory_imu_rate.txt").is_file():
-        data.trajectory_imu_rate = read_tum(p, duplicates="drop")
+        data.trajectory_imu_rate = tum_or_none(p)
     if (p := run_dir / "covariance.csv").is_file():
         data.covariance = read_covariance_csv(p)
     if (p := run_dir / "timing.csv").is_file():
