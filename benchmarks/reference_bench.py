@@ -27,7 +27,7 @@ def _ate(ref_dir: Path, gt) -> tuple[float, float, float]:
 
     out = []
     for method in ("se3", "sim3"):
-        r = evaluate(ref_dir / "trajectory.txt", gt, align_method=method)
+        r = evaluate(ref_dir / "trajectory.txt", gt, align=method)
         out.append(r)
     return out[0].ate_trans_rmse_m, out[1].ate_trans_rmse_m, out[1].alignment.scale
 
@@ -62,7 +62,7 @@ def _plot(rows: list[dict], gts: dict, path: Path) -> None:
         return
     fig, axes = plt.subplots(1, len(cases), figsize=(5 * len(cases), 4.5), squeeze=False)
     for ax, r in zip(axes[0], cases):
-        res = evaluate(r["traj"], gts[r["case"]], align_method="se3")
+        res = evaluate(r["traj"], gts[r["case"]], align="se3")
         ref, est = res.ref_matched, res.est_aligned
         ax.plot(ref.positions_xyz[:, 0], ref.positions_xyz[:, 1], "k-", lw=1, label="truth")
         ax.plot(est.positions_xyz[:, 0], est.positions_xyz[:, 1], "r.", ms=3, label="reference (SE(3)-aligned)")

@@ -44,14 +44,16 @@ def test_reference_of_a_simulated_stereo_sequence_meets_the_ate_bounds(tmp_path)
     assert abs(rep["baseline"]["model_scale"] - 1.0) < 1e-6  # the rig's baseline stayed fixed
     assert rep["mean_reprojection_error_px"] < 1.0
     assert rep["gravity"]["aligned"]
-    sim3 = evaluate(ref / "trajectory.txt", gt, align_method="sim3")
-    se3 = evaluate(ref / "trajectory.txt", gt, align_method="se3")
+    sim3 = evaluate(ref / "trajectory.txt", gt, align="sim3")
+    se3 = evaluate(ref / "trajectory.txt", gt, align="se3")
     assert sim3.ate_trans_rmse_m <= 0.01, sim3.ate_trans_rmse_m
     assert se3.ate_trans_rmse_m <= 0.02, se3.ate_trans_rmse_m
     assert abs(sim3.alignment.scale - 1.0) < 0.01  # metric without help
-    # gravity-aligned: the default position+yaw alignment of vio eval is meaningful as well
-    auto = evaluate(ref, gt)
-    assert auto.metric_reference is True and auto.ate_trans_rmse_m <= 0.03
+    # `vio eval RUN_DIR REF_DIR`: the truth playing the run; the reference is metric and gravity-aligned,
+    # so the default position+yaw alignment is meaningful
+    auto = evaluate(gt, ref)
+    assert auto.metric_reference is True and auto.alignment.method == "posyaw"
+    assert auto.ate_trans_rmse_m <= 0.03, auto.ate_trans_rmse_m
 
     # a second run with another frame selection reuses every feature and the matches it can
     res2 = build_reference(sim, ref, ReferenceOptions(every=8, colmap=ColmapOptions(max_features=1500)))
@@ -69,9 +71,9 @@ def test_reference_of_the_real_moving_slice_matches_vicon(tmp_path):
     _check_outputs(ref, rep)
     assert rep["frames_given"] == 10 and rep["frames_registered"] == 10 and rep["images_registered"] == 20
     assert rep["mean_reprojection_error_px"] < 1.0 and rep["metric_scale"]
-    se3 = evaluate(ref, gt, align_method="se3")
+    se3 = evaluate(ref, gt, align="se3")
     assert se3.ate_trans_rmse_m < 0.01, se3.ate_trans_rmse_m
-    sim3 = evaluate(ref, gt, align_method="sim3")
+    sim3 = evaluate(ref, gt, align="sim3")
     assert abs(sim3.alignment.scale - 1.0) < 0.03
     # the body moved 0.18 m: the reference says so, in metres
     assert 0.12 < rep["motion"]["translation_extent"] < 0.25 and not rep["motion"]["degenerate"]

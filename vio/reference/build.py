@@ -287,7 +287,7 @@ def build_reference(seq_path: str | Path, out_dir: str | Path, options: Referenc
     work = out / "models"
     if work.exists():
         shutil.rmtree(work)
-    recs = run_mapping(db_path, images, work, opts.colmap)
+    recs = run_mapping(db_path, images, work, opts.colmap, stereo_rig=rig)
     cache.timings_s["mapping"] = time.perf_counter() - t0
     report["cache"] = _cache_dict(cache)
     report["time_s"].update(cache.timings_s)

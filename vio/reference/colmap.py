@@ -33,6 +33,8 @@ from vio.errors import ConfigError
 log = logging.getLogger(__name__)
 
 CACHE_VERSION = 1
+#: initial-pair triangulation angle [deg] with a stereo rig (COLMAP's default: 16)
+INIT_TRI_ANGLE_RIG_DEG = 4.0
 
 
 @dataclass(frozen=True)
@@ -41,7 +43,7 @@ class ColmapOptions:
 
     max_features: int = 2000
     num_threads: int = 2
-    first_octave: int = -1
+    first_octave: int = 0             #: 0: native resolution (-1, COLMAP's default, doubles it: ~3x slower)
     peak_threshold: float = 0.0066666666666666671
     max_ratio: float = 0.8
     max_distance: float = 0.7
@@ -287,8 +289,12 @@ def match_pairs(db_path: Path, out_dir: Path, pairs: list[tuple[str, str]], opts
     state.timings_s["matching"] = time.perf_counter() - t0
 
 
-def run_mapping(db_path: Path, images: ImageSet, work_dir: Path, opts: ColmapOptions, num_reg_frames_hint: int = 0):
+def run_mapping(db_path: Path, images: ImageSet, work_dir: Path, opts: ColmapOptions, stereo_rig: bool = False):
     """Incremental mapping over ``images`` then a final global bundle adjustment of every model.
+
+    With a stereo rig the initial pair may be the two images of one frame, whose triangulation angle
+    is small (0.11 m at 2 m: 3°): the initial angle threshold starts at ``INIT_TRI_ANGLE_RIG_DEG``
+    instead of COLMAP's 16° (which COLMAP would otherwise relax step by step, at a cost of minutes).
 
     Returns ``{index: pycolmap.Reconstruction}``.
     """
@@ -309,6 +315,8 @@ def run_mapping(db_path: Path, images: ImageSet, work_dir: Path, opts: ColmapOpt
     mo.mapper.abs_pose_refine_focal_length = refine
     mo.mapper.abs_pose_refine_extra_params = refine
     mo.min_model_size = 3
+    if stereo_rig:
+        mo.mapper.init_min_tri_angle = INIT_TRI_ANGLE_RIG_DEG
     work_dir.mkdir(parents=True, exist_ok=True)
     recs = pc.incremental_mapping(db_path, images.root, work_dir, mo)
     ba = pc.BundleAdjustmentOptions()
