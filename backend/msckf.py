@@ -10,7 +10,8 @@ cameras ``j``:
 * left null-space projection ``r_o = Nᵀ r``, ``H_o = Nᵀ H_x`` with ``N`` the last columns of the full QR of
   ``H_f`` — removes the feature from the problem;
 * Mahalanobis test ``r_oᵀ (H_o P H_oᵀ + σ² I)⁻¹ r_o < k χ²_{0.95}(2n - 3)``;
-* the accepted systems are stacked, compressed by QR when taller than the state they touch, and handed to
+* the accepted systems are stacked, compressed (QR-equivalent, :func:`compress`) when taller than the state
+  they touch, and handed to
   :meth:`backend.state.StateManager.update` with the clone blocks.
 
 Stereo observations (same feature id in two cameras) are just more rows of the same feature.
@@ -18,11 +19,13 @@ Stereo observations (same feature id in two cameras) are just more rows of the s
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg.lapack import dpstrf
 from scipy.stats import chi2
 
 from backend.features import FeatureObs
@@ -34,6 +37,7 @@ Array = NDArray[np.float64]
 
 #: Per-feature outcome codes.
 USED, REJ_TRI, REJ_CHI2 = 0, 1, 2
+_clock = time.perf_counter  # stage timer (benchmarks may swap in time.process_time)
 
 
 @lru_cache(maxsize=1)
@@ -89,8 +93,8 @@ def measurement_jacobians(R_GI: Array, p_IinG: Array, R_CI: Array, p_IinC: Array
     at ``(R_lin, p_lin)`` (first estimates) when given.
     """
     R_IG = np.swapaxes(R_GI, -1, -2)
-    P_I = np.einsum("...ij,...j->...i", R_IG, p_f - p_IinG)
-    P_C = np.einsum("...ij,...j->...i", R_CI, P_I) + p_IinC
+    R_CG = R_CI @ R_IG
+    P_C = (R_CG @ (p_f - p_IinG)[..., None])[..., 0] + p_IinC
     Z = P_C[..., 2]
     z = P_C[..., :2] / Z[..., None]
     Jz = np.zeros(P_C.shape[:-1] + (2, 3))
@@ -100,13 +104,47 @@ def measurement_jacobians(R_GI: Array, p_IinG: Array, R_CI: Array, p_IinC: Array
     Jz[..., 1, 2] = -P_C[..., 1] / Z ** 2
     if R_lin is not None:
         R_IG_l = np.swapaxes(R_lin, -1, -2)
-        P_I_l = np.einsum("...ij,...j->...i", R_IG_l, p_f - p_lin)
+        P_I_l = (R_IG_l @ (p_f - p_lin)[..., None])[..., 0]
     else:
-        R_IG_l, P_I_l = R_IG, P_I
+        R_IG_l = R_IG
+        P_I_l = (R_IG @ (p_f - p_IinG)[..., None])[..., 0]
     JR = Jz @ R_CI
     H_th = JR @ hat(P_I_l)
     H_f = JR @ R_IG_l
     return z, H_th, -H_f, H_f
+
+
+def compress(Ab: Array) -> Array:
+    """Rows ``C`` with ``Cᵀ C = Abᵀ Ab`` and at most ``Ab.shape[1]`` rows: the measurement compression.
+
+    Equivalent to the R factor of a QR decomposition of the tall ``[H | r]`` (an orthogonal transform,
+    so isotropic noise stays isotropic) but computed as a rank-revealing pivoted Cholesky factor of the
+    small Gram matrix, which is several times faster for tall systems; falls back to QR.
+    """
+    G = Ab.T @ Ab
+    c, piv, rank, info = dpstrf(G, lower=0)
+    if info < 0 or rank == 0:
+        return np.linalg.qr(Ab, mode="r")
+    out = np.zeros((rank, Ab.shape[1]))
+    out[:, piv - 1] = np.triu(c)[:rank]
+    return out
+
+
+def nullspace_project(A: Array, k: int) -> None:
+    """In place, for a batch ``A (F, n, c)`` whose first ``k`` columns are ``H_f``: apply ``k`` Householder
+    reflections so that ``A[:, k:, k:]`` is the system projected on the left null space of ``H_f``
+    (``Qᵀ [H_f | H_x | r]`` with ``Q`` the full QR factor of ``H_f``). Zero rows stay zero.
+    """
+    for j in range(k):
+        x = A[:, j:, j]
+        nx = np.linalg.norm(x, axis=1)
+        alpha = -np.where(x[:, 0] >= 0, 1.0, -1.0) * nx
+        v = x.copy()
+        v[:, 0] -= alpha
+        nv = np.linalg.norm(v, axis=1)
+        v /= np.where(nv > 0, nv, 1.0)[:, None]
+        sub = A[:, j:, :]
+        sub -= (2.0 * v[:, :, None]) * (v[:, None, :] @ sub)
 
 
 def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext: Extrinsics,
@@ -118,6 +156,8 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
     F = len(obs)
     outcome = np.full(F, REJ_TRI, dtype=np.int64)
     stats = {"features": F, "used": 0, "rows": 0}
+    tick = _clock
+    t0 = tick()
     if F == 0:
         return outcome, stats
     K = len(clones)
@@ -126,11 +166,13 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
     ci, cc, mask = obs.clone_idx, obs.cam_idx, obs.mask
     R_IC = np.swapaxes(ext.R_CI, -1, -2)
     p_CinI = -np.einsum("cij,cj->ci", R_IC, ext.p_IinC)
-    R_GC = R_GI[ci] @ R_IC[cc]
-    p_CinG = p_I[ci] + np.einsum("fmij,fmj->fmi", R_GI[ci], p_CinI[cc])
+    R_GIc = R_GI[ci]
+    R_GC = R_GIc @ R_IC[cc]
+    p_CinG = p_I[ci] + (R_GIc @ p_CinI[cc][..., None])[..., 0]
     tri = triangulate(R_GC, p_CinG, obs.xy, mask, min_depth=params.min_depth, max_depth=params.max_depth,
                       min_parallax_rad=params.min_parallax_rad, max_reproj=params.max_reproj)
     good = tri.ok
+    stats["t_triangulation"] = tick() - t0
     if not np.any(good):
         return outcome, stats
     sub = obs.subset(good)
@@ -145,40 +187,52 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
         R_lin = p_lin = None
     z, H_th, H_p, H_f = measurement_jacobians(R_GI[ci], p_I[ci], ext.R_CI[cc], ext.p_IinC[cc], p_f, R_lin, p_lin)
     w = mask.astype(float)
-    r = ((xy - z) * w[..., None]).reshape(Fg, 2 * M)
-    H_f = (H_f * w[..., None, None]).reshape(Fg, 2 * M, 3)
-    Hc = np.concatenate([H_th, H_p], axis=-1) * w[..., None, None]          # (Fg, M, 2, 6)
-    Hx = np.zeros((Fg, M, 2, K, 6))
+    n_obs = mask.sum(axis=1)
+    # one augmented system per feature: [H_f | H_x | r], rows = observation slots x 2
+    Hx = np.zeros((Fg, M, K, 2, 6))
     fi, mi = np.nonzero(mask)
-    Hx[fi, mi, :, ci[fi, mi], :] = Hc[fi, mi]
-    Hx = Hx.reshape(Fg, 2 * M, 6 * K)
-    # left null space of H_f
-    Qf, _ = np.linalg.qr(H_f, mode="complete")
-    N = Qf[:, :, 3:]
-    NT = np.swapaxes(N, 1, 2)
-    r_o = np.einsum("fij,fj->fi", NT, r)
-    H_o = NT @ Hx
-    # Mahalanobis gating per feature
+    Hx[fi, mi, ci[fi, mi], :, 0:3] = H_th[fi, mi]
+    Hx[fi, mi, ci[fi, mi], :, 3:6] = H_p[fi, mi]
+    A = np.concatenate([H_f * w[..., None, None], np.swapaxes(Hx, 2, 3).reshape(Fg, M, 2, 6 * K),
+                        ((xy - z) * w[..., None])[..., None]], axis=-1).reshape(Fg, 2 * M, -1)
+    t1 = tick()
+    stats["t_jacobians"] = t1 - t0 - stats["t_triangulation"]
+    nullspace_project(A, 3)
+    stats["t_nullspace"] = tick() - t1
+    proj = A[:, 3:, 3:]                                                        # (Fg, 2M-3, 6K+1)
+    n_rows = 2 * n_obs - 3
+    # Mahalanobis gating per feature, in buckets of similar size (padding rows cost time, not accuracy)
     sigma2 = params.sigma_norm ** 2
     P_cc = sm.cov(clones)
-    S = H_o @ P_cc @ np.swapaxes(H_o, 1, 2)
-    n = S.shape[1]
-    S[:, np.arange(n), np.arange(n)] += sigma2
-    gamma = np.einsum("fi,fi->f", r_o, np.linalg.solve(S, r_o[..., None])[..., 0])
-    dof = 2 * mask.sum(axis=1) - 3
-    accept = gamma < params.chi2_multiplier * chi2_95(dof)
+    gamma = np.empty(Fg)
+    order = np.argsort(n_rows, kind="stable")
+    for sel in np.array_split(order, min(3, Fg)):
+        if sel.size == 0:
+            continue
+        nr = int(n_rows[sel].max())
+        Hb = proj[sel, :nr, :-1]
+        rb = proj[sel, :nr, -1]
+        HP = (Hb.reshape(-1, 6 * K) @ P_cc).reshape(Hb.shape)        # one large GEMM instead of F small ones
+        S = HP @ np.swapaxes(Hb, 1, 2)
+        S[:, np.arange(nr), np.arange(nr)] += sigma2
+        gamma[sel] = np.einsum("fi,fi->f", rb, np.linalg.solve(S, rb[..., None])[..., 0])
+    accept = gamma < params.chi2_multiplier * chi2_95(n_rows)
+    t2 = tick()
+    stats["t_chi2"] = t2 - t1 - stats["t_nullspace"]
     outcome[gidx] = np.where(accept, USED, REJ_CHI2)
     stats["gamma"] = gamma
     if not np.any(accept):
         return outcome, stats
-    H = H_o[accept].reshape(-1, 6 * K)
-    res = r_o[accept].reshape(-1)
-    # QR compression of tall systems (isotropic noise is unchanged by the orthogonal transform)
-    if H.shape[0] > H.shape[1]:
-        Rq = np.linalg.qr(np.column_stack([H, res]), mode="r")
-        H = Rq[:6 * K, :6 * K]
-        res = Rq[:6 * K, 6 * K]
+    valid = np.arange(2 * M - 3)[None, :] < n_rows[:, None]
+    Ab = proj[accept][valid[accept]]                                           # (Σ rows, 6K+1)
+    if Ab.shape[0] > Ab.shape[1]:
+        Ab = compress(Ab)
+    H = Ab[:, :-1]
+    res = Ab[:, -1]
+    t3 = tick()
+    stats["t_compress"] = t3 - t2
     sm.update(clones, H, res, sigma2, t_ns=t_ns)
+    stats["t_ekf"] = tick() - t3
     stats["used"] = int(accept.sum())
     stats["rows"] = int(H.shape[0])
     return outcome, stats

@@ -247,8 +247,24 @@ class StateManager:
         return True
 
     def apply_correction(self, dx: Array) -> None:
+        """Apply ``dx`` to every block; the rotation parts of pose-like blocks in one batched ``Exp``."""
+        rot = [b for b in self.blocks if isinstance(b, (PoseBlock, ImuState)) and b.offset is not None]
+        if rot:
+            offs = np.array([b.offset for b in rot])
+            dth = dx[offs[:, None] + np.arange(3)]
+            dR = so3_exp(dth)
+            for b, R in zip(rot, dR):
+                o = b.offset
+                b.R = b.R @ R
+                if isinstance(b, ImuState):
+                    b.p = b.p + dx[o + 3:o + 6]
+                    b.v = b.v + dx[o + 6:o + 9]
+                    b.bg = b.bg + dx[o + 9:o + 12]
+                    b.ba = b.ba + dx[o + 12:o + 15]
+                else:
+                    b.p = b.p + dx[o + 3:o + 6]
         for b in self.blocks:
-            if b.offset is not None:
+            if b.offset is not None and not isinstance(b, (PoseBlock, ImuState)):
                 b.apply(dx[b.offset:b.offset + b.size])
 
     def check(self, t_ns: int | None = None) -> None:

@@ -6,7 +6,7 @@ positions ``p_CinG (F, M, 3)`` and undistorted normalised measurements ``xy (F, 
 
 1. Linear initialisation: each observation gives two rows ``[[1, 0, -x], [0, 1, -y]] (R_CA P_A + p_AinC) = 0``
    on the point ``P_A`` in the anchor camera; the 3x3 normal equations are solved for all features at once.
-2. Gauss-Newton (Levenberg-Marquardt) refinement in anchored inverse depth ``(α, β, ρ) = (X/Z, Y/Z, 1/Z)``:
+2. Gauss-Newton refinement in anchored inverse depth ``(α, β, ρ) = (X/Z, Y/Z, 1/Z)``:
    ``h = R_CA [α, β, 1] + ρ p_AinC``, ``z = h_xy / h_z``.
 3. Rejection: anchor depth outside ``[min_depth, max_depth]`` or behind any camera, maximum ray angle
    (parallax) below ``min_parallax_rad``, reprojection error above ``max_reproj`` (normalised units).
@@ -38,42 +38,39 @@ def _relative(R_GC: Array, p_CinG: Array) -> tuple[Array, Array]:
     """Anchor (slot 0) -> each camera: ``R_CA (F,M,3,3)``, ``p_AinC (F,M,3)``."""
     R_CG = np.swapaxes(R_GC, -1, -2)
     R_CA = R_CG @ R_GC[:, :1]
-    p_AinC = np.einsum("fmij,fmj->fmi", R_CG, p_CinG[:, :1] - p_CinG)
+    p_AinC = (R_CG @ (p_CinG[:, :1] - p_CinG)[..., None])[..., 0]
     return R_CA, p_AinC
 
 
-def _residual(theta: Array, R_CA: Array, p_AinC: Array, xy: Array, w: Array) -> tuple[Array, Array]:
+def _project(theta: Array, R_CA: Array, p_AinC: Array) -> Array:
+    """``h = R_CA [α, β, 1] + ρ p_AinC`` (F, M, 3)."""
     bearing = np.concatenate([theta[:, :2], np.ones((theta.shape[0], 1))], axis=1)
-    h = np.einsum("fmij,fj->fmi", R_CA, bearing) + theta[:, None, 2:3] * p_AinC
-    hz = np.where(np.abs(h[..., 2]) < 1e-12, 1e-12, h[..., 2])
-    z = h[..., :2] / hz[..., None]
-    r = (xy - z) * w[..., None]
-    return r, h
+    return (R_CA @ bearing[:, None, :, None])[..., 0] + theta[:, None, 2:3] * p_AinC
 
 
 def triangulate(R_GC: Array, p_CinG: Array, xy: Array, mask: NDArray[np.bool_], *, min_depth: float = 0.2,
                 max_depth: float = 60.0, min_parallax_rad: float = np.deg2rad(0.5), max_reproj: float = 0.01,
-                iterations: int = 6) -> TriangulationResult:
+                iterations: int = 3) -> TriangulationResult:
     """Triangulate ``F`` features from their padded observations (see the module docstring)."""
     F = xy.shape[0]
     w = mask.astype(float)
     R_CA, p_AinC = _relative(R_GC, p_CinG)
-    # --- linear initialisation -----------------------------------------------------------------
-    B = np.zeros(xy.shape[:2] + (2, 3))
-    B[..., 0, 0] = 1.0
-    B[..., 1, 1] = 1.0
-    B[..., 0, 2] = -xy[..., 0]
-    B[..., 1, 2] = -xy[..., 1]
-    A = (B @ R_CA) * w[..., None, None]
-    b = -np.einsum("fmij,fmj->fmi", B, p_AinC) * w[..., None]
-    A2 = A.reshape(F, -1, 3)
-    ATA = np.einsum("fki,fkj->fij", A2, A2)
-    ATb = np.einsum("fki,fk->fi", A2, b.reshape(F, -1))
+    # --- linear initialisation: rows [1, 0, -x] and [0, 1, -y] of (R_CA P_A + p_AinC) -----------
+    x, y = xy[..., 0:1], xy[..., 1:2]
+    A0 = (R_CA[..., 0, :] - x * R_CA[..., 2, :]) * w[..., None]          # (F, M, 3)
+    A1 = (R_CA[..., 1, :] - y * R_CA[..., 2, :]) * w[..., None]
+    b0 = -(p_AinC[..., 0:1] - x * p_AinC[..., 2:3]) * w[..., None]
+    b1 = -(p_AinC[..., 1:2] - y * p_AinC[..., 2:3]) * w[..., None]
+    A2 = np.concatenate([A0, A1], axis=1)                                  # (F, 2M, 3)
+    b2 = np.concatenate([b0, b1], axis=1)                                  # (F, 2M, 1)
+    A2T = np.swapaxes(A2, 1, 2)
+    ATA = A2T @ A2
+    ATb = A2T @ b2
     reason = np.zeros(F, dtype=np.int64)
     det = np.linalg.det(ATA)
     good = np.abs(det) > 1e-18
     ATA[~good] = np.eye(3)
-    P_A = np.linalg.solve(ATA, ATb[..., None])[..., 0]
+    P_A = np.linalg.solve(ATA, ATb)[..., 0]
     Z = P_A[:, 2]
     reason[~good] = NO_SOLUTION
     # fall back to the anchor ray at a nominal depth where the linear solution is unusable
@@ -81,36 +78,29 @@ def triangulate(R_GC: Array, p_CinG: Array, xy: Array, mask: NDArray[np.bool_], 
     Zs = np.where(bad_init, 5.0, Z)
     theta = np.stack([np.where(bad_init, xy[:, 0, 0], P_A[:, 0] / Zs),
                       np.where(bad_init, xy[:, 0, 1], P_A[:, 1] / Zs), 1.0 / Zs], axis=1)
-    # --- Levenberg-Marquardt in inverse depth --------------------------------------------------
-    r, h = _residual(theta, R_CA, p_AinC, xy, w)
-    cost = np.einsum("fmi,fmi->f", r, r)
-    lam = np.full(F, 1e-3)
-    for _ in range(iterations):
-        hz = np.where(np.abs(h[..., 2]) < 1e-12, 1e-12, h[..., 2])
-        Jz = np.zeros(h.shape[:2] + (2, 3))
-        Jz[..., 0, 0] = 1.0 / hz
-        Jz[..., 1, 1] = 1.0 / hz
-        Jz[..., 0, 2] = -h[..., 0] / hz ** 2
-        Jz[..., 1, 2] = -h[..., 1] / hz ** 2
-        Jh = np.stack([R_CA[..., :, 0], R_CA[..., :, 1], p_AinC], axis=-1)       # (F,M,3,3)
-        J = (Jz @ Jh) * w[..., None, None]                                         # dz/dθ
+    # --- Gauss-Newton in inverse depth (a small damping keeps it safe) ------------------------
+    Jh = np.stack([R_CA[..., :, 0], R_CA[..., :, 1], p_AinC], axis=-1)     # (F, M, 3, 3) dh/dθ
+    damp = 1e-9 * np.eye(3)
+    for it in range(iterations + 1):
+        h = _project(theta, R_CA, p_AinC)
+        hz = np.where(np.abs(h[..., 2]) < 1e-9, 1e-9, h[..., 2])
+        iz = (w / hz)[..., None]                                          # (F, M, 1)
+        z = h[..., :2] * iz
+        r = (xy * w[..., None] - z)                                       # masked residual
+        if it == iterations:
+            break
+        # dz/dθ = (Jh[:2] - z Jh[2]) / h_z
+        J = (Jh[..., :2, :] - z[..., None] * Jh[..., 2:3, :]) * iz[..., None]    # (F, M, 2, 3)
         J2 = J.reshape(F, -1, 3)
-        JTJ = np.einsum("fki,fkj->fij", J2, J2)
-        JTr = np.einsum("fki,fk->fi", J2, r.reshape(F, -1))
-        Aug = JTJ + lam[:, None, None] * (np.eye(3) * (np.einsum("fii->fi", JTJ)[:, None, :] + 1e-12))
-        ok_solve = np.abs(np.linalg.det(Aug)) > 1e-30
-        Aug[~ok_solve] = np.eye(3)
-        step = np.linalg.solve(Aug, JTr[..., None])[..., 0]
+        J2T = np.swapaxes(J2, 1, 2)
+        JTJ = J2T @ J2 + damp
+        JTr = J2T @ r.reshape(F, -1, 1)
+        ok_solve = np.abs(np.linalg.det(JTJ)) > 1e-30
+        JTJ[~ok_solve] = np.eye(3)
+        step = np.linalg.solve(JTJ, JTr)[..., 0]
         step[~ok_solve] = 0.0
-        cand = theta + step
-        r_new, h_new = _residual(cand, R_CA, p_AinC, xy, w)
-        cost_new = np.einsum("fmi,fmi->f", r_new, r_new)
-        better = cost_new < cost
-        theta = np.where(better[:, None], cand, theta)
-        r = np.where(better[:, None, None], r_new, r)
-        h = np.where(better[:, None, None], h_new, h)
-        cost = np.where(better, cost_new, cost)
-        lam = np.where(better, lam * 0.1, lam * 10.0)
+        theta = theta + step
+    cost = np.einsum("fmi,fmi->f", r, r)
     n_obs = np.maximum(mask.sum(axis=1), 1)
     rms = np.sqrt(cost / n_obs)
     rho = theta[:, 2]
