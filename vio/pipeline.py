@@ -524,11 +524,11 @@ def run_and_evaluate(sequence: str | Path, config: VioConfig | str | Path | None
     (default: the sequence's own ground truth). Returns a flat dict of figures (for ``vio bench``)."""
     from vio.eval import evaluate
     from vio.io.sequence import open_sequence
-    from vio.trajectory import read_trajectory
 
     seq = open_sequence(sequence)
     res = run(seq, config, out_dir, force=True)
-    ref = read_trajectory(reference) if reference is not None else seq.groundtruth
+    # A reference path goes to evaluate() as is, so a non-metric `vio reference` switches to Sim(3).
+    ref = reference if reference is not None else seq.groundtruth
     out = {"sequence": str(sequence), "seed": seed, "frames": res.summary["frames"],
            "real_time_factor": res.summary["real_time_factor"],
            "frame_time_median_ms": res.summary["frame_time_median_ms"], "status": res.summary["status"]}
