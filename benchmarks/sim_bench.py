@@ -47,7 +47,7 @@ def bench(shape: str, frames: int, seed: int) -> dict:
     kept = [klt_kept(imgs[k - 1][0], imgs[k][0])[1] for k in range(1, n)]
     return {"shape": shape, "frames": n, "cams": ncam, "setup_s": setup, "wall_fps": n * ncam / wall,
             "cpu_fps": n * ncam / cpu, "klt_min": int(np.min(kept)), "klt_median": float(np.median(kept)),
-            "imgs": imgs}
+            "imgs": imgs, "res": res}
 
 
 def main() -> None:
@@ -83,7 +83,39 @@ def main() -> None:
         cv2.line(vis, (int(x0), int(y0)), (int(x1), int(y1)), (0, 255, 0), 1, cv2.LINE_AA)
         cv2.circle(vis, (int(x1), int(y1)), 2, (0, 0, 255), -1, cv2.LINE_AA)
     cv2.imwrite(str(img_dir / "sim_klt.png"), vis)
-    print(f"\nsaved {img_dir / 'sim_frame.png'} and {img_dir / 'sim_klt.png'}")
+    topview(make_sequence_in_memory(SimConfig(trajectory=first["shape"], duration_s=30.0, seed=args.seed)),
+            img_dir / "sim_topview.png")
+    print(f"\nsaved {img_dir / 'sim_frame.png'}, {img_dir / 'sim_klt.png'} and {img_dir / 'sim_topview.png'}")
+
+
+def topview(res, path: Path) -> None:
+    """Room outline, boxes, landmarks and the trajectory seen from above."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sc = res.scene
+    fig, ax = plt.subplots(figsize=(6, 6))
+    lo, hi = sc.room_min, sc.room_max
+    ax.plot([lo[0], hi[0], hi[0], lo[0], lo[0]], [lo[1], lo[1], hi[1], hi[1], lo[1]], "k-", lw=2)
+    wall = np.abs(sc.landmark_normals[:, 2]) < 0.5
+    ax.scatter(sc.landmarks[wall & (sc.landmark_box < 0), 0], sc.landmarks[wall & (sc.landmark_box < 0), 1], s=1,
+               c="0.6", label="wall landmarks")
+    for b in sc.boxes:
+        c = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1], [-1, -1]]) * b.half[:2]
+        xy = c @ b.R[:2, :2].T + b.center[:2]
+        ax.fill(xy[:, 0], xy[:, 1], color="tab:orange", alpha=0.6)
+    p = res.groundtruth.positions_xyz
+    ax.plot(p[:, 0], p[:, 1], "b-", lw=1.5, label=f"trajectory ({res.config.trajectory})")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title("simulated room (top view): walls, boxes, path")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

@@ -275,8 +275,9 @@ def _box_faces(b: Box) -> list[tuple[Array, Array, Array, float, float]]:
 
 
 def build_scene(path_xyz: Array, seed: int = 0, margin_m: float = 3.0, min_size_m: float = 7.0,
-                box_density: float = 1.0 / 5.0, clearance_m: float = 0.9) -> Scene:
-    """A room around the path (positions (N, 3) of the cameras) with boxes kept ``clearance_m`` away from it.
+                box_density: float = 1.0 / 5.0, clearance_m: float = 0.9, max_boxes: int = 40) -> Scene:
+    """A room around the path (positions (N, 3) of the cameras) with boxes kept ``clearance_m`` away from it
+    (``box_density`` per m² of floor, at most ``max_boxes``).
 
     Walls lie ``margin_m`` beyond the path's horizontal extent (the room is at least ``min_size_m`` wide);
     the floor is 0.8 m below the lowest point, the ceiling 1.5 m above the highest.
@@ -318,7 +319,7 @@ def build_scene(path_xyz: Array, seed: int = 0, margin_m: float = 3.0, min_size_
     # boxes on the floor, away from the path
     boxes: list[Box] = []
     n_try = int(Lx * Ly * box_density) * 4
-    want = int(Lx * Ly * box_density)
+    want = min(int(Lx * Ly * box_density), max_boxes)
     path2 = path_xyz[:, :2]
     for _ in range(n_try):
         if len(boxes) >= want:
