@@ -331,3 +331,15 @@ def test_damaged_bag(tmp_path, seq_root):
     data[mid:mid + 2000] = bytes(2000)  # damaged chunk
     (tmp_path / "mid.bag").write_bytes(bytes(data))
     raises(tmp_path / "mid.bag", "damaged bag: cannot read message", calib=seq_root)
+
+
+def test_cli_info_check_reports_skipped(seq_root, capsys, caplog):
+    from vio.cli import main
+
+    imgs = sorted((seq_root / "mav0" / "cam0" / "data").iterdir())
+    imgs[4].write_bytes(imgs[4].read_bytes()[:100])
+    with caplog.at_level(logging.WARNING):
+        assert main(["info", str(seq_root), "--check"]) == 0
+    out = capsys.readouterr().out
+    assert "skipped frames: 1 (first t=" in out and "truncated PNG" in out
+    assert "1 frame(s) skipped in this pass" in caplog.text

@@ -200,3 +200,16 @@ def test_image_encodings():
         image_from_msg(msg("yuv422", gray, 10), "x")
     with pytest.raises(CorruptImageError, match="holds 15 bytes"):
         image_from_msg(msg("mono8", gray[:3], 5), "x")
+
+
+def test_cli_info_bag(tmp_path, asl_folder, capsys):
+    from vio.cli import main
+
+    bag = write_bag(open_sequence(asl_folder), tmp_path / "x.bag")
+    assert main(["info", str(bag)]) == 0
+    out = capsys.readouterr().out
+    assert "(ros1)" in out and "topic /cam0/image_raw" in out and "calibration:\n  none" in out
+    assert main(["info", str(bag), "--calib", str(asl_folder), "--cameras", "1", "--image-topic", "1=/cam1/image_raw",
+                 "--imu-topic", "/imu0"]) == 0
+    out = capsys.readouterr().out
+    assert "frames: 4 mono (cam1)" in out and "cam1: pinhole/radtan" in out

@@ -208,7 +208,11 @@ class Sequence:
         frames with a corrupt image are skipped and counted in ``skipped`` (see the module policy)."""
         n = self.num_frames
         start, stop, _ = slice(start, stop).indices(n)
+        before = self.skipped.count
         yield from self._iter_frames(start, stop, decode)
+        if self.skipped.count > before:  # the end-of-stream report of the skip policy
+            log.warning("%s: %d frame(s) skipped in this pass (%s)", self.path, self.skipped.count - before,
+                        self.skipped.summary())
 
     def _iter_frames(self, start: int, stop: int, decode: bool) -> Iterator[CameraFrame]:
         for i in range(start, stop):
