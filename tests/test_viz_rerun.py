@@ -409,3 +409,19 @@ def test_vio_play_run_that_never_initialised(tmp_path: Path) -> None:
     d = read_rrd(tmp_path / "p.rrd")
     assert "/world/body" not in d
     assert len(column(d["/plots/tracks/total"], "frame")) == 4
+
+
+@pytest.mark.slow
+def test_unreachable_viewer_does_not_fail_the_run(caplog: pytest.LogCaptureFixture) -> None:
+    """Streaming to a viewer that is not there: close() warns instead of raising (takes ~12 s)."""
+    import socket
+
+    with socket.socket() as s:  # a free port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    lg = RunLogger(None, connect=f"rerun+http://127.0.0.1:{port}/proxy")
+    for i in range(3):
+        lg.log_frame(None, None, None, None, {"a_s": 0.1}, t_ns=i)
+    with caplog.at_level("WARNING", logger="vio.viz.rerun_log"):
+        lg.close()
+    assert any("could not deliver" in r.message for r in caplog.records)

@@ -56,6 +56,9 @@ SEGMENT_POINTS = 100
 #: Time series are buffered and sent as columns every this many frames (and on flush/close).
 SERIES_FLUSH_FRAMES = 10
 
+#: Longest wait for the stream to drain on flush/close (a viewer that went away must not hang the run).
+FLUSH_TIMEOUT_S = 30.0
+
 #: Sensor times at or above this many nanoseconds (~11.6 days) are treated as epoch timestamps.
 EPOCH_THRESHOLD_NS = 10**15
 
@@ -509,10 +512,13 @@ class RunLogger:
         self._log("log", self._rr.TextLog(text, level=level))
 
     def flush(self) -> None:
-        """Send buffered time series and flush the stream."""
+        """Send buffered time series and flush the stream (a warning, not an error, if a viewer is gone)."""
         if self.enabled and self._rec is not None:
             self._flush_series()
-            self._rec.flush()
+            try:
+                self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+            except RuntimeError as e:
+                log.warning("rerun: flush failed: %s", e)
 
     def close(self) -> None:
         """Flush and disconnect (closes the ``.rrd`` file). Safe to call twice."""
@@ -523,9 +529,14 @@ class RunLogger:
                 self._send_reference(traj, name, color)
             self._pending_refs.clear()
             self._flush_series()
-            self._rec.flush()
+            self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+        except RuntimeError as e:  # e.g. the viewer we stream to went away: the run itself is fine
+            log.warning("rerun: could not deliver the whole recording: %s", e)
         finally:
-            self._rec.disconnect()
+            try:
+                self._rec.disconnect()
+            except RuntimeError as e:
+                log.warning("rerun: disconnect failed: %s", e)
             self._rec = None
             self.enabled = False
 
