@@ -213,3 +213,12 @@ def test_cli_info_bag(tmp_path, asl_folder, capsys):
                  "--imu-topic", "/imu0"]) == 0
     out = capsys.readouterr().out
     assert "frames: 4 mono (cam1)" in out and "cam1: pinhole/radtan" in out
+
+
+def test_bag_frame_whose_message_never_comes_is_skipped_not_blocking(tmp_path, asl_folder):
+    bag = write_bag(open_sequence(asl_folder), tmp_path / "x.bag")
+    b = open_sequence(bag, calib=asl_folder)
+    b._times[1] = b._times[1].copy()
+    b._times[1][1] += 1  # as if frame 1's cam1 message were unreadable on the streaming pass
+    got = [f.index for f in b.frames()]
+    assert got == [0, 2, 3] and b.skipped.count == 1 and b.skipped.frames[0].cam_id == 1

@@ -322,33 +322,48 @@ class BagSequence(Sequence):
             b = self._bag_t[k][j]
             lo = int(b.min()) if lo is None else min(lo, int(b.min()))
             hi = int(b.max()) if hi is None else max(hi, int(b.max()))
-        pending: dict[int, dict[int, tuple[Any, bytes, str]]] = {}
-        nxt = start
+        # a frame's messages are all recorded by its deadline (latest recording time of its images)
+        deadline = np.max([self._bag_t[k][self._idx[k]] for k in self.cam_ids], axis=0)
+        ncam = len(self.cam_ids)
+        pending: dict[int, dict[int, tuple[Any, str]]] = {}
+        state = {"nxt": start}
+
+        def ready(t_bag: float) -> Iterator[CameraFrame]:
+            """Frames complete (yield) or past their deadline and incomplete (skip + count), in order."""
+            while state["nxt"] < stop:
+                i = state["nxt"]
+                got = pending.get(i, {})
+                if len(got) < ncam and t_bag <= deadline[i]:
+                    return
+                pending.pop(i, None)
+                state["nxt"] = i + 1
+                if len(got) < ncam:
+                    for k in self.cam_ids:
+                        if k not in got:
+                            self.skipped.add(int(self.frame_times_ns[i]), k, f"{self.path} [{self.topics[k]}]",
+                                             "image message not found or unreadable")
+                    continue
+                f = self._make(i, got)
+                if not decode or self._decode(f):
+                    yield f
+
         reader = _open_reader(self.path)
         try:
             conns = [c for c in reader.connections if c.topic in self._topic_cam and
                      self._topic_cam[c.topic] in self.cam_ids]
-            for conn, _, raw in _messages(reader, self.path, connections=conns, start=lo, stop=hi + 1):
+            for conn, t_bag, raw in _messages(reader, self.path, connections=conns, start=lo, stop=hi + 1):
                 k = self._topic_cam[conn.topic]
                 try:
                     m = reader.deserialize(raw, conn.msgtype)
-                except Exception:  # counted in the index pass already
-                    continue
-                i = want.get((k, _stamp(m)))
-                if i is None:
-                    continue
-                pending.setdefault(i, {})[k] = (m, f"{self.path} [{conn.topic} t={_stamp(m)}]")
-                while nxt < stop and len(pending.get(nxt, {})) == len(self.cam_ids):
-                    f = self._make(nxt, pending.pop(nxt))
-                    nxt += 1
-                    if f is not None and (not decode or self._decode(f)):
-                        yield f
+                except Exception:  # corrupt payload: counted in the index pass; the frame times out below
+                    m = None
+                i = None if m is None else want.get((k, _stamp(m)))
+                if i is not None and i >= state["nxt"]:
+                    pending.setdefault(i, {})[k] = (m, f"{self.path} [{conn.topic} t={_stamp(m)}]")
+                yield from ready(t_bag)
         finally:
             reader.close()
-        for i in range(nxt, stop):  # incomplete frames (should not happen: indexed above)
-            for k in self.cam_ids:
-                if k not in pending.get(i, {}):
-                    self.skipped.add(int(self.frame_times_ns[i]), k, str(self.path), "image message not found")
+        yield from ready(float("inf"))
 
     def _make(self, i: int, msgs: dict[int, tuple[Any, str]]) -> CameraFrame | None:
         f = CameraFrame(t_ns=int(self.frame_times_ns[i]), index=i)
