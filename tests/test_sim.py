@@ -115,7 +115,10 @@ def test_features_only_tracks(tmp_path) -> None:
     cfg = SimConfig(trajectory="handheld", duration_s=3.0, seed=5, features_only=True,
                     tracks=TrackOptions(pixel_sigma=0.0, max_features=150, mean_track_length=10))
     res = simulate(cfg, tmp_path / "f")
-    assert not (tmp_path / "f" / "mav0" / "cam0" / "data.csv").exists()
+    from vio.io.sequence import open_sequence
+
+    seq = open_sequence(tmp_path / "f")          # placeholder images keep it a sequence (vio run --tracks)
+    assert seq.num_frames == len(res.camera_times_ns)
     header = (tmp_path / "f" / "tracks.csv").read_text().splitlines()[0]
     assert header == "#timestamp [ns],cam_id,feature_id,u,v"
     frames = read_tracks(tmp_path / "f" / "tracks.csv", res.calibration)
@@ -191,6 +194,14 @@ def test_mono_motion_blur_and_exposure() -> None:
     assert res.calibration.cam_ids == [0]
     img = res.render_frame(4)
     assert list(img) == [0] and img[0].shape == (480, 752)
+
+
+def test_noise_free_sensor_yaml_keeps_nominal_densities(tmp_path) -> None:
+    from vio.io.sequence import open_sequence
+
+    simulate(SimConfig(trajectory="figure8", duration_s=0.3, noise_scale=0.0, features_only=True), tmp_path / "n")
+    seq = open_sequence(tmp_path / "n")
+    assert seq.calib.imu.gyro_noise > 0 and seq.calib.imu.accel_walk > 0
 
 
 def test_imu_rate_and_noise_scale() -> None:

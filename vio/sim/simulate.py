@@ -7,7 +7,8 @@
     out_dir/groundtruth.txt                              (TUM, IMU rate)
     out_dir/landmarks.csv                                (the scene's corner landmarks)
     out_dir/simulation.yaml                              (the configuration and the seed)
-    out_dir/tracks.csv, track_landmarks.csv              (features-only mode)
+    out_dir/tracks.csv, track_landmarks.csv              (features-only mode; the images are then uniform
+                                                          placeholders, so the folder stays a valid sequence)
 
 Clocks: ground truth and IMU are on the IMU clock; an image stamped ``t`` was exposed at the true time
 ``t + time_offset_s`` (``t_imu = t_cam + time_offset_s``, Kalibr's convention, as in :mod:`vio.calib`).
@@ -272,7 +273,12 @@ def simulate(config: SimConfig, out_dir: str | Path, progress: bool = False) -> 
     out.mkdir(parents=True, exist_ok=True)
     writer = AslWriter(out, overwrite=config.overwrite)
     with writer:
-        writer.write_imu(res.imu, cal.imu)
+        yaml_noise = cal.imu
+        if config.noise_scale == 0 and not config.real_imu:
+            # a filter needs non-zero densities: sensor.yaml keeps the nominal ones (simulation.yaml says 0)
+            yaml_noise = replace(config.imu_noise, rate_hz=config.imu_rate_hz)
+            log.info("noise-free IMU: imu0/sensor.yaml lists the nominal noise densities")
+        writer.write_imu(res.imu, yaml_noise)
         for c in cal.cam_ids:
             writer.write_camera_calibration(c, cal.cameras[c], cal.T_IC[c], config.camera_rate_hz)
         writer.write_groundtruth(res.groundtruth)
@@ -282,6 +288,12 @@ def simulate(config: SimConfig, out_dir: str | Path, progress: bool = False) -> 
             write_tracks_csv(out / "tracks.csv", res.tracks or [])
             (out / "track_landmarks.csv").write_text(
                 "#feature_id,landmark_id\n" + "".join(f"{f},{lm}\n" for f, lm in (res.track_landmarks or {}).items()))
+            # uniform placeholder images keep the folder a valid sequence (``vio info``, ``vio run --tracks``)
+            for c in cal.cam_ids:
+                cam = cal.cameras[c]
+                blank = np.full((cam.height, cam.width), 128, np.uint8)
+                for t in res.camera_times_ns:
+                    writer.add_image(c, int(t), blank)
         else:
             bar = None
             if progress:
