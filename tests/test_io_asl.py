@@ -170,3 +170,14 @@ def test_frames_are_picklable(tmp_path):
     seq = open_sequence(make_asl(tmp_path / "s", n_frames=2))
     f = pickle.loads(pickle.dumps(next(seq.frames())))
     assert np.array_equal(f.image(1), synth_image(0, 1))
+
+
+def test_groundtruth_option(tmp_path):
+    from vio.trajectory import write_tum
+
+    root = make_asl(tmp_path / "s", n_frames=3)
+    seq = open_sequence(root)
+    assert len(seq.groundtruth) == 3
+    assert open_sequence(root, groundtruth=False).groundtruth is None
+    write_tum(seq.groundtruth.select(slice(0, 2)), tmp_path / "gt.txt")
+    assert len(open_sequence(root, groundtruth=tmp_path / "gt.txt").groundtruth) == 2

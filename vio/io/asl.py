@@ -185,7 +185,7 @@ class AslSequence(Sequence):
 
     def __init__(self, path: str | Path, cameras: list[int] | None = None, *,
                  calib: Calibration | str | Path | None = None, imu_calib: str | Path | None = None,
-                 groundtruth: str | Path | Trajectory | None = None, stereo_tolerance_ns: int = 0,
+                 groundtruth: str | Path | Trajectory | bool | None = None, stereo_tolerance_ns: int = 0,
                  missing_images: str = "error", max_imu_gap_s: float | None = None,
                  check_image_size: bool = True, **unknown: Any) -> None:
         if unknown:
@@ -225,7 +225,9 @@ class AslSequence(Sequence):
         gt = None
         if isinstance(groundtruth, Trajectory):
             gt = groundtruth
-        elif groundtruth is not None:
+        elif groundtruth is False:
+            gt = None
+        elif groundtruth is not None and groundtruth is not True:
             gt = read_trajectory(groundtruth)
         else:
             for name in ("state_groundtruth_estimate0", "mocap0", "leica0"):

@@ -167,7 +167,7 @@ class BagSequence(Sequence):
     def __init__(self, path: str | Path, cameras: list[int] | None = None, *,
                  image_topics: dict[int, str] | list[str] | None = None, imu_topic: str | None = None,
                  calib: Calibration | str | Path | None = None, imu_calib: str | Path | None = None,
-                 groundtruth: str | Path | Trajectory | None = None, stereo_tolerance_ns: int = 0,
+                 groundtruth: str | Path | Trajectory | bool | None = None, stereo_tolerance_ns: int = 0,
                  max_imu_gap_s: float | None = None, check_image_size: bool = True, require_calib: bool = True,
                  missing_images: str = "error", **unknown: Any) -> None:
         if unknown:
@@ -240,7 +240,7 @@ class BagSequence(Sequence):
                                          f"of cam{k} says {cam.width}x{cam.height}", file=path,
                                          field=self.topics[k])
         gt = groundtruth if isinstance(groundtruth, Trajectory) else (
-            read_trajectory(groundtruth) if groundtruth is not None else None)
+            read_trajectory(groundtruth) if isinstance(groundtruth, (str, Path)) else None)
         super().__init__(path, calib_obj, cam_ids, imu, frame_t, gt, unmatched, gaps)  # type: ignore[arg-type]
 
     # ------------------------------------------------------------------------------------------

@@ -306,7 +306,8 @@ def open_sequence(path: str | Path, cameras: list[int] | None = None, **opts: An
 
     * ``calib``: a :class:`Calibration`, an ASL folder or a Kalibr camchain file (overrides the sequence's own);
     * ``imu_calib``: Kalibr ``imu.yaml`` to go with a camchain;
-    * ``groundtruth``: a trajectory file (any format :func:`vio.trajectory.read_trajectory` reads);
+    * ``groundtruth``: a trajectory file (any format :func:`vio.trajectory.read_trajectory` reads), or False
+      to ignore the folder's own ground truth;
     * ``stereo_tolerance_ns`` (0), ``missing_images`` (``"error"`` or ``"skip"``), ``max_imu_gap_s`` (None),
       ``check_image_size`` (True: the first image of each camera must match the calibration);
     * bags only: ``image_topics`` (``{cam_id: topic}`` or a list), ``imu_topic``, ``require_calib`` (True).
