@@ -1,0 +1,545 @@
+"""Aiding measurements and motion constraints for the MSCKF: position fixes, ranges, path limits.
+
+The lecture's inertial integration takes corrections from GPS, image processing and range-based
+positioning (WiFi / UWB lateration), and uses the degrees of freedom of the carrier (a car on the
+ground, a vehicle on a known path). This module adds them to :class:`backend.estimator.Estimator`
+without touching it: :class:`AidedEstimator` subclasses it.
+
+Measurement models (``R = R_GI``, ``p = p_IinG``, right perturbation ``R = R̂ Exp(δθ)``):
+
+* position fix of an antenna at ``l = p_AinI``: ``z = p + R l + n``, ``n ~ N(0, Σ)`` (3x3);
+  ``H_θ = -R [l]×``, ``H_p = I``;
+* range to an anchor ``a``: ``z = ||p + R l - a|| + n``; with ``u = (p + R l - a) / ||·||``:
+  ``H_p = uᵀ``, ``H_θ = -uᵀ R [l]×``;
+* non-holonomic constraint (ground vehicle, vehicle frame ``V`` with ``R_IV``): the lateral and vertical
+  body velocity ``e_{y,z}ᵀ R_IVᵀ Rᵀ v ≈ 0``; ``H_v = S R_IVᵀ Rᵀ``, ``H_θ = S R_IVᵀ [Rᵀ v]×``;
+* planar motion: ``p_z ≈ z₀``;
+* path matching (1 DoF along a known polyline): ``N (p - c) ≈ 0`` with ``c`` the closest path point and
+  ``N`` (2x3) the two unit normals of the path's tangent at ``c``; ``H_p = N`` (moving ``p`` along a
+  normal does not move ``c``).
+
+Every update is gated by the Mahalanobis distance ``rᵀ S⁻¹ r < χ²_q(dof)`` (``q = gate_prob``, 95 %
+by default) and counted (``used``, ``rejected``, ...) in :attr:`AidedEstimator.aiding_stats`.
+
+**Late measurements (latency) — the choice made here.** The MSCKF keeps pose clones keyed by time
+(``StateManager.clones``) and, after each frame, the IMU state sits at the newest clone's time. A
+measurement stamped ``t_m`` is applied *at its own time*:
+
+* ``t_oldest ≤ t_m ≤ t_newest`` (inside the window): to the pose at ``t_m`` linearly interpolated
+  between the two neighbouring clones (position linearly, orientation by ``R₀ Exp(s Log(R₀ᵀR₁))``),
+  with Jacobians with respect to both clones; the correlated update corrects the current IMU state
+  through the cross-covariances. A measurement exactly at a clone time uses that clone alone.
+* ``t_m > t_newest`` (newer than the last frame): it is kept pending and applied, the same way, right
+  after the next frame's clone is added — it then lies inside the window. This trades one frame of
+  delay (50 ms at 20 Hz) for not having to clone on demand or re-propagate; nothing is lost because
+  the result at the next frame is the same as an update at ``t_m`` followed by propagation.
+* ``t_m < t_oldest``: too old for the window; dropped and counted as ``too_old``.
+
+``timing="arrival"`` instead applies every measurement to the newest pose as soon as it arrives (what a
+filter without clones would do) — kept for comparison; the tests show it is worse.
+
+Linearisation: the aiding Jacobians use the current estimates (not first estimates). Position fixes
+and ranges make global position and (with motion) yaw observable, so there is no null space to
+protect; the MSCKF's own FEJ is unaffected.
+
+Frames: fixes, anchors and paths are in the aiding frame ``G``. The estimator initialises with zero
+yaw and position (a gauge), so before aiding can be used ``G`` must be tied to the aiding frame:
+:meth:`AidedEstimator.set_initial_pose` (heading from a compass or a known start, position from the
+first fix or :func:`trilaterate`) rotates/translates the state at initialisation and gives it a prior.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import asdict, dataclass, fields
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.stats import chi2
+
+from backend.estimator import Estimator, EstimatorConfig
+from backend.state import Block, ImuState, PoseClone
+from vio.calib import Calibration
+from vio.errors import ConfigError, EstimationError, InputError
+from vio.geometry import hat, so3_exp, so3_left_jacobian_inv, so3_log, so3_right_jacobian, so3_right_jacobian_inv
+from vio.io.aiding import PositionFix, RangeMeasurement
+from vio.types import Estimate, FrameTracks
+
+log = logging.getLogger(__name__)
+Array = NDArray[np.float64]
+
+__all__ = ["AidedEstimator", "AidingConfig", "PathPolyline", "PositionFix", "RangeMeasurement", "antenna_model",
+           "body_velocity_model", "chi2_gate", "interpolate_pose", "range_model", "trilaterate"]
+
+
+@lru_cache(maxsize=256)
+def chi2_gate(prob: float, dof: int) -> float:
+    """``χ²`` quantile ``prob`` with ``dof`` degrees of freedom (the Mahalanobis gate)."""
+    return float(chi2.ppf(prob, dof))
+
+
+# ----------------------------------------------------------------------------------------------
+# measurement models (pure functions; the tests check the Jacobians numerically)
+def antenna_model(R: Array, p: Array, lever: Array) -> tuple[Array, Array, Array]:
+    """``h = p + R l`` and its Jacobians ``H_θ = -R [l]×``, ``H_p = I`` (3x3 each)."""
+    lever = np.asarray(lever, dtype=float)
+    return p + R @ lever, -R @ hat(lever), np.eye(3)
+
+
+def range_model(R: Array, p: Array, lever: Array, anchor: Array) -> tuple[float, Array, Array]:
+    """``h = ||p + R l - a||`` and its Jacobians ``H_θ (1,3)``, ``H_p (1,3)``."""
+    q, A_th, _ = antenna_model(R, p, lever)
+    d = q - anchor
+    h = float(np.linalg.norm(d))
+    if h < 1e-6:
+        raise EstimationError("range Jacobian undefined at the anchor position")
+    u = d / h
+    return h, (u @ A_th)[None, :], u[None, :]
+
+
+def body_velocity_model(R: Array, v: Array, R_IV: Array) -> tuple[Array, Array, Array]:
+    """Velocity in the vehicle frame ``h = R_IVᵀ Rᵀ v`` and ``H_θ = R_IVᵀ [Rᵀ v]×``, ``H_v = R_IVᵀ Rᵀ``."""
+    vb = R.T @ v
+    return R_IV.T @ vb, R_IV.T @ hat(vb), R_IV.T @ R.T
+
+
+def interpolate_pose(R0: Array, p0: Array, R1: Array, p1: Array, s: float
+                     ) -> tuple[Array, Array, Array, Array]:
+    """Pose at fraction ``s`` between two poses: ``R = R₀ Exp(s φ)``, ``φ = Log(R₀ᵀ R₁)``, ``p`` linear.
+
+    Returns ``R, p`` and the Jacobians ``J₀, J₁`` of the interpolated orientation error w.r.t. the two
+    orientation errors (right perturbations): ``δθ_s ≈ J₀ δθ₀ + J₁ δθ₁``; positions: ``(1-s) δp₀ + s δp₁``.
+    """
+    phi = so3_log(R0.T @ R1)
+    E = so3_exp(s * phi)
+    Jr_s = so3_right_jacobian(s * phi)
+    J0 = E.T - s * Jr_s @ so3_left_jacobian_inv(phi)
+    J1 = s * Jr_s @ so3_right_jacobian_inv(phi)
+    return R0 @ E, (1.0 - s) * p0 + s * p1, J0, J1
+
+
+class PathPolyline:
+    """A known path as a polyline ``points (N,3)`` in ``G``; closest point and normal directions."""
+
+    def __init__(self, points: Array) -> None:
+        P = np.asarray(points, dtype=float).reshape(-1, 3)
+        if P.shape[0] < 2 or not np.all(np.isfinite(P)):
+            raise ConfigError("a path needs at least 2 finite points")
+        d = np.diff(P, axis=0)
+        keep = np.r_[True, np.linalg.norm(d, axis=1) > 1e-9]
+        P = P[keep]
+        if P.shape[0] < 2:
+            raise ConfigError("a path needs at least 2 distinct points")
+        self.points = P
+        self.d = np.diff(P, axis=0)
+        self.L = np.linalg.norm(self.d, axis=1)
+        self.s = np.r_[0.0, np.cumsum(self.L)]          # arc length at each point
+
+    @property
+    def length(self) -> float:
+        return float(self.s[-1])
+
+    def closest(self, p: Array, hint_s: float | None = None, window_m: float = np.inf
+                ) -> tuple[int, Array, Array, float]:
+        """Closest point on the segments whose arc length lies within ``window_m`` of ``hint_s``.
+
+        Returns ``(segment, c, unit tangent, arc length of c)``. The window keeps the match on the
+        right branch where the path crosses itself.
+        """
+        k0, k1 = 0, len(self.L)
+        if hint_s is not None and np.isfinite(window_m):
+            k0 = max(int(np.searchsorted(self.s, hint_s - window_m, side="right")) - 1, 0)
+            k1 = min(int(np.searchsorted(self.s, hint_s + window_m, side="left")) + 1, len(self.L))
+        A = self.points[k0:k1]
+        D = self.d[k0:k1]
+        u = np.clip(np.einsum("ij,ij->i", p - A, D) / self.L[k0:k1] ** 2, 0.0, 1.0)
+        C = A + u[:, None] * D
+        j = int(np.argmin(np.linalg.norm(p - C, axis=1)))
+        k = k0 + j
+        return k, C[j], D[j] / self.L[k0 + j], float(self.s[k] + u[j] * self.L[k])
+
+    @staticmethod
+    def normals(tangent: Array) -> Array:
+        """Two unit normals ``(2,3)`` of ``tangent``: the horizontal one first, then ``t × n₁``."""
+        e = np.array([0.0, 0.0, 1.0]) if abs(tangent[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        n1 = np.cross(e, tangent)
+        n1 /= np.linalg.norm(n1)
+        return np.stack([n1, np.cross(tangent, n1)])
+
+    def residual(self, p: Array, hint_s: float | None = None, window_m: float = np.inf
+                 ) -> tuple[Array, Array, float]:
+        """``h = N (p - c)`` (2,), ``H_p = N`` (2,3) and the arc length of the match."""
+        _, c, t, s = self.closest(p, hint_s, window_m)
+        N = self.normals(t)
+        return N @ (p - c), N, s
+
+
+def trilaterate(anchors: Array, ranges: Array, x0: Array | None = None, iterations: int = 20) -> Array:
+    """Least-squares position from ranges to ≥ 3 anchors (Gauss-Newton from ``x0``, default the anchors'
+    centroid). Coplanar anchors leave a mirror ambiguity: pass ``x0`` on the right side."""
+    A = np.asarray(anchors, dtype=float).reshape(-1, 3)
+    r = np.asarray(ranges, dtype=float).reshape(-1)
+    if A.shape[0] < 3:
+        raise EstimationError("trilateration needs at least 3 ranges")
+    x = A.mean(axis=0) if x0 is None else np.asarray(x0, dtype=float).copy()
+    for _ in range(iterations):
+        d = x - A
+        n = np.maximum(np.linalg.norm(d, axis=1), 1e-9)
+        J = d / n[:, None]
+        dx, *_ = np.linalg.lstsq(J, r - n, rcond=None)
+        x = x + dx
+        if np.linalg.norm(dx) < 1e-9:
+            break
+    return x
+
+
+# ----------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class AidingConfig:
+    """Aiding and motion-constraint options; YAML keys are the field names."""
+
+    gnss_lever_arm: tuple[float, float, float] = (0.0, 0.0, 0.0)   # p_AinI of the antenna [m]
+    uwb_lever_arm: tuple[float, float, float] = (0.0, 0.0, 0.0)    # p_AinI of the UWB/WiFi tag [m]
+    gating: bool = True                  # χ² gate on fixes and ranges
+    gate_prob: float = 0.95              # quantile of the gate
+    timing: str = "measurement"          # "measurement": apply at t_m (clones); "arrival": at the newest pose
+    gnss_cov_inflation: float = 1.0      # multiplies each fix's covariance
+    range_sigma_inflation: float = 1.0   # multiplies each range's sigma
+    # ground vehicle: non-holonomic constraint (lateral/vertical body velocity ≈ 0)
+    nonholonomic: bool = False
+    nhc_sigma: float = 0.05              # m/s
+    vehicle_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)   # R_IV = Rz(y) Ry(p) Rx(r): V's axes in I
+    # planar motion: p_z ≈ planar_height (None: the height at initialisation)
+    planar: bool = False
+    planar_sigma: float = 0.02           # m
+    planar_height: float | None = None
+    # 1-DoF motion along a known path (polyline): distance to the path along its normals ≈ 0
+    path_file: str | None = None         # TUM/ASL trajectory whose positions form the path
+    path_sigma: float = 0.05             # m
+    path_window_m: float = 5.0           # search the match within this arc length of the previous one
+    constraint_gating: bool = False      # χ² gate also on the pseudo-measurements
+    constraint_every: int = 1            # apply the constraints every n-th frame
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> AidingConfig:
+        d = dict(d or {})
+        names = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(d) - set(names))
+        if unknown:
+            raise ConfigError(f"unknown aiding option(s): {', '.join(unknown)}; known: {', '.join(names)}")
+        out: dict = {}
+        for k, v in d.items():
+            default = getattr(cls, k)
+            try:
+                if isinstance(default, bool):
+                    if not isinstance(v, bool):
+                        raise TypeError
+                    out[k] = v
+                elif isinstance(default, tuple):
+                    t = tuple(float(x) for x in v)
+                    if len(t) != len(default):
+                        raise ValueError
+                    out[k] = t
+                elif isinstance(default, int):
+                    if isinstance(v, bool) or int(v) != v:
+                        raise TypeError
+                    out[k] = int(v)
+                elif isinstance(default, float):
+                    out[k] = float(v)
+                elif k == "planar_height":
+                    out[k] = None if v is None else float(v)
+                else:
+                    out[k] = None if v is None else str(v)
+            except (TypeError, ValueError) as e:
+                raise ConfigError(f"aiding option '{k}': cannot use {v!r}") from e
+        cfg = cls(**out)
+        cfg.validate()
+        return cfg
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> AidingConfig:
+        import yaml
+
+        with open(path) as f:
+            return cls.from_dict(yaml.safe_load(f) or {})
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def validate(self) -> None:
+        if not 0.0 < self.gate_prob < 1.0:
+            raise ConfigError("gate_prob must be in (0, 1)")
+        if self.timing not in ("measurement", "arrival"):
+            raise ConfigError("timing must be 'measurement' or 'arrival'")
+        for name in ("gnss_cov_inflation", "range_sigma_inflation", "nhc_sigma", "planar_sigma", "path_sigma",
+                     "path_window_m"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be positive")
+        if self.constraint_every < 1:
+            raise ConfigError("constraint_every must be at least 1")
+
+    def R_IV(self) -> Array:
+        r, p, y = np.radians(self.vehicle_rpy_deg)
+        return so3_exp([0.0, 0.0, y]) @ so3_exp([0.0, p, 0.0]) @ so3_exp([r, 0.0, 0.0])
+
+
+def _yaw_of(M: Array) -> float:
+    """Yaw (about G's z) of a rotation that is (close to) a pure yaw."""
+    return float(np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1]))
+
+
+# ----------------------------------------------------------------------------------------------
+class AidedEstimator(Estimator):
+    """:class:`Estimator` plus position fixes, ranges and motion constraints.
+
+    Feed IMU and tracks as usual and, in arrival order, :meth:`feed_position_fix` /
+    :meth:`feed_range`; see the module docstring for when each is applied.
+    """
+
+    def __init__(self, calib: Calibration, config: EstimatorConfig | None = None,
+                 aiding: AidingConfig | None = None, anchors: dict[int, Array] | None = None,
+                 path: Array | None = None, R_IV: Array | None = None) -> None:
+        super().__init__(calib, config)
+        self.aiding = aiding or AidingConfig()
+        self.aiding.validate()
+        self.anchors = {int(k): np.asarray(v, dtype=float).reshape(3) for k, v in (anchors or {}).items()}
+        if path is None and self.aiding.path_file:
+            from vio.trajectory import read_trajectory
+
+            try:
+                path = read_trajectory(self.aiding.path_file).positions_xyz
+            except InputError:
+                raise
+        self.path = PathPolyline(path) if path is not None else None
+        self.R_IV = np.asarray(R_IV, dtype=float) if R_IV is not None else self.aiding.R_IV()
+        self._gnss_lever = np.asarray(self.aiding.gnss_lever_arm, dtype=float)
+        self._uwb_lever = np.asarray(self.aiding.uwb_lever_arm, dtype=float)
+        self._pending: list[PositionFix | RangeMeasurement] = []
+        self._initial_pose: tuple[Array, Array, float, float] | None = None
+        self._aligned = False
+        self._path_s: float | None = None
+        self._planar_z: float | None = self.aiding.planar_height
+        self._frames_since_init = 0
+        self.aiding_stats: dict[str, Counter] = {k: Counter() for k in ("fix", "range", "nhc", "planar", "path")}
+        self.nis: dict[str, list[float]] = {k: [] for k in self.aiding_stats}
+
+    # ------------------------------------------------------------------------------------------
+    def set_initial_pose(self, R_GI: Array, p_IinG: Array, sigma_yaw_rad: float, sigma_p: float) -> None:
+        """Tie the filter's frame to the aiding frame at initialisation.
+
+        The heading of ``R_GI`` (roll and pitch still come from gravity) and ``p_IinG`` become the
+        initial state, with prior standard deviations ``sigma_yaw_rad`` and ``sigma_p`` (per axis).
+        Call before the first frame.
+        """
+        if self.initialized:
+            raise EstimationError("set_initial_pose() must be called before initialisation")
+        if sigma_yaw_rad < 0 or sigma_p < 0:
+            raise ConfigError("prior standard deviations must not be negative")
+        self._initial_pose = (np.asarray(R_GI, dtype=float), np.asarray(p_IinG, dtype=float).reshape(3),
+                              float(sigma_yaw_rad), float(sigma_p))
+
+    def _align(self) -> None:
+        """Rotate (about z) and translate the whole state onto the requested initial pose, add the prior."""
+        sm = self.sm
+        imu = sm.imu
+        R_t, p_t, s_yaw, s_p = self._initial_pose
+        Rz = so3_exp([0.0, 0.0, _yaw_of(R_t @ imu.R.T)])
+        t = p_t - Rz @ imu.p
+        poses: list[Block] = [b for b in sm.blocks if isinstance(b, (ImuState, PoseClone))]
+        T = np.eye(sm.dim)
+        for b in poses:
+            b.R, b.p = Rz @ b.R, Rz @ b.p + t
+            b.R_fej, b.p_fej = Rz @ b.R_fej, Rz @ b.p_fej + t
+            o = b.offset
+            T[o + 3:o + 6, o + 3:o + 6] = Rz
+            if isinstance(b, ImuState):
+                b.v, b.v_fej = Rz @ b.v, Rz @ b.v_fej
+                T[o + 6:o + 9, o + 6:o + 9] = Rz
+        # global yaw error δψ and translation δt: δθ = Rᵀ e_z δψ, δp = e_z × p δψ + δt, δv = e_z × v δψ
+        J = np.zeros((sm.dim, 4))
+        ez = np.array([0.0, 0.0, 1.0])
+        for b in poses:
+            o = b.offset
+            J[o:o + 3, 0] = b.R.T @ ez
+            J[o + 3:o + 6, 0] = np.cross(ez, b.p)
+            J[o + 3:o + 6, 1:4] = np.eye(3)
+            if isinstance(b, ImuState):
+                J[o + 6:o + 9, 0] = np.cross(ez, b.v)
+        P = T @ sm.P @ T.T + J @ np.diag([s_yaw ** 2, s_p ** 2, s_p ** 2, s_p ** 2]) @ J.T
+        sm.P = 0.5 * (P + P.T)
+        log.info("aligned the filter frame to the aiding frame (yaw %.2f deg, p %s)",
+                 np.degrees(_yaw_of(Rz)), np.round(p_t, 3))
+
+    # ------------------------------------------------------------------------------------------
+    def feed_position_fix(self, fix: PositionFix) -> str:
+        """Queue a fix (in arrival order); returns its status now: ``used``, ``rejected``, ``pending``,
+        ``too_old``."""
+        if fix.cov.shape != (3, 3) or fix.p_G.shape != (3,):
+            raise EstimationError("a position fix needs p_G (3,) and cov (3,3)", t_ns=fix.t_ns)
+        return self._feed(fix)
+
+    def feed_range(self, meas: RangeMeasurement) -> str:
+        """Queue a range (in arrival order); its anchor must be known. Returns its status now."""
+        if int(meas.anchor_id) not in self.anchors:
+            raise EstimationError(f"range to unknown anchor {meas.anchor_id}", t_ns=meas.t_ns)
+        return self._feed(meas)
+
+    def _feed(self, m: PositionFix | RangeMeasurement) -> str:
+        self._pending.append(m)
+        if not self.initialized:
+            return "pending"
+        status = self._process_pending(only=m)
+        if status != "pending":
+            self._last = self._estimate()
+        return status
+
+    def feed_tracks(self, tracks: FrameTracks) -> Estimate | None:
+        was = self.initialized
+        est = super().feed_tracks(tracks)
+        if not self.initialized:
+            return est
+        if not was:
+            if self._initial_pose is not None:
+                self._align()
+            self._aligned = True
+        self._frames_since_init += 1
+        changed = self._apply_constraints()
+        if self._pending:
+            self._process_pending()
+            changed = True
+        if changed or not was:
+            self.sm.check(self.sm.imu.t_ns)
+            self._last = self._estimate()
+            return self._last
+        return est
+
+    # ------------------------------------------------------------------------------------------
+    def _process_pending(self, only: PositionFix | RangeMeasurement | None = None) -> str:
+        """Apply what can be applied now; returns the status of ``only`` (or of the last one)."""
+        sm = self.sm
+        times = list(sm.clones)
+        status = "pending"
+        keep: list = []
+        todo = [only] if only is not None else list(self._pending)
+        for m in todo:
+            kind = "fix" if isinstance(m, PositionFix) else "range"
+            if self.aiding.timing == "arrival":
+                t_use = times[-1]
+            elif m.t_ns > times[-1]:
+                keep.append(m)
+                status = "pending"
+                continue
+            elif m.t_ns < times[0]:
+                self.aiding_stats[kind]["too_old"] += 1
+                status = "too_old"
+                continue
+            else:
+                t_use = int(m.t_ns)
+            ok = self._apply_fix(m, t_use) if kind == "fix" else self._apply_range(m, t_use)
+            status = "used" if ok else "rejected"
+            self.aiding_stats[kind][status] += 1
+        if only is not None:
+            if keep:
+                return "pending"
+            self._pending.remove(only)
+            return status
+        self._pending = keep
+        return status
+
+    def _pose_at(self, t_ns: int) -> tuple[list[Block], Array, Array, list[Array]]:
+        """Blocks, interpolated ``R, p`` at ``t_ns`` and per-block 6x6 maps block error -> pose error."""
+        clones = self.sm.clones
+        if t_ns in clones:
+            c = clones[t_ns]
+            return [c], c.R, c.p, [np.eye(6)]
+        times = np.fromiter(clones.keys(), dtype=np.int64)
+        k = int(np.searchsorted(times, t_ns))
+        c0, c1 = clones[int(times[k - 1])], clones[int(times[k])]
+        s = (t_ns - c0.t_ns) / float(c1.t_ns - c0.t_ns)
+        R, p, J0, J1 = interpolate_pose(c0.R, c0.p, c1.R, c1.p, s)
+        M0 = np.zeros((6, 6))
+        M1 = np.zeros((6, 6))
+        M0[0:3, 0:3], M0[3:6, 3:6] = J0, (1.0 - s) * np.eye(3)
+        M1[0:3, 0:3], M1[3:6, 3:6] = J1, s * np.eye(3)
+        return [c0, c1], R, p, [M0, M1]
+
+    def _gated_update(self, kind: str, blocks: list[Block], H: Array, r: Array, R: Array, gate: bool,
+                      t_ns: int) -> bool:
+        sm = self.sm
+        S = H @ sm.cov(blocks) @ H.T + R
+        try:
+            nis = float(r @ np.linalg.solve(S, r))
+        except np.linalg.LinAlgError as e:
+            raise EstimationError(f"{kind}: singular innovation covariance", t_ns=t_ns) from e
+        if gate and nis > chi2_gate(self.aiding.gate_prob, r.shape[0]):
+            return False
+        self.nis[kind].append(nis)
+        sm.update(blocks, H, r, R, t_ns=t_ns)
+        return True
+
+    def _apply_fix(self, fix: PositionFix, t_ns: int) -> bool:
+        blocks, R, p, M = self._pose_at(t_ns)
+        h, H_th, H_p = antenna_model(R, p, self._gnss_lever)
+        H = np.hstack([np.hstack([H_th, H_p]) @ Mb for Mb in M])
+        return self._gated_update("fix", blocks, H, fix.p_G - h, fix.cov * self.aiding.gnss_cov_inflation,
+                                  self.aiding.gating, fix.t_ns)
+
+    def _apply_range(self, m: RangeMeasurement, t_ns: int) -> bool:
+        blocks, R, p, M = self._pose_at(t_ns)
+        h, H_th, H_p = range_model(R, p, self._uwb_lever, self.anchors[int(m.anchor_id)])
+        H = np.hstack([np.hstack([H_th, H_p]) @ Mb for Mb in M])
+        sig = m.sigma_m * self.aiding.range_sigma_inflation
+        return self._gated_update("range", blocks, H, np.array([m.range_m - h]), np.array([[sig * sig]]),
+                                  self.aiding.gating, m.t_ns)
+
+    # ------------------------------------------------------------------------------------------
+    def _apply_constraints(self) -> bool:
+        a = self.aiding
+        if not (a.nonholonomic or a.planar or self.path is not None):
+            return False
+        if (self._frames_since_init - 1) % a.constraint_every:
+            return False
+        sm = self.sm
+        imu = sm.imu
+        t = imu.t_ns
+        gate = a.constraint_gating
+        done = False
+        if a.nonholonomic:
+            h, H_th, H_v = body_velocity_model(imu.R, imu.v, self.R_IV)
+            H = np.zeros((2, 15))
+            H[:, ImuState.TH] = H_th[1:3]
+            H[:, ImuState.V] = H_v[1:3]
+            ok = self._gated_update("nhc", [imu], H, -h[1:3], np.eye(2) * a.nhc_sigma ** 2, gate, t)
+            self.aiding_stats["nhc"]["used" if ok else "rejected"] += 1
+            done = True
+        if a.planar:
+            if self._planar_z is None:
+                self._planar_z = float(imu.p[2])
+            H = np.zeros((1, 15))
+            H[0, 5] = 1.0
+            ok = self._gated_update("planar", [imu], H, np.array([self._planar_z - imu.p[2]]),
+                                    np.array([[a.planar_sigma ** 2]]), gate, t)
+            self.aiding_stats["planar"]["used" if ok else "rejected"] += 1
+            done = True
+        if self.path is not None:
+            h, N, s = self.path.residual(imu.p, self._path_s, a.path_window_m if self._path_s is not None else np.inf)
+            H = np.zeros((2, 15))
+            H[:, ImuState.P] = N
+            ok = self._gated_update("path", [imu], H, -h, np.eye(2) * a.path_sigma ** 2, gate, t)
+            self.aiding_stats["path"]["used" if ok else "rejected"] += 1
+            if ok:
+                self._path_s = self.path.closest(imu.p, s, a.path_window_m)[3]
+            done = True
+        return done
+
+    # ------------------------------------------------------------------------------------------
+    @property
+    def pending(self) -> int:
+        """Measurements waiting for a clone at or after their time."""
+        return len(self._pending)
+
+    def stats_summary(self) -> dict[str, dict[str, int]]:
+        return {k: dict(v) for k, v in self.aiding_stats.items() if v}
