@@ -57,6 +57,10 @@ class TrackerConfig:
     max_patch_error: float = 30.0
     #: Use the gyroscope samples between frames to predict feature positions (initial flow of LK).
     gyro_prediction: bool = True
+    #: End tracks after this many frames (0: never). KLT's error against the true projection grows with
+    #: the viewpoint change since detection (docs/frontend.md: ~0.1 px after 2 frames, ~0.4 px after
+    #: 10-20); shorter tracks trade length for accuracy.
+    max_track_length: int = 0
     #: Drift correction: align each feature's patch from its anchor frame to the current image and take
     #: that position when it is within ``reference_max_shift_px`` of the frame-to-frame one (else the
     #: feature is re-anchored). See ``frontend/reference.py``.
@@ -80,12 +84,14 @@ class TrackerConfig:
     stereo_epipolar_px: float = 1.5
     #: LK window of left-right matching [px] (odd; larger than the temporal one: left and right images
     #: differ more than consecutive frames).
-    stereo_window: int = 15
-    #: Features the first left-right pass misses (and that had no match before) get a second attempt
-    #: from the position at this depth [m] (0: no retry): near objects have large disparities.
+    stereo_window: int = 11
+    #: Features the first left-right pass misses (and that had no match before) get one second attempt
+    #: (once per feature) from the position at this depth [m] (0: no retry): near objects have large
+    #: disparities.
     stereo_retry_depth_m: float = 0.7
-    #: Right-to-left check of stereo matches (a second LK pass) [px]; <= 0 disables it.
-    stereo_fb_threshold_px: float = 1.0
+    #: Right-to-left check of stereo matches (a second LK pass) [px]; <= 0 disables it (default: the
+    #: epipolar and depth checks alone gave the same accuracy on the simulator, for one LK pass less).
+    stereo_fb_threshold_px: float = 0.0
     #: Minimum depth of a stereo match [m] (rejects matches on the wrong side of the epipole).
     stereo_min_depth_m: float = 0.1
     #: Depth assumed for the initial guess of a new feature's right position [m] (0: infinity).
@@ -123,6 +129,7 @@ class TrackerConfig:
             (self.clahe_clip > 0 and self.clahe_tiles >= 1, "clahe_clip must be > 0 and clahe_tiles >= 1"),
             (self.history >= 2, "history must be >= 2"),
             (self.reference_max_shift_px > 0, "reference_max_shift_px must be > 0"),
+            (self.max_track_length >= 0, "max_track_length must be >= 0"),
             (self.detector in ("fast", "shi-tomasi"),
              f"detector must be 'fast' or 'shi-tomasi', got {self.detector!r}"),
             (self.ransac in ("auto", "2pt", "fundamental", "essential", "none"),

@@ -168,8 +168,8 @@ def ransac_2pt(x0: NDArray, x1: NDArray, R_10: Array, threshold: float, iteratio
     cost = np.minimum(d, score_thr) ** 2
     best = int(np.argmin(cost.sum(axis=1)))
     t = T[best]
-    R = R_10
     consensus = d[best] < score_thr
+    R = R_10
     if refine_rotation and consensus.sum() >= 5:
         R, t = _refine_pose(b0[consensus], b1[consensus], R_10, t, threshold)
     elif consensus.sum() >= 3:  # translation only: smallest singular vector of the inliers' n
@@ -178,12 +178,12 @@ def ransac_2pt(x0: NDArray, x1: NDArray, R_10: Array, threshold: float, iteratio
     if rotation_only_ratio > 0:
         # model selection: with (almost) no translation the epipolar constraint is vacuous and the
         # translation direction can be chosen to "explain" outliers; the rotation-only model (3 DOF,
-        # reprojection error) is preferred when it keeps nearly as many points
-        R_rot = R_10
-        near = rotation_residual(R_rot, b0, x1) < score_thr
-        if near.sum() >= rotation_only_ratio * inl.sum():  # else it cannot win: skip the refinement
-            if refine_rotation and near.sum() >= 3:
-                R_rot = _refine_rotation(b0[near], x1[near], R_rot, threshold)
+        # reprojection error) is preferred when it keeps nearly as many points. It is refined only when
+        # it has a chance (enough points near it at the scoring threshold).
+        near = rotation_residual(R_10, b0, x1) < score_thr
+        if near.sum() >= 0.8 * rotation_only_ratio * inl.sum():
+            R_rot = _refine_rotation(b0[near], x1[near], R_10, threshold) if refine_rotation and near.sum() >= 3 \
+                else R_10
             inl_rot = rotation_residual(R_rot, b0, x1) < threshold
             if inl_rot.sum() >= rotation_only_ratio * inl.sum():
                 return inl_rot, R_rot, np.zeros(3)
@@ -198,7 +198,7 @@ def rotation_residual(R_10: Array, b0: Array, x1: Array) -> Array:
     return np.where(np.isfinite(d), d, np.inf)
 
 
-def _refine_rotation(b0: Array, x1: Array, R: Array, k: float, iterations: int = 3) -> Array:
+def _refine_rotation(b0: Array, x1: Array, R: Array, k: float, iterations: int = 6) -> Array:
     """Gauss-Newton (Huber) on ``R ← R Exp(δ)`` minimising the pure-rotation reprojection error."""
     Hb = hat(b0)
     for _ in range(iterations):
@@ -217,7 +217,7 @@ def _refine_rotation(b0: Array, x1: Array, R: Array, k: float, iterations: int =
     return R
 
 
-def _refine_pose(b0: Array, b1: Array, R: Array, t: Array, k: float, iterations: int = 4
+def _refine_pose(b0: Array, b1: Array, R: Array, t: Array, k: float, iterations: int = 3
                  ) -> tuple[Array, Array]:
     """Gauss-Newton (Huber, scale ``k``) on ``R ← R Exp(δ)``, ``t ← normalise(t + B w)``.
 

@@ -106,6 +106,7 @@ class Tracker:
         self.hist = np.zeros((0, H, 2), np.float32)
         self.stereo_offset = np.zeros((0, 2), np.float32)
         self.has_offset = np.zeros(0, bool)
+        self.retried = np.zeros(0, bool)
         self.slots = np.zeros(0, np.intp)
         cam0 = self.calib.cameras[self.cam0]
         self.refs = (ReferencePatches((cam0.height, cam0.width), self.config.window)
@@ -153,7 +154,7 @@ class Tracker:
     def _keep(self, m: NDArray[np.bool_]) -> None:
         if self.refs is not None:
             self.refs.release(self.slots[~m])
-        for name in ("ids", "uv", "xy", "ages", "hist", "stereo_offset", "has_offset", "slots"):
+        for name in ("ids", "uv", "xy", "ages", "hist", "stereo_offset", "has_offset", "slots", "retried"):
             setattr(self, name, getattr(self, name)[m])
 
     # ------------------------------------------------------------------------------------------
@@ -243,6 +244,11 @@ class Tracker:
             self.xy = xy[inl]
             self.ages = self.ages + 1
             self.hist = np.concatenate([self.uv[:, None, :], self.hist[:, :-1]], axis=1)
+            if cfg.max_track_length > 0:
+                young = self.ages <= cfg.max_track_length
+                st["too_long"] = int(np.sum(~young))
+                if not np.all(young):
+                    self._keep(young)
             t = time.perf_counter()
             tm["ransac"] = t - t3
         st["tracked"] = len(self.ids)
@@ -270,6 +276,7 @@ class Tracker:
                 self.hist = np.concatenate([self.hist, hist])
                 self.stereo_offset = np.concatenate([self.stereo_offset, np.zeros((k, 2), np.float32)])
                 self.has_offset = np.concatenate([self.has_offset, np.zeros(k, bool)])
+                self.retried = np.concatenate([self.retried, np.zeros(k, bool)])
                 if self.refs is not None:
                     slots = self.refs.allocate(k)
                     self.refs.store(img, new, slots)
@@ -315,7 +322,8 @@ class Tracker:
         st["stereo_lk_failed"], st["stereo_fb"] = n_lk, n_fb
         if cfg.stereo_retry_depth_m > 0:
             # near features (large disparity) that the first guess missed: one more hypothesis
-            retry = ~ok & ~self.has_offset
+            retry = ~ok & ~self.has_offset & ~self.retried
+            self.retried |= retry  # once per feature
             if np.any(retry):
                 g2, u2 = self._stereo_guess(1.0 / cfg.stereo_retry_depth_m)
                 idx_r = np.flatnonzero(retry & u2)

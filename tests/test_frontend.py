@@ -400,6 +400,18 @@ def test_tracker_sequence_keeps_count_ids_and_ages():
     assert tr.stats["tracked"] >= 170  # features move out of the left edge only
 
 
+def test_max_track_length_ends_tracks():
+    big = texture(8, W + 200, H + 100)
+    tr = Tracker(pinhole_rig(), TrackerConfig(max_track_length=4, ransac="none"))
+    ended = 0
+    for k in range(8):
+        img = np.ascontiguousarray(big[40:40 + H, 10 + 3 * k:10 + 3 * k + W])
+        ft = tr.track(frame(k * 50_000_000, k, img))
+        assert ft.cameras[0].ages.max() <= 4
+        ended += tr.stats.get("too_long", 0)
+    assert ended >= 150
+
+
 def test_tracker_rejects_bad_frames():
     calib = pinhole_rig()
     tr = Tracker(calib)
