@@ -34,7 +34,7 @@ def klt_kept(a: np.ndarray, b: np.ndarray, max_corners: int = 400) -> tuple[int,
 
 
 def bench(shape: str, frames: int, seed: int) -> dict:
-    cfg = SimConfig(trajectory=shape, duration_s=frames / 20.0 + 0.2, seed=seed)
+    cfg = SimConfig(trajectory=shape, duration_s=frames / 20.0 + 0.2, seed=seed, static_s=0.0)
     t0 = time.perf_counter()
     res = make_sequence_in_memory(cfg)
     _ = res.renderer

@@ -65,6 +65,14 @@ def test_refuses_to_overwrite(written) -> None:
         simulate(SimConfig(trajectory="figure8", duration_s=0.5), out)
 
 
+def test_overwrite_replaces_the_sequence(tmp_path) -> None:
+    out = tmp_path / "o"
+    simulate(SimConfig(trajectory="drone", duration_s=0.5, features_only=True), out)
+    simulate(SimConfig(trajectory="drone", duration_s=0.2, stereo=False, overwrite=True), out)
+    assert len(list((out / "mav0" / "cam0" / "data").glob("*.png"))) == 5
+    assert not (out / "mav0" / "cam1").exists() and not (out / "tracks.csv").exists()
+
+
 def test_velocity_in_groundtruth_matches_positions(written) -> None:
     _, res = written
     gt = res.groundtruth
@@ -112,7 +120,7 @@ def test_real_imu_replay(tmp_path) -> None:
 def test_features_only_tracks(tmp_path) -> None:
     from vio.io.tracks import read_tracks
 
-    cfg = SimConfig(trajectory="handheld", duration_s=3.0, seed=5, features_only=True,
+    cfg = SimConfig(trajectory="handheld", duration_s=3.0, seed=5, features_only=True, static_s=0.0,
                     tracks=TrackOptions(pixel_sigma=0.0, max_features=150, mean_track_length=10))
     res = simulate(cfg, tmp_path / "f")
     from vio.io.sequence import open_sequence
@@ -163,8 +171,8 @@ def test_features_only_noise() -> None:
 
 
 def test_time_offset_shifts_exposure() -> None:
-    a = make_sequence_in_memory(SimConfig(trajectory="drone", duration_s=1.0, seed=3, image_noise=0.0))
-    b = make_sequence_in_memory(SimConfig(trajectory="drone", duration_s=1.0, seed=3, image_noise=0.0,
+    a = make_sequence_in_memory(SimConfig(trajectory="drone", duration_s=1.0, seed=3, image_noise=0.0, static_s=0))
+    b = make_sequence_in_memory(SimConfig(trajectory="drone", duration_s=1.0, seed=3, image_noise=0.0, static_s=0,
                                           time_offset_s=0.05))
     assert b.calibration.time_offset_s == 0.05
     # image k of b (stamp t) shows the scene at t + 50 ms, i.e. what a shows one frame later
@@ -189,7 +197,7 @@ def test_blank_stretch_is_feature_poor() -> None:
 
 
 def test_mono_motion_blur_and_exposure() -> None:
-    res = make_sequence_in_memory(SimConfig(trajectory="handheld", duration_s=1.0, stereo=False,
+    res = make_sequence_in_memory(SimConfig(trajectory="handheld", duration_s=1.0, stereo=False, static_s=0.0,
                                             motion_blur_s=0.02, exposure_variation=0.3))
     assert res.calibration.cam_ids == [0]
     img = res.render_frame(4)
@@ -202,6 +210,19 @@ def test_noise_free_sensor_yaml_keeps_nominal_densities(tmp_path) -> None:
     simulate(SimConfig(trajectory="figure8", duration_s=0.3, noise_scale=0.0, features_only=True), tmp_path / "n")
     seq = open_sequence(tmp_path / "n")
     assert seq.calib.imu.gyro_noise > 0 and seq.calib.imu.accel_walk > 0
+
+
+def test_static_start_for_initialisation() -> None:
+    res = make_sequence_in_memory(SimConfig(trajectory="drone", duration_s=4.0, static_s=2.0, image_noise=0.0))
+    t = res.imu.t_ns
+    still = t < t[0] + 2_000_000_000
+    v = np.linalg.norm(res.groundtruth.velocities, axis=1)
+    assert v[still].max() < 1e-9 and v[~still][-50:].min() > 0.1
+    w = res.spline.angular_velocity_body(t)
+    assert np.abs(w[still]).max() < 1e-9
+    # the images do not change while standing still
+    assert np.array_equal(res.render_frame(0)[0], res.render_frame(30)[0])
+    assert not np.array_equal(res.render_frame(0)[0], res.render_frame(79)[0])
 
 
 def test_imu_rate_and_noise_scale() -> None:

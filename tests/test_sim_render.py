@@ -76,7 +76,8 @@ def frontal(scene, idx: np.ndarray, p_GC: np.ndarray, max_dist: float = 4.5, min
 
 @pytest.fixture(scope="module")
 def seq():
-    return make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=2.0, seed=4, image_noise=0.0))
+    return make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=2.0, seed=4, image_noise=0.0,
+                                             static_s=0.0))
 
 
 def test_landmark_corners_are_where_the_images_show_them(seq) -> None:

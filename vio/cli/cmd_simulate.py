@@ -54,8 +54,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="relative amplitude of slow exposure (gain) changes, e.g. 0.2")
     p.add_argument("--motion-blur", type=float, default=0.0, metavar="EXPOSURE_S",
                    help="motion blur over this exposure time (4 sub-renders per image; slower)")
-    p.add_argument("--static", type=float, default=0.0,
-                   help="built-in shapes: stand still for this many seconds at the start")
+    p.add_argument("--static", type=float, default=2.0,
+                   help="built-in shapes: stand still for this many seconds at the start, for static "
+                        "initialisation (default 2; 0 = moving from the first sample)")
     p.add_argument("--knot-dt", type=float, default=0.1, help="spline knot spacing for recorded trajectories [s]")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
 

@@ -52,7 +52,8 @@ class SimConfig:
     ``noise_scale`` multiplies the IMU noise densities (0: noise-free); ``real_imu``: an ASL ``imu0/data.csv``
     replayed instead of synthesising; ``blank``: ``(start, duration)`` windows (relative to the sequence
     start) of feature-poor images; ``exposure_variation``: relative amplitude of slow gain changes;
-    ``motion_blur_s``: exposure time averaged over ``motion_blur_samples`` sub-renders (0: off).
+    ``motion_blur_s``: exposure time averaged over ``motion_blur_samples`` sub-renders (0: off);
+    ``static_s``: built-in shapes stand still this long first (static initialisation of the back end; 0: off).
     """
 
     trajectory: str = "figure8"
@@ -73,7 +74,7 @@ class SimConfig:
     exposure_variation: float = 0.0
     motion_blur_s: float = 0.0
     motion_blur_samples: int = 4
-    static_s: float = 0.0
+    static_s: float = 2.0
     knot_dt_s: float = 0.1
     tracks: TrackOptions = field(default_factory=TrackOptions)
     calibration: Calibration | None = None
@@ -271,6 +272,13 @@ def simulate(config: SimConfig, out_dir: str | Path, progress: bool = False) -> 
     res.out_dir = out
     cal = res.calibration
     out.mkdir(parents=True, exist_ok=True)
+    if config.overwrite and (out / "mav0").is_dir():
+        # replace the previous sequence completely (no stale images or track files)
+        import shutil
+
+        shutil.rmtree(out / "mav0")
+        for name in ("tracks.csv", "track_landmarks.csv"):
+            (out / name).unlink(missing_ok=True)
     writer = AslWriter(out, overwrite=config.overwrite)
     with writer:
         yaml_noise = cal.imu

@@ -150,7 +150,10 @@ def builtin_trajectory(name: str, duration_s: float, seed: int = 0, static_s: fl
     dt = BUILTIN_KNOT_DT_NS
     n = int(np.ceil(duration_s * 1e9 / dt)) + 3
     tk = ((np.arange(n) - 1) * dt) * 1e-9          # control point k sits at t0 + (k-1) dt
-    pos, R_GB = SHAPES[name](_time_warp(tk, static_s), rng)
+    # a control point influences the curve from two knots before its time: delay the warp by one knot so
+    # that the spline itself stands exactly still on [0, static_s]
+    warp_start = static_s + dt * 1e-9 if static_s > 0 else 0.0
+    pos, R_GB = SHAPES[name](_time_warp(tk, warp_start), rng)
     R_GI = R_GB @ R_BI_from_calibration(T_IC0)
     spline = SE3BSpline.from_control_points(R_GI, pos, t0_ns, dt)
     spline.t_max_ns = min(spline.t_max_ns, t0_ns + int(round(duration_s * 1e9)))
