@@ -94,7 +94,7 @@ def measurement_jacobians(R_GI: Array, p_IinG: Array, R_CI: Array, p_IinC: Array
     """
     R_IG = np.swapaxes(R_GI, -1, -2)
     R_CG = R_CI @ R_IG
-    P_C = (R_CG @ (p_f - p_IinG)[..., None])[..., 0] + p_IinC
+    P_C = np.einsum("...ij,...j->...i", R_CG, p_f - p_IinG) + p_IinC
     Z = P_C[..., 2]
     z = P_C[..., :2] / Z[..., None]
     Jz = np.zeros(P_C.shape[:-1] + (2, 3))
@@ -104,10 +104,10 @@ def measurement_jacobians(R_GI: Array, p_IinG: Array, R_CI: Array, p_IinC: Array
     Jz[..., 1, 2] = -P_C[..., 1] / Z ** 2
     if R_lin is not None:
         R_IG_l = np.swapaxes(R_lin, -1, -2)
-        P_I_l = (R_IG_l @ (p_f - p_lin)[..., None])[..., 0]
+        P_I_l = np.einsum("...ij,...j->...i", R_IG_l, p_f - p_lin)
     else:
         R_IG_l = R_IG
-        P_I_l = (R_IG @ (p_f - p_IinG)[..., None])[..., 0]
+        P_I_l = np.einsum("...ij,...j->...i", R_IG, p_f - p_IinG)
     JR = Jz @ R_CI
     H_th = JR @ hat(P_I_l)
     H_f = JR @ R_IG_l
@@ -166,9 +166,11 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
     ci, cc, mask = obs.clone_idx, obs.cam_idx, obs.mask
     R_IC = np.swapaxes(ext.R_CI, -1, -2)
     p_CinI = -np.einsum("cij,cj->ci", R_IC, ext.p_IinC)
-    R_GIc = R_GI[ci]
-    R_GC = R_GIc @ R_IC[cc]
-    p_CinG = p_I[ci] + (R_GIc @ p_CinI[cc][..., None])[..., 0]
+    # camera poses per (clone, camera), then gathered per observation
+    R_GC_kc = R_GI[:, None] @ R_IC[None]                                       # (K, C, 3, 3)
+    p_CinG_kc = p_I[:, None] + np.einsum("kij,cj->kci", R_GI, p_CinI)          # (K, C, 3)
+    R_GC = R_GC_kc[ci, cc]
+    p_CinG = p_CinG_kc[ci, cc]
     tri = triangulate(R_GC, p_CinG, obs.xy, mask, min_depth=params.min_depth, max_depth=params.max_depth,
                       min_parallax_rad=params.min_parallax_rad, max_reproj=params.max_reproj)
     good = tri.ok

@@ -275,9 +275,15 @@ class StateManager:
         if not np.all(np.diagonal(self.P) > 0):
             raise EstimationError("covariance has a non-positive diagonal", t_ns=t_ns)
 
-    def is_spd(self) -> bool:
+    def is_spd(self, exclude: Sequence[Block] = ()) -> bool:
+        """Whether ``P`` (without the blocks in ``exclude``) is symmetric positive definite.
+
+        Right after cloning, the newest clone duplicates the IMU pose exactly, so the full ``P`` is only
+        semi-definite until the next propagation; pass that clone in ``exclude`` to test the rest.
+        """
+        keep = self._index([b for b in self.blocks if b not in exclude])
         try:
-            np.linalg.cholesky(self.P)
+            np.linalg.cholesky(self.P[np.ix_(keep, keep)])
             return True
         except np.linalg.LinAlgError:
             return False

@@ -38,19 +38,19 @@ def _relative(R_GC: Array, p_CinG: Array) -> tuple[Array, Array]:
     """Anchor (slot 0) -> each camera: ``R_CA (F,M,3,3)``, ``p_AinC (F,M,3)``."""
     R_CG = np.swapaxes(R_GC, -1, -2)
     R_CA = R_CG @ R_GC[:, :1]
-    p_AinC = (R_CG @ (p_CinG[:, :1] - p_CinG)[..., None])[..., 0]
+    p_AinC = np.einsum("fmij,fmj->fmi", R_CG, p_CinG[:, :1] - p_CinG)
     return R_CA, p_AinC
 
 
 def _project(theta: Array, R_CA: Array, p_AinC: Array) -> Array:
     """``h = R_CA [α, β, 1] + ρ p_AinC`` (F, M, 3)."""
     bearing = np.concatenate([theta[:, :2], np.ones((theta.shape[0], 1))], axis=1)
-    return (R_CA @ bearing[:, None, :, None])[..., 0] + theta[:, None, 2:3] * p_AinC
+    return np.einsum("fmij,fj->fmi", R_CA, bearing) + theta[:, None, 2:3] * p_AinC
 
 
 def triangulate(R_GC: Array, p_CinG: Array, xy: Array, mask: NDArray[np.bool_], *, min_depth: float = 0.2,
                 max_depth: float = 60.0, min_parallax_rad: float = np.deg2rad(0.5), max_reproj: float = 0.01,
-                iterations: int = 3) -> TriangulationResult:
+                iterations: int = 2) -> TriangulationResult:
     """Triangulate ``F`` features from their padded observations (see the module docstring)."""
     F = xy.shape[0]
     w = mask.astype(float)

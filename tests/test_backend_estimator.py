@@ -82,6 +82,7 @@ def test_api_predict_status_timing():
         got = est.feed_tracks(fr)
         statuses |= set(est.last_feature_status().values())
     assert got is not None and got.cov_pose.shape == (6, 6)
+    assert est.sm.is_spd(exclude=[next(reversed(est.sm.clones.values()))])
     assert {"msckf", "tracked"} <= statuses
     assert set(est.timing) >= {"propagation", "update"}
     # predict() at IMU rate beyond the last frame, without touching the filter
