@@ -53,7 +53,8 @@ class SimConfig:
     replayed instead of synthesising; ``blank``: ``(start, duration)`` windows (relative to the sequence
     start) of feature-poor images; ``exposure_variation``: relative amplitude of slow gain changes;
     ``motion_blur_s``: exposure time averaged over ``motion_blur_samples`` sub-renders (0: off);
-    ``static_s``: built-in shapes stand still this long first (static initialisation of the back end; 0: off).
+    ``static_s``: built-in shapes stand still this long first (for a static initialisation of the back end;
+    ``vio simulate`` uses 2 s by default, the API 0).
     """
 
     trajectory: str = "figure8"
@@ -74,7 +75,7 @@ class SimConfig:
     exposure_variation: float = 0.0
     motion_blur_s: float = 0.0
     motion_blur_samples: int = 4
-    static_s: float = 2.0
+    static_s: float = 0.0
     knot_dt_s: float = 0.1
     tracks: TrackOptions = field(default_factory=TrackOptions)
     calibration: Calibration | None = None
