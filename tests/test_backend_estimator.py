@@ -127,3 +127,21 @@ def test_config_from_dict_validates():
         EstimatorConfig.from_dict({"window_size": 2.5})
     with pytest.raises(ConfigError):
         EstimatorConfig.from_dict({"use_fej": "yes"})
+
+
+def test_external_track_file_round_trip(tmp_path):
+    """Tracks written to the external file format (pixels) and read back drive the filter equally well."""
+    from dataclasses import replace
+
+    from vio.io.tracks import read_tracks, write_tracks
+
+    calib = euroc_calibration(True)
+    seq = generate(calib, 8.0, GENTLE, seed=5, max_features=80)
+    path = tmp_path / "tracks.csv"
+    write_tracks(path, seq.frames)
+    frames = read_tracks(path, calib)
+    assert len(frames) == len(seq.frames)
+    direct = run_synthetic(seq, calib)
+    from_file = run_synthetic(replace(seq, frames=frames), calib)
+    assert from_file.ate_m < 0.03
+    assert abs(from_file.ate_m - direct.ate_m) < 0.01
