@@ -1,0 +1,157 @@
+"""IMU preintegration between two instants, with bias Jacobians and noise covariance.
+
+The lecture's kinematics (``Ṙ = R [ω_m - b_g]x``, ``ṗ = v``, ``v̇ = R (a_m - b_a) + g``), integrated in the
+frame of the interval start ``i`` and without gravity, so that for the states at ``t_i`` and ``t_j``
+
+    R_j = R_i ΔR,    v_j = v_i + g T + R_i Δv,    p_j = p_i + v_i T + ½ g T² + R_i Δp,    T = t_j - t_i.
+
+The discretisation is the one of :mod:`backend.propagation` (readings linearly interpolated at the ends,
+the mean reading of each sub-interval, the specific force rotated by the half-step rotation):
+
+    b_k = Exp(ω̂ dt/2) â,   Δp += Δv dt + ½ ΔR b_k dt²,   Δv += ΔR b_k dt,   ΔR ← ΔR Exp(ω̂ dt),
+
+with ``ω̂ = ω_m - b_g``, ``â = a_m - b_a`` at the linearisation biases. A bias change ``δb_g, δb_a`` is
+applied to first order (right perturbation of ``ΔR``):
+
+    ΔR(b_g + δb_g) ≈ ΔR Exp(J_R δb_g),   Δv ≈ Δv + J_vg δb_g + J_va δb_a,   Δp ≈ Δp + J_pg δb_g + J_pa δb_a.
+
+``cov`` is the 9x9 covariance of ``[δθ, δv, δp]`` caused by the white measurement noise (continuous
+densities of :class:`vio.imu.ImuNoise`, discrete variance ``σ_c² / dt`` per sub-interval).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from vio.errors import InputError
+from vio.geometry import hat, so3_exp, so3_right_jacobian
+from vio.imu import ImuNoise
+from vio.types import ImuData
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class Preintegrated:
+    """Preintegrated IMU increments over ``[t0_ns, t1_ns]`` at the linearisation biases ``bg, ba``."""
+
+    t0_ns: int
+    t1_ns: int
+    dR: Array
+    dv: Array
+    dp: Array
+    J_R_bg: Array
+    J_v_bg: Array
+    J_v_ba: Array
+    J_p_bg: Array
+    J_p_ba: Array
+    cov: Array            # 9x9 over [δθ, δv, δp]
+    bg: Array
+    ba: Array
+
+    @property
+    def dt(self) -> float:
+        return (self.t1_ns - self.t0_ns) * 1e-9
+
+    def corrected(self, bg: Array, ba: Array) -> tuple[Array, Array, Array]:
+        """``ΔR, Δv, Δp`` for other biases, to first order."""
+        dbg = np.asarray(bg, dtype=float) - self.bg
+        dba = np.asarray(ba, dtype=float) - self.ba
+        dR = self.dR @ so3_exp(self.J_R_bg @ dbg)
+        dv = self.dv + self.J_v_bg @ dbg + self.J_v_ba @ dba
+        dp = self.dp + self.J_p_bg @ dbg + self.J_p_ba @ dba
+        return dR, dv, dp
+
+
+def imu_interval(imu: ImuData, t0_ns: int, t1_ns: int) -> tuple[Array, Array, Array]:
+    """Sub-interval lengths ``dt (N,)`` [s] and mean readings ``w, a (N, 3)`` over ``[t0, t1]``.
+
+    Readings are interpolated linearly at ``t0`` and ``t1`` (as :class:`backend.propagation.ImuBuffer`);
+    the interval must lie inside the IMU data (raises :class:`InputError` otherwise).
+    """
+    t = np.asarray(imu.t_ns, dtype=np.int64)
+    if len(t) < 2 or t0_ns < t[0] or t1_ns > t[-1] or t1_ns < t0_ns:
+        raise InputError(f"IMU data [{t[0] if len(t) else '-'}, {t[-1] if len(t) else '-'}] ns does not cover "
+                         f"the interval [{t0_ns}, {t1_ns}] ns", field="imu.t_ns")
+    i0 = int(np.searchsorted(t, t0_ns, side="right"))
+    i1 = int(np.searchsorted(t, t1_ns, side="left"))
+
+    def interp(tq: int) -> tuple[Array, Array]:
+        k = int(np.clip(np.searchsorted(t, tq, side="right"), 1, len(t) - 1))
+        s = (tq - t[k - 1]) / float(t[k] - t[k - 1])
+        return ((1 - s) * imu.gyro[k - 1] + s * imu.gyro[k], (1 - s) * imu.accel[k - 1] + s * imu.accel[k])
+
+    w0, a0 = interp(t0_ns)
+    w1, a1 = interp(t1_ns)
+    nodes_t = np.concatenate([[t0_ns], t[i0:i1], [t1_ns]]).astype(np.int64)
+    nodes_w = np.vstack([w0, imu.gyro[i0:i1], w1])
+    nodes_a = np.vstack([a0, imu.accel[i0:i1], a1])
+    dt = np.diff(nodes_t) * 1e-9
+    keep = dt > 0
+    return dt[keep], (0.5 * (nodes_w[1:] + nodes_w[:-1]))[keep], (0.5 * (nodes_a[1:] + nodes_a[:-1]))[keep]
+
+
+def preintegrate_readings(dt: Array, w: Array, a: Array, bg: Array, ba: Array, noise: ImuNoise | None = None,
+                          t0_ns: int = 0, t1_ns: int | None = None) -> Preintegrated:
+    """Preintegrate sub-intervals ``dt`` with mean readings ``w, a`` at biases ``bg, ba`` (see module doc)."""
+    bg = np.asarray(bg, dtype=float).copy()
+    ba = np.asarray(ba, dtype=float).copy()
+    n = int(dt.shape[0])
+    wh = (np.asarray(w, dtype=float) - bg) * dt[:, None]
+    ah = np.asarray(a, dtype=float) - ba
+    dRk = so3_exp(wh)
+    Jr = so3_right_jacobian(wh)
+    half = so3_exp(0.5 * wh)
+    Jr_half = so3_right_jacobian(0.5 * wh)
+    b = np.einsum("nij,nj->ni", half, ah)
+    dR = np.eye(3)
+    dv = np.zeros(3)
+    dp = np.zeros(3)
+    J_R = np.zeros((3, 3))
+    J_vg = np.zeros((3, 3))
+    J_va = np.zeros((3, 3))
+    J_pg = np.zeros((3, 3))
+    J_pa = np.zeros((3, 3))
+    cov = np.zeros((9, 9))
+    qg = qa = 0.0
+    if noise is not None:
+        qg, qa = noise.gyro_noise ** 2, noise.accel_noise ** 2
+    for k in range(n):
+        h = dt[k]
+        Rb = dR @ b[k]
+        # d(ΔR b_k)/dbg: through ΔR (right perturbation) and through the half-step rotation
+        dRb_g = -dR @ hat(b[k]) @ J_R + dR @ half[k] @ hat(ah[k]) @ Jr_half[k] * (0.5 * h)
+        dRb_a = -dR @ half[k]
+        if noise is not None:
+            A = np.eye(9)
+            A[0:3, 0:3] = dRk[k].T
+            A[3:6, 0:3] = -dR @ hat(b[k]) * h
+            A[6:9, 0:3] = -0.5 * dR @ hat(b[k]) * h * h
+            A[6:9, 3:6] = np.eye(3) * h
+            B = np.zeros((9, 6))
+            B[0:3, 0:3] = -Jr[k] * h
+            B[3:6, 3:6] = -dR @ half[k] * h
+            B[6:9, 3:6] = -0.5 * dR @ half[k] * h * h
+            Qd = np.diag([qg / h] * 3 + [qa / h] * 3)
+            cov = A @ cov @ A.T + B @ Qd @ B.T
+        dp = dp + dv * h + 0.5 * Rb * h * h
+        J_pg = J_pg + J_vg * h + 0.5 * dRb_g * h * h
+        J_pa = J_pa + J_va * h + 0.5 * dRb_a * h * h
+        dv = dv + Rb * h
+        J_vg = J_vg + dRb_g * h
+        J_va = J_va + dRb_a * h
+        dR = dR @ dRk[k]
+        J_R = dRk[k].T @ J_R - Jr[k] * h
+    T = float(dt.sum())
+    t1 = t0_ns + int(round(T * 1e9)) if t1_ns is None else int(t1_ns)
+    return Preintegrated(int(t0_ns), t1, dR, dv, dp, J_R, J_vg, J_va, J_pg, J_pa, 0.5 * (cov + cov.T), bg, ba)
+
+
+def preintegrate(imu: ImuData, t0_ns: int, t1_ns: int, bg: Array, ba: Array,
+                 noise: ImuNoise | None = None) -> Preintegrated:
+    """Preintegrate the readings of ``imu`` over ``[t0_ns, t1_ns]`` at biases ``bg, ba``."""
+    dt, w, a = imu_interval(imu, t0_ns, t1_ns)
+    return preintegrate_readings(dt, w, a, bg, ba, noise, t0_ns, t1_ns)
