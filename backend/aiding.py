@@ -325,6 +325,8 @@ class AidedEstimator(Estimator):
         self._frames_since_init = 0
         self.aiding_stats: dict[str, Counter] = {k: Counter() for k in ("fix", "range", "nhc", "planar", "path")}
         self.nis: dict[str, list[float]] = {k: [] for k in self.aiding_stats}
+        #: per fix/range decision: ``(kind, t_ns, status)``, status ``used``/``rejected``/``too_old``
+        self.decisions: list[tuple[str, int, str]] = []
 
     # ------------------------------------------------------------------------------------------
     def set_initial_pose(self, R_GI: Array, p_IinG: Array, sigma_yaw_rad: float, sigma_p: float) -> None:
@@ -434,6 +436,7 @@ class AidedEstimator(Estimator):
                 continue
             elif m.t_ns < times[0]:
                 self.aiding_stats[kind]["too_old"] += 1
+                self.decisions.append((kind, int(m.t_ns), "too_old"))
                 status = "too_old"
                 continue
             else:
@@ -441,6 +444,7 @@ class AidedEstimator(Estimator):
             ok = self._apply_fix(m, t_use) if kind == "fix" else self._apply_range(m, t_use)
             status = "used" if ok else "rejected"
             self.aiding_stats[kind][status] += 1
+            self.decisions.append((kind, int(m.t_ns), status))
         if only is not None:
             if keep:
                 return "pending"
