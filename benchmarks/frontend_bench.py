@@ -150,64 +150,73 @@ class RayCaster:
         return out
 
 
-def sim_case(name: str, trajectory: str, duration: float, stereo: bool, seed: int = 1) -> dict:
+def sim_case(name: str, trajectory: str, duration: float, stereo: bool, configs: dict[str, TrackerConfig],
+             seed: int = 1) -> list[dict]:
+    """Render one simulated sequence and score each tracker configuration on it."""
     from vio.sim.simulate import SimConfig, make_sequence_in_memory
 
-    cfg = SimConfig(trajectory=trajectory, duration_s=duration, seed=seed, stereo=stereo)
-    res = make_sequence_in_memory(cfg)
+    res = make_sequence_in_memory(SimConfig(trajectory=trajectory, duration_s=duration, seed=seed, stereo=stereo))
     calib = res.calibration
     t0 = time.perf_counter()
     frames = list(res.frames())
     t_render = time.perf_counter() - t0
-    tracks, _, stats, _, _ = run_tracker(calib, TrackerConfig(), frames, res.imu)
     caster = RayCaster(res.scene)
     renderer = res.renderer
-    X_of: dict[int, np.ndarray] = {}
-    errs: dict[int, list[np.ndarray]] = {k: [] for k in calib.cam_ids}
-    ages_of: dict[int, list[np.ndarray]] = {}
-    for k, ft in enumerate(tracks):
+    poses = []
+    for k in range(len(frames)):
         R, p = res.spline.pose([res.exposure_time_ns(k)])
-        poses = {c: renderer.camera_pose(c, R[0], p[0]) for c in calib.cam_ids}
-        c0 = ft.cameras[calib.cam_ids[0]]
-        new = np.array([i not in X_of for i in c0.ids.tolist()], dtype=bool)
-        if np.any(new):
-            R_GC, p_GC = poses[calib.cam_ids[0]]
-            b = np.c_[c0.xy[new], np.ones(int(new.sum()))]
-            X = caster.cast(p_GC, b @ R_GC.T)
-            for i, x in zip(c0.ids[new].tolist(), X):
-                X_of[i] = x
-        for cam_id, ct in ft.cameras.items():
-            if len(ct) == 0:
-                continue
-            R_GC, p_GC = poses[cam_id]
-            X = np.array([X_of.get(i, np.full(3, np.nan)) for i in ct.ids.tolist()])
-            P_C = (X - p_GC) @ R_GC
-            with np.errstate(invalid="ignore"):
-                uv_true = calib.cameras[cam_id].project(P_C)
-            e = np.linalg.norm(ct.uv - uv_true, axis=1)
-            # first observations in the left camera are the ray-cast ones (zero by construction): skip
-            ages = ct.ages
-            if cam_id == calib.cam_ids[0]:
-                e, ages = e[ct.ages > 1], ages[ct.ages > 1]
-            fin = np.isfinite(e)
-            errs[cam_id].append(e[fin])
-            ages_of.setdefault(cam_id, []).append(ages[fin])
-    all_e = np.concatenate([np.concatenate(v) for v in errs.values() if v])
-    lengths = track_lengths(tracks)
-    n_feat = [len(ft.cameras[calib.cam_ids[0]]) for ft in tracks]
-    n_st = [len(ft.cameras[calib.cam_ids[1]]) for ft in tracks] if stereo else [0]
-    per_cam = {k: np.concatenate(v) for k, v in errs.items() if v}
-    return {
-        "name": name, "frames": len(frames), "render_s": t_render,
-        "within_1px": float(np.mean(all_e < 1.0)), "beyond_3px": float(np.mean(all_e > 3.0)),
-        "median_err": float(np.median(all_e)), "p98_err": float(np.percentile(all_e, 98)),
-        "within_1px_cam": {k: float(np.mean(v < 1.0)) for k, v in per_cam.items()},
-        "mean_track_len": float(lengths.mean()), "features": float(np.mean(n_feat)),
-        "stereo": float(np.mean(n_st)), "n_obs": int(all_e.size),
-        "ransac_rejected": float(np.mean([s.get("ransac", 0) for s in stats[1:]])),
-        "errors": all_e,
-        "ages": np.concatenate([np.concatenate(v) for v in ages_of.values() if v]),
-    }
+        poses.append({c: renderer.camera_pose(c, R[0], p[0]) for c in calib.cam_ids})
+    out = []
+    for cname, config in configs.items():
+        tracks, _, stats, _, _ = run_tracker(calib, config, frames, res.imu)
+        X_of: dict[int, np.ndarray] = {}
+        errs: dict[int, list[np.ndarray]] = {k: [] for k in calib.cam_ids}
+        ages_of: dict[int, list[np.ndarray]] = {}
+        for k, ft in enumerate(tracks):
+            c0 = ft.cameras[calib.cam_ids[0]]
+            new = np.array([i not in X_of for i in c0.ids.tolist()], dtype=bool)
+            if np.any(new):
+                R_GC, p_GC = poses[k][calib.cam_ids[0]]
+                b = np.c_[c0.xy[new], np.ones(int(new.sum()))]
+                for i, x in zip(c0.ids[new].tolist(), caster.cast(p_GC, b @ R_GC.T)):
+                    X_of[i] = x
+            for cam_id, ct in ft.cameras.items():
+                if len(ct) == 0:
+                    continue
+                R_GC, p_GC = poses[k][cam_id]
+                X = np.array([X_of.get(i, np.full(3, np.nan)) for i in ct.ids.tolist()])
+                with np.errstate(invalid="ignore"):
+                    uv_true = calib.cameras[cam_id].project((X - p_GC) @ R_GC)
+                e = np.linalg.norm(ct.uv - uv_true, axis=1)
+                ages = ct.ages
+                if cam_id == calib.cam_ids[0]:  # first left observations define the truth: skip them
+                    e, ages = e[ct.ages > 1], ages[ct.ages > 1]
+                fin = np.isfinite(e)
+                errs[cam_id].append(e[fin])
+                ages_of.setdefault(cam_id, []).append(ages[fin])
+        all_e = np.concatenate([np.concatenate(v) for v in errs.values() if v])
+        all_a = np.concatenate([np.concatenate(v) for v in ages_of.values() if v])
+        lengths = track_lengths(tracks)
+        n_feat = [len(ft.cameras[calib.cam_ids[0]]) for ft in tracks]
+        n_st = [len(ft.cameras[calib.cam_ids[1]]) for ft in tracks] if stereo else [0]
+        per_cam = {k: np.concatenate(v) for k, v in errs.items() if v}
+        by_age = {}
+        for lo, hi in ((1, 5), (5, 10), (10, 20), (20, 40), (40, 10**9)):
+            m = (all_a >= lo) & (all_a < hi)
+            if m.any():
+                by_age[f"{lo}-{hi - 1}" if hi < 10**9 else f"{lo}+"] = (float(np.mean(all_e[m] < 1.0)),
+                                                                       float(np.median(all_e[m])), int(m.sum()))
+        out.append({
+            "name": name, "config": cname, "frames": len(frames), "render_s": t_render,
+            "within_1px": float(np.mean(all_e < 1.0)), "beyond_3px": float(np.mean(all_e > 3.0)),
+            "median_err": float(np.median(all_e)), "p98_err": float(np.percentile(all_e, 98)),
+            "within_1px_cam": {k: float(np.mean(v < 1.0)) for k, v in per_cam.items()},
+            "mean_track_len": float(lengths.mean()), "features": float(np.mean(n_feat)),
+            "stereo": float(np.mean(n_st)), "n_obs": int(all_e.size),
+            "ransac_rejected": float(np.mean([s.get("ransac", 0) for s in stats[1:]])),
+            "errors": all_e, "ages": all_a, "by_age": by_age,
+        })
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
@@ -299,17 +308,24 @@ def main() -> int:
         return 0
     cases = [("figure8 stereo", "figure8", True), ("handheld stereo", "handheld", True),
              ("drone mono", "drone", False)]
-    sims = [sim_case(n, tr, args.sim_duration, st) for n, tr, st in cases]
+    configs = {"default": TrackerConfig(), "max_track_length=10": TrackerConfig(max_track_length=10)}
+    sims = [r for n, tr, st in cases for r in sim_case(n, tr, args.sim_duration, st, configs)]
     print(f"## Simulated sequences ({args.sim_duration:g} s each, EuRoC rig, rendered images, exact truth)\n")
     srows = []
     for r in sims:
         cams = ", ".join(f"cam{k} {v:.1%}" for k, v in r["within_1px_cam"].items())
-        srows.append([r["name"], r["frames"], r["n_obs"], f"{r['within_1px']:.2%}", cams, f"{r['beyond_3px']:.2%}",
-                      r["median_err"], r["p98_err"], r["mean_track_len"], r["features"],
+        srows.append([r["name"], r["config"], r["frames"], r["n_obs"], f"{r['within_1px']:.2%}", cams,
+                      f"{r['beyond_3px']:.2%}", r["median_err"], r["p98_err"], r["mean_track_len"], r["features"],
                       r["stereo"] if r["stereo"] else "-", r["ransac_rejected"]])
-    print(table(["sequence", "frames", "observations", "within 1 px", "per camera", "beyond 3 px (outliers)",
-                 "median err px", "p98 err px", "mean track length", "features/frame", "stereo matches/frame",
-                 "RANSAC rejected/frame"], srows))
+    print(table(["sequence", "config", "frames", "observations", "within 1 px", "per camera",
+                 "beyond 3 px (outliers)", "median err px", "p98 err px", "mean track length", "features/frame",
+                 "stereo matches/frame", "RANSAC rejected/frame"], srows))
+    print("\nWithin 1 px (and median error, px) by track age, default configuration:\n")
+    ages = list(next(r for r in sims if r["config"] == "default")["by_age"])
+    print(table(["sequence"] + [f"age {a}" for a in ages],
+                [[r["name"]] + [f"{r['by_age'][a][0]:.1%} ({r['by_age'][a][1]:.2f})" if a in r["by_age"] else "-"
+                                for a in ages] for r in sims if r["config"] == "default"]))
+    sims = [r for r in sims if r["config"] == "default"]
     if not args.no_plot:
         import matplotlib
 

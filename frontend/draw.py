@@ -89,7 +89,7 @@ def draw_tracks(images: dict[int, NDArray], tracks: FrameTracks, history: dict[i
                   "age 5": tuple(int(v) for v in age_colour([5])[0]),
                   "age 10+": tuple(int(v) for v in age_colour([10])[0])}
     y = 38
-    for name, c in sorted(legend.items()):
+    for name, c in (sorted(legend.items()) if status is not None else legend.items()):
         cv2.circle(canvas, (14, y - 4), 4, c, -1, cv2.LINE_AA)
         cv2.putText(canvas, name, (24, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
         cv2.putText(canvas, name, (24, y), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)

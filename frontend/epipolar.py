@@ -169,18 +169,18 @@ def ransac_2pt(x0: NDArray, x1: NDArray, R_10: Array, threshold: float, iteratio
     best = int(np.argmin(cost.sum(axis=1)))
     t = T[best]
     consensus = d[best] < score_thr
+    near = rotation_residual(R_10, b0, x1) < score_thr if rotation_only_ratio > 0 else None
     R = R_10
     if refine_rotation and consensus.sum() >= 5:
         R, t = _refine_pose(b0[consensus], b1[consensus], R_10, t, threshold)
     elif consensus.sum() >= 3:  # translation only: smallest singular vector of the inliers' n
         t = np.linalg.svd(n[consensus], full_matrices=False)[2][-1]
     inl = sampson_distance(essential_from_pose(R, t), x0, x1) < threshold
-    if rotation_only_ratio > 0:
+    if near is not None:
         # model selection: with (almost) no translation the epipolar constraint is vacuous and the
         # translation direction can be chosen to "explain" outliers; the rotation-only model (3 DOF,
         # reprojection error) is preferred when it keeps nearly as many points. It is refined only when
         # it has a chance (enough points near it at the scoring threshold).
-        near = rotation_residual(R_10, b0, x1) < score_thr
         if near.sum() >= 0.8 * rotation_only_ratio * inl.sum():
             R_rot = _refine_rotation(b0[near], x1[near], R_10, threshold) if refine_rotation and near.sum() >= 3 \
                 else R_10
