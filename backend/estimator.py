@@ -301,6 +301,7 @@ class Estimator:
         t2 = time.perf_counter()
         self.timing = {"propagation": t1 - t0, "update": t2 - t1, "total": t2 - t0,
                        "features_used": stats.get("used", 0)}
+        self.timing.update({k[2:]: v for k, v in stats.items() if k.startswith("t_")})
         self._status = status
         self._last = self._estimate()
         return self._last
