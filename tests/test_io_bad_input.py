@@ -343,3 +343,27 @@ def test_cli_info_check_reports_skipped(seq_root, capsys, caplog):
     out = capsys.readouterr().out
     assert "skipped frames: 1 (first t=" in out and "truncated PNG" in out
     assert "1 frame(s) skipped in this pass" in caplog.text
+
+
+def test_imu_duplicates_drop_option(seq_root, caplog):
+    p = imu_csv(seq_root)
+    lines = p.read_text().splitlines()
+    lines.insert(5, lines[4])  # an exact repeat of line 5 as line 6
+    p.write_text("\n".join(lines) + "\n")
+    raises(seq_root, r"line 6, field 'timestamp': duplicate timestamp")
+    with caplog.at_level(logging.WARNING):
+        seq = open_sequence(seq_root, imu_duplicates="drop")
+    assert "dropped 1 IMU sample(s) with a repeated timestamp (first line 6)" in caplog.text
+    assert np.all(np.diff(seq.imu.t_ns) > 0)
+    raises(seq_root, "imu_duplicates must be", imu_duplicates="maybe")
+
+
+def test_bag_imu_out_of_order(tmp_path, seq_root):
+    """An IMU stamp that goes backwards (the bag reader returns recording order, here = stamp order, so it
+    shows as a repeated stamp): InputError naming the topic."""
+    from vio.io.bag import write_bag
+
+    seq = open_sequence(seq_root)
+    seq.imu.t_ns[5] = seq.imu.t_ns[3]
+    with pytest.raises(InputError, match=r"\[/imu0\], field 'timestamp': (duplicate|non-monotonic) timestamp"):
+        open_sequence(write_bag(seq, tmp_path / "x.bag"), calib=seq_root)

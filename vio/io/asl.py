@@ -30,6 +30,7 @@ from vio.io.sequence import (
     Sequence,
     SkipReport,
     check_imu,
+    drop_duplicate_times,
     file_image_check,
     match_stereo,
     read_image_file,
@@ -91,8 +92,10 @@ def _scan_numeric_csv(path: Path, text: str, names: list[str]) -> None:
                 raise InputError(f"expected a number, found '{tok}'", file=path, line=n, field=name) from None
 
 
-def read_imu_csv(path: str | Path, max_gap_s: float | None = None) -> tuple[ImuData, list[tuple[int, float]]]:
-    """``imu0/data.csv`` -> (ImuData, gaps). Validates columns, numbers, finiteness and time order.
+def read_imu_csv(path: str | Path, max_gap_s: float | None = None, duplicates: str = "error"
+                 ) -> tuple[ImuData, list[tuple[int, float]]]:
+    """``imu0/data.csv`` -> (ImuData, gaps). Validates columns, numbers, finiteness and time order
+    (``duplicates="drop"`` drops samples repeating the previous timestamp instead of raising).
 
     Fast path: one ``np.loadtxt`` call; on failure a line-by-line pass names the bad line."""
     path = Path(path)
@@ -113,9 +116,13 @@ def read_imu_csv(path: str | Path, max_gap_s: float | None = None) -> tuple[ImuD
     if a.shape[0] == 0:
         raise InputError("no IMU samples (the file holds only a header or comments)", file=path)
     imu = ImuData(a["t"].copy(), a["v"][:, :3].copy(), a["v"][:, 3:].copy())
+    if duplicates not in ("error", "drop"):
+        raise InputError(f"imu_duplicates must be 'error' or 'drop', not {duplicates!r}", field="imu_duplicates")
     ok = np.isfinite(a["v"]).all() and (np.diff(imu.t_ns) > 0).all()
     if not ok or max_gap_s is not None:
         data_lines = np.array([n for n, _ in _data_lines(text)], dtype=np.int64)
+    if duplicates == "drop":
+        imu, data_lines = drop_duplicate_times(imu, str(path), data_lines)
     gaps = check_imu(imu, str(path), data_lines, max_gap_s)
     return imu, gaps
 
@@ -187,7 +194,7 @@ class AslSequence(Sequence):
                  calib: Calibration | str | Path | None = None, imu_calib: str | Path | None = None,
                  groundtruth: str | Path | Trajectory | bool | None = None, stereo_tolerance_ns: int = 0,
                  missing_images: str = "error", max_imu_gap_s: float | None = None,
-                 check_image_size: bool = True, **unknown: Any) -> None:
+                 imu_duplicates: str = "error", check_image_size: bool = True, **unknown: Any) -> None:
         if unknown:
             raise InputError(f"unknown option(s) for an ASL folder: {', '.join(sorted(unknown))}", file=path)
         if missing_images not in ("error", "skip"):
@@ -206,7 +213,7 @@ class AslSequence(Sequence):
                                  file=mav0 / f"cam{k}" / "data.csv")
         calib_obj = _load_calib(calib, imu_calib, mav0, cam_ids)
 
-        imu, gaps = read_imu_csv(mav0 / "imu0" / "data.csv", max_imu_gap_s)
+        imu, gaps = read_imu_csv(mav0 / "imu0" / "data.csv", max_imu_gap_s, imu_duplicates)
 
         times, self._names, self._dirs, self._lines = {}, {}, {}, {}
         for k in cam_ids:

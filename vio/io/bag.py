@@ -30,7 +30,14 @@ from numpy.typing import NDArray
 
 from vio.calib import Calibration
 from vio.errors import InputError
-from vio.io.sequence import CorruptImageError, Sequence, check_imu, decode_image, match_stereo
+from vio.io.sequence import (
+    CorruptImageError,
+    Sequence,
+    check_imu,
+    decode_image,
+    drop_duplicate_times,
+    match_stereo,
+)
 from vio.trajectory import Trajectory, read_trajectory
 from vio.types import CameraFrame, ImuData
 
@@ -168,7 +175,8 @@ class BagSequence(Sequence):
                  image_topics: dict[int, str] | list[str] | None = None, imu_topic: str | None = None,
                  calib: Calibration | str | Path | None = None, imu_calib: str | Path | None = None,
                  groundtruth: str | Path | Trajectory | bool | None = None, stereo_tolerance_ns: int = 0,
-                 max_imu_gap_s: float | None = None, check_image_size: bool = True, require_calib: bool = True,
+                 max_imu_gap_s: float | None = None, imu_duplicates: str = "error", check_image_size: bool = True,
+                 require_calib: bool = True,
                  missing_images: str = "error", **unknown: Any) -> None:
         if unknown:
             raise InputError(f"unknown option(s) for a bag: {', '.join(sorted(unknown))}", file=path)
@@ -213,8 +221,12 @@ class BagSequence(Sequence):
             imu, times, self._bag_t, sizes = self._index(reader, path, have)
         finally:
             reader.close()
-        lines = None
-        gaps = check_imu(imu, f"{path} [{imu_topic}]", lines, max_imu_gap_s)
+        if imu_duplicates not in ("error", "drop"):
+            raise InputError(f"imu_duplicates must be 'error' or 'drop', not {imu_duplicates!r}",
+                             field="imu_duplicates")
+        if imu_duplicates == "drop":
+            imu, _ = drop_duplicate_times(imu, f"{path} [{imu_topic}]")
+        gaps = check_imu(imu, f"{path} [{imu_topic}]", None, max_imu_gap_s)
         frame_t, idx, unmatched = match_stereo(times, stereo_tolerance_ns)
         for k, u in unmatched.items():
             if len(u):

@@ -96,6 +96,19 @@ def imu_gaps(t_ns: NDArray[np.int64], factor: float = GAP_FACTOR) -> tuple[float
     return period * 1e-9, [(int(t_ns[i]), float(dt[i]) * 1e-9) for i in idx]
 
 
+def drop_duplicate_times(imu: ImuData, source: str, lines: NDArray[np.int64] | None = None
+                         ) -> tuple[ImuData, NDArray[np.int64] | None]:
+    """Drop IMU samples whose timestamp repeats the previous one (the first is kept; a warning counts them)."""
+    dup = np.concatenate([[False], np.diff(imu.t_ns) == 0])
+    if not dup.any():
+        return imu, lines
+    first = int(np.flatnonzero(dup)[0])
+    log.warning("%s: dropped %d IMU sample(s) with a repeated timestamp (first %s)", source, int(dup.sum()),
+                f"line {int(lines[first])}" if lines is not None else f"sample {first}")
+    keep = ~dup
+    return ImuData(imu.t_ns[keep], imu.gyro[keep], imu.accel[keep]), None if lines is None else lines[keep]
+
+
 def check_imu(imu: ImuData, source: str, lines: NDArray[np.int64] | None = None,
               max_gap_s: float | None = None) -> list[tuple[int, float]]:
     """Validate IMU arrays (finite, strictly increasing time); return the gaps. Raises :class:`InputError`."""
@@ -309,6 +322,7 @@ def open_sequence(path: str | Path, cameras: list[int] | None = None, **opts: An
     * ``groundtruth``: a trajectory file (any format :func:`vio.trajectory.read_trajectory` reads), or False
       to ignore the folder's own ground truth;
     * ``stereo_tolerance_ns`` (0), ``missing_images`` (``"error"`` or ``"skip"``), ``max_imu_gap_s`` (None),
+      ``imu_duplicates`` (``"error"``, or ``"drop"``: repeated IMU timestamps are dropped with a warning),
       ``check_image_size`` (True: the first image of each camera must match the calibration);
     * bags only: ``image_topics`` (``{cam_id: topic}`` or a list), ``imu_topic``, ``require_calib`` (True).
     """
