@@ -223,8 +223,9 @@ def sim_case(name: str, trajectory: str, duration: float, stereo: bool, configs:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sim-duration", type=float, default=10.0, help="seconds per simulated sequence")
-    ap.add_argument("--repeats", type=int, default=3, help="passes over each slice for the timing")
+    ap.add_argument("--repeats", type=int, default=5, help="passes over each slice for the timing")
     ap.add_argument("--no-sim", action="store_true", help="skip the simulated part")
+    ap.add_argument("--no-real", action="store_true", help="skip the real slices")
     ap.add_argument("--no-plot", action="store_true")
     args = ap.parse_args()
     print(f"load average at start: {os.getloadavg()[0]:.2f} (2 cores, shared machine)\n")
@@ -233,6 +234,8 @@ def main() -> int:
     slices = {"V1_01_easy_micro": DATA / "V1_01_easy_micro", "V1_01_easy_moving": DATA / "V1_01_easy_moving"}
     loaded = {}
     for name, path in slices.items():
+        if args.no_real:
+            break
         if not path.exists():
             print(f"(skipping {name}: {path} not found)")
             continue
@@ -276,14 +279,20 @@ def main() -> int:
                 wall, cpu, stages = [], [], {}
                 for _ in range(args.repeats):
                     _, timing, _, c, _ = run_tracker(calib, TrackerConfig(), frames, imu)
-                    wall += [t["total"] for t in timing[1:]]
-                    cpu += c[1:]
+                    wall.append([t["total"] for t in timing[1:]])
+                    cpu.append(c[1:])
                     for t in timing[1:]:
                         for k, v in t.items():
                             stages.setdefault(k, []).append(v)
-                speed_rows.append([name, "stereo" if stereo else "mono", threads, len(wall),
-                                   1e3 * float(np.median(wall)), 1e3 * float(np.median(cpu)) if threads == 1 else "-",
-                                   1e3 * float(np.percentile(wall, 90))])
+                wall_a, cpu_a = np.array(wall), np.array(cpu)
+                # the tracker is deterministic, so every pass does the same work per frame: the fastest
+                # pass of each frame is the best estimate of its uncontended time on a shared machine
+                speed_rows.append([name, "stereo" if stereo else "mono", threads, wall_a.size,
+                                   1e3 * float(np.median(wall_a)),
+                                   1e3 * float(np.median(cpu_a)) if threads == 1 else "-",
+                                   1e3 * float(np.median(wall_a.min(axis=0))),
+                                   1e3 * float(np.median(cpu_a.min(axis=0))) if threads == 1 else "-",
+                                   1e3 * float(np.percentile(wall_a, 90))])
                 if threads == 1:
                     order = ["preprocess", "predict", "klt", "undistort", "ransac", "detect", "stereo", "total"]
                     stage_rows.append([name, "stereo" if stereo else "mono"]
@@ -291,7 +300,7 @@ def main() -> int:
     cv2.setNumThreads(default_threads)
     print("## Speed (752x480, 200 features; ms per frame, first frame excluded)\n")
     print(table(["slice", "mode", "OpenCV threads", "frames timed", "median wall ms", "median CPU ms",
-                 "p90 wall ms"], speed_rows))
+                 "median of per-frame fastest pass, wall ms", "same, CPU ms", "p90 wall ms"], speed_rows))
     print(f"\nload average now: {os.getloadavg()[0]:.2f}\n")
     print("Median wall ms per stage (1 thread):\n")
     print(table(["slice", "mode", "preprocess", "predict", "klt", "undistort", "ransac", "detect", "stereo",

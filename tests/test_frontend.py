@@ -426,10 +426,25 @@ def test_tracker_rejects_bad_frames():
 
 def test_clahe_and_colour_input():
     calib = pinhole_rig()
-    img = (texture(9) // 8 + 40).astype(np.uint8)  # dark, low contrast
-    plain = Tracker(calib, TrackerConfig(clahe=False)).track(frame(0, 0, img))
-    eq = Tracker(calib, TrackerConfig(clahe=True)).track(frame(0, 0, cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)))
-    assert len(eq.cameras[0]) == 200 and len(plain.cameras[0]) <= 200
+    img = (texture(9) // 8 + 40).astype(np.uint8)  # dark, low contrast: 32 grey levels
+    cfg = dict(fast_threshold_min=10)
+    plain = Tracker(calib, TrackerConfig(clahe=False, **cfg)).track(frame(0, 0, img))
+    eq = Tracker(calib, TrackerConfig(clahe=True, **cfg)).track(frame(0, 0, cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)))
+    assert len(plain.cameras[0]) < 20 and len(eq.cameras[0]) == 200
+
+
+def test_tracker_masks():
+    big = texture(10, W + 200, H + 100)
+    mask = np.full((H, W), 255, np.uint8)
+    mask[:, 500:] = 0
+    tr = Tracker(pinhole_rig(), TrackerConfig(ransac="none"), masks={0: mask})
+    for k in range(5):
+        x0 = 100 - 8 * k  # the scene moves right: features walk into the masked part
+        ft = tr.track(frame(k * 50_000_000, k, np.ascontiguousarray(big[40:40 + H, x0:x0 + W])))
+        assert np.all(ft.cameras[0].uv[:, 0] < 500.5)
+    assert tr.stats["masked"] > 0
+    with pytest.raises(ConfigError, match="mask"):
+        Tracker(pinhole_rig(), masks={0: np.zeros((10, 10), np.uint8)})
 
 
 def test_debug_image_stereo_side_by_side():
