@@ -113,8 +113,16 @@ def test_real_imu_replay(tmp_path) -> None:
     w = res.spline.angular_velocity_body(res.imu.t_ns)
     assert np.linalg.norm(np.mean(res.imu.accel - f, axis=0)) < 0.3
     assert np.linalg.norm(np.mean(res.imu.gyro - w, axis=0)) < 0.1
+    assert np.all(res.groundtruth.biases == 0)          # the TUM file has no biases
     with pytest.raises(InputError):
         make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=1.0, real_imu=str(imu_csv)))
+    # an ASL ground truth with state provides the biases
+    asl = shared_path("groundtruth", "euroc_mav", "V1_01_easy.csv")
+    res2 = make_sequence_in_memory(SimConfig(trajectory=str(asl), start_s=5.0, duration_s=1.0, real_imu=str(imu_csv)))
+    src = read_trajectory(asl)
+    assert np.abs(res2.groundtruth.biases).max() > 1e-3
+    assert np.allclose(res2.groundtruth.biases.mean(axis=0), src.biases[np.abs(src.t_ns - res2.imu.t_ns[100]).argmin()],
+                       atol=0.01)
 
 
 def test_features_only_tracks(tmp_path) -> None:

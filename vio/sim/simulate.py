@@ -199,6 +199,20 @@ def _read_real_imu(path: str, t0: int, t1: int) -> ImuData:
     return ImuData(imu.t_ns[m], imu.gyro[m], imu.accel[m])
 
 
+def _recorded_biases(trajectory: str, t_ns: NDArray[np.int64]) -> NDArray[np.float64]:
+    """Biases of a recorded ground truth (ASL files with state) at ``t_ns``, else zeros (with a warning)."""
+    from vio.trajectory import read_trajectory
+
+    traj = read_trajectory(trajectory)
+    if traj.biases is None:
+        log.warning("replaying a recorded IMU: %s has no biases, the ground-truth biases are written as zeros",
+                    trajectory)
+        return np.zeros((t_ns.size, 6))
+    rel = (t_ns - traj.t_ns[0]).astype(np.float64)
+    knots = (traj.t_ns - traj.t_ns[0]).astype(np.float64)
+    return np.column_stack([np.interp(rel, knots, traj.biases[:, j]) for j in range(6)])
+
+
 def make_sequence_in_memory(config: SimConfig) -> SimResult:
     """Trajectory, scene, IMU (or tracks) in memory; images are rendered lazily by ``SimResult.frames``."""
     cal = config.resolved_calibration()
@@ -218,8 +232,7 @@ def make_sequence_in_memory(config: SimConfig) -> SimResult:
     # IMU
     if config.real_imu:
         imu = _read_real_imu(config.real_imu, spline.t_min_ns, spline.t_max_ns)
-        biases = np.zeros((len(imu), 6))
-        log.warning("replaying a recorded IMU: the ground-truth biases are unknown and written as zeros")
+        biases = _recorded_biases(config.trajectory, imu.t_ns)
     else:
         t_imu = _imu_times(spline, config.imu_rate_hz)
         k = spline.kinematics(t_imu)
