@@ -222,3 +222,28 @@ def test_bag_frame_whose_message_never_comes_is_skipped_not_blocking(tmp_path, a
     b._times[1][1] += 1  # as if frame 1's cam1 message were unreadable on the streaming pass
     got = [f.index for f in b.frames()]
     assert got == [0, 2, 3] and b.skipped.count == 1 and b.skipped.frames[0].cam_id == 1
+
+
+@pytest.mark.parametrize("ros1", [True, False])
+def test_imu_fast_path_matches_rosbags(ros1):
+    from rosbags.typesys import Stores, get_typestore
+
+    from vio.io.bag import imu_from_raw
+
+    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    T = ts.types
+    V = T["geometry_msgs/msg/Vector3"]
+    rng = np.random.default_rng(3)
+    for frame_id in ("", "i", "imu", "imu_link", "a" * 13):
+        stamp = T["builtin_interfaces/msg/Time"](sec=1403715273, nanosec=262142976)
+        hdr = (T["std_msgs/msg/Header"](seq=7, stamp=stamp, frame_id=frame_id) if ros1
+               else T["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id))
+        g, a = rng.normal(size=3), rng.normal(size=3)
+        m = T[IMU](header=hdr, orientation=T["geometry_msgs/msg/Quaternion"](x=0.1, y=0.2, z=0.3, w=0.9),
+                   orientation_covariance=rng.normal(size=9), angular_velocity=V(x=g[0], y=g[1], z=g[2]),
+                   angular_velocity_covariance=rng.normal(size=9), linear_acceleration=V(x=a[0], y=a[1], z=a[2]),
+                   linear_acceleration_covariance=rng.normal(size=9))
+        raw = bytes(ts.serialize_ros1(m, IMU) if ros1 else ts.serialize_cdr(m, IMU))
+        t, v = imu_from_raw(raw, ros1)
+        assert t == 1403715273262142976 and v == (*g, *a)
+        assert imu_from_raw(raw[:-1], ros1) is None and imu_from_raw(raw + b"\0", ros1) is None

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import re
+import struct
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -80,6 +81,32 @@ def _messages(reader: Any, path: Path, **kw: Any) -> Iterator[tuple[Any, int, by
                              file=path) from None
         n += 1
         yield item
+
+
+_IMU_BODY = struct.Struct("<37d")  # orientation 4, its covariance 9, ω 3, covariance 9, a 3, covariance 9
+
+
+def imu_from_raw(raw: bytes | memoryview, ros1: bool) -> tuple[int, tuple[float, ...]] | None:
+    """Fast path for ``sensor_msgs/Imu``: ``(stamp_ns, (ωx, ωy, ωz, ax, ay, az))`` parsed from the serialized
+    bytes (ROS 1 or little-endian CDR), or None when the bytes are not exactly that layout (then the caller
+    deserializes with rosbags)."""
+    n = len(raw)
+    try:
+        if ros1:
+            sec, nsec, slen = struct.unpack_from("<III", raw, 4)
+            off = 16 + slen
+        else:
+            if n < 4 or raw[1] != 1:  # CDR_LE encapsulation only
+                return None
+            sec, nsec, slen = struct.unpack_from("<iII", raw, 4)
+            off = 16 + slen
+            off = 4 + ((off - 4 + 7) & ~7)  # float64 alignment, relative to the payload
+        if off + _IMU_BODY.size != n:
+            return None
+        v = _IMU_BODY.unpack_from(raw, off)
+    except struct.error:
+        return None
+    return sec * 1_000_000_000 + nsec, (v[13], v[14], v[15], v[25], v[26], v[27])
 
 
 def _stamp(msg: Any) -> int:
@@ -271,9 +298,15 @@ class BagSequence(Sequence):
         bag_t: dict[int, list[int]] = {k: [] for k in self.topics}
         sizes: dict[int, tuple[int, int] | None] = {k: None for k in self.topics}
         n_imu = 0
+        ros1 = self.format == "ros1"
         for conn, t_bag, raw in _messages(reader, path, connections=[imu_conn, *cam_conns]):
             if conn.topic == self.imu_topic:
                 n_imu += 1
+                fast = imu_from_raw(raw, ros1)
+                if fast is not None:
+                    t_imu.append(fast[0])
+                    vals.append(fast[1])
+                    continue
                 try:
                     m = reader.deserialize(raw, conn.msgtype)
                 except Exception as e:  # see _deser
