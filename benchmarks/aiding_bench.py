@@ -1,0 +1,197 @@
+"""Aiding benchmark: VIO alone vs VIO + UWB ranges vs VIO + GNSS-like position fixes on a long simulated run.
+
+    .venv/bin/python benchmarks/aiding_bench.py [--duration 600] [--variants vio,vio+ranges,vio+fixes]
+
+A simulated sequence in features-only mode (the simulator's tracks, no image rendering; mono, 10 Hz
+camera, at most 60 tracks per frame, for speed), run through :class:`backend.aiding.AidedEstimator`
+once per variant. All variants start from the same initial pose (the true one, prior σ_yaw = 1°,
+σ_p = 0.1 m), so the error is measured in the world frame without any after-the-fact alignment:
+VIO alone drifts in position and yaw (unobservable), the aided runs stay bounded.
+
+The measurement streams carry latency, jitter, outliers and dropouts (see ``GNSS``/``UWB`` below), and a
+60 s GNSS outage from minute 4 (when the run is long enough).
+
+Prints a Markdown table (ATE RMSE, mean error per time bin, final error, rejected outliers, run time)
+and saves ``docs/img/aiding_ate.png`` (error over time). ``--json`` writes the raw numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from backend.aiding import AidedEstimator, AidingConfig  # noqa: E402
+from backend.estimator import EstimatorConfig  # noqa: E402
+from vio.geometry import quat_to_rot  # noqa: E402
+from vio.io.aiding import PositionFix  # noqa: E402
+from vio.motion.interpolation import interpolate  # noqa: E402
+from vio.sim import SimConfig, TrackOptions, make_sequence_in_memory  # noqa: E402
+from vio.sim.aiding import (  # noqa: E402
+    GnssSimOptions,
+    UwbSimOptions,
+    by_arrival,
+    default_anchors,
+    simulate_gnss,
+    simulate_ranges,
+)
+
+GNSS = GnssSimOptions(rate_hz=1.0, sigma_xy=0.5, sigma_z=1.0, latency_s=0.2, latency_jitter_s=0.05,
+                      outlier_prob=0.02, outlier_sigma=20.0, dropout_prob=0.02, start_s=3.0)
+UWB = UwbSimOptions(rate_hz=10.0, sigma=0.1, latency_s=0.05, latency_jitter_s=0.01, outlier_prob=0.03,
+                    outlier_bias_m=(1.0, 5.0), dropout_prob=0.05, start_s=3.0)
+VARIANTS = ("vio", "vio+ranges", "vio+fixes")
+
+
+def make_data(duration_s: float, seed: int):
+    cfg = SimConfig(trajectory="figure8", duration_s=duration_s, static_s=2.0, stereo=False, camera_rate_hz=10.0,
+                    features_only=True, seed=seed,
+                    tracks=TrackOptions(max_features=60, mean_track_length=15.0))
+    res = make_sequence_in_memory(cfg)
+    gt = res.groundtruth
+    gnss = replace(GNSS, dropouts=[(240.0, 60.0)] if duration_s > 300 else [])
+    fixes, fix_out = simulate_gnss(gt, gnss, seed)
+    anchors = default_anchors(gt.positions_xyz)
+    ranges, rng_out = simulate_ranges(gt, anchors, UWB, seed)
+    return res, fixes, fix_out, ranges, rng_out, anchors
+
+
+def _result(name: str, gt, t_out, p_out, sig_out, wall: float, est, frames: int) -> dict:
+    t = np.array(t_out, dtype=np.int64)
+    p = np.array(p_out).reshape(-1, 3)
+    g = interpolate(gt, t).positions_xyz if t.size else np.zeros((0, 3))
+    err = np.linalg.norm(p - g, axis=1)
+    return {"name": name, "t_s": ((t - gt.t_ns[0]) * 1e-9).tolist(), "err": err.tolist(),
+            "sigma": list(sig_out), "wall_s": wall, "stats": est.stats_summary(), "frames": frames}
+
+
+def run_variant(name: str, res, fixes, ranges, anchors, checkpoint: Path | None = None) -> dict:
+    gt = res.groundtruth
+    econf = EstimatorConfig(window_size=8, max_msckf_features=40)
+    est = AidedEstimator(res.calibration, econf, AidingConfig(), anchors=anchors)
+    est.set_initial_pose(quat_to_rot(gt.quat_xyzw[0]), gt.positions_xyz[0], np.radians(1.0), 0.1)
+    meas = by_arrival(fixes if name == "vio+fixes" else [], ranges if name == "vio+ranges" else [])
+    imu = res.imu
+    j = mi = 0
+    t_out, p_out, sig_out = [], [], []
+    t0 = time.perf_counter()
+    for fr in res.tracks:
+        while j < len(imu) and imu.t_ns[j] <= fr.t_ns:
+            est.feed_imu(imu[j])
+            j += 1
+        while mi < len(meas) and meas[mi].arrival <= fr.t_ns:
+            m = meas[mi]
+            (est.feed_position_fix if isinstance(m, PositionFix) else est.feed_range)(m)
+            mi += 1
+        e = est.feed_tracks(fr)
+        if e is not None:
+            t_out.append(e.t_ns)
+            p_out.append(e.p_IinG)
+            sig_out.append(float(np.sqrt(np.trace(e.cov_pose[:3, :3]))))
+            if checkpoint is not None and len(t_out) % 500 == 0:
+                r = _result(name, gt, t_out, p_out, sig_out, time.perf_counter() - t0, est, len(res.tracks))
+                checkpoint.write_text(json.dumps([r]))
+    return _result(name, gt, t_out, p_out, sig_out, time.perf_counter() - t0, est, len(res.tracks))
+
+
+def _bins(duration_s: float) -> list[tuple[float, float]]:
+    if duration_s >= 300:
+        edges = [0, 60, 120, 240, 300, 420, duration_s]
+    else:
+        edges = list(np.linspace(0, duration_s, 5))
+    return [(edges[i], edges[i + 1]) for i in range(len(edges) - 1)]
+
+
+def table(results: list[dict], duration_s: float, n_fix_out: int | None = None, n_rng_out: int | None = None) -> str:
+    bins = _bins(duration_s)
+    head = ["variant", "ATE RMSE [m]"] + [f"mean err {a / 60:.0f}-{b / 60:.0f} min [m]" if duration_s >= 300
+                                           else f"mean err {a:.0f}-{b:.0f} s [m]" for a, b in bins]
+    head += ["final err [m]", "max err [m]", "aiding used / rejected", "run time [s]"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in results:
+        t, e = np.array(r["t_s"]), np.array(r["err"])
+        cells = [r["name"], f"{np.sqrt(np.mean(e ** 2)):.3f}"]
+        for a, b in bins:
+            m = (t >= a) & (t < b)
+            cells.append(f"{e[m].mean():.3f}" if m.any() else "-")
+        st = r["stats"].get("fix") or r["stats"].get("range") or {}
+        cells += [f"{e[-1]:.3f}", f"{e.max():.3f}",
+                  f"{st.get('used', 0)} / {st.get('rejected', 0)}" if st else "-", f"{r['wall_s']:.0f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    if n_fix_out is not None:
+        lines.append("")
+        lines.append(f"Injected outliers: {n_fix_out} fixes, {n_rng_out} ranges.")
+    return "\n".join(lines)
+
+
+def plot(results: list[dict], path: Path, duration_s: float) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    for r in results:
+        t = np.array(r["t_s"]) / 60.0
+        ax.plot(t, r["err"], lw=1.0, label=r["name"])
+    if duration_s > 300:
+        ax.axvspan(4.0, 5.0, color="0.85", label="GNSS outage")
+    ax.set_yscale("log")
+    ax.set_xlabel("time [min]")
+    ax.set_ylabel("position error [m]")
+    ax.set_title("Position error over time (world frame, no alignment)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--duration", type=float, default=600.0, help="sequence length [s]")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--variants", default=",".join(VARIANTS))
+    ap.add_argument("--plot", default=str(ROOT / "docs" / "img" / "aiding_ate.png"))
+    ap.add_argument("--json", default=None, help="write the raw results here (also checkpoints while running)")
+    ap.add_argument("--combine", nargs="+", default=None, metavar="JSON",
+                    help="only print the table and plot from earlier --json outputs (e.g. one per variant)")
+    args = ap.parse_args(argv)
+    if args.combine:
+        results = [r for f in args.combine for r in json.loads(Path(f).read_text())]
+        dur = max(r["t_s"][-1] for r in results)
+        print(table(results, args.duration))
+        print(f"\n(covered {dur:.0f} s of the {args.duration:.0f} s sequence)")
+        if args.plot:
+            plot(results, Path(args.plot), args.duration)
+        return 0
+    t0 = time.perf_counter()
+    res, fixes, fix_out, ranges, rng_out, anchors = make_data(args.duration, args.seed)
+    print(f"simulated {args.duration:.0f} s ({len(res.tracks)} frames, {len(fixes)} fixes, {len(ranges)} ranges) "
+          f"in {time.perf_counter() - t0:.0f} s", file=sys.stderr)
+    results = []
+    for name in args.variants.split(","):
+        r = run_variant(name, res, fixes, ranges, anchors, Path(args.json) if args.json else None)
+        print(f"{name}: {r['wall_s']:.0f} s", file=sys.stderr)
+        results.append(r)
+        if args.json:
+            Path(args.json).write_text(json.dumps(results))
+    print(f"fix outliers injected: {int(fix_out.sum())}, range outliers injected: {int(rng_out.sum())}",
+          file=sys.stderr)
+    print(table(results, args.duration, int(fix_out.sum()), int(rng_out.sum())))
+    if args.plot:
+        plot(results, Path(args.plot), args.duration)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
