@@ -247,3 +247,45 @@ def test_imu_fast_path_matches_rosbags(ros1):
         t, v = imu_from_raw(raw, ros1)
         assert t == 1403715273262142976 and v == (*g, *a)
         assert imu_from_raw(raw[:-1], ros1) is None and imu_from_raw(raw + b"\0", ros1) is None
+
+
+def test_corrupt_image_message_skipped_and_counted(tmp_path):
+    """A CompressedImage holding a truncated PNG: skipped and counted (decode=True), or CorruptImageError lazily."""
+    import cv2
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    from vio.io.sequence import CorruptImageError
+
+    root = make_asl(tmp_path / "s", n_frames=3, cams=(0,))
+    a = open_sequence(root)
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    T = ts.types
+    with Writer(tmp_path / "c.bag") as w:
+        c = w.add_connection("/cam0/image_raw/compressed", COMPRESSED, typestore=ts)
+        ci = w.add_connection("/imu0", IMU, typestore=ts)
+        V = T["geometry_msgs/msg/Vector3"]
+        for i in range(len(a.imu)):
+            t = int(a.imu.t_ns[i])
+            hdr = T["std_msgs/msg/Header"](seq=0, stamp=T["builtin_interfaces/msg/Time"](sec=t // 10**9,
+                                                                                           nanosec=t % 10**9),
+                                           frame_id="")
+            m = T[IMU](header=hdr, orientation=T["geometry_msgs/msg/Quaternion"](x=0, y=0, z=0, w=1),
+                       orientation_covariance=np.zeros(9), angular_velocity=V(x=0, y=0, z=0),
+                       angular_velocity_covariance=np.zeros(9), linear_acceleration=V(x=0, y=0, z=9.8),
+                       linear_acceleration_covariance=np.zeros(9))
+            w.write(ci, t, ts.serialize_ros1(m, IMU))
+        for f in a.frames():
+            png = cv2.imencode(".png", f.image(0))[1].reshape(-1)
+            if f.index == 1:
+                png = png[: len(png) // 2]
+            hdr = T["std_msgs/msg/Header"](seq=0, stamp=T["builtin_interfaces/msg/Time"](
+                sec=f.t_ns // 10**9, nanosec=f.t_ns % 10**9), frame_id="")
+            w.write(c, f.t_ns, ts.serialize_ros1(T[COMPRESSED](header=hdr, format="png", data=png), COMPRESSED))
+    b = open_sequence(tmp_path / "c.bag", calib=root)
+    assert b.num_frames == 3
+    assert [f.index for f in b.frames(decode=True)] == [0, 2]
+    assert b.skipped.count == 1 and "truncated PNG" in b.skipped.frames[0].reason
+    lazy = list(open_sequence(tmp_path / "c.bag", calib=root).frames())
+    with pytest.raises(CorruptImageError):
+        lazy[1].image(0)

@@ -281,6 +281,9 @@ class BagSequence(Sequence):
         gt = groundtruth if isinstance(groundtruth, Trajectory) else (
             read_trajectory(groundtruth) if isinstance(groundtruth, (str, Path)) else None)
         super().__init__(path, calib_obj, cam_ids, imu, frame_t, gt, unmatched, gaps)  # type: ignore[arg-type]
+        for f in getattr(self, "_pre_skipped", []):  # image messages that could not be read while indexing
+            self.skipped.add(*f)
+        self._pre_skipped = []
 
     # ------------------------------------------------------------------------------------------
     def _deser(self, reader: Any, raw: bytes, conn: Any, where: str) -> Any:
@@ -353,9 +356,6 @@ class BagSequence(Sequence):
         return imu, out_t, out_b, sizes
 
     def _iter_frames(self, start: int, stop: int, decode: bool) -> Iterator[CameraFrame]:
-        for f in getattr(self, "_pre_skipped", []):
-            self.skipped.add(*f)
-        self._pre_skipped = []
         if start >= stop:
             return
         want: dict[tuple[int, int], int] = {}
