@@ -6,8 +6,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from backend.aiding import (AidedEstimator, AidingConfig, PathPolyline, antenna_model, body_velocity_model,
-                            interpolate_pose, range_model, trilaterate)
+from backend.aiding import (
+    AidedEstimator,
+    AidingConfig,
+    PathPolyline,
+    antenna_model,
+    body_velocity_model,
+    interpolate_pose,
+    range_model,
+    trilaterate,
+)
 from backend.estimator import EstimatorConfig
 from vio.errors import ConfigError, EstimationError
 from vio.geometry import numerical_jacobian, quat_to_rot, so3_exp, so3_log

@@ -7,10 +7,25 @@ import pytest
 
 from vio.errors import ConfigError, InputError
 from vio.geometry import quat_to_rot, rot_to_quat, so3_exp
-from vio.io.aiding import (AidingData, PositionFix, RangeMeasurement, read_aiding, read_anchors_csv, read_gnss_csv,
-                           read_uwb_csv, write_aiding)
-from vio.sim.aiding import (GnssSimOptions, UwbSimOptions, by_arrival, default_anchors, simulate_aiding,
-                            simulate_gnss, simulate_ranges)
+from vio.io.aiding import (
+    AidingData,
+    PositionFix,
+    RangeMeasurement,
+    read_aiding,
+    read_anchors_csv,
+    read_gnss_csv,
+    read_uwb_csv,
+    write_aiding,
+)
+from vio.sim.aiding import (
+    GnssSimOptions,
+    UwbSimOptions,
+    by_arrival,
+    default_anchors,
+    simulate_aiding,
+    simulate_gnss,
+    simulate_ranges,
+)
 from vio.trajectory import Trajectory
 
 T0 = 1_600_000_000_000_000_000
