@@ -237,7 +237,7 @@ class AslSequence(Sequence):
         elif groundtruth is not None and groundtruth is not True:
             gt = read_trajectory(groundtruth)
         else:
-            for name in ("state_groundtruth_estimate0", "mocap0", "leica0"):
+            for name in ("state_groundtruth_estimate0", "mocap0"):  # (leica0 is position-only)
                 f = mav0 / name / "data.csv"
                 if f.exists():
                     gt = read_asl_groundtruth(f)
