@@ -124,12 +124,10 @@ def test_stereo_consistency(seq) -> None:
     """The same landmark seen by both cameras: both projections match the drawn corners."""
     k = 15
     imgs = seq.render_frame(k)
-    R, p = seq.spline.pose([seq.exposure_time_ns(k)])
     vis = {}
     for c in (0, 1):
-        T = seq.calibration.T_IC[c]
-        p_GC = R[0] @ T[:3, 3] + p[0]
-        idx, uv = seq.scene.visible_landmarks(R[0] @ T[:3, :3], p_GC, seq.calibration.cameras[c], border_px=10)
+        _, p_GC = seq.camera_pose(k, c)
+        idx, uv = seq.visible_landmarks(k, c, border_px=10)
         m = frontal(seq.scene, idx, p_GC)
         vis[c] = dict(zip(idx[m].tolist(), uv[m]))
     common = sorted(set(vis[0]) & set(vis[1]))
@@ -169,3 +167,28 @@ def test_near_plane_clipping_draws_the_floor_around_the_camera() -> None:
     img = r.render(R_GC, np.array([0.0, 0.0, 1.0]), RenderOptions(noise_sigma=0.0))
     assert np.all(img[-50:, 200:550] == 200)         # floor below the horizon
     assert np.all(img[:150, 200:550] == 90)          # background above it, nothing mirrored from behind
+
+
+def test_painter_order_near_box_hides_far_box() -> None:
+    """A small box in front of a long box whose centre is farther: the near box is drawn on top."""
+    from vio.sim.scene import _box_faces, _surface
+
+    rng = np.random.default_rng(0)
+    boxes = [Box(np.array([6.0, 0.0, 0.0]), np.eye(3), np.array([4.0, 0.6, 0.6])),    # spans x 2..10
+             Box(np.array([1.0, 0.0, 0.0]), np.eye(3), np.array([0.2, 0.2, 0.2]))]
+    tiles: list = []
+    for bid, b in enumerate(boxes):
+        for O, eu, ev, w, h in _box_faces(b):
+            _surface(O, eu, ev, w, h, 0.01, rng, bid, bid, 128.0, tiles, [], [], [], [])
+    for t in tiles:
+        t.mean_gray = 30 if t.box == 0 else 230
+    s = Scene(tiles, boxes, np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64),
+              np.full(3, -20.0), np.full(3, 20.0))
+    cam = euroc_calibration().cameras[0]
+    R_GC = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])     # looking along +x
+    p = np.array([-1.0, 0.0, 0.0])
+    img = CameraRenderer(s, cam).render(R_GC, p, RenderOptions(noise_sigma=0.0, flat=True))
+    uv_near = cam.project((np.array([0.8, 0.0, 0.0]) - p) @ R_GC)
+    uv_far = cam.project((np.array([2.0, 0.5, 0.5]) - p) @ R_GC)
+    assert img[int(round(uv_near[1])), int(round(uv_near[0]))] == 230
+    assert img[int(round(uv_far[1])), int(round(uv_far[0]))] == 30

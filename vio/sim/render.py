@@ -160,7 +160,9 @@ class CameraRenderer:
         # painter's order: room first, then boxes far to near
         box = self._box[idx]
         if self._box_centres.size:
-            bd = np.linalg.norm(self._box_centres - p, axis=1)
+            # distance to each box's closest point (more robust than the centre for boxes of different sizes)
+            bd = np.array([np.linalg.norm(np.clip((p - b.center) @ b.R, -b.half, b.half) - (p - b.center) @ b.R)
+                           for b in self.scene.boxes])
             key = np.where(box < 0, np.inf, bd[np.maximum(box, 0)])
         else:
             key = np.full(idx.size, np.inf)

@@ -118,6 +118,18 @@ class SimResult:
         """True (IMU-clock) time of frame ``k``'s exposure."""
         return int(self.camera_times_ns[k]) + int(round(self.config.time_offset_s * 1e9))
 
+    def camera_pose(self, k: int, cam_id: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """True ``(R_GC, p_CinG)`` of camera ``cam_id`` at frame ``k``'s exposure."""
+        R, p = self.spline.pose([self.exposure_time_ns(k)])
+        T = self.calibration.T_IC[cam_id]
+        return R[0] @ T[:3, :3], R[0] @ T[:3, 3] + p[0]
+
+    def visible_landmarks(self, k: int, cam_id: int = 0, **options) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """Truth for front-end tests: indices of the landmarks camera ``cam_id`` sees in frame ``k`` and their
+        exact raw pixels (see :meth:`vio.sim.scene.Scene.visible_landmarks` for ``options``)."""
+        R_GC, p_GC = self.camera_pose(k, cam_id)
+        return self.scene.visible_landmarks(R_GC, p_GC, self.calibration.cameras[cam_id], **options)
+
     def render_frame(self, k: int) -> dict[int, NDArray[np.uint8]]:
         return _render(self, k)
 
