@@ -181,3 +181,15 @@ def test_groundtruth_option(tmp_path):
     assert open_sequence(root, groundtruth=False).groundtruth is None
     write_tum(seq.groundtruth.select(slice(0, 2)), tmp_path / "gt.txt")
     assert len(open_sequence(root, groundtruth=tmp_path / "gt.txt").groundtruth) == 2
+
+
+def test_crlf_and_spaces(tmp_path):
+    """CRLF line ends and spaces after commas (as in some EuRoC / TUM-VI files) read the same."""
+    root = make_asl(tmp_path / "s", n_frames=3)
+    ref = open_sequence(root)
+    for p in (root / "mav0" / "imu0" / "data.csv", root / "mav0" / "cam0" / "data.csv"):
+        p.write_bytes(p.read_text().replace(",", ", ").replace("\n", "\r\n").encode())
+    seq = open_sequence(root)
+    assert np.array_equal(seq.imu.t_ns, ref.imu.t_ns) and np.array_equal(seq.imu.gyro, ref.imu.gyro)
+    assert np.array_equal(seq.frame_times_ns, ref.frame_times_ns)
+    assert np.array_equal(next(seq.frames()).image(0), synth_image(0, 0))
