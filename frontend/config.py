@@ -43,8 +43,12 @@ class TrackerConfig:
     mask_file: str | None = None
 
     # temporal tracking (pyramidal Lucas-Kanade) ------------------------------------------------------
-    #: Pyramid levels above the full image (``maxLevel`` of OpenCV).
+    #: Pyramid levels above the full image (``maxLevel`` of OpenCV) of temporal tracking without gyro
+    #: prediction, with it (the rotation is compensated, the remaining flow is small: one level less
+    #: halves the LK time), and of left-right matching.
     pyramid_levels: int = 3
+    pyramid_levels_gyro: int = 2
+    stereo_pyramid_levels: int = 3
     #: LK window edge [px] (odd).
     window: int = 9
     #: LK termination: iterations and step size [px].
@@ -116,6 +120,8 @@ class TrackerConfig:
             (self.shi_tomasi_block >= 3 and self.shi_tomasi_block % 2 == 1, "shi_tomasi_block must be odd, >= 3"),
             (self.border_px >= 0, "border_px must be >= 0"),
             (0 <= self.pyramid_levels <= 8, "pyramid_levels must be in 0..8"),
+            (0 <= self.pyramid_levels_gyro <= 8, "pyramid_levels_gyro must be in 0..8"),
+            (0 <= self.stereo_pyramid_levels <= 8, "stereo_pyramid_levels must be in 0..8"),
             (self.window >= 5 and self.window % 2 == 1, "window must be odd and >= 5"),
             (self.lk_iterations >= 1, "lk_iterations must be >= 1"),
             (self.lk_epsilon > 0, "lk_epsilon must be > 0"),

@@ -69,7 +69,9 @@ class Tracker:
         self.cam0 = calib.cam_ids[0]
         self.cam1 = calib.cam_ids[1] if (cfg.stereo and len(calib.cam_ids) >= 2) else None
         self.lk_params = LKParams(cfg.window, cfg.pyramid_levels, cfg.lk_iterations, cfg.lk_epsilon)
-        self.stereo_params = LKParams(cfg.stereo_window, cfg.pyramid_levels, cfg.lk_iterations, cfg.lk_epsilon)
+        self.lk_params_gyro = LKParams(cfg.window, cfg.pyramid_levels_gyro, cfg.lk_iterations, cfg.lk_epsilon)
+        self.stereo_params = LKParams(cfg.stereo_window, cfg.stereo_pyramid_levels, cfg.lk_iterations,
+                                      cfg.lk_epsilon)
         self.masks: dict[int, NDArray[np.uint8]] = {}
         if cfg.mask_file:
             self.masks[self.cam0] = self._load_mask(cfg.mask_file, self.cam0)
@@ -194,7 +196,8 @@ class Tracker:
             t1 = time.perf_counter()
             tm["predict"] = t1 - t
             # ---- KLT forward / backward
-            uv, keep, counts = track_fb(self._prev_img, img, self.uv, init, self.lk_params, cfg.fb_threshold_px,
+            params = self.lk_params_gyro if init is not None else self.lk_params
+            uv, keep, counts = track_fb(self._prev_img, img, self.uv, init, params, cfg.fb_threshold_px,
                                         cfg.max_patch_error)
             st.update(counts)
             mask = self.masks.get(self.cam0)
