@@ -375,6 +375,17 @@ def run(sequence: Any, config: VioConfig | str | Path | None = None, out_dir: st
     ``rerun``: a :class:`vio.viz.rerun_log.RunLogger` (or None). ``tracks_file``: use these tracks
     (external track format) instead of the front end.
     """
+    from threadpoolctl import threadpool_limits
+
+    # The filter's matrices are small (<= ~100x100): a BLAS thread pool only adds overhead, and on a
+    # busy machine a lot of it (a 3000x67 QR took 1.5 s instead of 20 ms with the default pool).
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _run(sequence, config, out_dir, force=force, tracks_file=tracks_file,
+                    tracks_normalized=tracks_normalized, rerun=rerun, keep_estimates=keep_estimates)
+
+
+def _run(sequence: Any, config: VioConfig | str | Path | None, out_dir: str | Path | None, *, force: bool,
+         tracks_file: str | Path | None, tracks_normalized: bool, rerun: Any, keep_estimates: bool) -> RunResult:
     from vio.io.sequence import open_sequence
 
     cfg = config if isinstance(config, VioConfig) else load_config(config)
