@@ -16,7 +16,6 @@ import sys
 
 # Small matrices everywhere: one BLAS thread is fastest (set before numpy is first imported).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from vio import __version__
 from vio.errors import VioError
