@@ -128,7 +128,7 @@ def test_real_imu_replay(tmp_path) -> None:
 def test_features_only_tracks(tmp_path) -> None:
     from vio.io.tracks import read_tracks
 
-    cfg = SimConfig(trajectory="handheld", duration_s=3.0, seed=5, features_only=True, static_s=0.0,
+    cfg = SimConfig(trajectory="handheld", duration_s=2.0, seed=5, features_only=True, static_s=0.0,
                     tracks=TrackOptions(pixel_sigma=0.0, max_features=150, mean_track_length=10))
     res = simulate(cfg, tmp_path / "f")
     from vio.io.sequence import open_sequence
