@@ -8,32 +8,18 @@ import pytest
 
 from backend.aiding import AidedEstimator, AidingConfig, PathPolyline
 from backend.estimator import EstimatorConfig
-from vio.geometry import quat_to_rot, rot_to_quat, so3_exp
+from vio.geometry import quat_to_rot
 from vio.motion.interpolation import interpolate
 from vio.sim import SimConfig, make_sequence_in_memory
+from vio.sim.aiding import ground_vehicle_trajectory
 from vio.trajectory import Trajectory, write_tum
 from vio.types import CameraTracks, FrameTracks
 
 EMPTY = {0: CameraTracks(0, np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)))}
-T0 = 1_600_000_000_000_000_000
 
 
-def car_trajectory(duration_s: float = 24.0, still_s: float = 2.5, height: float = 0.4) -> Trajectory:
-    """A car on flat ground: still, then a smooth speed ramp to ~4 m/s with slowly varying curvature;
-    the IMU frame is the vehicle frame (x forward, y left, z up)."""
-    dt = 0.01
-    t = np.arange(0.0, duration_s + 1e-9, dt)
-    x = np.clip((t - still_s) / 4.0, 0.0, 1.0)
-    speed = 4.0 * (6 * x**5 - 15 * x**4 + 10 * x**3) * (1.0 + 0.2 * np.sin(0.3 * t))
-    yaw_rate = np.where(t > still_s, 0.25 * np.sin(0.25 * (t - still_s)) + 0.1, 0.0) * np.clip(x * 2, 0, 1)
-    yaw = np.cumsum(yaw_rate) * dt
-    pos = np.zeros((t.size, 3))
-    pos[:, 0] = np.cumsum(speed * np.cos(yaw)) * dt
-    pos[:, 1] = np.cumsum(speed * np.sin(yaw)) * dt
-    pos[:, 2] = height
-    z = np.zeros_like(yaw)
-    q = rot_to_quat(so3_exp(np.stack([z, z, yaw], -1)))
-    return Trajectory(T0 + np.round(t * 1e9).astype(np.int64), pos, q)
+def car_trajectory() -> Trajectory:
+    return ground_vehicle_trajectory(24.0, still_s=2.5, height_m=0.4)
 
 
 @pytest.fixture(scope="module")

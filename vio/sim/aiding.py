@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vio.errors import ConfigError
-from vio.geometry import quat_to_rot
+from vio.geometry import quat_to_rot, rot_to_quat, so3_exp
 from vio.io.aiding import AidingData, PositionFix, RangeMeasurement
 from vio.motion.interpolation import interpolate
 from vio.trajectory import Trajectory
@@ -186,6 +186,29 @@ def simulate_aiding(truth: Trajectory, gnss: GnssSimOptions | None = None, uwb: 
         data.ranges, _ = simulate_ranges(truth, data.anchors, uwb, seed)
         data.uwb_lever_arm = np.asarray(uwb.lever_arm, dtype=float)
     return data
+
+
+def ground_vehicle_trajectory(duration_s: float = 24.0, still_s: float = 2.5, height_m: float = 0.4,
+                              top_speed: float = 4.0, t0_ns: int = 1_600_000_000_000_000_000,
+                              rate_hz: float = 100.0) -> Trajectory:
+    """A car on flat ground (for the motion constraints): still for ``still_s`` (static initialisation),
+    then a smooth speed ramp to about ``top_speed`` m/s with slowly varying curvature, at constant
+    height, no roll or pitch. The body frame is the vehicle frame (x forward, y left, z up), so its
+    lateral and vertical velocity are zero. Write it with :func:`vio.trajectory.write_tum` and pass the
+    file as ``SimConfig(trajectory=...)`` (the IMU frame is then the vehicle frame)."""
+    dt = 1.0 / rate_hz
+    t = np.arange(0.0, duration_s + 1e-9, dt)
+    x = np.clip((t - still_s) / 4.0, 0.0, 1.0)
+    speed = top_speed * (6 * x**5 - 15 * x**4 + 10 * x**3) * (1.0 + 0.2 * np.sin(0.3 * t))
+    yaw_rate = np.where(t > still_s, 0.25 * np.sin(0.25 * (t - still_s)) + 0.1, 0.0) * np.clip(x * 2, 0, 1)
+    yaw = np.cumsum(yaw_rate) * dt
+    pos = np.zeros((t.size, 3))
+    pos[:, 0] = np.cumsum(speed * np.cos(yaw)) * dt
+    pos[:, 1] = np.cumsum(speed * np.sin(yaw)) * dt
+    pos[:, 2] = height_m
+    z = np.zeros_like(yaw)
+    q = rot_to_quat(so3_exp(np.stack([z, z, yaw], -1)))
+    return Trajectory(t0_ns + np.round(t * 1e9).astype(np.int64), pos, q, name="ground_vehicle")
 
 
 def by_arrival(*streams: list) -> list:
