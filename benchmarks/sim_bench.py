@@ -83,9 +83,38 @@ def main() -> None:
         cv2.line(vis, (int(x0), int(y0)), (int(x1), int(y1)), (0, 255, 0), 1, cv2.LINE_AA)
         cv2.circle(vis, (int(x1), int(y1)), 2, (0, 0, 255), -1, cv2.LINE_AA)
     cv2.imwrite(str(img_dir / "sim_klt.png"), vis)
-    topview(make_sequence_in_memory(SimConfig(trajectory=first["shape"], duration_s=30.0, seed=args.seed)),
-            img_dir / "sim_topview.png")
-    print(f"\nsaved {img_dir / 'sim_frame.png'}, {img_dir / 'sim_klt.png'} and {img_dir / 'sim_topview.png'}")
+    long = make_sequence_in_memory(SimConfig(trajectory=first["shape"], duration_s=30.0, seed=args.seed))
+    topview(long, img_dir / "sim_topview.png")
+    imu_plot(long, img_dir / "sim_imu.png")
+    print(f"\nsaved {img_dir / 'sim_frame.png'}, {img_dir / 'sim_klt.png'}, {img_dir / 'sim_topview.png'} and "
+          f"{img_dir / 'sim_imu.png'}")
+
+
+def imu_plot(res, path: Path, seconds: float = 10.0) -> None:
+    """Synthesised IMU (ADIS16448 noise, random biases) against the ideal readings of the spline."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = res.imu.t_ns
+    m = t <= t[0] + int(seconds * 1e9)
+    ts = (t[m] - t[0]) * 1e-9
+    w = res.spline.angular_velocity_body(t[m])
+    f = res.spline.specific_force(t[m])
+    fig, ax = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    for j, c in enumerate("rgb"):
+        ax[0].plot(ts, res.imu.gyro[m, j], c, lw=0.5, alpha=0.6)
+        ax[0].plot(ts, w[:, j], "k--", lw=0.8)
+        ax[1].plot(ts, res.imu.accel[m, j], c, lw=0.5, alpha=0.6)
+        ax[1].plot(ts, f[:, j], "k--", lw=0.8)
+    ax[0].set_ylabel("gyro [rad/s]")
+    ax[1].set_ylabel("accel [m/s²]")
+    ax[1].set_xlabel("t [s]")
+    ax[0].set_title(f"synthesised IMU ({res.config.trajectory}): x/y/z measured (colour), ideal ω_I and a_I (dashed)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 def topview(res, path: Path) -> None:
