@@ -24,9 +24,9 @@ Method (after Dong-Si & Mourikis 2012 and OpenVINS's ``DynamicInitializer``):
 4. **Gravity-aligned frame.** ``R_GI0`` puts ``-g_0`` on +z with **yaw 0 for the first frame** (the first
    IMU x axis projected on the horizontal plane is G's x axis, as in the static initialiser); the first
    IMU frame is at the origin.
-5. **Refinement** with :func:`scipy.optimize.least_squares` (sparse finite-difference Jacobian, Huber
-   loss) over all frame poses, velocities, one gyro and one accelerometer bias, and the features, with
-   whitened reprojection residuals, preintegration residuals (bias-corrected to first order) and weak bias
+5. **Refinement** by Levenberg-Marquardt (analytic sparse Jacobian, Huber weights on the reprojection)
+   over all frame poses, velocities, one gyro and one accelerometer bias, and the features, with whitened
+   reprojection residuals, preintegration residuals (bias-corrected to first order) and weak bias
    priors. The gauge (first position, first yaw) is held fixed: the first rotation moves only in roll/pitch.
 6. **Covariance** ``(JᵀJ)⁻¹`` of the refined problem, mapped to the error states of the estimator
    (``[δθ, δp, δv, δbg, δba]`` with right perturbation for the IMU, ``[δθ, δp]`` per clone) plus a small
@@ -45,14 +45,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import brentq, least_squares
-from scipy.sparse import lil_matrix
+from scipy.optimize import brentq
+from scipy.sparse import csr_matrix
 
 from backend.init import gravity_aligned_rotation
 from backend.preintegration import Preintegrated, preintegrate
 from vio.calib import Calibration
 from vio.errors import ConfigError, InputError
-from vio.geometry import so3_exp, so3_log
+from vio.geometry import hat, so3_exp, so3_log, so3_right_jacobian, so3_right_jacobian_inv
 from vio.imu import G_VEC, GRAVITY
 from vio.types import FrameTracks, ImuData
 
@@ -81,11 +81,11 @@ class DynamicInitConfig:
     static_max_accel_std: float = 0.15    # m/s² per axis: IMU "still" (as the static initialiser)
     static_max_gyro_std: float = 0.02     # rad/s per axis
     min_accel_excitation: float = 0.1     # m/s²: std of |a_m| over the window, mono rigs only
-    max_condition: float = 1e9            # of the column-normalised linear system
+    max_condition: float = 1e6            # of the column-normalised velocity-gravity normal matrix
     max_gravity_residual_deg: float = 10.0  # angle between unconstrained and |g|-constrained gravity
     max_reproj_rms_px: float = 3.0        # after refinement
     refine: bool = True
-    max_nfev: int = 30
+    max_iterations: int = 15          # Levenberg-Marquardt iterations of the refinement
     huber_sigmas: float = 3.0             # Huber threshold in whitened units
     bg_prior_sigma: float = 0.05          # rad/s (weak prior towards 0)
     ba_prior_sigma: float = 0.3           # m/s² (weak prior towards 0)
@@ -284,17 +284,9 @@ def _linear_alignment(obs: _Obs, n_feat: int, t: Array, R_0k: Array, dp_0k: Arra
     v0 = Hvv_inv @ (bv - Hvg @ g0)
     s = np.concatenate([v0, g0])
     P = np.einsum("fij,fj->fi", Hinv, b_f - np.einsum("fij,j->fi", H_fs, s))
-    # condition number of the column-normalised full normal matrix (features, velocity, gravity)
-    n = 6 + 3 * n_feat
-    H = np.zeros((n, n))
-    H[:6, :6] = H_ss
-    for j in range(n_feat):
-        sl = slice(6 + 3 * j, 9 + 3 * j)
-        H[sl, sl] = H_ff[j]
-        H[sl, :6] = H_fs[j]
-        H[:6, sl] = H_fs[j].T
-    d = 1.0 / np.sqrt(np.maximum(np.diagonal(H), 1e-300))
-    ev = np.linalg.eigvalsh(H * d[:, None] * d[None, :])
+    # condition number of the velocity-gravity system (features eliminated), column-normalised
+    d = 1.0 / np.sqrt(np.maximum(np.diagonal(Hs_red), 1e-300))
+    ev = np.linalg.eigvalsh(Hs_red * d[:, None] * d[None, :])
     cond = float(ev[-1] / max(ev[0], 1e-300))
     # depths of the observations for reweighting
     pk = v0 * t[obs.k, None] + 0.5 * g0 * t[obs.k, None] ** 2 + dp_0k[obs.k]
@@ -304,22 +296,31 @@ def _linear_alignment(obs: _Obs, n_feat: int, t: Array, R_0k: Array, dp_0k: Arra
 
 
 # ----------------------------------------------------------------------------------------------
-class _Problem:
-    """The refinement problem (module doc, step 5) in G with the gauge of the first frame fixed."""
+class _State:
+    """Values of the refinement problem: per-frame ``R, p, v`` (G), biases, features (G)."""
 
-    def __init__(self, obs: _Obs, pre: list[Preintegrated], R: Array, p: Array, v: Array, bg: Array, ba: Array,
-                 P: Array, R_CI: Array, p_CinI: Array, sigma_xy: float, cfg: DynamicInitConfig) -> None:
+    def __init__(self, R: Array, p: Array, v: Array, bg: Array, ba: Array, P: Array) -> None:
+        self.R, self.p, self.v, self.bg, self.ba, self.P = R, p, v, bg, ba, P
+
+
+class _Problem:
+    """The refinement problem (module doc, step 5) in G with the gauge of the first frame fixed.
+
+    Parameters (error state at the current estimate): frame 0 roll/pitch (2, a left perturbation in G, so
+    yaw and position of the first frame stay fixed) | frames 1.. ``[δθ (right), δp]`` | ``δv`` (3K) |
+    ``δbg`` | ``δba`` | features ``δP`` (3F). Residual rows: reprojection (2 per observation, whitened by
+    ``sigma_xy``), preintegration (9 per consecutive pair, whitened by its covariance), bias priors (6).
+    """
+
+    def __init__(self, obs: _Obs, pre: list[Preintegrated], R_CI: Array, p_CinI: Array, sigma_xy: float,
+                 cfg: DynamicInitConfig, K: int, F: int) -> None:
         self.obs, self.pre = obs, pre
-        self.K = R.shape[0]
-        self.F = P.shape[0]
-        self.R0, self.p0, self.v0, self.bg0, self.ba0, self.P0 = R, p, v, bg, ba, P
+        self.K, self.F = K, F
         self.R_CI, self.p_CinI = R_CI, p_CinI
         self.sigma_xy = sigma_xy
         self.cfg = cfg
-        K, F = self.K, self.F
-        # parameter layout: frame 0 roll/pitch (2, left in G) | frames 1.. [θ (right), p] | v (3K) | bg | ba | P
         self.i_rp = np.arange(0, 2)
-        self.i_th = 2 + 6 * (np.arange(1, K) - 1)[:, None] + np.arange(3)
+        self.i_th = 2 + 6 * (np.arange(1, K) - 1)[:, None] + np.arange(3)     # frames 1..K-1
         self.i_p = self.i_th + 3
         o = 2 + 6 * (K - 1)
         self.i_v = o + 3 * np.arange(K)[:, None] + np.arange(3)
@@ -329,12 +330,11 @@ class _Problem:
         o += 6
         self.i_P = o + 3 * np.arange(F)[:, None] + np.arange(3)
         self.n = o + 3 * F
+        self.n_img = 2 * len(obs)
+        self.n_pre = 9 * (K - 1)
+        self.m = self.n_img + self.n_pre + 6
         self.T = np.array([q.dt for q in pre])
-        W = []
-        for q in pre:
-            C = q.cov + np.eye(9) * 1e-12
-            W.append(np.linalg.inv(np.linalg.cholesky(C)))
-        self.W = np.array(W)                                          # whitening L⁻¹ (K-1, 9, 9)
+        self.W = np.linalg.inv(np.linalg.cholesky(np.array([q.cov for q in pre]) + np.eye(9) * 1e-14))
         self.dR = np.array([q.dR for q in pre])
         self.dv = np.array([q.dv for q in pre])
         self.dp = np.array([q.dp for q in pre])
@@ -346,103 +346,242 @@ class _Problem:
         self.bg_lin = pre[0].bg
         self.ba_lin = pre[0].ba
 
-    def unpack(self, x: Array) -> tuple[Array, Array, Array, Array, Array, Array]:
-        K = self.K
-        R = np.empty((K, 3, 3))
-        R[0] = so3_exp(np.array([x[0], x[1], 0.0])) @ self.R0[0]
-        R[1:] = self.R0[1:] @ so3_exp(x[self.i_th])
-        p = self.p0.copy()
+    # -----------------------------------------------------------------------------------------
+    def retract(self, s: _State, x: Array) -> _State:
+        R = s.R.copy()
+        R[0] = so3_exp(np.array([x[0], x[1], 0.0])) @ s.R[0]
+        R[1:] = s.R[1:] @ so3_exp(x[self.i_th])
+        p = s.p.copy()
         p[1:] = p[1:] + x[self.i_p]
-        v = self.v0 + x[self.i_v]
-        bg = self.bg0 + x[self.i_bg]
-        ba = self.ba0 + x[self.i_ba]
-        P = self.P0 + x[self.i_P]
-        return R, p, v, bg, ba, P
+        return _State(R, p, s.v + x[self.i_v], s.bg + x[self.i_bg], s.ba + x[self.i_ba], s.P + x[self.i_P])
 
-    def residuals(self, x: Array) -> Array:
-        R, p, v, bg, ba, P = self.unpack(x)
+    def _reproj(self, s: _State) -> tuple[Array, Array, Array]:
         o = self.obs
-        # reprojection
-        P_I = np.einsum("nji,nj->ni", R[o.k], P[o.f] - p[o.k])
+        P_I = np.einsum("nji,nj->ni", s.R[o.k], s.P[o.f] - s.p[o.k])
         P_C = np.einsum("nij,nj->ni", self.R_CI[o.c], P_I - self.p_CinI[o.c])
         z = P_C[:, 2]
         z = np.where(np.abs(z) < 1e-6, 1e-6, z)
-        r_img = ((P_C[:, :2] / z[:, None]) - o.xy) / self.sigma_xy
-        # preintegration between consecutive frames
-        dbg = bg - self.bg_lin
-        dba = ba - self.ba_lin
-        dR = self.dR @ so3_exp(self.JR @ dbg)
+        r = ((P_C[:, :2] / z[:, None]) - o.xy) / self.sigma_xy
+        return r, P_I, P_C
+
+    def _preint(self, s: _State) -> tuple[Array, ...]:
+        dbg = s.bg - self.bg_lin
+        dba = s.ba - self.ba_lin
+        phi = self.JR @ dbg
         dv = self.dv + self.Jvg @ dbg + self.Jva @ dba
         dp = self.dp + self.Jpg @ dbg + self.Jpa @ dba
-        Ri, Rj = R[:-1], R[1:]
+        Ri, Rj = s.R[:-1], s.R[1:]
         T = self.T[:, None]
         g = G_VEC
-        r_th = so3_log(np.swapaxes(dR, 1, 2) @ np.swapaxes(Ri, 1, 2) @ Rj)
-        r_v = np.einsum("nji,nj->ni", Ri, v[1:] - v[:-1] - g * T) - dv
-        r_p = np.einsum("nji,nj->ni", Ri, p[1:] - p[:-1] - v[:-1] * T - 0.5 * g * T ** 2) - dp
-        r_pre = np.einsum("nij,nj->ni", self.W, np.concatenate([r_th, r_v, r_p], axis=1))
-        r_prior = np.concatenate([bg / self.cfg.bg_prior_sigma, ba / self.cfg.ba_prior_sigma])
+        A = np.swapaxes(self.dR, 1, 2) @ np.swapaxes(Ri, 1, 2) @ Rj          # ΔRᵀ R_iᵀ R_j
+        r_th = so3_log(np.swapaxes(so3_exp(phi), 1, 2) @ A)
+        dvG = np.einsum("nji,nj->ni", Ri, s.v[1:] - s.v[:-1] - g * T)
+        dpG = np.einsum("nji,nj->ni", Ri, s.p[1:] - s.p[:-1] - s.v[:-1] * T - 0.5 * g * T ** 2)
+        e = np.concatenate([r_th, dvG - dv, dpG - dp], axis=1)
+        return e, r_th, A, phi, dvG, dpG
+
+    def residuals(self, s: _State) -> Array:
+        r_img, _, _ = self._reproj(s)
+        e = self._preint(s)[0]
+        r_pre = np.einsum("nij,nj->ni", self.W, e)
+        r_prior = np.concatenate([s.bg / self.cfg.bg_prior_sigma, s.ba / self.cfg.ba_prior_sigma])
         return np.concatenate([r_img.ravel(), r_pre.ravel(), r_prior])
 
-    def sparsity(self) -> lil_matrix:
+    def _rot_cols(self, k: int) -> NDArray[np.int64]:
+        return self.i_rp if k == 0 else self.i_th[k - 1]
+
+    def jacobian(self, s: _State) -> csr_matrix:
+        """Analytic Jacobian of :meth:`residuals` wrt the error parameters at ``s`` (sparse)."""
+        rows, cols, vals = [], [], []
+
+        def put(r0: Array, c0: Array, B: Array) -> None:
+            """Blocks ``B (n, a, b)`` at rows ``r0 (n, a)`` and columns ``c0 (n, b)``."""
+            rows.append(np.broadcast_to(r0[:, :, None], B.shape).ravel())
+            cols.append(np.broadcast_to(c0[:, None, :], B.shape).ravel())
+            vals.append(B.ravel())
+
         o = self.obs
-        n_img = 2 * len(o)
-        n_pre = 9 * (self.K - 1)
-        S = lil_matrix((n_img + n_pre + 6, self.n), dtype=int)
+        _, P_I, P_C = self._reproj(s)
+        z = P_C[:, 2]
+        z = np.where(np.abs(z) < 1e-6, 1e-6, z)
+        n = len(o)
+        D = np.zeros((n, 2, 3))
+        D[:, 0, 0] = 1.0 / z
+        D[:, 1, 1] = 1.0 / z
+        D[:, 0, 2] = -P_C[:, 0] / z ** 2
+        D[:, 1, 2] = -P_C[:, 1] / z ** 2
+        A = (D @ self.R_CI[o.c]) / self.sigma_xy                                 # (n,2,3) d r / d P_I
+        RkT = np.swapaxes(s.R[o.k], 1, 2)
+        r_rows = 2 * np.arange(n)[:, None] + np.arange(2)
+        put(r_rows, self.i_P[o.f], A @ RkT)
+        dth = A @ hat(P_I)                                                       # right perturbation
+        m0 = o.k == 0
+        m1 = ~m0
+        if np.any(m1):
+            put(r_rows[m1], self.i_th[o.k[m1] - 1], dth[m1])
+            put(r_rows[m1], self.i_p[o.k[m1] - 1], -(A @ RkT)[m1])
+        if np.any(m0):
+            put(r_rows[m0], np.broadcast_to(self.i_rp, (int(m0.sum()), 2)),
+                (dth[m0] @ s.R[0].T)[:, :, 0:2])
+        # preintegration
+        e, r_th, Aq, phi, dvG, dpG = self._preint(s)
+        Np = self.K - 1
+        Jri = so3_right_jacobian_inv(r_th)
+        Ri = s.R[:-1]
+        Rj = s.R[1:]
+        RiT = np.swapaxes(Ri, 1, 2)
+        T = self.T[:, None, None]
+        E_thi = np.zeros((Np, 9, 3))
+        E_thi[:, 0:3] = -Jri @ np.swapaxes(Rj, 1, 2) @ Ri
+        E_thi[:, 3:6] = hat(dvG)
+        E_thi[:, 6:9] = hat(dpG)
+        E_thj = np.zeros((Np, 9, 3))
+        E_thj[:, 0:3] = Jri
+        E_pi = np.zeros((Np, 9, 3))
+        E_pi[:, 6:9] = -RiT
+        E_pj = np.zeros((Np, 9, 3))
+        E_pj[:, 6:9] = RiT
+        E_vi = np.zeros((Np, 9, 3))
+        E_vi[:, 3:6] = -RiT
+        E_vi[:, 6:9] = -RiT * T
+        E_vj = np.zeros((Np, 9, 3))
+        E_vj[:, 3:6] = RiT
+        E_bg = np.zeros((Np, 9, 3))
+        E_bg[:, 0:3] = -Jri @ np.swapaxes(Aq, 1, 2) @ so3_right_jacobian(-phi) @ self.JR
+        E_bg[:, 3:6] = -self.Jvg
+        E_bg[:, 6:9] = -self.Jpg
+        E_ba = np.zeros((Np, 9, 3))
+        E_ba[:, 3:6] = -self.Jva
+        E_ba[:, 6:9] = -self.Jpa
+        W = self.W
+        p_rows = self.n_img + 9 * np.arange(Np)[:, None] + np.arange(9)
+        ii = np.arange(Np)
+        # frame i rotation: frame 0 is the left roll/pitch perturbation
+        Bi = W @ E_thi
+        Bj = W @ E_thj
+        if Np > 1:
+            put(p_rows[1:], self.i_th[ii[1:] - 1], Bi[1:])
+            put(p_rows[1:], self.i_p[ii[1:] - 1], (W @ E_pi)[1:])
+        put(p_rows[:1], self.i_rp[None, :], (Bi[:1] @ s.R[0].T)[:, :, 0:2])
+        put(p_rows, self.i_th[ii], Bj)
+        put(p_rows, self.i_p[ii], W @ E_pj)
+        put(p_rows, self.i_v[ii], W @ E_vi)
+        put(p_rows, self.i_v[ii + 1], W @ E_vj)
+        put(p_rows, np.broadcast_to(self.i_bg, (Np, 3)), W @ E_bg)
+        put(p_rows, np.broadcast_to(self.i_ba, (Np, 3)), W @ E_ba)
+        pr = self.n_img + self.n_pre + np.arange(6)
+        rows.append(pr)
+        cols.append(np.concatenate([self.i_bg, self.i_ba]))
+        vals.append(np.concatenate([np.full(3, 1.0 / self.cfg.bg_prior_sigma),
+                                    np.full(3, 1.0 / self.cfg.ba_prior_sigma)]))
+        return csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(self.m, self.n))
 
-        def pose_cols(k: int) -> list[int]:
-            return list(self.i_rp) if k == 0 else list(self.i_th[k - 1]) + list(self.i_p[k - 1])
+    def robust_weights(self, r: Array) -> Array:
+        """Huber weights per row: per observation (2 rows) on the reprojection, 1 elsewhere."""
+        w = np.ones(self.m)
+        k = self.cfg.huber_sigmas
+        nrm = np.linalg.norm(r[:self.n_img].reshape(-1, 2), axis=1)
+        wi = np.where(nrm <= k, 1.0, k / np.maximum(nrm, 1e-12))
+        w[:self.n_img] = np.repeat(wi, 2)
+        return w
 
-        for r in range(len(o)):
-            cols = pose_cols(int(o.k[r])) + list(self.i_P[o.f[r]])
-            for rr in (2 * r, 2 * r + 1):
-                S[rr, cols] = 1
-        common = list(self.i_bg) + list(self.i_ba)
-        for i in range(self.K - 1):
-            cols = pose_cols(i) + pose_cols(i + 1) + list(self.i_v[i]) + list(self.i_v[i + 1]) + common
-            for rr in range(n_img + 9 * i, n_img + 9 * i + 9):
-                S[rr, cols] = 1
-        for j in range(6):
-            S[n_img + n_pre + j, common[j]] = 1
-        return S
+    def cost(self, r: Array) -> float:
+        k = self.cfg.huber_sigmas
+        nrm = np.linalg.norm(r[:self.n_img].reshape(-1, 2), axis=1)
+        img = np.where(nrm <= k, 0.5 * nrm ** 2, k * nrm - 0.5 * k * k).sum()
+        return float(img + 0.5 * np.sum(r[self.n_img:] ** 2))
 
-    def output_map(self, R: Array, p: Array, v: Array, P: Array) -> tuple[Array, Array]:
+    def _normal(self, s: _State, r: Array) -> tuple[Array, Array]:
+        J = self.jacobian(s)
+        Jw = J.multiply(self.robust_weights(r)[:, None]).tocsr()
+        return (J.T @ Jw).toarray(), -(Jw.T @ r)
+
+    def _schur(self, H: Array, b: Array, lam: float) -> tuple[Array, Array]:
+        """Solve ``(H + λ diag H) dx = b`` with the features (3x3 blocks) eliminated; also returns the
+        Schur complement (the information of the non-feature parameters)."""
+        nx = self.n - 3 * self.F
+        d = np.diagonal(H) * (1.0 + lam) + 1e-12
+        Hx = H[:nx, :nx].copy()
+        Hx[np.diag_indices(nx)] = d[:nx]
+        Hxf = H[:nx, nx:].reshape(nx, self.F, 3)
+        Hff = H[nx:, nx:].reshape(self.F, 3, self.F, 3)[np.arange(self.F), :, np.arange(self.F), :].copy()
+        idx = np.arange(3)
+        Hff[:, idx, idx] = d[nx:].reshape(self.F, 3)
+        Hff_inv = np.linalg.inv(Hff)
+        HxfHi = np.matmul(Hxf.transpose(1, 0, 2), Hff_inv).transpose(1, 0, 2)      # (nx, F, 3)
+        S = Hx - HxfHi.reshape(nx, -1) @ Hxf.reshape(nx, -1).T
+        bf = b[nx:].reshape(self.F, 3)
+        bx = b[:nx] - HxfHi.reshape(nx, -1) @ bf.ravel()
+        dx = np.linalg.solve(S, bx)
+        df = np.einsum("fij,fj->fi", Hff_inv, bf - (dx @ Hxf.reshape(nx, -1)).reshape(self.F, 3))
+        return np.concatenate([dx, df.ravel()]), S
+
+    def solve(self, s: _State, max_iter: int) -> tuple[_State, Array, int]:
+        """Levenberg-Marquardt with Huber (IRLS) weights; returns the state, the marginal information of the
+        non-feature parameters (features eliminated) and the number of iterations."""
+        lam = 1e-4
+        r = self.residuals(s)
+        c = self.cost(r)
+        it = 0
+        for _ in range(max_iter):
+            it += 1
+            H, b = self._normal(s, r)
+            improved = False
+            for _ in range(8):
+                try:
+                    dx, _ = self._schur(H, b, lam)
+                except np.linalg.LinAlgError:
+                    lam *= 10.0
+                    continue
+                s_new = self.retract(s, dx)
+                r_new = self.residuals(s_new)
+                c_new = self.cost(r_new)
+                if np.isfinite(c_new) and c_new <= c:
+                    improved = True
+                    break
+                lam *= 10.0
+            if not improved:
+                break
+            rel = (c - c_new) / max(c, 1e-12)
+            s, r, c = s_new, r_new, c_new
+            lam = max(lam / 10.0, 1e-8)
+            if rel < 1e-7 or np.max(np.abs(dx)) < 1e-9:
+                break
+        return s, self.information(s, r), it
+
+    def information(self, s: _State, r: Array) -> Array:
+        """Marginal information (features eliminated) of the non-feature parameters at ``s``."""
+        H, b = self._normal(s, r)
+        return self._schur(H, b, 0.0)[1]
+
+    def output_map(self, s: _State) -> tuple[Array, Array]:
         """Linear maps from parameter errors and from the gauge ``[δψ, δt]`` to the output error vector
         ``[IMU newest (15), clone_0 (6), ..., clone_{K-1} (6)]``."""
         K = self.K
+        R, p, v = s.R, s.p, s.v
         m = 15 + 6 * K
-        Tm = np.zeros((m, self.n))
+        Tm = np.zeros((m, self.n - 3 * self.F))
         Ug = np.zeros((m, 4))
         ez = np.array([0.0, 0.0, 1.0])
 
-        def rot_rows(k: int, rows: slice) -> None:
-            if k == 0:   # left roll/pitch δφ_G -> right δθ = R_0ᵀ δφ_G
-                Tm[rows, self.i_rp] = (R[0].T)[:, 0:2]
+        def pose_rows(k: int, o: int) -> None:
+            if k == 0:   # left roll/pitch δφ_G -> right δθ = R_0ᵀ δφ_G; position fixed (gauge)
+                Tm[o:o + 3, self.i_rp] = (R[0].T)[:, 0:2]
             else:
-                Tm[rows, self.i_th[k - 1]] = np.eye(3)
-
-        def pos_rows(k: int, rows: slice) -> None:
-            if k > 0:
-                Tm[rows, self.i_p[k - 1]] = np.eye(3)
-
-        kN = K - 1
-        rot_rows(kN, slice(0, 3))
-        pos_rows(kN, slice(3, 6))
-        Tm[6:9, self.i_v[kN]] = np.eye(3)
-        Tm[9:12, self.i_bg] = np.eye(3)
-        Tm[12:15, self.i_ba] = np.eye(3)
-        # gauge: global yaw ψ about G z (left) and translation t
-        Ug[0:3, 0] = R[kN].T @ ez
-        Ug[3:6, 0] = np.cross(ez, p[kN])
-        Ug[3:6, 1:4] = np.eye(3)
-        Ug[6:9, 0] = np.cross(ez, v[kN])
-        for k in range(K):
-            o = 15 + 6 * k
-            rot_rows(k, slice(o, o + 3))
-            pos_rows(k, slice(o + 3, o + 6))
-            Ug[o:o + 3, 0] = R[k].T @ ez
+                Tm[o:o + 3, self.i_th[k - 1]] = np.eye(3)
+                Tm[o + 3:o + 6, self.i_p[k - 1]] = np.eye(3)
+            Ug[o:o + 3, 0] = R[k].T @ ez             # global yaw (left, about G z) seen as a right perturbation
             Ug[o + 3:o + 6, 0] = np.cross(ez, p[k])
             Ug[o + 3:o + 6, 1:4] = np.eye(3)
+
+        kN = K - 1
+        pose_rows(kN, 0)
+        Tm[6:9, self.i_v[kN]] = np.eye(3)
+        Ug[6:9, 0] = np.cross(ez, v[kN])
+        Tm[9:12, self.i_bg] = np.eye(3)
+        Tm[12:15, self.i_ba] = np.eye(3)
+        for k in range(K):
+            pose_rows(k, 15 + 6 * k)
         return Tm, Ug
 
 
@@ -546,37 +685,31 @@ def dynamic_initialize(imu: ImuData, tracks: list[FrameTracks], calib: Calibrati
     P = P0 @ R_GI0.T
     bg = np.zeros(3)
     ba = np.zeros(3)
-    prob = _Problem(obs, pre, R, p, v, bg, ba, P, R_CI, p_CinI, sigma_xy, cfg)
-    x = np.zeros(prob.n)
-    r_lin = prob.residuals(x)
-    n_img = 2 * len(obs)
+    prob = _Problem(obs, pre, R_CI, p_CinI, sigma_xy, cfg, K, n_feat)
+    state = _State(R, p, v, bg, ba, P)
+    n_img = prob.n_img
+    r_lin = prob.residuals(state)
     figures["reproj_rms_px_linear"] = float(np.sqrt(np.mean(r_lin[:n_img] ** 2)) * cfg.pixel_sigma)
-    nfev = 0
+    iters = 0
     if cfg.refine:
-        sol = least_squares(prob.residuals, x, jac_sparsity=prob.sparsity(), method="trf", loss="huber",
-                            f_scale=cfg.huber_sigmas, x_scale="jac", max_nfev=cfg.max_nfev, tr_solver="lsmr")
-        x = sol.x
-        J = sol.jac.toarray() if hasattr(sol.jac, "toarray") else np.asarray(sol.jac)
-        nfev = int(sol.nfev)
+        state, Hm, iters = prob.solve(state, cfg.max_iterations)
     else:
-        from scipy.optimize._numdiff import approx_derivative
-        J = approx_derivative(prob.residuals, x, sparsity=prob.sparsity()).toarray()
-    R, p, v, bg, ba, P = prob.unpack(x)
-    r = prob.residuals(x)
+        Hm = prob.information(state, r_lin)
+    R, p, v, bg, ba, P = state.R, state.p, state.v, state.bg, state.ba, state.P
+    r = prob.residuals(state)
     rms_px = float(np.sqrt(np.mean(r[:n_img] ** 2)) * cfg.pixel_sigma)
-    figures.update(reproj_rms_px=rms_px, nfev=nfev)
+    figures.update(reproj_rms_px=rms_px, iterations=iters)
     if not np.isfinite(rms_px) or rms_px > cfg.max_reproj_rms_px:
         return _fail(info, "reprojection", **figures)
 
     # covariance
-    Hm = J.T @ J
     try:
-        L = np.linalg.cholesky(Hm + np.eye(prob.n) * 1e-9 * np.mean(np.diagonal(Hm)))
+        L = np.linalg.cholesky(Hm + np.eye(Hm.shape[0]) * 1e-12 * np.mean(np.diagonal(Hm)))
         Linv = np.linalg.inv(L)
         Cx = Linv.T @ Linv
     except np.linalg.LinAlgError:
         return _fail(info, "ill_conditioned", **figures)
-    Tm, Ug = prob.output_map(R, p, v, P)
+    Tm, Ug = prob.output_map(state)
     Sg = np.diag([cfg.gauge_sigma_yaw ** 2] + [cfg.gauge_sigma_p ** 2] * 3)
     C = cfg.cov_inflation * (Tm @ Cx @ Tm.T) + Ug @ Sg @ Ug.T
     # floors on the bias variances (the window says little about slow bias drift)

@@ -1,0 +1,181 @@
+"""Dynamic initialisation benchmark: simulated windows that start at speed, on every benchmark trajectory.
+
+Run: ``.venv/bin/python benchmarks/dynamic_init_bench.py [--seeds 5] [--mono] [--trajectories a,b]``.
+
+For each trajectory and seed a features-only sequence of 2.3 s is simulated (``vio.sim``, EuRoC rig and
+IMU, random biases); on EuRoC ground truths the start is drawn among the first 60 s of the moving part
+at a time where the speed is ≥ 0.5 m/s. :func:`backend.dynamic_init.dynamic_initialize` is called as the
+estimator would: from 0.75 s after the first frame, every 5 frames, until it returns a state (or 2 s have
+passed). Errors are at the initialisation frame against the simulator's truth:
+
+* velocity error: ``|R̂ᵀ v̂ - Rᵀ v|`` (body frame, independent of the yaw gauge) [m/s];
+* gravity direction error: angle between the estimated and the true up vector in the body [deg];
+* bias errors ``|b̂_g - b_g|`` [rad/s], ``|b̂_a - b_a|`` [m/s²];
+* scale error of the window: ``|p̂_N - p̂_0| / |p_N - p_0| - 1``;
+* NEES of ``[δθ, δv]`` (6 dof; truth rotated into the estimate's yaw gauge);
+* ok: initialised within 2 s with velocity error < 0.1 m/s and gravity error < 1°.
+
+The machine is shared: BLAS is pinned to one thread (``OPENBLAS_NUM_THREADS=1``) and both wall-clock and
+process CPU time per call are reported.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import logging  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from backend.dynamic_init import DynamicInitConfig, dynamic_initialize  # noqa: E402
+from vio.geometry import quat_to_rot, so3_exp, so3_log  # noqa: E402
+from vio.sim import SimConfig, make_sequence_in_memory  # noqa: E402
+from vio.trajectory import read_trajectory  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+EUROC = ROOT.parent / "shared" / "data" / "groundtruth" / "euroc_mav"
+TRAJECTORIES = ["figure8", "handheld", "drone", "V1_01_easy", "V1_02_medium", "V2_01_easy", "MH_01_easy"]
+
+
+def moving_start(path: Path, rng: np.random.Generator, min_speed: float = 0.5, span_s: float = 60.0,
+                 length_s: float = 2.3) -> float:
+    """A start time [s after the first pose] in the first ``span_s`` of motion where the speed ≥ min_speed."""
+    tr = read_trajectory(path)
+    t = tr.t_s - tr.t_s[0]
+    p = tr.positions_xyz
+    step = max(1, int(round(0.05 / np.median(np.diff(t)))))
+    ts, ps = t[::step], p[::step]
+    v = np.linalg.norm(np.gradient(ps, ts, axis=0), axis=1)
+    moving = np.nonzero(v > 0.2)[0]
+    t_move = ts[moving[0]] if moving.size else 0.0
+    ok = np.nonzero((v >= min_speed) & (ts >= t_move + 1.0) & (ts <= t_move + span_s) & (ts < ts[-1] - length_s - 1))[0]
+    return float(ts[rng.choice(ok)])
+
+
+def truth_at(gt, t_ns: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    i = int(np.argmin(np.abs(gt.t_ns - t_ns)))
+    return quat_to_rot(gt.quat_xyzw[i]), gt.positions_xyz[i], gt.velocities[i], gt.biases[i]
+
+
+def errors(res, gt) -> dict:
+    R, p, v, b = truth_at(gt, res.t_ns)
+    R0, p0, _, _ = truth_at(gt, res.frames[0].t_ns)
+    z = np.array([0.0, 0.0, 1.0])
+    # yaw gauge: rotation about z taking the true G into the estimate's G (from the first frame)
+    D = res.frames[0].R_GI @ R0.T
+    yaw = np.arctan2(D[1, 0] - D[0, 1], D[0, 0] + D[1, 1])
+    Ry = so3_exp(np.array([0.0, 0.0, yaw]))
+    e = np.concatenate([so3_log(res.R_GI.T @ Ry @ R), Ry @ v - res.v_IinG])
+    C = res.cov[np.ix_(np.r_[0:3, 6:9], np.r_[0:3, 6:9])]
+    return {
+        "v_err": float(np.linalg.norm(res.R_GI.T @ res.v_IinG - R.T @ v)),
+        "g_err_deg": float(np.degrees(np.arccos(np.clip((R.T @ z) @ (res.R_GI.T @ z), -1, 1)))),
+        "bg_err": float(np.linalg.norm(res.bg - b[:3])),
+        "ba_err": float(np.linalg.norm(res.ba - b[3:])),
+        "scale_err": float(np.linalg.norm(res.p_IinG - res.frames[0].p_IinG) / max(np.linalg.norm(p - p0), 1e-9) - 1),
+        "nees": float(e @ np.linalg.solve(C, e)),
+        "speed": float(np.linalg.norm(v)),
+    }
+
+
+def run_case(traj: str, seed: int, cfg: DynamicInitConfig, stereo: bool) -> dict:
+    rng = np.random.default_rng([seed, 99])
+    if traj in ("figure8", "handheld", "drone"):
+        spec, start = traj, 0.0
+    else:
+        path = EUROC / f"{traj}.txt"
+        spec, start = str(path), moving_start(path, rng)
+    sim = make_sequence_in_memory(SimConfig(trajectory=spec, start_s=start, duration_s=2.3, seed=seed,
+                                            features_only=True, stereo=stereo))
+    tracks = sim.tracks
+    t0 = tracks[0].t_ns
+    out = {"traj": traj, "seed": seed, "start_s": start, "ok": False, "initialised": False, "calls": 0,
+           "wall_s": [], "cpu_s": []}
+    k = next(i for i, f in enumerate(tracks) if f.t_ns - t0 >= cfg.min_window_s * 1e9 - 1e6)
+    while k < len(tracks) and tracks[k].t_ns - t0 <= 2.0e9 + 1e6:
+        info: dict = {}
+        w0, c0 = time.perf_counter(), time.process_time()
+        res = dynamic_initialize(sim.imu, tracks[:k + 1], sim.calibration, cfg, info)
+        out["wall_s"].append(time.perf_counter() - w0)
+        out["cpu_s"].append(time.process_time() - c0)
+        out["calls"] += 1
+        out["reason"] = info.get("reason")
+        out.setdefault("reasons", []).append(out["reason"])
+        if res is not None:
+            out.update(errors(res, sim.groundtruth))
+            out["initialised"] = True
+            out["t_init_s"] = (tracks[k].t_ns - t0) * 1e-9
+            out["reproj_px"] = info["reproj_rms_px"]
+            out["cond"] = info["condition_number"]
+            out["ok"] = out["v_err"] < 0.1 and out["g_err_deg"] < 1.0
+            break
+        k += 5
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--mono", action="store_true", help="first camera only")
+    ap.add_argument("--trajectories", default=",".join(TRAJECTORIES))
+    ap.add_argument("--window", type=float, default=None, help="DynamicInitConfig.window_s")
+    ap.add_argument("--stride", type=int, default=None, help="DynamicInitConfig.frame_stride")
+    ap.add_argument("-v", "--verbose", action="store_true")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
+    kw = {}
+    if args.window is not None:
+        kw["window_s"] = args.window
+    if args.stride is not None:
+        kw["frame_stride"] = args.stride
+    cfg = DynamicInitConfig(**kw)
+    rows = []
+    for traj in args.trajectories.split(","):
+        cases = [run_case(traj, s, cfg, not args.mono) for s in range(args.seeds)]
+        rows.append((traj, cases))
+        for c in cases:
+            if args.verbose or not c["ok"]:
+                print(f"  {traj} seed {c['seed']} start {c['start_s']:.1f}s: "
+                      + (f"v {c['v_err']:.3f} g {c['g_err_deg']:.2f} deg scale {c['scale_err']:+.3f} "
+                         f"nees {c['nees']:.1f} t {c['t_init_s']:.2f}s {c['reasons']}" if c["initialised"] else
+                         f"not initialised ({c['reason']})"))
+    rig = "mono" if args.mono else "stereo"
+    print(f"\n### Dynamic initialisation, {rig}, {args.seeds} seeds per trajectory "
+          f"(window {cfg.window_s:g} s, stride {cfg.frame_stride})\n")
+    print("| trajectory | speed [m/s] | ok | init'd | t_init [s] | v err [m/s] | g err [deg] | bg err [rad/s] "
+          "| ba err [m/s²] | scale err | NEES θ,v (6) | reproj [px] | call wall / CPU [s] |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    allc = []
+    for traj, cases in rows:
+        allc += cases
+        print(_row(traj, cases))
+    print(_row("**all**", allc))
+
+
+def _row(name: str, cases: list[dict]) -> str:
+    ini = [c for c in cases if c["initialised"]]
+    n = len(cases)
+
+    def med(key: str, fmt: str) -> str:
+        vals = [c[key] for c in ini]
+        if not vals:
+            return "-"
+        return f"{np.median(vals):{fmt}} / {np.max(np.abs(vals)):{fmt}}"
+
+    wall = np.mean([w for c in cases for w in c["wall_s"]]) if cases else np.nan
+    cpu = np.mean([w for c in cases for w in c["cpu_s"]]) if cases else np.nan
+    nees = f"{np.mean([c['nees'] for c in ini]):.1f}" if ini else "-"
+    return (f"| {name} | {np.mean([c['speed'] for c in ini]) if ini else float('nan'):.2f} | "
+            f"{sum(c['ok'] for c in cases)}/{n} | {len(ini)}/{n} | {med('t_init_s', '.2f')} | {med('v_err', '.3f')} | "
+            f"{med('g_err_deg', '.2f')} | {med('bg_err', '.1e')} | {med('ba_err', '.3f')} | "
+            f"{med('scale_err', '+.3f')} | {nees} | {med('reproj_px', '.2f')} | {wall:.2f} / {cpu:.2f} |")
+
+
+if __name__ == "__main__":
+    main()
