@@ -170,19 +170,40 @@ class Estimator:
         init = static_initialize(w, a, c.init_max_accel_std, c.init_max_gyro_std)
         if init is None:
             return False
-        imu = ImuState(t_ns, init.R_GI, np.zeros(3), np.zeros(3), init.bg, init.ba)
+        self._start(t_ns, init.R_GI, np.zeros(3), np.zeros(3), init.bg, init.ba,
+                    self.default_initial_covariance(init.R_GI))
+        log.info("static initialisation at t=%.3f s (accel std %.3g, gyro std %.3g)", t_ns * 1e-9,
+                 init.accel_std, init.gyro_std)
+        return True
+
+    def default_initial_covariance(self, R_GI: Array) -> Array:
+        """15x15 initial covariance from the ``init_sigma_*`` options (roll/pitch/yaw given in G)."""
+        c = self.config
         P = np.zeros((15, 15))
         # roll/pitch/yaw in G, mapped to the body (right) perturbation: δθ = R_GIᵀ δθ_G
         Sg = np.diag([c.init_sigma_rollpitch ** 2, c.init_sigma_rollpitch ** 2, c.init_sigma_yaw ** 2])
-        P[0:3, 0:3] = init.R_GI.T @ Sg @ init.R_GI
+        P[0:3, 0:3] = R_GI.T @ Sg @ R_GI
         P[3:6, 3:6] = np.eye(3) * c.init_sigma_p ** 2
         P[6:9, 6:9] = np.eye(3) * c.init_sigma_v ** 2
         P[9:12, 9:12] = np.eye(3) * c.init_sigma_bg ** 2
         P[12:15, 12:15] = np.eye(3) * c.init_sigma_ba ** 2
-        self.sm = StateManager(imu, P)
-        log.info("static initialisation at t=%.3f s (accel std %.3g, gyro std %.3g)", t_ns * 1e-9,
-                 init.accel_std, init.gyro_std)
-        return True
+        return P
+
+    def _start(self, t_imu_ns: int, R_GI: Array, p: Array, v: Array, bg: Array, ba: Array, P: Array) -> None:
+        self.sm = StateManager(ImuState(t_imu_ns, R_GI, p, v, bg, ba), P)
+
+    def initialize(self, t_ns: int, R_GI: Array, p_IinG: Array, v_IinG: Array, bg: Array | None = None,
+                   ba: Array | None = None, P_imu: Array | None = None) -> None:
+        """Start the filter from a given state at camera-clock time ``t_ns`` (e.g. a dynamic initialiser
+        or ground truth); ``P_imu`` is the 15x15 ``[δθ, δp, δv, δbg, δba]`` covariance (default: the
+        ``init_sigma_*`` options). The next :meth:`feed_tracks` propagates from there."""
+        R_GI = np.asarray(R_GI, dtype=float)
+        P = self.default_initial_covariance(R_GI) if P_imu is None else np.asarray(P_imu, dtype=float)
+        if P.shape != (15, 15) or not np.all(np.isfinite(P)):
+            raise ConfigError("initialize(): P_imu must be a finite 15x15 matrix")
+        zero = np.zeros(3)
+        self._start(int(t_ns) + self.offset_ns, R_GI, np.asarray(p_IinG, float), np.asarray(v_IinG, float),
+                    zero if bg is None else np.asarray(bg, float), zero if ba is None else np.asarray(ba, float), P)
 
     def _propagate_to(self, t_ns: int) -> None:
         sm = self.sm

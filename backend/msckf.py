@@ -191,12 +191,15 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
     w = mask.astype(float)
     n_obs = mask.sum(axis=1)
     # one augmented system per feature: [H_f | H_x | r], rows = observation slots x 2
-    Hx = np.zeros((Fg, M, K, 2, 6))
+    A = np.zeros((Fg, M, 2, 3 + 6 * K + 1))
+    A[..., 0:3] = H_f * w[..., None, None]
+    A[..., -1] = (xy - z) * w[..., None]
+    Ax = A[..., 3:3 + 6 * K].reshape(Fg, M, 2, K, 6)                          # a view into A
     fi, mi = np.nonzero(mask)
-    Hx[fi, mi, ci[fi, mi], :, 0:3] = H_th[fi, mi]
-    Hx[fi, mi, ci[fi, mi], :, 3:6] = H_p[fi, mi]
-    A = np.concatenate([H_f * w[..., None, None], np.swapaxes(Hx, 2, 3).reshape(Fg, M, 2, 6 * K),
-                        ((xy - z) * w[..., None])[..., None]], axis=-1).reshape(Fg, 2 * M, -1)
+    kk = ci[fi, mi]
+    Ax[fi, mi, :, kk, 0:3] = H_th[fi, mi]
+    Ax[fi, mi, :, kk, 3:6] = H_p[fi, mi]
+    A = A.reshape(Fg, 2 * M, -1)
     t1 = tick()
     stats["t_jacobians"] = t1 - t0 - stats["t_triangulation"]
     nullspace_project(A, 3)

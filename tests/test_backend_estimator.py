@@ -145,3 +145,24 @@ def test_external_track_file_round_trip(tmp_path):
     from_file = run_synthetic(replace(seq, frames=frames), calib)
     assert from_file.ate_m < 0.03
     assert abs(from_file.ate_m - direct.ate_m) < 0.01
+
+
+def test_initialize_from_given_state_while_moving():
+    """A sequence that starts at speed (no still window): initialise from a given state (issue 8's hook)."""
+    calib = euroc_calibration(True)
+    seq = generate(calib, 8.0, AnalyticTrajectory(), seed=6)
+    assert np.linalg.norm(seq.truth_v[0]) > 0.3
+    est = Estimator(calib)
+    est.initialize(int(seq.truth_t_ns[0]), seq.truth_R[0], seq.truth_p[0], seq.truth_v[0], seq.truth_bg[0],
+                   seq.truth_ba[0])
+    j, n = 0, len(seq.imu)
+    ps = []
+    for fr in seq.frames:
+        while j < n and seq.imu.t_ns[j] <= fr.t_ns:
+            est.feed_imu(seq.imu[j])
+            j += 1
+        ps.append(est.feed_tracks(fr).p_IinG)
+    err = np.linalg.norm(np.asarray(ps) - seq.truth_p, axis=1)
+    assert err.max() < 0.05
+    with pytest.raises(ConfigError):
+        est.initialize(0, np.eye(3), np.zeros(3), np.zeros(3), P_imu=np.eye(3))
