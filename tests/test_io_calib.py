@@ -178,3 +178,19 @@ def test_kalibr_double_sphere(tmp_path):
                  "  T_cam_imu: [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n")
     c = read_calibration(p)
     assert isinstance(c.cameras[0], DoubleSphere) and np.allclose(c.cameras[0].distortion, [-0.17, 0.59])
+
+
+def test_kalibr_chain_from_T_cn_cnm1(tmp_path):
+    """cam1 given only by T_cn_cnm1 (relative to cam0): the same T_IC as from its T_cam_imu."""
+    full = tmp_path / "full.yaml"
+    full.write_text(TUMVI_CAMCHAIN)
+    ref = read_kalibr_camchain(full)
+    lines = TUMVI_CAMCHAIN.splitlines()
+    i = lines.index("cam1:") + 1
+    del lines[i:i + 5]  # cam1's T_cam_imu block
+    p = tmp_path / "chain.yaml"
+    p.write_text("\n".join(lines) + "\n")
+    assert "T_cam_imu" not in load_yaml(p)["cam1"]
+    c = read_kalibr_camchain(p)
+    assert np.allclose(c.T_IC[1], ref.T_IC[1], atol=1e-12)
+    assert np.allclose(read_kalibr_camchain(p, cam_ids=[1]).T_IC[1], ref.T_IC[1], atol=1e-12)

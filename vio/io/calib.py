@@ -236,7 +236,9 @@ def read_kalibr_imu(path: str | Path) -> ImuNoise:
 
 def read_kalibr_camchain(path: str | Path, imu_yaml: str | Path | None = None,
                          cam_ids: list[int] | None = None) -> Calibration:
-    """Kalibr ``camchain-imucam.yaml`` (+ optional ``imu.yaml``; default noise otherwise)."""
+    """Kalibr ``camchain-imucam.yaml`` (+ optional ``imu.yaml``; default noise otherwise).
+
+    A camera without ``T_cam_imu`` but with ``T_cn_cnm1`` is chained to the previous camera."""
     path = Path(path)
     d = load_yaml(path)
     keys = sorted((k for k in d if isinstance(k, str) and re.fullmatch(r"cam\d+", k)), key=lambda k: int(k[3:]))
@@ -245,24 +247,31 @@ def read_kalibr_camchain(path: str | Path, imu_yaml: str | Path | None = None,
     from vio.geometry import transform_inverse
 
     cams, T_IC = {}, {}
+    chain: dict[int, NDArray[np.float64]] = {}  # T_IC of every camera read so far (also the unrequested)
     offset = 0.0
-    for key in keys:
+    for n, key in enumerate(keys):
         k = int(key[3:])
-        if cam_ids is not None and k not in cam_ids:
-            continue
         c = d[key]
         if not isinstance(c, dict):
             raise InputError("expected a mapping of camera fields", file=path, field=key)
-        cam = _camera(_require(c, "camera_model", path, key + "."), _require(c, "intrinsics", path, key + "."),
-                      _require(c, "resolution", path, key + "."), c.get("distortion_model", "none"),
-                      c.get("distortion_coeffs"), path)
-        cams[k] = cam
-        if "T_cam_imu" not in c:
+        prev_k = int(keys[n - 1][3:]) if n > 0 else None
+        if "T_cam_imu" in c:
+            T = transform_inverse(_transform(c["T_cam_imu"], path, f"{key}.T_cam_imu"))
+        elif "T_cn_cnm1" in c and prev_k in chain:
+            # camera n from camera n-1: T_I_Cn = T_I_Cn-1 · T_Cn_Cn-1^-1
+            T = chain[prev_k] @ transform_inverse(_transform(c["T_cn_cnm1"], path, f"{key}.T_cn_cnm1"))
+        else:
             raise InputError("missing field (camera-IMU extrinsics; run kalibr_calibrate_imu_camera)", file=path,
                              field=f"{key}.T_cam_imu")
-        T_IC[k] = transform_inverse(_transform(c["T_cam_imu"], path, f"{key}.T_cam_imu"))
-        if "timeshift_cam_imu" in c and k == min(int(x[3:]) for x in keys):
+        chain[k] = T
+        if n == 0 and "timeshift_cam_imu" in c:
             offset = _number(c["timeshift_cam_imu"], path, f"{key}.timeshift_cam_imu")
+        if cam_ids is not None and k not in cam_ids:
+            continue
+        cams[k] = _camera(_require(c, "camera_model", path, key + "."), _require(c, "intrinsics", path, key + "."),
+                          _require(c, "resolution", path, key + "."), c.get("distortion_model", "none"),
+                          c.get("distortion_coeffs"), path)
+        T_IC[k] = T
     if cam_ids is not None:
         missing = sorted(set(cam_ids) - set(cams))
         if missing:
