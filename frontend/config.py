@@ -44,10 +44,11 @@ class TrackerConfig:
 
     # temporal tracking (pyramidal Lucas-Kanade) ------------------------------------------------------
     #: Pyramid levels above the full image (``maxLevel`` of OpenCV) of temporal tracking without gyro
-    #: prediction, with it (the rotation is compensated, the remaining flow is small: one level less
-    #: halves the LK time), and of left-right matching.
+    #: prediction, with it, and of left-right matching. With the gyro, 2 levels halve the LK time but
+    #: lost accuracy on the simulator (figure8 within 1 px 85.8 % instead of 93.0 %: the gyro bias and
+    #: the translation flow exceed the capture range), hence 3.
     pyramid_levels: int = 3
-    pyramid_levels_gyro: int = 2
+    pyramid_levels_gyro: int = 3
     stereo_pyramid_levels: int = 3
     #: LK window edge [px] (odd).
     window: int = 9
