@@ -347,6 +347,9 @@ class RunLogger:
             counts: dict[str, int] = {"total": tracks.num_features}
         else:
             counts = {} if num_tracks is None else {"total": int(num_tracks)}
+        if feature_status is not None:  # every status every frame (zeros too), so the series have no gaps
+            for s in STATUS_COLORS:
+                counts.setdefault(s, 0)
         for s in status.values():
             counts[s] = counts.get(s, 0) + 1
         for name, n in counts.items():
