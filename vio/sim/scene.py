@@ -84,31 +84,41 @@ class Scene:
     def num_landmarks(self) -> int:
         return int(self.landmarks.shape[0])
 
-    def occluded(self, p_cam: Array, points: Array, skip_box: NDArray[np.int64] | None = None) -> NDArray[np.bool_]:
+    def occluded(self, p_cam: Array, points: Array) -> NDArray[np.bool_]:
         """Whether the segment from ``p_cam`` to each point (M, 3) is blocked by a box.
 
         Slab test per box; an intersection within 1 mm of the point itself does not count (a point on a
         box face that faces the camera is visible).
         """
         pts = np.asarray(points, dtype=float).reshape(-1, 3)
+        if not self.boxes or pts.shape[0] == 0:
+            return np.zeros(pts.shape[0], dtype=bool)
+        C = np.array([b.center for b in self.boxes])              # (B, 3)
+        R = np.array([b.R for b in self.boxes])                   # (B, 3, 3)
+        half = np.array([b.half for b in self.boxes])             # (B, 3)
         d = pts - p_cam
         dist = np.linalg.norm(d, axis=1)
-        blocked = np.zeros(pts.shape[0], dtype=bool)
-        for b in self.boxes:
-            o = (p_cam - b.center) @ b.R               # ray origin in box frame
-            dl = d @ b.R                               # ray direction (unnormalised, t in [0, 1])
-            with np.errstate(divide="ignore", invalid="ignore"):
-                inv = 1.0 / dl
-                t1 = (-b.half - o) * inv
-                t2 = (b.half - o) * inv
-            t1 = np.where(np.isnan(t1), -np.inf, t1)
-            t2 = np.where(np.isnan(t2), np.inf, t2)
-            tmin = np.max(np.minimum(t1, t2), axis=1)
-            tmax = np.min(np.maximum(t1, t2), axis=1)
-            eps = 1e-3 / np.maximum(dist, 1e-9)
-            hit = (tmax >= tmin) & (tmax > 0) & (tmin < 1.0 - eps)
-            blocked |= hit
-        return blocked
+        o = np.einsum("bj,bjk->kb", p_cam - C, R)[:, :, None]    # ray origin in each box frame (3, B, 1)
+        dl = np.einsum("mj,bjk->kbm", d, R)                       # ray direction, t in [0, 1] (3, B, M)
+        hb = half.reshape(-1, 3).T[:, :, None]                    # (3, B, 1)
+        tmin = np.full(dl.shape[1:], -np.inf)
+        tmax = np.full(dl.shape[1:], np.inf)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            for k in range(3):                                    # slabs, axis by axis (elementwise, fast)
+                inv = 1.0 / dl[k]
+                t1 = (-hb[k] - o[k]) * inv
+                t2 = (hb[k] - o[k]) * inv
+                lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
+                # a ray parallel to the slab (0 · inf = nan) is inside it iff |o| <= half
+                par = dl[k] == 0.0
+                inside = np.broadcast_to(np.abs(o[k]) <= hb[k], par.shape)
+                lo = np.where(par, np.where(inside, -np.inf, np.inf), lo)
+                hi = np.where(par, np.where(inside, np.inf, -np.inf), hi)
+                tmin = np.maximum(tmin, lo)
+                tmax = np.minimum(tmax, hi)
+        eps = 1e-3 / np.maximum(dist, 1e-9)
+        hit = (tmax >= tmin) & (tmax > 0) & (tmin < 1.0 - eps)
+        return np.any(hit, axis=0)
 
     def visible_landmarks(self, R_GC: Array, p_GC: Array, camera, max_range_m: float = 20.0,
                           border_px: float = 2.0, max_incidence_deg: float = 80.0
