@@ -192,3 +192,17 @@ def test_painter_order_near_box_hides_far_box() -> None:
     uv_far = cam.project((np.array([2.0, 0.5, 0.5]) - p) @ R_GC)
     assert img[int(round(uv_near[1])), int(round(uv_near[0]))] == 230
     assert img[int(round(uv_far[1])), int(round(uv_far[0]))] == 30
+
+
+def test_depth_image_matches_landmarks(seq) -> None:
+    k = 12
+    for c in (0, 1):
+        D = seq.depth(k, c)
+        assert D.shape == (480, 752) and np.all(np.isfinite(D)) and D.min() > 0
+        R_GC, p_GC = seq.camera_pose(k, c)
+        idx, uv = seq.visible_landmarks(k, c, border_px=10)
+        z = ((seq.scene.landmarks[idx] - p_GC) @ R_GC)[:, 2]
+        iu, iv = np.round(uv[:, 0]).astype(int), np.round(uv[:, 1]).astype(int)
+        rel = np.abs(D[iv, iu] - z) / z
+        # nearest-pixel sampling: a landmark on a box edge may see the background; most agree closely
+        assert np.median(rel) < 0.003 and np.mean(rel < 0.05) > 0.97

@@ -79,6 +79,7 @@ class CameraRenderer:
         mx = (fx * xy[..., 0] + cx).astype(np.float32)
         my = (fy * xy[..., 1] + cy).astype(np.float32)
         self._map1, self._map2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+        self._mx, self._my = mx, my
         self._fx = float(fx)
         self._tiles = scene.tiles
         T = len(scene.tiles)
@@ -116,8 +117,20 @@ class CameraRenderer:
             img = np.clip(f + 0.5, 0, 255).astype(np.uint8)
         return img
 
-    def render_canvas(self, R_GC: Array, p_GC: Array, opt: RenderOptions) -> NDArray[np.uint8]:
-        """The undistorted pinhole canvas (``K_canvas``, ``canvas_size``)."""
+    def render_depth(self, R_GC: Array, p_GC: Array) -> NDArray[np.float32]:
+        """Depth ``Z`` [m] (camera frame) of the surface seen at every raw pixel, the same visibility as
+        :meth:`render` (truth for optical flow and for checking triangulated depths)."""
+        import cv2
+
+        W, H = self.canvas_size
+        depth = np.full((H, W), np.inf, dtype=np.float32)
+        self.render_canvas(R_GC, p_GC, RenderOptions(noise_sigma=0.0), depth_out=depth)
+        return cv2.remap(depth, self._mx, self._my, interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+
+    def render_canvas(self, R_GC: Array, p_GC: Array, opt: RenderOptions,
+                      depth_out: NDArray[np.float32] | None = None) -> NDArray[np.uint8]:
+        """The undistorted pinhole canvas (``K_canvas``, ``canvas_size``); with ``depth_out`` (canvas-sized
+        float32) the surfaces' depths are painted into it instead of the textures."""
         import cv2
 
         W, H = self.canvas_size
@@ -186,6 +199,19 @@ class CameraRenderer:
             if x1 <= x0 or y1 <= y0:
                 continue
             roi = canvas[y0:y1, x0:x1]
+            if depth_out is not None:
+                mask = np.zeros(roi.shape, dtype=np.uint8)
+                cv2.fillConvexPoly(mask, np.round((uv - [x0, y0]) * 16).astype(np.int32), 1, shift=4)
+                n_c = R_CG @ t.normal
+                d_c = float(n_c @ (R_CG @ (t.O - p)))
+                xs = (np.arange(x0, x1) - cx) / fx
+                ys = (np.arange(y0, y1) - cy) / fy
+                den = n_c[0] * xs[None, :] + n_c[1] * ys[:, None] + n_c[2]
+                with np.errstate(divide="ignore"):
+                    z = (d_c / den).astype(np.float32)
+                droi = depth_out[y0:y1, x0:x1]
+                np.copyto(droi, z, where=mask.astype(bool) & (z > 0))
+                continue
             if opt.flat:
                 pts = np.round((uv - [x0, y0]) * 16).astype(np.int32)
                 cv2.fillConvexPoly(roi, pts, int(t.mean_gray), lineType=cv2.LINE_AA, shift=4)

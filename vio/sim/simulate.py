@@ -130,6 +130,11 @@ class SimResult:
         R_GC, p_GC = self.camera_pose(k, cam_id)
         return self.scene.visible_landmarks(R_GC, p_GC, self.calibration.cameras[cam_id], **options)
 
+    def depth(self, k: int, cam_id: int = 0) -> NDArray[np.float32]:
+        """Depth image (camera-frame ``Z`` [m] per raw pixel) of frame ``k``: truth for flow and triangulation."""
+        R_GC, p_GC = self.camera_pose(k, cam_id)
+        return self.renderer.cams[cam_id].render_depth(R_GC, p_GC)
+
     def render_frame(self, k: int) -> dict[int, NDArray[np.uint8]]:
         return _render(self, k)
 
