@@ -190,6 +190,17 @@ def test_time_offset_shifts_exposure() -> None:
     assert b.camera_times_ns[-1] + 50_000_000 <= b.spline.t_max_ns
 
 
+def test_kalibr_calibration_carries_the_time_offset(tmp_path) -> None:
+    from vio.io.calib import read_calibration
+
+    simulate(SimConfig(trajectory="drone", duration_s=0.3, time_offset_s=-0.012, features_only=True), tmp_path / "k")
+    cal = read_calibration(tmp_path / "k" / "camchain-imucam.yaml")
+    ref = SimConfig().resolved_calibration()
+    assert cal.time_offset_s == pytest.approx(-0.012)
+    assert np.allclose(cal.T_IC[1], ref.T_IC[1]) and np.allclose(cal.cameras[0].distortion, ref.cameras[0].distortion)
+    assert cal.imu.accel_walk == pytest.approx(ref.imu.accel_walk)
+
+
 def test_blank_stretch_is_feature_poor() -> None:
     import cv2
 
