@@ -178,6 +178,21 @@ def test_features_only_noise() -> None:
     assert np.std(e) == pytest.approx(0.7, rel=0.1)
 
 
+def test_features_only_outliers() -> None:
+    cfg = SimConfig(trajectory="figure8", duration_s=1.0, seed=2, features_only=True,
+                    tracks=TrackOptions(pixel_sigma=0.0, outlier_prob=0.1))
+    res = make_sequence_in_memory(cfg)
+    err = []
+    for k, f in enumerate(res.tracks):
+        R_GC, p_GC = res.camera_pose(k, 0)
+        ct = f.cameras[0]
+        X = res.scene.landmarks[[res.track_landmarks[int(i)] for i in ct.ids]]
+        err.append(np.linalg.norm(res.calibration.cameras[0].project((X - p_GC) @ R_GC) - ct.uv, axis=1))
+    e = np.concatenate(err)
+    assert np.all((e < 1e-6) | ((e > 4.99) & (e < 30.01)))
+    assert 0.07 < np.mean(e > 1.0) < 0.13
+
+
 def test_time_offset_shifts_exposure() -> None:
     a = make_sequence_in_memory(SimConfig(trajectory="drone", duration_s=1.0, seed=3, image_noise=0.0, static_s=0))
     b = make_sequence_in_memory(SimConfig(trajectory="drone", duration_s=1.0, seed=3, image_noise=0.0, static_s=0,

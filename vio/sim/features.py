@@ -4,7 +4,8 @@ Tracks follow what a KLT front end produces: a feature is "detected" in cam0 whe
 and the frame has fewer than ``max_features`` tracks; it keeps its id while it stays visible in cam0, up
 to a random maximum length (geometric, mean ``mean_track_length`` frames), after which the track ends (the
 landmark may be re-detected later under a new id). A cam1 observation shares the cam0 id when the
-landmark is visible there too. Pixel noise is white Gaussian (``pixel_sigma``).
+landmark is visible there too. Pixel noise is white Gaussian (``pixel_sigma``); optionally a fraction
+``outlier_prob`` of the observations are gross outliers (moved 5-30 px, same id), for robustness tests.
 
 File format (external track file, also read by the back end): ``#timestamp [ns],cam_id,feature_id,u,v``.
 """
@@ -32,6 +33,8 @@ class TrackOptions:
     mean_track_length: float = 25.0
     max_range_m: float = 15.0
     border_px: float = 3.0
+    #: probability that an observation is an outlier (moved 5-30 px in a random direction, id kept)
+    outlier_prob: float = 0.0
 
 
 def simulate_tracks(scene, calibration, t_cam_ns: NDArray[np.int64], poses: tuple[NDArray, NDArray],
@@ -82,6 +85,15 @@ def simulate_tracks(scene, calibration, t_cam_ns: NDArray[np.int64], poses: tupl
             ids = np.array([active[int(i)][0] for i in idx[sel]], dtype=np.int64)
             uvs = uv[sel] + (rng.normal(0.0, options.pixel_sigma, (int(sel.sum()), 2))
                              if options.pixel_sigma > 0 else 0.0)
+            if options.outlier_prob > 0 and len(ids):
+                bad = rng.random(len(ids)) < options.outlier_prob
+                ang = rng.uniform(0, 2 * np.pi, int(bad.sum()))
+                r = rng.uniform(5.0, 30.0, int(bad.sum()))
+                uvs = uvs.copy()
+                uvs[bad] += np.column_stack([r * np.cos(ang), r * np.sin(ang)])
+                cam_c = calibration.cameras[c]
+                keep = cam_c.in_image(uvs)
+                ids, uvs = ids[keep], uvs[keep]
             order = np.argsort(ids)
             ids, uvs = ids[order], uvs[order].reshape(-1, 2)
             cam = calibration.cameras[c]
