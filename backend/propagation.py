@@ -157,9 +157,9 @@ def propagate(imu: ImuState, dt: Array, w: Array, a: Array, noise: ImuNoise, use
         return PropagationResult(imu.R.copy(), imu.p.copy(), imu.v.copy(), Phi, Q)
     ah = a - imu.ba
     wh = (w - imu.bg) * dt[:, None]
-    dR = so3_exp(wh)
-    Jr = so3_right_jacobian(wh)
     half = so3_exp(0.5 * wh)
+    dR = half @ half                                    # Exp(φ) = Exp(φ/2)²
+    Jr = so3_right_jacobian(wh)
     Jr_half = so3_right_jacobian(0.5 * wh)
     b = np.einsum("nij,nj->ni", half, ah)
     # rotations at the start of each step
@@ -209,7 +209,7 @@ def propagate(imu: ImuState, dt: Array, w: Array, a: Array, noise: ImuNoise, use
     qd[:, 3:6] = noise.accel_noise ** 2 / dt1
     qd[:, 6:9] = noise.gyro_walk ** 2 * dt1
     qd[:, 9:12] = noise.accel_walk ** 2 * dt1
-    Qk = np.einsum("nij,nj,nkj->nik", G, qd, G)
+    Qk = (G * qd[:, None, :]) @ np.swapaxes(G, 1, 2)
     for k in range(N):
         Phi = F[k] @ Phi
         Q = F[k] @ Q @ F[k].T + Qk[k]
