@@ -42,6 +42,7 @@ def test_still_phase_does_not_drift(stereo_run):
     assert drift < 0.01
 
 
+@pytest.mark.slow
 def test_mono_accuracy():
     calib = euroc_calibration(False)
     seq = generate(calib, 14.0, GENTLE, seed=2)
@@ -50,6 +51,7 @@ def test_mono_accuracy():
     assert r.nees_p.mean() < 8.0 and r.nees_th.mean() < 8.0
 
 
+@pytest.mark.slow
 def test_blank_images_then_recovery():
     """2 s without features mid-sequence: IMU only, then the MSCKF recovers; no NaN, P stays SPD."""
     calib = euroc_calibration(True)
@@ -129,6 +131,7 @@ def test_config_from_dict_validates():
         EstimatorConfig.from_dict({"use_fej": "yes"})
 
 
+@pytest.mark.slow
 def test_external_track_file_round_trip(tmp_path):
     """Tracks written to the external file format (pixels) and read back drive the filter equally well."""
     from dataclasses import replace
@@ -147,6 +150,7 @@ def test_external_track_file_round_trip(tmp_path):
     assert abs(from_file.ate_m - direct.ate_m) < 0.01
 
 
+@pytest.mark.slow
 def test_initialize_from_given_state_while_moving():
     """A sequence that starts at speed (no still window): initialise from a given state (issue 8's hook)."""
     calib = euroc_calibration(True)
