@@ -294,6 +294,16 @@ def test_cli(tmp_path, capsys) -> None:
     assert "wrote" in capsys.readouterr().out
     assert (tmp_path / "c" / "mav0" / "cam0" / "data.csv").is_file()
     assert not (tmp_path / "c" / "mav0" / "cam1").exists()
+    rc = main(["-q", "simulate", "-t", "figure8", "--duration", "0.5", "--features-only", "--max-features", "50",
+               "--outliers", "0.05", "--track-length", "5", "--out", str(tmp_path / "t")])
+    assert rc == 0
+    lines = (tmp_path / "t" / "tracks.csv").read_text().splitlines()[1:]
+    per_frame: dict[str, int] = {}
+    for ln in lines:
+        t, cam = ln.split(",")[:2]
+        if cam == "0":
+            per_frame[t] = per_frame.get(t, 0) + 1
+    assert max(per_frame.values()) <= 50
     rc = main(["-q", "simulate", "--trajectory", "nowhere.txt", "--out", str(tmp_path / "d")])
     assert rc == 2
     with pytest.raises(SystemExit):

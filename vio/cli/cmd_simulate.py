@@ -47,6 +47,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--features-only", action="store_true",
                    help="no images: write noisy feature tracks (tracks.csv) of the scene's landmarks")
     p.add_argument("--pixel-noise", type=float, default=0.5, help="features-only pixel noise sigma (default 0.5)")
+    p.add_argument("--max-features", type=int, default=200, help="features-only: tracks per frame (default 200)")
+    p.add_argument("--track-length", type=float, default=25.0,
+                   help="features-only: mean track length in frames (default 25)")
+    p.add_argument("--outliers", type=float, default=0.0, metavar="P",
+                   help="features-only: probability of a gross outlier observation (default 0)")
     p.add_argument("--blank", type=_blank, action="append", default=[], metavar="START:DUR",
                    help="feature-poor images from START for DUR seconds (relative; repeatable)")
     p.add_argument("--image-noise", type=float, default=2.0, help="image noise sigma in gray levels (default 2)")
@@ -74,7 +79,9 @@ def run(args: argparse.Namespace) -> int:
                     time_offset_s=args.time_offset, features_only=args.features_only, blank=list(args.blank),
                     image_noise=args.image_noise, exposure_variation=args.exposure_variation,
                     motion_blur_s=args.motion_blur, static_s=args.static, knot_dt_s=args.knot_dt,
-                    tracks=TrackOptions(pixel_sigma=args.pixel_noise), overwrite=args.overwrite)
+                    tracks=TrackOptions(pixel_sigma=args.pixel_noise, max_features=args.max_features,
+                                        mean_track_length=args.track_length, outlier_prob=args.outliers),
+                    overwrite=args.overwrite)
     res = simulate(cfg, args.out, progress=not args.no_progress and not args.features_only)
     s = res.stats
     print(f"wrote {args.out}: {s['duration_s']:.1f} s, {s['imu_samples']} IMU samples, "
