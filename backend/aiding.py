@@ -400,9 +400,10 @@ class AidedEstimator(Estimator):
 
     def feed_tracks(self, tracks: FrameTracks) -> Estimate | None:
         was = self.initialized
+        t_before = self.sm.imu.t_ns if was else None
         est = super().feed_tracks(tracks)
-        if not self.initialized:
-            return est
+        if not self.initialized or (was and self.sm.imu.t_ns == t_before):
+            return est          # not initialised yet, or the frame was ignored (not after the previous one)
         if not was:
             if self._initial_pose is not None:
                 self._align()

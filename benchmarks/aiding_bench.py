@@ -102,6 +102,111 @@ def run_variant(name: str, res, fixes, ranges, anchors, checkpoint: Path | None 
     return _result(name, gt, t_out, p_out, sig_out, time.perf_counter() - t0, est, len(res.tracks))
 
 
+# ----------------------------------------------------------------------------------------------
+# cheap parts: IMU-only propagation (no visual updates) + aiding, to isolate one effect each
+def run_imu_only(res, meas, aiding: AidingConfig, anchors=None, path=None, frame_dt_ns: int = 100_000_000,
+                 sigma_yaw_deg: float = 0.5, sigma_p: float = 0.05):
+    from vio.types import CameraTracks, FrameTracks
+
+    empty = {0: CameraTracks(0, np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)))}
+    gt = res.groundtruth
+    est = AidedEstimator(res.calibration, EstimatorConfig(zupt=False), aiding, anchors=anchors, path=path)
+    est.set_initial_pose(quat_to_rot(gt.quat_xyzw[0]), gt.positions_xyz[0], np.radians(sigma_yaw_deg), sigma_p)
+    meas = by_arrival(meas)
+    imu = res.imu
+    j = mi = 0
+    t_out, p_out = [], []
+    for t in range(int(gt.t_ns[0]), int(gt.t_ns[-1]), frame_dt_ns):
+        while j < len(imu) and imu.t_ns[j] <= t:
+            est.feed_imu(imu[j])
+            j += 1
+        while mi < len(meas) and meas[mi].arrival <= t:
+            m = meas[mi]
+            (est.feed_position_fix if isinstance(m, PositionFix) else est.feed_range)(m)
+            mi += 1
+        e = est.feed_tracks(FrameTracks(t, empty))
+        if e is not None:
+            t_out.append(t)
+            p_out.append(e.p_IinG)
+    t_out = np.array(t_out, dtype=np.int64)
+    p = np.array(p_out)
+    return (t_out - gt.t_ns[0]) * 1e-9, p, interpolate(gt, t_out).positions_xyz, est
+
+
+def constraints_part(duration_s: float, plot_path: Path | None, seed: int = 0) -> str:
+    """A simulated car (planar, non-holonomic) with IMU only: the constraints' effect on the drift."""
+    import tempfile
+
+    from vio.sim.aiding import ground_vehicle_trajectory
+    from vio.trajectory import write_tum
+
+    truth = ground_vehicle_trajectory(duration_s + 2.0, still_s=2.5, height_m=0.4)
+    with tempfile.TemporaryDirectory() as d:
+        f = Path(d) / "car.txt"
+        write_tum(truth, f)
+        res = make_sequence_in_memory(SimConfig(trajectory=str(f), duration_s=duration_s, stereo=False, seed=seed))
+    path = truth.positions_xyz[::20]
+    cases = [("IMU only", AidingConfig(), None),
+             ("+ non-holonomic", AidingConfig(nonholonomic=True), None),
+             ("+ planar", AidingConfig(planar=True), None),
+             ("+ non-holonomic + planar", AidingConfig(nonholonomic=True, planar=True), None),
+             ("+ non-holonomic + path (1 DoF)", AidingConfig(nonholonomic=True), path)]
+    lines = [f"| {duration_s:.0f} s car, IMU only + constraint | final err [m] | RMSE [m] | max height err [m] "
+             "| run time [s] |", "|---|---|---|---|---|"]
+    curves = []
+    for name, cfg, pth in cases:
+        t0 = time.perf_counter()
+        t, p, g, _ = run_imu_only(res, [], cfg, path=pth)
+        wall = time.perf_counter() - t0
+        e = np.linalg.norm(p - g, axis=1)
+        curves.append((name, p, g))
+        lines.append(f"| {name} | {e[-1]:.3f} | {np.sqrt(np.mean(e ** 2)):.3f} | {np.abs(p[:, 2] - g[:, 2]).max():.3f} "
+                     f"| {wall:.1f} |")
+    if plot_path:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(7, 5))
+        ax.plot(curves[0][2][:, 0], curves[0][2][:, 1], "k-", lw=2.5, alpha=0.4, label="truth / path")
+        for name, p, _ in curves:
+            ax.plot(p[:, 0], p[:, 1], lw=1.0, label=name)
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_xlabel("x [m]")
+        ax.set_ylabel("y [m]")
+        ax.set_title(f"Ground vehicle, IMU only, {duration_s:.0f} s: motion constraints")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(plot_path, dpi=110)
+        plt.close(fig)
+    return "\n".join(lines)
+
+
+def latency_part(seed: int = 0) -> str:
+    """Late fixes (5 Hz, σ = 5 cm) applied at their own time vs at arrival, IMU only, 30 s figure eight."""
+    res = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=30.0, static_s=2.0, stereo=False,
+                                            seed=seed))
+    lines = ["| latency [s] | RMSE at own time [m] | RMSE at arrival [m] | used / rejected / too old (own time) |",
+             "|---|---|---|---|"]
+    for lat in (0.0, 0.1, 0.2, 0.5, 0.9, 1.5):
+        o = GnssSimOptions(rate_hz=5.0, sigma_xy=0.05, sigma_z=0.05, latency_s=lat, latency_jitter_s=0.02 if lat else 0,
+                           start_s=2.5)
+        fixes, _ = simulate_gnss(res.groundtruth, o, seed)
+        row = [f"{lat:g}"]
+        for timing in ("measurement", "arrival"):
+            t, p, g, est = run_imu_only(res, fixes, AidingConfig(timing=timing, gating=timing == "measurement"),
+                                        sigma_yaw_deg=2.0, sigma_p=0.5)
+            e = np.linalg.norm(p - g, axis=1)[t > 8]
+            row.append(f"{np.sqrt(np.mean(e ** 2)):.3f}")
+            if timing == "measurement":
+                st = est.aiding_stats["fix"]
+                counts = f"{st.get('used', 0)} / {st.get('rejected', 0)} / {st.get('too_old', 0)}"
+        lines.append("| " + " | ".join(row + [counts]) + " |")
+    return "\n".join(lines)
+
+
 def _bins(duration_s: float) -> list[tuple[float, float]]:
     if duration_s >= 300:
         edges = [0, 60, 120, 240, 300, 420, duration_s]
@@ -165,7 +270,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", default=None, help="write the raw results here (also checkpoints while running)")
     ap.add_argument("--combine", nargs="+", default=None, metavar="JSON",
                     help="only print the table and plot from earlier --json outputs (e.g. one per variant)")
+    ap.add_argument("--part", choices=("long", "constraints", "latency"), default="long",
+                    help="long: the VIO comparison; constraints / latency: the quick IMU-only studies")
     args = ap.parse_args(argv)
+    if args.part == "constraints":
+        print(constraints_part(60.0 if args.duration == 600.0 else args.duration,
+                               Path(str(args.plot).replace("aiding_ate", "aiding_constraints")) if args.plot else None,
+                               args.seed))
+        return 0
+    if args.part == "latency":
+        print(latency_part(args.seed))
+        return 0
     if args.combine:
         results = [r for f in args.combine for r in json.loads(Path(f).read_text())]
         dur = max(r["t_s"][-1] for r in results)
