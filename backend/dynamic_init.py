@@ -31,7 +31,8 @@ Method (after Dong-Si & Mourikis 2012 and OpenVINS's ``DynamicInitializer``):
 6. **Covariance** ``(JᵀJ)⁻¹`` of the refined problem, mapped to the error states of the estimator
    (``[δθ, δp, δv, δbg, δba]`` with right perturbation for the IMU, ``[δθ, δp]`` per clone) plus a small
    gauge term (global yaw and position, ``gauge_sigma_yaw``, ``gauge_sigma_p``), optionally inflated.
-7. **Quality gates**: reprojection RMS, condition number of the linear system, gravity residual.
+7. **Quality gates**: condition number of the linear system, gravity residual (angle between the free and
+   the constrained gravity), convergence of the refinement, reprojection RMS.
 
 Time: tracks are stamped on the camera clock; everything in the result is on the IMU clock
 (``t_imu = t_cam + calib.time_offset_s``), as the estimator's states and clones are.
@@ -61,7 +62,7 @@ Array = NDArray[np.float64]
 
 #: Reasons for not initialising (``info["reason"]``).
 REASONS = ("too_short", "no_imu", "static", "low_parallax", "low_excitation", "few_features",
-           "ill_conditioned", "gravity", "reprojection", "failed")
+           "ill_conditioned", "gravity", "not_converged", "reprojection")
 
 
 @dataclass(frozen=True)
@@ -71,7 +72,7 @@ class DynamicInitConfig:
     window_s: float = 1.5                 # use the frames of the last window_s before the newest frame
     min_window_s: float = 0.75            # shorter windows are "too_short"
     min_frames: int = 8
-    frame_stride: int = 1                 # use every n-th frame of the window (the newest always)
+    frame_stride: int = 2                 # every n-th frame of the window (newest and oldest always)
     use_stereo: bool = True               # also use the other cameras' observations (shared ids)
     min_track_frames: int = 4             # frames a feature must be seen in (any camera)
     max_features: int = 80                # longest tracks first
@@ -80,15 +81,15 @@ class DynamicInitConfig:
     min_parallax_deg: float = 2.0         # median rotation-compensated parallax of the features
     static_max_accel_std: float = 0.15    # m/s² per axis: IMU "still" (as the static initialiser)
     static_max_gyro_std: float = 0.02     # rad/s per axis
-    min_accel_excitation: float = 0.1     # m/s²: std of |a_m| over the window, mono rigs only
+    min_accel_excitation: float = 0.05    # m/s²: std of the specific force in I0 (per axis, max), mono only
     max_condition: float = 1e6            # of the column-normalised velocity-gravity normal matrix
     max_gravity_residual_deg: float = 10.0  # angle between unconstrained and |g|-constrained gravity
     max_reproj_rms_px: float = 3.0        # after refinement
     refine: bool = True
-    max_iterations: int = 15          # Levenberg-Marquardt iterations of the refinement
+    max_iterations: int = 30              # Levenberg-Marquardt iterations (not converged by then: None)
     huber_sigmas: float = 3.0             # Huber threshold in whitened units
     bg_prior_sigma: float = 0.05          # rad/s (weak prior towards 0)
-    ba_prior_sigma: float = 0.3           # m/s² (weak prior towards 0)
+    ba_prior_sigma: float = 0.1           # m/s² (prior towards 0; see docs: tilt and b_a trade off)
     cov_inflation: float = 1.0            # multiplies the covariance
     gauge_sigma_yaw: float = 1e-4         # rad: global yaw uncertainty added (unobservable)
     gauge_sigma_p: float = 1e-4           # m: global position uncertainty added (unobservable)
@@ -163,7 +164,10 @@ def _select_frames(tracks: list[FrameTracks], offset_ns: int, cfg: DynamicInitCo
     t_new = int(tracks[-1].t_ns)
     win = [f for f in tracks if t_new - int(f.t_ns) <= cfg.window_s * 1e9 + 1e6]
     if cfg.frame_stride > 1:
-        win = win[::-1][::cfg.frame_stride][::-1]
+        picked = win[::-1][::cfg.frame_stride][::-1]
+        if picked[0] is not win[0]:
+            picked = [win[0]] + picked          # keep the window's full span
+        win = picked
     return win
 
 
@@ -516,13 +520,16 @@ class _Problem:
         df = np.einsum("fij,fj->fi", Hff_inv, bf - (dx @ Hxf.reshape(nx, -1)).reshape(self.F, 3))
         return np.concatenate([dx, df.ravel()]), S
 
-    def solve(self, s: _State, max_iter: int) -> tuple[_State, Array, int]:
-        """Levenberg-Marquardt with Huber (IRLS) weights; returns the state, the marginal information of the
-        non-feature parameters (features eliminated) and the number of iterations."""
+    def solve(self, s: _State, max_iter: int) -> tuple[_State, int, bool]:
+        """Levenberg-Marquardt with Huber (IRLS) weights; returns the state, the number of iterations and
+        whether it converged (relative cost decrease of the last step below ``1e-4``, or no step decreases
+        the cost)."""
         lam = 1e-4
         r = self.residuals(s)
         c = self.cost(r)
         it = 0
+        converged = False
+        c_new = c
         for _ in range(max_iter):
             it += 1
             H, b = self._normal(s, r)
@@ -541,13 +548,15 @@ class _Problem:
                     break
                 lam *= 10.0
             if not improved:
+                converged = True
                 break
             rel = (c - c_new) / max(c, 1e-12)
             s, r, c = s_new, r_new, c_new
             lam = max(lam / 10.0, 1e-8)
+            converged = rel < 1e-4
             if rel < 1e-7 or np.max(np.abs(dx)) < 1e-9:
                 break
-        return s, self.information(s, r), it
+        return s, it, converged
 
     def information(self, s: _State, r: Array) -> Array:
         """Marginal information (features eliminated) of the non-feature parameters at ``s``."""
@@ -629,7 +638,6 @@ def dynamic_initialize(imu: ImuData, tracks: list[FrameTracks], calib: Calibrati
     a_w, w_w = imu.accel[m_imu], imu.gyro[m_imu]
     accel_std = float(np.max(np.std(a_w, axis=0)))
     gyro_std = float(np.max(np.std(w_w, axis=0)))
-    excitation = float(np.std(np.linalg.norm(a_w, axis=1)))
     imu_still = accel_std <= cfg.static_max_accel_std and gyro_std <= cfg.static_max_gyro_std
 
     # preintegration at zero biases
@@ -645,6 +653,11 @@ def dynamic_initialize(imu: ImuData, tracks: list[FrameTracks], calib: Calibrati
         dv_0k[k + 1] = dv_0k[k] + R_0k[k] @ q.dv
         R_0k[k + 1] = R_0k[k] @ q.dR
 
+    # excitation: std of the specific force rotated into I0 (gravity is constant there; what varies is the
+    # kinematic acceleration, which makes the scale observable)
+    t_w = imu.t_ns[m_imu]
+    kk = np.clip(np.searchsorted(t_img, t_w, side="right") - 1, 0, K - 1)
+    excitation = float(np.max(np.std(np.einsum("nij,nj->ni", R_0k[kk], a_w), axis=0)))
     feat_ids, obs = _gather(frames, cam_ids, cfg)
     n_feat = int(feat_ids.size)
     parallax = _parallax_deg(obs, R_0k, R_IC, n_feat) if n_feat else 0.0
@@ -692,11 +705,18 @@ def dynamic_initialize(imu: ImuData, tracks: list[FrameTracks], calib: Calibrati
     figures["reproj_rms_px_linear"] = float(np.sqrt(np.mean(r_lin[:n_img] ** 2)) * cfg.pixel_sigma)
     iters = 0
     if cfg.refine:
-        state, Hm, iters = prob.solve(state, cfg.max_iterations)
-    else:
-        Hm = prob.information(state, r_lin)
-    R, p, v, bg, ba, P = state.R, state.p, state.v, state.bg, state.ba, state.P
+        state, iters, converged = prob.solve(state, cfg.max_iterations)
+        if not converged:
+            figures["iterations"] = iters
+            return _fail(info, "not_converged", **figures)
+        # back to the gauge "first frame yaw 0" (the refinement moves the first frame in roll/pitch about G's
+        # axes, which changes its heading slightly); residuals are invariant to a rotation about G z
+        x_G = state.R[0] @ np.array([1.0, 0.0, 0.0])
+        Rz = so3_exp(np.array([0.0, 0.0, -np.arctan2(x_G[1], x_G[0])]))
+        state = _State(Rz @ state.R, state.p @ Rz.T, state.v @ Rz.T, state.bg, state.ba, state.P @ Rz.T)
     r = prob.residuals(state)
+    Hm = prob.information(state, r)
+    R, p, v, bg, ba, P = state.R, state.p, state.v, state.bg, state.ba, state.P
     rms_px = float(np.sqrt(np.mean(r[:n_img] ** 2)) * cfg.pixel_sigma)
     figures.update(reproj_rms_px=rms_px, iterations=iters)
     if not np.isfinite(rms_px) or rms_px > cfg.max_reproj_rms_px:

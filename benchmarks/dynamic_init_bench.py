@@ -113,6 +113,7 @@ def run_case(traj: str, seed: int, cfg: DynamicInitConfig, stereo: bool) -> dict
             out["t_init_s"] = (tracks[k].t_ns - t0) * 1e-9
             out["reproj_px"] = info["reproj_rms_px"]
             out["cond"] = info["condition_number"]
+            out["sigma_v"] = float(np.sqrt(np.trace(res.cov[6:9, 6:9])))
             out["ok"] = out["v_err"] < 0.1 and out["g_err_deg"] < 1.0
             break
         k += 5
@@ -126,6 +127,8 @@ def main() -> None:
     ap.add_argument("--trajectories", default=",".join(TRAJECTORIES))
     ap.add_argument("--window", type=float, default=None, help="DynamicInitConfig.window_s")
     ap.add_argument("--stride", type=int, default=None, help="DynamicInitConfig.frame_stride")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="any other DynamicInitConfig field (float/int/bool)")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args()
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
@@ -134,6 +137,10 @@ def main() -> None:
         kw["window_s"] = args.window
     if args.stride is not None:
         kw["frame_stride"] = args.stride
+    for item in args.set:
+        key, val = item.split("=", 1)
+        default = getattr(DynamicInitConfig, key)
+        kw[key] = (val.lower() in ("1", "true", "yes")) if isinstance(default, bool) else type(default)(val)
     cfg = DynamicInitConfig(**kw)
     rows = []
     for traj in args.trajectories.split(","):
@@ -143,7 +150,8 @@ def main() -> None:
             if args.verbose or not c["ok"]:
                 print(f"  {traj} seed {c['seed']} start {c['start_s']:.1f}s: "
                       + (f"v {c['v_err']:.3f} g {c['g_err_deg']:.2f} deg scale {c['scale_err']:+.3f} "
-                         f"nees {c['nees']:.1f} t {c['t_init_s']:.2f}s {c['reasons']}" if c["initialised"] else
+                         f"nees {c['nees']:.1f} t {c['t_init_s']:.2f}s cond {c['cond']:.3g} σv {c['sigma_v']:.3f} "
+                         f"{c['reasons']}" if c["initialised"] else
                          f"not initialised ({c['reason']})"))
     rig = "mono" if args.mono else "stereo"
     print(f"\n### Dynamic initialisation, {rig}, {args.seeds} seeds per trajectory "

@@ -1,0 +1,286 @@
+"""Dynamic initialisation: preintegration Jacobians and noise, the refinement Jacobian, accuracy on moving
+simulated windows, None (with the reason) on static / pure-rotation / short windows, the estimator hand-off."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import backend.dynamic_init as di
+from backend.dynamic_init import DynamicInitConfig, build_state, dynamic_initialize
+from backend.preintegration import imu_interval, preintegrate, preintegrate_readings
+from backend.propagation import integrate_mean
+from vio.errors import ConfigError, InputError
+from vio.geometry import numerical_jacobian, quat_to_rot, so3_exp, so3_log
+from vio.imu import G_VEC, ImuNoise
+from vio.sim import SimConfig, make_sequence_in_memory
+from vio.types import ImuData
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# ----------------------------------------------------------------------------------------------
+# preintegration
+# ----------------------------------------------------------------------------------------------
+def _readings(rng: np.random.Generator, n: int = 40):
+    dt = np.full(n, 0.005) + rng.uniform(0, 1e-3, n)
+    w = rng.normal(0, 1.0, (n, 3))
+    a = rng.normal(0, 3.0, (n, 3)) - G_VEC
+    return dt, w, a
+
+
+def test_preintegration_bias_jacobians_match_numerical(rng):
+    dt, w, a = _readings(rng)
+    bg, ba = rng.normal(0, 0.01, 3), rng.normal(0, 0.1, 3)
+    pre = preintegrate_readings(dt, w, a, bg, ba)
+
+    def f(x):
+        q = preintegrate_readings(dt, w, a, x[:3], x[3:])
+        return np.concatenate([so3_log(pre.dR.T @ q.dR), q.dv, q.dp])
+
+    num = numerical_jacobian(f, np.concatenate([bg, ba]), eps=1e-6)
+    ana = np.zeros((9, 6))
+    ana[0:3, 0:3] = pre.J_R_bg
+    ana[3:6, 0:3], ana[3:6, 3:6] = pre.J_v_bg, pre.J_v_ba
+    ana[6:9, 0:3], ana[6:9, 3:6] = pre.J_p_bg, pre.J_p_ba
+    np.testing.assert_allclose(ana, num, atol=1e-7)
+    assert np.abs(ana).max() > 1e-2          # not trivially zero
+    # first-order bias correction is close to re-integration for a small change
+    d = np.concatenate([rng.normal(0, 1e-3, 3), rng.normal(0, 1e-2, 3)])
+    dR, dv, dp = pre.corrected(bg + d[:3], ba + d[3:])
+    q = preintegrate_readings(dt, w, a, bg + d[:3], ba + d[3:])
+    assert np.linalg.norm(so3_log(dR.T @ q.dR)) < 1e-6
+    np.testing.assert_allclose(dv, q.dv, atol=1e-6)
+    np.testing.assert_allclose(dp, q.dp, atol=1e-6)
+
+
+def test_preintegration_agrees_with_propagation(rng):
+    """``R_j = R_i ΔR``, ``v_j = v_i + g T + R_i Δv``, ``p_j = p_i + v_i T + ½ g T² + R_i Δp`` against the
+    estimator's mean integrator."""
+    dt, w, a = _readings(rng)
+    bg, ba = rng.normal(0, 0.01, 3), rng.normal(0, 0.1, 3)
+    R0, p0, v0 = so3_exp(rng.normal(0, 1, 3)), rng.normal(0, 1, 3), rng.normal(0, 1, 3)
+    pre = preintegrate_readings(dt, w, a, bg, ba)
+    R1, p1, v1 = integrate_mean(R0, p0, v0, bg, ba, dt, w, a)
+    T = dt.sum()
+    np.testing.assert_allclose(R0 @ pre.dR, R1, atol=1e-12)
+    np.testing.assert_allclose(v0 + G_VEC * T + R0 @ pre.dv, v1, atol=1e-12)
+    np.testing.assert_allclose(p0 + v0 * T + 0.5 * G_VEC * T * T + R0 @ pre.dp, p1, atol=1e-12)
+
+
+def test_preintegration_covariance_matches_monte_carlo(rng):
+    n = 10
+    dt = np.full(n, 0.005)
+    w = rng.normal(0, 1.0, (n, 3))
+    a = rng.normal(0, 3.0, (n, 3)) - G_VEC
+    noise = ImuNoise(gyro_noise=0.01, accel_noise=0.1)
+    pre = preintegrate_readings(dt, w, a, np.zeros(3), np.zeros(3), noise)
+    errs = []
+    for _ in range(400):
+        wn = w + rng.normal(0, 1, (n, 3)) * noise.gyro_noise / np.sqrt(dt[:, None])
+        an = a + rng.normal(0, 1, (n, 3)) * noise.accel_noise / np.sqrt(dt[:, None])
+        q = preintegrate_readings(dt, wn, an, np.zeros(3), np.zeros(3))
+        errs.append(np.concatenate([so3_log(pre.dR.T @ q.dR), q.dv - pre.dv, q.dp - pre.dp]))
+    C = np.cov(np.array(errs).T)
+    sd, sd_mc = np.sqrt(np.diagonal(pre.cov)), np.sqrt(np.diagonal(C))
+    np.testing.assert_allclose(sd_mc, sd, rtol=0.2)
+    assert np.all(sd > 0)
+
+
+def test_imu_interval_interpolates_and_checks_coverage():
+    t = np.arange(0, 11, dtype=np.int64) * 5_000_000
+    gyro = np.arange(11, dtype=float)[:, None] * np.ones(3)
+    imu = ImuData(t, gyro, gyro.copy())
+    dt, w, _ = imu_interval(imu, 2_500_000, 12_500_000)
+    np.testing.assert_allclose(dt, [0.0025, 0.005, 0.0025])
+    np.testing.assert_allclose(w[:, 0], [0.75, 1.5, 2.25])
+    with pytest.raises(InputError):
+        imu_interval(imu, 0, 60_000_000)
+    with pytest.raises(InputError):
+        preintegrate(imu, 10_000_000, 5_000_000, np.zeros(3), np.zeros(3))
+
+
+# ----------------------------------------------------------------------------------------------
+# simulated windows
+# ----------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def moving():
+    return make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=1.6, seed=3, features_only=True))
+
+
+@pytest.fixture(scope="module")
+def moving_result(moving):
+    info: dict = {}
+    res = dynamic_initialize(moving.imu, _window(moving, 1.5), moving.calibration, DynamicInitConfig(), info)
+    return res, info
+
+
+def _truth(gt, t_ns: int):
+    i = int(np.argmin(np.abs(gt.t_ns - t_ns)))
+    return quat_to_rot(gt.quat_xyzw[i]), gt.positions_xyz[i], gt.velocities[i], gt.biases[i]
+
+
+def _window(sim, seconds: float):
+    t0 = sim.tracks[0].t_ns
+    return [f for f in sim.tracks if f.t_ns - t0 <= seconds * 1e9 + 1e6]
+
+
+def _check_accuracy(sim, res, v_tol=0.1, g_tol_deg=1.0):
+    gt = sim.groundtruth
+    R, p, v, b = _truth(gt, res.t_ns)
+    R0, p0, _, _ = _truth(gt, res.frames[0].t_ns)
+    assert np.linalg.norm(R.T @ v) > 0.4                       # the window really starts at speed
+    v_err = np.linalg.norm(res.R_GI.T @ res.v_IinG - R.T @ v)  # body frame: independent of the yaw gauge
+    z = np.array([0.0, 0.0, 1.0])
+    g_err = np.degrees(np.arccos(np.clip((R.T @ z) @ (res.R_GI.T @ z), -1, 1)))
+    assert v_err < v_tol, v_err
+    assert g_err < g_tol_deg, g_err
+    assert np.linalg.norm(res.bg - b[:3]) < 3e-3
+    assert np.linalg.norm(res.ba - b[3:]) < 0.25
+    scale = np.linalg.norm(res.p_IinG - res.frames[0].p_IinG) / np.linalg.norm(p - p0)
+    assert abs(scale - 1) < 0.03
+    # every frame's rotation and velocity (relative to the first, so the yaw gauge drops out)
+    for f in res.frames:
+        Rt, _, vt, _ = _truth(gt, f.t_ns)
+        rel_est = res.frames[0].R_GI.T @ f.R_GI
+        rel_true = R0.T @ Rt
+        assert np.degrees(np.linalg.norm(so3_log(rel_est.T @ rel_true))) < 0.5
+        assert np.linalg.norm(f.R_GI.T @ f.v_IinG - Rt.T @ vt) < v_tol
+
+
+def test_moving_window_stereo(moving, moving_result):
+    res, info = moving_result
+    assert res is not None, info
+    assert info["reason"] == "ok"
+    _check_accuracy(moving, res)
+    # conventions: first frame at the origin with yaw 0 (its IMU x axis projects onto G's +x)
+    f0 = res.frames[0]
+    np.testing.assert_allclose(f0.p_IinG, 0, atol=1e-12)
+    x_G = f0.R_GI @ np.array([1.0, 0.0, 0.0])
+    assert abs(x_G[1]) < 1e-9 and x_G[0] > 0
+    assert res.t_ns == res.frames[-1].t_ns and res.t_ns == _window(moving, 1.5)[-1].t_ns
+    np.testing.assert_allclose(res.R_GI, res.frames[-1].R_GI)
+    # covariance: SPD, and the newest clone block is the IMU pose block
+    np.linalg.cholesky(res.cov)
+    np.testing.assert_allclose(res.cov_joint[-6:, -6:], res.cov[:6, :6], rtol=1e-9, atol=1e-15)
+    assert res.cov_joint.shape == (15 + 6 * len(res.frames),) * 2
+    # the errors are within 4 sigma of the reported covariance (velocity per axis)
+    R, _, v, _ = _truth(moving.groundtruth, res.t_ns)
+    sig_v = np.sqrt(np.diagonal(res.cov)[6:9])
+    assert np.all(sig_v < 0.05)
+    # triangulated features reproject onto their observations (first camera, newest frame)
+    fr = _window(moving, 1.5)[-1].cameras[0]
+    T = moving.calibration.T_IC[0]
+    ids, P = res.feature_ids, res.features_G
+    common, ia, ib = np.intersect1d(ids, fr.ids, return_indices=True)
+    assert common.size >= 10
+    P_I = (P[ia] - res.p_IinG) @ res.R_GI
+    P_C = (P_I - T[:3, 3]) @ T[:3, :3]
+    err = np.linalg.norm(P_C[:, :2] / P_C[:, 2:] - fr.xy[ib], axis=1) * 458.0
+    assert np.median(err) < 1.5
+    for key in ("gravity_residual_deg", "reproj_rms_px", "condition_number", "time_s", "parallax_deg"):
+        assert np.isfinite(info[key])
+    assert info["reproj_rms_px"] < 1.0
+
+
+def test_moving_window_recorded_trajectory_mono():
+    """A recorded (EuRoC V1_02) trajectory at a moving start, first camera only."""
+    traj = REPO / "vio" / "data" / "trajectories" / "euroc_V1_02_medium_40s.txt"
+    sim = make_sequence_in_memory(SimConfig(trajectory=str(traj), start_s=10.0, duration_s=1.6, seed=1,
+                                            features_only=True, stereo=False))
+    info: dict = {}
+    res = dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration, DynamicInitConfig(), info)
+    assert res is not None, info
+    _check_accuracy(sim, res)
+
+
+def test_static_window_returns_none_static():
+    sim = make_sequence_in_memory(SimConfig(trajectory="handheld", duration_s=1.6, seed=2, static_s=5.0,
+                                            features_only=True))
+    info: dict = {}
+    assert dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration, DynamicInitConfig(), info) is None
+    assert info["reason"] == "static"
+    assert info["parallax_deg"] < DynamicInitConfig().min_parallax_deg
+
+
+def test_pure_rotation_returns_none(tmp_path):
+    """Rotating in place (no translation): no parallax, whatever the IMU says."""
+    t = np.arange(0, 4.0, 0.01)
+    yaw = 0.4 * np.sin(2 * np.pi * 0.4 * t)
+    pitch = 0.15 * np.sin(2 * np.pi * 0.3 * t + 1.0)
+    lines = []
+    for ti, y, pch in zip(t, yaw, pitch):
+        from vio.geometry import rot_to_quat
+        q = rot_to_quat(so3_exp(np.array([0.0, 0.0, y])) @ so3_exp(np.array([0.0, pch, 0.0])))
+        lines.append(f"{1.6e9 + ti:.6f} 1.0 0.5 1.2 {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}")
+    path = tmp_path / "rotation.txt"
+    path.write_text("\n".join(lines) + "\n")
+    sim = make_sequence_in_memory(SimConfig(trajectory=str(path), start_s=1.0, duration_s=1.6, seed=0,
+                                            features_only=True))
+    info: dict = {}
+    assert dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration, DynamicInitConfig(), info) is None
+    assert info["reason"] == "low_parallax"
+    assert info["gyro_std"] > 0.05          # the IMU does move: not "static"
+
+
+def test_short_window_returns_none(moving):
+    info: dict = {}
+    assert dynamic_initialize(moving.imu, _window(moving, 0.5), moving.calibration, DynamicInitConfig(),
+                              info) is None
+    assert info["reason"] == "too_short"
+    assert dynamic_initialize(moving.imu, [], moving.calibration, None, info) is None
+    assert info["reason"] == "too_short"
+    # IMU that does not cover the window
+    imu = ImuData(moving.imu.t_ns[100:], moving.imu.gyro[100:], moving.imu.accel[100:])
+    assert dynamic_initialize(imu, _window(moving, 1.5), moving.calibration, DynamicInitConfig(), info) is None
+    assert info["reason"] == "no_imu"
+
+
+def test_bad_input_and_config(moving):
+    frames = _window(moving, 1.5)
+    with pytest.raises(InputError):
+        dynamic_initialize(moving.imu, [frames[1], frames[0]] + frames[2:], moving.calibration)
+    with pytest.raises(ConfigError):
+        dynamic_initialize(moving.imu, frames, moving.calibration, DynamicInitConfig(min_window_s=3.0))
+
+
+def test_refinement_jacobian_matches_numerical(moving, monkeypatch):
+    captured = {}
+    orig = di._Problem.solve
+
+    def spy(self, s, max_iter):
+        captured["problem"], captured["state"] = self, s
+        return orig(self, s, max_iter)
+
+    monkeypatch.setattr(di._Problem, "solve", spy)
+    res = dynamic_initialize(moving.imu, _window(moving, 0.8), moving.calibration,
+                             DynamicInitConfig(max_features=8, min_features=5, min_window_s=0.5, frame_stride=2))
+    assert res is not None
+    prob, s = captured["problem"], captured["state"]
+    r = np.random.default_rng(0)
+    s = prob.retract(s, r.normal(0, 1e-2, prob.n))
+    s.bg, s.ba = s.bg + 0.01, s.ba + 0.1
+    J = prob.jacobian(s).toarray()
+    N = numerical_jacobian(lambda x: prob.residuals(prob.retract(s, x)), np.zeros(prob.n), eps=1e-6)
+    assert np.abs(J - N).max() < 1e-6 * max(1.0, np.abs(N).max())
+    assert np.count_nonzero(np.abs(N) > 1e-9 * np.abs(N).max()) <= np.count_nonzero(J)
+
+
+def test_build_state_for_the_estimator(moving_result):
+    res, info = moving_result
+    assert res is not None, info
+    sm = build_state(res, max_clones=11)
+    assert list(sm.clones) == [f.t_ns for f in res.frames[-11:]]
+    assert sm.imu.t_ns == res.t_ns
+    np.testing.assert_allclose(sm.imu.v, res.v_IinG)
+    newest = sm.clones[res.t_ns]
+    np.testing.assert_allclose(newest.R, res.R_GI)
+    np.testing.assert_allclose(sm.cov([sm.imu]), res.cov)
+    k = len(res.frames) - 11
+    i = 15 + 6 * k
+    np.testing.assert_allclose(sm.cov([sm.clones[res.frames[k].t_ns]]), res.cov_joint[i:i + 6, i:i + 6])
+    ev = np.linalg.eigvalsh(sm.P)
+    assert ev.min() > -1e-12 * ev.max()       # PSD (the newest clone duplicates the IMU pose)
+    assert np.all(np.diagonal(sm.P) > 0)
