@@ -172,13 +172,30 @@ def sim_case(name: str, trajectory: str, duration: float, stereo: bool, configs:
         X_of: dict[int, np.ndarray] = {}
         errs: dict[int, list[np.ndarray]] = {k: [] for k in calib.cam_ids}
         ages_of: dict[int, list[np.ndarray]] = {}
+        depth_cache: dict[int, np.ndarray] = {}
+        n_new = n_no_truth = 0
         for k, ft in enumerate(tracks):
             c0 = ft.cameras[calib.cam_ids[0]]
             new = np.array([i not in X_of for i in c0.ids.tolist()], dtype=bool)
             if np.any(new):
                 R_GC, p_GC = poses[k][calib.cam_ids[0]]
                 b = np.c_[c0.xy[new], np.ones(int(new.sum()))]
-                for i, x in zip(c0.ids[new].tolist(), caster.cast(p_GC, b @ R_GC.T)):
+                X = caster.cast(p_GC, b @ R_GC.T)
+                if hasattr(res, "depth"):
+                    # the renderer paints tiles in order: where it shows another surface than the nearest
+                    # one (its depth image disagrees), there is no truth for the track: leave it out
+                    if k not in depth_cache:
+                        depth_cache.clear()
+                        depth_cache[k] = res.depth(k, calib.cam_ids[0])
+                    D = depth_cache[k]
+                    iu = np.clip(np.round(c0.uv[new]).astype(int), 0, [D.shape[1] - 1, D.shape[0] - 1])
+                    z_img = D[iu[:, 1], iu[:, 0]]
+                    z_ray = ((X - p_GC) @ R_GC)[:, 2]
+                    bad = ~(np.abs(z_ray - z_img) < 0.05 * np.maximum(z_img, 1e-3))
+                    X[bad] = np.nan
+                    n_no_truth += int(bad.sum())
+                n_new += int(new.sum())
+                for i, x in zip(c0.ids[new].tolist(), X):
                     X_of[i] = x
             for cam_id, ct in ft.cameras.items():
                 if len(ct) == 0:
@@ -215,6 +232,7 @@ def sim_case(name: str, trajectory: str, duration: float, stereo: bool, configs:
             "stereo": float(np.mean(n_st)), "n_obs": int(all_e.size),
             "ransac_rejected": float(np.mean([s.get("ransac", 0) for s in stats[1:]])),
             "errors": all_e, "ages": all_a, "by_age": by_age,
+            "no_truth": n_no_truth / max(n_new, 1),
         })
     return out
 
@@ -325,10 +343,10 @@ def main() -> int:
         cams = ", ".join(f"cam{k} {v:.1%}" for k, v in r["within_1px_cam"].items())
         srows.append([r["name"], r["config"], r["frames"], r["n_obs"], f"{r['within_1px']:.2%}", cams,
                       f"{r['beyond_3px']:.2%}", r["median_err"], r["p98_err"], r["mean_track_len"], r["features"],
-                      r["stereo"] if r["stereo"] else "-", r["ransac_rejected"]])
+                      r["stereo"] if r["stereo"] else "-", r["ransac_rejected"], f"{r['no_truth']:.1%}"])
     print(table(["sequence", "config", "frames", "observations", "within 1 px", "per camera",
                  "beyond 3 px (outliers)", "median err px", "p98 err px", "mean track length", "features/frame",
-                 "stereo matches/frame", "RANSAC rejected/frame"], srows))
+                 "stereo matches/frame", "RANSAC rejected/frame", "tracks without truth"], srows))
     print("\nWithin 1 px (and median error, px) by track age, default configuration:\n")
     ages = list(next(r for r in sims if r["config"] == "default")["by_age"])
     print(table(["sequence"] + [f"age {a}" for a in ages],
