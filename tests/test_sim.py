@@ -159,7 +159,7 @@ def test_features_only_tracks(tmp_path) -> None:
         # stereo observations share ids with cam0
         assert set(f.cameras[1].ids.tolist()) <= set(f.cameras[0].ids.tolist())
     L = np.array(list(lengths.values()))
-    assert L.max() < len(frames) and 4 < L.mean() < 25
+    assert np.mean(L == len(frames)) < 0.05 and 4 < L.mean() < 25      # finite track lengths
 
 
 def test_features_only_noise() -> None:

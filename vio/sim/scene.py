@@ -170,7 +170,8 @@ def make_texture(h: int, w: int, texel_m: float, rng: np.random.Generator, base:
 
     Layers: multi-octave smooth noise (1 m, 25 cm, 6 cm), random rectangles (2-40 cm), discs, and a top
     layer of non-overlapping high-contrast squares (5-18 cm, one per ``marker_cell_m`` cell at most, each in a
-    3 cm quiet zone) whose corners are returned.
+    3 cm quiet zone; every third one a 2x2 or 3x3 checker) whose corners (checkers: all grid points, inner
+    X-corners included) are returned.
     """
     import cv2
 
@@ -218,6 +219,17 @@ def make_texture(h: int, w: int, texel_m: float, rng: np.random.Generator, base:
             q = int(quiet)
             img[max(0, y - q):y + sh + q, max(0, x - q):x + sw + q] = rng.uniform(150, 185) if dark else rng.uniform(
                 70, 105)
+            n_chk = 2 + x % 2 if (x + y) % 3 == 0 else 1     # every third marker is a 2x2 / 3x3 checker
+            if n_chk > 1 and min(sw, sh) >= n_chk * max(3.0, 0.035 / texel_m):
+                cw, ch = sw // n_chk, sh // n_chk
+                sw, sh = cw * n_chk, ch * n_chk
+                img[y:y + sh, x:x + sw] = val
+                for i in range(n_chk):
+                    for j in range(n_chk):
+                        if (i + j) % 2:
+                            img[y + i * ch:y + (i + 1) * ch, x + j * cw:x + (j + 1) * cw] = 255.0 - val
+                corners += [(x + j * cw, y + i * ch) for i in range(n_chk + 1) for j in range(n_chk + 1)]
+                continue
             img[y:y + sh, x:x + sw] = val
             corners += [(x, y), (x + sw, y), (x, y + sh), (x + sw, y + sh)]
     tex = np.clip(img, 0, 255).astype(np.uint8)
