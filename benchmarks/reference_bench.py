@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -32,8 +33,12 @@ def _ate(ref_dir: Path, gt) -> tuple[float, float, float]:
     return out[0].ate_trans_rmse_m, out[1].ate_trans_rmse_m, out[1].alignment.scale
 
 
-def _case(name: str, seq: Path, out: Path, opts: ReferenceOptions, gt) -> dict:
+def _case(name: str, seq: Path, out: Path, opts: ReferenceOptions, gt, cache_from: Path | None = None) -> dict:
     t0 = time.perf_counter()
+    if cache_from is not None and (cache_from / "database.db").exists() and not (out / "database.db").exists():
+        out.mkdir(parents=True, exist_ok=True)  # start from another case's features and matches
+        for f in ("database.db", "cache.json"):
+            shutil.copy(cache_from / f, out / f)
     try:
         res = build_reference(seq, out, opts)
         rep = res.report
@@ -81,6 +86,8 @@ def main() -> int:
     ap.add_argument("--work", default="/tmp/vio_reference_bench", help="folder for sequences and references")
     ap.add_argument("--every", type=int, default=4, help="--every for the simulated 30 s sequence (default 4)")
     ap.add_argument("--quick", action="store_true", help="real slices only")
+    ap.add_argument("--rig-only", action="store_true", help="simulation: only the stereo-rig case")
+    ap.add_argument("--no-real", action="store_true", help="skip the real EuRoC slices")
     ap.add_argument("--plot", default=str(ROOT / "docs" / "img" / "reference_bench.png"))
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -92,7 +99,7 @@ def main() -> int:
 
     for name, every in (("V1_01_easy_moving", 1), ("V1_01_easy_micro", 1)):
         seq = shared / name
-        if not seq.exists():
+        if args.no_real or not seq.exists():
             continue
         gt = open_sequence(seq).groundtruth
         case = f"{name} (every {every})"
@@ -105,15 +112,15 @@ def main() -> int:
         if not (sim / "mav0").exists():
             simulate(SimConfig(trajectory="figure8", duration_s=30.0, seed=1), sim)
         gt = open_sequence(sim).groundtruth
-        for rig in (True, False):
-            case = f"sim figure8 30 s (every {args.every}{'' if rig else ', no rig'})"
+        k = args.every
+        first = work / f"ref_sim_e{k}"
+        variants = [("", first, ReferenceOptions(every=k)),
+                    (", no rig", work / f"ref_sim_e{k}_norig", ReferenceOptions(every=k, use_rig=False)),
+                    (", cam0 only", work / f"ref_sim_e{k}_mono", ReferenceOptions(every=k, cameras=[0]))]
+        for label, out, opts in variants[: 1 if args.rig_only else 3]:
+            case = f"sim figure8 30 s (every {args.every}{label})"
             gts[case] = gt
-            rows.append(_case(case, sim, work / f"ref_sim_e{args.every}{'' if rig else '_norig'}",
-                              ReferenceOptions(every=args.every, use_rig=rig), gt))
-        case = f"sim figure8 30 s (every {args.every}, cam0 only)"
-        gts[case] = gt
-        rows.append(_case(case, sim, work / f"ref_sim_e{args.every}_mono",
-                          ReferenceOptions(every=args.every, cameras=[0]), gt))
+            rows.append(_case(case, sim, out, opts, gt, cache_from=None if out == first else first))
 
     print("| case | frames | registered | reproj. err. [px] | track length | points (ply) | metric | "
           "ATE SE(3) [cm] | ATE Sim(3) [cm] | Sim(3) scale | s/image | total [s] |")

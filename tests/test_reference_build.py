@@ -14,7 +14,7 @@ pytest.importorskip("open3d")
 
 from vio.eval import evaluate  # noqa: E402
 from vio.io.sequence import open_sequence  # noqa: E402
-from vio.reference import ReferenceOptions, build_reference  # noqa: E402
+from vio.reference import PairOptions, ReferenceOptions, build_reference  # noqa: E402
 from vio.reference.colmap import ColmapOptions  # noqa: E402
 
 
@@ -32,13 +32,14 @@ def test_reference_of_a_simulated_stereo_sequence_meets_the_ate_bounds(tmp_path)
     from vio.sim.simulate import SimConfig, simulate
 
     sim = tmp_path / "sim"
-    simulate(SimConfig(trajectory="figure8", duration_s=6.0, seed=1), sim)
+    simulate(SimConfig(trajectory="figure8", duration_s=5.0, seed=1), sim)
     gt = open_sequence(sim).groundtruth
     ref = tmp_path / "ref"
-    res = build_reference(sim, ref, ReferenceOptions(every=4, colmap=ColmapOptions(max_features=1500)))
+    opts = ReferenceOptions(every=4, pairs=PairOptions(loop_keyframes=10), colmap=ColmapOptions(max_features=1500))
+    res = build_reference(sim, ref, opts)
     rep = res.report
     _check_outputs(ref, rep)
-    assert rep["frames_given"] == 31
+    assert rep["frames_given"] == 26
     assert rep["frames_registered"] >= 0.95 * rep["frames_given"]
     assert rep["metric_scale"] is True and rep["scale_source"] == "rig"
     assert abs(rep["baseline"]["model_scale"] - 1.0) < 1e-6  # the rig's baseline stayed fixed
@@ -56,7 +57,8 @@ def test_reference_of_a_simulated_stereo_sequence_meets_the_ate_bounds(tmp_path)
     assert auto.ate_trans_rmse_m <= 0.03, auto.ate_trans_rmse_m
 
     # a second run with another frame selection reuses every feature and the matches it can
-    res2 = build_reference(sim, ref, ReferenceOptions(every=8, colmap=ColmapOptions(max_features=1500)))
+    opts.every = 8
+    res2 = build_reference(sim, ref, opts)
     assert res2.report["cache"]["extraction"] == "reused" and res2.report["cache"]["extracted_images"] == 0
     assert res2.report["frames_registered"] >= 0.95 * res2.report["frames_given"]
 

@@ -303,12 +303,13 @@ def build_reference(seq_path: str | Path, out_dir: str | Path, options: Referenc
 
     if not sizes or sizes[0][0] == 0:
         report.update(frames_registered=0, images_registered=0, registered_ratio=0.0)
-        still = flow_pairs > 0 and (flow < STILL_FLOW_PX or configs.get("PLANAR_OR_PANORAMIC", 0)
-                                    + configs.get("PANORAMIC", 0) > flow_pairs / 2)
-        if still and not rig:
+        homography = configs.get("PLANAR_OR_PANORAMIC", 0) + configs.get("PANORAMIC", 0)
+        if flow_pairs > 0 and not rig and (flow < STILL_FLOW_PX or homography > flow_pairs / 2):
+            why = ("the camera is (almost) still" if flow < STILL_FLOW_PX else
+                   f"{homography} of {flow_pairs} consecutive pairs are related by a homography (nearly pure "
+                   f"rotation, or too little translation for the scene depth)")
             raise _fail(out, report, DegenerateMotionError(
-                flow, flow_pairs, "no model could be initialised: the camera is still or only rotates"),
-                t_start)
+                flow, flow_pairs, f"no model could be initialised: {why}"), t_start)
         raise _fail(out, report, TooFewRegisteredError(0, n, opts.min_registered_ratio,
                                                         hint="no model could be built"), t_start)
 
