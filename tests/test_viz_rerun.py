@@ -13,7 +13,7 @@ import pytest
 from vio.calib import Calibration
 from vio.camera import Pinhole
 from vio.errors import ConfigError, InputError
-from vio.geometry import quat_from_rotvec, quat_multiply, quat_to_rot
+from vio.geometry import quat_from_rotvec, quat_multiply, quat_to_rot, rot_to_quat
 from vio.io.covariance import covariance_line, write_covariance_header
 from vio.trajectory import Trajectory, tum_line
 from vio.types import CameraFrame, CameraTracks, Estimate, FrameTracks
@@ -352,13 +352,16 @@ def test_live_reference_aligned_to_first_estimate(tmp_path: Path) -> None:
     yaw = np.pi / 2
     R = quat_to_rot(quat_from_rotvec([0, 0, yaw]))
     p_g = np.c_[np.arange(n) * 0.1, np.zeros(n), np.zeros(n)]  # the truth in G
-    ref = Trajectory(t, p_g @ R.T + [5.0, 1.0, 0.0], np.tile(quat_from_rotvec([0, 0, yaw]), (n, 1)), name="gt")
+    # body x axis pointing up (as in the simulator): a yaw read off the body's own x axis would be meaningless
+    R_GI = np.array([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]])
+    q_GI = rot_to_quat(R_GI)
+    ref = Trajectory(t, p_g @ R.T + [5.0, 1.0, 0.0], np.tile(rot_to_quat(R @ R_GI), (n, 1)), name="gt")
     path = tmp_path / "live.rrd"
     with RunLogger(None, save=path) as lg:
         lg.log_reference(ref)  # before any estimate: waits
         lg.log_reference(ref, name="raw", align="none")
         for i in range(2, 5):
-            est = Estimate(int(t[i]), np.array([0, 0, 0, 1.0]), p_g[i], np.zeros(3), np.zeros(3), np.zeros(3))
+            est = Estimate(int(t[i]), q_GI, p_g[i], np.zeros(3), np.zeros(3), np.zeros(3))
             lg.log_frame(None, None, est)
     d = read_rrd(path)
     line = np.array(column(d["static:/world/reference/groundtruth"], "LineStrips3D:strips")[0][0])

@@ -477,7 +477,10 @@ class RunLogger:
         at = interpolate(traj, np.array([est.t_ns], dtype=np.int64))
         R_ref = at.rotations[0]
         R_est = quat_to_rot(np.asarray(est.quat_xyzw, dtype=float))
-        dyaw = np.arctan2(R_est[1, 0], R_est[0, 0]) - np.arctan2(R_ref[1, 0], R_ref[0, 0])
+        # the rotation between the two (gravity-aligned) world frames, R_est = dR R_ref; its yaw is well defined
+        # whatever the body's attitude (a body x axis pointing up would make a per-pose yaw meaningless)
+        dR = R_est @ R_ref.T
+        dyaw = float(np.arctan2(dR[1, 0] - dR[0, 1], dR[0, 0] + dR[1, 1]))
         c, sn = np.cos(dyaw), np.sin(dyaw)
         Rz = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
         t = np.asarray(est.p_IinG, dtype=float) - Rz @ at.positions_xyz[0]

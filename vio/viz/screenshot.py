@@ -121,11 +121,20 @@ def capture(url: str, out_png: str | Path, *, wait_s: float = 60.0, width: int =
 
 
 def screenshot_recording(rrd: str | Path, out_png: str | Path, *, wait_s: float = 60.0, web_port: int = 9090,
-                         grpc_port: int = 9876, width: int = 1600, height: int = 1000) -> Path:
-    """Serve ``rrd`` in rerun's web viewer and capture it (see the module docstring)."""
+                         grpc_port: int = 9876, width: int = 1600, height: int = 1000, optimize: bool = True
+                         ) -> Path:
+    """Serve ``rrd`` in rerun's web viewer and capture it (see the module docstring). With ``optimize``
+    the recording is first compacted by ``rerun rrd optimize`` (into a temporary copy)."""
     rrd = Path(rrd)
     if not rrd.is_file():
         raise FileNotFoundError(rrd)
+    tmp = tempfile.mkdtemp(prefix="vio-shot-")
+    if optimize:
+        # compact the many small per-frame chunks into few big ones: the web viewer ingests them far faster
+        opt = Path(tmp) / rrd.name
+        subprocess.run([_rerun_binary(), "rrd", "optimize", str(rrd), "-o", str(opt)], check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=600)
+        rrd = opt
     env = dict(os.environ, BROWSER="true")  # rerun must not try to open a browser itself
     cmd = [_rerun_binary(), "--web-viewer", str(rrd), "--web-viewer-port", str(web_port), "--port", str(grpc_port),
            "--renderer", "webgl", "--hide-welcome-screen"]
@@ -138,6 +147,7 @@ def screenshot_recording(rrd: str | Path, out_png: str | Path, *, wait_s: float 
                        width=width, height=height)
     finally:
         _stop(proc)
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -148,10 +158,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", default="1600x1000")
     p.add_argument("--web-port", type=int, default=9090)
     p.add_argument("--grpc-port", type=int, default=9876)
+    p.add_argument("--no-optimize", action="store_true", help="serve the recording as it is (no compaction)")
     a = p.parse_args(argv)
     w, h = (int(v) for v in a.size.lower().split("x"))
     out = screenshot_recording(a.rrd, a.out_png, wait_s=a.wait, web_port=a.web_port, grpc_port=a.grpc_port,
-                               width=w, height=h)
+                               width=w, height=h, optimize=not a.no_optimize)
     print(f"wrote {out} ({out.stat().st_size / 1e3:.0f} kB)")
     return 0
 
