@@ -72,7 +72,7 @@ class DynamicInitConfig:
     window_s: float = 1.5                 # use the frames of the last window_s before the newest frame
     min_window_s: float = 0.75            # shorter windows are "too_short"
     min_frames: int = 8
-    frame_stride: int = 2                 # every n-th frame of the window (newest and oldest always)
+    frame_stride: int = 2                 # every n-th frame (newest, oldest always; less if < min_frames)
     use_stereo: bool = True               # also use the other cameras' observations (shared ids)
     min_track_frames: int = 4             # frames a feature must be seen in (any camera)
     max_features: int = 80                # longest tracks first
@@ -163,8 +163,9 @@ def _fail(info: dict | None, reason: str, **extra) -> None:
 def _select_frames(tracks: list[FrameTracks], offset_ns: int, cfg: DynamicInitConfig) -> list[FrameTracks]:
     t_new = int(tracks[-1].t_ns)
     win = [f for f in tracks if t_new - int(f.t_ns) <= cfg.window_s * 1e9 + 1e6]
-    if cfg.frame_stride > 1:
-        picked = win[::-1][::cfg.frame_stride][::-1]
+    stride = min(cfg.frame_stride, max(1, len(win) // cfg.min_frames))   # slow cameras: fewer skipped frames
+    if stride > 1:
+        picked = win[::-1][::stride][::-1]
         if picked[0] is not win[0]:
             picked = [win[0]] + picked          # keep the window's full span
         win = picked

@@ -1,6 +1,8 @@
 """Dynamic initialisation benchmark: simulated windows that start at speed, on every benchmark trajectory.
 
-Run: ``.venv/bin/python benchmarks/dynamic_init_bench.py [--seeds 5] [--mono] [--trajectories a,b]``.
+Run: ``.venv/bin/python benchmarks/dynamic_init_bench.py [--seeds 5] [--mono] [--trajectories a,b] [-v]``
+(``-v`` prints every case; ``--set key=value`` overrides a :class:`DynamicInitConfig` field). Saves
+``docs/img/dynamic_init_errors_{stereo,mono}.png``.
 
 For each trajectory and seed a features-only sequence of 2.3 s is simulated (``vio.sim``, EuRoC rig and
 IMU, random biases); on EuRoC ground truths the start is drawn among the first 60 s of the moving part
@@ -14,6 +16,9 @@ passed). Errors are at the initialisation frame against the simulator's truth:
 * scale error of the window: ``|p̂_N - p̂_0| / |p_N - p_0| - 1``;
 * NEES of ``[δθ, δv]`` (6 dof; truth rotated into the estimate's yaw gauge);
 * ok: initialised within 2 s with velocity error < 0.1 m/s and gravity error < 1°.
+
+Columns with two numbers are median / worst (largest magnitude) over the initialised cases; the start speed
+is the true speed at the first frame (min / mean over the seeds).
 
 The machine is shared: BLAS is pinned to one thread (``OPENBLAS_NUM_THREADS=1``) and both wall-clock and
 process CPU time per call are reported.
@@ -80,7 +85,6 @@ def errors(res, gt) -> dict:
         "ba_err": float(np.linalg.norm(res.ba - b[3:])),
         "scale_err": float(np.linalg.norm(res.p_IinG - res.frames[0].p_IinG) / max(np.linalg.norm(p - p0), 1e-9) - 1),
         "nees": float(e @ np.linalg.solve(C, e)),
-        "speed": float(np.linalg.norm(v)),
     }
 
 
@@ -96,7 +100,7 @@ def run_case(traj: str, seed: int, cfg: DynamicInitConfig, stereo: bool) -> dict
     tracks = sim.tracks
     t0 = tracks[0].t_ns
     out = {"traj": traj, "seed": seed, "start_s": start, "ok": False, "initialised": False, "calls": 0,
-           "wall_s": [], "cpu_s": []}
+           "wall_s": [], "cpu_s": [], "speed": float(np.linalg.norm(truth_at(sim.groundtruth, t0)[2]))}
     k = next(i for i, f in enumerate(tracks) if f.t_ns - t0 >= cfg.min_window_s * 1e9 - 1e6)
     while k < len(tracks) and tracks[k].t_ns - t0 <= 2.0e9 + 1e6:
         info: dict = {}
@@ -129,9 +133,10 @@ def main() -> None:
     ap.add_argument("--stride", type=int, default=None, help="DynamicInitConfig.frame_stride")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="any other DynamicInitConfig field (float/int/bool)")
+    ap.add_argument("--no-plot", action="store_true", help="do not write docs/img/dynamic_init_errors_*.png")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args()
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING)
+    logging.basicConfig(level=logging.WARNING)
     kw = {}
     if args.window is not None:
         kw["window_s"] = args.window
@@ -156,14 +161,43 @@ def main() -> None:
     rig = "mono" if args.mono else "stereo"
     print(f"\n### Dynamic initialisation, {rig}, {args.seeds} seeds per trajectory "
           f"(window {cfg.window_s:g} s, stride {cfg.frame_stride})\n")
-    print("| trajectory | speed [m/s] | ok | init'd | t_init [s] | v err [m/s] | g err [deg] | bg err [rad/s] "
-          "| ba err [m/s²] | scale err | NEES θ,v (6) | reproj [px] | call wall / CPU [s] |")
+    print("| trajectory | start speed min / mean [m/s] | ok | init'd | t_init [s] | v err [m/s] | g err [deg] "
+          "| bg err [rad/s] | ba err [m/s²] | scale err | NEES θ,v (6) | reproj [px] | call wall / CPU [s] |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     allc = []
     for traj, cases in rows:
         allc += cases
         print(_row(traj, cases))
     print(_row("**all**", allc))
+    if not args.no_plot:
+        out = ROOT / "docs" / "img" / f"dynamic_init_errors_{rig}.png"
+        plot(rows, out)
+        print(f"\nplot: {out.relative_to(ROOT)}")
+
+
+def plot(rows: list, out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, 3, figsize=(12, 3.6))
+    for i, (_traj, cases) in enumerate(rows):
+        ini = [c for c in cases if c["initialised"]]
+        x = np.full(len(ini), i) + np.linspace(-0.15, 0.15, max(len(ini), 1))[:len(ini)]
+        for a, key in zip(ax, ("v_err", "g_err_deg", "scale_err")):
+            a.plot(x, [abs(c[key]) for c in ini], "o", ms=4)
+    for a, title, lim in zip(ax, ("velocity error [m/s]", "gravity direction error [deg]", "|scale error|"),
+                             (0.1, 1.0, None)):
+        a.set_title(title)
+        a.set_xticks(range(len(rows)), [r[0] for r in rows], rotation=45, ha="right", fontsize=8)
+        if lim is not None:
+            a.axhline(lim, color="r", lw=0.8, ls="--")
+        a.set_ylim(bottom=0)
+    fig.tight_layout()
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
 
 
 def _row(name: str, cases: list[dict]) -> str:
@@ -179,7 +213,8 @@ def _row(name: str, cases: list[dict]) -> str:
     wall = np.mean([w for c in cases for w in c["wall_s"]]) if cases else np.nan
     cpu = np.mean([w for c in cases for w in c["cpu_s"]]) if cases else np.nan
     nees = f"{np.mean([c['nees'] for c in ini]):.1f}" if ini else "-"
-    return (f"| {name} | {np.mean([c['speed'] for c in ini]) if ini else float('nan'):.2f} | "
+    speeds = [c["speed"] for c in cases]
+    return (f"| {name} | {np.min(speeds):.2f} / {np.mean(speeds):.2f} | "
             f"{sum(c['ok'] for c in cases)}/{n} | {len(ini)}/{n} | {med('t_init_s', '.2f')} | {med('v_err', '.3f')} | "
             f"{med('g_err_deg', '.2f')} | {med('bg_err', '.1e')} | {med('ba_err', '.3f')} | "
             f"{med('scale_err', '+.3f')} | {nees} | {med('reproj_px', '.2f')} | {wall:.2f} / {cpu:.2f} |")
