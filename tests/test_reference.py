@@ -354,3 +354,54 @@ def test_still_monocular_camera_raises_degenerate_motion(tmp_path):
     rep = json.loads((tmp_path / "ref" / "report.json").read_text())
     assert rep["status"] == "failed" and "degenerate motion" in rep["error"]
     shutil.rmtree(tmp_path / "ref")
+
+
+# ----------------------------------------------------------------------------------------------
+# command line
+# ----------------------------------------------------------------------------------------------
+def test_cli_passes_the_options_and_prints_the_report(monkeypatch, capsys, tmp_path):
+    import argparse
+
+    import vio.reference as ref_pkg
+    from vio.cli import main
+    from vio.cli.cmd_reference import _cameras
+    from vio.reference import ReferenceResult
+    from vio.trajectory import Trajectory
+
+    assert _cameras("cam0,cam1") == [0, 1] and _cameras("1") == [1]
+    for bad in ("camx", "cam0,cam0", ""):
+        with pytest.raises(argparse.ArgumentTypeError):
+            _cameras(bad)
+    seen = {}
+
+    def fake_build(seq, out, opts):
+        seen.update(seq=seq, out=out, opts=opts)
+        report = {"frames_registered": 9, "frames_given": 10, "images_registered": 18, "images_given": 20,
+                  "models_found": 1, "mean_reprojection_error_px": 0.4, "mean_track_length": 5.0, "points": 100,
+                  "cloud": {"points_final": 80}, "metric_scale": True, "scale_source": "rig",
+                  "gravity": {"aligned": True}, "motion": {"degenerate": True, "translation_extent": 0.002,
+                                                           "units": "m", "median_depth": 2.0},
+                  "time_s": {"total": 10.0, "per_image": 0.5, "cpu_per_image": 0.25, "extraction": 1.0},
+                  "cache": {"extraction": "reused", "matching": "partial"}}
+        return ReferenceResult(tmp_path, Trajectory(np.zeros(0), np.zeros((0, 3)), np.zeros((0, 4))), report, None)
+
+    monkeypatch.setattr(ref_pkg, "build_reference", fake_build)
+    rc = main(["reference", "SEQ", "--out", str(tmp_path), "--every", "3", "--cameras", "cam0", "--max-frames", "50",
+               "--force", "--no-rig", "--overlap", "7"])
+    assert rc == 0
+    o = seen["opts"]
+    assert (o.every, o.cameras, o.max_frames, o.force, o.use_rig, o.pairs.overlap) == (3, [0], 50, True, False, 7)
+    out = capsys.readouterr().out
+    assert "registered 9/10 frames" in out and "degenerate motion" in out and "cache: extraction reused" in out
+
+
+def test_cli_turns_reference_errors_into_exit_code_2(monkeypatch, capsys, tmp_path):
+    import vio.reference as ref_pkg
+    from vio.cli import main
+
+    def failing(seq, out, opts):
+        raise TooFewRegisteredError(2, 40, 0.5)
+
+    monkeypatch.setattr(ref_pkg, "build_reference", failing)
+    assert main(["reference", "SEQ", "--out", str(tmp_path)]) == 2
+    assert "too few frames registered: 2 of 40" in capsys.readouterr().err

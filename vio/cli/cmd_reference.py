@@ -74,7 +74,8 @@ def run(args: argparse.Namespace) -> int:
     if r["motion"]["degenerate"]:
         print(f"warning: degenerate motion (translation {r['motion']['translation_extent']:.4f} "
               f"{r['motion']['units']} vs depth {r['motion']['median_depth']:.3f})")
-    print(f"time {t['total']:.1f} s ({t['per_image']:.2f} s/image; extraction {t.get('extraction', 0):.1f}, "
+    print(f"time {t['total']:.1f} s ({t['per_image']:.2f} s/image, CPU {t['cpu_per_image']:.2f} s/image; "
+          f"extraction {t.get('extraction', 0):.1f}, "
           f"matching {t.get('matching', 0):.1f}, mapping {t.get('mapping', 0):.1f}); "
           f"cache: extraction {r['cache']['extraction']}, matching {r['cache']['matching']}")
     print(f"wrote {res.out_dir}/trajectory.txt, points.ply, report.json, sparse/")

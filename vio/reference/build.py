@@ -254,6 +254,7 @@ def build_reference(seq_path: str | Path, out_dir: str | Path, options: Referenc
 
     opts = options or ReferenceOptions()
     t_start = time.perf_counter()
+    cpu_start = time.process_time()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     inp = _read_input(Path(seq_path), opts)
@@ -402,6 +403,9 @@ def build_reference(seq_path: str | Path, out_dir: str | Path, options: Referenc
     total = time.perf_counter() - t_start
     report["time_s"]["total"] = total
     report["time_s"]["per_image"] = total / max(1, n * len(cams))
+    # CPU time of every thread: on a busy machine this, not the wall time, says what a run costs
+    report["time_s"]["cpu_total"] = time.process_time() - cpu_start
+    report["time_s"]["cpu_per_image"] = report["time_s"]["cpu_total"] / max(1, n * len(cams))
     report["status"] = "ok"
     _write_report(out, report)
     log.info("reference: %d/%d frames registered, %.3f px reprojection error, %d points, %.1f s",
