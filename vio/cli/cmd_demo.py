@@ -81,7 +81,8 @@ def demo(out, trajectory: str, duration: float, seed: int, stereo: bool = True, 
     out = Path(out)
     t0 = time.perf_counter()
     print(f"[1/4] simulating {duration:g} s of {'stereo' if stereo else 'mono'} images + IMU -> {out / 'sequence'}")
-    # The device stands still for 2 s, then moves off smoothly (static initialisation).
+    # Built-in shapes stand still for 2 s, then move off smoothly (static initialisation); the bundled
+    # EuRoC trajectory starts with the drone still on the ground and a gentle take-off.
     simulate(SimConfig(trajectory=trajectory, duration_s=duration, seed=seed, stereo=stereo, static_s=2.0),
              out / "sequence",
              progress=True)
