@@ -180,7 +180,7 @@ def plot_run(run_dir: str | Path, reference: str | Path | Trajectory | None = No
     if not drew:
         ax_trk.text(0.5, 0.5, "no tracks.csv / timing.csv", ha="center", va="center", transform=ax_trk.transAxes)
     else:
-        ax_trk.legend(fontsize=7, ncol=2, loc="upper right")
+        ax_trk.legend(fontsize=7, ncol=2, loc="lower right", framealpha=0.9)
     ax_trk.set_title("tracks per frame" + (" (by filter status)" if data.feature_status else ""))
     ax_trk.grid(alpha=0.3)
 
