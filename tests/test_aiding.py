@@ -249,3 +249,35 @@ def test_too_old_and_pending(seq):
     g = interpolate(seq.groundtruth, [t_in]).positions_xyz[0]
     assert est.feed_position_fix(PositionFix(t_in, g, np.eye(3) * 0.25)) in ("used", "rejected")
     assert est.pending == 1
+
+
+def test_set_initial_pose_aligns_state_and_prior(seq):
+    gt = seq.groundtruth
+    est = AidedEstimator(seq.calibration, EstimatorConfig(zupt=False))
+    R_true = quat_to_rot(gt.quat_xyzw[0])
+    est.set_initial_pose(R_true, gt.positions_xyz[0] + [1.0, -2.0, 0.5], np.radians(3.0), 0.7)
+    imu = seq.imu
+    j = 0
+    e = None
+    for t in range(int(gt.t_ns[0]), int(gt.t_ns[0] + 1.6e9), 100_000_000):
+        while j < len(imu) and imu.t_ns[j] <= t:
+            est.feed_imu(imu[j])
+            j += 1
+        e = est.feed_tracks(FrameTracks(t, EMPTY)) or e
+    assert e is not None
+    np.testing.assert_allclose(e.p_IinG, gt.positions_xyz[0] + [1.0, -2.0, 0.5], atol=0.01)  # + IMU drift
+    R_est = quat_to_rot(e.quat_xyzw)
+    dyaw = np.degrees(np.arctan2(*(R_est @ R_true.T)[[1, 0], [0, 0]]))
+    assert abs(dyaw) < 0.5                                     # heading taken from the given pose
+    assert np.degrees(np.arccos(np.clip((R_est @ R_true.T)[2, 2], -1, 1))) < 1.0   # tilt from gravity
+    np.testing.assert_allclose(np.sqrt(np.diag(e.cov_pose[:3, :3])), 0.7, rtol=0.05)
+    # yaw prior: the body-frame orientation covariance projected on G's z axis
+    P_th = est.state_covariance()[0:3, 0:3]
+    ez_I = R_est.T @ np.array([0.0, 0, 1])
+    assert np.degrees(np.sqrt(ez_I @ P_th @ ez_I)) == pytest.approx(3.0, rel=0.1)
+    # the clones moved with the state (the MSCKF would otherwise see a jump)
+    newest = next(reversed(est.sm.clones.values()))
+    np.testing.assert_allclose(newest.p, est.sm.imu.p)
+    np.testing.assert_allclose(newest.p_fej, est.sm.imu.p_fej)
+    with pytest.raises(EstimationError):
+        est.set_initial_pose(R_true, gt.positions_xyz[0], 0.1, 0.1)
