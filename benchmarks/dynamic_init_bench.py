@@ -124,6 +124,79 @@ def run_case(traj: str, seed: int, cfg: DynamicInitConfig, stereo: bool) -> dict
     return out
 
 
+def start_estimator(est, res, frames) -> None:
+    """The hand-off recipe of docs/dynamic_init.md: state + clones from the result, the keyframes' tracks
+    into the feature database (uses the estimator's attributes ``sm``, ``db``, ``_history``)."""
+    from backend.dynamic_init import build_state
+
+    est.sm = build_state(res, max_clones=est.config.window_size)
+    by_cam_time = {int(f.t_ns): f for f in frames}
+    for f in res.frames:
+        if f.t_ns in est.sm.clones:
+            est.db.add_frame(f.t_ns, by_cam_time[f.t_cam_ns])
+            est._history.append(dict(est.db.frames[f.t_ns]))
+
+
+def estimator_run(traj: str, seed: int, seconds: float, cfg: DynamicInitConfig) -> dict:
+    """ATE of the estimator started by dynamic initialisation vs started at the same frame from the true
+    state with the static initialiser's covariance (the "static-start" reference: a still start knows v = 0)."""
+    from backend.estimator import Estimator
+    from backend.state import ImuState, StateManager
+    from vio.eval.align import align_posyaw
+
+    rng = np.random.default_rng([seed, 99])
+    if traj in ("figure8", "handheld", "drone"):
+        spec, start = traj, 0.0
+    else:
+        path = EUROC / f"{traj}.txt"
+        spec, start = str(path), moving_start(path, rng, length_s=seconds)
+    sim = make_sequence_in_memory(SimConfig(trajectory=spec, start_s=start, duration_s=seconds, seed=seed,
+                                            features_only=True))
+    tracks, imu, gt = sim.tracks, sim.imu, sim.groundtruth
+    t0 = tracks[0].t_ns
+    out = {"traj": traj, "seed": seed}
+    for mode in ("dynamic", "truth"):
+        est = Estimator(sim.calibration)
+        j, started, pos, ref = 0, False, [], []
+        for k, fr in enumerate(tracks):
+            while j < len(imu) and imu.t_ns[j] <= fr.t_ns:
+                est.feed_imu(imu[j])
+                j += 1
+            if not started:
+                if mode == "dynamic":
+                    if fr.t_ns - t0 < cfg.min_window_s * 1e9 - 1e6 or (k % 5 and fr.t_ns - t0 > 1e9):
+                        continue
+                    res = dynamic_initialize(imu, tracks[:k + 1], sim.calibration, cfg)
+                    if res is None:
+                        continue
+                    start_estimator(est, res, tracks[:k + 1])
+                    out["t_init_s"] = (fr.t_ns - t0) * 1e-9
+                    started = True
+                    continue
+                if fr.t_ns - t0 < out.get("t_init_s", 0.75) * 1e9 - 1e6:
+                    continue
+                R, p, v, b = truth_at(gt, fr.t_ns)
+                c = est.config
+                P = np.zeros((15, 15))
+                P[0:3, 0:3] = R.T @ np.diag([c.init_sigma_rollpitch ** 2] * 2 + [c.init_sigma_yaw ** 2]) @ R
+                P[3:6, 3:6] = np.eye(3) * c.init_sigma_p ** 2
+                P[6:9, 6:9] = np.eye(3) * c.init_sigma_v ** 2
+                P[9:12, 9:12] = np.eye(3) * c.init_sigma_bg ** 2
+                P[12:15, 12:15] = np.eye(3) * c.init_sigma_ba ** 2
+                est.sm = StateManager(ImuState(fr.t_ns, R, p, v, b[:3], b[3:]), P)
+                started = True
+            e = est.feed_tracks(fr)
+            pos.append(e.p_IinG)
+            ref.append(truth_at(gt, e.t_ns)[1])
+        if len(pos) < 10:
+            out[mode] = float("nan")
+            continue
+        x, y = np.array(pos), np.array(ref)
+        Rz, t, _ = align_posyaw(x, y)
+        out[mode] = float(np.sqrt(np.mean(np.sum((x @ Rz.T + t - y) ** 2, axis=1))))
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=5)
@@ -133,6 +206,8 @@ def main() -> None:
     ap.add_argument("--stride", type=int, default=None, help="DynamicInitConfig.frame_stride")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="any other DynamicInitConfig field (float/int/bool)")
+    ap.add_argument("--estimator", type=float, default=None, metavar="SECONDS",
+                    help="instead: ATE of the estimator started dynamically vs from the true state")
     ap.add_argument("--no-plot", action="store_true", help="do not write docs/img/dynamic_init_errors_*.png")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args()
@@ -147,6 +222,17 @@ def main() -> None:
         default = getattr(DynamicInitConfig, key)
         kw[key] = (val.lower() in ("1", "true", "yes")) if isinstance(default, bool) else type(default)(val)
     cfg = DynamicInitConfig(**kw)
+    if args.estimator:
+        runs = [estimator_run(t, s, args.estimator, cfg) for t in args.trajectories.split(",")
+                for s in range(args.seeds)]
+        print(f"\n### Estimator ATE after a dynamic start vs a start from the true state ({args.estimator:g} s, "
+              "stereo, position+yaw alignment)\n")
+        print("| trajectory | seed | t_init [s] | ATE dynamic [m] | ATE true-state start [m] | ratio |")
+        print("|---|---|---|---|---|---|")
+        for r in runs:
+            print(f"| {r['traj']} | {r['seed']} | {r.get('t_init_s', float('nan')):.2f} | {r['dynamic']:.3f} | "
+                  f"{r['truth']:.3f} | {r['dynamic'] / r['truth']:.2f} |")
+        return
     rows = []
     for traj in args.trajectories.split(","):
         cases = [run_case(traj, s, cfg, not args.mono) for s in range(args.seeds)]
