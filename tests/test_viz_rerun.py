@@ -428,3 +428,32 @@ def test_unreachable_viewer_does_not_fail_the_run(caplog: pytest.LogCaptureFixtu
     with caplog.at_level("WARNING", logger="vio.viz.rerun_log"):
         lg.close()
     assert any("could not deliver" in r.message for r in caplog.records)
+
+
+def test_live_nees_against_first_pose_aligned_reference(tmp_path: Path) -> None:
+    """With a reference and covariances the logger logs the NEES itself; log_truth_at takes over."""
+    n = 25
+    t = T0 + np.arange(n) * DT
+    p_true = np.c_[np.arange(n) * 0.1, np.sin(np.arange(n) * 0.3), np.zeros(n)]
+    ref = Trajectory(t, p_true, np.tile([0, 0, 0, 1.0], (n, 1)), name="gt")
+    P = np.diag([0.01, 0.01, 0.01, 1e-4, 1e-4, 1e-4])
+    err = np.array([0.0, 0.2, 0.0])  # position error from frame 1 on; NEES = 0.2² / 0.01 = 4
+    path = tmp_path / "nees.rrd"
+    with RunLogger(None, save=path) as lg:
+        lg.log_reference(ref)
+        for i in range(n):
+            p = p_true[i] + (err if i > 0 else 0.0)
+            lg.log_frame(None, None, Estimate(int(t[i]), np.array([0, 0, 0, 1.0]), p, np.zeros(3), np.zeros(3),
+                                              np.zeros(3), P))
+            if i >= 20:
+                lg.log_truth_at(int(t[i]), 99.0, 98.0)
+    d = read_rrd(path)
+    frames = column(d["/plots/nees"], "frame")
+    vals = np.array(column(d["/plots/nees"], "Scalars:scalars"))
+    order = np.argsort(frames, kind="stable")
+    frames, vals = np.array(frames)[order], vals[order]
+    assert frames.tolist() == list(range(n))  # one value per frame, none doubled
+    np.testing.assert_allclose(vals[0], [0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(vals[1:20, 0], 4.0, rtol=1e-6)
+    np.testing.assert_allclose(vals[1:20, 1], 0.0, atol=1e-9)
+    np.testing.assert_allclose(vals[20:], [[99.0, 98.0]] * 5)

@@ -191,6 +191,9 @@ class RunLogger:
         self._t_now = 0
         self._frame_now = 0
         self._first_estimate: Estimate | None = None
+        self._truth: Trajectory | None = None
+        self._explicit_nees = False
+        self._pending_nees: tuple[tuple[int, int], list[float]] | None = None
         self._pending_refs: list[tuple[Trajectory, str, tuple[int, int, int]]] = []
         self._frame_counter = 0
         cam_ids = calib.cam_ids if calib is not None else [0, 1]
@@ -250,7 +253,7 @@ class RunLogger:
                   static=True)
 
     def _series(self, key: str, path: str, values: ArrayLike, names: list[str] | None = None,
-                colors: list[tuple[int, int, int]] | None = None) -> None:
+                colors: list[tuple[int, int, int]] | None = None, at: tuple[int, int] | None = None) -> None:
         rr = self._rr
         if path not in self._series_set_up:
             self._series_set_up.add(path)
@@ -259,9 +262,16 @@ class RunLogger:
                 self._log(path, rr.SeriesLines(names=names, colors=colors), static=True)
         # buffered: sent as columns every SERIES_FLUSH_FRAMES frames (a few times cheaper than one log per value)
         buf = self._series_buf.setdefault(path, ([], [], []))
-        buf[0].append(self._t_now)
-        buf[1].append(self._frame_now)
+        t_ns, frame = at if at is not None else (self._t_now, self._frame_now)
+        buf[0].append(t_ns)
+        buf[1].append(frame)
         buf[2].append(np.atleast_1d(np.asarray(values, dtype=float)))
+
+    def _emit_pending_nees(self) -> None:
+        if self._pending_nees is not None:
+            at, vals = self._pending_nees
+            self._pending_nees = None
+            self._series("nees", ENTITY_PATHS["nees"], vals, at=at)
 
     def _flush_series(self) -> None:
         rr = self._rr
@@ -328,6 +338,7 @@ class RunLogger:
             frame_index = frame.index if frame is not None else (
                 tracks.frame_index if tracks is not None else self._frame_counter)
         self._frame_counter += 1
+        self._emit_pending_nees()  # the previous frame's (no log_truth_at came for it)
         self.set_time(int(t_ns), frame_index)
         status = dict(feature_status or {})
         draw = (self.frames_logged % self.image_every) == 0
@@ -399,6 +410,8 @@ class RunLogger:
                 self._send_reference(self._align_to_first_estimate(traj, name), name, color)
             self._pending_refs.clear()
         p = np.asarray(est.p_IinG, dtype=float).reshape(3)
+        if self._truth is not None and not self._explicit_nees and est.cov_pose is not None:
+            self._log_auto_nees(est)
         q = np.asarray(est.quat_xyzw, dtype=float).reshape(4)
         self._log(ENTITY_PATHS["body"], rr.Transform3D(translation=p, quaternion=rr.Quaternion(xyzw=q)))
         self._append_trajectory(p)
@@ -445,6 +458,10 @@ class RunLogger:
         the reference in G by the yaw + translation that puts its pose at the first estimate onto that
         estimate; logged before any estimate, the reference waits for the first one. ``align="none"`` logs it
         as given (``vio play`` aligns the estimate to the reference instead).
+
+        The first reference aligned by ``first_pose`` is taken as the truth: every estimate with a covariance
+        then gets its position and rotation NEES logged against it, unless :meth:`log_truth_at` is called
+        (the caller computes the NEES itself).
         """
         if not self.enabled or len(traj) == 0:
             return
@@ -487,7 +504,31 @@ class RunLogger:
         self._log("log", self._rr.TextLog(f"reference '{name}' aligned to the first estimate "
                                           f"(yaw {np.degrees(dyaw):+.1f}°, translation {np.round(t, 3).tolist()} m)",
                                           level="INFO"))
-        return traj.transformed(make_transform(Rz, t))
+        aligned = traj.transformed(make_transform(Rz, t))
+        if self._truth is None:
+            self._truth = aligned  # the NEES is taken against the first reference aligned this way
+        return aligned
+
+    def _log_auto_nees(self, est: Estimate) -> None:
+        """NEES of the estimate against the first-pose-aligned reference (when the caller gives none)."""
+        from vio.geometry import quat_to_rot, so3_log
+        from vio.motion.interpolation import interpolate
+
+        truth = self._truth
+        t = int(est.t_ns)
+        P = np.asarray(est.cov_pose, dtype=float)
+        if not (truth.t_ns[0] <= t <= truth.t_ns[-1]) or not np.all(np.isfinite(P)):
+            return
+        at = interpolate(truth, np.array([t], dtype=np.int64))
+        dp = at.positions_xyz[0] - np.asarray(est.p_IinG, dtype=float)
+        dth = so3_log(quat_to_rot(np.asarray(est.quat_xyzw, dtype=float)).T @ at.rotations[0])
+        vals = []
+        for e, B in ((dp, P[:3, :3]), (dth, P[3:, 3:])):
+            try:
+                vals.append(float(e @ np.linalg.solve(B, e)))
+            except np.linalg.LinAlgError:
+                vals.append(np.nan)
+        self._pending_nees = ((t, self._frame_now), vals)  # sent unless log_truth_at comes for this frame
 
     def log_point_cloud(self, points: ArrayLike, colors: ArrayLike | None = None) -> None:
         """The reference point cloud (static), optionally with per-point RGB colours (0..255 or 0..1)."""
@@ -506,6 +547,8 @@ class RunLogger:
         """NEES of position and rotation against the truth at ``t_ns`` (3-DoF each)."""
         if not self.enabled:
             return
+        self._explicit_nees = True  # the caller knows the truth: no NEES against the reference from here on
+        self._pending_nees = None
         self._rec.set_time(TIMELINE_SENSOR, **self._time_kwargs(int(t_ns)))
         self._t_now = int(t_ns)
         vals = [np.nan if v is None else float(v) for v in (nees_pos, nees_rot)]
@@ -520,6 +563,7 @@ class RunLogger:
     def flush(self) -> None:
         """Send buffered time series and flush the stream (a warning, not an error, if a viewer is gone)."""
         if self.enabled and self._rec is not None:
+            self._emit_pending_nees()
             self._flush_series()
             try:
                 self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
@@ -534,6 +578,7 @@ class RunLogger:
             for traj, name, color in self._pending_refs:  # no estimate ever came: show as given
                 self._send_reference(traj, name, color)
             self._pending_refs.clear()
+            self._emit_pending_nees()
             self._flush_series()
             self._rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
         except RuntimeError as e:  # e.g. the viewer we stream to went away: the run itself is fine
