@@ -284,3 +284,39 @@ def test_build_state_for_the_estimator(moving_result):
     ev = np.linalg.eigvalsh(sm.P)
     assert ev.min() > -1e-12 * ev.max()       # PSD (the newest clone duplicates the IMU pose)
     assert np.all(np.diagonal(sm.P) > 0)
+
+
+@pytest.mark.slow
+def test_handoff_to_running_estimator():
+    """The recipe of docs/dynamic_init.md: the estimator continues from the result (clones + tracks)."""
+    from backend.estimator import Estimator
+    from vio.eval.align import align_posyaw
+
+    sim = make_sequence_in_memory(SimConfig(trajectory="drone", duration_s=4.0, seed=4, features_only=True))
+    tracks, imu, gt = sim.tracks, sim.imu, sim.groundtruth
+    est = Estimator(sim.calibration)
+    j, res, pos, ref, v_err = 0, None, [], [], []
+    for k, fr in enumerate(tracks):
+        while j < len(imu) and imu.t_ns[j] <= fr.t_ns:
+            est.feed_imu(imu[j])
+            j += 1
+        if res is None:
+            if fr.t_ns - tracks[0].t_ns >= 0.75e9:
+                res = dynamic_initialize(imu, tracks[:k + 1], sim.calibration)
+            if res is not None:
+                est.sm = build_state(res, max_clones=est.config.window_size)
+                by_time = {f.t_ns: f for f in tracks[:k + 1]}
+                for f in res.frames:
+                    if f.t_ns in est.sm.clones:
+                        est.db.add_frame(f.t_ns, by_time[f.t_cam_ns])
+            continue
+        e = est.feed_tracks(fr)
+        R, p, v, _ = _truth(gt, e.t_ns)
+        v_err.append(np.linalg.norm(quat_to_rot(e.quat_xyzw).T @ e.v_IinG - R.T @ v))
+        pos.append(e.p_IinG)
+        ref.append(p)
+    assert res is not None and len(pos) > 40
+    assert max(v_err) < 0.05
+    x, y = np.array(pos), np.array(ref)
+    Rz, t, _ = align_posyaw(x, y)
+    assert np.sqrt(np.mean(np.sum((x @ Rz.T + t - y) ** 2, axis=1))) < 0.05
