@@ -100,6 +100,11 @@ _SERIES_NAMES = {
 }
 
 
+_XYZ = [(230, 60, 60), (60, 180, 60), (60, 110, 230)]
+_SERIES_COLORS = {"velocity": _XYZ, "bias_gyro": _XYZ, "bias_accel": _XYZ, "sigma_pos": _XYZ,
+                  "nees": [(255, 140, 0), (150, 80, 220)]}
+
+
 def cam_entity(cam_id: int) -> str:
     return f"world/body/cam{cam_id}"
 
@@ -258,6 +263,7 @@ class RunLogger:
         if path not in self._series_set_up:
             self._series_set_up.add(path)
             names = names if names is not None else _SERIES_NAMES.get(key)
+            colors = colors if colors is not None else _SERIES_COLORS.get(key)
             if names is not None:
                 self._log(path, rr.SeriesLines(names=names, colors=colors), static=True)
         # buffered: sent as columns every SERIES_FLUSH_FRAMES frames (a few times cheaper than one log per value)
