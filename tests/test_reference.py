@@ -157,6 +157,27 @@ def test_gravity_up_and_rotation_to_z(rng):
     np.testing.assert_allclose(rotation_to_z([0, 0, 2]), np.eye(3), atol=1e-12)
 
 
+def test_gravity_up_compensates_the_motion_with_a_metric_model(rng):
+    from vio.reference.build import frame_accelerations
+
+    a_G = np.array([1.0, -0.5, 0.2])  # constant acceleration: the plain mean would tilt by ~6.6 deg
+    t_ns = np.cumsum(rng.integers(40_000_000, 60_000_000, size=12)).astype(np.int64)
+    ts = t_ns * 1e-9
+    pos = 0.5 * np.outer(ts**2, a_G) + np.outer(ts, [0.3, 0.1, 0.0])
+    acc, ok = frame_accelerations(t_ns, pos)
+    np.testing.assert_allclose(acc[ok], np.tile(a_G, (ok.sum(), 1)), atol=1e-6)
+    assert not ok[0] and not ok[-1] and ok[1:-1].all()
+    R_GI = [so3_exp(rng.normal(size=3)) for _ in t_ns]
+    T_GI = np.stack([make_transform(R, p) for R, p in zip(R_GI, pos)])
+    imu_t = t_ns.copy()
+    f = np.stack([R.T @ (a_G + [0.0, 0.0, 9.81]) for R in R_GI])  # a_m = R_IG (a_G - g_G)
+    up, _, used = gravity_up(T_GI, t_ns, imu_t, f, window_s=0.001, metric=True)
+    assert used == 10
+    np.testing.assert_allclose(up, [0, 0, 1], atol=1e-6)
+    naive, _, _ = gravity_up(T_GI, t_ns, imu_t, f, window_s=0.001, metric=False)
+    assert np.degrees(np.arccos(naive[2])) > 5.0
+
+
 # ----------------------------------------------------------------------------------------------
 # frames and pairs
 # ----------------------------------------------------------------------------------------------

@@ -178,22 +178,46 @@ def _median_depth(rec, max_images: int = 30) -> float:
     return float(np.median(depths)) if depths else float("nan")
 
 
-def gravity_up(T_GI: NDArray[np.float64], t_ns: NDArray[np.int64], imu_t_ns: NDArray[np.int64],
-               imu_accel: NDArray[np.float64], time_offset_s: float = 0.0, window_s: float = 0.05
-               ) -> tuple[NDArray[np.float64], float, int]:
-    """The up direction in G from the accelerometer: ``mean_k R_GI(t_k) · ā(t_k)`` normalised.
+def frame_accelerations(t_ns: NDArray[np.int64], positions: NDArray[np.float64], max_gap_s: float = 0.5
+                        ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+    """Accelerations ``a_G`` at the frames from second differences of the positions (non-uniform times);
+    the mask is False at the ends and where a neighbour is more than ``max_gap_s`` away."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    p = np.asarray(positions, dtype=float)
+    acc = np.zeros_like(p)
+    ok = np.zeros(len(t), dtype=bool)
+    if len(t) >= 3:
+        h0 = (t[1:-1] - t[:-2]) * 1e-9
+        h1 = (t[2:] - t[1:-1]) * 1e-9
+        v0 = (p[1:-1] - p[:-2]) / h0[:, None]
+        v1 = (p[2:] - p[1:-1]) / h1[:, None]
+        acc[1:-1] = 2.0 * (v1 - v0) / (h0 + h1)[:, None]
+        ok[1:-1] = (h0 > 0) & (h1 > 0) & (h0 <= max_gap_s) & (h1 <= max_gap_s)
+    return acc, ok
 
-    ``ā`` is the mean specific force within ``±window_s/2`` of each frame (``t_imu = t_cam + offset``);
-    accelerations of the motion average out, gravity does not. Returns ``(up_G, spread_deg, frames)``
-    with ``spread_deg`` the median angle between single frames' estimates and the mean.
+
+def gravity_up(T_GI: NDArray[np.float64], t_ns: NDArray[np.int64], imu_t_ns: NDArray[np.int64],
+               imu_accel: NDArray[np.float64], time_offset_s: float = 0.0, window_s: float = 0.05,
+               metric: bool = False) -> tuple[NDArray[np.float64], float, int]:
+    """The up direction in G from the accelerometer.
+
+    ``a_m = R_IG (a_G - g_G)``, so ``R_GI a_m - a_G = -g_G`` points up. ``a_m`` is the mean specific force
+    within ``±window_s/2`` of each frame (``t_imu = t_cam + offset``). With a ``metric`` model ``a_G`` comes
+    from the positions (:func:`frame_accelerations`, interior frames only); otherwise it is taken as zero
+    (motion averages out over the frames, gravity does not). Returns ``(up_G, spread_deg, frames)`` with
+    ``spread_deg`` the median angle between single frames' estimates and the mean.
     """
     half = int(window_s * 0.5e9)
     off = int(round(time_offset_s * 1e9))
+    acc, ok = frame_accelerations(t_ns, T_GI[:, :3, 3])
+    use_acc = metric and np.count_nonzero(ok) >= 1
     vs = []
-    for T, t in zip(T_GI, t_ns):
+    for k, (T, t) in enumerate(zip(T_GI, t_ns)):
+        if use_acc and not ok[k]:
+            continue
         a, b = np.searchsorted(imu_t_ns, [t + off - half, t + off + half])
         if b > a:
-            vs.append(T[:3, :3] @ imu_accel[a:b].mean(axis=0))
+            vs.append(T[:3, :3] @ imu_accel[a:b].mean(axis=0) - (acc[k] if use_acc else 0.0))
     if not vs:
         return np.array([np.nan] * 3), float("nan"), 0
     V = np.asarray(vs)
@@ -360,14 +384,15 @@ def build_reference(seq_path: str | Path, out_dir: str | Path, options: Referenc
     gravity: dict = {"aligned": False}
     if opts.gravity_align and inp.imu_t_ns is not None:
         up, spread_deg, used = gravity_up(T_GI, inp.t_ns[idx], inp.imu_t_ns, inp.imu_accel,
-                                          inp.calib.time_offset_s)
+                                          inp.calib.time_offset_s, metric=bool(report["metric_scale"]))
         if used >= 1 and np.all(np.isfinite(up)):
             R = rotation_to_z(up)
             rec.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(R), np.zeros(3)))
             frames = model_frames(rec, images)
             idx, T_GI = body_poses(frames, inp.calib.T_IC)
             gravity = {"aligned": True, "tilt_corrected_deg": float(np.degrees(np.arccos(np.clip(up[2], -1, 1)))),
-                       "spread_deg": spread_deg, "frames": used}
+                       "spread_deg": spread_deg, "frames": used,
+                       "motion_compensated": bool(report["metric_scale"]) and used > 0}
     report["gravity"] = gravity
 
     # -- motion --------------------------------------------------------------------------------
