@@ -81,6 +81,11 @@ class TrackerConfig:
     ransac_confidence: float = 0.99
     #: Iterations of the 2-point RANSAC (hypotheses drawn at once).
     ransac_iterations: int = 64
+    #: Also test the tracks against the geometry between now and this many frames ago (fundamental-matrix
+    #: RANSAC on the stored positions; 0: off, at most ``history - 1``): slow drift and slides along the
+    #: short-baseline epipolar line become visible over the longer baseline (simulator, figure8 4 s:
+    #: beyond 3 px 1.1 % -> 0.4 %, within 1 px 91.0 % -> 91.9 %, mean track length 20.2 -> 20.0).
+    long_baseline_frames: int = 5
 
     # stereo ------------------------------------------------------------------------------------------
     #: Match left-camera features into the right camera (when the calibration has two cameras).
@@ -137,6 +142,7 @@ class TrackerConfig:
             (self.history >= 2, "history must be >= 2"),
             (self.reference_max_shift_px > 0, "reference_max_shift_px must be > 0"),
             (self.max_track_length >= 0, "max_track_length must be >= 0"),
+            (0 <= self.long_baseline_frames < self.history, "long_baseline_frames must be in 0..history-1"),
             (self.detector in ("fast", "shi-tomasi"),
              f"detector must be 'fast' or 'shi-tomasi', got {self.detector!r}"),
             (self.ransac in ("auto", "2pt", "fundamental", "essential", "none"),

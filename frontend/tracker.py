@@ -48,6 +48,26 @@ from vio.types import CameraFrame, CameraTracks, FrameTracks, ImuData
 log = logging.getLogger(__name__)
 
 
+def long_baseline_inliers(cam, uv_old: NDArray, xy_now: NDArray, threshold: float, confidence: float = 0.99
+                          ) -> NDArray[np.bool_]:
+    """Keep mask of tracks consistent with the two-view geometry between an older frame and now.
+
+    ``uv_old (N, 2)``: raw pixels some frames ago (NaN for tracks younger than that, which are kept),
+    ``xy_now``: current normalised coordinates. Fundamental-matrix RANSAC (``threshold`` in normalised
+    units) over the longer baseline exposes slow drift that frame-to-frame RANSAC cannot see.
+    """
+    keep = np.ones(len(xy_now), bool)
+    m = np.all(np.isfinite(uv_old), axis=1)
+    if m.sum() < 15:
+        return keep
+    xy_old = undistort_points(cam, uv_old[m])
+    ok = np.all(np.isfinite(xy_old), axis=1)
+    inl = np.ones(int(m.sum()), bool)
+    inl[ok] = ransac_fundamental(xy_old[ok], np.asarray(xy_now)[m][ok], threshold, confidence)
+    keep[np.flatnonzero(m)[~inl]] = False
+    return keep
+
+
 class Tracker:
     """KLT feature tracker for one rig (mono, or stereo when the calibration has two cameras).
 
@@ -247,6 +267,12 @@ class Tracker:
             self.xy = xy[inl]
             self.ages = self.ages + 1
             self.hist = np.concatenate([self.uv[:, None, :], self.hist[:, :-1]], axis=1)
+            if cfg.long_baseline_frames > 0:
+                keep_long = long_baseline_inliers(cam, self.hist[:, cfg.long_baseline_frames], self.xy, thr,
+                                                  cfg.ransac_confidence)
+                st["long_baseline"] = int(np.sum(~keep_long))
+                if not np.all(keep_long):
+                    self._keep(keep_long)
             if cfg.max_track_length > 0:
                 young = self.ages <= cfg.max_track_length
                 st["too_long"] = int(np.sum(~young))

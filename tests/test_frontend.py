@@ -293,6 +293,39 @@ def test_ransac_removes_injected_outliers(method):
     assert inl[~out].mean() > 0.95
 
 
+def test_long_baseline_check_catches_slow_drift():
+    from frontend.tracker import long_baseline_inliers
+
+    rng = np.random.default_rng(11)
+    cam = Pinhole(np.array([458.0, 458.0, 376.0, 240.0]), W, H)
+    n, k = 150, 5
+    P0 = np.c_[rng.uniform(-3, 3, (n, 2)), rng.uniform(3, 10, n)]
+    t_step = np.array([0.04, 0.01, 0.02])  # per frame, no rotation
+    xy = [P0[:, :2] / P0[:, 2:]]
+    drifting = np.zeros(n, bool)
+    drifting[:20] = True
+    for j in range(1, k + 1):
+        P = P0 - j * t_step
+        x = P[:, :2] / P[:, 2:]
+        # drift 0.45 px per frame perpendicular to the epipolar line (the epipole is fixed: t is constant)
+        e = t_step[:2] / t_step[2]
+        d = x - e
+        perp = np.c_[-d[:, 1], d[:, 0]] / np.linalg.norm(d, axis=1, keepdims=True)
+        x[drifting] += j * 0.45 / 458.0 * perp[drifting]
+        xy.append(x + rng.normal(0, 0.1 / 458.0, x.shape))
+    thr = 1.0 / 458.0
+    # frame to frame every drifting track is within the threshold ...
+    per_frame = [ransac_2pt(xy[j - 1], xy[j], np.eye(3), thr, 64, rng, rotation_only_ratio=0)[0]
+                 for j in range(1, k + 1)]
+    assert all(m[drifting].all() for m in per_frame)
+    # ... over five frames it is not
+    uv_old = cam.normalized_to_pixel(xy[0])
+    uv_old[-10:] = np.nan  # younger tracks are kept
+    keep = long_baseline_inliers(cam, uv_old, xy[k], thr)
+    assert not keep[drifting].any()
+    assert keep[~drifting].mean() > 0.95 and keep[-10:].all()
+
+
 def test_2pt_ransac_pure_rotation_and_few_points():
     rng = np.random.default_rng(3)
     x0 = rng.uniform(-0.5, 0.5, (100, 2))
