@@ -228,8 +228,7 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
     stats["gamma"] = gamma
     if not np.any(accept):
         return outcome, stats
-    valid = np.arange(2 * M - 3)[None, :] < n_rows[:, None]
-    Ab = proj[accept][valid[accept]]                                           # (Σ rows, 6K+1)
+    Ab = proj[accept].reshape(-1, 6 * K + 1)          # padded rows are exactly zero and add nothing
     if Ab.shape[0] > Ab.shape[1]:
         Ab = compress(Ab)
     H = Ab[:, :-1]

@@ -23,7 +23,7 @@ from collections.abc import Sequence
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg import solve_triangular
 
 from vio.errors import EstimationError
 from vio.geometry import so3_exp
@@ -213,8 +213,9 @@ class StateManager:
         """EKF update with ``H`` (rows x Σ block sizes, columns in ``blocks`` order).
 
         ``R`` is a scalar (isotropic noise variance), a vector (diagonal) or a full matrix. Uses
-        ``P <- P - W S⁻¹ Wᵀ`` with ``W = P Hᵀ`` through a Cholesky factor of ``S``, then
-        symmetrises. With ``chi2_threshold`` the update is skipped (returns False) when
+        ``P <- P - W S⁻¹ Wᵀ`` with ``W = P Hᵀ`` through the Cholesky factor ``S = L Lᵀ``:
+        ``Y = L⁻¹ Wᵀ``, ``P <- P - YᵀY`` (symmetric by construction). With ``chi2_threshold`` the update
+        is skipped (returns False) when
         ``rᵀ S⁻¹ r`` exceeds it.
         """
         idx = self._index(blocks)
@@ -230,16 +231,18 @@ class StateManager:
         else:
             S += R
         try:
-            cf = cho_factor(S, lower=True, check_finite=False)
+            L = np.linalg.cholesky(S)
         except np.linalg.LinAlgError as e:
             raise EstimationError("innovation covariance is not positive definite", t_ns=t_ns) from e
-        if chi2_threshold is not None:
-            if float(r @ cho_solve(cf, r, check_finite=False)) > chi2_threshold:
-                return False
-        X = cho_solve(cf, np.column_stack([PHt.T, r]), check_finite=False)   # S⁻¹ [Wᵀ, r]
-        dx = PHt @ X[:, -1]
-        self.P -= PHt @ X[:, :-1]
-        self.P = 0.5 * (self.P + self.P.T)
+        # Y = L⁻¹ [Wᵀ, r]:  P <- P - YᵀY (symmetric by construction), dx = Yᵀ (L⁻¹ r)
+        Y = solve_triangular(L, np.column_stack([PHt.T, r]), lower=True, check_finite=False)
+        y = Y[:, -1]
+        if chi2_threshold is not None and float(y @ y) > chi2_threshold:
+            return False
+        Yw = Y[:, :-1]
+        dx = Yw.T @ y
+        self.P -= Yw.T @ Yw
+        self.P = 0.5 * (self.P + self.P.T)           # remove BLAS round-off asymmetry
         d = np.diagonal(self.P)
         if not np.all(np.isfinite(dx)) or not np.all(d > 0):
             raise EstimationError("covariance lost positive definiteness in an update", t_ns=t_ns)
