@@ -34,6 +34,7 @@ from vio.reference.colmap import (
     CacheState,
     ColmapOptions,
     ImageSet,
+    colmap_logging,
     configure_rig,
     consecutive_flow,
     image_set,
@@ -272,8 +273,14 @@ def build_reference(seq_path: str | Path, out_dir: str | Path, options: Referenc
 
     Raises :class:`~vio.reference.errors.TooFewRegisteredError`, :class:`DisconnectedModelsError` or
     :class:`DegenerateMotionError` (after writing ``report.json`` with what was built), or
-    :class:`vio.errors.InputError` for unreadable input.
+    :class:`vio.errors.InputError` for unreadable input. COLMAP's own log follows the level of the
+    ``vio.reference.colmap`` logger (:func:`vio.reference.colmap.colmap_logging`).
     """
+    with colmap_logging():
+        return _build(seq_path, out_dir, options)
+
+
+def _build(seq_path: str | Path, out_dir: str | Path, options: ReferenceOptions | None) -> ReferenceResult:
     import pycolmap
 
     opts = options or ReferenceOptions()

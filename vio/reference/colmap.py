@@ -15,6 +15,7 @@ pairs already matched are not matched again.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -153,6 +154,25 @@ def _pycolmap():
     import pycolmap
 
     return pycolmap
+
+
+@contextlib.contextmanager
+def colmap_logging():
+    """COLMAP's own (glog) messages follow this module's logger: INFO lines only at DEBUG level, warnings
+    when INFO is enabled, errors otherwise. The previous level is restored afterwards."""
+    pc = _pycolmap()
+    old = pc.logging.minloglevel
+    if log.isEnabledFor(logging.DEBUG):
+        level = 0
+    elif log.isEnabledFor(logging.INFO):
+        level = 1
+    else:
+        level = 2
+    pc.logging.minloglevel = level
+    try:
+        yield
+    finally:
+        pc.logging.minloglevel = old
 
 
 def _camera(pc, cam: CameraModel):
