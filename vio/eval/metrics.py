@@ -113,6 +113,11 @@ def pairs_by_distance(dist: NDArray[np.float64], length_m: float, step: int = 1
 
 
 # -- RPE ------------------------------------------------------------------------------------------
+#: Time- and frame-delta pairs shorter than this (reference path, metres) are left out of the relative
+#: figures (% and deg/m); their absolute errors (m, deg) still count.
+RPE_MIN_RELATIVE_LENGTH_M = 0.05
+
+
 @dataclass
 class RpeSet:
     """Relative errors of one pair set (one segment length, time or frame delta)."""
@@ -131,12 +136,14 @@ class RpeSet:
 
     @property
     def trans_pct(self) -> NDArray[np.float64]:
-        ok = self.length_m > 0
+        """Translation error in % of the path covered, over pairs that covered at least
+        :data:`RPE_MIN_RELATIVE_LENGTH_M` (relative errors of a device standing still are meaningless)."""
+        ok = self.length_m >= RPE_MIN_RELATIVE_LENGTH_M
         return 100.0 * self.trans_m[ok] / self.length_m[ok]
 
     @property
     def rot_deg_per_m(self) -> NDArray[np.float64]:
-        ok = self.length_m > 0
+        ok = self.length_m >= RPE_MIN_RELATIVE_LENGTH_M
         return self.rot_deg[ok] / self.length_m[ok]
 
     @property
