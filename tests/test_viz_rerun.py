@@ -457,3 +457,14 @@ def test_live_nees_against_first_pose_aligned_reference(tmp_path: Path) -> None:
     np.testing.assert_allclose(vals[1:20, 0], 4.0, rtol=1e-6)
     np.testing.assert_allclose(vals[1:20, 1], 0.0, atol=1e-9)
     np.testing.assert_allclose(vals[20:], [[99.0, 98.0]] * 5)
+
+
+def test_default_blueprint_is_in_the_file(recording: tuple[Path, int]) -> None:
+    """3D view, one 2D view per camera and seven time-series views."""
+    path, _ = recording
+    reader = RrdReader(path)
+    (bp,) = reader.blueprints()
+    paths = {c.entity_path for c in reader.stream(store=bp).to_chunks()}
+    views = [p for p in paths if p.startswith("/view/") and p.count("/") == 2]
+    assert len(views) == 1 + 2 + 7
+    assert "/time_panel" in paths
