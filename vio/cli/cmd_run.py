@@ -67,6 +67,16 @@ def run(args: argparse.Namespace) -> int:
     try:
         res = run_pipeline(seq, cfg, args.out, force=args.force, tracks_file=args.tracks,
                            tracks_normalized=args.tracks_normalized, rerun=logger)
+        if logger is not None and args.rerun_serve:
+            import time
+
+            print("run finished; still serving the web viewer on http://localhost:9090 — Ctrl-C to stop",
+                  file=sys.stderr)
+            try:
+                while True:
+                    time.sleep(1)
+            except KeyboardInterrupt:
+                pass
     finally:
         if logger is not None:
             logger.close()
