@@ -230,8 +230,8 @@ def main() -> None:
         print("| trajectory | seed | t_init [s] | ATE dynamic [m] | ATE true-state start [m] | ratio |")
         print("|---|---|---|---|---|---|")
         for r in runs:
-            print(f"| {r['traj']} | {r['seed']} | {r.get('t_init_s', float('nan')):.2f} | {r['dynamic']:.3f} | "
-                  f"{r['truth']:.3f} | {r['dynamic'] / r['truth']:.2f} |")
+            print(f"| {r['traj']} | {r['seed']} | {r.get('t_init_s', float('nan')):.2f} | {r['dynamic']:.4f} | "
+                  f"{r['truth']:.4f} | {r['dynamic'] / r['truth']:.2f} |")
         return
     rows = []
     for traj in args.trajectories.split(","):
