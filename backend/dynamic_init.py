@@ -31,6 +31,8 @@ Method (after Dong-Si & Mourikis 2012 and OpenVINS's ``DynamicInitializer``):
 6. **Covariance** ``(JᵀJ)⁻¹`` of the refined problem, mapped to the error states of the estimator
    (``[δθ, δp, δv, δbg, δba]`` with right perturbation for the IMU, ``[δθ, δp]`` per clone) plus a small
    gauge term (global yaw and position, ``gauge_sigma_yaw``, ``gauge_sigma_p``), optionally inflated.
+   Observations whose reprojection error exceeds ``outlier_sigmas`` are then dropped (features left with
+   fewer than 3 observations too) and the refinement is repeated.
 7. **Quality gates**: condition number of the linear system, gravity residual (angle between the free and
    the constrained gravity), convergence of the refinement, reprojection RMS.
 
@@ -88,6 +90,7 @@ class DynamicInitConfig:
     refine: bool = True
     max_iterations: int = 30              # Levenberg-Marquardt iterations (not converged by then: None)
     huber_sigmas: float = 3.0             # Huber threshold in whitened units
+    outlier_sigmas: float = 5.0           # observations beyond this (whitened) are dropped, then refined again
     bg_prior_sigma: float = 0.05          # rad/s (weak prior towards 0)
     ba_prior_sigma: float = 0.1           # m/s² (prior towards 0; see docs: tilt and b_a trade off)
     cov_inflation: float = 1.0            # multiplies the covariance
@@ -705,11 +708,37 @@ def dynamic_initialize(imu: ImuData, tracks: list[FrameTracks], calib: Calibrati
     r_lin = prob.residuals(state)
     figures["reproj_rms_px_linear"] = float(np.sqrt(np.mean(r_lin[:n_img] ** 2)) * cfg.pixel_sigma)
     iters = 0
+    n_outliers = 0
     if cfg.refine:
         state, iters, converged = prob.solve(state, cfg.max_iterations)
         if not converged:
             figures["iterations"] = iters
             return _fail(info, "not_converged", **figures)
+        # outliers: drop observations beyond outlier_sigmas (and features left with too few), refine again
+        err = np.linalg.norm(prob.residuals(state)[:n_img].reshape(-1, 2), axis=1)
+        bad = err > cfg.outlier_sigmas
+        if np.any(bad):
+            n_outliers = int(bad.sum())
+            keep = ~bad
+            counts = np.bincount(obs.f[keep], minlength=n_feat)
+            keep &= counts[obs.f] >= 3
+            feat_keep = np.nonzero(counts >= 3)[0]
+            if feat_keep.size < cfg.min_features:
+                figures["outliers"] = n_outliers
+                return _fail(info, "few_features", **figures)
+            remap = np.full(n_feat, -1)
+            remap[feat_keep] = np.arange(feat_keep.size)
+            obs = _Obs(obs.k[keep], obs.c[keep], remap[obs.f[keep]], obs.xy[keep])
+            feat_ids = feat_ids[feat_keep]
+            n_feat = int(feat_keep.size)
+            state = _State(state.R, state.p, state.v, state.bg, state.ba, state.P[feat_keep])
+            prob = _Problem(obs, pre, R_CI, p_CinI, sigma_xy, cfg, K, n_feat)
+            n_img = prob.n_img
+            state, it2, converged = prob.solve(state, cfg.max_iterations)
+            iters += it2
+            if not converged:
+                figures.update(iterations=iters, outliers=n_outliers)
+                return _fail(info, "not_converged", **figures)
         # back to the gauge "first frame yaw 0" (the refinement moves the first frame in roll/pitch about G's
         # axes, which changes its heading slightly); residuals are invariant to a rotation about G z
         x_G = state.R[0] @ np.array([1.0, 0.0, 0.0])
@@ -719,7 +748,8 @@ def dynamic_initialize(imu: ImuData, tracks: list[FrameTracks], calib: Calibrati
     Hm = prob.information(state, r)
     R, p, v, bg, ba, P = state.R, state.p, state.v, state.bg, state.ba, state.P
     rms_px = float(np.sqrt(np.mean(r[:n_img] ** 2)) * cfg.pixel_sigma)
-    figures.update(reproj_rms_px=rms_px, iterations=iters)
+    figures.update(reproj_rms_px=rms_px, iterations=iters, outliers=n_outliers, features=n_feat,
+                   observations=len(obs))
     if not np.isfinite(rms_px) or rms_px > cfg.max_reproj_rms_px:
         return _fail(info, "reprojection", **figures)
 

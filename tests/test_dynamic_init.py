@@ -320,3 +320,25 @@ def test_handoff_to_running_estimator():
     x, y = np.array(pos), np.array(ref)
     Rz, t, _ = align_posyaw(x, y)
     assert np.sqrt(np.mean(np.sum((x @ Rz.T + t - y) ** 2, axis=1))) < 0.05
+
+
+def test_outlier_observations_are_dropped(moving):
+    """5 % of the observations moved by ~20 px: dropped after the first refinement, accuracy kept."""
+    from vio.types import CameraTracks, FrameTracks
+
+    rng = np.random.default_rng(7)
+    frames = []
+    for f in _window(moving, 1.5):
+        cams = {}
+        for c, ct in f.cameras.items():
+            xy = ct.xy.copy()
+            m = rng.random(len(xy)) < 0.05
+            xy[m] += rng.normal(0.0, 0.05, (int(m.sum()), 2))
+            cams[c] = CameraTracks(c, ct.ids, ct.uv, xy)
+        frames.append(FrameTracks(f.t_ns, cams, f.frame_index))
+    info: dict = {}
+    res = dynamic_initialize(moving.imu, frames, moving.calibration, DynamicInitConfig(), info)
+    assert res is not None, info
+    assert info["outliers"] > 20
+    assert info["reproj_rms_px"] < 1.0
+    _check_accuracy(moving, res)
