@@ -250,6 +250,7 @@ def plot(results: list[dict], path: Path, duration_s: float) -> None:
     if duration_s > 300:
         ax.axvspan(4.0, 5.0, color="0.85", label="GNSS outage")
     ax.set_yscale("log")
+    ax.set_ylim(bottom=5e-3)
     ax.set_xlabel("time [min]")
     ax.set_ylabel("position error [m]")
     ax.set_title("Position error over time (world frame, no alignment)")
