@@ -404,7 +404,7 @@ class AidedEstimator(Estimator):
         est = super().feed_tracks(tracks)
         if not self.initialized or (was and self.sm.imu.t_ns == t_before):
             return est          # not initialised yet, or the frame was ignored (not after the previous one)
-        if not was:
+        if not self._aligned:       # first frame of the filter (static init, or after Estimator.initialize())
             if self._initial_pose is not None:
                 self._align()
             self._aligned = True
@@ -413,7 +413,7 @@ class AidedEstimator(Estimator):
         if self._pending:
             self._process_pending()
             changed = True
-        if changed or not was:
+        if changed or not was or self._frames_since_init == 1:
             self.sm.check(self.sm.imu.t_ns)
             self._last = self._estimate()
             return self._last
@@ -424,6 +424,8 @@ class AidedEstimator(Estimator):
         """Apply what can be applied now; returns the status of ``only`` (or of the last one)."""
         sm = self.sm
         times = list(sm.clones)
+        if not times:               # initialised through Estimator.initialize(), no frame yet
+            return "pending"
         status = "pending"
         keep: list = []
         todo = [only] if only is not None else list(self._pending)

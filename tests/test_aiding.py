@@ -281,3 +281,27 @@ def test_set_initial_pose_aligns_state_and_prior(seq):
     np.testing.assert_allclose(newest.p_fej, est.sm.imu.p_fej)
     with pytest.raises(EstimationError):
         est.set_initial_pose(R_true, gt.positions_xyz[0], 0.1, 0.1)
+
+
+def test_works_after_estimator_initialize(seq):
+    """Started from a given state (Estimator.initialize, e.g. a dynamic initialiser): no alignment needed."""
+    gt = seq.groundtruth
+    k0 = int(np.searchsorted(gt.t_ns, gt.t_ns[0] + int(5e9)))       # start in motion, 5 s in
+    t0 = int(gt.t_ns[k0])
+    est = AidedEstimator(seq.calibration, EstimatorConfig(zupt=False))
+    est.initialize(t0, quat_to_rot(gt.quat_xyzw[k0]), gt.positions_xyz[k0], gt.velocities[k0])
+    fixes, _ = simulate_gnss(gt, GnssSimOptions(rate_hz=2.0, sigma_xy=0.1, sigma_z=0.1, start_s=5.0), seed=6)
+    assert est.feed_position_fix(fixes[0]) == "pending"               # no clone yet
+    imu = seq.imu
+    j = int(np.searchsorted(imu.t_ns, t0))
+    fi = 1
+    for t in range(t0 + 100_000_000, int(gt.t_ns[-1]), 100_000_000):
+        while j < len(imu) and imu.t_ns[j] <= t:
+            est.feed_imu(imu[j])
+            j += 1
+        while fi < len(fixes) and fixes[fi].arrival <= t:
+            est.feed_position_fix(fixes[fi])
+            fi += 1
+        e = est.feed_tracks(FrameTracks(t, EMPTY))
+    assert est.aiding_stats["fix"]["used"] >= 0.8 * fi
+    assert np.linalg.norm(e.p_IinG - interpolate(gt, [e.t_ns]).positions_xyz[0]) < 0.3
