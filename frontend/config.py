@@ -80,7 +80,7 @@ class TrackerConfig:
     ransac_threshold_px: float = 1.0
     ransac_confidence: float = 0.99
     #: Iterations of the 2-point RANSAC (hypotheses drawn at once).
-    ransac_iterations: int = 64
+    ransac_iterations: int = 32
     #: Also test the tracks against the geometry between now and this many frames ago (fundamental-matrix
     #: RANSAC on the stored positions; 0: off, at most ``history - 1``): slow drift and slides along the
     #: short-baseline epipolar line become visible over the longer baseline (simulator, figure8 4 s:

@@ -198,7 +198,7 @@ def rotation_residual(R_10: Array, b0: Array, x1: Array) -> Array:
     return np.where(np.isfinite(d), d, np.inf)
 
 
-def _refine_rotation(b0: Array, x1: Array, R: Array, k: float, iterations: int = 6) -> Array:
+def _refine_rotation(b0: Array, x1: Array, R: Array, k: float, iterations: int = 3) -> Array:
     """Gauss-Newton (Huber) on ``R ← R Exp(δ)`` minimising the pure-rotation reprojection error."""
     Hb = hat(b0)
     for _ in range(iterations):
