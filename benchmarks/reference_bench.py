@@ -97,7 +97,7 @@ def main() -> int:
     rows, gts = [], {}
     from vio.io.sequence import open_sequence
 
-    for name, every in (("V1_01_easy_moving", 1), ("V1_01_easy_micro", 1)):
+    for name, every in (("V1_01_easy_moving", 1), ("V1_01_easy_micro", 3)):
         seq = shared / name
         if args.no_real or not seq.exists():
             continue
