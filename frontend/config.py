@@ -81,8 +81,9 @@ class TrackerConfig:
     ransac_confidence: float = 0.99
     #: Iterations of the 2-point RANSAC (hypotheses drawn at once).
     ransac_iterations: int = 32
-    #: Also test the tracks against the geometry between now and this many frames ago (fundamental-matrix
-    #: RANSAC on the stored positions; 0: off, at most ``history - 1``): slow drift and slides along the
+    #: Every this many frames, also test the tracks against the geometry between now and this many frames
+    #: ago (fundamental-matrix RANSAC on the stored positions; 0: off, at most ``history - 1``): slow
+    #: drift and slides along the
     #: short-baseline epipolar line become visible over the longer baseline (simulator, figure8 4 s:
     #: beyond 3 px 1.1 % -> 0.4 %, within 1 px 91.0 % -> 91.9 %, mean track length 20.2 -> 20.0).
     long_baseline_frames: int = 5

@@ -137,6 +137,7 @@ class Tracker:
             log.warning("image too small for %d reference patches: drift correction off", self.config.num_features)
             self.refs = None
         self._stereo_rho = 0.0  # median inverse depth of the last stereo matches
+        self._frame_count = 0
         if not hasattr(self, "_next_id"):
             self._next_id = 0
 
@@ -267,7 +268,9 @@ class Tracker:
             self.xy = xy[inl]
             self.ages = self.ages + 1
             self.hist = np.concatenate([self.uv[:, None, :], self.hist[:, :-1]], axis=1)
-            if cfg.long_baseline_frames > 0:
+            self._frame_count += 1
+            if cfg.long_baseline_frames > 0 and self._frame_count % cfg.long_baseline_frames == 0:
+                # every long_baseline_frames frames: drift builds up slowly, checking more often costs time
                 keep_long = long_baseline_inliers(cam, self.hist[:, cfg.long_baseline_frames], self.xy, thr,
                                                   cfg.ransac_confidence)
                 st["long_baseline"] = int(np.sum(~keep_long))
