@@ -101,6 +101,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", nargs="*", default=["stereo", "mono"])
     ap.add_argument("--no-blank", action="store_true", help="skip the 2 s blank robustness run")
     ap.add_argument("--plot", default=str(ROOT / "docs" / "img" / "backend_V1_01_stereo.png"))
+    ap.add_argument("--real-imu", action="store_true",
+                    help="also run V1_01 with its recorded IMU (../shared/data/euroc/V1_01_easy_micro) against "
+                         "simulated tracks of its ground truth, to the end of the recording")
+    ap.add_argument("--real-imu-inflation", type=float, default=1.0, help="IMU noise inflation for that run")
     args = ap.parse_args(argv)
 
     from vio.sim.simulate import SimConfig, make_sequence_in_memory
@@ -140,6 +144,21 @@ def main(argv: list[str] | None = None) -> int:
                     c.ids, c.uv, c.xy = c.ids[keep], c.uv[keep], c.xy[keep]
         blank_row = run_one(res, res.calibration, config)
 
+    real_rows = []
+    if args.real_imu:
+        imu_csv = ROOT.parent / "shared" / "data" / "euroc" / "V1_01_easy_micro" / "mav0" / "imu0" / "data.csv"
+        path = GT_DIR / SEQUENCES["V1_01"]
+        start = motion_start_s(path)
+        # the real drone vibrates on the ground (accelerometer std ≈ 0.2 m/s²): a looser stillness test
+        rcfg = EstimatorConfig(imu_noise_inflation=args.real_imu_inflation, init_max_accel_std=0.4,
+                               init_max_gyro_std=0.05)
+        for mode in args.modes:
+            cfg = SimConfig(trajectory=str(path), start_s=start, duration_s=None, features_only=True,
+                            stereo=(mode == "stereo"), seed=200, real_imu=str(imu_csv))
+            res = make_sequence_in_memory(cfg)
+            real_rows.append((mode, (res.camera_times_ns[-1] - res.camera_times_ns[0]) * 1e-9,
+                              run_one(res, res.calibration, rcfg)))
+
     print(f"\nBack end (MSCKF, m = {config.window_size}, 200 features, EuRoC rig/noise), {args.duration:g} s "
           f"features-only simulations, {args.runs} run(s) each\n")
     print("| sequence | mode | start [s] | ATE [m] | rot [deg] | NEES pos | NEES rot | ms/frame (wall) | "
@@ -160,6 +179,10 @@ def main(argv: list[str] | None = None) -> int:
         b = blank_row
         print(f"\nRobustness (V1_01 stereo, 2 s without features at {args.duration / 2:g} s): ATE {b['ate']:.3f} m, "
               f"rot {b['rot']:.2f} deg, NEES {b['nees_p']:.2f}/{b['nees_t']:.2f}, no NaN, P SPD: {b['spd']}")
+    for mode, dur, b in real_rows:
+        print(f"\nReal IMU (V1_01 recorded ADIS16448, {dur:.0f} s, {mode}, noise inflation "
+              f"{args.real_imu_inflation:g}): ATE {b['ate']:.3f} m, rot {b['rot']:.2f} deg, "
+              f"NEES {b['nees_p']:.2f}/{b['nees_t']:.2f}, {b['cpu_ms']:.1f} ms cpu/frame, P SPD: {b['spd']}")
     if plot_data is not None and args.plot:
         try:
             import matplotlib
