@@ -418,3 +418,23 @@ def test_association_walks_the_shorter_trajectory():
     with pytest.raises(Exception, match="no matching timestamps"):  # none within 1.5 ms
         associate(est, ref, max_dt_s=0.0015)
     np.testing.assert_array_equal(a.dt_ns, -2_000_000)
+
+
+def test_rpe_yaw_drift_with_body_x_vertical():
+    """Heading drift is the twist about world z, also when the body x axis points up (Euler yaw is not)."""
+    from vio.eval.metrics import rpe
+    from vio.geometry import rot_to_quat, so3_exp
+    from vio.trajectory import Trajectory
+
+    n = 50
+    t = np.arange(n, dtype=np.int64) * 100_000_000
+    pos = np.column_stack([np.linspace(0, 5, n), np.zeros(n), np.zeros(n)])
+    body = so3_exp([0.0, -np.pi / 2, 0.0])          # body x axis along world z
+    wiggle = so3_exp(np.column_stack([0.3 * np.sin(np.arange(n)), np.zeros(n), np.zeros(n)]))
+    R_ref = body @ wiggle
+    drift = so3_exp(np.column_stack([np.zeros(n), np.zeros(n), np.radians(0.1) * np.arange(n)]))
+    ref = Trajectory(t, pos, rot_to_quat(R_ref))
+    est = Trajectory(t, pos, rot_to_quat(drift @ R_ref))
+    (s,) = [x for x in rpe(est, ref, distances_m=None, distance_fractions=None, time_deltas_s=(),
+                           frame_deltas=(10,)) if x.kind == "frames"]
+    assert np.allclose(s.yaw_deg, 1.0, atol=1e-9)

@@ -155,7 +155,21 @@ def _jsonable(x):
     return x
 
 
-def _resolve_alignment(requested: str, metric: bool | None, notes: list[str]) -> str:
+def reference_gravity_aligned(path: str | Path) -> bool | None:
+    """``report.json``'s ``gravity.aligned`` beside a ``vio reference`` trajectory (None when absent)."""
+    report = resolve_trajectory_path(path).parent / "report.json"
+    if not report.is_file():
+        return None
+    try:
+        data = json.loads(report.read_text())
+    except (OSError, json.JSONDecodeError):
+        return None
+    grav = data.get("gravity") if isinstance(data, dict) else None
+    aligned = grav.get("aligned") if isinstance(grav, dict) else None
+    return aligned if isinstance(aligned, bool) else None
+
+
+def _resolve_alignment(requested: str, metric: bool | None, notes: list[str], gravity: bool | None = None) -> str:
     if requested not in ALIGN_CHOICES:
         raise InputError(f"unknown alignment '{requested}' (choose from {', '.join(ALIGN_CHOICES)})")
     if metric is False:
@@ -167,6 +181,10 @@ def _resolve_alignment(requested: str, metric: bool | None, notes: list[str]) ->
         if requested == "none":
             notes.append("reference has no metric scale but no alignment was asked for: errors are not metric")
             log.warning(notes[-1])
+    if requested == "auto" and gravity is False:
+        notes.append("reference is not gravity-aligned (report.json gravity.aligned=false): used se3 alignment")
+        log.info(notes[-1])
+        return "se3"
     return "posyaw" if requested == "auto" else requested
 
 
@@ -193,11 +211,13 @@ def evaluate(estimate: Trajectory | str | Path, reference: Trajectory | str | Pa
         est, est_src = estimate, estimate.name or "estimate"
     else:
         est, est_src = load_estimate(estimate, duplicates), str(estimate)
+    gravity = None
     if isinstance(reference, Trajectory):
         ref, ref_src, metric = reference, reference.name or "reference", None
     else:
         ref, metric = load_reference(reference, duplicates)
         ref_src = str(reference)
+        gravity = reference_gravity_aligned(reference)
     if metric_reference is not None:
         metric = metric_reference
     if len(est) == 0 or len(ref) == 0:
@@ -205,7 +225,7 @@ def evaluate(estimate: Trajectory | str | Path, reference: Trajectory | str | Pa
     dup = int(np.count_nonzero(np.diff(est.t_ns) == 0))
     if dup:
         notes.append(f"estimate has {dup} repeated timestamps; kept (as evo does)")
-    method = _resolve_alignment(align, metric, notes)
+    method = _resolve_alignment(align, metric, notes, gravity)
     assoc = associate(est, ref, max_dt_s, association)
     al = fit_alignment(assoc.est.positions_xyz, assoc.ref.positions_xyz, method, align_frames)
     est_al = al.apply(assoc.est)

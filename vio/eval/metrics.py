@@ -172,14 +172,12 @@ class _Prepared:
     Rr: NDArray[np.float64]
     pe: NDArray[np.float64]
     pr: NDArray[np.float64]
-    ye: NDArray[np.float64]
-    yr: NDArray[np.float64]
 
     @classmethod
     def of(cls, est: Trajectory, ref: Trajectory) -> _Prepared:
         qe, qr = _unit_quats(est), _unit_quats(ref)
         Re, Rr = quat_to_rot(qe), quat_to_rot(qr)
-        return cls(qe, qr, Re, Rr, est.positions_xyz, ref.positions_xyz, yaw_of(Re), yaw_of(Rr))
+        return cls(qe, qr, Re, Rr, est.positions_xyz, ref.positions_xyz)
 
 
 def relative_errors(est: Trajectory, ref: Trajectory, i: NDArray[np.int64], j: NDArray[np.int64],
@@ -195,7 +193,11 @@ def relative_errors(est: Trajectory, ref: Trajectory, i: NDArray[np.int64], j: N
     q_P = quat_multiply(quat_conjugate(g.qe[i]), g.qe[j])
     q_Q = quat_multiply(quat_conjugate(g.qr[i]), g.qr[j])
     rot = np.degrees(quat_angle(quat_multiply(quat_conjugate(q_Q), q_P)))
-    yaw = np.degrees(wrap_angle((g.ye[j] - g.ye[i]) - (g.yr[j] - g.yr[i])))
+    # Heading drift: the twist about G's z axis of the world-frame drift D = (R_Pj R_Piᵀ)(R_Qj R_Qiᵀ)ᵀ.
+    # Unlike differences of Euler yaws it stays well defined when the body x axis is near vertical.
+    qD = quat_multiply(quat_multiply(g.qe[j], quat_conjugate(g.qe[i])),
+                       quat_conjugate(quat_multiply(g.qr[j], quat_conjugate(g.qr[i]))))
+    yaw = np.degrees(wrap_angle(2.0 * np.arctan2(qD[:, 2], qD[:, 3])))
     return trans, rot, yaw
 
 
