@@ -48,11 +48,6 @@ def quat_angle(q: NDArray[np.float64]) -> NDArray[np.float64]:
     return 2.0 * np.arctan2(np.linalg.norm(q[..., :3], axis=-1), np.abs(q[..., 3]))
 
 
-def yaw_of(R: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Heading about the z axis of G (ZYX Euler yaw) of ``R_GI``."""
-    return np.arctan2(R[..., 1, 0], R[..., 0, 0])
-
-
 def wrap_angle(a: NDArray[np.float64]) -> NDArray[np.float64]:
     return (a + np.pi) % (2.0 * np.pi) - np.pi
 
