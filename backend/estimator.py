@@ -33,7 +33,7 @@ from vio.calib import Calibration
 from vio.errors import ConfigError, EstimationError
 from vio.geometry import rot_to_quat
 from vio.imu import G_VEC
-from vio.types import Estimate, FrameTracks, ImuSample
+from vio.types import Estimate, FrameTracks, ImuData, ImuSample
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -70,6 +70,10 @@ class EstimatorConfig:
     zupt_disparity_frames: int = 5        # baseline of the disparity test (frame noise does not accumulate)
     zupt_imu_threshold: float = 10.0      # imu_still_statistic (≈1 when still)
     zupt_sigma_v: float = 0.01            # m/s
+    # dynamic initialisation (sequences that start in motion; backend/dynamic_init.py)
+    dynamic_init: bool = True             # try a visual-inertial alignment when the IMU is not still
+    dynamic_init_window_s: float = 1.5    # frames of the last window used by the alignment
+    dynamic_init_every: int = 5           # frames between attempts (an attempt costs ~0.1-0.3 s)
 
     @classmethod
     def from_dict(cls, d: dict | None) -> EstimatorConfig:
@@ -147,6 +151,9 @@ class Estimator:
         self.zupt_active = False
         self._history: deque[dict[int, tuple[NDArray[np.int64], Array]]] = deque(
             maxlen=max(self.config.zupt_disparity_frames, 1) + 1)
+        #: Frames kept before initialisation, for the dynamic initialiser.
+        self._init_frames: deque[FrameTracks] = deque()
+        self.init_info: dict = {}
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -276,7 +283,13 @@ class Estimator:
         if self.sm is None:
             if not self._try_init(t_ns):
                 self._status = {int(i): "tracked" for ct in tracks.cameras.values() for i in ct.ids}
+                if self._try_dynamic_init(tracks):
+                    self._last = self._estimate()
+                    self.timing = {"propagation": 0.0, "update": time.perf_counter() - t0,
+                                   "total": time.perf_counter() - t0, "features_used": 0}
+                    return self._last
                 return None
+            self._init_frames.clear()
         sm = self.sm
         if sm.clones and t_ns <= next(reversed(sm.clones)):
             log.warning("frame at t=%.3f s is not after the previous one; ignored", t_ns * 1e-9)
@@ -326,6 +339,43 @@ class Estimator:
         self._status = status
         self._last = self._estimate()
         return self._last
+
+    def _try_dynamic_init(self, tracks: FrameTracks) -> bool:
+        """Visual-inertial alignment over the last frames (the device is moving, so the static
+        initialiser cannot start). On success the state holds the IMU state and one clone per
+        keyframe of the window, whose tracks enter the feature database."""
+        c = self.config
+        if not c.dynamic_init:
+            return False
+        from backend.dynamic_init import DynamicInitConfig, build_state, dynamic_initialize
+
+        frames = self._init_frames
+        frames.append(tracks)
+        keep_ns = int((c.dynamic_init_window_s + 0.5) * 1e9)
+        while frames and tracks.t_ns - frames[0].t_ns > keep_ns:
+            frames.popleft()
+        dcfg = DynamicInitConfig(window_s=c.dynamic_init_window_s)
+        if (tracks.t_ns - frames[0].t_ns < dcfg.min_window_s * 1e9 or self.imu_buf.n == 0
+                or self.frames % max(c.dynamic_init_every, 1)):
+            return False
+        buf = self.imu_buf
+        imu = ImuData(buf.t[:buf.n].copy(), buf.w[:buf.n].copy(), buf.a[:buf.n].copy())
+        info: dict = {}
+        res = dynamic_initialize(imu, list(frames), self.calib, dcfg, info)
+        self.init_info = info
+        if res is None:
+            log.debug("dynamic initialisation at t=%.3f s not possible: %s", tracks.t_ns * 1e-9, info.get("reason"))
+            return False
+        self.sm = build_state(res, max_clones=c.window_size)
+        by_time = {int(f.t_ns): f for f in frames}
+        for f in res.frames:
+            if f.t_ns in self.sm.clones and int(f.t_cam_ns) in by_time:
+                self.db.add_frame(f.t_ns, by_time[int(f.t_cam_ns)])
+                self._history.append(dict(self.db.frames[f.t_ns]))
+        frames.clear()
+        log.info("dynamic initialisation at t=%.3f s (speed %.2f m/s, %d clones)", res.t_ns * 1e-9,
+                 float(np.linalg.norm(res.v_IinG)), len(self.sm.clones))
+        return True
 
     # ------------------------------------------------------------------------------------------
     def _estimate(self) -> Estimate:
