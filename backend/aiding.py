@@ -52,7 +52,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from functools import lru_cache
 from pathlib import Path
 
@@ -66,6 +66,7 @@ from vio.calib import Calibration
 from vio.errors import ConfigError, EstimationError, InputError
 from vio.geometry import hat, so3_exp, so3_left_jacobian_inv, so3_log, so3_right_jacobian, so3_right_jacobian_inv
 from vio.io.aiding import PositionFix, RangeMeasurement
+from vio.options import options_from_dict
 from vio.types import Estimate, FrameTracks
 
 log = logging.getLogger(__name__)
@@ -224,38 +225,9 @@ class AidingConfig:
     constraint_every: int = 1            # apply the constraints every n-th frame
 
     @classmethod
-    def from_dict(cls, d: dict | None) -> AidingConfig:
-        d = dict(d or {})
-        names = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(d) - set(names))
-        if unknown:
-            raise ConfigError(f"unknown aiding option(s): {', '.join(unknown)}; known: {', '.join(names)}")
-        out: dict = {}
-        for k, v in d.items():
-            default = getattr(cls, k)
-            try:
-                if isinstance(default, bool):
-                    if not isinstance(v, bool):
-                        raise TypeError
-                    out[k] = v
-                elif isinstance(default, tuple):
-                    t = tuple(float(x) for x in v)
-                    if len(t) != len(default):
-                        raise ValueError
-                    out[k] = t
-                elif isinstance(default, int):
-                    if isinstance(v, bool) or int(v) != v:
-                        raise TypeError
-                    out[k] = int(v)
-                elif isinstance(default, float):
-                    out[k] = float(v)
-                elif k == "planar_height":
-                    out[k] = None if v is None else float(v)
-                else:
-                    out[k] = None if v is None else str(v)
-            except (TypeError, ValueError) as e:
-                raise ConfigError(f"aiding option '{k}': cannot use {v!r}") from e
-        cfg = cls(**out)
+    def from_dict(cls, data: dict | None, source: str = "aiding") -> AidingConfig:
+        """Build from a mapping (a YAML section): unknown keys and wrong types raise ConfigError."""
+        cfg = options_from_dict(cls, data, source)
         cfg.validate()
         return cfg
 

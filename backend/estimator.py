@@ -18,7 +18,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +33,7 @@ from vio.calib import Calibration
 from vio.errors import ConfigError, EstimationError
 from vio.geometry import rot_to_quat
 from vio.imu import G_VEC
+from vio.options import options_from_dict
 from vio.types import Estimate, FrameTracks, ImuData, ImuSample
 
 log = logging.getLogger(__name__)
@@ -76,29 +77,9 @@ class EstimatorConfig:
     dynamic_init_every: int = 5           # frames between attempts (an attempt costs ~0.1-0.3 s)
 
     @classmethod
-    def from_dict(cls, d: dict | None) -> EstimatorConfig:
-        d = dict(d or {})
-        names = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(d) - set(names))
-        if unknown:
-            raise ConfigError(f"unknown back-end option(s): {', '.join(unknown)}; known: {', '.join(names)}")
-        out = {}
-        for k, v in d.items():
-            default = getattr(cls, k)
-            try:
-                if isinstance(default, bool):
-                    if not isinstance(v, bool):
-                        raise TypeError
-                    out[k] = v
-                elif isinstance(default, int):
-                    if isinstance(v, bool) or int(v) != v:
-                        raise TypeError
-                    out[k] = int(v)
-                else:
-                    out[k] = float(v)
-            except (TypeError, ValueError) as e:
-                raise ConfigError(f"back-end option '{k}': expected {type(default).__name__}, got {v!r}") from e
-        cfg = cls(**out)
+    def from_dict(cls, data: dict | None, source: str = "backend") -> EstimatorConfig:
+        """Build from a mapping (a YAML section): unknown keys and wrong types raise ConfigError."""
+        cfg = options_from_dict(cls, data, source)
         cfg.validate()
         return cfg
 

@@ -6,6 +6,7 @@ from dataclasses import dataclass, fields
 from typing import Any, Literal
 
 from vio.errors import ConfigError
+from vio.options import options_from_dict
 
 
 @dataclass(frozen=True)
@@ -154,31 +155,9 @@ class TrackerConfig:
                 raise ConfigError(f"frontend: {msg}")
 
     @classmethod
-    def from_dict(cls, data: dict[str, Any] | None, source: str = "frontend") -> TrackerConfig:
-        """Build from a mapping (YAML section); unknown keys and wrong types raise :class:`ConfigError`."""
-        data = dict(data or {})
-        names = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(data) - set(names))
-        if unknown:
-            raise ConfigError(f"{source}: unknown key(s) {', '.join(unknown)}; known keys: {', '.join(sorted(names))}")
-        defaults = cls()
-        for k, v in data.items():
-            d = getattr(defaults, k)
-            if isinstance(d, bool):
-                ok = isinstance(v, bool)
-            elif isinstance(d, int):
-                ok = isinstance(v, int) and not isinstance(v, bool)
-            elif isinstance(d, float):
-                ok = isinstance(v, (int, float)) and not isinstance(v, bool)
-            else:
-                ok = v is None or isinstance(v, str)
-            if not ok:
-                raise ConfigError(f"{source}.{k}: expected {type(d).__name__ if d is not None else 'a string'}, "
-                                  f"got {v!r}")
-        try:
-            return cls(**data)
-        except TypeError as e:  # pragma: no cover - guarded above
-            raise ConfigError(f"{source}: {e}") from None
+    def from_dict(cls, data: dict | None, source: str = "frontend") -> TrackerConfig:
+        """Build from a mapping (a YAML section): unknown keys and wrong types raise ConfigError."""
+        return options_from_dict(cls, data, source)
 
     def to_dict(self) -> dict[str, Any]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
