@@ -358,7 +358,8 @@ def input_fingerprint(path: Path) -> dict[str, Any]:
     return {"sha256": h.hexdigest(), "files": len(files), "path": str(path)}
 
 
-def _select_calib(seq, mode: str) -> Calibration:
+def select_calibration(seq, mode: str) -> Calibration:
+    """The cameras to use: ``mode`` is a PipelineOptions.cameras value (auto, mono, stereo)."""
     calib: Calibration = seq.calib
     if mode == "mono" or (mode == "auto" and not calib.is_stereo):
         return calib.mono(calib.cam_ids[0])
@@ -394,7 +395,7 @@ def _run(sequence: Any, config: VioConfig | str | Path | None, out_dir: str | Pa
     if seq is None:
         cams = [0] if opts.cameras == "mono" else None
         seq = open_sequence(sequence, cameras=cams)
-    calib = _select_calib(seq, opts.cameras)
+    calib = select_calibration(seq, opts.cameras)
     tracks_source = None
     if tracks_file is not None:
         from vio.io.tracks import read_tracks

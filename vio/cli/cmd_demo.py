@@ -74,8 +74,8 @@ def demo(out, trajectory: str, duration: float, seed: int, stereo: bool = True, 
     from vio.eval.plots import write_plots
     from vio.eval.report import markdown
     from vio.io.sequence import open_sequence
-    from vio.pipeline import _select_calib
     from vio.pipeline import run as run_pipeline
+    from vio.pipeline import select_calibration
     from vio.sim import SimConfig, simulate
 
     out = Path(out)
@@ -95,7 +95,7 @@ def demo(out, trajectory: str, duration: float, seed: int, stereo: bool = True, 
     if rerun:
         from vio.viz.rerun_log import RunLogger
 
-        logger = RunLogger(_select_calib(seq, cfg.pipeline.cameras), save=out / "demo.rrd",
+        logger = RunLogger(select_calibration(seq, cfg.pipeline.cameras), save=out / "demo.rrd",
                            image_every=cfg.pipeline.rerun_image_every)
         if seq.groundtruth is not None:
             logger.log_reference(seq.groundtruth)

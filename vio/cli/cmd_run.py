@@ -43,8 +43,8 @@ def run(args: argparse.Namespace) -> int:
 
     from vio.config import load_config
     from vio.io.sequence import open_sequence
-    from vio.pipeline import _select_calib
     from vio.pipeline import run as run_pipeline
+    from vio.pipeline import select_calibration
 
     cfg = load_config(args.config)
     over = {}
@@ -61,7 +61,7 @@ def run(args: argparse.Namespace) -> int:
     if over:
         cfg = cfg.replace(pipeline=over)
     seq = open_sequence(args.sequence, cameras=[0] if cfg.pipeline.cameras == "mono" else None)
-    logger = make_rerun_logger(args, _select_calib(seq, cfg.pipeline.cameras), cfg.pipeline.rerun_image_every)
+    logger = make_rerun_logger(args, select_calibration(seq, cfg.pipeline.cameras), cfg.pipeline.rerun_image_every)
     if logger is not None and seq.groundtruth is not None:
         logger.log_reference(seq.groundtruth)
     try:
