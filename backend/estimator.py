@@ -75,6 +75,11 @@ class EstimatorConfig:
     dynamic_init: bool = True             # try a visual-inertial alignment when the IMU is not still
     dynamic_init_window_s: float = 1.5    # frames of the last window used by the alignment
     dynamic_init_every: int = 5           # frames between attempts (an attempt costs ~0.1-0.3 s)
+    # SLAM features (backend/slam.py; opt-in, 0 = MSCKF only)
+    max_slam_features: int = 0            # landmarks kept in the state (e.g. 25); 0 = off
+    slam_min_track_length: int = 0        # distinct clones a track needs to become a landmark; 0 = window_size + 1
+    slam_pixel_noise: float = 1.0         # measurement std of landmark observations [px]
+    slam_max_fails: int = 3               # consecutive χ² failures before a landmark is marginalised
 
     @classmethod
     def from_dict(cls, data: dict | None, source: str = "backend") -> EstimatorConfig:
@@ -100,6 +105,10 @@ class EstimatorConfig:
             raise ConfigError("min_track_length must be at least 2")
         if self.pixel_noise <= 0 or self.chi2_multiplier <= 0 or self.imu_noise_inflation <= 0:
             raise ConfigError("pixel_noise, chi2_multiplier and imu_noise_inflation must be positive")
+        if self.max_slam_features < 0 or self.slam_min_track_length < 0 or self.slam_pixel_noise <= 0 \
+                or self.slam_max_fails < 1:
+            raise ConfigError("max_slam_features, slam_min_track_length must be >= 0, slam_pixel_noise > 0, "
+                              "slam_max_fails >= 1")
 
 
 _STATUS = {USED: "msckf", REJ_TRI: "rejected_triangulation", REJ_CHI2: "rejected_chi2"}
@@ -135,6 +144,17 @@ class Estimator:
         #: Frames kept before initialisation, for the dynamic initialiser.
         self._init_frames: deque[FrameTracks] = deque()
         self.init_info: dict = {}
+        # --- SLAM features hook (issue 8.1): None unless max_slam_features > 0 ---------------------
+        self.slam = None
+        if c.max_slam_features > 0:
+            from backend.slam import SlamManager, SlamParams
+
+            self.slam = SlamManager(SlamParams(
+                max_features=c.max_slam_features, min_track=c.slam_min_track_length or c.window_size + 1,
+                sigma_norm=c.slam_pixel_noise / self.focal, chi2_multiplier=c.chi2_multiplier,
+                max_fails=c.slam_max_fails, min_depth=c.min_depth, max_depth=c.max_depth,
+                min_parallax_rad=self.params.min_parallax_rad, max_reproj=self.params.max_reproj,
+                use_fej=c.use_fej), self.ext, self.cam_ids)
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -284,8 +304,13 @@ class Estimator:
         self.zupt_active = self._zupt(t_prev, t_ns)
         m = self.config.window_size
         full = len(sm.clones) > m
-        lost, old_ids = self._select_features(t_ns, full)
         status: dict[int, str] = {int(i): "tracked" for i in self.db.frame_ids(t_ns)}
+        if self.slam is not None:  # --- SLAM hook 1: update/marginalise landmarks, drop their ids ---
+            self.slam.update(sm, t_ns, self.db, status)
+        lost, old_ids = self._select_features(t_ns, full)
+        if self.slam is not None and old_ids.size:  # --- SLAM hook 2: long tracks become landmarks ---
+            new = self.slam.initialize(sm, list(sm.clones.values()), self.db, old_ids, status, t_ns=t_ns)
+            old_ids = np.setdiff1d(old_ids, new, assume_unique=True)
         cand = np.union1d(lost, old_ids)
         clone_list = list(sm.clones.values())
         stats: dict = {}

@@ -1,0 +1,175 @@
+"""SLAM features (issue 8.1): landmark Jacobians, initialisation covariance, the hybrid estimator on a
+simulated sequence (landmarks live and die, P SPD, ATE no worse than MSCKF only, NEES sane)."""
+
+import numpy as np
+import pytest
+
+from backend.estimator import Estimator, EstimatorConfig
+from backend.slam import landmark_jacobians
+from backend.synthetic import ate, gauge_align, nees
+from vio.errors import ConfigError
+from vio.geometry import numerical_jacobian, quat_to_rot, so3_exp
+from vio.motion.interpolation import interpolate
+from vio.sim import SimConfig, make_sequence_in_memory
+
+
+def _rig(rng):
+    R_GI = so3_exp(rng.normal(size=3))
+    p_IinG = rng.normal(size=3)
+    R_CI = so3_exp(0.1 * rng.normal(size=3))
+    p_IinC = 0.05 * rng.normal(size=3)
+    # a point ~4 m in front of the camera
+    R_GC = R_GI @ R_CI.T
+    p_CinG = p_IinG - R_GC @ p_IinC
+    p_f = p_CinG + R_GC @ np.array([0.3, -0.2, 4.0])
+    return R_GI, p_IinG, R_CI, p_IinC, p_f
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_landmark_jacobians_numerical(seed):
+    rng = np.random.default_rng(seed)
+    R_GI, p_IinG, R_CI, p_IinC, p_f = _rig(rng)
+    z, Hx, Hf = landmark_jacobians(R_GI, p_IinG, R_CI[None], p_IinC[None], p_f)
+    z, Hx, Hf = z[0], Hx[0], Hf[0]
+
+    def h_pose(x):
+        return landmark_jacobians(R_GI @ so3_exp(x[:3]), p_IinG + x[3:], R_CI[None], p_IinC[None], p_f)[0][0]
+
+    def h_f(x):
+        return landmark_jacobians(R_GI, p_IinG, R_CI[None], p_IinC[None], p_f + x)[0][0]
+
+    np.testing.assert_allclose(Hx, numerical_jacobian(h_pose, np.zeros(6)), atol=1e-7)
+    np.testing.assert_allclose(Hf, numerical_jacobian(h_f, np.zeros(3)), atol=1e-7)
+    # FEJ: Jacobians at the first estimates, measurement at the current estimate
+    R0, p0, f0 = R_GI @ so3_exp([0.01, 0, 0]), p_IinG + 0.01, p_f + 0.02
+    z2, Hx2, Hf2 = landmark_jacobians(R_GI, p_IinG, R_CI[None], p_IinC[None], p_f, R0, p0, f0)
+    _, Hx0, Hf0 = landmark_jacobians(R0, p0, R_CI[None], p_IinC[None], f0)
+    np.testing.assert_allclose(z2[0], z)
+    np.testing.assert_allclose(Hx2, Hx0)
+    np.testing.assert_allclose(Hf2, Hf0)
+    # global translation is unobservable: H_p = -H_f
+    np.testing.assert_allclose(Hx[:, 3:], -Hf, atol=1e-12)
+
+
+def test_config_validation():
+    with pytest.raises(ConfigError):
+        EstimatorConfig(max_slam_features=-1).validate()
+    with pytest.raises(ConfigError):
+        EstimatorConfig(max_slam_features=5, slam_pixel_noise=0.0).validate()
+
+
+@pytest.fixture(scope="module")
+def sim():
+    return make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=15, seed=1, features_only=True,
+                                             static_s=2.0))
+
+
+def _run(sim, config):
+    est = Estimator(sim.calibration, config)
+    j, out, n_lm, spd = 0, [], [], []
+    statuses: set[str] = set()
+    for k, fr in enumerate(sim.tracks):
+        while j < len(sim.imu) and sim.imu.t_ns[j] <= fr.t_ns:
+            est.feed_imu(sim.imu[j])
+            j += 1
+        e = est.feed_tracks(fr)
+        if e is None:
+            continue
+        out.append(e)
+        statuses |= set(est.last_feature_status().values())
+        if est.slam is not None:
+            n_lm.append(len(est.slam.landmarks))
+            assert len(est.slam.landmarks) <= config.max_slam_features
+        if k % 25 == 0:
+            spd.append(est.sm.is_spd(exclude=[next(reversed(est.sm.clones.values()))]))
+    t = np.array([e.t_ns for e in out])
+    p = np.array([e.p_IinG for e in out])
+    R = np.stack([quat_to_rot(e.quat_xyzw) for e in out])
+    cov = np.stack([e.cov_pose for e in out])
+    gt = interpolate(sim.groundtruth, t)
+    pt, Rt = gt.positions_xyz, quat_to_rot(gt.quat_xyzw)
+    a, _ = ate(p, pt)
+    Rg, pg = gauge_align(Rt, pt, R[0], p[0], Rt[0], pt[0])
+    n_p, n_t = nees(R, p, Rg, pg, cov)
+    return {"est": est, "ate": a, "nees_p": float(n_p.mean()), "nees_t": float(n_t.mean()), "n_lm": n_lm,
+            "spd": spd, "statuses": statuses}
+
+
+def test_hybrid_estimator(sim):
+    base = _run(sim, EstimatorConfig())
+    hyb = _run(sim, EstimatorConfig(max_slam_features=25))
+    est = hyb["est"]
+    assert all(hyb["spd"]) and len(hyb["spd"]) > 5
+    assert est.sm.is_spd(exclude=[next(reversed(est.sm.clones.values()))])
+    # landmarks exist, come and go
+    assert max(hyb["n_lm"]) >= 10
+    assert est.slam.total_initialized > 50
+    assert est.slam.total_marginalized > 20
+    assert est.slam.total_initialized - est.slam.total_marginalized == len(est.slam.landmarks)
+    # every landmark block is in the state, with the right size, and has no MSCKF observations left
+    for fid, lm in est.slam.landmarks.items():
+        assert lm.block in est.sm.blocks and lm.block.size == 3
+        assert fid not in est.db.all_ids()
+    assert "slam" in hyb["statuses"]
+    assert "slam" not in base["statuses"]
+    # accuracy and consistency
+    assert hyb["ate"] < 0.03
+    assert hyb["ate"] <= 1.05 * base["ate"]
+    assert 0.3 < hyb["nees_p"] < 6.0 and 0.3 < hyb["nees_t"] < 6.0
+    # landmarks close to the truth? the simulated world points are not exposed: check reprojection instead
+    sm = est.sm
+    clone = next(reversed(sm.clones.values()))
+    for lm in list(est.slam.landmarks.values())[:5]:
+        d = np.linalg.norm(lm.block.value - clone.p)
+        assert 0.2 < d < 60.0
+        assert np.all(np.linalg.eigvalsh(sm.cov([lm.block])) > 0)
+
+
+def test_initialization_equals_batch_posterior():
+    """The QR split (null-space rows update the clones, three rows initialise the landmark) gives exactly
+    the joint Gaussian posterior of a flat landmark prior and the linearised observations."""
+    from backend.features import FeatureDatabase
+    from backend.msckf import Extrinsics
+    from backend.slam import SlamManager, SlamParams
+    from backend.state import ImuState, StateManager
+
+    rng = np.random.default_rng(5)
+    ext = Extrinsics(so3_exp(0.05 * rng.normal(size=3))[None], 0.03 * rng.normal(size=(1, 3)))
+    sm = StateManager(ImuState(0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)),
+                      np.eye(15) * 1e-4)
+    K = 6
+    db = FeatureDatabase()
+    p_f = np.array([0.4, -0.3, 4.0])
+    for k in range(K):
+        sm.imu.R = so3_exp(0.05 * rng.normal(size=3))
+        sm.imu.p = np.array([0.1 * k, 0.05 * k, 0.0])
+        sm.imu.set_fej()
+        c = sm.clone_imu(k)
+        P_C = ext.R_CI[0] @ c.R.T @ (p_f - c.p) + ext.p_IinC[0]
+        db.frames[k] = {0: (np.array([7]), (P_C[:2] / P_C[2])[None])}
+    A = rng.normal(size=(sm.dim, sm.dim)) * 3e-3
+    sm.P = sm.P + A @ A.T  # a generic SPD prior
+    P0 = sm.P.copy()
+    clones = list(sm.clones.values())
+    sigma = 1.5e-3
+    slam = SlamManager(SlamParams(max_features=5, min_track=K, sigma_norm=sigma, max_reproj=0.1), ext, [0])
+    status: dict[int, str] = {}
+    new = slam.initialize(sm, clones, db, np.array([7]), status)
+    assert list(new) == [7] and status[7] == "slam"
+    lm = slam.landmarks[7]
+    np.testing.assert_allclose(lm.block.value, p_f, atol=1e-6)
+    # batch: information of the prior (landmark flat) plus all observations
+    Hs = []
+    for c in clones:
+        _, Hx, Hf = landmark_jacobians(c.R, c.p, ext.R_CI, ext.p_IinC, p_f)
+        H = np.zeros((2, sm.dim))
+        H[:, c.slice] = Hx[0]
+        H[:, lm.block.slice] = Hf[0]
+        Hs.append(H)
+    H = np.concatenate(Hs)
+    n0 = P0.shape[0]
+    info = H.T @ H / sigma ** 2
+    info[:n0, :n0] += np.linalg.inv(P0)
+    P_batch = np.linalg.inv(info)
+    np.testing.assert_allclose(sm.P, P_batch, rtol=1e-5, atol=1e-12)
+    assert slam.ids.tolist() == [7] and 7 not in db.all_ids()
