@@ -72,7 +72,8 @@ from vio.types import Estimate, FrameTracks
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
 
-__all__ = ["AidedEstimator", "AidingConfig", "PathPolyline", "PositionFix", "RangeMeasurement", "antenna_model",
+__all__ = ["AidedEstimator", "AidingConfig", "FrameAligner", "FrameFit", "PathPolyline", "PositionFix",
+           "RangeMeasurement", "antenna_model",
            "body_velocity_model", "chi2_gate", "interpolate_pose", "range_model", "trilaterate"]
 
 
@@ -223,6 +224,16 @@ class AidingConfig:
     path_window_m: float = 5.0           # search the match within this arc length of the previous one
     constraint_gating: bool = False      # χ² gate also on the pseudo-measurements
     constraint_every: int = 1            # apply the constraints every n-th frame
+    # automatic frame alignment (used by the pipeline, :class:`FrameAligner`): fit yaw + translation of the
+    # filter's gauge to G from the first fixes / ranges; until then aiding measurements are only buffered
+    auto_align: bool = True
+    align_min_path_m: float = 3.0        # filter path length spanned by the buffered measurements
+    align_min_points: int = 10           # fixes (or trilaterated UWB positions)
+    align_min_spread_m: float = 2.0      # horizontal extent of those points
+    align_max_sigma_yaw_deg: float = 5.0  # wait (more points) until the fitted yaw is this certain
+    align_sigma_scale: float = 2.0       # prior sigmas = this x the fit's standard deviations
+    align_range_window_s: float = 0.5    # ranges within this window form one trilaterated position
+    align_max_buffer_s: float = 120.0    # forget buffered measurements older than this (no alignment yet)
 
     @classmethod
     def from_dict(cls, data: dict | None, source: str = "aiding") -> AidingConfig:
@@ -252,6 +263,12 @@ class AidingConfig:
                 raise ConfigError(f"{name} must be positive")
         if self.constraint_every < 1:
             raise ConfigError("constraint_every must be at least 1")
+        for name in ("align_min_spread_m", "align_max_sigma_yaw_deg", "align_sigma_scale", "align_range_window_s",
+                     "align_max_buffer_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name} must be positive")
+        if self.align_min_points < 3 or self.align_min_path_m < 0:
+            raise ConfigError("align_min_points must be at least 3 and align_min_path_m not negative")
 
     def R_IV(self) -> Array:
         r, p, y = np.radians(self.vehicle_rpy_deg)
@@ -317,11 +334,38 @@ class AidedEstimator(Estimator):
 
     def _align(self) -> None:
         """Rotate (about z) and translate the whole state onto the requested initial pose, add the prior."""
-        sm = self.sm
-        imu = sm.imu
         R_t, p_t, s_yaw, s_p = self._initial_pose
+        imu = self.sm.imu
         Rz = so3_exp([0.0, 0.0, _yaw_of(R_t @ imu.R.T)])
-        t = p_t - Rz @ imu.p
+        self._transform_state(Rz, p_t - Rz @ imu.p, s_yaw, s_p, pivot=np.zeros(3))
+        log.info("aligned the filter frame to the aiding frame (yaw %.2f deg, p %s)",
+                 np.degrees(_yaw_of(Rz)), np.round(p_t, 3))
+
+    def apply_frame_alignment(self, R_z: Array, t: Array, sigma_yaw_rad: float, sigma_p: float,
+                              pivot: Array | None = None) -> None:
+        """Map the running filter from its own gauge into ``G``: ``p_G = R_z p + t``, ``R_GI = R_z R``
+        (``R_z`` a rotation about z) for the IMU state and every clone, and add the alignment's uncertainty:
+        a yaw error ``sigma_yaw_rad`` about ``pivot`` (a point in ``G``, default the origin) and a
+        translation error ``sigma_p`` per axis. The equivalent of :meth:`set_initial_pose` after
+        initialisation (used by the pipeline's automatic alignment, :class:`FrameAligner`)."""
+        if not self.initialized:
+            raise EstimationError("apply_frame_alignment() needs an initialised filter")
+        if sigma_yaw_rad < 0 or sigma_p < 0:
+            raise ConfigError("prior standard deviations must not be negative")
+        Rz = so3_exp([0.0, 0.0, _yaw_of(np.asarray(R_z, dtype=float))])
+        t = np.asarray(t, dtype=float).reshape(3)
+        self._transform_state(Rz, t, float(sigma_yaw_rad), float(sigma_p),
+                              np.zeros(3) if pivot is None else np.asarray(pivot, dtype=float).reshape(3))
+        if self._planar_z is not None and self.aiding.planar_height is None:
+            self._planar_z += float(t[2])       # the height at initialisation, moved along
+        self._path_s = None
+        self._aligned = True
+        self._last = self._estimate()
+        log.info("aligned the running filter to the aiding frame (yaw %.2f deg ± %.2f, t %s ± %.3f m)",
+                 np.degrees(_yaw_of(Rz)), np.degrees(sigma_yaw_rad), np.round(t, 3), sigma_p)
+
+    def _transform_state(self, Rz: Array, t: Array, s_yaw: float, s_p: float, pivot: Array) -> None:
+        sm = self.sm
         poses: list[Block] = [b for b in sm.blocks if isinstance(b, (ImuState, PoseClone))]
         T = np.eye(sm.dim)
         for b in poses:
@@ -332,20 +376,19 @@ class AidedEstimator(Estimator):
             if isinstance(b, ImuState):
                 b.v, b.v_fej = Rz @ b.v, Rz @ b.v_fej
                 T[o + 6:o + 9, o + 6:o + 9] = Rz
-        # global yaw error δψ and translation δt: δθ = Rᵀ e_z δψ, δp = e_z × p δψ + δt, δv = e_z × v δψ
+        # global yaw error δψ about the pivot c and translation δt: δθ = Rᵀ e_z δψ,
+        # δp = e_z × (p - c) δψ + δt, δv = e_z × v δψ
         J = np.zeros((sm.dim, 4))
         ez = np.array([0.0, 0.0, 1.0])
         for b in poses:
             o = b.offset
             J[o:o + 3, 0] = b.R.T @ ez
-            J[o + 3:o + 6, 0] = np.cross(ez, b.p)
+            J[o + 3:o + 6, 0] = np.cross(ez, b.p - pivot)
             J[o + 3:o + 6, 1:4] = np.eye(3)
             if isinstance(b, ImuState):
                 J[o + 6:o + 9, 0] = np.cross(ez, b.v)
         P = T @ sm.P @ T.T + J @ np.diag([s_yaw ** 2, s_p ** 2, s_p ** 2, s_p ** 2]) @ J.T
         sm.P = 0.5 * (P + P.T)
-        log.info("aligned the filter frame to the aiding frame (yaw %.2f deg, p %s)",
-                 np.degrees(_yaw_of(Rz)), np.round(p_t, 3))
 
     # ------------------------------------------------------------------------------------------
     def feed_position_fix(self, fix: PositionFix) -> str:
@@ -522,3 +565,277 @@ class AidedEstimator(Estimator):
 
     def stats_summary(self) -> dict[str, dict[str, int]]:
         return {k: dict(v) for k, v in self.aiding_stats.items() if v}
+
+
+# ----------------------------------------------------------------------------------------------
+# automatic frame alignment (no ground truth): the filter's gauge -> the aiding frame G
+@dataclass(frozen=True)
+class FrameFit:
+    """``p_G = R_z (p - x̄) + c`` fitted from buffered aiding measurements and the filter's own poses."""
+
+    R_z: Array               # rotation about z (3x3)
+    t: Array                 # translation: p_G = R_z p + t  (t = c - R_z x̄)
+    pivot: Array             # c, the centre of the fitted points in G (the yaw error is about it)
+    sigma_yaw_rad: float     # prior standard deviations handed to the filter (already scaled)
+    sigma_p: float
+    rms_m: float             # RMS of the fit's residuals (fix: |error| m, range: m)
+    points: int              # fixes / trilaterated positions used
+    ranges: int              # ranges used in the refinement
+    rejected: int            # measurements dropped as outliers by the fit
+    path_m: float            # filter path length spanned by the points
+    spread_m: float          # horizontal extent of the points
+    t_ns: int = 0            # when the alignment was applied (filled by the caller)
+
+    @property
+    def yaw_deg(self) -> float:
+        return float(np.degrees(_yaw_of(self.R_z)))
+
+    def to_dict(self) -> dict:
+        return {"yaw_deg": self.yaw_deg, "t": [float(v) for v in self.t], "pivot": [float(v) for v in self.pivot],
+                "sigma_yaw_deg": float(np.degrees(self.sigma_yaw_rad)), "sigma_p_m": float(self.sigma_p),
+                "rms_m": float(self.rms_m), "points": int(self.points), "ranges": int(self.ranges),
+                "rejected": int(self.rejected), "path_m": float(self.path_m), "spread_m": float(self.spread_m),
+                "t_ns": int(self.t_ns)}
+
+
+def _rz(yaw: float) -> Array:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class FrameAligner:
+    """Finds the yaw + translation that maps the filter's gauge onto the aiding frame ``G``, without ground truth.
+
+    Feed it the filter's per-frame estimates (:meth:`add_estimate`, in its own gauge) and the aiding
+    measurements that arrive before the alignment (:meth:`add`); :meth:`try_fit` returns a
+    :class:`FrameFit` once the buffered data determine the frame well enough, else ``None``:
+
+    1. points: each fix ``y = p_A`` paired with the filter's antenna position ``x = p + R l`` at the fix time
+       (positions interpolated between frames); ranges binned into windows of ``align_range_window_s`` with
+       ≥ 3 distinct anchors give a :func:`trilaterate` d position (paired with the tag position at the bin's
+       mean time);
+    2. closed-form yaw + translation (:func:`vio.eval.align.align_posyaw`), with points whose residual exceeds
+       3x the robust (median) residual — and at least 1 m — dropped, twice;
+    3. Gauss-Newton on the raw measurements (fixes weighted by their covariance, ranges by their sigma),
+       parameters ``(ψ, c)`` of ``p_G = R_z(ψ) (x - x̄) + c``; measurements outside the 99.9 % χ² gate are
+       dropped; the parameter covariance ``(JᵀWJ)⁻¹`` scaled by ``max(1, χ²/dof)`` gives the sigmas,
+       multiplied by ``align_sigma_scale`` (the filter's own drift over the buffer is not in the model).
+
+    Ready when the points span ``align_min_path_m`` of filter path, number ≥ ``align_min_points``, extend
+    ``align_min_spread_m`` horizontally, and the yaw sigma is ≤ ``align_max_sigma_yaw_deg``.
+    """
+
+    def __init__(self, config: AidingConfig | None = None, anchors: dict[int, Array] | None = None,
+                 offset_ns: int = 0) -> None:
+        self.cfg = config or AidingConfig()
+        self.anchors = {int(k): np.asarray(v, dtype=float).reshape(3) for k, v in (anchors or {}).items()}
+        self.offset_ns = int(offset_ns)        # IMU clock = camera clock + offset (estimates are camera time)
+        self._gl = np.asarray(self.cfg.gnss_lever_arm, dtype=float)
+        self._ul = np.asarray(self.cfg.uwb_lever_arm, dtype=float)
+        self._t: list[int] = []
+        self._p: list[Array] = []
+        self._R: list[Array] = []
+        self.fixes: list[PositionFix] = []
+        self.ranges: list[RangeMeasurement] = []
+        self.last_reason = "no data"
+
+    def add_estimate(self, est: Estimate) -> None:
+        t = int(est.t_ns) + self.offset_ns
+        if self._t and t <= self._t[-1]:
+            return
+        from vio.geometry import quat_to_rot
+
+        self._t.append(t)
+        self._p.append(np.asarray(est.p_IinG, dtype=float).copy())
+        self._R.append(quat_to_rot(np.asarray(est.quat_xyzw, dtype=float)))
+
+    def add(self, m: PositionFix | RangeMeasurement) -> None:
+        (self.fixes if isinstance(m, PositionFix) else self.ranges).append(m)
+
+    @property
+    def buffered(self) -> int:
+        return len(self.fixes) + len(self.ranges)
+
+    # -- the filter's trajectory at a time -------------------------------------------------------------
+    def _tag(self, t_ns: int, lever: Array) -> Array | None:
+        ts = self._t
+        if len(ts) < 2 or t_ns < ts[0] or t_ns > ts[-1]:
+            return None
+        k = int(np.searchsorted(np.asarray(ts), t_ns))
+        k = min(max(k, 1), len(ts) - 1)
+        s = (t_ns - ts[k - 1]) / float(ts[k] - ts[k - 1])
+        p = (1.0 - s) * self._p[k - 1] + s * self._p[k]
+        R = self._R[k - 1] if s < 0.5 else self._R[k]
+        return p + R @ lever
+
+    def _prune(self) -> None:
+        if not self._t:
+            return
+        t_min = self._t[-1] - int(self.cfg.align_max_buffer_s * 1e9)
+        self.fixes = [f for f in self.fixes if f.t_ns >= t_min]
+        self.ranges = [r for r in self.ranges if r.t_ns >= t_min]
+        while len(self._t) > 2 and self._t[1] < t_min - int(1e9):
+            del self._t[0], self._p[0], self._R[0]
+
+    # -- the fit ------------------------------------------------------------------------------------
+    def _points(self) -> tuple[list[Array], list[Array], list[int]]:
+        xs, ys, ts = [], [], []
+        for f in self.fixes:
+            x = self._tag(f.t_ns, self._gl)
+            if x is not None:
+                xs.append(x)
+                ys.append(np.asarray(f.p_G, dtype=float))
+                ts.append(int(f.t_ns))
+        if self.ranges and len(self.anchors) >= 3:
+            w = int(self.cfg.align_range_window_s * 1e9)
+            rs = sorted(self.ranges, key=lambda r: r.t_ns)
+            t0 = rs[0].t_ns
+            bins: dict[int, list[RangeMeasurement]] = {}
+            for r in rs:
+                bins.setdefault((r.t_ns - t0) // w, []).append(r)
+            x0 = None
+            for group in bins.values():
+                per: dict[int, list[float]] = {}
+                for r in group:
+                    per.setdefault(int(r.anchor_id), []).append(float(r.range_m))
+                if len(per) < 3:
+                    continue
+                tm = int(np.mean([r.t_ns for r in group]))
+                x = self._tag(tm, self._ul)
+                if x is None:
+                    continue
+                ids = sorted(per)
+                try:
+                    y = trilaterate(np.stack([self.anchors[i] for i in ids]), [np.median(per[i]) for i in ids], x0)
+                except (EstimationError, np.linalg.LinAlgError):
+                    continue
+                if not np.all(np.isfinite(y)):
+                    continue
+                x0 = y
+                xs.append(x)
+                ys.append(y)
+                ts.append(tm)
+        return xs, ys, ts
+
+    def try_fit(self) -> FrameFit | None:
+        """A fit when the buffered data suffice (see the class docstring), else ``None`` (``last_reason``)."""
+        from vio.eval.align import AlignmentError, align_posyaw
+
+        cfg = self.cfg
+        self._prune()
+        xs, ys, ts = self._points()
+        if len(xs) < cfg.align_min_points:
+            self.last_reason = f"{len(xs)} of {cfg.align_min_points} points"
+            return None
+        X, Y = np.array(xs), np.array(ys)
+        keep = np.ones(len(X), dtype=bool)
+        try:
+            for _ in range(3):
+                R, t, _s = align_posyaw(X[keep], Y[keep])
+                res = np.linalg.norm(Y - (X @ R.T + t), axis=1)
+                thr = max(3.0 * float(np.median(res[keep])), 1.0)
+                new = res <= thr
+                if new.sum() < cfg.align_min_points or np.array_equal(new, keep):
+                    break
+                keep = new
+        except AlignmentError as e:
+            self.last_reason = str(e)
+            return None
+        if keep.sum() < cfg.align_min_points:
+            self.last_reason = "too many outliers among the points"
+            return None
+        Xk, tk = X[keep], np.asarray(ts)[keep]
+        spread = float(np.linalg.norm(np.ptp(Xk[:, :2], axis=0)))
+        ti = np.asarray(self._t)
+        sel = (ti >= tk.min()) & (ti <= tk.max())
+        P = np.asarray(self._p)[sel]
+        path = float(np.sum(np.linalg.norm(np.diff(P, axis=0), axis=1))) if P.shape[0] > 1 else 0.0
+        if path < cfg.align_min_path_m or spread < cfg.align_min_spread_m:
+            self.last_reason = f"path {path:.1f} m, spread {spread:.1f} m"
+            return None
+        xbar = Xk.mean(axis=0)
+        yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+        c = R @ xbar + t
+        out = self._refine(yaw, c, xbar)
+        if out is None:
+            self.last_reason = "refinement failed"
+            return None
+        yaw, c, C, rms, n_fix, n_rng, n_rej = out
+        sy = cfg.align_sigma_scale * float(np.sqrt(C[0, 0]))
+        sp = cfg.align_sigma_scale * float(np.sqrt(np.max(np.linalg.eigvalsh(C[1:4, 1:4]))))
+        if np.degrees(sy) > cfg.align_max_sigma_yaw_deg:
+            self.last_reason = f"yaw sigma {np.degrees(sy):.1f} deg"
+            return None
+        Rz = _rz(yaw)
+        self.last_reason = "aligned"
+        return FrameFit(Rz, c - Rz @ xbar, c, sy, sp, rms, int(keep.sum()), n_rng, n_rej + int((~keep).sum()),
+                        path, spread)
+
+    def _refine(self, yaw: float, c: Array, xbar: Array):
+        """Gauss-Newton on the raw fixes and ranges; returns yaw, c, covariance (4x4), rms, counts."""
+        rows = []           # (kind, x (3,), z, W^(1/2), anchor)
+        for f in self.fixes:
+            x = self._tag(f.t_ns, self._gl)
+            if x is not None:
+                L = np.linalg.cholesky(np.linalg.inv(np.asarray(f.cov, dtype=float)))
+                rows.append(("fix", x - xbar, np.asarray(f.p_G, dtype=float), L.T, None))
+        for r in self.ranges:
+            a = self.anchors.get(int(r.anchor_id))
+            x = self._tag(r.t_ns, self._ul)
+            if a is not None and x is not None:
+                rows.append(("range", x - xbar, float(r.range_m), np.array([[1.0 / r.sigma_m]]), a))
+        if not rows:
+            return None
+        use = np.ones(len(rows), dtype=bool)
+        theta = np.r_[yaw, c]
+        for it in range(12):
+            Rz = _rz(theta[0])
+            dR = np.array([[-np.sin(theta[0]), -np.cos(theta[0]), 0.0], [np.cos(theta[0]), -np.sin(theta[0]), 0.0],
+                           [0.0, 0.0, 0.0]])
+            Js, rs, d2, pos = [], [], np.zeros(len(rows)), []
+            for k, (kind, x, z, Wh, a) in enumerate(rows):
+                q = Rz @ x + theta[1:4]
+                Jq = np.column_stack([dR @ x, np.eye(3)])
+                if kind == "fix":
+                    rr, J = z - q, Jq
+                    pos.append(float(np.linalg.norm(rr)))
+                else:
+                    d = q - a
+                    n = max(float(np.linalg.norm(d)), 1e-9)
+                    rr, J = np.array([z - n]), (d / n)[None, :] @ Jq
+                rw, Jw = Wh @ rr, Wh @ J
+                d2[k] = float(rw @ rw)
+                if use[k]:
+                    Js.append(Jw)
+                    rs.append(rw)
+            J = np.vstack(Js)
+            r = np.concatenate(rs)
+            H = J.T @ J
+            try:
+                step = np.linalg.solve(H, J.T @ r)
+            except np.linalg.LinAlgError:
+                return None
+            theta = theta + step
+            if it >= 2:         # gate once the solution has settled
+                dof = np.array([3 if row[0] == "fix" else 1 for row in rows])
+                gate = np.array([chi2_gate(0.999, int(q)) for q in dof])
+                new = d2 <= gate
+                if new.sum() >= 4 and not np.array_equal(new, use):
+                    use = new
+                    continue
+            if np.linalg.norm(step) < 1e-8:
+                break
+        chi = float(np.sum(d2[use]))
+        dof_all = sum(3 if rows[k][0] == "fix" else 1 for k in range(len(rows)) if use[k])
+        C = np.linalg.inv(H) * max(1.0, chi / max(dof_all - 4, 1))
+        Rz = _rz(theta[0])
+        res = []
+        for k, (kind, x, z, _Wh, a) in enumerate(rows):
+            if not use[k]:
+                continue
+            q = Rz @ x + theta[1:4]
+            res.append(np.linalg.norm(z - q) if kind == "fix" else abs(z - np.linalg.norm(q - a)))
+        rms = float(np.sqrt(np.mean(np.square(res)))) if res else 0.0
+        n_fix = sum(1 for k in range(len(rows)) if use[k] and rows[k][0] == "fix")
+        n_rng = sum(1 for k in range(len(rows)) if use[k] and rows[k][0] == "range")
+        return float(theta[0]), theta[1:4].copy(), C, rms, n_fix, n_rng, int((~use).sum())

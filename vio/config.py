@@ -1,10 +1,11 @@
 """Typed configuration: YAML mapped onto frozen dataclasses, unknown keys rejected.
 
-A configuration has three sections whose YAML keys equal the dataclass field names::
+A configuration has four sections whose YAML keys equal the dataclass field names::
 
     pipeline:  {...}   # PipelineOptions (this module)
     frontend:  {...}   # frontend.TrackerConfig
     backend:   {...}   # backend.estimator.EstimatorConfig
+    aiding:    {...}   # backend.aiding.AidingConfig (used when the sequence has mav0/gnss0 or mav0/uwb0)
 
 Presets (``euroc-mono``, ``euroc-stereo``, ``tumvi-stereo``, ``sim``) are YAML files in
 ``vio/data/presets``; a user file may start from one with ``preset: NAME`` and override fields.
@@ -47,13 +48,20 @@ class PipelineOptions:
     rerun_image_every: int = 2
     #: Show a progress bar on stderr.
     progress: bool = True
+    #: Use the sequence's aiding data (mav0/gnss0 position fixes, mav0/uwb0 ranges) when it has any.
+    use_aiding: bool = True
 
 
 def _load_sections() -> dict[str, type]:
+    from backend.aiding import AidingConfig
     from backend.estimator import EstimatorConfig
     from frontend import TrackerConfig
 
-    return {"pipeline": PipelineOptions, "frontend": TrackerConfig, "backend": EstimatorConfig}
+    return {"pipeline": PipelineOptions, "frontend": TrackerConfig, "backend": EstimatorConfig,
+            "aiding": AidingConfig}
+
+
+SECTIONS = ("pipeline", "frontend", "backend", "aiding")
 
 
 @dataclass(frozen=True)
@@ -61,6 +69,7 @@ class VioConfig:
     pipeline: PipelineOptions = field(default_factory=PipelineOptions)
     frontend: Any = None
     backend: Any = None
+    aiding: Any = None
     #: The preset this configuration started from (informational).
     preset: str = ""
 
@@ -70,10 +79,12 @@ class VioConfig:
             object.__setattr__(self, "frontend", secs["frontend"]())
         if self.backend is None:
             object.__setattr__(self, "backend", secs["backend"]())
+        if self.aiding is None:
+            object.__setattr__(self, "aiding", secs["aiding"]())
 
     def to_dict(self) -> dict[str, Any]:
         return {"preset": self.preset, "pipeline": _asdict(self.pipeline), "frontend": _asdict(self.frontend),
-                "backend": _asdict(self.backend)}
+                "backend": _asdict(self.backend), "aiding": _asdict(self.aiding)}
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
@@ -82,7 +93,7 @@ class VioConfig:
         """A copy with fields of sections overridden, e.g. ``cfg.replace(pipeline={"cameras": "mono"})``."""
         d = self.to_dict()
         for name, over in sections.items():
-            if name not in ("pipeline", "frontend", "backend"):
+            if name not in SECTIONS:
                 raise ConfigError(f"unknown configuration section '{name}'")
             d[name] = {**d[name], **over}
         return from_dict(d)
@@ -108,10 +119,10 @@ def from_dict(data: dict[str, Any], source: str = "config") -> VioConfig:
     preset = data.pop("preset", "") or ""
     if preset:
         base = _preset_dict(preset)
-    unknown = sorted(set(data) - {"pipeline", "frontend", "backend"})
+    unknown = sorted(set(data) - set(SECTIONS))
     if unknown:
         raise ConfigError(f"{source}: unknown section(s) {', '.join(unknown)}; "
-                          "known sections: pipeline, frontend, backend, preset")
+                          f"known sections: {', '.join(SECTIONS)}, preset")
     secs = _load_sections()
     built = {}
     for name, cls in secs.items():
@@ -120,7 +131,7 @@ def from_dict(data: dict[str, Any], source: str = "config") -> VioConfig:
         if hasattr(built[name], "validate"):
             built[name].validate()
     return VioConfig(pipeline=built["pipeline"], frontend=built["frontend"], backend=built["backend"],
-                     preset=preset)
+                     aiding=built["aiding"], preset=preset)
 
 
 PRESETS = ("euroc-mono", "euroc-stereo", "tumvi-stereo", "sim")

@@ -16,7 +16,16 @@ Run directory::
     tracks.csv                the front end's tracks (external track format), if save_tracks
     feature_status.csv        what the filter did with each feature per frame, if save_tracks
     events.csv                initialisation, resets, tracking loss, divergence (time and message)
-    summary.json              frames, durations, real-time factor, frame-time statistics, config, versions
+    summary.json              frames, durations, real-time factor, frame-time statistics, config, versions;
+                              with aiding data: "aiding" (used/rejected/too_old per kind), "aiding_alignment"
+
+Aiding: when the sequence folder holds ``mav0/gnss0`` and/or ``mav0/uwb0`` (``vio.io.aiding``) and
+``pipeline.use_aiding`` is on, the back end is a :class:`backend.aiding.AidedEstimator` and the fixes and
+ranges are fed in arrival order, each once the stream time passes its arrival time. The filter starts in its
+own gauge; until :class:`backend.aiding.FrameAligner` has fitted yaw + translation to the aiding frame from the
+first measurements and the filter's own poses (``aiding.auto_align``), measurements are only buffered for
+that fit. At the alignment the filter is moved into the aiding frame, and the poses already written are
+rewritten in it, so the whole trajectory is in the aiding frame (docs/aiding.md, "From the command line").
 """
 
 from __future__ import annotations
@@ -58,23 +67,27 @@ class FrameResult:
     estimate: Estimate | None
     feature_status: dict[int, str]
     timing: dict[str, float]
+    #: the automatic aiding alignment, when it happened at this frame (``estimate`` is already in G)
+    alignment: Any = None
 
 
 @dataclass
 class RunEvent:
     t_ns: int
-    kind: str  # "initialised", "reset", "tracking_lost", "diverged", "not_initialised"
+    kind: str  # "initialised", "reset", "tracking_lost", "diverged", "not_initialised", "aligned"
     message: str
 
 
 class Pipeline:
     """Streaming pipeline: ``feed(ImuSample | CameraFrame)``; frames return a :class:`FrameResult`.
 
-    ``calib`` must hold the cameras to use (``Calibration.mono()`` for a mono run).
+    ``calib`` must hold the cameras to use (``Calibration.mono()`` for a mono run). ``aiding``: the
+    sequence's :class:`vio.io.aiding.AidingData`; with fixes or ranges (and ``pipeline.use_aiding``) the back
+    end is an :class:`backend.aiding.AidedEstimator` and :meth:`feed_aiding` takes the measurements.
     """
 
     def __init__(self, calib: Calibration, config: VioConfig | None = None,
-                 tracks_source: Iterable[FrameTracks] | None = None) -> None:
+                 tracks_source: Iterable[FrameTracks] | None = None, aiding: Any = None) -> None:
         from backend.estimator import Estimator
         from frontend import Tracker
 
@@ -84,7 +97,16 @@ class Pipeline:
         self.tracker = None if tracks_source is not None else Tracker(calib, self.config.frontend)
         self._external = iter(tracks_source) if tracks_source is not None else None
         self._pending_external: FrameTracks | None = None
-        self.estimator = Estimator(calib, self.config.backend)
+        has_aiding = aiding is not None and bool(aiding.fixes or aiding.ranges)
+        self.aiding_data = aiding if has_aiding and self.config.pipeline.use_aiding else None
+        self.aiding_config = self._aiding_config() if self.aiding_data is not None else None
+        #: the automatic alignment of the current filter (None: not aligned yet); all of them in ``alignments``
+        self.alignment: Any = None
+        self.alignments: list[Any] = []
+        self.aiding_buffered = 0
+        self._aiding_prev: dict[str, dict[str, int]] = {}
+        self._segment_start_ns: int | None = None
+        self.estimator = self._new_estimator()
         self._gyro_t: list[int] = []
         self._gyro: list[np.ndarray] = []
         self._imu_history: deque[ImuSample] = deque(maxlen=4000)
@@ -93,6 +115,91 @@ class Pipeline:
         self._first_frame_ns: int | None = None
         self._low_tracks_since: int | None = None
         self.resets = 0
+
+    # -- aiding ------------------------------------------------------------------------------------
+    def _aiding_config(self):
+        """The configured AidingConfig with the lever arms of the sequence's sensor.yaml files (the
+        sequence's calibration wins, as for the cameras)."""
+        from dataclasses import replace
+
+        a, d = self.config.aiding, self.aiding_data
+        over = {}
+        if d.fixes:
+            over["gnss_lever_arm"] = tuple(float(v) for v in d.gnss_lever_arm)
+        if d.ranges:
+            over["uwb_lever_arm"] = tuple(float(v) for v in d.uwb_lever_arm)
+        return replace(a, **over)
+
+    def _new_estimator(self):
+        if self.aiding_data is None:
+            return self._Estimator(self.calib, self.config.backend)
+        from backend.aiding import AidedEstimator, FrameAligner
+
+        est = AidedEstimator(self.calib, self.config.backend, self.aiding_config, anchors=self.aiding_data.anchors)
+        self.aligner = FrameAligner(self.aiding_config, self.aiding_data.anchors,
+                                    offset_ns=int(getattr(est, "offset_ns", 0) or 0))
+        self.alignment = None
+        self._frames_since_try = 0
+        return est
+
+    @property
+    def aiding_active(self) -> bool:
+        return self.aiding_data is not None
+
+    def feed_aiding(self, m: Any) -> str:
+        """A :class:`vio.io.aiding.PositionFix` or ``RangeMeasurement`` (in arrival order). Before the
+        automatic alignment it is buffered for the fit (``"buffered"``); afterwards the estimator's status."""
+        if self.aiding_data is None:
+            return "ignored"
+        from vio.io.aiding import PositionFix
+
+        if self.alignment is None and self.aiding_config.auto_align:
+            self.aligner.add(m)
+            self.aiding_buffered += 1
+            return "buffered"
+        try:
+            if isinstance(m, PositionFix):
+                return self.estimator.feed_position_fix(m)
+            return self.estimator.feed_range(m)
+        except EstimationError as e:
+            log.warning("aiding measurement at t=%.3f s not used: %s", m.t_ns * 1e-9, e)
+            return "error"
+
+    def _aiding_after_frame(self, t_ns: int, estimate: Estimate | None) -> Any:
+        """Feed the aligner; align the filter when the fit is ready. Returns the fit when it happened now."""
+        if (self.aiding_data is None or not self.aiding_config.auto_align or self.alignment is not None
+                or estimate is None):
+            return None
+        self.aligner.add_estimate(estimate)
+        self._frames_since_try += 1
+        if self._frames_since_try < 5 or self.aligner.buffered < self.aiding_config.align_min_points:
+            return None
+        self._frames_since_try = 0
+        fit = self.aligner.try_fit()
+        if fit is None:
+            return None
+        from dataclasses import replace
+
+        self.estimator.apply_frame_alignment(fit.R_z, fit.t, fit.sigma_yaw_rad, fit.sigma_p, pivot=fit.pivot)
+        fit = replace(fit, t_ns=int(t_ns))
+        self.alignment = fit
+        self.alignments.append(fit)
+        self._event(t_ns, "aligned", f"aiding frame: yaw {fit.yaw_deg:.2f} deg ± {np.degrees(fit.sigma_yaw_rad):.2f}, "
+                    f"t [{fit.t[0]:.2f}, {fit.t[1]:.2f}, {fit.t[2]:.2f}] m ± {fit.sigma_p:.2f} "
+                    f"from {fit.points} points ({fit.ranges} ranges), rms {fit.rms_m:.2f} m")
+        return fit
+
+    def aiding_stats(self) -> dict[str, dict[str, int]]:
+        """Per kind (fix, range, ...) counts of used / rejected / too_old (over resets); the measurements
+        buffered for the automatic alignment are counted under ``"alignment": {"buffered": n}``."""
+        out: dict[str, dict[str, int]] = {k: dict(v) for k, v in self._aiding_prev.items()}
+        if self.aiding_data is not None:
+            for k, v in self.estimator.stats_summary().items():
+                d = out.setdefault(k, {})
+                for s, n in v.items():
+                    d[s] = d.get(s, 0) + int(n)
+            out["alignment"] = {"buffered": self.aiding_buffered, "alignments": len(self.alignments)}
+        return out
 
     # -- input -------------------------------------------------------------------------------------
     def feed(self, item: ImuSample | CameraFrame) -> FrameResult | None:
@@ -139,6 +246,9 @@ class Pipeline:
             tracks = self._next_external(frame.t_ns)
         t1 = time.perf_counter()
         estimate = self._update_backend(tracks)
+        fit = self._aiding_after_frame(frame.t_ns, estimate)
+        if fit is not None and estimate is not None:
+            estimate = transform_estimate(estimate, fit.R_z, fit.t)
         t2 = time.perf_counter()
         btiming = dict(getattr(self.estimator, "timing", {}) or {})
         timing = {"tracking_s": t1 - t0, "propagation_s": float(btiming.get("propagation", 0.0)),
@@ -149,7 +259,7 @@ class Pipeline:
         except (AttributeError, EstimationError):
             status = {}
         self._watch(frame.t_ns, tracks, estimate)
-        return FrameResult(frame.t_ns, frame.index, tracks, estimate, status, timing)
+        return FrameResult(frame.t_ns, frame.index, tracks, estimate, status, timing, fit)
 
     # -- back end, failure policy ------------------------------------------------------------------
     def _update_backend(self, tracks: FrameTracks) -> Estimate | None:
@@ -199,7 +309,13 @@ class Pipeline:
         """Start a new filter (it re-initialises from the following IMU data)."""
         self.resets += 1
         self._event(t_ns, "reset", why)
-        self.estimator = self._Estimator(self.calib, self.config.backend)
+        if self.aiding_data is not None:
+            for k, v in self.estimator.stats_summary().items():
+                d = self._aiding_prev.setdefault(k, {})
+                for s, n in v.items():
+                    d[s] = d.get(s, 0) + int(n)
+        self._segment_start_ns = int(t_ns)
+        self.estimator = self._new_estimator()
         for s in self._imu_history:
             if s.t_ns <= t_ns:
                 self.estimator.feed_imu(s)
@@ -208,7 +324,7 @@ class Pipeline:
 
     def _event(self, t_ns: int, kind: str, message: str) -> None:
         self.events.append(RunEvent(int(t_ns), kind, message))
-        level = logging.INFO if kind == "initialised" else logging.WARNING
+        level = logging.INFO if kind in ("initialised", "aligned") else logging.WARNING
         log.log(level, "t=%.3f s: %s", t_ns * 1e-9, message)
 
     def predict(self, t_ns: int) -> Estimate | None:
@@ -218,6 +334,23 @@ class Pipeline:
             return self.estimator.predict(t_ns)
         except EstimationError:
             return None
+
+
+def transform_estimate(e: Estimate, R_z: np.ndarray, t: np.ndarray) -> Estimate:
+    """``e`` mapped by ``p' = R_z p + t``, ``R' = R_z R`` (velocity rotated; the pose covariance's position
+    block rotated, the body-frame orientation block unchanged)."""
+    from dataclasses import replace
+
+    from vio.geometry import quat_to_rot, rot_to_quat
+
+    R_z = np.asarray(R_z, dtype=float)
+    cov = None
+    if e.cov_pose is not None:
+        T = np.eye(6)
+        T[:3, :3] = R_z
+        cov = T @ e.cov_pose @ T.T
+    return replace(e, quat_xyzw=rot_to_quat(R_z @ quat_to_rot(e.quat_xyzw)), p_IinG=R_z @ e.p_IinG + t,
+                   v_IinG=R_z @ e.v_IinG, cov_pose=cov)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -255,6 +388,44 @@ class RunWriter:
             self.status = open(self.dir / "feature_status.csv", "w")  # noqa: SIM115
             self.status.write("t_ns,feature_id,status\n")
         self._n_events = 0
+        #: keep the written poses so that :meth:`realign` can rewrite them (runs with aiding)
+        self.keep_records = False
+        self._frames: list[list] = []        # [t_ns, p, q, cov]
+        self._imu: list[list] = []           # [t_ns, p, q]
+
+    def realign(self, R_z: np.ndarray, t: np.ndarray, since_ns: int | None = None) -> int:
+        """Map the poses written at or after ``since_ns`` (all when None) by ``p' = R_z p + t`` and rewrite
+        trajectory.txt, trajectory_imu_rate.txt and covariance.csv. Returns the number of frames moved."""
+        if not self.keep_records:
+            raise VioError("realign() needs keep_records")
+        from vio.geometry import quat_to_rot, rot_to_quat
+
+        T = np.eye(6)
+        T[:3, :3] = R_z
+        n = 0
+        for rec in self._frames:
+            if since_ns is None or rec[0] >= since_ns:
+                rec[1] = R_z @ rec[1] + t
+                rec[2] = rot_to_quat(R_z @ quat_to_rot(rec[2]))
+                if rec[3] is not None:
+                    rec[3] = T @ rec[3] @ T.T
+                n += 1
+        for rec in self._imu:
+            if since_ns is None or rec[0] >= since_ns:
+                rec[1] = R_z @ rec[1] + t
+                rec[2] = rot_to_quat(R_z @ quat_to_rot(rec[2]))
+        for fh in (self.traj, self.imu_rate, self.cov):
+            fh.seek(0)
+            fh.truncate()
+        self.traj.write("# timestamp(s) tx ty tz qx qy qz qw  (IMU/body pose in the world frame)\n")
+        self.imu_rate.write("# timestamp(s) tx ty tz qx qy qz qw  (IMU-rate poses)\n")
+        write_covariance_header(self.cov)
+        self.traj.writelines(tum_line(r[0], r[1], r[2]) + "\n" for r in self._frames)
+        self.cov.writelines(covariance_line(r[0], r[3]) + "\n" for r in self._frames if r[3] is not None)
+        self.imu_rate.writelines(tum_line(r[0], r[1], r[2]) + "\n" for r in self._imu)
+        for fh in (self.traj, self.imu_rate, self.cov):
+            fh.flush()
+        return n
 
     def write_frame(self, r: FrameResult) -> None:
         self.timing.write(f"{r.t_ns},{r.frame_index},{r.timing['tracking_s']:.6f},{r.timing['propagation_s']:.6f},"
@@ -264,6 +435,9 @@ class RunWriter:
             self.traj.write(tum_line(r.t_ns, e.p_IinG, e.quat_xyzw) + "\n")
             if e.cov_pose is not None:
                 self.cov.write(covariance_line(r.t_ns, e.cov_pose) + "\n")
+            if self.keep_records:
+                self._frames.append([int(r.t_ns), np.asarray(e.p_IinG, dtype=float), np.asarray(e.quat_xyzw),
+                                     None if e.cov_pose is None else np.asarray(e.cov_pose)])
         if self.tracks is not None:
             rows = []
             for cam_id, ct in r.tracks.cameras.items():
@@ -274,6 +448,8 @@ class RunWriter:
 
     def write_imu_rate(self, e: Estimate) -> None:
         self.imu_rate.write(tum_line(e.t_ns, e.p_IinG, e.quat_xyzw) + "\n")
+        if self.keep_records:
+            self._imu.append([int(e.t_ns), np.asarray(e.p_IinG, dtype=float), np.asarray(e.quat_xyzw)])
 
     def write_events(self, events: list[RunEvent]) -> None:
         for ev in events[self._n_events:]:
@@ -401,8 +577,26 @@ def _run(sequence: Any, config: VioConfig | str | Path | None, out_dir: str | Pa
         from vio.io.tracks import read_tracks
 
         tracks_source = read_tracks(tracks_file, calib, normalized=tracks_normalized)
-    pipe = Pipeline(calib, cfg, tracks_source=tracks_source)
+    aiding = None
+    seq_path = Path(getattr(seq, "path", sequence))
+    if opts.use_aiding and seq_path.is_dir():
+        from vio.io.aiding import read_aiding
+
+        aiding = read_aiding(seq_path)
+        if not (aiding.fixes or aiding.ranges):
+            aiding = None
+    pipe = Pipeline(calib, cfg, tracks_source=tracks_source, aiding=aiding)
     writer = RunWriter(out_dir, force=force, save_tracks=opts.save_tracks) if out_dir is not None else None
+    aid_queue: list = []
+    if pipe.aiding_active:
+        from vio.sim.aiding import by_arrival
+
+        aid_queue = by_arrival(pipe.aiding_data.fixes, pipe.aiding_data.ranges)
+        log.info("aiding: %d position fixes, %d ranges (%d anchors)", len(pipe.aiding_data.fixes),
+                 len(pipe.aiding_data.ranges), len(pipe.aiding_data.anchors))
+        if writer:
+            writer.keep_records = True
+    aid_next = 0
 
     t_first = int(seq.frame_times_ns[0]) if len(seq.frame_times_ns) else 0
     t_start = t_first + int(opts.start_s * 1e9)
@@ -430,6 +624,10 @@ def _run(sequence: Any, config: VioConfig | str | Path | None, out_dir: str | Pa
     error: str | None = None
     try:
         for item in _events_window(seq, calib.cam_ids, t_start, t_stop):
+            # aiding measurements reach the filter once the stream time passes their arrival time
+            while aid_next < len(aid_queue) and aid_queue[aid_next].arrival <= item.t_ns:
+                pipe.feed_aiding(aid_queue[aid_next])
+                aid_next += 1
             if isinstance(item, ImuSample):
                 pipe.feed_imu(item)
                 if writer and opts.imu_rate_output and last_frame_ns is not None:
@@ -442,6 +640,12 @@ def _run(sequence: Any, config: VioConfig | str | Path | None, out_dir: str | Pa
                         writer.write_imu_rate(e)
                 imu_rate_pending.clear()
             r = pipe.feed_frame(item)
+            if r.alignment is not None:
+                since = pipe._segment_start_ns
+                if writer:
+                    writer.realign(r.alignment.R_z, r.alignment.t, since)
+                estimates = [transform_estimate(e, r.alignment.R_z, r.alignment.t)
+                             if since is None or e.t_ns >= since else e for e in estimates]
             last_frame_ns = r.t_ns
             n_frames += 1
             t_seq0 = r.t_ns if t_seq0 is None else t_seq0
@@ -489,6 +693,8 @@ def _run(sequence: Any, config: VioConfig | str | Path | None, out_dir: str | Pa
             "resets": pipe.resets,
             "events": [{"t_ns": e.t_ns, "kind": e.kind, "message": e.message} for e in pipe.events],
             "skipped_frames": getattr(seq, "skipped", None),
+            **({"aiding": pipe.aiding_stats(),
+                "aiding_alignment": [a.to_dict() for a in pipe.alignments]} if pipe.aiding_active else {}),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         })
         if writer:

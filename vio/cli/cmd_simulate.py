@@ -64,6 +64,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "initialisation (default 2; 0 = moving from the first sample)")
     p.add_argument("--knot-dt", type=float, default=0.1, help="spline knot spacing for recorded trajectories [s]")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = p.add_argument_group("aiding (written beside imu0: mav0/gnss0, mav0/uwb0; see docs/aiding.md)")
+    g.add_argument("--gnss", action="store_true", help="GNSS-like position fixes of the IMU (mav0/gnss0)")
+    g.add_argument("--gnss-sigma", type=float, default=0.5, metavar="S",
+                   help="horizontal fix noise sigma [m] (vertical: twice; default 0.5)")
+    g.add_argument("--gnss-rate", type=float, default=1.0, metavar="HZ", help="fix rate [Hz] (default 1)")
+    g.add_argument("--gnss-latency", type=float, default=0.0, metavar="S",
+                   help="fix latency [s] (arrival = measurement time + this; default 0)")
+    g.add_argument("--gnss-outliers", type=float, default=0.0, metavar="P",
+                   help="probability of a gross fix outlier (a 20 m jump; default 0)")
+    g.add_argument("--uwb", action="store_true", help="UWB ranges to anchors around the trajectory (mav0/uwb0)")
+    g.add_argument("--anchors", type=int, default=6, metavar="N", help="number of UWB anchors (default 6)")
+    g.add_argument("--uwb-sigma", type=float, default=0.1, metavar="S", help="range noise sigma [m] (default 0.1)")
+    g.add_argument("--uwb-rate", type=float, default=10.0, metavar="HZ",
+                   help="ranges per second over all anchors, round robin (default 10)")
+    g.add_argument("--uwb-latency", type=float, default=0.0, metavar="S", help="range latency [s] (default 0)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -82,11 +97,36 @@ def run(args: argparse.Namespace) -> int:
                     tracks=TrackOptions(pixel_sigma=args.pixel_noise, max_features=args.max_features,
                                         mean_track_length=args.track_length, outlier_prob=args.outliers),
                     overwrite=args.overwrite)
+    for name in ("gnss_sigma", "gnss_rate", "uwb_sigma", "uwb_rate"):
+        if getattr(args, name) <= 0:
+            raise SystemExit(f"vio simulate: --{name.replace('_', '-')} must be positive")
+    if args.gnss_latency < 0 or args.uwb_latency < 0 or not 0 <= args.gnss_outliers <= 1:
+        raise SystemExit("vio simulate: latencies must not be negative, --gnss-outliers must be in [0, 1]")
+    if args.uwb and args.anchors < 3:
+        raise SystemExit("vio simulate: --anchors must be at least 3")
     res = simulate(cfg, args.out, progress=not args.no_progress and not args.features_only)
     s = res.stats
+    aiding_msg = ""
+    if args.gnss or args.uwb:
+        from vio.io.aiding import write_aiding
+        from vio.sim.aiding import GnssSimOptions, UwbSimOptions, default_anchors, simulate_aiding
+
+        gnss = GnssSimOptions(rate_hz=args.gnss_rate, sigma_xy=args.gnss_sigma, sigma_z=2.0 * args.gnss_sigma,
+                              latency_s=args.gnss_latency, outlier_prob=args.gnss_outliers) if args.gnss else None
+        uwb = UwbSimOptions(rate_hz=args.uwb_rate, sigma=args.uwb_sigma, latency_s=args.uwb_latency) \
+            if args.uwb else None
+        anchors = default_anchors(res.groundtruth.positions_xyz, n=args.anchors) if args.uwb else None
+        data = simulate_aiding(res.groundtruth, gnss, uwb, anchors=anchors, seed=args.seed)
+        write_aiding(args.out, data)
+        parts = []
+        if args.gnss:
+            parts.append(f"{len(data.fixes)} GNSS fixes")
+        if args.uwb:
+            parts.append(f"{len(data.ranges)} UWB ranges to {len(data.anchors)} anchors")
+        aiding_msg = "; aiding: " + ", ".join(parts)
     print(f"wrote {args.out}: {s['duration_s']:.1f} s, {s['imu_samples']} IMU samples, "
           f"{s['frames']} frames x {s['cameras']} camera(s), {s['landmarks']} landmarks, "
           f"room {' x '.join(f'{v:.1f}' for v in s['room_size_m'])} m with {s['boxes']} boxes"
           + (f"; rendering {s['render_fps_per_camera']:.1f} frames/s per camera" if "render_fps_per_camera" in s
-             else "") + f"; total {s['total_s']:.1f} s")
+             else "") + f"; total {s['total_s']:.1f} s" + aiding_msg)
     return 0

@@ -1,0 +1,137 @@
+"""Aiding from the product: `vio simulate --gnss/--uwb` writes the CSVs, `vio run` uses them (automatic frame
+alignment, no ground truth), the config section is typed, `use_aiding: false` ignores the data."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from vio.config import from_dict, load_config
+from vio.errors import ConfigError
+from vio.eval import evaluate
+from vio.eval.align import align_posyaw
+from vio.io.aiding import read_aiding
+from vio.motion.interpolation import interpolate
+from vio.trajectory import read_trajectory
+
+SIM = ["--features-only", "--mono", "--camera-rate", "10", "--duration", "30", "--max-features", "60",
+       "--no-progress", "--seed", "3"]
+
+
+def _simulate(out, *extra: str) -> None:
+    from vio.cli import main
+
+    assert main(["simulate", *SIM, *extra, "--out", str(out)]) == 0
+
+
+def _run(seq, out, *extra: str) -> dict:
+    from vio.cli import main
+
+    assert main(["run", str(seq), "--tracks", str(seq / "tracks.csv"), "--out", str(out), "--no-progress",
+                 *extra]) == 0
+    return json.loads((out / "summary.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def seqs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("aid")
+    gnss, uwb = root / "gnss", root / "uwb"
+    _simulate(gnss, "--gnss", "--gnss-sigma", "0.1", "--gnss-rate", "2", "--gnss-latency", "0.2")
+    _simulate(uwb, "--uwb", "--anchors", "6")
+    plain = root / "plain"                      # the same sequence without aiding files
+    shutil.copytree(uwb, plain)
+    shutil.rmtree(plain / "mav0" / "uwb0")
+    off = root / "off.yaml"
+    off.write_text("pipeline:\n  use_aiding: false\n")
+    return {"root": root, "gnss": gnss, "uwb": uwb, "plain": plain, "off": off}
+
+
+def test_simulate_writes_aiding(seqs):
+    g = read_aiding(seqs["gnss"])
+    assert len(g.fixes) == 61 and not g.ranges                  # 2 Hz over 30 s
+    lat = np.array([f.arrival - f.t_ns for f in g.fixes]) * 1e-9
+    assert np.allclose(lat, 0.2)
+    assert np.allclose(np.sqrt(np.diag(g.fixes[0].cov)), [0.1, 0.1, 0.2])
+    u = read_aiding(seqs["uwb"])
+    assert len(u.anchors) == 6 and len(u.ranges) > 250 and not u.fixes
+
+
+def _ate(run, seq, align):
+    return evaluate(run, seq / "groundtruth.txt", align=align).to_dict()["ate_trans_rmse_m"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["gnss", "uwb"])
+def test_aided_run_is_in_the_aiding_frame(seqs, kind):
+    seq = seqs[kind]
+    root = seqs["root"]
+    s_aid = _run(seq, root / f"run_{kind}")
+    s_vio = _run(seq, root / f"run_{kind}_off", "--config", str(seqs["off"]))
+    # the measurements were used (counts in summary.json), and the frame was aligned once
+    key = "fix" if kind == "gnss" else "range"
+    st = s_aid["aiding"]
+    assert st[key]["used"] > (30 if kind == "gnss" else 150), st
+    assert st["alignment"]["alignments"] == 1 and st["alignment"]["buffered"] >= 10
+    (al,) = s_aid["aiding_alignment"]
+    assert (al["t_ns"] - 1.6e18) * 1e-9 < 15.0, al           # aligned within the first 15 s
+    assert "aiding" not in s_vio and s_vio["config"]["pipeline"]["use_aiding"] is False
+
+    # unaided: its own gauge (large error without alignment); aided: in the world frame without any alignment
+    ate_vio_none, ate_vio_posyaw = _ate(root / f"run_{kind}_off", seq, "none"), _ate(root / f"run_{kind}_off", seq,
+                                                                                   "posyaw")
+    ate_aid = _ate(root / f"run_{kind}", seq, "none")
+    assert ate_vio_none > 1.0
+    assert ate_aid < 0.15, (ate_aid, ate_vio_posyaw)
+    assert ate_aid < 3.0 * ate_vio_posyaw + 0.05
+
+    # the fitted yaw agrees with the truth's (the unaided run aligned to the ground truth) within 3 sigma
+    gt = read_trajectory(seq / "groundtruth.txt")
+    est = read_trajectory(root / f"run_{kind}_off" / "trajectory.txt")
+    R, _t, _s = align_posyaw(est.positions_xyz, interpolate(gt, est.t_ns, "linear").positions_xyz)
+    yaw_true = np.degrees(np.arctan2(R[1, 0], R[0, 0]))
+    assert abs((al["yaw_deg"] - yaw_true + 180) % 360 - 180) < 3 * al["sigma_yaw_deg"] + 0.5, (al, yaw_true)
+
+    # the poses written before the alignment were rewritten in the aiding frame too
+    aid = read_trajectory(root / f"run_{kind}" / "trajectory.txt")
+    early = aid.t_ns < al["t_ns"]
+    assert early.sum() > 20
+    err = np.linalg.norm(aid.positions_xyz - interpolate(gt, aid.t_ns, "linear").positions_xyz, axis=1)
+    assert err[early].max() < 0.5
+    n_cov = sum(1 for ln in (root / f"run_{kind}" / "covariance.csv").read_text().splitlines()
+                if not ln.startswith("#"))
+    assert n_cov == len(aid)
+
+
+@pytest.mark.slow
+def test_without_aiding_data_nothing_changes(seqs):
+    root = seqs["root"]
+    s_plain = _run(seqs["plain"], root / "run_plain")
+    s_off = _run(seqs["uwb"], root / "run_uwb_off2", "--config", str(seqs["off"]))
+    assert "aiding" not in s_plain and "aiding_alignment" not in s_plain
+    # same tracks and IMU: the sequence without aiding files and use_aiding=false give the same trajectory
+    a = (root / "run_plain" / "trajectory.txt").read_text()
+    b = (root / "run_uwb_off2" / "trajectory.txt").read_text()
+    assert a == b
+    assert "aiding" not in s_off
+
+
+def test_aiding_config_section():
+    cfg = load_config(None)
+    assert cfg.pipeline.use_aiding is True and cfg.aiding.auto_align is True
+    d = cfg.to_dict()
+    assert "aiding" in d and d["aiding"]["gnss_lever_arm"] == [0.0, 0.0, 0.0]
+    c2 = from_dict({"aiding": {"gate_prob": 0.99, "align_min_points": 20}})
+    assert c2.aiding.gate_prob == 0.99 and c2.aiding.align_min_points == 20
+    assert from_dict(c2.to_dict()).aiding == c2.aiding
+    assert cfg.replace(aiding={"planar": True}).aiding.planar is True
+    with pytest.raises(ConfigError, match="aiding.*unknown key.*gate_probability"):
+        from_dict({"aiding": {"gate_probability": 0.9}})
+    with pytest.raises(ConfigError, match="aiding.gating"):
+        from_dict({"aiding": {"gating": "yes"}})
+    with pytest.raises(ConfigError, match="gate_prob"):
+        from_dict({"aiding": {"gate_prob": 1.5}})
+    with pytest.raises(ConfigError, match="use_aiding"):
+        from_dict({"pipeline": {"use_aiding": 1}})
