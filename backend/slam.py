@@ -120,7 +120,7 @@ class SlamManager:
         clone = sm.clones[int(t_ns)]
         rec = db.frames.get(int(t_ns), {})
         ids = self.ids
-        obs: dict[int, list[tuple[int, Array]]] = {}
+        lm_i, cam_i, xy_l = [], [], []
         for c, cam in enumerate(self.cam_ids):
             if cam not in rec:
                 continue
@@ -129,64 +129,93 @@ class SlamManager:
                 continue
             pos = np.minimum(np.searchsorted(fid, ids), fid.size - 1)
             hit = fid[pos] == ids
-            for i, k in zip(ids[hit], pos[hit]):
-                obs.setdefault(int(i), []).append((c, fxy[k]))
-        db.remove_features(ids)
-        for fid in ids:
-            if int(fid) not in obs:
-                self._marginalize(sm, int(fid))
-                st.marginalized += 1
-                st.lost_ids.append(int(fid))
+            lm_i.append(np.flatnonzero(hit))
+            cam_i.append(np.full(int(hit.sum()), c))
+            xy_l.append(fxy[pos[hit]])
+        for cam, (fid, fxy) in list(rec.items()):       # only this frame holds SLAM ids (see initialize)
+            if fid.size:
+                keep = ~np.isin(fid, ids, assume_unique=True)
+                rec[cam] = (fid[keep], fxy[keep])
+        li = np.concatenate(lm_i) if lm_i else np.zeros(0, dtype=np.int64)
+        ca = np.concatenate(cam_i) if cam_i else np.zeros(0, dtype=np.int64)
+        xy = np.concatenate(xy_l) if xy_l else np.zeros((0, 2))
+        # landmarks not seen now, or behind the camera: marginalise
+        pf = np.stack([self.landmarks[int(i)].block.value for i in ids])
+        R_CI, p_IinC = self.ext.R_CI[ca], self.ext.p_IinC[ca]
+        P_C = np.einsum("nij,nj->ni", R_CI @ clone.R.T, pf[li] - clone.p) + p_IinC
+        seen = np.zeros(ids.size, dtype=bool)
+        seen[li] = True
+        behind = np.zeros(ids.size, dtype=bool)
+        behind[li[P_C[:, 2] < 0.5 * p.min_depth]] = True
+        drop = ~seen | behind
+        for fid in ids[drop]:
+            self._marginalize(sm, int(fid))
+            st.marginalized += 1
+            st.lost_ids.append(int(fid))
+        keep_obs = ~drop[li]
+        if not np.any(keep_obs):
+            return st
+        live = np.flatnonzero(~drop)                       # indices into ids
+        remap = np.full(ids.size, -1)
+        remap[live] = np.arange(live.size)
+        li, ca, xy, R_CI, p_IinC = remap[li[keep_obs]], ca[keep_obs], xy[keep_obs], R_CI[keep_obs], p_IinC[keep_obs]
+        lms = [self.landmarks[int(ids[i])] for i in live]
+        L, C = len(lms), len(self.cam_ids)
+        pf = pf[live]
+        if p.use_fej:
+            fej = np.stack([lm.block.fej for lm in lms])
+            z, Hx, Hf = landmark_jacobians(clone.R, clone.p, R_CI, p_IinC, pf[li], clone.R_fej, clone.p_fej, fej[li])
+        else:
+            z, Hx, Hf = landmark_jacobians(clone.R, clone.p, R_CI, p_IinC, pf[li])
+        # padded per-landmark systems (L, 2C, 9): [H_clone | H_landmark], zero rows where a camera is missing
+        order = np.lexsort((ca, li))
+        li, ca, z, Hx, Hf, xy = li[order], ca[order], z[order], Hx[order], Hf[order], xy[order]
+        first = np.searchsorted(li, np.arange(L))
+        slot = np.arange(li.size) - first[li]            # rank of each observation within its landmark
+        Hl = np.zeros((L, C, 2, 9))
+        rl = np.zeros((L, C, 2))
+        Hl[li, slot, :, 0:6] = Hx
+        Hl[li, slot, :, 6:9] = Hf
+        rl[li, slot] = xy - z
+        Hl = Hl.reshape(L, 2 * C, 9)
+        rl = rl.reshape(L, 2 * C)
+        n_obs = np.bincount(li, minlength=L)
         sigma2 = p.sigma_norm ** 2
-        rows_H, rows_r, blocks = [], [], []
-        for fid, lst in obs.items():
-            lm = self.landmarks[fid]
-            cams = np.array([c for c, _ in lst])
-            xy = np.stack([x for _, x in lst])
-            R_CI, p_IinC = self.ext.R_CI[cams], self.ext.p_IinC[cams]
-            P_C = np.einsum("cij,j->ci", R_CI @ clone.R.T, lm.block.value - clone.p) + p_IinC
-            if np.any(P_C[:, 2] < 0.5 * p.min_depth):
-                self._marginalize(sm, fid)
-                st.marginalized += 1
-                st.lost_ids.append(fid)
-                continue
-            n = len(cams)
-            if p.use_fej:
-                z, Hx, Hf = landmark_jacobians(clone.R, clone.p, R_CI, p_IinC, lm.block.value, clone.R_fej,
-                                               clone.p_fej, lm.block.fej)
+        cidx = np.arange(clone.offset, clone.offset + 6)
+        idx = np.concatenate([np.broadcast_to(cidx, (L, 6)),
+                              np.array([lm.block.offset for lm in lms])[:, None] + np.arange(3)], axis=1)
+        Psub = sm.P[idx[:, :, None], idx[:, None, :]]     # (L, 9, 9)
+        S = Hl @ Psub @ np.swapaxes(Hl, 1, 2)
+        S[:, np.arange(2 * C), np.arange(2 * C)] += sigma2
+        gamma = np.einsum("li,li->l", rl, np.linalg.solve(S, rl[..., None])[..., 0])
+        accept = gamma <= p.chi2_multiplier * chi2_95(2 * n_obs)
+        failed = []
+        for j, lm in enumerate(lms):
+            if accept[j]:
+                lm.fails = 0
+                lm.updates += 1
+                status[lm.fid] = "slam"
             else:
-                z, Hx, Hf = landmark_jacobians(clone.R, clone.p, R_CI, p_IinC, lm.block.value)
-            H = np.concatenate([Hx, Hf], axis=-1).reshape(2 * n, 9)
-            r = (xy - z).reshape(-1)
-            Psub = sm.cov([clone, lm.block])
-            S = H @ Psub @ H.T + sigma2 * np.eye(2 * n)
-            gamma = float(r @ np.linalg.solve(S, r))
-            if gamma > p.chi2_multiplier * float(chi2_95(np.array([2 * n]))[0]):
                 lm.fails += 1
                 st.rejected += 1
-                status[fid] = "slam_rejected_chi2"
+                status[lm.fid] = "slam_rejected_chi2"
                 if lm.fails >= p.max_fails:
-                    self._marginalize(sm, fid)
-                    st.marginalized += 1
-                    st.lost_ids.append(fid)
-                continue
-            lm.fails = 0
-            lm.updates += 1
-            rows_H.append(H)
-            rows_r.append(r)
-            blocks.append(lm.block)
-            status[fid] = "slam"
-        if blocks:
-            nb = len(blocks)
-            Hbig = np.zeros((sum(h.shape[0] for h in rows_H), 6 + 3 * nb))
-            row = 0
-            for j, H in enumerate(rows_H):
-                k = H.shape[0]
-                Hbig[row:row + k, 0:6] = H[:, 0:6]
-                Hbig[row:row + k, 6 + 3 * j:9 + 3 * j] = H[:, 6:9]
-                row += k
-            sm.update([clone, *blocks], Hbig, np.concatenate(rows_r), sigma2, t_ns=t_ns)
+                    failed.append(lm.fid)
+        acc = np.flatnonzero(accept)
+        if acc.size:
+            nb = acc.size
+            Hbig = np.zeros((nb, 2 * C, 6 + 3 * nb))
+            Hbig[:, :, 0:6] = Hl[acc, :, 0:6]
+            for j in range(3):
+                Hbig[np.arange(nb), :, 6 + 3 * np.arange(nb) + j] = Hl[acc, :, 6 + j]
+            rows = (np.arange(2 * C)[None, :] < 2 * n_obs[acc][:, None]).reshape(-1)
+            sm.update([clone, *[lms[j].block for j in acc]], Hbig.reshape(nb * 2 * C, -1)[rows],
+                      rl[acc].reshape(-1)[rows], sigma2, t_ns=t_ns)
             st.updated = nb
+        for fid in failed:
+            self._marginalize(sm, fid)
+            st.marginalized += 1
+            st.lost_ids.append(fid)
         return st
 
     # ------------------------------------------------------------------------------------------
@@ -258,7 +287,9 @@ class SlamManager:
         if Ab.shape[0] > Ab.shape[1]:
             Ab = compress(Ab)
         sm.update(clones, Ab[:, :-1], Ab[:, -1], sigma2, t_ns=t_ns)
-        dx = np.concatenate([np.r_[so3_log(R0.T @ c.R), c.p - p0] for c, (R0, p0) in zip(clones, before)])
+        dth = so3_log(np.stack([R0.T @ c.R for c, (R0, _) in zip(clones, before)]))
+        dp = np.stack([c.p - p0 for c, (_, p0) in zip(clones, before)])
+        dx = np.concatenate([dth, dp], axis=1).reshape(-1)
         # 2. the three invertible rows initialise each landmark (P_ff, P_xf), one after the other
         cidx = sm._index(clones)
         for (fid, pf), top in zip(new, tops):
