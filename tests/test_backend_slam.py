@@ -173,3 +173,15 @@ def test_initialization_equals_batch_posterior():
     P_batch = np.linalg.inv(info)
     np.testing.assert_allclose(sm.P, P_batch, rtol=1e-5, atol=1e-12)
     assert slam.ids.tolist() == [7] and 7 not in db.all_ids()
+
+
+def test_hybrid_mono():
+    sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=10, seed=2, features_only=True,
+                                            static_s=2.0, stereo=False))
+    assert len(sim.calibration.cam_ids) == 1
+    hyb = _run(sim, EstimatorConfig(max_slam_features=15))
+    est = hyb["est"]
+    assert all(hyb["spd"])
+    assert max(hyb["n_lm"]) >= 5 and est.slam.total_marginalized > 5
+    assert hyb["ate"] < 0.05
+    assert 0.3 < hyb["nees_p"] < 8.0 and 0.3 < hyb["nees_t"] < 8.0
