@@ -387,6 +387,15 @@ class AidedEstimator(Estimator):
             J[o + 3:o + 6, 1:4] = np.eye(3)
             if isinstance(b, ImuState):
                 J[o + 6:o + 9, 0] = np.cross(ez, b.v)
+        # SLAM landmarks (global xyz, backend/slam.py) move with the frame: δp_F = e_z × (p_F - c) δψ + δt
+        slam = getattr(self, "slam", None)
+        for lm in (slam.landmarks.values() if slam is not None else ()):
+            b = lm.block
+            b.value, b.fej = Rz @ b.value + t, Rz @ b.fej + t
+            o = b.offset
+            T[o:o + 3, o:o + 3] = Rz
+            J[o:o + 3, 0] = np.cross(ez, b.value - pivot)
+            J[o:o + 3, 1:4] = np.eye(3)
         P = T @ sm.P @ T.T + J @ np.diag([s_yaw ** 2, s_p ** 2, s_p ** 2, s_p ** 2]) @ J.T
         sm.P = 0.5 * (P + P.T)
 

@@ -135,3 +135,45 @@ def test_aiding_config_section():
         from_dict({"aiding": {"gate_prob": 1.5}})
     with pytest.raises(ConfigError, match="use_aiding"):
         from_dict({"pipeline": {"use_aiding": 1}})
+
+
+def test_frame_aligner_recovers_yaw_and_translation():
+    """Synthetic: the filter's poses are the truth in a gauge rotated by 30° and shifted; noisy fixes (5 %
+    outliers) and ranges in G. The fit recovers the transform within its stated sigmas; short paths wait."""
+    from backend.aiding import AidingConfig, FrameAligner
+    from vio.geometry import rot_to_quat, so3_exp
+    from vio.io.aiding import PositionFix, RangeMeasurement
+    from vio.types import Estimate
+
+    rng = np.random.default_rng(5)
+    t = np.arange(0, 40, 0.1)
+    p_G = np.stack([3 * np.sin(0.3 * t), 2 * np.sin(0.6 * t), 1.0 + 0.2 * np.sin(0.5 * t)], axis=1)
+    yaw, off = np.radians(30.0), np.array([2.0, -1.0, 0.5])
+    Rz = so3_exp([0, 0, yaw])
+    p_gauge = (p_G - off) @ Rz                        # p_G = Rz p_gauge + off
+    t_ns = (t * 1e9).astype(np.int64)
+    for kind in ("fix", "range"):
+        al = FrameAligner(AidingConfig(), anchors={0: np.array([6.0, 5, 0.3]), 1: np.array([-6.0, 5, 3]),
+                                                   2: np.array([-6.0, -5, 0.3]), 3: np.array([6.0, -5, 3])})
+        fit = None
+        for k in range(len(t)):
+            al.add_estimate(Estimate(int(t_ns[k]), rot_to_quat(np.eye(3)), p_gauge[k], np.zeros(3), np.zeros(3),
+                                     np.zeros(3)))
+            if kind == "fix" and k % 5 == 0:
+                z = p_G[k] + rng.normal(0, 0.1, 3) + (rng.normal(0, 20, 3) if rng.random() < 0.05 else 0)
+                al.add(PositionFix(int(t_ns[k]), z, np.eye(3) * 0.01))
+            if kind == "range":
+                a = k % 4
+                r = np.linalg.norm(p_G[k] - al.anchors[a]) + rng.normal(0, 0.05)
+                al.add(RangeMeasurement(int(t_ns[k]), a, float(r), 0.05))
+            if k == 15:
+                assert al.try_fit() is None           # 1.5 s: not enough path / points yet
+            if k > 15 and k % 5 == 0 and fit is None:
+                fit = al.try_fit()
+        assert fit is not None, al.last_reason
+        assert fit.path_m >= 3.0 and fit.points >= 10
+        err_yaw = abs(np.degrees(np.arctan2(fit.R_z[1, 0], fit.R_z[0, 0])) - 30.0)
+        assert err_yaw < 3 * np.degrees(fit.sigma_yaw_rad) and np.degrees(fit.sigma_yaw_rad) < 5.0, (kind, fit)
+        # the mapped gauge positions match G within the stated translation sigma (+ yaw lever)
+        mapped = p_gauge @ fit.R_z.T + fit.t
+        assert np.linalg.norm(mapped - p_G, axis=1).mean() < 3 * fit.sigma_p + 0.1, (kind, fit)
