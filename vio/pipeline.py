@@ -202,9 +202,16 @@ class Pipeline:
         return out
 
     # -- input -------------------------------------------------------------------------------------
-    def feed(self, item: ImuSample | CameraFrame) -> FrameResult | None:
+    def feed(self, item: Any) -> FrameResult | None:
+        """An ``ImuSample``, a ``CameraFrame``, or an aiding ``PositionFix`` / ``RangeMeasurement`` (give
+        those once the stream time passes their arrival time)."""
         if isinstance(item, ImuSample):
             self.feed_imu(item)
+            return None
+        from vio.io.aiding import PositionFix, RangeMeasurement
+
+        if isinstance(item, (PositionFix, RangeMeasurement)):
+            self.feed_aiding(item)
             return None
         return self.feed_frame(item)
 
