@@ -1,6 +1,7 @@
 # The whole pipeline (rendered images -> front end -> MSCKF) on simulated 60 s sequences along EuRoC ground
 # truths (EuRoC rig, ADIS16448 noise), stereo and mono; V1_01 also with its whole recorded IMU replayed.
-# Each sequence starts with the drone standing on the ground (static initialisation). Run:
+# The V sequences start with the drone standing on the ground (static initialisation); MH_01's ground truth
+# starts in flight at 0.5 m/s (dynamic initialisation). Run:
 #   .venv/bin/vio bench benchmarks/pipeline_matrix.yaml --workers 2 --out /tmp/bench-pipeline
 kind: simulate_run
 name: pipeline-euroc-sim-60s
