@@ -52,9 +52,8 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
@@ -66,7 +65,7 @@ from vio.calib import Calibration
 from vio.errors import ConfigError, EstimationError, InputError
 from vio.geometry import hat, so3_exp, so3_left_jacobian_inv, so3_log, so3_right_jacobian, so3_right_jacobian_inv
 from vio.io.aiding import PositionFix, RangeMeasurement
-from vio.options import options_from_dict
+from vio.options import Options
 from vio.types import Estimate, FrameTracks
 
 log = logging.getLogger(__name__)
@@ -200,8 +199,10 @@ def trilaterate(anchors: Array, ranges: Array, x0: Array | None = None, iteratio
 
 # ----------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
-class AidingConfig:
+class AidingConfig(Options):
     """Aiding and motion-constraint options; YAML keys are the field names."""
+
+    SECTION = "aiding"
 
     gnss_lever_arm: tuple[float, float, float] = (0.0, 0.0, 0.0)   # p_AinI of the antenna [m]
     uwb_lever_arm: tuple[float, float, float] = (0.0, 0.0, 0.0)    # p_AinI of the UWB/WiFi tag [m]
@@ -234,23 +235,6 @@ class AidingConfig:
     align_sigma_scale: float = 2.0       # prior sigmas = this x the fit's standard deviations
     align_range_window_s: float = 0.5    # ranges within this window form one trilaterated position
     align_max_buffer_s: float = 120.0    # forget buffered measurements older than this (no alignment yet)
-
-    @classmethod
-    def from_dict(cls, data: dict | None, source: str = "aiding") -> AidingConfig:
-        """Build from a mapping (a YAML section): unknown keys and wrong types raise ConfigError."""
-        cfg = options_from_dict(cls, data, source)
-        cfg.validate()
-        return cfg
-
-    @classmethod
-    def from_yaml(cls, path: str | Path) -> AidingConfig:
-        import yaml
-
-        with open(path) as f:
-            return cls.from_dict(yaml.safe_load(f) or {})
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
     def validate(self) -> None:
         if not 0.0 < self.gate_prob < 1.0:

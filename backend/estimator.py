@@ -18,8 +18,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from dataclasses import asdict, dataclass
-from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -33,7 +32,7 @@ from vio.calib import Calibration
 from vio.errors import ConfigError, EstimationError
 from vio.geometry import rot_to_quat
 from vio.imu import G_VEC
-from vio.options import options_from_dict
+from vio.options import Options
 from vio.types import Estimate, FrameTracks, ImuData, ImuSample
 
 log = logging.getLogger(__name__)
@@ -41,8 +40,10 @@ Array = NDArray[np.float64]
 
 
 @dataclass(frozen=True)
-class EstimatorConfig:
+class EstimatorConfig(Options):
     """Back-end settings; YAML keys are the field names."""
+
+    SECTION = "backend"
 
     window_size: int = 11                 # m: number of clones kept
     max_msckf_features: int = 80          # features per MSCKF update (longest tracks first)
@@ -80,23 +81,6 @@ class EstimatorConfig:
     slam_min_track_length: int = 0        # distinct clones a track needs to become a landmark; 0 = window_size + 1
     slam_pixel_noise: float = 1.0         # measurement std of landmark observations [px]
     slam_max_fails: int = 3               # consecutive χ² failures before a landmark is marginalised
-
-    @classmethod
-    def from_dict(cls, data: dict | None, source: str = "backend") -> EstimatorConfig:
-        """Build from a mapping (a YAML section): unknown keys and wrong types raise ConfigError."""
-        cfg = options_from_dict(cls, data, source)
-        cfg.validate()
-        return cfg
-
-    @classmethod
-    def from_yaml(cls, path: str | Path) -> EstimatorConfig:
-        import yaml
-
-        with open(path) as f:
-            return cls.from_dict(yaml.safe_load(f) or {})
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
     def validate(self) -> None:
         if self.window_size < 3:

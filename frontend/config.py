@@ -2,20 +2,22 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
-from typing import Any, Literal
+from dataclasses import dataclass
+from typing import Literal
 
 from vio.errors import ConfigError
-from vio.options import options_from_dict
+from vio.options import Options
 
 
 @dataclass(frozen=True)
-class TrackerConfig:
+class TrackerConfig(Options):
     """Front-end options (section ``frontend:`` of a vio YAML configuration).
 
     Pixel thresholds refer to the raw image of the camera; geometric checks convert them to normalised
     units with the camera's focal length.
     """
+
+    SECTION = "frontend"
 
     # detection -------------------------------------------------------------------------------------
     #: Features kept per frame (left camera); new ones are detected when tracks die.
@@ -153,11 +155,3 @@ class TrackerConfig:
         for ok, msg in checks:
             if not ok:
                 raise ConfigError(f"frontend: {msg}")
-
-    @classmethod
-    def from_dict(cls, data: dict | None, source: str = "frontend") -> TrackerConfig:
-        """Build from a mapping (a YAML section): unknown keys and wrong types raise ConfigError."""
-        return options_from_dict(cls, data, source)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}

@@ -10,6 +10,7 @@ from __future__ import annotations
 import types
 import typing
 from dataclasses import fields, is_dataclass
+from pathlib import Path
 from typing import Any, Literal, TypeVar
 
 from vio.errors import ConfigError
@@ -87,3 +88,38 @@ def options_from_dict(cls: type[T], data: dict[str, Any] | None, where: str) -> 
         return cls(**kwargs)
     except (TypeError, ValueError) as e:
         raise ConfigError(f"{where}: {e}") from None
+
+
+class Options:
+    """Mixin for frozen options dataclasses: ``from_dict``, ``from_yaml``, ``to_dict``.
+
+    ``SECTION`` names the options in error messages; ``validate()`` (if defined) runs after building.
+    """
+
+    SECTION = "options"
+
+    @classmethod
+    def from_dict(cls: type[T], data: dict[str, Any] | None, source: str | None = None) -> T:
+        """Build from a mapping (a YAML section): unknown keys and wrong types raise ConfigError."""
+        obj = options_from_dict(cls, data, source or cls.SECTION)
+        validate = getattr(obj, "validate", None)
+        if validate is not None:
+            validate()
+        return obj
+
+    @classmethod
+    def from_yaml(cls: type[T], path: str | Path) -> T:
+        import yaml
+
+        from vio.errors import InputError
+
+        try:
+            data = yaml.safe_load(Path(path).read_text())
+        except FileNotFoundError:
+            raise InputError("file not found", file=path) from None
+        except yaml.YAMLError as e:
+            raise ConfigError(f"{path}: malformed YAML ({getattr(e, 'problem', e)})") from None
+        return cls.from_dict(data or {}, str(path))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
