@@ -1,16 +1,19 @@
-"""The visual-inertial estimator: static initialisation, IMU propagation, cloning, MSCKF updates, ZUPT.
+"""The visual-inertial estimator: initialisation, IMU propagation, cloning, MSCKF and SLAM updates, ZUPT.
 
 Per frame (``feed_tracks``):
 
 1. propagate the IMU state and covariance to the image time (``t_imu = t_cam + time_offset_s``);
 2. clone the IMU pose (a new :class:`~backend.state.PoseClone` keyed by the image time);
 3. zero-velocity update when the IMU and the image disparity both say "still";
-4. MSCKF update with the features that were lost in this frame and, when the window is full, with the
-   features seen in the oldest clone;
-5. marginalise the oldest clone (sliding window of ``window_size`` clones).
+4. with ``max_slam_features > 0``: update the SLAM landmarks seen in this frame, marginalise lost ones
+   (``backend/slam.py``);
+5. MSCKF update with the features that were lost in this frame and, when the window is full, with the
+   features seen in the oldest clone (long tracks become SLAM landmarks when there is room);
+6. marginalise the oldest clone (sliding window of ``window_size`` clones).
 
 Before initialisation IMU readings are buffered; static initialisation happens at the first frame for
-which the preceding ``init_window_s`` of IMU is still.
+which the preceding ``init_window_s`` of IMU is still; while the device moves, the dynamic initialiser
+(``backend/dynamic_init.py``) is tried every ``dynamic_init_every`` frames.
 """
 
 from __future__ import annotations
