@@ -62,16 +62,16 @@ def test_recovers_synthetic_densities_of_a_two_hour_static_recording():
 def test_asl_reader_errors(tmp_path):
     p = tmp_path / "data.csv"
     p.write_text("#timestamp [ns],w_x,w_y,w_z,a_x,a_y,a_z\n100,0,0,0,0,0,9.8\n200,0,0,x,0,0,9.8\n")
-    with pytest.raises(InputError, match=r"line 3.*field 'w_z'"):
+    with pytest.raises(InputError, match=r"line 3.*field 'gyro_z'"):
         read_asl_imu_csv(p)
     p.write_text("100,0,0,0,0,0\n")
     with pytest.raises(InputError, match=r"line 1.*7 comma-separated"):
         read_asl_imu_csv(p)
     p.write_text("100,0,0,0,0,0,1\n100,0,0,0,0,0,1\n")
-    with pytest.raises(InputError, match="increase strictly"):
+    with pytest.raises(InputError, match=r"line 2.*duplicate timestamp"):
         read_asl_imu_csv(p)
     p.write_text("1.5,0,0,0,0,0,1\n")
-    with pytest.raises(InputError, match="field 'timestamp'"):
+    with pytest.raises(InputError, match=r"line 1.*field 'timestamp'"):
         read_asl_imu_csv(p)
     with pytest.raises(InputError, match="file not found"):
         read_asl_imu_csv(tmp_path / "nope.csv")

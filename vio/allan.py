@@ -199,46 +199,10 @@ def read_asl_imu_csv(path: str | Path) -> tuple[NDArray[np.int64], Array, Array]
                 break
         else:
             raise InputError("no imu0/data.csv in this folder", file=path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("file not found", file=p) from None
-    except UnicodeDecodeError:
-        raise InputError("not a UTF-8 text file", file=p) from None
-    names = ["timestamp", "w_x", "w_y", "w_z", "a_x", "a_y", "a_z"]
-    t, vals = [], []
-    for ln, line in enumerate(text.splitlines(), start=1):
-        s = line.strip()
-        if not s or s.startswith("#"):
-            continue
-        fields = [f.strip() for f in s.split(",")]
-        if len(fields) != 7:
-            raise InputError(f"expected 7 comma-separated fields (t_ns, w_xyz, a_xyz), found {len(fields)}",
-                             file=p, line=ln)
-        try:
-            t.append(int(fields[0]))
-        except ValueError:
-            raise InputError(f"not an integer nanosecond timestamp: '{fields[0]}'", file=p, line=ln,
-                             field="timestamp") from None
-        row = []
-        for name, f in zip(names[1:], fields[1:]):
-            try:
-                v = float(f)
-            except ValueError:
-                raise InputError(f"not a number: '{f}'", file=p, line=ln, field=name) from None
-            if not np.isfinite(v):
-                raise InputError(f"non-finite value '{f}'", file=p, line=ln, field=name)
-            row.append(v)
-        vals.append(row)
-    if not t:
-        raise InputError("no IMU samples", file=p)
-    t_ns = np.array(t, dtype=np.int64)
-    bad = np.flatnonzero(np.diff(t_ns) <= 0)
-    if bad.size:
-        raise InputError(f"timestamps must increase strictly (sample {int(bad[0]) + 1})", file=p,
-                         field="timestamp")
-    v = np.array(vals)
-    return t_ns, v[:, :3], v[:, 3:]
+    from vio.io.asl import read_imu_csv  # the one ASL IMU reader (validation, errors naming file/line/field)
+
+    imu, _ = read_imu_csv(p)
+    return imu.t_ns, imu.gyro, imu.accel
 
 
 def plot_allan(result: AllanResult, path: str | Path, title: str = "") -> None:
