@@ -22,7 +22,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from vio.calib import Calibration
 from vio.geometry import so3_exp, so3_log, so3_right_jacobian
-from vio.imu import G_VEC, ImuNoise
+from vio.imu import G_VEC, ImuErrorModel, ImuNoise
 from vio.types import CameraTracks, FrameTracks, ImuData
 
 Array = NDArray[np.float64]
@@ -112,10 +112,17 @@ def generate(calib: Calibration, duration_s: float = 20.0, traj: AnalyticTraject
              noise: ImuNoise | None = None, pixel_noise: float = 1.0, max_features: int = 150,
              n_points: int = 4000, track_end_prob: float = 0.04, bg0: ArrayLike | None = None,
              ba0: ArrayLike | None = None, seed: int = 0, camera_rate_hz: float = 20.0,
-             t0_ns: int = 1_000_000_000, blank: tuple[float, float] | None = None) -> SyntheticSequence:
+             t0_ns: int = 1_000_000_000, blank: tuple[float, float] | None = None,
+             imu_error: ImuErrorModel | None = None, time_offset_s: float = 0.0) -> SyntheticSequence:
     """Simulate IMU readings and feature tracks (see the module docstring).
 
     ``blank=(t_start, t_end)`` [s] produces frames without any feature in that span.
+    ``imu_error``: deterministic IMU errors of the lecture's model (``T_a``, ``T_ω``, ``T_s``) applied to
+    the readings, ``ω_m = T_ω ω + T_s a + b_g + n``, ``a_m = T_a a + b_a + n`` (its ``bg0``/``ba0`` are
+    ignored; ``bg0``/``ba0`` here set the biases). ``time_offset_s`` (``t_d``): the camera clock runs
+    behind the IMU clock, an image taken at IMU time ``t`` is stamped ``t - t_d`` — the convention of
+    :attr:`vio.calib.Calibration.time_offset_s` (``t_imu = t_cam + t_d``). The truth arrays are at the
+    instants the images were taken; ``truth_t_ns`` holds the camera stamps.
     """
     rng = np.random.default_rng(seed)
     traj = traj or AnalyticTrajectory()
@@ -129,8 +136,11 @@ def generate(calib: Calibration, duration_s: float = 20.0, traj: AnalyticTraject
     ba = np.zeros((n_imu, 3)) + (np.array([0.05, -0.04, 0.03]) if ba0 is None else np.asarray(ba0))
     bg += np.vstack([np.zeros(3), np.cumsum(rng.normal(0, d["gyro_walk"], (n_imu - 1, 3)), axis=0)])
     ba += np.vstack([np.zeros(3), np.cumsum(rng.normal(0, d["accel_walk"], (n_imu - 1, 3)), axis=0)])
-    gyro = tr["w"] + bg + rng.normal(0, d["gyro_noise"], (n_imu, 3))
     f_I = np.einsum("nji,nj->ni", tr["R"], tr["a"] - G_VEC)
+    w_I = tr["w"]
+    if imu_error is not None:
+        w_I, f_I = imu_error.apply(w_I, f_I, np.zeros(3), np.zeros(3))
+    gyro = w_I + bg + rng.normal(0, d["gyro_noise"], (n_imu, 3))
     accel = f_I + ba + rng.normal(0, d["accel_noise"], (n_imu, 3))
     imu_t_ns = (t0_ns + np.round(t_imu * 1e9)).astype(np.int64)
     imu = ImuData(imu_t_ns, gyro, accel)
@@ -146,7 +156,7 @@ def generate(calib: Calibration, duration_s: float = 20.0, traj: AnalyticTraject
     sig = {c: pixel_noise / np.mean(calib.cameras[c].intrinsics[:2]) for c in cam_ids}
     for k in range(n_frames):
         R, p = trc["R"][k], trc["p"][k]
-        t_ns = int(t0_ns + round(t_cam[k] * 1e9))
+        t_ns = int(t0_ns + round((t_cam[k] - time_offset_s) * 1e9))
         if blank is not None and blank[0] <= t_cam[k] < blank[1]:
             track_id[:] = -1
             frames.append(FrameTracks(t_ns, {c: CameraTracks(c, np.zeros(0, np.int64), np.zeros((0, 2)),
@@ -184,7 +194,8 @@ def generate(calib: Calibration, duration_s: float = 20.0, traj: AnalyticTraject
             cams[c] = CameraTracks(c, track_id[sel].copy(), uv_n, xy_n)
         frames.append(FrameTracks(t_ns, cams, k))
     idx = np.round(t_cam * f_imu).astype(int)
-    return SyntheticSequence(imu, frames, (t0_ns + np.round(t_cam * 1e9)).astype(np.int64), trc["R"], trc["p"],
+    stamps = np.array([f.t_ns for f in frames], dtype=np.int64)
+    return SyntheticSequence(imu, frames, stamps, trc["R"], trc["p"],
                              trc["v"], bg[idx], ba[idx], pts)
 
 
