@@ -21,11 +21,12 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
+from backend.calibration import CalibOptions, OnlineCalibration
 from backend.features import FeatureDatabase
 from backend.init import imu_still_statistic, static_initialize
 from backend.msckf import REJ_CHI2, REJ_TRI, USED, Extrinsics, MsckfParams, msckf_update
@@ -36,7 +37,7 @@ from vio.errors import ConfigError, EstimationError
 from vio.geometry import rot_to_quat
 from vio.imu import G_VEC
 from vio.options import Options
-from vio.types import Estimate, FrameTracks, ImuData, ImuSample
+from vio.types import CameraTracks, Estimate, FrameTracks, ImuData, ImuSample
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -84,6 +85,16 @@ class EstimatorConfig(Options):
     slam_min_track_length: int = 0        # distinct clones a track needs to become a landmark; 0 = window_size + 1
     slam_pixel_noise: float = 1.0         # measurement std of landmark observations [px]
     slam_max_fails: int = 3               # consecutive χ² failures before a landmark is marginalised
+    # online calibration (backend/calibration.py; each part opt-in)
+    calib_extrinsics: bool = False        # camera-IMU rotation and translation of every camera
+    calib_time_offset: bool = False       # camera-IMU time offset t_d (t_imu = t_cam + t_d)
+    calib_intrinsics: bool = False        # fx, fy, cx, cy and distortion (pixel-space MSCKF residuals)
+    calib_sigma_ext_rot: float = 0.035    # rad, prior std of the extrinsic rotation (2°)
+    calib_sigma_ext_pos: float = 0.02     # m, prior std of the extrinsic translation
+    calib_sigma_time_offset: float = 0.01  # s, prior std of t_d
+    calib_sigma_focal: float = 5.0        # px, prior std of fx, fy
+    calib_sigma_center: float = 5.0       # px, prior std of cx, cy
+    calib_sigma_distortion: float = 0.01  # prior std of each distortion coefficient
 
     def validate(self) -> None:
         if self.window_size < 3:
@@ -96,6 +107,17 @@ class EstimatorConfig(Options):
                 or self.slam_max_fails < 1:
             raise ConfigError("max_slam_features, slam_min_track_length must be >= 0, slam_pixel_noise > 0, "
                               "slam_max_fails >= 1")
+        sig = {k: getattr(self, k) for k in ("calib_sigma_ext_rot", "calib_sigma_ext_pos", "calib_sigma_time_offset",
+                                             "calib_sigma_focal", "calib_sigma_center", "calib_sigma_distortion")}
+        bad = [k for k, v in sig.items() if not v > 0]
+        if bad:
+            raise ConfigError(f"{', '.join(bad)} must be positive")
+
+    def calib_options(self) -> CalibOptions:
+        """The online-calibration part of the configuration."""
+        return CalibOptions(self.calib_extrinsics, self.calib_time_offset, self.calib_intrinsics,
+                            self.calib_sigma_ext_rot, self.calib_sigma_ext_pos, self.calib_sigma_time_offset,
+                            self.calib_sigma_focal, self.calib_sigma_center, self.calib_sigma_distortion)
 
 
 _STATUS = {USED: "msckf", REJ_TRI: "rejected_triangulation", REJ_CHI2: "rejected_chi2"}
@@ -116,10 +138,17 @@ class Estimator:
         self.params = MsckfParams(sigma_norm=c.pixel_noise / self.focal, chi2_multiplier=c.chi2_multiplier,
                                   min_depth=c.min_depth, max_depth=c.max_depth,
                                   min_parallax_rad=float(np.deg2rad(c.min_parallax_deg)),
-                                  max_reproj=c.max_reproj_px / self.focal, use_fej=c.use_fej)
+                                  max_reproj=c.max_reproj_px / self.focal, use_fej=c.use_fej,
+                                  sigma_pixel=c.pixel_noise)
         self.offset_ns = int(round(calib.time_offset_s * 1e9))
         self.imu_buf = ImuBuffer()
-        self.db = FeatureDatabase()
+        #: Online calibration blocks (None unless a ``calib_*`` option is on); ``self.ext`` follows them.
+        self.online_calib: OnlineCalibration | None = None
+        if c.calib_options().any:
+            self.online_calib = OnlineCalibration(c.calib_options(), self.ext.R_CI, self.ext.p_IinC,
+                                                  [calib.cameras[k] for k in self.cam_ids], calib.time_offset_s)
+        self._t_cam: int | None = None
+        self.db = FeatureDatabase(keep_uv=c.calib_intrinsics)
         self.sm: StateManager | None = None
         self.timing: dict[str, float] = {}
         self._status: dict[int, str] = {}
@@ -186,6 +215,34 @@ class Estimator:
 
     def _start(self, t_imu_ns: int, R_GI: Array, p: Array, v: Array, bg: Array, ba: Array, P: Array) -> None:
         self.sm = StateManager(ImuState(t_imu_ns, R_GI, p, v, bg, ba), P)
+        if self.online_calib is not None:
+            self.online_calib.add_to(self.sm)
+
+    def _td_ns(self) -> int:
+        """The current camera-IMU time offset estimate [ns] (the configured one when it is not estimated)."""
+        oc = self.online_calib
+        if oc is None or oc.td is None:
+            return self.offset_ns
+        return int(round(oc.time_offset_s * 1e9))
+
+    def calibration_estimate(self) -> dict | None:
+        """Online-calibration values and standard deviations (``OnlineCalibration.estimate``), None when off."""
+        if self.online_calib is None:
+            return None
+        return self.online_calib.estimate(self.sm)
+
+    def _pixel_tracks(self, tracks: FrameTracks) -> FrameTracks:
+        """With online intrinsics: normalised coordinates recomputed from the raw pixels with the current
+        intrinsics (the front end undistorted with the initial ones)."""
+        cams = {}
+        for k, ct in tracks.cameras.items():
+            cam = self.online_calib.cameras[self.cam_ids.index(k)] if k in self.cam_ids else None
+            if cam is None or len(ct) == 0:
+                cams[k] = ct
+                continue
+            uv = np.asarray(ct.uv, dtype=float).reshape(-1, 2)
+            cams[k] = CameraTracks(k, ct.ids, uv, cam.pixel_to_normalized(uv), ct.ages)
+        return FrameTracks(tracks.t_ns, cams, tracks.frame_index)
 
     def initialize(self, t_ns: int, R_GI: Array, p_IinG: Array, v_IinG: Array, bg: Array | None = None,
                    ba: Array | None = None, P_imu: Array | None = None) -> None:
@@ -283,9 +340,17 @@ class Estimator:
             log.warning("frame at t=%.3f s is not after the previous one; ignored", t_ns * 1e-9)
             return self._last
         t_prev = next(reversed(sm.clones)) if sm.clones else None
-        self._propagate_to(t_ns)
+        oc = self.online_calib
+        self._t_cam = int(tracks.t_ns)
+        self._propagate_to(int(tracks.t_ns) + self._td_ns())
         t1 = time.perf_counter()
-        sm.clone_imu(t_ns)
+        extra = None
+        if oc is not None and oc.td is not None:
+            w_m, _ = self.imu_buf._interp(sm.imu.t_ns)
+            extra = oc.clone_jacobian(w_m - sm.imu.bg, sm.imu.v)
+        sm.clone_imu(t_ns, extra)
+        if oc is not None and oc.pixel_measurements:
+            tracks = self._pixel_tracks(tracks)
         self.db.add_frame(t_ns, tracks)
         self._history.append(dict(self.db.frames[t_ns]))
         self.zupt_active = self._zupt(t_prev, t_ns)
@@ -313,12 +378,17 @@ class Estimator:
                     keep = np.zeros(len(use), dtype=bool)
                     keep[order] = True
                     use = use.subset(keep)
-                outcome, stats = msckf_update(sm, clone_list, use, self.ext, self.params, t_ns=t_ns)
+                params = self.params
+                if oc is not None and oc.options.extrinsics:
+                    params = replace(params, max_reproj=params.max_reproj + oc.reprojection_slack(sm))
+                outcome, stats = msckf_update(sm, clone_list, use, self.ext, params, t_ns=t_ns, calib=oc)
                 for i, o in zip(use.ids, outcome):
                     status[int(i)] = _STATUS[int(o)]
                 self.db.remove_features(np.union1d(use.ids, lost))
             else:
                 self.db.remove_features(lost)
+        if oc is not None:
+            oc.sync()
         if full:
             oldest = next(iter(sm.clones))
             sm.marginalize(sm.clones[oldest])
@@ -360,6 +430,9 @@ class Estimator:
             log.debug("dynamic initialisation at t=%.3f s not possible: %s", tracks.t_ns * 1e-9, info.get("reason"))
             return False
         self.sm = build_state(res, max_clones=c.window_size)
+        if self.online_calib is not None:
+            self.online_calib.add_to(self.sm)
+        self._t_cam = int(tracks.t_ns)
         by_time = {int(f.t_ns): f for f in frames}
         for f in res.frames:
             if f.t_ns in self.sm.clones and int(f.t_cam_ns) in by_time:
@@ -377,7 +450,8 @@ class Estimator:
         P = sm.cov([imu])
         idx = np.r_[3:6, 0:3]
         cov = P[np.ix_(idx, idx)]
-        return Estimate(imu.t_ns - self.offset_ns, rot_to_quat(imu.R), imu.p.copy(), imu.v.copy(), imu.bg.copy(),
+        t_cam = self._t_cam if self._t_cam is not None else imu.t_ns - self.offset_ns
+        return Estimate(t_cam, rot_to_quat(imu.R), imu.p.copy(), imu.v.copy(), imu.bg.copy(),
                         imu.ba.copy(), cov, {"zupt": self.zupt_active, "clones": len(sm.clones)})
 
     def state_covariance(self) -> Array:
@@ -392,7 +466,7 @@ class Estimator:
         if self.sm is None:
             raise EstimationError("predict() before initialisation", t_ns=t_ns)
         imu = self.sm.imu
-        t_imu = int(t_ns) + self.offset_ns
+        t_imu = int(t_ns) + self._td_ns()
         if t_imu <= imu.t_ns:
             est = self._estimate()
             return est

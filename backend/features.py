@@ -30,6 +30,7 @@ class FeatureObs:
     xy: Array                # (F, M, 2)
     mask: NDArray[np.bool_]  # (F, M)
     n_clones: IntArray       # (F,) distinct clones observing the feature
+    uv: Array | None = None  # (F, M, 2) raw pixel coordinates (only from a database with ``keep_uv``)
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
@@ -37,32 +38,45 @@ class FeatureObs:
     def subset(self, keep: NDArray[np.bool_]) -> FeatureObs:
         m = max(int(self.mask[keep].sum(axis=1).max()), 1) if np.any(keep) else 1
         return FeatureObs(self.ids[keep], self.clone_idx[keep, :m], self.cam_idx[keep, :m], self.xy[keep, :m],
-                          self.mask[keep, :m], self.n_clones[keep])
+                          self.mask[keep, :m], self.n_clones[keep], None if self.uv is None else self.uv[keep, :m])
 
 
 class FeatureDatabase:
-    """Per-frame feature observations for the frames of the window."""
+    """Per-frame feature observations for the frames of the window.
 
-    def __init__(self) -> None:
+    With ``keep_uv`` the raw pixel coordinates are kept too (``uv_frames``, same order as ``frames``), for
+    the pixel-space measurements of online intrinsic calibration.
+    """
+
+    def __init__(self, keep_uv: bool = False) -> None:
         self.frames: OrderedDict[int, dict[int, tuple[IntArray, Array]]] = OrderedDict()
+        self.keep_uv = keep_uv
+        self.uv_frames: dict[int, dict[int, Array]] = {}
 
     def add_frame(self, t_ns: int, tracks: FrameTracks) -> None:
         rec: dict[int, tuple[IntArray, Array]] = {}
+        uv_rec: dict[int, Array] = {}
         for cam_id, ct in tracks.cameras.items():
             ids = np.asarray(ct.ids, dtype=np.int64)
             xy = np.asarray(ct.xy, dtype=float).reshape(-1, 2)
-            finite = np.all(np.isfinite(xy), axis=1)
-            ids, xy = ids[finite], xy[finite]
+            uv = np.asarray(ct.uv, dtype=float).reshape(-1, 2) if self.keep_uv else xy
+            finite = np.all(np.isfinite(xy), axis=1) & np.all(np.isfinite(uv), axis=1)
+            ids, xy, uv = ids[finite], xy[finite], uv[finite]
             order = np.argsort(ids, kind="stable")
-            ids, xy = ids[order], xy[order]
+            ids, xy, uv = ids[order], xy[order], uv[order]
             if ids.size > 1:  # duplicate ids in one camera: keep the first
                 first = np.concatenate([[True], ids[1:] != ids[:-1]])
-                ids, xy = ids[first], xy[first]
+                ids, xy, uv = ids[first], xy[first], uv[first]
             rec[int(cam_id)] = (ids, xy)
+            if self.keep_uv:
+                uv_rec[int(cam_id)] = uv
         self.frames[int(t_ns)] = rec
+        if self.keep_uv:
+            self.uv_frames[int(t_ns)] = uv_rec
 
     def remove_frame(self, t_ns: int) -> None:
         self.frames.pop(int(t_ns), None)
+        self.uv_frames.pop(int(t_ns), None)
 
     def frame_ids(self, t_ns: int) -> IntArray:
         rec = self.frames.get(int(t_ns), {})
@@ -78,7 +92,7 @@ class FeatureDatabase:
         ids = np.unique(np.asarray(ids, dtype=np.int64))
         if ids.size == 0:
             return
-        for rec in self.frames.values():
+        for t, rec in self.frames.items():
             for cam_id, (fid, xy) in list(rec.items()):
                 if fid.size == 0:
                     continue
@@ -86,6 +100,8 @@ class FeatureDatabase:
                 drop = ids[pos] == fid
                 if np.any(drop):
                     rec[cam_id] = (fid[~drop], xy[~drop])
+                    if self.keep_uv:
+                        self.uv_frames[t][cam_id] = self.uv_frames[t][cam_id][~drop]
 
     def gather(self, ids: IntArray, clone_times: list[int], cam_ids: list[int]) -> FeatureObs:
         """Observations of ``ids`` (sorted, unique) in the frames ``clone_times`` and cameras ``cam_ids``."""
@@ -93,6 +109,7 @@ class FeatureDatabase:
         F, K, C = ids.shape[0], len(clone_times), len(cam_ids)
         found = np.zeros((F, K, C), dtype=bool)
         xy = np.zeros((F, K, C, 2))
+        uv = np.zeros((F, K, C, 2)) if self.keep_uv else None
         for k, t in enumerate(clone_times):
             rec = self.frames.get(int(t))
             if rec is None:
@@ -107,6 +124,8 @@ class FeatureDatabase:
                 hit = fid[pos] == ids
                 found[:, k, c] = hit
                 xy[hit, k, c] = fxy[pos[hit]]
+                if uv is not None:
+                    uv[hit, k, c] = self.uv_frames[int(t)][cam][pos[hit]]
         n_clones = found.any(axis=2).sum(axis=1)
         found2 = found.reshape(F, K * C)
         xy2 = xy.reshape(F, K * C, 2)
@@ -115,5 +134,6 @@ class FeatureDatabase:
         order = order[:, :M]
         mask = np.take_along_axis(found2, order, axis=1)
         xy_p = np.take_along_axis(xy2, order[..., None], axis=1)
+        uv_p = None if uv is None else np.take_along_axis(uv.reshape(F, K * C, 2), order[..., None], axis=1)
         return FeatureObs(ids, (order // C).astype(np.int64), (order % C).astype(np.int64), xy_p, mask,
-                          n_clones.astype(np.int64))
+                          n_clones.astype(np.int64), uv_p)

@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 from scipy.linalg.lapack import dpstrf
 from scipy.stats import chi2
 
+from backend.calibration import OnlineCalibration, intrinsic_jacobian
 from backend.features import FeatureObs
 from backend.state import PoseClone, StateManager
 from backend.triangulation import triangulate
@@ -66,6 +67,7 @@ class MsckfParams:
     min_parallax_rad: float = float(np.deg2rad(0.3))
     max_reproj: float = 0.02         # normalised units
     use_fej: bool = True
+    sigma_pixel: float = 1.0         # measurement noise std [px] of pixel residuals (online intrinsics)
 
 
 @dataclass
@@ -83,14 +85,15 @@ class Extrinsics:
 
 
 def measurement_jacobians(R_GI: Array, p_IinG: Array, R_CI: Array, p_IinC: Array, p_f: Array,
-                          R_lin: Array | None = None, p_lin: Array | None = None
-                          ) -> tuple[Array, Array, Array, Array]:
+                          R_lin: Array | None = None, p_lin: Array | None = None, with_extrinsic: bool = False
+                          ) -> tuple[Array, ...]:
     """Batched projection of points ``p_f (..., 3)`` seen from IMU poses ``(R_GI, p_IinG)`` through camera
     extrinsics ``(R_CI, p_IinC)`` (all broadcast over leading dims).
 
     Returns ``z (..., 2)`` (at the estimate), ``H_th (..., 2, 3)``, ``H_p (..., 2, 3)``, ``H_f (..., 2, 3)``
     w.r.t. the right-perturbed orientation, the position and the point; the state parts are evaluated
-    at ``(R_lin, p_lin)`` (first estimates) when given.
+    at ``(R_lin, p_lin)`` (first estimates) when given. With ``with_extrinsic`` also ``H_e (..., 2, 6)``
+    w.r.t. the camera-IMU extrinsic ``[δθ, δp]`` of ``(R_CI, p_IinC)`` (``backend/calibration.py``).
     """
     R_IG = np.swapaxes(R_GI, -1, -2)
     R_CG = R_CI @ R_IG
@@ -109,8 +112,11 @@ def measurement_jacobians(R_GI: Array, p_IinG: Array, R_CI: Array, p_IinC: Array
         R_IG_l = R_IG
         P_I_l = np.einsum("...ij,...j->...i", R_IG, p_f - p_IinG)
     JR = Jz @ R_CI
-    H_th = JR @ hat(P_I_l)
+    hP = hat(P_I_l)
+    H_th = JR @ hP
     H_f = JR @ R_IG_l
+    if with_extrinsic:   # w.r.t. the extrinsic (R_CI, p_IinC) with R_CI = R̂_CI Exp(δθ): [-Jz R_CI [P_I]x, Jz]
+        return z, H_th, -H_f, H_f, np.concatenate([-H_th, Jz], axis=-1)
     return z, H_th, -H_f, H_f
 
 
@@ -148,9 +154,12 @@ def nullspace_project(A: Array, k: int) -> None:
 
 
 def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext: Extrinsics,
-                 params: MsckfParams, t_ns: int | None = None) -> tuple[NDArray[np.int64], dict]:
+                 params: MsckfParams, t_ns: int | None = None, calib: OnlineCalibration | None = None
+                 ) -> tuple[NDArray[np.int64], dict]:
     """Run one MSCKF update with the features in ``obs`` (observed in ``clones``).
 
+    With ``calib`` (online calibration) the Jacobians gain columns for its extrinsic and intrinsic blocks
+    and, when it estimates intrinsics, the residuals are raw pixels (``obs.uv``) with ``params.sigma_pixel``.
     Returns a per-feature outcome code (``USED``, ``REJ_TRI``, ``REJ_CHI2``) and statistics.
     """
     F = len(obs)
@@ -187,28 +196,66 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
         p_lin = np.stack([c.p_fej for c in clones])[ci]
     else:
         R_lin = p_lin = None
-    z, H_th, H_p, H_f = measurement_jacobians(R_GI[ci], p_I[ci], ext.R_CI[cc], ext.p_IinC[cc], p_f, R_lin, p_lin)
+    ncal = 0
+    cal_blocks: list = []
+    if calib is not None:
+        ext_col, intr_col, ncal = calib.columns()
+        cal_blocks = calib.measurement_blocks()
+    out = measurement_jacobians(R_GI[ci], p_I[ci], ext.R_CI[cc], ext.p_IinC[cc], p_f, R_lin, p_lin,
+                                with_extrinsic=ncal > 0)
+    z, H_th, H_p, H_f = out[:4]
+    meas = xy
+    sigma = params.sigma_norm
+    H_in: dict[int, Array] = {}
+    if calib is not None and calib.pixel_measurements:
+        if sub.uv is None:
+            raise ValueError("pixel measurements need a FeatureDatabase(keep_uv=True)")
+        meas, sigma = sub.uv, params.sigma_pixel
+        for c, cam in enumerate(calib.cameras):
+            sel = mask & (cc == c)
+            if not np.any(sel):
+                continue
+            zn = z[sel]
+            J2 = cam.normalized_to_pixel_jacobian(zn)
+            H_th[sel] = J2 @ H_th[sel]
+            H_p[sel] = J2 @ H_p[sel]
+            H_f[sel] = J2 @ H_f[sel]
+            if ncal:
+                out[4][sel] = J2 @ out[4][sel]
+            if intr_col[c] >= 0:
+                H_in[c] = intrinsic_jacobian(cam, zn)
+            z[sel] = cam.normalized_to_pixel(zn)
     w = mask.astype(float)
     n_obs = mask.sum(axis=1)
-    # one augmented system per feature: [H_f | H_x | r], rows = observation slots x 2
-    A = np.zeros((Fg, M, 2, 3 + 6 * K + 1))
+    ncol = 6 * K + ncal
+    # one augmented system per feature: [H_f | H_x | H_calib | r], rows = observation slots x 2
+    A = np.zeros((Fg, M, 2, 3 + ncol + 1))
     A[..., 0:3] = H_f * w[..., None, None]
-    A[..., -1] = (xy - z) * w[..., None]
+    A[..., -1] = (meas - z) * w[..., None]
     Ax = A[..., 3:3 + 6 * K].reshape(Fg, M, 2, K, 6)                          # a view into A
     fi, mi = np.nonzero(mask)
     kk = ci[fi, mi]
     Ax[fi, mi, :, kk, 0:3] = H_th[fi, mi]
     Ax[fi, mi, :, kk, 3:6] = H_p[fi, mi]
+    if ncal:
+        Ac = A[..., 3 + 6 * K:3 + ncol]
+        for c in range(ext_col.size):
+            sel = mask & (cc == c)
+            if ext_col[c] >= 0:
+                Ac[sel, :, ext_col[c]:ext_col[c] + 6] = out[4][sel]
+            if c in H_in:
+                Ac[sel, :, intr_col[c]:intr_col[c] + H_in[c].shape[-1]] = H_in[c]
     A = A.reshape(Fg, 2 * M, -1)
     t1 = tick()
     stats["t_jacobians"] = t1 - t0 - stats["t_triangulation"]
     nullspace_project(A, 3)
     stats["t_nullspace"] = tick() - t1
-    proj = A[:, 3:, 3:]                                                        # (Fg, 2M-3, 6K+1)
+    proj = A[:, 3:, 3:]                                                        # (Fg, 2M-3, ncol+1)
     n_rows = 2 * n_obs - 3
     # Mahalanobis gating per feature, in buckets of similar size (padding rows cost time, not accuracy)
-    sigma2 = params.sigma_norm ** 2
-    P_cc = sm.cov(clones)
+    sigma2 = sigma ** 2
+    upd_blocks = list(clones) + cal_blocks
+    P_cc = sm.cov(upd_blocks)
     gamma = np.empty(Fg)
     order = np.argsort(n_rows, kind="stable")
     for sel in np.array_split(order, min(3, Fg)):
@@ -217,7 +264,7 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
         nr = int(n_rows[sel].max())
         Hb = proj[sel, :nr, :-1]
         rb = proj[sel, :nr, -1]
-        HP = (Hb.reshape(-1, 6 * K) @ P_cc).reshape(Hb.shape)        # one large GEMM instead of F small ones
+        HP = (Hb.reshape(-1, ncol) @ P_cc).reshape(Hb.shape)         # one large GEMM instead of F small ones
         S = HP @ np.swapaxes(Hb, 1, 2)
         S[:, np.arange(nr), np.arange(nr)] += sigma2
         gamma[sel] = np.einsum("fi,fi->f", rb, np.linalg.solve(S, rb[..., None])[..., 0])
@@ -228,14 +275,14 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
     stats["gamma"] = gamma
     if not np.any(accept):
         return outcome, stats
-    Ab = proj[accept].reshape(-1, 6 * K + 1)          # padded rows are exactly zero and add nothing
+    Ab = proj[accept].reshape(-1, ncol + 1)           # padded rows are exactly zero and add nothing
     if Ab.shape[0] > Ab.shape[1]:
         Ab = compress(Ab)
     H = Ab[:, :-1]
     res = Ab[:, -1]
     t3 = tick()
     stats["t_compress"] = t3 - t2
-    sm.update(clones, H, res, sigma2, t_ns=t_ns)
+    sm.update(upd_blocks, H, res, sigma2, t_ns=t_ns)
     stats["t_ekf"] = tick() - t3
     stats["used"] = int(accept.sum())
     stats["rows"] = int(H.shape[0])

@@ -184,13 +184,25 @@ class StateManager:
         P[:, s] = rows.T
         P[s, s] = 0.5 * (P_II + P_II.T)
 
-    def clone_imu(self, t_ns: int) -> PoseClone:
-        """Stochastic cloning of the IMU pose: augment ``P`` with ``J P Jᵀ``, ``J`` selecting [δθ, δp]."""
+    def clone_imu(self, t_ns: int, extra: tuple[Block, Array] | None = None) -> PoseClone:
+        """Stochastic cloning of the IMU pose: augment ``P`` with ``J P Jᵀ``, ``J`` selecting [δθ, δp].
+
+        ``extra = (block, J_b)`` adds a dependency of the clone's error on another block,
+        ``δx_clone = δx_IMU[0:6] + J_b δx_block`` (``J_b`` 6 x block.size) — the camera-IMU time offset:
+        the clone stands for the pose at ``t + t_d``, ``J_b = [ω; v]`` (``backend/calibration.py``).
+        The clone is keyed by ``t_ns``.
+        """
         imu = self.imu
         c = PoseClone(t_ns, imu.R, imu.p, imu.R_fej, imu.p_fej)
         idx = np.arange(imu.offset, imu.offset + 6)  # [δθ, δp] are the first 6 IMU errors
         cross = self.P[:, idx]
-        self.add_block(c, cross[idx, :], cross)
+        if extra is None:
+            self.add_block(c, cross[idx, :], cross)
+        else:
+            b, J = extra
+            cross = cross + self.P[:, b.slice] @ J.T                  # Cov(x, clone)
+            P_cc = cross[idx, :] + J @ cross[b.slice, :]
+            self.add_block(c, 0.5 * (P_cc + P_cc.T), cross)
         self.clones[int(t_ns)] = c
         return c
 

@@ -630,7 +630,7 @@ def _run(sequence: Any, config: VioConfig | str | Path | None, out_dir: str | Pa
     status = "finished"
     error: str | None = None
     try:
-        for item in _events_window(seq, calib.cam_ids, t_start, t_stop):
+        for item in _events_window(seq, calib.cam_ids, t_start, t_stop, imu_lead_ns(calib, cfg.backend)):
             # aiding measurements reach the filter once the stream time passes their arrival time
             while aid_next < len(aid_queue) and aid_queue[aid_next].arrival <= item.t_ns:
                 pipe.feed_aiding(aid_queue[aid_next])
@@ -713,13 +713,26 @@ def _run(sequence: Any, config: VioConfig | str | Path | None, out_dir: str | Pa
     return RunResult(Path(out_dir) if out_dir is not None else None, summary, estimates)
 
 
-def _events_window(seq, cam_ids: list[int], t_start: int, t_stop: int | None
+def imu_lead_ns(calib: Calibration, backend: Any) -> int:
+    """How far past a frame's stamp the IMU must be given before the frame: the camera-IMU time offset
+    when positive (``t_imu = t_cam + t_d``), plus 3σ of its prior when the filter estimates it."""
+    lead = max(float(calib.time_offset_s), 0.0)
+    if getattr(backend, "calib_time_offset", False):
+        lead = max(float(calib.time_offset_s), 0.0) + 3.0 * float(backend.calib_sigma_time_offset)
+    return int(round(lead * 1e9))
+
+
+def _events_window(seq, cam_ids: list[int], t_start: int, t_stop: int | None, lead_ns: int = 0
                    ) -> Iterator[ImuSample | CameraFrame]:
-    """The sequence's time-ordered stream limited to [t_start - 1 s of IMU, t_stop]."""
+    """The sequence's time-ordered stream limited to [t_start - 1 s of IMU, t_stop]; frames are delayed until
+    the IMU reaches ``t_frame + lead_ns`` (see :func:`imu_lead_ns`)."""
     imu_from = t_start - 1_000_000_000
-    for item in seq.events():
+    events = seq.events(lead_ns=lead_ns) if lead_ns > 0 else seq.events()
+    for item in events:
         t = item.t_ns
-        if t_stop is not None and t > t_stop:
+        if t_stop is not None and t > t_stop and not isinstance(item, ImuSample):
+            break
+        if t_stop is not None and t > t_stop + lead_ns:
             break
         if isinstance(item, ImuSample):
             if t >= imu_from:

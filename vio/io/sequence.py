@@ -247,16 +247,19 @@ class Sequence:
     def _frame(self, i: int) -> CameraFrame | None:  # pragma: no cover - abstract
         raise NotImplementedError
 
-    def events(self, *, decode: bool = False) -> Iterator[ImuSample | CameraFrame]:
+    def events(self, *, decode: bool = False, lead_ns: int = 0) -> Iterator[ImuSample | CameraFrame]:
         """IMU samples and frames merged by timestamp (IMU first when times are equal).
 
-        Raw timestamps are used; the calibration's ``time_offset_s`` is not applied."""
+        Raw timestamps are used; the calibration's ``time_offset_s`` is not applied. ``lead_ns > 0``
+        delays each frame until the IMU samples up to ``t_frame + lead_ns`` have been given — what a filter
+        needs when the image instant on the IMU clock is ``t_cam + t_d`` with ``t_d > 0``."""
         imu = self.imu
         t = imu.t_ns.tolist()
         gyro, accel = imu.gyro, imu.accel
         n, i = len(t), 0
+        lead = max(int(lead_ns), 0)
         for f in self.frames(decode=decode):
-            while i < n and t[i] <= f.t_ns:
+            while i < n and t[i] <= f.t_ns + lead:
                 yield ImuSample(t[i], gyro[i], accel[i])
                 i += 1
             yield f
