@@ -453,6 +453,41 @@ class RunWriter:
             self.tracks.writelines(rows)
             self.status.writelines(f"{r.t_ns},{int(fid)},{s}\n" for fid, s in r.feature_status.items())
 
+    def write_calibration(self, t_ns: int, cal: dict[str, Any]) -> None:
+        """One row of ``calibration.csv`` (online calibration): time offset, then per camera ``T_IC`` as
+        ``p_CinI`` + ``q_IC`` (xyzw) and the intrinsics; the file is opened at the first row."""
+        if getattr(self, "calib_csv", None) is None:
+            self.calib_csv = open(self.dir / "calibration.csv", "w", buffering=1)  # noqa: SIM115
+            cols = ["t_ns", "time_offset_s", "sigma_time_offset_s"]
+            for k, c in enumerate(cal["cameras"]):
+                cols += [f"cam{k}_{n}" for n in ("px", "py", "pz", "qx", "qy", "qz", "qw")]
+                cols += [f"cam{k}_{n}" for n in ("fx", "fy", "cx", "cy")]
+                cols += [f"cam{k}_d{i}" for i in range(len(c["distortion"]))]
+            self.calib_csv.write(",".join(cols) + "\n")
+        vals = [cal["time_offset_s"], cal.get("sigma_time_offset_s", float("nan"))]
+        for c in cal["cameras"]:
+            vals += list(c["p_CinI"]) + list(c["q_IC_xyzw"]) + list(c["intrinsics"]) + list(c["distortion"])
+        self.calib_csv.write(f"{int(t_ns)}," + ",".join(f"{v:.9g}" for v in vals) + "\n")
+
+    def write_calibration_yaml(self, calib: Calibration, cal: dict[str, Any]) -> Path:
+        """The estimated calibration as a Kalibr camchain (``calibration_estimated.yaml``; ``T_cam_imu`` =
+        ``T_CI``, ``timeshift_cam_imu`` = ``t_d``), readable by ``vio.io.calib.read_kalibr_camchain``."""
+        import yaml
+
+        out: dict[str, Any] = {}
+        for k, (cam_id, c) in enumerate(zip(calib.cam_ids, cal["cameras"])):
+            cam = calib.cameras[cam_id]
+            T_CI = np.linalg.inv(np.asarray(c["T_IC"], dtype=float))
+            out[f"cam{k}"] = {"camera_model": cam.model_name, "intrinsics": [float(v) for v in c["intrinsics"]],
+                              "distortion_model": cam.distortion_name,
+                              "distortion_coeffs": [float(v) for v in c["distortion"]],
+                              "resolution": [int(cam.width), int(cam.height)],
+                              "T_cam_imu": [[float(v) for v in row] for row in T_CI],
+                              "timeshift_cam_imu": float(cal["time_offset_s"])}
+        path = self.dir / "calibration_estimated.yaml"
+        path.write_text("# estimated online by vio (backend calib_* options)\n" + yaml.safe_dump(out, sort_keys=False))
+        return path
+
     def write_imu_rate(self, e: Estimate) -> None:
         self.imu_rate.write(tum_line(e.t_ns, e.p_IinG, e.quat_xyzw) + "\n")
         if self.keep_records:
@@ -470,7 +505,8 @@ class RunWriter:
         tmp.replace(self.dir / "summary.json")
 
     def close(self) -> None:
-        for fh in (self.traj, self.imu_rate, self.cov, self.timing, self.events, self.tracks, self.status):
+        for fh in (self.traj, self.imu_rate, self.cov, self.timing, self.events, self.tracks, self.status,
+                   getattr(self, "calib_csv", None)):
             if fh is not None:
                 fh.close()
 
@@ -664,6 +700,9 @@ def _run(sequence: Any, config: VioConfig | str | Path | None, out_dir: str | Pa
             if writer:
                 writer.write_frame(r)
                 writer.write_events(pipe.events)
+                cal_fn = getattr(pipe.estimator, "calibration_estimate", None)
+                if r.estimate is not None and cal_fn is not None and getattr(pipe.estimator, "online_calib", None):
+                    writer.write_calibration(r.t_ns, cal_fn())
             if rerun is not None:
                 rerun.log_frame(item, r.tracks, r.estimate, r.feature_status, r.timing)
             if bar is not None:
@@ -704,7 +743,13 @@ def _run(sequence: Any, config: VioConfig | str | Path | None, out_dir: str | Pa
                 "aiding_alignment": [a.to_dict() for a in pipe.alignments]} if pipe.aiding_active else {}),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
         })
+        cal_est = None
+        if getattr(pipe.estimator, "online_calib", None) is not None and pipe.estimator.initialized:
+            cal_est = pipe.estimator.calibration_estimate()
+            summary["calibration_estimate"] = cal_est
         if writer:
+            if cal_est is not None:
+                writer.write_calibration_yaml(calib, cal_est)
             writer.write_events(pipe.events)
             writer.write_summary(summary)
             writer.close()
