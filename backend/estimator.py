@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from backend.features import FeatureDatabase
+from backend.imu_intrinsics import ImuIntrinsics, IntrinsicsEstimate, make_intrinsics, prior_covariance
 from backend.init import imu_still_statistic, static_initialize
 from backend.msckf import REJ_CHI2, REJ_TRI, USED, Extrinsics, MsckfParams, msckf_update
 from backend.propagation import ImuBuffer, integrate_mean, propagate
@@ -84,6 +85,15 @@ class EstimatorConfig(Options):
     slam_min_track_length: int = 0        # distinct clones a track needs to become a landmark; 0 = window_size + 1
     slam_pixel_noise: float = 1.0         # measurement std of landmark observations [px]
     slam_max_fails: int = 3               # consecutive χ² failures before a landmark is marginalised
+    # IMU intrinsics (backend/imu_intrinsics.py; opt-in, docs/imu_intrinsics.md)
+    calib_imu_intrinsics: bool = False    # estimate D_ω = T_ω⁻¹, D_a = T_a⁻¹ (scale + misalignment, lower tri.)
+    calib_g_sensitivity: bool = False     # estimate the gyroscope g-sensitivity T_s
+    calib_sigma_imu_scale: float = 0.01   # prior std of the diagonal entries of D_ω, D_a
+    calib_sigma_imu_misalignment: float = 0.01  # prior std of the entries below the diagonal
+    calib_sigma_g_sensitivity: float = 1e-3  # prior std of each T_s entry [rad/s per m/s²]
+    calib_imu_init_T_g: tuple[float, ...] = ()  # initial T_ω, 9 values row-major (empty: identity)
+    calib_imu_init_T_a: tuple[float, ...] = ()  # initial T_a, 9 values row-major (empty: identity)
+    calib_imu_init_T_s: tuple[float, ...] = ()  # initial T_s, 9 values row-major (empty: zero)
 
     def validate(self) -> None:
         if self.window_size < 3:
@@ -96,6 +106,15 @@ class EstimatorConfig(Options):
                 or self.slam_max_fails < 1:
             raise ConfigError("max_slam_features, slam_min_track_length must be >= 0, slam_pixel_noise > 0, "
                               "slam_max_fails >= 1")
+        if min(self.calib_sigma_imu_scale, self.calib_sigma_imu_misalignment, self.calib_sigma_g_sensitivity) <= 0:
+            raise ConfigError("calib_sigma_imu_scale, calib_sigma_imu_misalignment, calib_sigma_g_sensitivity "
+                              "must be positive")
+        if (self.calib_imu_init_T_g or self.calib_imu_init_T_a) and not self.calib_imu_intrinsics:
+            raise ConfigError("calib_imu_init_T_g/T_a need calib_imu_intrinsics: true")
+        if self.calib_imu_init_T_s and not self.calib_g_sensitivity:
+            raise ConfigError("calib_imu_init_T_s needs calib_g_sensitivity: true")
+        if self.calib_imu_intrinsics or self.calib_g_sensitivity:
+            make_intrinsics(self)  # raises ConfigError on bad initial values
 
 
 _STATUS = {USED: "msckf", REJ_TRI: "rejected_triangulation", REJ_CHI2: "rejected_chi2"}
@@ -131,6 +150,8 @@ class Estimator:
         #: Frames kept before initialisation, for the dynamic initialiser.
         self._init_frames: deque[FrameTracks] = deque()
         self.init_info: dict = {}
+        #: Estimated IMU intrinsics (issue 8.4): None unless calib_imu_intrinsics / calib_g_sensitivity.
+        self.intrinsics: ImuIntrinsics | None = None
         # --- SLAM features hook (issue 8.1): None unless max_slam_features > 0 ---------------------
         self.slam = None
         if c.max_slam_features > 0:
@@ -186,6 +207,33 @@ class Estimator:
 
     def _start(self, t_imu_ns: int, R_GI: Array, p: Array, v: Array, bg: Array, ba: Array, P: Array) -> None:
         self.sm = StateManager(ImuState(t_imu_ns, R_GI, p, v, bg, ba), P)
+        self._add_imu_intrinsics()
+
+    def _add_imu_intrinsics(self) -> None:
+        """Append the IMU-intrinsics block (with its prior) when enabled; no-op otherwise."""
+        c = self.config
+        if not (c.calib_imu_intrinsics or c.calib_g_sensitivity):
+            return
+        self.intrinsics = make_intrinsics(c)
+        self.sm.add_block(self.intrinsics, prior_covariance(self.intrinsics.layout, c.calib_sigma_imu_scale,
+                                                            c.calib_sigma_imu_misalignment,
+                                                            c.calib_sigma_g_sensitivity))
+
+    def imu_intrinsics_estimate(self) -> IntrinsicsEstimate | None:
+        """Current IMU intrinsics (lecture's ``T_ω, T_a, T_s`` and the estimated ``D_ω, D_a``) with the
+        covariance of the block's parameters; None when not estimated or not initialised."""
+        x = self.intrinsics
+        if x is None or self.sm is None:
+            return None
+        return IntrinsicsEstimate(x.T_g, x.T_a, x.Ts, x.Dw, x.Da, x.value.copy(), self.sm.cov([x]).copy(), x.layout)
+
+    def _corrected(self, w: Array, a: Array, imu: ImuState) -> tuple[Array, Array, Array, Array]:
+        """Readings and biases for the plain model: unchanged without intrinsics, else the corrected
+        readings with zero biases (``ω - 0 = D_ω (ω_m - b_g - T_s a)``, ``a - 0 = D_a (a_m - b_a)``)."""
+        if self.intrinsics is None:
+            return w, a, imu.bg, imu.ba
+        wc, ac = self.intrinsics.correct(w, a, imu.bg, imu.ba)
+        return wc, ac, np.zeros(3), np.zeros(3)
 
     def initialize(self, t_ns: int, R_GI: Array, p_IinG: Array, v_IinG: Array, bg: Array | None = None,
                    ba: Array | None = None, P_imu: Array | None = None) -> None:
@@ -210,8 +258,11 @@ class Estimator:
             log.warning("IMU ends %.3f s before the image at t=%.3f s; holding the last reading",
                         (t_ns - last) * 1e-9, t_ns * 1e-9)
         dt, w, a = self.imu_buf.interval(imu.t_ns, t_ns)
-        res = propagate(imu, dt, w, a, self.noise, use_fej=self.config.use_fej)
-        sm.propagate(res.Phi, res.Q)
+        res = propagate(imu, dt, w, a, self.noise, use_fej=self.config.use_fej, intrinsics=self.intrinsics)
+        if res.Phi_x is None:
+            sm.propagate(res.Phi, res.Q)
+        else:
+            sm.propagate_with(res.Phi, res.Phi_x, [self.intrinsics], res.Q)
         imu.R, imu.p, imu.v, imu.t_ns = res.R, res.p, res.v, int(t_ns)
         imu.set_fej()
 
@@ -242,7 +293,8 @@ class Estimator:
             return False
         imu = self.sm.imu
         _, w, a = self.imu_buf.window(t_prev, t_ns)
-        stat = imu_still_statistic(w, a, imu.R, imu.bg, imu.ba, self.noise, G_VEC)
+        w, a, bg, ba = self._corrected(w, a, imu)
+        stat = imu_still_statistic(w, a, imu.R, bg, ba, self.noise, G_VEC)
         if stat > c.zupt_imu_threshold:
             return False
         if self._disparity_px() > c.zupt_max_disparity_px:
@@ -360,6 +412,7 @@ class Estimator:
             log.debug("dynamic initialisation at t=%.3f s not possible: %s", tracks.t_ns * 1e-9, info.get("reason"))
             return False
         self.sm = build_state(res, max_clones=c.window_size)
+        self._add_imu_intrinsics()
         by_time = {int(f.t_ns): f for f in frames}
         for f in res.frames:
             if f.t_ns in self.sm.clones and int(f.t_cam_ns) in by_time:
@@ -397,5 +450,6 @@ class Estimator:
             est = self._estimate()
             return est
         dt, w, a = self.imu_buf.interval(imu.t_ns, t_imu)
-        R, p, v = integrate_mean(imu.R, imu.p, imu.v, imu.bg, imu.ba, dt, w, a)
+        w, a, bg, ba = self._corrected(w, a, imu)
+        R, p, v = integrate_mean(imu.R, imu.p, imu.v, bg, ba, dt, w, a)
         return Estimate(int(t_ns), rot_to_quat(R), p, v, imu.bg.copy(), imu.ba.copy(), None, {"predicted": True})

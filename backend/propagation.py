@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from backend.imu_intrinsics import ImuIntrinsics
 from backend.state import ImuState
 from vio.errors import EstimationError
 from vio.geometry import hat, so3_exp, so3_right_jacobian
@@ -127,6 +128,8 @@ class PropagationResult:
     v: Array
     Phi: Array
     Q: Array
+    #: With IMU intrinsics: ``∂(IMU error at the end)/∂(intrinsic parameters)`` (15 x k), else None.
+    Phi_x: Array | None = None
 
 
 def integrate_mean(R: Array, p: Array, v: Array, bg: Array, ba: Array, dt: Array, w: Array, a: Array,
@@ -145,18 +148,27 @@ def integrate_mean(R: Array, p: Array, v: Array, bg: Array, ba: Array, dt: Array
 
 
 def propagate(imu: ImuState, dt: Array, w: Array, a: Array, noise: ImuNoise, use_fej: bool = True,
-              g: Array = G_VEC) -> PropagationResult:
+              g: Array = G_VEC, intrinsics: ImuIntrinsics | None = None) -> PropagationResult:
     """Propagate ``imu`` over sub-intervals ``dt`` with mean readings ``w, a``; Φ and Q of the interval.
 
     The state itself is not modified; :meth:`backend.state.StateManager.propagate` takes ``Phi, Q``.
+    With ``intrinsics`` (:class:`backend.imu_intrinsics.ImuIntrinsics`) the readings are corrected first,
+    ``a = D_a (a_m - b_a)``, ``ω = D_ω (ω_m - b_g - T_s a)``; the bias columns of Φ follow, and
+    ``Phi_x`` holds the columns of the intrinsic parameters (for
+    :meth:`backend.state.StateManager.propagate_with`).
     """
     N = int(dt.shape[0])
     Phi = np.eye(15)
     Q = np.zeros((15, 15))
     if N == 0:
-        return PropagationResult(imu.R.copy(), imu.p.copy(), imu.v.copy(), Phi, Q)
-    ah = a - imu.ba
-    wh = (w - imu.bg) * dt[:, None]
+        return PropagationResult(imu.R.copy(), imu.p.copy(), imu.v.copy(), Phi, Q,
+                                 None if intrinsics is None else np.zeros((15, intrinsics.size)))
+    if intrinsics is None:
+        ah = a - imu.ba
+        wh = (w - imu.bg) * dt[:, None]
+    else:
+        wc, ah = intrinsics.correct(w, a, imu.bg, imu.ba)
+        wh = wc * dt[:, None]
     half = so3_exp(0.5 * wh)
     dR = half @ half                                    # Exp(φ) = Exp(φ/2)²
     Jr = so3_right_jacobian(wh)
@@ -204,6 +216,10 @@ def propagate(imu: ImuState, dt: Array, w: Array, a: Array, noise: ImuNoise, use
     G[:, 6:9, 3:6] = -Rh * dtt
     G[:, 9:12, 6:9] = eye
     G[:, 12:15, 9:12] = eye
+    Ex = Phi_x = None
+    if intrinsics is not None:  # bias/noise columns through D_ω, D_a, T_s; columns of the intrinsics
+        Ex = intrinsics.chain_step_jacobians(F, G, w, a, imu.bg, imu.ba)
+        Phi_x = np.zeros((15, intrinsics.size))
     qd = np.empty((N, 12))
     qd[:, 0:3] = noise.gyro_noise ** 2 / dt1
     qd[:, 3:6] = noise.accel_noise ** 2 / dt1
@@ -213,6 +229,9 @@ def propagate(imu: ImuState, dt: Array, w: Array, a: Array, noise: ImuNoise, use
     for k in range(N):
         Phi = F[k] @ Phi
         Q = F[k] @ Q @ F[k].T + Qk[k]
+    if Ex is not None:
+        for k in range(N):
+            Phi_x = F[k] @ Phi_x + Ex[k]
     if use_fej:
         T = float(dt.sum())
         R0, p0, v0 = imu.R_fej, imu.p_fej, imu.v_fej
@@ -220,4 +239,4 @@ def propagate(imu: ImuState, dt: Array, w: Array, a: Array, noise: ImuNoise, use
         Phi[6:9, 0:3] = -hat(v_end - v0 - g * T) @ R0
         Phi[3:6, 0:3] = -hat(p_end - p0 - v0 * T - 0.5 * g * T * T) @ R0
     Q = 0.5 * (Q + Q.T)
-    return PropagationResult(R_end, p_end, v_end, Phi, Q)
+    return PropagationResult(R_end, p_end, v_end, Phi, Q, Phi_x)

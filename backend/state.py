@@ -184,6 +184,21 @@ class StateManager:
         P[:, s] = rows.T
         P[s, s] = 0.5 * (P_II + P_II.T)
 
+    def propagate_with(self, Phi: Array, Phi_x: Array, blocks: Sequence[Block], Q: Array) -> None:
+        """IMU propagation whose transition also reads constant blocks ``x`` (e.g. IMU intrinsics):
+        ``δI' = Φ δI + Φ_x δx + n``, the blocks themselves unchanged (identity). Sets
+        ``P_II <- [Φ Φ_x] P_[I,x] [Φ Φ_x]ᵀ + Q`` and ``P_I· <- Φ P_I· + Φ_x P_x·`` for every other block
+        (including the cross terms with ``x``)."""
+        s = self.imu.slice
+        idx = self._index([self.imu, *blocks])
+        M = np.hstack([Phi, Phi_x])
+        P = self.P
+        rows = M @ P[idx, :]
+        P_II = rows[:, idx] @ M.T + Q
+        P[s, :] = rows
+        P[:, s] = rows.T
+        P[s, s] = 0.5 * (P_II + P_II.T)
+
     def clone_imu(self, t_ns: int) -> PoseClone:
         """Stochastic cloning of the IMU pose: augment ``P`` with ``J P Jᵀ``, ``J`` selecting [δθ, δp]."""
         imu = self.imu
