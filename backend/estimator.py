@@ -35,7 +35,7 @@ from backend.state import ImuState, StateManager
 from vio.calib import Calibration
 from vio.errors import ConfigError, EstimationError
 from vio.geometry import rot_to_quat
-from vio.imu import G_VEC
+from vio.imu import G_VEC, GRAVITY
 from vio.options import Options
 from vio.types import Estimate, FrameTracks, ImuData, ImuSample
 
@@ -152,6 +152,7 @@ class Estimator:
         self.init_info: dict = {}
         #: Estimated IMU intrinsics (issue 8.4): None unless calib_imu_intrinsics / calib_g_sensitivity.
         self.intrinsics: ImuIntrinsics | None = None
+        self._still_means: tuple[Array, Array] | None = None
         # --- SLAM features hook (issue 8.1): None unless max_slam_features > 0 ---------------------
         self.slam = None
         if c.max_slam_features > 0:
@@ -186,6 +187,7 @@ class Estimator:
         init = static_initialize(w, a, c.init_max_accel_std, c.init_max_gyro_std)
         if init is None:
             return False
+        self._still_means = (w.mean(axis=0), a.mean(axis=0))  # IMU intrinsics: biases at rest depend on them
         self._start(t_ns, init.R_GI, np.zeros(3), np.zeros(3), init.bg, init.ba,
                     self.default_initial_covariance(init.R_GI))
         log.info("static initialisation at t=%.3f s (accel std %.3g, gyro std %.3g)", t_ns * 1e-9,
@@ -214,10 +216,20 @@ class Estimator:
         c = self.config
         if not (c.calib_imu_intrinsics or c.calib_g_sensitivity):
             return
-        self.intrinsics = make_intrinsics(c)
-        self.sm.add_block(self.intrinsics, prior_covariance(self.intrinsics.layout, c.calib_sigma_imu_scale,
-                                                            c.calib_sigma_imu_misalignment,
-                                                            c.calib_sigma_g_sensitivity))
+        self.intrinsics = x = make_intrinsics(c)
+        P_x = prior_covariance(x.layout, c.calib_sigma_imu_scale, c.calib_sigma_imu_misalignment,
+                               c.calib_sigma_g_sensitivity)
+        still, self._still_means = self._still_means, None
+        if still is None or self.sm.clones:
+            self.sm.add_block(x, P_x)
+            return
+        # static start: the biases were read off the still window with the intrinsics' initial values, so
+        # their errors depend on the intrinsics' errors (at rest ω = 0 and |a| = g): couple them
+        imu = self.sm.imu
+        f = x.Da @ still[1]
+        imu.ba = still[1] - np.linalg.solve(x.Da, f * (GRAVITY / np.linalg.norm(f)))  # |D_a (ā - b_a)| = g
+        imu.bg = still[0] - x.Ts @ (x.Da @ (still[1] - imu.ba))                     # ω = 0
+        self.sm.add_block_coupled(x, P_x, x.rest_bias_jacobian(still[0], still[1], imu.bg, imu.ba))
 
     def imu_intrinsics_estimate(self) -> IntrinsicsEstimate | None:
         """Current IMU intrinsics (lecture's ``T_ω, T_a, T_s`` and the estimated ``D_ω, D_a``) with the

@@ -200,6 +200,20 @@ class ImuIntrinsics(VectorBlock):
         E[:, 0:9, :] = -(Cg @ Jw) - (Ca @ Ja)
         return E
 
+    def rest_bias_jacobian(self, w_mean: Array, a_mean: Array, bg: Array, ba: Array) -> Array:
+        """``J (15 x k)``: how the errors of biases read off a still window depend on the intrinsics' errors.
+
+        At rest the corrected rate vanishes, ``D_ω (ω̄_m - b_g - T_s a) = 0``, so ``δb_g = D_ω⁻¹ ∂ω/∂x δx``; the
+        static initialiser sets ``b_a`` along the measured up direction ``u`` such that ``|a| = g``, so
+        ``δb_a = u uᵀ D_a⁻¹ ∂a/∂x δx`` (the horizontal part goes into the tilt, which has its own prior)."""
+        Jw, Ja = self.reading_jacobians(np.asarray(w_mean)[None], np.asarray(a_mean)[None], bg, ba)
+        u = np.asarray(a_mean, dtype=float) - ba
+        u = u / np.linalg.norm(u)
+        J = np.zeros((15, self.size))
+        J[9:12] = np.linalg.solve(self.Dw, Jw[0])
+        J[12:15] = np.outer(u, u) @ np.linalg.solve(self.Da, Ja[0])
+        return J
+
 
 def prior_covariance(layout: IntrinsicsLayout, sigma_scale: float, sigma_misalignment: float,
                      sigma_g_sensitivity: float) -> Array:
@@ -265,3 +279,4 @@ def make_intrinsics(config) -> ImuIntrinsics:
     T_a = matrix_from_config(config.calib_imu_init_T_a, eye, "calib_imu_init_T_a")
     T_s = matrix_from_config(config.calib_imu_init_T_s, np.zeros((3, 3)), "calib_imu_init_T_s")
     return intrinsics_from_lecture(layout, T_g, T_a, T_s)
+

@@ -173,6 +173,19 @@ class StateManager:
         block.offset = n
         self.blocks.append(block)
 
+    def add_block_coupled(self, block: Block, P_block: Array, J_imu: Array) -> None:
+        """Append ``block`` (independent of everything else, covariance ``P_block``) when the current IMU
+        estimate was derived from the block's value: ``δI = δI₀ + J_imu δx`` (``J_imu``: 15 x size), with
+        ``δI₀`` the error the IMU covariance describes so far. Adds ``J P_xx Jᵀ`` to ``P_II`` and the cross
+        terms ``J P_xx``; the IMU's cross terms with other blocks stay."""
+        self.add_block(block, P_block)
+        s, x = self.imu.slice, block.slice
+        cross = J_imu @ P_block
+        self.P[s, x] = cross
+        self.P[x, s] = cross.T
+        P_II = self.P[s, s] + cross @ J_imu.T
+        self.P[s, s] = 0.5 * (P_II + P_II.T)
+
     # ---------------------------------------------------------------------------------------
     def propagate(self, Phi: Array, Q: Array) -> None:
         """IMU block ``P_II <- Φ P_II Φᵀ + Q``, cross terms ``P_Ix <- Φ P_Ix``."""
