@@ -181,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
                 ax.axhline(0.1, color="k", lw=0.5, ls="--")
                 ax.axhline(-0.1, color="k", lw=0.5, ls="--")
                 ax.set_ylim(-1.2, 1.2)
-                ax.set_title(f"{name} scale error [%], {traj_name} trajectory ({case}, stereo); dotted ±3σ")
+                ax.set_title(f"{name} scale error [%]: {traj_name}, {case}, stereo (dotted ±3σ)", fontsize=9)
                 ax.set_xlabel("t [s]")
                 if col == 0:
                     ax.legend(fontsize=7)
