@@ -174,7 +174,8 @@ def test_config_validation():
         EstimatorConfig(calib_imu_intrinsics=True, calib_imu_init_T_g=(1, 0.01, 0, 0, 1, 0, 0, 0, 1)).validate()
     with pytest.raises(ConfigError):
         EstimatorConfig(calib_g_sensitivity=True, calib_sigma_g_sensitivity=0.0).validate()
-    cfg = EstimatorConfig.from_dict({"calib_imu_intrinsics": True, "calib_imu_init_T_a": [1.01, 0, 0, 0, 1, 0, 0, 0, 1]})
+    cfg = EstimatorConfig.from_dict({"calib_imu_intrinsics": True,
+                                     "calib_imu_init_T_a": [1.01, 0, 0, 0, 1, 0, 0, 0, 1]})
     cfg.validate()
     assert cfg.calib_imu_init_T_a[0] == 1.01
 
