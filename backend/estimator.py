@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from backend.calibration import CalibOptions, OnlineCalibration
 from backend.features import FeatureDatabase
+from backend.imu_intrinsics import ImuIntrinsics, IntrinsicsEstimate, make_intrinsics, prior_covariance
 from backend.init import imu_still_statistic, static_initialize
 from backend.msckf import REJ_CHI2, REJ_TRI, USED, Extrinsics, MsckfParams, msckf_update
 from backend.propagation import ImuBuffer, integrate_mean, propagate
@@ -35,7 +36,7 @@ from backend.state import ImuState, StateManager
 from vio.calib import Calibration
 from vio.errors import ConfigError, EstimationError
 from vio.geometry import rot_to_quat
-from vio.imu import G_VEC
+from vio.imu import G_VEC, GRAVITY
 from vio.options import Options
 from vio.types import CameraTracks, Estimate, FrameTracks, ImuData, ImuSample
 
@@ -95,6 +96,15 @@ class EstimatorConfig(Options):
     calib_sigma_focal: float = 5.0        # px, prior std of fx, fy
     calib_sigma_center: float = 5.0       # px, prior std of cx, cy
     calib_sigma_distortion: float = 0.01  # prior std of each distortion coefficient
+    # IMU intrinsics (backend/imu_intrinsics.py; opt-in, docs/imu_intrinsics.md)
+    calib_imu_intrinsics: bool = False    # estimate D_ω = T_ω⁻¹, D_a = T_a⁻¹ (scale + misalignment, lower tri.)
+    calib_g_sensitivity: bool = False     # estimate the gyroscope g-sensitivity T_s
+    calib_sigma_imu_scale: float = 0.01   # prior std of the diagonal entries of D_ω, D_a
+    calib_sigma_imu_misalignment: float = 0.01  # prior std of the entries below the diagonal
+    calib_sigma_g_sensitivity: float = 1e-3  # prior std of each T_s entry [rad/s per m/s²]
+    calib_imu_init_T_g: tuple[float, ...] = ()  # initial T_ω, 9 values row-major (empty: identity)
+    calib_imu_init_T_a: tuple[float, ...] = ()  # initial T_a, 9 values row-major (empty: identity)
+    calib_imu_init_T_s: tuple[float, ...] = ()  # initial T_s, 9 values row-major (empty: zero)
 
     def validate(self) -> None:
         if self.window_size < 3:
@@ -112,6 +122,15 @@ class EstimatorConfig(Options):
         bad = [k for k, v in sig.items() if not v > 0]
         if bad:
             raise ConfigError(f"{', '.join(bad)} must be positive")
+        if min(self.calib_sigma_imu_scale, self.calib_sigma_imu_misalignment, self.calib_sigma_g_sensitivity) <= 0:
+            raise ConfigError("calib_sigma_imu_scale, calib_sigma_imu_misalignment, calib_sigma_g_sensitivity "
+                              "must be positive")
+        if (self.calib_imu_init_T_g or self.calib_imu_init_T_a) and not self.calib_imu_intrinsics:
+            raise ConfigError("calib_imu_init_T_g/T_a need calib_imu_intrinsics: true")
+        if self.calib_imu_init_T_s and not self.calib_g_sensitivity:
+            raise ConfigError("calib_imu_init_T_s needs calib_g_sensitivity: true")
+        if self.calib_imu_intrinsics or self.calib_g_sensitivity:
+            make_intrinsics(self)  # raises ConfigError on bad initial values
 
     def calib_options(self) -> CalibOptions:
         """The online-calibration part of the configuration."""
@@ -160,6 +179,9 @@ class Estimator:
         #: Frames kept before initialisation, for the dynamic initialiser.
         self._init_frames: deque[FrameTracks] = deque()
         self.init_info: dict = {}
+        #: Estimated IMU intrinsics (issue 8.4): None unless calib_imu_intrinsics / calib_g_sensitivity.
+        self.intrinsics: ImuIntrinsics | None = None
+        self._still_means: tuple[Array, Array] | None = None
         # --- SLAM features hook (issue 8.1): None unless max_slam_features > 0 ---------------------
         self.slam = None
         if c.max_slam_features > 0:
@@ -194,6 +216,7 @@ class Estimator:
         init = static_initialize(w, a, c.init_max_accel_std, c.init_max_gyro_std)
         if init is None:
             return False
+        self._still_means = (w.mean(axis=0), a.mean(axis=0))  # IMU intrinsics: biases at rest depend on them
         self._start(t_ns, init.R_GI, np.zeros(3), np.zeros(3), init.bg, init.ba,
                     self.default_initial_covariance(init.R_GI))
         log.info("static initialisation at t=%.3f s (accel std %.3g, gyro std %.3g)", t_ns * 1e-9,
@@ -217,6 +240,7 @@ class Estimator:
         self.sm = StateManager(ImuState(t_imu_ns, R_GI, p, v, bg, ba), P)
         if self.online_calib is not None:
             self.online_calib.add_to(self.sm)
+        self._add_imu_intrinsics()
 
     def _td_ns(self) -> int:
         """The current camera-IMU time offset estimate [ns] (the configured one when it is not estimated)."""
@@ -244,6 +268,42 @@ class Estimator:
             cams[k] = CameraTracks(k, ct.ids, uv, cam.pixel_to_normalized(uv), ct.ages)
         return FrameTracks(tracks.t_ns, cams, tracks.frame_index)
 
+    def _add_imu_intrinsics(self) -> None:
+        """Append the IMU-intrinsics block (with its prior) when enabled; no-op otherwise."""
+        c = self.config
+        if not (c.calib_imu_intrinsics or c.calib_g_sensitivity):
+            return
+        self.intrinsics = x = make_intrinsics(c)
+        P_x = prior_covariance(x.layout, c.calib_sigma_imu_scale, c.calib_sigma_imu_misalignment,
+                               c.calib_sigma_g_sensitivity)
+        still, self._still_means = self._still_means, None
+        if still is None or self.sm.clones:
+            self.sm.add_block(x, P_x)
+            return
+        # static start: the biases were read off the still window with the intrinsics' initial values, so
+        # their errors depend on the intrinsics' errors (at rest ω = 0 and |a| = g): couple them
+        imu = self.sm.imu
+        f = x.Da @ still[1]
+        imu.ba = still[1] - np.linalg.solve(x.Da, f * (GRAVITY / np.linalg.norm(f)))  # |D_a (ā - b_a)| = g
+        imu.bg = still[0] - x.Ts @ (x.Da @ (still[1] - imu.ba))                     # ω = 0
+        self.sm.add_block_coupled(x, P_x, x.rest_bias_jacobian(still[0], still[1], imu.bg, imu.ba))
+
+    def imu_intrinsics_estimate(self) -> IntrinsicsEstimate | None:
+        """Current IMU intrinsics (lecture's ``T_ω, T_a, T_s`` and the estimated ``D_ω, D_a``) with the
+        covariance of the block's parameters; None when not estimated or not initialised."""
+        x = self.intrinsics
+        if x is None or self.sm is None:
+            return None
+        return IntrinsicsEstimate(x.T_g, x.T_a, x.Ts, x.Dw, x.Da, x.value.copy(), self.sm.cov([x]).copy(), x.layout)
+
+    def _corrected(self, w: Array, a: Array, imu: ImuState) -> tuple[Array, Array, Array, Array]:
+        """Readings and biases for the plain model: unchanged without intrinsics, else the corrected
+        readings with zero biases (``ω - 0 = D_ω (ω_m - b_g - T_s a)``, ``a - 0 = D_a (a_m - b_a)``)."""
+        if self.intrinsics is None:
+            return w, a, imu.bg, imu.ba
+        wc, ac = self.intrinsics.correct(w, a, imu.bg, imu.ba)
+        return wc, ac, np.zeros(3), np.zeros(3)
+
     def initialize(self, t_ns: int, R_GI: Array, p_IinG: Array, v_IinG: Array, bg: Array | None = None,
                    ba: Array | None = None, P_imu: Array | None = None) -> None:
         """Start the filter from a given state at camera-clock time ``t_ns`` (e.g. a dynamic initialiser
@@ -267,8 +327,11 @@ class Estimator:
             log.warning("IMU ends %.3f s before the image at t=%.3f s; holding the last reading",
                         (t_ns - last) * 1e-9, t_ns * 1e-9)
         dt, w, a = self.imu_buf.interval(imu.t_ns, t_ns)
-        res = propagate(imu, dt, w, a, self.noise, use_fej=self.config.use_fej)
-        sm.propagate(res.Phi, res.Q)
+        res = propagate(imu, dt, w, a, self.noise, use_fej=self.config.use_fej, intrinsics=self.intrinsics)
+        if res.Phi_x is None:
+            sm.propagate(res.Phi, res.Q)
+        else:
+            sm.propagate_with(res.Phi, res.Phi_x, [self.intrinsics], res.Q)
         imu.R, imu.p, imu.v, imu.t_ns = res.R, res.p, res.v, int(t_ns)
         imu.set_fej()
 
@@ -299,7 +362,8 @@ class Estimator:
             return False
         imu = self.sm.imu
         _, w, a = self.imu_buf.window(t_prev, t_ns)
-        stat = imu_still_statistic(w, a, imu.R, imu.bg, imu.ba, self.noise, G_VEC)
+        w, a, bg, ba = self._corrected(w, a, imu)
+        stat = imu_still_statistic(w, a, imu.R, bg, ba, self.noise, G_VEC)
         if stat > c.zupt_imu_threshold:
             return False
         if self._disparity_px() > c.zupt_max_disparity_px:
@@ -346,8 +410,9 @@ class Estimator:
         t1 = time.perf_counter()
         extra = None
         if oc is not None and oc.td is not None:
-            w_m, _ = self.imu_buf._interp(sm.imu.t_ns)
-            extra = oc.clone_jacobian(w_m - sm.imu.bg, sm.imu.v)
+            w_m, a_m = self.imu_buf._interp(sm.imu.t_ns)
+            w_c, _, bg_c, _ = self._corrected(w_m[None], a_m[None], sm.imu)   # the body rate at the clone
+            extra = oc.clone_jacobian(w_c[0] - bg_c, sm.imu.v)
         sm.clone_imu(t_ns, extra)
         if oc is not None and oc.pixel_measurements:
             tracks = self._pixel_tracks(tracks)
@@ -433,6 +498,7 @@ class Estimator:
         if self.online_calib is not None:
             self.online_calib.add_to(self.sm)
         self._t_cam = int(tracks.t_ns)
+        self._add_imu_intrinsics()
         by_time = {int(f.t_ns): f for f in frames}
         for f in res.frames:
             if f.t_ns in self.sm.clones and int(f.t_cam_ns) in by_time:
@@ -471,5 +537,6 @@ class Estimator:
             est = self._estimate()
             return est
         dt, w, a = self.imu_buf.interval(imu.t_ns, t_imu)
-        R, p, v = integrate_mean(imu.R, imu.p, imu.v, imu.bg, imu.ba, dt, w, a)
+        w, a, bg, ba = self._corrected(w, a, imu)
+        R, p, v = integrate_mean(imu.R, imu.p, imu.v, bg, ba, dt, w, a)
         return Estimate(int(t_ns), rot_to_quat(R), p, v, imu.bg.copy(), imu.ba.copy(), None, {"predicted": True})

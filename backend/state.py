@@ -173,6 +173,19 @@ class StateManager:
         block.offset = n
         self.blocks.append(block)
 
+    def add_block_coupled(self, block: Block, P_block: Array, J_imu: Array) -> None:
+        """Append ``block`` (independent of everything else, covariance ``P_block``) when the current IMU
+        estimate was derived from the block's value: ``δI = δI₀ + J_imu δx`` (``J_imu``: 15 x size), with
+        ``δI₀`` the error the IMU covariance describes so far. Adds ``J P_xx Jᵀ`` to ``P_II`` and the cross
+        terms ``J P_xx``; the IMU's cross terms with other blocks stay."""
+        self.add_block(block, P_block)
+        s, x = self.imu.slice, block.slice
+        cross = J_imu @ P_block
+        self.P[s, x] = cross
+        self.P[x, s] = cross.T
+        P_II = self.P[s, s] + cross @ J_imu.T
+        self.P[s, s] = 0.5 * (P_II + P_II.T)
+
     # ---------------------------------------------------------------------------------------
     def propagate(self, Phi: Array, Q: Array) -> None:
         """IMU block ``P_II <- Φ P_II Φᵀ + Q``, cross terms ``P_Ix <- Φ P_Ix``."""
@@ -180,6 +193,21 @@ class StateManager:
         P = self.P
         P_II = Phi @ P[s, s] @ Phi.T + Q
         rows = Phi @ P[s, :]
+        P[s, :] = rows
+        P[:, s] = rows.T
+        P[s, s] = 0.5 * (P_II + P_II.T)
+
+    def propagate_with(self, Phi: Array, Phi_x: Array, blocks: Sequence[Block], Q: Array) -> None:
+        """IMU propagation whose transition also reads constant blocks ``x`` (e.g. IMU intrinsics):
+        ``δI' = Φ δI + Φ_x δx + n``, the blocks themselves unchanged (identity). Sets
+        ``P_II <- [Φ Φ_x] P_[I,x] [Φ Φ_x]ᵀ + Q`` and ``P_I· <- Φ P_I· + Φ_x P_x·`` for every other block
+        (including the cross terms with ``x``)."""
+        s = self.imu.slice
+        idx = self._index([self.imu, *blocks])
+        M = np.hstack([Phi, Phi_x])
+        P = self.P
+        rows = M @ P[idx, :]
+        P_II = rows[:, idx] @ M.T + Q
         P[s, :] = rows
         P[:, s] = rows.T
         P[s, s] = 0.5 * (P_II + P_II.T)
