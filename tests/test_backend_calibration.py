@@ -186,27 +186,34 @@ def test_intrinsics_converge_mono():
 
 
 @pytest.mark.slow
-def test_pipeline_writes_the_estimated_calibration(tmp_path):
-    """`vio run` with online calibration: calibration.csv grows per frame, summary.json and a Kalibr camchain
-    (calibration_estimated.yaml, readable by the calibration reader) hold the final values."""
-    import vio
-    from vio.config import load_config
+def test_pipeline_writes_the_estimated_calibration(tmp_path, capsys):
+    """`vio run --calibrate`: calibration.csv grows per frame, summary.json and a Kalibr camchain
+    (calibration_estimated.yaml) hold the final values; `--calib` reads that file back for the next run."""
+    import json
+
+    from vio.cli import main
     from vio.io.calib import read_kalibr_camchain
     from vio.sim import SimConfig, simulate
 
     seq = tmp_path / "feat"
     simulate(SimConfig(trajectory="handheld", duration_s=8.0, seed=1, features_only=True, static_s=1.5,
                        time_offset_s=0.005), seq)
-    cfg = load_config(None).replace(pipeline={"progress": False},
-                                    backend={"calib_extrinsics": True, "calib_time_offset": True})
-    res = vio.run(seq, cfg, tmp_path / "run", tracks_file=seq / "tracks.csv")
-    assert res.summary["status"] == "finished"
     run_dir = tmp_path / "run"
+    assert main(["run", str(seq), "--out", str(run_dir), "--tracks", str(seq / "tracks.csv"), "--no-progress",
+                 "--calibrate", "extrinsics,time-offset"]) == 0
+    assert "estimated calibration" in capsys.readouterr().out
+    summary = json.loads((run_dir / "summary.json").read_text())
     rows = (run_dir / "calibration.csv").read_text().splitlines()
     assert rows[0].startswith("t_ns,time_offset_s,sigma_time_offset_s,cam0_px")
-    assert len(rows) - 1 == res.summary["frames_with_estimate"]
-    est = res.summary["calibration_estimate"]
+    assert len(rows) - 1 == summary["frames_with_estimate"]
+    est = summary["calibration_estimate"]
     assert abs(est["time_offset_s"] - 0.005) < 2e-3
     cal = read_kalibr_camchain(run_dir / "calibration_estimated.yaml")
     assert abs(cal.time_offset_s - est["time_offset_s"]) < 1e-9
     np.testing.assert_allclose(cal.T_IC[0], np.array(est["cameras"][0]["T_IC"]), atol=1e-9)
+    # the estimate seeds a second run (no online calibration: no calibration outputs)
+    run2 = tmp_path / "run2"
+    assert main(["run", str(seq), "--out", str(run2), "--tracks", str(seq / "tracks.csv"), "--no-progress",
+                 "--calib", str(run_dir / "calibration_estimated.yaml")]) == 0
+    assert not (run2 / "calibration.csv").exists()
+    assert main(["run", str(seq), "--out", str(tmp_path / "run3"), "--calibrate", "extrinsics,wings"]) == 2

@@ -19,6 +19,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "instead of the front end")
     p.add_argument("--tracks-normalized", action="store_true",
                    help="the track file holds undistorted normalised coordinates, not pixels")
+    p.add_argument("--calib", default=None, metavar="FILE",
+                   help="calibration to use instead of the sequence's own: a Kalibr camchain (e.g. the "
+                        "calibration_estimated.yaml of an earlier run) or an ASL folder")
+    p.add_argument("--calibrate", default=None, metavar="PARTS",
+                   help="estimate the calibration online, comma-separated: extrinsics, time-offset, intrinsics, "
+                        "imu (IMU scale/misalignment), g-sensitivity, or all (sets the backend calib_* options)")
     p.add_argument("--start", type=float, default=None, help="skip this many seconds at the start")
     p.add_argument("--duration", type=float, default=None, help="process only this many seconds")
     p.add_argument("--force", action="store_true", help="replace an existing run directory")
@@ -27,6 +33,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rerun-connect", metavar="ADDR", nargs="?", const="", default=None,
                    help="stream to a running rerun viewer (optionally its address)")
     p.add_argument("--rerun-serve", action="store_true", help="serve a rerun web viewer while running")
+
+
+_CALIB_PARTS = {"extrinsics": ["calib_extrinsics"], "time-offset": ["calib_time_offset"],
+                "intrinsics": ["calib_intrinsics"], "imu": ["calib_imu_intrinsics"],
+                "g-sensitivity": ["calib_g_sensitivity"]}
+
+
+def calibrate_options(parts: str) -> dict[str, bool]:
+    """``--calibrate`` -> backend options, e.g. ``"extrinsics,time-offset"``."""
+    from vio.errors import ConfigError
+
+    names = [p.strip().replace("_", "-") for p in parts.split(",") if p.strip()]
+    if "all" in names:
+        names = list(_CALIB_PARTS)
+    bad = [n for n in names if n not in _CALIB_PARTS]
+    if bad:
+        raise ConfigError(f"--calibrate: unknown part(s) {bad} (choose from {', '.join(_CALIB_PARTS)}, all)")
+    return {k: True for n in names for k in _CALIB_PARTS[n]}
 
 
 def make_rerun_logger(args, calib, image_every: int):
@@ -60,7 +84,10 @@ def run(args: argparse.Namespace) -> int:
         over["progress"] = False
     if over:
         cfg = cfg.replace(pipeline=over)
-    seq = open_sequence(args.sequence, cameras=[0] if cfg.pipeline.cameras == "mono" else None)
+    if args.calibrate:
+        cfg = cfg.replace(backend=calibrate_options(args.calibrate))
+    seq = open_sequence(args.sequence, cameras=[0] if cfg.pipeline.cameras == "mono" else None,
+                        **({"calib": args.calib} if args.calib else {}))
     logger = make_rerun_logger(args, select_calibration(seq, cfg.pipeline.cameras), cfg.pipeline.rerun_image_every)
     if logger is not None and seq.groundtruth is not None:
         logger.log_reference(seq.groundtruth)
@@ -87,5 +114,14 @@ def run(args: argparse.Namespace) -> int:
     for ev in s["events"]:
         if ev["kind"] != "initialised":
             print(f"  t={ev['t_ns'] * 1e-9:.3f} s {ev['kind']}: {ev['message']}", file=sys.stderr)
+    cal = s.get("calibration_estimate")
+    if cal:
+        print(f"estimated calibration (also in {args.out}/calibration_estimated.yaml): "
+              f"time offset {cal['time_offset_s'] * 1e3:.3f} ms")
+        for k, c in enumerate(cal["cameras"]):
+            p_ = c["p_CinI"]
+            print(f"  cam{k}: p_CinI = [{p_[0]:.4f}, {p_[1]:.4f}, {p_[2]:.4f}] m, q_IC = "
+                  f"[{', '.join(f'{v:.5f}' for v in c['q_IC_xyzw'])}], intrinsics "
+                  f"[{', '.join(f'{v:.2f}' for v in c['intrinsics'])}]")
     print(f"results in {args.out}")
     return 0 if s["status"] == "finished" else 1
