@@ -7,7 +7,8 @@ translation by ``--pos-mm`` (random directions), time offset 0, and (``--intrins
 1 % and the principal point by 3 px. Variants per sequence and mode:
 
 * ``truth``: the true calibration, no online calibration (the reference ATE);
-* ``perturbed``: the perturbed calibration, no online calibration;
+* ``perturbed``: the perturbed calibration, no online calibration (with ``--intrinsics`` the tracks'
+  normalised coordinates are undistorted with the perturbed intrinsics, as a front end using them would);
 * ``online``: the perturbed calibration with ``calib_extrinsics``, ``calib_time_offset`` (and
   ``calib_intrinsics``) on.
 
@@ -65,6 +66,19 @@ def perturb(calib, rot_deg: float, pos_m: float, intrinsics: bool, seed: int):
     return pert
 
 
+def as_seen_with(tracks: list, calib) -> list:
+    """The tracks a front end working with ``calib`` would give: normalised coordinates undistorted from the
+    pixels with ``calib``'s intrinsics (the simulator's are computed with the true ones)."""
+    from vio.types import CameraTracks, FrameTracks
+
+    out = []
+    for fr in tracks:
+        cams = {k: CameraTracks(k, ct.ids, ct.uv, calib.cameras[k].pixel_to_normalized(ct.uv) if len(ct) else ct.xy,
+                                ct.ages) for k, ct in fr.cameras.items()}
+        out.append(FrameTracks(fr.t_ns, cams, fr.frame_index))
+    return out
+
+
 def calib_errors(est: Estimator, truth) -> dict:
     """Errors of the current calibration estimate w.r.t. ``truth`` and the NEES of its blocks."""
     oc = est.online_calib
@@ -94,13 +108,13 @@ def calib_errors(est: Estimator, truth) -> dict:
     return out
 
 
-def run_one(res, calib, truth, config: EstimatorConfig) -> dict:
+def run_one(res, calib, truth, config: EstimatorConfig, tracks: list | None = None) -> dict:
     est = Estimator(calib, config)
     imu = res.imu
     j = 0
     ts, Rs, ps, covs, cpu, hist = [], [], [], [], [], []
     t_first = res.camera_times_ns[0]
-    for fr in res.tracks:
+    for fr in (res.tracks if tracks is None else tracks):
         t_imu = fr.t_ns + int(round(truth.time_offset_s * 1e9))   # the IMU arrives on its own clock
         while j < len(imu) and imu.t_ns[j] <= t_imu:
             est.feed_imu(imu[j])
@@ -162,10 +176,11 @@ def main(argv: list[str] | None = None) -> int:
             truth = res.calibration
             pert = perturb(truth, args.rot_deg, args.pos_mm * 1e-3, args.intrinsics, args.seed)
             out = {}
+            seen = as_seen_with(res.tracks, pert) if args.intrinsics else None
             for variant, calib, config in (("truth", truth, base), ("perturbed", pert, base),
                                            ("online", pert, online)):
                 try:
-                    out[variant] = run_one(res, calib, truth, config)
+                    out[variant] = run_one(res, calib, truth, config, None if variant == "truth" else seen)
                 except Exception as e:  # noqa: BLE001 - a diverging variant is a result, not a crash
                     out[variant] = {"error": f"{type(e).__name__}: {e}"}
                 r = out[variant]

@@ -192,7 +192,7 @@ def test_pipeline_writes_the_estimated_calibration(tmp_path, capsys):
     import json
 
     from vio.cli import main
-    from vio.io.calib import read_kalibr_camchain
+    from vio.io.calib import read_calibration
     from vio.sim import SimConfig, simulate
 
     seq = tmp_path / "feat"
@@ -208,8 +208,9 @@ def test_pipeline_writes_the_estimated_calibration(tmp_path, capsys):
     assert len(rows) - 1 == summary["frames_with_estimate"]
     est = summary["calibration_estimate"]
     assert abs(est["time_offset_s"] - 0.005) < 2e-3
-    cal = read_kalibr_camchain(run_dir / "calibration_estimated.yaml")
+    cal = read_calibration(run_dir / "calibration_estimated.yaml")
     assert abs(cal.time_offset_s - est["time_offset_s"]) < 1e-9
+    assert cal.imu == read_calibration(seq).imu        # the IMU noise file beside it is found
     np.testing.assert_allclose(cal.T_IC[0], np.array(est["cameras"][0]["T_IC"]), atol=1e-9)
     # the estimate seeds a second run (no online calibration: no calibration outputs)
     run2 = tmp_path / "run2"

@@ -471,7 +471,8 @@ class RunWriter:
 
     def write_calibration_yaml(self, calib: Calibration, cal: dict[str, Any]) -> Path:
         """The estimated calibration as a Kalibr camchain (``calibration_estimated.yaml``; ``T_cam_imu`` =
-        ``T_CI``, ``timeshift_cam_imu`` = ``t_d``), readable by ``vio.io.calib.read_kalibr_camchain``."""
+        ``T_CI``, ``timeshift_cam_imu`` = ``t_d``) with the run's IMU noise beside it
+        (``calibration_estimated_imu.yaml``), readable by ``vio.io.calib.read_calibration``."""
         import yaml
 
         out: dict[str, Any] = {}
@@ -486,6 +487,12 @@ class RunWriter:
                               "timeshift_cam_imu": float(cal["time_offset_s"])}
         path = self.dir / "calibration_estimated.yaml"
         path.write_text("# estimated online by vio (backend calib_* options)\n" + yaml.safe_dump(out, sort_keys=False))
+        n = calib.imu   # the IMU noise beside it (Kalibr imu.yaml), so that the camchain is complete
+        imu = {"imu0": {"accelerometer_noise_density": n.accel_noise, "accelerometer_random_walk": n.accel_walk,
+                        "gyroscope_noise_density": n.gyro_noise, "gyroscope_random_walk": n.gyro_walk,
+                        "update_rate": n.rate_hz}}
+        (self.dir / "calibration_estimated_imu.yaml").write_text(
+            "# the IMU noise the run used (not estimated)\n" + yaml.safe_dump(imu, sort_keys=False))
         return path
 
     def write_imu_rate(self, e: Estimate) -> None:
