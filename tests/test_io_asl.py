@@ -193,3 +193,21 @@ def test_crlf_and_spaces(tmp_path):
     assert np.array_equal(seq.imu.t_ns, ref.imu.t_ns) and np.array_equal(seq.imu.gyro, ref.imu.gyro)
     assert np.array_equal(seq.frame_times_ns, ref.frame_times_ns)
     assert np.array_equal(next(seq.frames()).image(0), synth_image(0, 0))
+
+
+def test_time_offset_from_a_camchain_beside_sensor_yaml_and_events_lead(tmp_path):
+    """sensor.yaml has no camera-IMU time offset; a Kalibr camchain beside it (vio simulate writes one) gives it.
+    ``events(lead_ns)`` holds each frame back until the IMU has reached ``t_frame + lead``."""
+    root = make_asl(tmp_path / "s", n_frames=5)
+    assert open_sequence(root).calib.time_offset_s == 0.0
+    (root / "camchain-imucam.yaml").write_text("cam0:\n  timeshift_cam_imu: 0.004\n")
+    seq = open_sequence(root)
+    assert seq.calib.time_offset_s == 0.004
+    ev = list(seq.events(lead_ns=12_000_000))
+    assert len(ev) == len(seq.imu) + 5
+    last_imu = None
+    for e in ev:
+        if isinstance(e, ImuSample):
+            last_imu = e.t_ns
+        elif e.t_ns + 12_000_000 <= int(seq.imu.t_ns[-1]):
+            assert last_imu >= e.t_ns + 12_000_000 - 5_000_000   # within one IMU period (200 Hz) of the lead

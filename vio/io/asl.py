@@ -318,7 +318,7 @@ class AslSequence(Sequence):
 
 def _load_calib(calib: Calibration | str | Path | None, imu_calib: str | Path | None, mav0: Path,
                 cam_ids: list[int]) -> Calibration:
-    from vio.io.calib import read_calibration, read_euroc_calibration
+    from vio.io.calib import load_yaml, read_calibration, read_euroc_calibration
 
     if calib is None:
         chains = [p for d in (mav0, mav0.parent, mav0.parent / "dso") for p in sorted(d.glob("*camchain*.yaml"))]
@@ -327,6 +327,14 @@ def _load_calib(calib: Calibration | str | Path | None, imu_calib: str | Path | 
             c = read_calibration(chains[0], imu_calib, cam_ids)  # TUM-VI keeps it in dso/camchain.yaml
         else:
             c = read_euroc_calibration(mav0, cam_ids)
+            # sensor.yaml has no camera-IMU time offset; a Kalibr camchain beside it may (vio simulate writes one)
+            for chain in chains:
+                cam0 = (load_yaml(chain) or {}).get("cam0")
+                if isinstance(cam0, dict) and "timeshift_cam_imu" in cam0:
+                    c.time_offset_s = float(cam0["timeshift_cam_imu"])
+                    if c.time_offset_s:
+                        log.info("camera-IMU time offset %.3f ms from %s", c.time_offset_s * 1e3, chain)
+                    break
     elif isinstance(calib, Calibration):
         c = calib
     else:
