@@ -177,3 +177,38 @@ def test_frame_aligner_recovers_yaw_and_translation():
         # the mapped gauge positions match G within the stated translation sigma (+ yaw lever)
         mapped = p_gauge @ fit.R_z.T + fit.t
         assert np.linalg.norm(mapped - p_G, axis=1).mean() < 3 * fit.sigma_p + 0.1, (kind, fit)
+
+
+@pytest.mark.slow
+def test_realigned_after_a_reset(tmp_path, monkeypatch):
+    """A filter reset mid-run (a divergence forced at 15 s) starts a new gauge: the aligner fits the aiding
+    frame again, and the poses of the new segment (also those written before its alignment) end up in the
+    aiding frame."""
+    from backend.aiding import AidedEstimator
+    from vio.cli import main
+    from vio.errors import EstimationError
+
+    seq = tmp_path / "uwb"   # stereo: the reset happens in motion; mono figure-8 lacks excitation for a dynamic start
+    assert main(["simulate", *[a for a in SIM if a != "--mono"], "--uwb", "--anchors", "6", "--out", str(seq)]) == 0
+    orig = AidedEstimator.feed_tracks
+    state = {"fired": False}
+
+    def feed_tracks(self, tracks):
+        if not state["fired"] and self.initialized and tracks.t_ns >= 1_600_000_015_000_000_000:
+            state["fired"] = True
+            raise EstimationError("forced by the test", t_ns=tracks.t_ns)
+        return orig(self, tracks)
+
+    monkeypatch.setattr(AidedEstimator, "feed_tracks", feed_tracks)
+    s = _run(seq, tmp_path / "run")
+    assert state["fired"] and s["resets"] == 1
+    kinds = [e["kind"] for e in s["events"]]
+    assert kinds.count("aligned") == 2 and kinds.count("initialised") == 2, kinds
+    t_reset = next(e["t_ns"] for e in s["events"] if e["kind"] == "reset")
+    gt = read_trajectory(seq / "groundtruth.txt")
+    est = read_trajectory(tmp_path / "run" / "trajectory.txt")
+    err = np.linalg.norm(est.positions_xyz - interpolate(gt, est.t_ns, "linear").positions_xyz, axis=1)
+    before, after = est.t_ns < t_reset, est.t_ns > t_reset
+    assert before.sum() > 50 and after.sum() > 50
+    assert np.sqrt(np.mean(err[after] ** 2)) < 0.3, np.sqrt(np.mean(err[after] ** 2))
+    assert np.sqrt(np.mean(err[before] ** 2)) < 0.3

@@ -308,3 +308,16 @@ def test_cli(tmp_path, capsys) -> None:
     assert rc == 2
     with pytest.raises(SystemExit):
         main(["simulate", "--out", str(tmp_path / "e"), "--blank", "oops"])
+
+
+def test_features_only_blank_window() -> None:
+    """Features-only sequences honour ``blank``: no observation inside the window, new track ids after it."""
+    res = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=4.0, seed=2, features_only=True,
+                                            blank=[(1.5, 1.0)]))
+    t = (res.camera_times_ns - res.camera_times_ns[0]) * 1e-9
+    before = {int(i) for fr, tk in zip(res.tracks, t) if tk < 1.5 for ct in fr.cameras.values() for i in ct.ids}
+    after = {int(i) for fr, tk in zip(res.tracks, t) if tk >= 2.5 for ct in fr.cameras.values() for i in ct.ids}
+    inside = [fr.num_features for fr, tk in zip(res.tracks, t) if 1.5 <= tk < 2.5]
+    assert inside and max(inside) == 0
+    assert before and after and not (before & after)
+    assert all(i in res.track_landmarks for i in after)

@@ -265,8 +265,35 @@ def make_sequence_in_memory(config: SimConfig) -> SimResult:
         tt = t_cam + offset_ns
         tracks, truth = simulate_tracks(scene, cal, t_cam, spline.pose(tt), config.tracks,
                                         np.random.default_rng([config.seed, 5]))
+        if config.blank:
+            tracks, truth = _blank_tracks(tracks, truth, t_cam, config.blank)
         res.tracks, res.track_landmarks = tracks, truth
     return res
+
+
+def _blank_tracks(tracks: list, truth: dict[int, int], t_cam: NDArray[np.int64], blank: list[tuple[float, float]]
+                  ) -> tuple[list, dict[int, int]]:
+    """Features-only blank windows: no observation inside a window, and the tracks after it are new tracks
+    (ids shifted by 10⁷ per window passed), as a front end would restart them."""
+    from vio.types import CameraTracks, FrameTracks
+
+    t_rel = (t_cam - t_cam[0]) * 1e-9
+    shift = 10_000_000
+    out, truth_out = [], dict(truth)
+    for k, fr in enumerate(tracks):
+        inside = any(s_ <= t_rel[k] < s_ + d for s_, d in blank)
+        passed = sum(1 for s_, d in blank if t_rel[k] >= s_ + d)
+        cams = {}
+        for c, ct in fr.cameras.items():
+            if inside:
+                cams[c] = CameraTracks(c, ct.ids[:0], ct.uv[:0], ct.xy[:0], None if ct.ages is None else ct.ages[:0])
+            else:
+                ids = ct.ids + passed * shift
+                if passed:
+                    truth_out.update({int(i) + passed * shift: truth[int(i)] for i in ct.ids if int(i) in truth})
+                cams[c] = CameraTracks(c, ids, ct.uv, ct.xy, ct.ages)
+        out.append(FrameTracks(fr.t_ns, cams, fr.frame_index))
+    return out, truth_out
 
 
 def _is_shape(name: str) -> bool:
