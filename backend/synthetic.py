@@ -57,7 +57,7 @@ class AnalyticTrajectory:
     def evaluate(self, t: Array) -> dict[str, Array]:
         """Truth at times ``t`` [s]: ``R (N,3,3)``, ``p, v, a (N,3)`` (a = p̈), ``w`` body rate."""
         t = np.atleast_1d(np.asarray(t, dtype=float))
-        tau, d1, d2 = _warp(t, self.still_s, self.ramp_s)
+        tau, d1, d2 = self.time_warp(t)
         om = 2 * np.pi * self.freq
         arg = om * tau[:, None] + self.phase
         p = self.center + self.amp * np.sin(arg)
@@ -72,6 +72,56 @@ class AnalyticTrajectory:
         R = R_BASE @ so3_exp(phi)
         w = np.einsum("nij,nj->ni", so3_right_jacobian(phi), dphi)
         return {"R": R, "p": p, "v": v, "a": a, "w": w}
+
+    def time_warp(self, t: Array) -> tuple[Array, Array, Array]:
+        """``τ(t), τ'(t), τ''(t)`` (subclasses change the speed profile)."""
+        return _warp(t, self.still_s, self.ramp_s)
+
+
+def _smooth_step(u: Array) -> tuple[Array, Array, Array]:
+    """Quintic smooth-step ``S(u)`` on [0, 1], its derivative and its integral ``∫₀ᵘ S``."""
+    u = np.clip(u, 0.0, 1.0)
+    return (6 * u ** 5 - 15 * u ** 4 + 10 * u ** 3, 30 * u ** 4 - 60 * u ** 3 + 30 * u ** 2,
+            u ** 6 - 3 * u ** 5 + 2.5 * u ** 4)
+
+
+@dataclass
+class StopAndGoTrajectory(AnalyticTrajectory):
+    """:class:`AnalyticTrajectory` that stops in the middle of the run (for zero-velocity updates).
+
+    The speed factor ``τ'(t)`` of the time warp goes smoothly (quintic smooth-step, continuous
+    acceleration) from 1 to 0 over ``stop_ramp_s`` ending at ``stop_at_s``, stays exactly 0 for
+    ``stop_s`` seconds — zero linear and angular velocity, the IMU measures only gravity and biases —
+    and returns to 1 over ``stop_ramp_s``. The start (``still_s``, ``ramp_s``) is as in the parent;
+    the stop must begin after the start ramp ends.
+    """
+
+    stop_at_s: float = 12.0
+    stop_s: float = 10.0
+    stop_ramp_s: float = 1.5
+
+    def __post_init__(self) -> None:
+        if self.stop_ramp_s <= 0 or self.stop_s < 0:
+            raise ValueError("stop_ramp_s must be positive and stop_s non-negative")
+        if self.stop_at_s - self.stop_ramp_s < self.still_s + self.ramp_s:
+            raise ValueError("the stop must begin after the start ramp (stop_at_s - stop_ramp_s >= still_s + ramp_s)")
+
+    @property
+    def stop_interval_s(self) -> tuple[float, float]:
+        """``(t_start, t_end)`` [s] of the exact standstill."""
+        return self.stop_at_s, self.stop_at_s + self.stop_s
+
+    def time_warp(self, t: Array) -> tuple[Array, Array, Array]:
+        tau, d1, d2 = _warp(t, self.still_s, self.ramp_s)
+        r, t1, t2 = self.stop_ramp_s, self.stop_at_s, self.stop_at_s + self.stop_s
+        # deceleration: factor 1 - S(u); standstill: 0; restart: S(u); the lost warp time is subtracted
+        S_dn, dS_dn, I_dn = _smooth_step((t - (t1 - r)) / r)
+        S_up, dS_up, I_up = _smooth_step((t - t2) / r)
+        factor = np.where(t < t1, 1.0 - S_dn, np.where(t < t2, 0.0, S_up))
+        dfactor = np.where(t < t1, -dS_dn, np.where(t < t2, 0.0, dS_up)) / r
+        lost = np.where(t < t1, r * I_dn, np.where(t < t2, 0.5 * r + (t - t1),
+                                                       0.5 * r + (t2 - t1) + r * (np.clip((t - t2) / r, 0, 1) - I_up)))
+        return tau - lost, d1 * factor, d2 * factor + d1 * dfactor
 
 
 @dataclass
