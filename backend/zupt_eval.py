@@ -1,0 +1,115 @@
+"""Evaluation of the zero-velocity update on a simulated stop-and-go run (tests and ``benchmarks/zupt_bench.py``).
+
+Runs a :class:`~backend.synthetic.SyntheticSequence` made with a
+:class:`~backend.synthetic.StopAndGoTrajectory` through the :class:`~backend.estimator.Estimator`, records
+per frame whether the ZUPT fired, and measures against the truth:
+
+* position drift over the standstill: ``|p̂(t_end) − p̂(t_start)|`` at the frames nearest the ends of the
+  exact standstill (the truth does not move there, so this is also the error growth), and the
+  gauge-aligned position error at the end of the stop;
+* detection: frames flagged still while the truth moves (false positives, also counted only above
+  1 cm/s), still frames not flagged (missed), latency from the start of the standstill to the first
+  flagged frame and from its end to the first unflagged frame;
+* ATE (SE(3)-aligned) of the whole run, position / orientation NEES over the standstill, P SPD.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from backend.synthetic import StopAndGoTrajectory, SyntheticSequence, ate, gauge_align, nees
+from vio.calib import Calibration
+from vio.geometry import quat_to_rot
+
+Array = NDArray[np.float64]
+
+
+@dataclass
+class StopRunResult:
+    t_s: Array                  # frame times [s] from the start of the sequence (frames with an estimate)
+    p: Array                    # estimated positions (N, 3)
+    flagged: NDArray[np.bool_]  # ZUPT applied at the frame
+    truth_still: NDArray[np.bool_]
+    truth_speed: Array
+    drift_m: float              # |p̂(t_end) − p̂(t_start)| over the standstill
+    err_end_m: float            # gauge-aligned position error at the end of the standstill
+    drift_max_m: float          # max |p̂(t) − p̂(t_start)| within the standstill
+    false_pos: int              # flagged while the truth moves
+    false_pos_fast: int         # flagged while the truth moves faster than 1 cm/s
+    max_speed_flagged: float    # largest true speed at a flagged frame [m/s]
+    missed: int                 # still frames not flagged
+    n_still: int
+    latency_on_s: float         # first flagged frame after the standstill begins (inf: never)
+    latency_off_s: float        # first unflagged frame after the standstill ends (inf: never)
+    ate_m: float
+    ate_deg: float
+    nees_p_stop: float
+    nees_th_stop: float
+    spd: bool
+    ms_per_frame: float
+
+
+def run_stop_and_go(seq: SyntheticSequence, traj: StopAndGoTrajectory, calib: Calibration,
+                    config=None) -> StopRunResult:
+    """Feed ``seq`` (generated with ``traj``) through the estimator and evaluate the stop (module doc)."""
+    from backend.estimator import Estimator, EstimatorConfig
+
+    est = Estimator(calib, config or EstimatorConfig())
+    imu = seq.imu
+    j, n_imu = 0, len(imu)
+    ks, Rs, ps, covs, flags = [], [], [], [], []
+    spd = True
+    cpu = 0.0
+    for k, fr in enumerate(seq.frames):
+        while j < n_imu and imu.t_ns[j] <= fr.t_ns:
+            est.feed_imu(imu[j])
+            j += 1
+        t0 = time.process_time()
+        e = est.feed_tracks(fr)
+        cpu += time.process_time() - t0
+        if e is None:
+            continue
+        ks.append(k)
+        Rs.append(quat_to_rot(e.quat_xyzw))
+        ps.append(e.p_IinG)
+        covs.append(e.cov_pose)
+        flags.append(bool(est.zupt_active))
+        if k % 20 == 0:
+            # the newest clone may equal the IMU pose exactly (P only semi-definite): test the rest
+            spd &= est.sm.is_spd(exclude=[next(reversed(est.sm.clones.values()))] if est.sm.clones else [])
+    ks = np.asarray(ks, dtype=np.int64)
+    R, p, cov = np.stack(Rs), np.stack(ps), np.stack(covs)
+    flagged = np.asarray(flags)
+    t_s = (seq.truth_t_ns[ks] - seq.truth_t_ns[0]) * 1e-9
+    tr = traj.evaluate(t_s)
+    speed = np.linalg.norm(tr["v"], axis=1)
+    still = (speed == 0.0) & (np.linalg.norm(tr["w"], axis=1) == 0.0)
+    t1, t2 = traj.stop_interval_s
+    eps = 1e-6
+    in_stop = (t_s >= t1 - eps) & (t_s <= t2 + eps)
+    i0, i1 = np.flatnonzero(in_stop)[[0, -1]]
+    Rt, pt = seq.truth_R[ks], seq.truth_p[ks]
+    a_m, a_d = ate(p, pt, R, Rt)
+    Rg, pg = gauge_align(Rt, pt, R[0], p[0], Rt[0], pt[0])
+    n_p, n_t = nees(R, p, Rg, pg, cov)
+    on = np.flatnonzero(flagged & (t_s >= t1 - eps))
+    off = np.flatnonzero(~flagged & (t_s > t2 + eps))
+    return StopRunResult(
+        t_s, p, flagged, still, speed,
+        drift_m=float(np.linalg.norm(p[i1] - p[i0])),
+        err_end_m=float(np.linalg.norm(p[i1] - pg[i1])),
+        drift_max_m=float(np.linalg.norm(p[i0:i1 + 1] - p[i0], axis=1).max()),
+        false_pos=int(np.sum(flagged & ~still)),
+        false_pos_fast=int(np.sum(flagged & (speed > 0.01))),
+        max_speed_flagged=float(speed[flagged].max()) if flagged.any() else 0.0,
+        missed=int(np.sum(~flagged & still & in_stop)),
+        n_still=int(np.sum(still & in_stop)),
+        latency_on_s=float(t_s[on[0]] - t1) if on.size else np.inf,
+        latency_off_s=float(t_s[off[0]] - t2) if off.size else np.inf,
+        ate_m=a_m, ate_deg=a_d,
+        nees_p_stop=float(n_p[in_stop].mean()), nees_th_stop=float(n_t[in_stop].mean()),
+        spd=bool(spd), ms_per_frame=1e3 * cpu / max(len(seq.frames), 1))
