@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from backend.features import FeatureDatabase
-from backend.init import imu_still_statistic, static_initialize
+from backend.init import static_initialize
 from backend.msckf import REJ_CHI2, REJ_TRI, USED, Extrinsics, MsckfParams, msckf_update
 from backend.propagation import ImuBuffer, integrate_mean, propagate
 from backend.state import ImuState, StateManager
@@ -73,8 +73,17 @@ class EstimatorConfig(Options):
     zupt: bool = True
     zupt_max_disparity_px: float = 2.0    # median feature motion over zupt_disparity_frames frames [px]
     zupt_disparity_frames: int = 5        # baseline of the disparity test (frame noise does not accumulate)
-    zupt_imu_threshold: float = 10.0      # imu_still_statistic (≈1 when still)
+    zupt_imu_threshold: float = 10.0      # imu_still_statistic (≈1 when still), zupt_imu_test="statistic"
     zupt_sigma_v: float = 0.01            # m/s
+    zupt_detector: str = "both"           # "both" (IMU and disparity), "imu", "disparity", "either" (backend/zupt.py)
+    zupt_imu_test: str = "chi2"           # "chi2": zero-motion residual with P vs χ²₀.₉₅(6); "statistic": older test
+    zupt_chi2_multiplier: float = 1.0     # gate of the IMU test and of the update
+    zupt_release_multiplier: float = 3.0  # IMU gate this much wider while already still (hysteresis)
+    zupt_noise_multiplier: float = 1.0    # inflates the IMU white-noise variance in the zero-motion residual
+    zupt_imu_update: bool = True          # also update with ω_m − b_g = 0, a_m − b_a + R_GIᵀ g = 0
+    zupt_hold: bool = True                # zero relative motion between clones; drop clones made while still
+    zupt_sigma_hold_p: float = 1e-3       # m per frame
+    zupt_sigma_hold_theta: float = 1e-3   # rad per frame
     # dynamic initialisation (sequences that start in motion; backend/dynamic_init.py)
     dynamic_init: bool = True             # try a visual-inertial alignment when the IMU is not still
     dynamic_init_window_s: float = 1.5    # frames of the last window used by the alignment
@@ -96,6 +105,15 @@ class EstimatorConfig(Options):
                 or self.slam_max_fails < 1:
             raise ConfigError("max_slam_features, slam_min_track_length must be >= 0, slam_pixel_noise > 0, "
                               "slam_max_fails >= 1")
+        from backend.zupt import DETECTORS, IMU_TESTS
+
+        if self.zupt_detector not in DETECTORS or self.zupt_imu_test not in IMU_TESTS:
+            raise ConfigError(f"zupt_detector must be one of {DETECTORS}, zupt_imu_test one of {IMU_TESTS}")
+        if min(self.zupt_sigma_v, self.zupt_chi2_multiplier, self.zupt_release_multiplier, self.zupt_noise_multiplier,
+               self.zupt_sigma_hold_p, self.zupt_sigma_hold_theta, self.zupt_imu_threshold,
+               self.zupt_max_disparity_px) <= 0:
+            raise ConfigError("zupt_sigma_*, zupt_*_multiplier, zupt_imu_threshold and zupt_max_disparity_px "
+                              "must be positive")
 
 
 _STATUS = {USED: "msckf", REJ_TRI: "rejected_triangulation", REJ_CHI2: "rejected_chi2"}
@@ -237,20 +255,25 @@ class Estimator:
         return float(np.median(v) * self.focal) if v.size >= 5 else np.inf
 
     def _zupt(self, t_prev: int | None, t_ns: int) -> bool:
+        """Zero-velocity update at the new frame (``backend/zupt.py``); may marginalise the previous clone
+        when it was made during the same standstill."""
         c = self.config
+        zu = getattr(self, "_zupter", None)
+        if zu is None:
+            from backend.zupt import ZeroVelocityUpdater, ZuptParams
+
+            zu = self._zupter = ZeroVelocityUpdater(ZuptParams(
+                detector=c.zupt_detector, imu_test=c.zupt_imu_test, imu_threshold=c.zupt_imu_threshold,
+                chi2_multiplier=c.zupt_chi2_multiplier, release_multiplier=c.zupt_release_multiplier,
+                noise_multiplier=c.zupt_noise_multiplier,
+                max_disparity_px=c.zupt_max_disparity_px, sigma_v=c.zupt_sigma_v, imu_update=c.zupt_imu_update,
+                hold=c.zupt_hold, sigma_hold_p=c.zupt_sigma_hold_p, sigma_hold_theta=c.zupt_sigma_hold_theta,
+                use_fej=c.use_fej), self.noise, G_VEC)
         if not c.zupt or t_prev is None:
+            zu.reset()
             return False
-        imu = self.sm.imu
         _, w, a = self.imu_buf.window(t_prev, t_ns)
-        stat = imu_still_statistic(w, a, imu.R, imu.bg, imu.ba, self.noise, G_VEC)
-        if stat > c.zupt_imu_threshold:
-            return False
-        if self._disparity_px() > c.zupt_max_disparity_px:
-            return False
-        H = np.zeros((3, 15))
-        H[:, 6:9] = np.eye(3)
-        self.sm.update([imu], H, -imu.v, c.zupt_sigma_v ** 2, t_ns=t_ns)
-        return True
+        return zu.try_update(self.sm, self.db, t_prev, t_ns, w, a, self._disparity_px())
 
     def _select_features(self, t_ns: int, full: bool) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
         """Feature ids to use now: lost in this frame, plus (window full) those seen in the oldest clone."""

@@ -5,8 +5,9 @@ Runs a :class:`~backend.synthetic.SyntheticSequence` made with a
 per frame whether the ZUPT fired, and measures against the truth:
 
 * position drift over the standstill: ``|p̂(t_end) − p̂(t_start)|`` at the frames nearest the ends of the
-  exact standstill (the truth does not move there, so this is also the error growth), and the
-  gauge-aligned position error at the end of the stop;
+  exact standstill (the truth does not move there, so this is also the change of the error — MSCKF
+  corrections of the error the stop began with count too), and the gauge-aligned position error at
+  the start and at the end of the stop;
 * detection: frames flagged still while the truth moves (false positives, also counted only above
   1 cm/s), still frames not flagged (missed), latency from the start of the standstill to the first
   flagged frame and from its end to the first unflagged frame;
@@ -36,7 +37,8 @@ class StopRunResult:
     truth_still: NDArray[np.bool_]
     truth_speed: Array
     drift_m: float              # |p̂(t_end) − p̂(t_start)| over the standstill
-    err_end_m: float            # gauge-aligned position error at the end of the standstill
+    err_start_m: float          # gauge-aligned position error at the start of the standstill
+    err_end_m: float            # ... and at its end
     drift_max_m: float          # max |p̂(t) − p̂(t_start)| within the standstill
     false_pos: int              # flagged while the truth moves
     false_pos_fast: int         # flagged while the truth moves faster than 1 cm/s
@@ -101,6 +103,7 @@ def run_stop_and_go(seq: SyntheticSequence, traj: StopAndGoTrajectory, calib: Ca
     return StopRunResult(
         t_s, p, flagged, still, speed,
         drift_m=float(np.linalg.norm(p[i1] - p[i0])),
+        err_start_m=float(np.linalg.norm(p[i0] - pg[i0])),
         err_end_m=float(np.linalg.norm(p[i1] - pg[i1])),
         drift_max_m=float(np.linalg.norm(p[i0:i1 + 1] - p[i0], axis=1).max()),
         false_pos=int(np.sum(flagged & ~still)),
