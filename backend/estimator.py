@@ -78,12 +78,13 @@ class EstimatorConfig(Options):
     zupt_detector: str = "both"           # "both" (IMU and disparity), "imu", "disparity", "either" (backend/zupt.py)
     zupt_imu_test: str = "chi2"           # "chi2": zero-motion residual with P vs χ²₀.₉₅(6); "statistic": older test
     zupt_chi2_multiplier: float = 1.0     # gate of the IMU test and of the update
-    zupt_release_multiplier: float = 3.0  # IMU gate this much wider while already still (hysteresis)
+    zupt_release_multiplier: float = 1.5  # IMU gate this much wider while already still (hysteresis)
     zupt_noise_multiplier: float = 1.0    # inflates the IMU white-noise variance in the zero-motion residual
-    zupt_imu_update: bool = True          # also update with ω_m − b_g = 0, a_m − b_a + R_GIᵀ g = 0
+    zupt_imu_update: bool = False         # also update with ω_m − b_g = 0, a_m − b_a + R_GIᵀ g = 0
     zupt_hold: bool = True                # zero relative motion between clones; drop clones made while still
     zupt_sigma_hold_p: float = 1e-3       # m per frame
     zupt_sigma_hold_theta: float = 1e-3   # rad per frame
+    zupt_skip_msckf: bool = False         # while still: drop the features lost instead of an MSCKF update
     # dynamic initialisation (sequences that start in motion; backend/dynamic_init.py)
     dynamic_init: bool = True             # try a visual-inertial alignment when the IMU is not still
     dynamic_init_window_s: float = 1.5    # frames of the last window used by the alignment
@@ -267,7 +268,8 @@ class Estimator:
                 chi2_multiplier=c.zupt_chi2_multiplier, release_multiplier=c.zupt_release_multiplier,
                 noise_multiplier=c.zupt_noise_multiplier,
                 max_disparity_px=c.zupt_max_disparity_px, sigma_v=c.zupt_sigma_v, imu_update=c.zupt_imu_update,
-                hold=c.zupt_hold, sigma_hold_p=c.zupt_sigma_hold_p, sigma_hold_theta=c.zupt_sigma_hold_theta,
+                hold=c.zupt_hold, skip_msckf=c.zupt_skip_msckf, sigma_hold_p=c.zupt_sigma_hold_p,
+                sigma_hold_theta=c.zupt_sigma_hold_theta,
                 use_fej=c.use_fej), self.noise, G_VEC)
         if not c.zupt or t_prev is None:
             zu.reset()

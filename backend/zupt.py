@@ -22,10 +22,13 @@
 * with ``imu_update``: the IMU residual above as a measurement (FEJ rotation when ``use_fej``): the biases
   and roll/pitch are refined while still (``H`` = the residual's Jacobian: ``−I`` on ``δb_g`` and ``δb_a``,
   ``[R̂ᵀ g]×`` on ``δθ``);
-* with ``hold``: zero motion between the previous clone and the new one, ``Log(R_prevᵀ R_new) = 0``
-  (``σ_hold_theta``) and ``p_new − p_prev = 0`` (``σ_hold_p``); ``H`` on ``[δθ, δp]`` of the two clones:
-  ``[−J_r⁻¹(φ) ΔRᵀ, 0 ; 0, −I]`` and ``[J_r⁻¹(φ), 0 ; 0, I]`` with ``ΔR = R_prevᵀ R_new``,
-  ``φ = Log ΔR``. After the update, a previous clone that was itself made during a standstill is
+* with ``hold``: zero motion between the *anchor* — the newest clone before the first still frame of this
+  standstill — and the new clone, ``Log(R_aᵀ R_new) = 0``
+  (``σ_hold_theta``) and ``p_new − p_a = 0`` (``σ_hold_p``); ``H`` on ``[δθ, δp]`` of the two clones:
+  ``[−J_r⁻¹(φ) ΔRᵀ, 0 ; 0, −I]`` and ``[J_r⁻¹(φ), 0 ; 0, I]`` with ``ΔR = R_aᵀ R_new``,
+  ``φ = Log ΔR``. Holding to one anchor bounds the drift by ``σ_hold`` instead of letting it random-walk
+  frame to frame, and a slow restart missed by the detector accumulates a residual against the anchor
+  that the χ² gate rejects. After the update, a previous clone that was itself made during the standstill is
   marginalised (and its frame dropped from the feature database): clones without parallax do not pile
   up in the window, which keeps the clones from before the stop for the MSCKF updates of the features
   tracked through it (OpenVINS does not clone while stationary).
@@ -60,15 +63,16 @@ class ZuptParams:
     imu_test: str = "chi2"
     imu_threshold: float = 10.0        # imu_test="statistic"
     chi2_multiplier: float = 1.0       # IMU test and update gate
-    release_multiplier: float = 3.0    # hysteresis: the IMU gate is this much wider while already still
+    release_multiplier: float = 1.5    # hysteresis: the IMU gate is this much wider while already still
     noise_multiplier: float = 1.0      # inflates the IMU white noise in the residual
     max_disparity_px: float = 2.0
     sigma_v: float = 0.01              # m/s
-    imu_update: bool = True
+    imu_update: bool = False
     hold: bool = True
     sigma_hold_p: float = 1e-3         # m, per frame
     sigma_hold_theta: float = 1e-3     # rad, per frame
     use_fej: bool = True
+    skip_msckf: bool = False           # drop features lost while held instead of an MSCKF update
 
 
 @dataclass
@@ -128,12 +132,15 @@ class ZeroVelocityUpdater:
         self.g = np.asarray(g, dtype=float)
         #: time of the newest clone if it was made during a standstill (it may be marginalised next frame)
         self.held_t_ns: int | None = None
+        #: the clone the standstill is held to (the newest clone before the first still frame)
+        self.anchor_t_ns: int | None = None
         self.last: ZuptDecision | None = None
         self.n_updates = 0
         self.n_rejected = 0
 
     def reset(self) -> None:
         self.held_t_ns = None
+        self.anchor_t_ns = None
 
     # -----------------------------------------------------------------------------------------
     def detect(self, sm: StateManager, gyro: Array, accel: Array, disparity_px: float) -> ZuptDecision:
@@ -169,7 +176,10 @@ class ZeroVelocityUpdater:
         rows_R: list[Array] = []
         prev = sm.clones.get(int(t_prev))
         new = sm.clones.get(int(t_ns))
-        hold = p.hold and prev is not None and new is not None
+        anchor = sm.clones.get(self.anchor_t_ns) if self.anchor_t_ns is not None else None
+        if anchor is None:
+            anchor = prev
+        hold = p.hold and anchor is not None and new is not None
         ncols = 15 + (12 if hold else 0)
         Hv = np.zeros((3, ncols))
         Hv[:, ImuState.V] = np.eye(3)
@@ -184,27 +194,34 @@ class ZeroVelocityUpdater:
             rows_r.append(-r)       # measurement 0, prediction r
             rows_R.append(R)
         if hold:
-            H, r = zero_motion_pose_residual(prev, new, p.use_fej)
+            H, r = zero_motion_pose_residual(anchor, new, p.use_fej)
             Hh = np.zeros((6, ncols))
             Hh[:, 15:] = H
             rows_H.append(Hh)
             rows_r.append(r)
             rows_R.append(np.r_[np.full(3, p.sigma_hold_theta ** 2), np.full(3, p.sigma_hold_p ** 2)])
-            blocks += [prev, new]
+            blocks += [anchor, new]
         H = np.vstack(rows_H)
         r = np.concatenate(rows_r)
         gate = float(p.chi2_multiplier * chi2_95(np.array([r.size]))[0])
         ok = sm.update(blocks, H, r, np.concatenate(rows_R), chi2_threshold=gate, t_ns=t_ns)
         if not ok:
             self.n_rejected += 1
-            self.held_t_ns = None
+            self.reset()
             return False
         self.n_updates += 1
-        if hold and self.held_t_ns == int(t_prev) and len(sm.clones) > 2:
+        if hold and self.held_t_ns == int(t_prev) and prev is not anchor and len(sm.clones) > 2:
             # the previous clone was made during this standstill: no parallax, drop it
             sm.marginalize(prev)
             if db is not None:
                 db.remove_frame(int(t_prev))
+        if hold:
+            self.anchor_t_ns = anchor.t_ns
+        if p.skip_msckf and db is not None:
+            # no MSCKF update while held: the features lost now were seen from clones with little or no
+            # parallax (a smooth stop) and bias the pose; they are dropped
+            lost = np.setdiff1d(db.all_ids(), db.frame_ids(int(t_ns)), assume_unique=True)
+            db.remove_features(lost)
         self.held_t_ns = int(t_ns)
         return True
 
@@ -213,6 +230,6 @@ class ZeroVelocityUpdater:
         """Detect, then update when still. Returns whether the update was applied."""
         self.last = dec = self.detect(sm, gyro, accel, disparity_px)
         if not dec.still:
-            self.held_t_ns = None
+            self.reset()
             return False
         return self.update(sm, db, t_prev, t_ns, gyro, accel)
