@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from backend.synthetic import StopAndGoTrajectory, SyntheticSequence, ate, gauge_align, nees
+from backend.synthetic import AnalyticTrajectory, StopAndGoTrajectory, SyntheticSequence, ate, gauge_align, nees
 from vio.calib import Calibration
 from vio.geometry import quat_to_rot
 
@@ -55,9 +55,12 @@ class StopRunResult:
     ms_per_frame: float
 
 
-def run_stop_and_go(seq: SyntheticSequence, traj: StopAndGoTrajectory, calib: Calibration,
+def run_stop_and_go(seq: SyntheticSequence, traj: AnalyticTrajectory, calib: Calibration,
                     config=None) -> StopRunResult:
-    """Feed ``seq`` (generated with ``traj``) through the estimator and evaluate the stop (module doc)."""
+    """Feed ``seq`` (generated with ``traj``) through the estimator and evaluate the stop (module doc).
+
+    ``traj`` may be any :class:`AnalyticTrajectory`; without a :class:`StopAndGoTrajectory` standstill in
+    the run the stop metrics are NaN (the detection counts still apply)."""
     from backend.estimator import Estimator, EstimatorConfig
 
     est = Estimator(calib, config or EstimatorConfig())
@@ -90,22 +93,24 @@ def run_stop_and_go(seq: SyntheticSequence, traj: StopAndGoTrajectory, calib: Ca
     tr = traj.evaluate(t_s)
     speed = np.linalg.norm(tr["v"], axis=1)
     still = (speed == 0.0) & (np.linalg.norm(tr["w"], axis=1) == 0.0)
-    t1, t2 = traj.stop_interval_s
+    t1, t2 = traj.stop_interval_s if isinstance(traj, StopAndGoTrajectory) else (np.inf, np.inf)
     eps = 1e-6
     in_stop = (t_s >= t1 - eps) & (t_s <= t2 + eps)
-    i0, i1 = np.flatnonzero(in_stop)[[0, -1]]
+    i0, i1 = np.flatnonzero(in_stop)[[0, -1]] if in_stop.any() else (None, None)
+    nan = float("nan")
     Rt, pt = seq.truth_R[ks], seq.truth_p[ks]
     a_m, a_d = ate(p, pt, R, Rt)
     Rg, pg = gauge_align(Rt, pt, R[0], p[0], Rt[0], pt[0])
     n_p, n_t = nees(R, p, Rg, pg, cov)
     on = np.flatnonzero(flagged & (t_s >= t1 - eps))
     off = np.flatnonzero(~flagged & (t_s > t2 + eps))
+    has_stop = i0 is not None
     return StopRunResult(
         t_s, p, flagged, still, speed,
-        drift_m=float(np.linalg.norm(p[i1] - p[i0])),
-        err_start_m=float(np.linalg.norm(p[i0] - pg[i0])),
-        err_end_m=float(np.linalg.norm(p[i1] - pg[i1])),
-        drift_max_m=float(np.linalg.norm(p[i0:i1 + 1] - p[i0], axis=1).max()),
+        drift_m=float(np.linalg.norm(p[i1] - p[i0])) if has_stop else nan,
+        err_start_m=float(np.linalg.norm(p[i0] - pg[i0])) if has_stop else nan,
+        err_end_m=float(np.linalg.norm(p[i1] - pg[i1])) if has_stop else nan,
+        drift_max_m=float(np.linalg.norm(p[i0:i1 + 1] - p[i0], axis=1).max()) if has_stop else nan,
         false_pos=int(np.sum(flagged & ~still)),
         false_pos_fast=int(np.sum(flagged & (speed > 0.01))),
         max_speed_flagged=float(speed[flagged].max()) if flagged.any() else 0.0,
@@ -114,5 +119,6 @@ def run_stop_and_go(seq: SyntheticSequence, traj: StopAndGoTrajectory, calib: Ca
         latency_on_s=float(t_s[on[0]] - t1) if on.size else np.inf,
         latency_off_s=float(t_s[off[0]] - t2) if off.size else np.inf,
         ate_m=a_m, ate_deg=a_d,
-        nees_p_stop=float(n_p[in_stop].mean()), nees_th_stop=float(n_t[in_stop].mean()),
+        nees_p_stop=float(n_p[in_stop].mean()) if has_stop else nan,
+        nees_th_stop=float(n_t[in_stop].mean()) if has_stop else nan,
         spd=bool(spd), ms_per_frame=1e3 * cpu / max(len(seq.frames), 1))
