@@ -82,6 +82,7 @@ class EstimatorConfig(Options):
     zupt_noise_multiplier: float = 1.0    # inflates the IMU white-noise variance in the zero-motion residual
     zupt_imu_update: bool = False         # also update with ω_m − b_g = 0, a_m − b_a + R_GIᵀ g = 0
     zupt_hold: bool = True                # zero relative motion between clones; drop clones made while still
+    zupt_hold_to: str = "previous"        # hold to the "previous" clone or to the "anchor" (the clone before the stop)
     zupt_sigma_hold_p: float = 1e-3       # m per frame
     zupt_sigma_hold_theta: float = 1e-3   # rad per frame
     zupt_skip_msckf: bool = False         # while still: drop the features lost instead of an MSCKF update
@@ -106,10 +107,12 @@ class EstimatorConfig(Options):
                 or self.slam_max_fails < 1:
             raise ConfigError("max_slam_features, slam_min_track_length must be >= 0, slam_pixel_noise > 0, "
                               "slam_max_fails >= 1")
-        from backend.zupt import DETECTORS, IMU_TESTS
+        from backend.zupt import DETECTORS, HOLD_TO, IMU_TESTS
 
-        if self.zupt_detector not in DETECTORS or self.zupt_imu_test not in IMU_TESTS:
-            raise ConfigError(f"zupt_detector must be one of {DETECTORS}, zupt_imu_test one of {IMU_TESTS}")
+        if (self.zupt_detector not in DETECTORS or self.zupt_imu_test not in IMU_TESTS
+                or self.zupt_hold_to not in HOLD_TO):
+            raise ConfigError(f"zupt_detector must be one of {DETECTORS}, zupt_imu_test one of {IMU_TESTS}, "
+                              f"zupt_hold_to one of {HOLD_TO}")
         if min(self.zupt_sigma_v, self.zupt_chi2_multiplier, self.zupt_release_multiplier, self.zupt_noise_multiplier,
                self.zupt_sigma_hold_p, self.zupt_sigma_hold_theta, self.zupt_imu_threshold,
                self.zupt_max_disparity_px) <= 0:
@@ -268,8 +271,8 @@ class Estimator:
                 chi2_multiplier=c.zupt_chi2_multiplier, release_multiplier=c.zupt_release_multiplier,
                 noise_multiplier=c.zupt_noise_multiplier,
                 max_disparity_px=c.zupt_max_disparity_px, sigma_v=c.zupt_sigma_v, imu_update=c.zupt_imu_update,
-                hold=c.zupt_hold, skip_msckf=c.zupt_skip_msckf, sigma_hold_p=c.zupt_sigma_hold_p,
-                sigma_hold_theta=c.zupt_sigma_hold_theta,
+                hold=c.zupt_hold, hold_to=c.zupt_hold_to, skip_msckf=c.zupt_skip_msckf,
+                sigma_hold_p=c.zupt_sigma_hold_p, sigma_hold_theta=c.zupt_sigma_hold_theta,
                 use_fej=c.use_fej), self.noise, G_VEC)
         if not c.zupt or t_prev is None:
             zu.reset()

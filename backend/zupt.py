@@ -54,6 +54,7 @@ from vio.imu import ImuNoise
 Array = NDArray[np.float64]
 
 DETECTORS = ("both", "imu", "disparity", "either")
+HOLD_TO = ("previous", "anchor")
 IMU_TESTS = ("chi2", "statistic")
 
 
@@ -69,6 +70,7 @@ class ZuptParams:
     sigma_v: float = 0.01              # m/s
     imu_update: bool = False
     hold: bool = True
+    hold_to: str = "previous"          # "previous": the previous clone; "anchor": the clone before the stop
     sigma_hold_p: float = 1e-3         # m, per frame
     sigma_hold_theta: float = 1e-3     # rad, per frame
     use_fej: bool = True
@@ -127,6 +129,8 @@ class ZeroVelocityUpdater:
             raise ValueError(f"zupt detector must be one of {DETECTORS}")
         if params.imu_test not in IMU_TESTS:
             raise ValueError(f"zupt imu test must be one of {IMU_TESTS}")
+        if params.hold_to not in HOLD_TO:
+            raise ValueError(f"zupt hold_to must be one of {HOLD_TO}")
         self.params = params
         self.noise = noise
         self.g = np.asarray(g, dtype=float)
@@ -176,7 +180,7 @@ class ZeroVelocityUpdater:
         rows_R: list[Array] = []
         prev = sm.clones.get(int(t_prev))
         new = sm.clones.get(int(t_ns))
-        anchor = sm.clones.get(self.anchor_t_ns) if self.anchor_t_ns is not None else None
+        anchor = sm.clones.get(self.anchor_t_ns) if self.anchor_t_ns is not None and p.hold_to == "anchor" else None
         if anchor is None:
             anchor = prev
         hold = p.hold and anchor is not None and new is not None

@@ -7,7 +7,8 @@ per frame whether the ZUPT fired, and measures against the truth:
 * position drift over the standstill: ``|p̂(t_end) − p̂(t_start)|`` at the frames nearest the ends of the
   exact standstill (the truth does not move there, so this is also the change of the error — MSCKF
   corrections of the error the stop began with count too), and the gauge-aligned position error at
-  the start and at the end of the stop;
+  the start and at the end of the stop; the drift after ``settle_s`` (2 s) into the stop, when the
+  corrections of the velocity error the filter carried into the stop are done;
 * detection: frames flagged still while the truth moves (false positives, also counted only above
   1 cm/s), still frames not flagged (missed), latency from the start of the standstill to the first
   flagged frame and from its end to the first unflagged frame;
@@ -40,6 +41,7 @@ class StopRunResult:
     err_start_m: float          # gauge-aligned position error at the start of the standstill
     err_end_m: float            # ... and at its end
     drift_max_m: float          # max |p̂(t) − p̂(t_start)| within the standstill
+    drift_settled_m: float      # |p̂(t_end) − p̂(t_start + settle_s)|: after the entry corrections
     false_pos: int              # flagged while the truth moves
     false_pos_fast: int         # flagged while the truth moves faster than 1 cm/s
     max_speed_flagged: float    # largest true speed at a flagged frame [m/s]
@@ -56,7 +58,7 @@ class StopRunResult:
 
 
 def run_stop_and_go(seq: SyntheticSequence, traj: AnalyticTrajectory, calib: Calibration,
-                    config=None) -> StopRunResult:
+                    config=None, settle_s: float = 2.0) -> StopRunResult:
     """Feed ``seq`` (generated with ``traj``) through the estimator and evaluate the stop (module doc).
 
     ``traj`` may be any :class:`AnalyticTrajectory`; without a :class:`StopAndGoTrajectory` standstill in
@@ -111,6 +113,7 @@ def run_stop_and_go(seq: SyntheticSequence, traj: AnalyticTrajectory, calib: Cal
         err_start_m=float(np.linalg.norm(p[i0] - pg[i0])) if has_stop else nan,
         err_end_m=float(np.linalg.norm(p[i1] - pg[i1])) if has_stop else nan,
         drift_max_m=float(np.linalg.norm(p[i0:i1 + 1] - p[i0], axis=1).max()) if has_stop else nan,
+        drift_settled_m=float(np.linalg.norm(p[i1] - p[np.argmin(np.abs(t_s - t1 - settle_s))])) if has_stop else nan,
         false_pos=int(np.sum(flagged & ~still)),
         false_pos_fast=int(np.sum(flagged & (speed > 0.01))),
         max_speed_flagged=float(speed[flagged].max()) if flagged.any() else 0.0,

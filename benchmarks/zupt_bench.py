@@ -74,6 +74,7 @@ def fmt_row(case: str, mode: str, variant: str, rs: list[StopRunResult]) -> str:
     cm = 100.0
     drift = np.array([r.drift_m for r in rs]) * cm
     dmax = np.array([r.drift_max_m for r in rs]) * cm
+    dset = np.array([r.drift_settled_m for r in rs]) * cm
     e0 = np.mean([r.err_start_m for r in rs]) * cm
     e1 = np.mean([r.err_end_m for r in rs]) * cm
     fp = sum(r.false_pos for r in rs)
@@ -88,16 +89,17 @@ def fmt_row(case: str, mode: str, variant: str, rs: list[StopRunResult]) -> str:
         return "never" if not np.all(np.isfinite(v)) else f"{np.mean(v):.2f}"
 
     return (f"| {case} | {mode} | {variant} | {drift.mean():.2f} / {drift.max():.2f} | {dmax.max():.2f} | "
+            f"{dset.mean():.2f} / {dset.max():.2f} | "
             f"{e0:.2f} → {e1:.2f} | {fp} / {fpf} | {vmax * 100:.1f} | {missed} / {n_still} | "
             f"{lat(lon)} / {lat(loff)} | {np.mean([r.ate_m for r in rs]):.4f} | "
             f"{np.mean([r.nees_p_stop for r in rs]):.2f} / {np.mean([r.nees_th_stop for r in rs]):.2f} | "
             f"{np.mean([r.ms_per_frame for r in rs]):.1f} | {all(r.spd for r in rs)} |")
 
 
-HEADER = ("| case | mode | ZUPT | drift over the stop [cm] mean / max | max excursion [cm] | error start → end [cm] "
-          "| false pos. (all / >1 cm/s) | max speed flagged [cm/s] | missed / still frames | latency on / off [s] "
-          "| ATE [m] | NEES p / θ (stop) | ms/frame cpu | P SPD |\n"
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+HEADER = ("| case | mode | ZUPT | drift over the stop [cm] mean / max | max excursion [cm] | drift after 2 s [cm] "
+          "mean / max | error start → end [cm] | false pos. (all / >1 cm/s) | max speed flagged [cm/s] "
+          "| missed / still frames | latency on / off [s] | ATE [m] | NEES p / θ (stop) | ms/frame cpu | P SPD |\n"
+          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 
 
 def plot(results: dict, path: str) -> None:
