@@ -214,7 +214,8 @@ class ZeroVelocityUpdater:
             self.reset()
             return False
         self.n_updates += 1
-        if hold and self.held_t_ns == int(t_prev) and prev is not anchor and len(sm.clones) > 2:
+        if (hold and self.held_t_ns == int(t_prev) and (p.hold_to == "previous" or prev is not anchor)
+                and len(sm.clones) > 2):
             # the previous clone was made during this standstill: no parallax, drop it
             sm.marginalize(prev)
             if db is not None:

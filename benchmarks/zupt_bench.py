@@ -13,11 +13,12 @@ Cases:
   started from the ``euroc-stereo`` preset (its stillness thresholds 0.5 m/s² / 0.05 rad/s) with
   ``imu_noise_inflation`` 10.
 
-Variants: ``on`` (the default ZUPT of ``backend/zupt.py``), ``legacy`` (the earlier velocity-only ZUPT:
+Variants: ``on`` (the default ZUPT of ``backend/zupt.py``), ``on+imu`` (plus the IMU-residual update),
+``legacy`` (the earlier velocity-only ZUPT:
 ``imu_still_statistic`` and disparity, ``v = 0``, no gate, no hold), ``off``.
 
 ``.venv/bin/python benchmarks/zupt_bench.py [--seeds 0 1 2] [--modes stereo mono] [--cases ideal vibration]
-[--variants on legacy off] [--plot docs/img/zupt.png]``
+[--variants on on+imu legacy off] [--plot docs/img/zupt.png]``
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ VIBRATION = 10.0
 
 VARIANTS = {
     "on": {},
+    "on+imu": {"zupt_imu_update": True},
     "legacy": {"zupt_imu_test": "statistic", "zupt_imu_update": False, "zupt_hold": False,
                "zupt_release_multiplier": 1.0, "zupt_chi2_multiplier": 1e9},
     "off": {"zupt": False},
@@ -112,7 +114,7 @@ def plot(results: dict, path: str) -> None:
     fig, axes = plt.subplots(1, len(keys), figsize=(4.2 * len(keys), 3.4), squeeze=False, sharey=True)
     t1, t2 = TRAJ.stop_interval_s
     for ax, (c, m) in zip(axes[0], keys):
-        for v, style in (("on", "-"), ("legacy", "--"), ("off", ":")):
+        for v, style in (("on", "-"), ("on+imu", "-."), ("legacy", "--"), ("off", ":")):
             rs = results.get((c, m, v))
             if not rs:
                 continue
