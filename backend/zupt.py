@@ -15,26 +15,29 @@
 * ``detector`` combines them: ``"both"`` (IMU and images, default), ``"imu"``, ``"disparity"``, or
   ``"either"`` (as OpenVINS: a small disparity overrides a failed IMU test).
 
-**Update** (one stacked EKF update of the IMU state and the two newest clones, χ²-gated at 95 % with
+**Update** (one stacked EKF update of the IMU state and two clones, χ²-gated at 95 % with
 ``chi2_multiplier`` as a last guard against false detections):
 
 * ``v = 0`` with ``σ_v`` (always);
-* with ``imu_update``: the IMU residual above as a measurement (FEJ rotation when ``use_fej``): the biases
-  and roll/pitch are refined while still (``H`` = the residual's Jacobian: ``−I`` on ``δb_g`` and ``δb_a``,
-  ``[R̂ᵀ g]×`` on ``δθ``);
-* with ``hold``: zero motion between the *anchor* — the newest clone before the first still frame of this
-  standstill — and the new clone, ``Log(R_aᵀ R_new) = 0``
-  (``σ_hold_theta``) and ``p_new − p_a = 0`` (``σ_hold_p``); ``H`` on ``[δθ, δp]`` of the two clones:
-  ``[−J_r⁻¹(φ) ΔRᵀ, 0 ; 0, −I]`` and ``[J_r⁻¹(φ), 0 ; 0, I]`` with ``ΔR = R_aᵀ R_new``,
-  ``φ = Log ΔR``. Holding to one anchor bounds the drift by ``σ_hold`` instead of letting it random-walk
-  frame to frame, and a slow restart missed by the detector accumulates a residual against the anchor
-  that the χ² gate rejects. After the update, a previous clone that was itself made during the standstill is
-  marginalised (and its frame dropped from the feature database): clones without parallax do not pile
-  up in the window, which keeps the clones from before the stop for the MSCKF updates of the features
-  tracked through it (OpenVINS does not clone while stationary).
+* with ``hold`` (default): zero motion between a reference clone and the new clone,
+  ``Log(R_refᵀ R_new) = 0`` (``σ_hold_theta``) and ``p_new − p_ref = 0`` (``σ_hold_p``); ``H`` on
+  ``[δθ, δp]`` of the two clones: ``[−J_r⁻¹(φ) ΔRᵀ, 0 ; 0, −I]`` and ``[J_r⁻¹(φ), 0 ; 0, I]`` with
+  ``ΔR = R_refᵀ R_new``, ``φ = Log ΔR`` (FEJ values when ``use_fej``). The reference is the previous
+  clone (``hold_to="previous"``, default) or the *anchor*, the newest clone before the first still frame
+  of this standstill (``hold_to="anchor"``: one relative constraint repeated every frame). After the
+  update, a previous clone that was itself made during the standstill is marginalised (and its frame
+  dropped from the feature database): clones without parallax do not pile up in the window, which keeps
+  the clones from before the stop for the MSCKF updates of the features tracked through it (OpenVINS
+  does not clone while stationary). With ``skip_msckf`` the features lost while held are dropped
+  instead of being used in an MSCKF update;
+* with ``imu_update`` (off by default): the IMU residual above as a measurement (FEJ rotation when
+  ``use_fej``; ``H`` = the residual's Jacobian: ``−I`` on ``δb_g`` and ``δb_a``, ``[R̂ᵀ g]×`` on ``δθ``).
+  OpenVINS uses it *instead of* propagating while still; here the estimator has already propagated with
+  the same readings before the ZUPT, so their noise is used twice (as process noise and as measurement
+  noise) — on the benchmark it does not lower the drift (``docs/zupt.md``).
 
-Holding the pose with a relative measurement keeps the filter consistent (the truth does not move), and
-the global position and yaw stay unobservable (the rows only involve differences and gravity).
+The rows only involve differences of clone poses, the velocity and gravity, so the global position and
+yaw stay unobservable (tested: ``H N = 0``).
 """
 
 from __future__ import annotations
