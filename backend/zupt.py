@@ -28,8 +28,10 @@
   update, a previous clone that was itself made during the standstill is marginalised (and its frame
   dropped from the feature database): clones without parallax do not pile up in the window, which keeps
   the clones from before the stop for the MSCKF updates of the features tracked through it (OpenVINS
-  does not clone while stationary). With ``skip_msckf`` the features lost while held are dropped
-  instead of being used in an MSCKF update;
+  does not clone while stationary). Not in the standstill right after a static initialisation (no motion
+  seen yet): there every clone is a still one, nothing is to be protected, and the window slides as usual
+  (long stereo tracks of the still start can then become SLAM landmarks). With ``skip_msckf`` the
+  features lost while held are dropped instead of being used in an MSCKF update;
 * with ``imu_update`` (off by default): the IMU residual above as a measurement (FEJ rotation when
   ``use_fej``; ``H`` = the residual's Jacobian: ``−I`` on ``δb_g`` and ``δb_a``, ``[R̂ᵀ g]×`` on ``δθ``).
   OpenVINS uses it *instead of* propagating while still; here the estimator has already propagated with
@@ -144,6 +146,9 @@ class ZeroVelocityUpdater:
         self.last: ZuptDecision | None = None
         self.n_updates = 0
         self.n_rejected = 0
+        #: a frame was detected as moving since the start (before that every clone is a still one, so
+        #: there are no pre-stop clones to protect and the window slides as usual)
+        self.seen_motion = False
 
     def reset(self) -> None:
         self.held_t_ns = None
@@ -217,8 +222,8 @@ class ZeroVelocityUpdater:
             self.reset()
             return False
         self.n_updates += 1
-        if (hold and self.held_t_ns == int(t_prev) and (p.hold_to == "previous" or prev is not anchor)
-                and len(sm.clones) > 2):
+        if (hold and self.seen_motion and self.held_t_ns == int(t_prev)
+                and (p.hold_to == "previous" or prev is not anchor) and len(sm.clones) > 2):
             # the previous clone was made during this standstill: no parallax, drop it
             sm.marginalize(prev)
             if db is not None:
@@ -238,6 +243,7 @@ class ZeroVelocityUpdater:
         """Detect, then update when still. Returns whether the update was applied."""
         self.last = dec = self.detect(sm, gyro, accel, disparity_px)
         if not dec.still:
+            self.seen_motion = True
             self.reset()
             return False
         return self.update(sm, db, t_prev, t_ns, gyro, accel)
