@@ -15,10 +15,11 @@ Cases:
 
 Variants: ``on`` (the default ZUPT of ``backend/zupt.py``), ``on+imu`` (plus the IMU-residual update),
 ``legacy`` (the earlier velocity-only ZUPT:
-``imu_still_statistic`` and disparity, ``v = 0``, no gate, no hold), ``off``.
+``imu_still_statistic`` and disparity, ``v = 0``, no gate, no hold), ``off``; on request also ``anchor``
+(``zupt_hold_to: anchor``) and ``skip`` (``zupt_skip_msckf: true``).
 
 ``.venv/bin/python benchmarks/zupt_bench.py [--seeds 0 1 2] [--modes stereo mono] [--cases ideal vibration]
-[--variants on on+imu legacy off] [--plot docs/img/zupt.png]``
+[--variants on on+imu legacy off anchor skip] [--plot docs/img/zupt.png]``
 """
 
 from __future__ import annotations
@@ -51,7 +52,10 @@ VARIANTS = {
     "legacy": {"zupt_imu_test": "statistic", "zupt_imu_update": False, "zupt_hold": False,
                "zupt_release_multiplier": 1.0, "zupt_chi2_multiplier": 1e9},
     "off": {"zupt": False},
+    "anchor": {"zupt_hold_to": "anchor"},
+    "skip": {"zupt_skip_msckf": True},
 }
+DEFAULT_VARIANTS = ["on", "on+imu", "legacy", "off"]
 
 
 def case_setup(case: str, stereo: bool):
@@ -139,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--modes", nargs="+", default=["stereo", "mono"], choices=["stereo", "mono"])
     ap.add_argument("--cases", nargs="+", default=["ideal", "vibration"], choices=["ideal", "vibration"])
-    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    ap.add_argument("--variants", nargs="+", default=DEFAULT_VARIANTS, choices=list(VARIANTS))
     ap.add_argument("--plot", default="", help="save the drift-during-the-stop plot here (e.g. docs/img/zupt.png)")
     args = ap.parse_args(argv)
     t0 = time.time()
