@@ -21,6 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from vio.calib import Calibration
+from vio.errors import ConfigError
 from vio.geometry import so3_exp, so3_log, so3_right_jacobian
 from vio.imu import G_VEC, ImuErrorModel, ImuNoise
 from vio.types import CameraTracks, FrameTracks, ImuData
@@ -102,9 +103,9 @@ class StopAndGoTrajectory(AnalyticTrajectory):
 
     def __post_init__(self) -> None:
         if self.stop_ramp_s <= 0 or self.stop_s < 0:
-            raise ValueError("stop_ramp_s must be positive and stop_s non-negative")
+            raise ConfigError("stop_ramp_s must be positive and stop_s non-negative")
         if self.stop_at_s - self.stop_ramp_s < self.still_s + self.ramp_s:
-            raise ValueError("the stop must begin after the start ramp (stop_at_s - stop_ramp_s >= still_s + ramp_s)")
+            raise ConfigError("the stop must begin after the start ramp (stop_at_s - stop_ramp_s >= still_s + ramp_s)")
 
     @property
     def stop_interval_s(self) -> tuple[float, float]:

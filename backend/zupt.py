@@ -53,6 +53,7 @@ from backend.features import FeatureDatabase
 from backend.init import imu_still_statistic
 from backend.msckf import chi2_95
 from backend.state import ImuState, PoseClone, StateManager
+from vio.errors import ConfigError
 from vio.geometry import hat, so3_log, so3_right_jacobian_inv
 from vio.imu import ImuNoise
 
@@ -131,11 +132,11 @@ class ZeroVelocityUpdater:
 
     def __init__(self, params: ZuptParams, noise: ImuNoise, g: Array) -> None:
         if params.detector not in DETECTORS:
-            raise ValueError(f"zupt detector must be one of {DETECTORS}")
+            raise ConfigError(f"zupt detector must be one of {DETECTORS}")
         if params.imu_test not in IMU_TESTS:
-            raise ValueError(f"zupt imu test must be one of {IMU_TESTS}")
+            raise ConfigError(f"zupt imu test must be one of {IMU_TESTS}")
         if params.hold_to not in HOLD_TO:
-            raise ValueError(f"zupt hold_to must be one of {HOLD_TO}")
+            raise ConfigError(f"zupt hold_to must be one of {HOLD_TO}")
         self.params = params
         self.noise = noise
         self.g = np.asarray(g, dtype=float)

@@ -101,7 +101,7 @@ def test_stop_and_go_trajectory_is_exactly_still_and_smooth():
     before = t < t1 - 1.5
     base = AnalyticTrajectory(still_s=2.0, ramp_s=2.0).evaluate(t[before])
     np.testing.assert_array_equal(base["p"], e["p"][before])
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         StopAndGoTrajectory(still_s=2.0, ramp_s=2.0, stop_at_s=4.5, stop_ramp_s=1.5)
 
 
