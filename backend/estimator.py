@@ -84,6 +84,7 @@ class EstimatorConfig(Options):
     slam_min_track_length: int = 0        # distinct clones a track needs to become a landmark; 0 = window_size + 1
     slam_pixel_noise: float = 1.0         # measurement std of landmark observations [px]
     slam_max_fails: int = 3               # consecutive χ² failures before a landmark is marginalised
+    slam_parametrization: str = "global"  # "global" (p_FinG) or "anchored_inverse_depth" (anchor = a clone)
 
     def validate(self) -> None:
         if self.window_size < 3:
@@ -96,6 +97,8 @@ class EstimatorConfig(Options):
                 or self.slam_max_fails < 1:
             raise ConfigError("max_slam_features, slam_min_track_length must be >= 0, slam_pixel_noise > 0, "
                               "slam_max_fails >= 1")
+        if self.slam_parametrization not in ("global", "anchored_inverse_depth"):
+            raise ConfigError("slam_parametrization must be 'global' or 'anchored_inverse_depth'")
 
 
 _STATUS = {USED: "msckf", REJ_TRI: "rejected_triangulation", REJ_CHI2: "rejected_chi2"}
@@ -141,7 +144,8 @@ class Estimator:
                 sigma_norm=c.slam_pixel_noise / self.focal, chi2_multiplier=c.chi2_multiplier,
                 max_fails=c.slam_max_fails, min_depth=c.min_depth, max_depth=c.max_depth,
                 min_parallax_rad=self.params.min_parallax_rad, max_reproj=self.params.max_reproj,
-                use_fej=c.use_fej), self.ext, self.cam_ids)
+                use_fej=c.use_fej, parametrization=c.slam_parametrization, window_size=c.window_size),
+                self.ext, self.cam_ids)
 
     # ------------------------------------------------------------------------------------------
     @property

@@ -33,7 +33,7 @@ from backend.features import FeatureDatabase
 from backend.msckf import Extrinsics, chi2_95, compress, measurement_jacobians
 from backend.state import PoseClone, StateManager, VectorBlock
 from backend.triangulation import triangulate
-from vio.geometry import so3_log
+from vio.geometry import hat, so3_log
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -52,14 +52,23 @@ class SlamParams:
     min_parallax_rad: float = float(np.deg2rad(0.3))
     max_reproj: float = 0.02
     use_fej: bool = True
+    parametrization: str = "global"     # "global" (p_FinG) or "anchored_inverse_depth" ((α, β, ρ) in a clone)
+    window_size: int = 0                # clones kept; anchors in the oldest clone move before it is dropped
+
+
+PARAMETRIZATIONS = ("global", "anchored_inverse_depth")
 
 
 @dataclass
 class Landmark:
+    """One landmark. ``block.value`` is ``p_FinG`` (global) or ``(α, β, ρ)`` in the first camera of the
+    ``anchor`` clone (anchored inverse depth, ``p_FinA = [α, β, 1] / ρ``)."""
+
     fid: int
     block: VectorBlock
     fails: int = 0
     updates: int = 0
+    anchor: PoseClone | None = None
 
 
 @dataclass
@@ -85,20 +94,118 @@ def landmark_jacobians(R_GI: Array, p_IinG: Array, R_CI: Array, p_IinC: Array, p
     return z, np.concatenate([H_th, H_p], axis=-1), H_f
 
 
+def inverse_depth_point(theta: Array) -> tuple[Array, Array]:
+    """``(α, β, ρ) (..., 3)`` -> the point ``p_FinA = [α, β, 1] / ρ`` and ``∂p_FinA/∂(α, β, ρ) (..., 3, 3)``."""
+    a, b, rho = theta[..., 0], theta[..., 1], theta[..., 2]
+    p_A = np.stack([a, b, np.ones_like(a)], axis=-1) / rho[..., None]
+    J = np.zeros(theta.shape[:-1] + (3, 3))
+    J[..., 0, 0] = J[..., 1, 1] = 1.0 / rho
+    J[..., :, 2] = -p_A / rho[..., None]
+    return p_A, J
+
+
+def point_inverse_depth(p_A: Array) -> tuple[Array, Array]:
+    """The inverse: ``p_FinA (..., 3)`` -> ``(α, β, ρ)`` and ``∂(α, β, ρ)/∂p_FinA (..., 3, 3)``."""
+    x, y, zz = p_A[..., 0], p_A[..., 1], p_A[..., 2]
+    theta = np.stack([x / zz, y / zz, 1.0 / zz], axis=-1)
+    J = np.zeros(p_A.shape[:-1] + (3, 3))
+    J[..., 0, 0] = J[..., 1, 1] = 1.0 / zz
+    J[..., 0, 2] = -x / zz ** 2
+    J[..., 1, 2] = -y / zz ** 2
+    J[..., 2, 2] = -1.0 / zz ** 2
+    return theta, J
+
+
+def anchored_point(theta: Array, R_A: Array, p_A: Array, R_CI: Array, p_IinC: Array
+                   ) -> tuple[Array, Array, Array]:
+    """Global position of anchored inverse-depth landmarks, ``p_FinG = R_A (R_IC p_FinC + p_CinI) + p_A``
+    (anchor IMU pose ``R_A, p_A``, anchor camera ``R_CI, p_IinC``), with ``∂p_FinG/∂(δθ_A, δp_A) (..., 3, 6)``
+    (right-perturbed anchor orientation) and ``∂p_FinG/∂(α, β, ρ) (..., 3, 3)``."""
+    p_FinC, J_c = inverse_depth_point(theta)
+    R_IC = np.swapaxes(R_CI, -1, -2)
+    v = np.einsum("...ij,...j->...i", R_IC, p_FinC - p_IinC)          # p_FinI = R_IC (p_FinC - p_IinC)
+    p_FinG = np.einsum("...ij,...j->...i", R_A, v) + p_A
+    H_th = -R_A @ hat(v)
+    H_anchor = np.concatenate([H_th, np.broadcast_to(np.eye(3), H_th.shape)], axis=-1)
+    return p_FinG, H_anchor, np.broadcast_to(R_A @ R_IC @ J_c, H_th.shape)
+
+
+def anchored_landmark_jacobians(R_GI: Array, p_IinG: Array, R_CI: Array, p_IinC: Array, theta: Array,
+                                R_A: Array, p_A: Array, R_CI_A: Array, p_IinC_A: Array,
+                                lin: tuple[Array, Array, Array, Array] | None = None
+                                ) -> tuple[Array, Array, Array, Array]:
+    """Projection of anchored inverse-depth landmarks ``theta = (α, β, ρ)`` (anchor IMU pose ``R_A, p_A``,
+    anchor camera ``R_CI_A, p_IinC_A``) in cameras ``(R_CI, p_IinC)`` of clones ``(R_GI, p_IinG)``, batched.
+
+    Returns ``z (..., 2)`` at the estimate and ``H_x (..., 2, 6)`` (observing clone ``[δθ, δp]``), ``H_A
+    (..., 2, 6)`` (anchor clone) and ``H_theta (..., 2, 3)``. With ``lin = (R_lin, p_lin, R_A_lin, p_A_lin)``
+    (FEJ) the Jacobians are evaluated at the clones' first estimates, with the point ``p_FinG`` that the
+    current ``theta`` gives from the anchor's first estimate — the same point for every clone, so that
+    ``H [N_pos, N_yaw] = 0``. When the observing clone is the anchor, add ``H_x`` and ``H_A``.
+    """
+    p_f, _, _ = anchored_point(theta, R_A, p_A, R_CI_A, p_IinC_A)
+    z, _, _, _ = measurement_jacobians(R_GI, p_IinG, R_CI, p_IinC, p_f)
+    if lin is not None:
+        R_GI, p_IinG, R_A, p_A = lin
+    p_l, J_A, J_th = anchored_point(theta, R_A, p_A, R_CI_A, p_IinC_A)
+    _, H_th, H_p, H_f = measurement_jacobians(R_GI, p_IinG, R_CI, p_IinC, p_l)
+    return z, np.concatenate([H_th, H_p], axis=-1), H_f @ J_A, H_f @ J_th
+
+
+def anchor_change(theta: Array, R_A: Array, p_A: Array, R_B: Array, p_B: Array, R_CI: Array, p_IinC: Array,
+                  lin: tuple[Array, Array, Array, Array] | None = None) -> tuple[Array, Array]:
+    """Move anchored landmarks ``theta (..., 3)`` from anchor IMU pose ``(R_A, p_A)`` to ``(R_B, p_B)`` (same
+    camera ``R_CI, p_IinC``): the new ``theta'`` (same ``p_FinG``) and ``J = ∂θ'/∂[θ, x_A, x_B] (..., 3, 15)``
+    with ``x = [δθ, δp]`` of each anchor clone, at the first estimates ``lin = (R_A, p_A, R_B, p_B)`` when given."""
+    p_f, _, _ = anchored_point(theta, R_A, p_A, R_CI, p_IinC)
+    P_B = np.einsum("...ij,...j->...i", R_CI @ np.swapaxes(R_B, -1, -2), p_f - p_B) + p_IinC
+    theta_B, _ = point_inverse_depth(P_B)
+    if lin is not None:
+        R_A, p_A, R_B, p_B = lin
+    p_l, J_A, J_th = anchored_point(theta, R_A, p_A, R_CI, p_IinC)
+    R_CG = R_CI @ np.swapaxes(R_B, -1, -2)
+    P_l = np.einsum("...ij,...j->...i", R_CG, p_l - p_B) + p_IinC
+    _, J_inv = point_inverse_depth(P_l)
+    J_B = np.concatenate(np.broadcast_arrays(R_CI @ hat(np.einsum("...ji,...j->...i", R_B, p_l - p_B)), -R_CG),
+                         axis=-1)
+    J = np.concatenate([J_inv @ R_CG @ J_th, J_inv @ R_CG @ J_A, J_inv @ J_B], axis=-1)
+    return theta_B, J
+
+
 class SlamManager:
     """The SLAM landmarks of one estimator (ids -> :class:`Landmark`)."""
 
     def __init__(self, params: SlamParams, ext: Extrinsics, cam_ids: list[int]) -> None:
+        if params.parametrization not in PARAMETRIZATIONS:
+            raise ValueError(f"unknown SLAM parametrization {params.parametrization!r}")
         self.params = params
         self.ext = ext
         self.cam_ids = list(cam_ids)
         self.landmarks: dict[int, Landmark] = {}
         self.total_initialized = 0
         self.total_marginalized = 0
+        self.total_anchor_changes = 0
+
+    @property
+    def anchored(self) -> bool:
+        return self.params.parametrization == "anchored_inverse_depth"
 
     @property
     def ids(self) -> IntArray:
         return np.array(sorted(self.landmarks), dtype=np.int64)
+
+    def positions(self, lms: list[Landmark] | None = None) -> Array:
+        """``p_FinG (L, 3)`` of the given landmarks (default: all, in id order) at the current estimate."""
+        if lms is None:
+            lms = [self.landmarks[int(i)] for i in self.ids]
+        if not lms:
+            return np.zeros((0, 3))
+        values = np.stack([lm.block.value for lm in lms])
+        if not self.anchored:
+            return values
+        R_A = np.stack([lm.anchor.R for lm in lms])
+        p_A = np.stack([lm.anchor.p for lm in lms])
+        return anchored_point(values, R_A, p_A, self.ext.R_CI[0], self.ext.p_IinC[0])[0]
 
     def _marginalize(self, sm: StateManager, fid: int) -> None:
         lm = self.landmarks.pop(fid)
@@ -109,15 +216,36 @@ class SlamManager:
         for fid in list(self.landmarks):
             self._marginalize(sm, fid)
 
+    def change_anchors(self, sm: StateManager, old: PoseClone, new: PoseClone) -> int:
+        """Re-anchor every landmark anchored in clone ``old`` to clone ``new`` (before ``old`` is
+        marginalised): the same ``p_FinG``, covariance ``J P Jᵀ`` through :meth:`StateManager.reparametrize`.
+        Returns the number of landmarks moved."""
+        lms = [lm for lm in self.landmarks.values() if lm.anchor is old]
+        if not lms or old is new:
+            return 0
+        theta = np.stack([lm.block.value for lm in lms])
+        lin = (old.R_fej, old.p_fej, new.R_fej, new.p_fej) if self.params.use_fej else None
+        th_new, J = anchor_change(theta, old.R, old.p, new.R, new.p, self.ext.R_CI[0], self.ext.p_IinC[0], lin)
+        for lm, th, Jl in zip(lms, th_new, J):
+            sm.reparametrize(lm.block, Jl, [lm.block, old, new])
+            lm.block.value = th
+            lm.anchor = new
+        self.total_anchor_changes += len(lms)
+        return len(lms)
+
     # ------------------------------------------------------------------------------------------
     def update(self, sm: StateManager, t_ns: int, db: FeatureDatabase, status: dict[int, str]) -> SlamStats:
         """Update the landmarks with their observations in frame ``t_ns`` (the newest clone), marginalise
-        the lost ones, and drop the SLAM ids from the feature database."""
+        the lost ones, and drop the SLAM ids from the feature database. Anchored landmarks whose anchor is
+        the oldest clone of a full window (it is marginalised at the end of this frame) move to the newest
+        clone first."""
         st = SlamStats()
         if not self.landmarks:
             return st
         p = self.params
         clone = sm.clones[int(t_ns)]
+        if self.anchored and p.window_size and len(sm.clones) > p.window_size:
+            self.change_anchors(sm, next(iter(sm.clones.values())), clone)
         rec = db.frames.get(int(t_ns), {})
         ids = self.ids
         lm_i, cam_i, xy_l = [], [], []
@@ -140,7 +268,8 @@ class SlamManager:
         ca = np.concatenate(cam_i) if cam_i else np.zeros(0, dtype=np.int64)
         xy = np.concatenate(xy_l) if xy_l else np.zeros((0, 2))
         # landmarks not seen now, or behind the camera: marginalise
-        pf = np.stack([self.landmarks[int(i)].block.value for i in ids])
+        all_lms = [self.landmarks[int(i)] for i in ids]
+        pf = self.positions(all_lms)
         R_CI, p_IinC = self.ext.R_CI[ca], self.ext.p_IinC[ca]
         P_C = np.einsum("nij,nj->ni", R_CI @ clone.R.T, pf[li] - clone.p) + p_IinC
         seen = np.zeros(ids.size, dtype=bool)
@@ -159,32 +288,49 @@ class SlamManager:
         remap = np.full(ids.size, -1)
         remap[live] = np.arange(live.size)
         li, ca, xy, R_CI, p_IinC = remap[li[keep_obs]], ca[keep_obs], xy[keep_obs], R_CI[keep_obs], p_IinC[keep_obs]
-        lms = [self.landmarks[int(ids[i])] for i in live]
+        lms = [all_lms[i] for i in live]
         L, C = len(lms), len(self.cam_ids)
-        pf = pf[live]
-        if p.use_fej:
-            fej = np.stack([lm.block.fej for lm in lms])
-            z, Hx, Hf = landmark_jacobians(clone.R, clone.p, R_CI, p_IinC, pf[li], clone.R_fej, clone.p_fej, fej[li])
+        # batched Jacobians: columns [clone (6) | anchor clone (6), anchored only | landmark (3)]
+        if self.anchored:
+            theta = np.stack([lm.block.value for lm in lms])[li]
+            anchors = [lm.anchor for lm in lms]
+            R_A = np.stack([a.R for a in anchors])[li]
+            p_A = np.stack([a.p for a in anchors])[li]
+            lin = None
+            if p.use_fej:
+                lin = (clone.R_fej, clone.p_fej, np.stack([a.R_fej for a in anchors])[li],
+                       np.stack([a.p_fej for a in anchors])[li])
+            z, Hx, HA, Hf = anchored_landmark_jacobians(clone.R, clone.p, R_CI, p_IinC, theta, R_A, p_A,
+                                                        self.ext.R_CI[0], self.ext.p_IinC[0], lin)
+            Hobs = np.concatenate([Hx, HA, Hf], axis=-1)
         else:
-            z, Hx, Hf = landmark_jacobians(clone.R, clone.p, R_CI, p_IinC, pf[li])
-        # padded per-landmark systems (L, 2C, 9): [H_clone | H_landmark], zero rows where a camera is missing
+            pfl = pf[live]
+            if p.use_fej:
+                fej = np.stack([lm.block.fej for lm in lms])
+                z, Hx, Hf = landmark_jacobians(clone.R, clone.p, R_CI, p_IinC, pfl[li], clone.R_fej, clone.p_fej,
+                                               fej[li])
+            else:
+                z, Hx, Hf = landmark_jacobians(clone.R, clone.p, R_CI, p_IinC, pfl[li])
+            Hobs = np.concatenate([Hx, Hf], axis=-1)
+        D = Hobs.shape[-1]
+        # padded per-landmark systems (L, 2C, D), zero rows where a camera is missing
         order = np.lexsort((ca, li))
-        li, ca, z, Hx, Hf, xy = li[order], ca[order], z[order], Hx[order], Hf[order], xy[order]
+        li, z, Hobs, xy = li[order], z[order], Hobs[order], xy[order]
         first = np.searchsorted(li, np.arange(L))
         slot = np.arange(li.size) - first[li]            # rank of each observation within its landmark
-        Hl = np.zeros((L, C, 2, 9))
+        Hl = np.zeros((L, C, 2, D))
         rl = np.zeros((L, C, 2))
-        Hl[li, slot, :, 0:6] = Hx
-        Hl[li, slot, :, 6:9] = Hf
+        Hl[li, slot] = Hobs
         rl[li, slot] = xy - z
-        Hl = Hl.reshape(L, 2 * C, 9)
+        Hl = Hl.reshape(L, 2 * C, D)
         rl = rl.reshape(L, 2 * C)
         n_obs = np.bincount(li, minlength=L)
         sigma2 = p.sigma_norm ** 2
-        cidx = np.arange(clone.offset, clone.offset + 6)
-        idx = np.concatenate([np.broadcast_to(cidx, (L, 6)),
-                              np.array([lm.block.offset for lm in lms])[:, None] + np.arange(3)], axis=1)
-        Psub = sm.P[idx[:, :, None], idx[:, None, :]]     # (L, 9, 9)
+        # per-landmark blocks and state indices (an anchor equal to the clone repeats its indices: the
+        # repeated columns of H then add up, in the gate as in the stacked update)
+        blocks_l = [[clone, lm.anchor, lm.block] if self.anchored else [clone, lm.block] for lm in lms]
+        idx = np.stack([np.concatenate([np.arange(b.offset, b.offset + b.size) for b in bl]) for bl in blocks_l])
+        Psub = sm.P[idx[:, :, None], idx[:, None, :]]     # (L, D, D)
         S = Hl @ Psub @ np.swapaxes(Hl, 1, 2)
         S[:, np.arange(2 * C), np.arange(2 * C)] += sigma2
         gamma = np.einsum("li,li->l", rl, np.linalg.solve(S, rl[..., None])[..., 0])
@@ -203,14 +349,23 @@ class SlamManager:
                     failed.append(lm.fid)
         acc = np.flatnonzero(accept)
         if acc.size:
+            # one stacked update over [clone, the other anchors, the landmarks]
+            blocks: list = [clone]
+            col: dict[int, int] = {id(clone): 0}
+            for j in acc:
+                for b in blocks_l[j][1:]:
+                    if id(b) not in col:
+                        col[id(b)] = sum(x.size for x in blocks)
+                        blocks.append(b)
+            gcol = np.stack([np.concatenate([col[id(b)] + np.arange(b.size) for b in blocks_l[j]]) for j in acc])
             nb = acc.size
-            Hbig = np.zeros((nb, 2 * C, 6 + 3 * nb))
-            Hbig[:, :, 0:6] = Hl[acc, :, 0:6]
-            for j in range(3):
-                Hbig[np.arange(nb), :, 6 + 3 * np.arange(nb) + j] = Hl[acc, :, 6 + j]
+            Hbig = np.zeros((nb, 2 * C, sum(b.size for b in blocks)))
+            jj = np.arange(nb)[:, None]
+            rr = np.arange(2 * C)[None, :]
+            for c in range(D):             # for one local column the target columns differ per landmark
+                Hbig[jj, rr, gcol[:, c:c + 1]] += Hl[acc, :, c]
             rows = (np.arange(2 * C)[None, :] < 2 * n_obs[acc][:, None]).reshape(-1)
-            sm.update([clone, *[lms[j].block for j in acc]], Hbig.reshape(nb * 2 * C, -1)[rows],
-                      rl[acc].reshape(-1)[rows], sigma2, t_ns=t_ns)
+            sm.update(blocks, Hbig.reshape(nb * 2 * C, -1)[rows], rl[acc].reshape(-1)[rows], sigma2, t_ns=t_ns)
             st.updated = nb
         for fid in failed:
             self._marginalize(sm, fid)
@@ -219,21 +374,33 @@ class SlamManager:
         return st
 
     # ------------------------------------------------------------------------------------------
+    def candidates(self, db: FeatureDatabase, t_ns: int | None, cand: IntArray) -> IntArray:
+        """Feature ids that may become landmarks now: ``cand`` (the estimator's features of the oldest
+        clone) and, when ``min_track`` is shorter than the window, every feature of the newest frame."""
+        p = self.params
+        if t_ns is not None and p.window_size and p.min_track <= p.window_size:
+            cand = np.union1d(cand, db.frame_ids(int(t_ns)))
+        return np.setdiff1d(np.asarray(cand, dtype=np.int64), self.ids)
+
     def initialize(self, sm: StateManager, clones: list[PoseClone], db: FeatureDatabase, cand: IntArray,
                    status: dict[int, str], t_ns: int | None = None) -> IntArray:
-        """Turn up to the free room of the candidate feature ids ``cand`` (long tracks) into landmarks.
-        Returns the ids that became landmarks (their observations are removed from ``db``)."""
+        """Turn up to the free room of the candidate feature ids ``cand`` (long tracks; see
+        :meth:`candidates`) into landmarks. Returns the ids that became landmarks (their observations are
+        removed from ``db``). Anchored landmarks are anchored in the first camera of the newest clone."""
         p = self.params
         room = p.max_features - len(self.landmarks)
-        if room <= 0 or cand.size == 0:
+        if room <= 0 or np.size(cand) == 0:
             return np.zeros(0, dtype=np.int64)
-        obs = db.gather(np.asarray(cand, dtype=np.int64), [c.t_ns for c in clones], self.cam_ids)
+        cand = self.candidates(db, t_ns, cand)
+        if cand.size == 0:
+            return np.zeros(0, dtype=np.int64)
+        obs = db.gather(cand, [c.t_ns for c in clones], self.cam_ids)
         ok = obs.n_clones >= p.min_track
         if not np.any(ok):
             return np.zeros(0, dtype=np.int64)
         obs = obs.subset(ok)
-        if len(obs) > room:  # longest tracks first, then most observations
-            order = np.lexsort((-obs.mask.sum(axis=1), -obs.n_clones))[:room]
+        if len(obs) > 2 * room:  # longest tracks first, then most observations (2x room: some fail below)
+            order = np.lexsort((-obs.mask.sum(axis=1), -obs.n_clones))[:2 * room]
             keep = np.zeros(len(obs), dtype=bool)
             keep[order] = True
             obs = obs.subset(keep)
@@ -254,20 +421,36 @@ class SlamManager:
         P_cc = sm.cov(clones)
         R_fej = np.stack([c.R_fej for c in clones])
         p_fej = np.stack([c.p_fej for c in clones])
+        anchor = clones[-1]
         tops, bottoms, new = [], [], []
         for f in np.flatnonzero(tri.ok):
+            if len(new) >= room:
+                break
             m = mask[f]
             k, c = ci[f][m], cc[f][m]
             pf = tri.p_G[f]
-            if p.use_fej:
-                z, Hx, Hf = landmark_jacobians(R_GI[k], p_I[k], ext.R_CI[c], ext.p_IinC[c], pf, R_fej[k], p_fej[k])
-            else:
-                z, Hx, Hf = landmark_jacobians(R_GI[k], p_I[k], ext.R_CI[c], ext.p_IinC[c], pf)
             n = int(m.sum())
             A = np.zeros((2 * n, 3 + 6 * K + 1))
-            A[:, 0:3] = Hf.reshape(2 * n, 3)
             Ax = A[:, 3:3 + 6 * K].reshape(n, 2, K, 6)
-            Ax[np.arange(n), :, k, :] = Hx
+            if self.anchored:
+                P_FinA = ext.R_CI[0] @ (anchor.R.T @ (pf - anchor.p)) + ext.p_IinC[0]
+                if P_FinA[2] < 0.5 * p.min_depth:
+                    continue
+                value, _ = point_inverse_depth(P_FinA)
+                lin = (R_fej[k], p_fej[k], anchor.R_fej, anchor.p_fej) if p.use_fej else None
+                z, Hx, HA, Hf = anchored_landmark_jacobians(R_GI[k], p_I[k], ext.R_CI[c], ext.p_IinC[c], value,
+                                                            anchor.R, anchor.p, ext.R_CI[0], ext.p_IinC[0], lin)
+                Ax[np.arange(n), :, k, :] = Hx
+                Ax[:, :, K - 1, :] += HA
+            else:
+                value = pf
+                if p.use_fej:
+                    z, Hx, Hf = landmark_jacobians(R_GI[k], p_I[k], ext.R_CI[c], ext.p_IinC[c], pf, R_fej[k],
+                                                   p_fej[k])
+                else:
+                    z, Hx, Hf = landmark_jacobians(R_GI[k], p_I[k], ext.R_CI[c], ext.p_IinC[c], pf)
+                Ax[np.arange(n), :, k, :] = Hx
+            A[:, 0:3] = Hf.reshape(2 * n, 3)
             A[:, -1] = (obs.xy[f][m] - z).reshape(-1)
             Q, _ = np.linalg.qr(A[:, 0:3], mode="complete")
             A = Q.T @ A
@@ -278,7 +461,7 @@ class SlamManager:
                 continue  # left to the MSCKF, which gates it again
             tops.append(A[:3])
             bottoms.append(A[3:, 3:])
-            new.append((int(obs.ids[f]), pf))
+            new.append((int(obs.ids[f]), value))
         if not new:
             return np.zeros(0, dtype=np.int64)
         # 1. the null-space rows update the clones (exactly the MSCKF update of these features)
@@ -292,16 +475,16 @@ class SlamManager:
         dx = np.concatenate([dth, dp], axis=1).reshape(-1)
         # 2. the three invertible rows initialise each landmark (P_ff, P_xf), one after the other
         cidx = sm._index(clones)
-        for (fid, pf), top in zip(new, tops):
+        for (fid, value), top in zip(new, tops):
             Rf, Hx1, r1 = top[:, 0:3], top[:, 3:-1], top[:, -1]
             Rf_inv = np.linalg.inv(Rf)
             PH = sm.P[:, cidx] @ Hx1.T                               # (dim, 3)
             P_ff = Rf_inv @ (Hx1 @ PH[cidx] + sigma2 * np.eye(3)) @ Rf_inv.T
             cross = -PH @ Rf_inv.T
-            value = pf + Rf_inv @ (r1 - Hx1 @ dx)
+            value = value + Rf_inv @ (r1 - Hx1 @ dx)
             block = VectorBlock(value, name=f"slam_{fid}")
             sm.add_block(block, 0.5 * (P_ff + P_ff.T), cross)
-            self.landmarks[fid] = Landmark(fid, block)
+            self.landmarks[fid] = Landmark(fid, block, anchor=anchor if self.anchored else None)
             status[fid] = "slam"
         ids = np.array(sorted(f for f, _ in new), dtype=np.int64)
         db.remove_features(ids)

@@ -207,6 +207,18 @@ class StateManager:
         if isinstance(block, PoseClone):
             self.clones.pop(block.t_ns, None)
 
+    def reparametrize(self, block: Block, J: Array, blocks: Sequence[Block]) -> None:
+        """Replace ``block``'s error by ``δb' = J δ[blocks]`` (``blocks`` may include ``block`` itself), e.g. a
+        SLAM landmark's anchor change: its rows of ``P`` become ``J P[blocks, :]``, its own block
+        ``J P[blocks, blocks] Jᵀ``. The caller sets the block's new value."""
+        idx = self._index(blocks)
+        s = block.slice
+        rows = J @ self.P[idx, :]                   # (k, n), from the old P
+        P_bb = rows[:, idx] @ J.T
+        self.P[s, :] = rows
+        self.P[:, s] = rows.T
+        self.P[s, s] = 0.5 * (P_bb + P_bb.T)
+
     # ---------------------------------------------------------------------------------------
     def update(self, blocks: Sequence[Block], H: Array, r: Array, R: float | Array,
                chi2_threshold: float | None = None, t_ns: int | None = None) -> bool:

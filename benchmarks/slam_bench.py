@@ -1,11 +1,15 @@
 """SLAM-features benchmark: MSCKF only against the hybrid MSCKF + SLAM landmarks (issue 8.1).
 
 The same simulated features-only sequences along the EuRoC ground truths as ``benchmarks/backend_bench.py``
-(EuRoC rig, ADIS16448 noise, 200 features, static start), each run twice with the same seed: the default
-configuration (``max_slam_features=0``) and with ``--slam N`` landmarks in the state. Prints a Markdown table:
-ATE [m] (SE(3) alignment), rotation RMSE [deg], NEES, CPU time per frame, and the ATE change.
+(EuRoC rig, ADIS16448 noise, 200 features, static start). Each sequence, mode and seed is simulated once and
+run with the default configuration (``max_slam_features=0``, MSCKF only) and with every hybrid variant
+(``--slam N`` landmarks plus the ``--variant`` overrides). Prints a Markdown table per variant: ATE [m]
+(SE(3) alignment), rotation RMSE [deg], NEES, CPU time per frame (median), and the ATE change against MSCKF
+only (per sequence: of the seed means; the **mean** row: the mean of the per-sequence changes and the
+change of the mean ATE).
 
     .venv/bin/python benchmarks/slam_bench.py [--slam 25] [--duration 60] [--runs 1] [--modes stereo mono]
+        [--variant NAME:key=value,key=value ...]     # e.g. --variant aid:slam_parametrization=anchored_inverse_depth
 """
 
 from __future__ import annotations
@@ -17,7 +21,8 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
 import sys  # noqa: E402
-from dataclasses import replace  # noqa: E402
+import time  # noqa: E402
+from dataclasses import fields, replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -31,56 +36,83 @@ from backend_bench import GT_DIR, SEQUENCES, motion_start_s, run_one  # noqa: E4
 from backend.estimator import EstimatorConfig  # noqa: E402
 
 
+def parse_variant(text: str, base: EstimatorConfig) -> tuple[str, EstimatorConfig]:
+    """``name:key=value,key=value`` -> (name, config); values typed like the field's default."""
+    name, _, body = text.partition(":")
+    types = {f.name: type(getattr(base, f.name)) for f in fields(base)}
+    kw: dict = {}
+    for item in filter(None, body.split(",")):
+        k, _, v = item.partition("=")
+        if k not in types:
+            raise SystemExit(f"unknown EstimatorConfig key {k!r} in --variant {text!r}")
+        t = types[k]
+        kw[k] = (v.lower() in ("1", "true", "yes")) if t is bool else t(v)
+    cfg = replace(base, **kw)
+    cfg.validate()
+    return name, cfg
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--slam", type=int, default=25, help="max_slam_features of the hybrid run")
+    ap.add_argument("--slam", type=int, default=25, help="max_slam_features of the hybrid runs")
     ap.add_argument("--runs", type=int, default=1, help="Monte Carlo seeds per sequence and mode")
+    ap.add_argument("--seed0", type=int, default=0, help="first seed")
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--sequences", nargs="*", default=list(SEQUENCES))
     ap.add_argument("--modes", nargs="*", default=["stereo", "mono"])
-    ap.add_argument("--pixel-noise", type=float, default=None, help="slam_pixel_noise (default: pixel_noise)")
+    ap.add_argument("--variant", nargs="*", default=None,
+                    help="hybrid variants NAME:key=value,... (default: one variant 'hybrid' with --slam only)")
     args = ap.parse_args(argv)
 
     from vio.sim.simulate import SimConfig, make_sequence_in_memory
 
     base = EstimatorConfig()
-    hyb = replace(base, max_slam_features=args.slam,
-                  slam_pixel_noise=args.pixel_noise if args.pixel_noise else base.pixel_noise)
-    rows = []
+    hyb = replace(base, max_slam_features=args.slam)
+    variants = [parse_variant(v, hyb) for v in (args.variant or ["hybrid:"])]
+    t_start = time.strftime("%H:%M UTC", time.gmtime())
+    results: dict[tuple[str, str, str], list[dict]] = {}
     for name in args.sequences:
         path = GT_DIR / SEQUENCES[name]
         start = motion_start_s(path)
         for mode in args.modes:
-            rb, rh = [], []
-            for seed in range(args.runs):
+            for seed in range(args.seed0, args.seed0 + args.runs):
                 cfg = SimConfig(trajectory=str(path), start_s=start, duration_s=args.duration, features_only=True,
                                 stereo=(mode == "stereo"), seed=seed)
                 res = make_sequence_in_memory(cfg)
-                rb.append(run_one(res, res.calibration, base))
-                rh.append(run_one(res, res.calibration, hyb))
-                print(f"  {name} {mode} seed {seed}: ATE {rb[-1]['ate']:.4f} -> {rh[-1]['ate']:.4f} m, "
-                      f"cpu {rb[-1]['cpu_ms']:.1f} -> {rh[-1]['cpu_ms']:.1f} ms", file=sys.stderr)
-            rows.append((name, mode, rb, rh))
+                for vname, vcfg in [("MSCKF", base), *variants]:
+                    r = run_one(res, res.calibration, vcfg)
+                    results.setdefault((name, mode, vname), []).append(r)
+                    print(f"  {name} {mode} seed {seed} {vname}: ATE {r['ate']:.4f} m, rot {r['rot']:.3f} deg, "
+                          f"NEES {r['nees_p']:.2f}/{r['nees_t']:.2f}, cpu {r['cpu_ms']:.1f} ms", file=sys.stderr,
+                          flush=True)
 
     def mean(runs, k):
         return float(np.mean([r[k] for r in runs]))
 
-    print(f"\nMSCKF only vs hybrid (max_slam_features={args.slam}), {args.duration:g} s features-only simulations, "
-          f"{args.runs} run(s) each\n")
-    print("| sequence | mode | ATE MSCKF [m] | ATE hybrid [m] | change | rot MSCKF / hybrid [deg] | "
-          "NEES pos/rot MSCKF | NEES pos/rot hybrid | ms/frame cpu MSCKF / hybrid | P SPD |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    agg: dict[str, list[tuple[float, float]]] = {}
-    for name, mode, rb, rh in rows:
-        a0, a1 = mean(rb, "ate"), mean(rh, "ate")
-        agg.setdefault(mode, []).append((a0, a1))
-        print(f"| {name} | {mode} | {a0:.4f} | {a1:.4f} | {100 * (a1 - a0) / a0:+.0f} % | "
-              f"{mean(rb, 'rot'):.2f} / {mean(rh, 'rot'):.2f} | {mean(rb, 'nees_p'):.2f} / {mean(rb, 'nees_t'):.2f} | "
-              f"{mean(rh, 'nees_p'):.2f} / {mean(rh, 'nees_t'):.2f} | {mean(rb, 'cpu_ms'):.1f} / "
-              f"{mean(rh, 'cpu_ms'):.1f} | {all(r['spd'] for r in rb + rh)} |")
-    for mode, v in agg.items():
-        a0, a1 = float(np.mean([x[0] for x in v])), float(np.mean([x[1] for x in v]))
-        print(f"| **mean** | {mode} | {a0:.4f} | {a1:.4f} | {100 * (a1 - a0) / a0:+.0f} % | | | | | |")
+    print(f"\nstarted {t_start}; {args.duration:g} s features-only simulations, seeds {args.seed0}.."
+          f"{args.seed0 + args.runs - 1}, max_slam_features={args.slam}")
+    for vname, vcfg in variants:
+        diff = {f.name: getattr(vcfg, f.name) for f in fields(vcfg)
+                if getattr(vcfg, f.name) != getattr(base, f.name)}
+        print(f"\n**{vname}**: " + ", ".join(f"`{k}={v}`" for k, v in diff.items()) + "\n")
+        print("| sequence | mode | ATE MSCKF [m] | ATE hybrid [m] | change | rot MSCKF / hybrid [deg] | "
+              "NEES pos/rot MSCKF | NEES pos/rot hybrid | ms/frame cpu MSCKF / hybrid | P SPD |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        agg: dict[str, list[tuple[float, float]]] = {}
+        for name in args.sequences:
+            for mode in args.modes:
+                rb, rh = results[(name, mode, "MSCKF")], results[(name, mode, vname)]
+                a0, a1 = mean(rb, "ate"), mean(rh, "ate")
+                agg.setdefault(mode, []).append((a0, a1))
+                print(f"| {name} | {mode} | {a0:.4f} | {a1:.4f} | {100 * (a1 - a0) / a0:+.0f} % | "
+                      f"{mean(rb, 'rot'):.2f} / {mean(rh, 'rot'):.2f} | {mean(rb, 'nees_p'):.2f} / "
+                      f"{mean(rb, 'nees_t'):.2f} | {mean(rh, 'nees_p'):.2f} / {mean(rh, 'nees_t'):.2f} | "
+                      f"{mean(rb, 'cpu_ms'):.1f} / {mean(rh, 'cpu_ms'):.1f} | {all(r['spd'] for r in rb + rh)} |")
+        for mode, v in agg.items():
+            a0, a1 = float(np.mean([x[0] for x in v])), float(np.mean([x[1] for x in v]))
+            per = float(np.mean([(x[1] - x[0]) / x[0] for x in v]))
+            print(f"| **mean** | {mode} | {a0:.4f} | {a1:.4f} | {100 * (a1 - a0) / a0:+.0f} % "
+                  f"(per-sequence mean {100 * per:+.0f} %) | | | | | |")
     return 0
 
 

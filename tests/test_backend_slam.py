@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 
 from backend.estimator import Estimator, EstimatorConfig
-from backend.slam import landmark_jacobians
+from backend.slam import anchor_change, anchored_landmark_jacobians, anchored_point, landmark_jacobians
 from backend.synthetic import ate, gauge_align, nees
 from vio.errors import ConfigError
-from vio.geometry import numerical_jacobian, quat_to_rot, so3_exp
+from vio.geometry import hat, numerical_jacobian, quat_to_rot, so3_exp
 from vio.motion.interpolation import interpolate
 from vio.sim import SimConfig, make_sequence_in_memory
 
@@ -51,11 +51,120 @@ def test_landmark_jacobians_numerical(seed):
     np.testing.assert_allclose(Hx[:, 3:], -Hf, atol=1e-12)
 
 
+def _anchored_setup(rng):
+    """An observing clone, an anchor clone 0.3 m away, the landmark (α, β, ρ) in the anchor camera."""
+    R_GI, p_IinG, R_CI, p_IinC, p_f = _rig(rng)
+    R_A = R_GI @ so3_exp(0.05 * rng.normal(size=3))
+    p_A = p_IinG + 0.3 * rng.normal(size=3)
+    P_C = R_CI @ R_A.T @ (p_f - p_A) + p_IinC
+    theta = np.array([P_C[0] / P_C[2], P_C[1] / P_C[2], 1.0 / P_C[2]])
+    return R_GI, p_IinG, R_CI, p_IinC, p_f, R_A, p_A, theta
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_anchored_jacobians_numerical(seed):
+    rng = np.random.default_rng(seed)
+    R_GI, p_IinG, R_CI, p_IinC, p_f, R_A, p_A, theta = _anchored_setup(rng)
+    np.testing.assert_allclose(anchored_point(theta, R_A, p_A, R_CI, p_IinC)[0], p_f, atol=1e-12)
+
+    def h(R, p, Ra, pa, th):
+        return anchored_landmark_jacobians(R, p, R_CI, p_IinC, th, Ra, pa, R_CI, p_IinC)[0]
+
+    z, Hx, HA, Ht = anchored_landmark_jacobians(R_GI, p_IinG, R_CI, p_IinC, theta, R_A, p_A, R_CI, p_IinC)
+    np.testing.assert_allclose(z, landmark_jacobians(R_GI, p_IinG, R_CI[None], p_IinC[None], p_f)[0][0],
+                               atol=1e-12)
+    num_x = numerical_jacobian(lambda x: h(R_GI @ so3_exp(x[:3]), p_IinG + x[3:], R_A, p_A, theta), np.zeros(6))
+    num_a = numerical_jacobian(lambda x: h(R_GI, p_IinG, R_A @ so3_exp(x[:3]), p_A + x[3:], theta), np.zeros(6))
+    num_t = numerical_jacobian(lambda x: h(R_GI, p_IinG, R_A, p_A, theta + x), np.zeros(3))
+    np.testing.assert_allclose(Hx, num_x, atol=1e-6)
+    np.testing.assert_allclose(HA, num_a, atol=1e-6)
+    np.testing.assert_allclose(Ht, num_t, atol=1e-5)
+    # FEJ: measurement at the estimate, Jacobians at the first estimates (with the current θ)
+    lin = (R_GI @ so3_exp([0.01, 0, 0]), p_IinG + 0.01, R_A @ so3_exp([0, 0.01, 0]), p_A - 0.02)
+    z2, Hx2, HA2, Ht2 = anchored_landmark_jacobians(R_GI, p_IinG, R_CI, p_IinC, theta, R_A, p_A, R_CI, p_IinC, lin)
+    _, Hx0, HA0, Ht0 = anchored_landmark_jacobians(*lin[:2], R_CI, p_IinC, theta, *lin[2:], R_CI, p_IinC)
+    np.testing.assert_allclose(z2, z)
+    for a, b in ((Hx2, Hx0), (HA2, HA0), (Ht2, Ht0)):
+        np.testing.assert_allclose(a, b)
+    # unobservable directions at the (perturbed) first estimates: global translation and yaw, applied to
+    # the observing clone and the anchor (θ is relative to the anchor, so it does not move)
+    R0, p0, Ra0, pa0 = lin
+    e_z = np.array([0.0, 0.0, 1.0])
+    N_pos = np.vstack([np.zeros((3, 3)), np.eye(3)])
+    np.testing.assert_allclose(Hx2 @ N_pos + HA2 @ N_pos, 0.0, atol=1e-10)
+    N_yaw_x = np.concatenate([R0.T @ e_z, hat(e_z) @ p0])
+    N_yaw_a = np.concatenate([Ra0.T @ e_z, hat(e_z) @ pa0])
+    np.testing.assert_allclose(Hx2 @ N_yaw_x + HA2 @ N_yaw_a, 0.0, atol=1e-10)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_anchor_change_jacobian_and_position(seed):
+    rng = np.random.default_rng(seed)
+    R_GI, p_IinG, R_CI, p_IinC, p_f, R_A, p_A, theta = _anchored_setup(rng)
+    R_B, p_B = R_GI, p_IinG
+    th_B, J = anchor_change(theta, R_A, p_A, R_B, p_B, R_CI, p_IinC)
+    # same point in G, in the new anchor's camera
+    np.testing.assert_allclose(anchored_point(th_B, R_B, p_B, R_CI, p_IinC)[0], p_f, atol=1e-10)
+
+    def f(x):
+        return anchor_change(theta + x[0:3], R_A @ so3_exp(x[3:6]), p_A + x[6:9], R_B @ so3_exp(x[9:12]),
+                             p_B + x[12:15], R_CI, p_IinC)[0]
+
+    np.testing.assert_allclose(J, numerical_jacobian(f, np.zeros(15)), atol=1e-5)
+
+
+def test_anchor_change_in_the_state_keeps_position_and_covariance():
+    """SlamManager.change_anchors: p_FinG unchanged, and the covariance of [p_FinG, clones] computed through
+    the old parametrisation equals the one through the new (the transformation is exact at first order)."""
+    from backend.msckf import Extrinsics
+    from backend.slam import Landmark, SlamManager, SlamParams
+    from backend.state import ImuState, StateManager, VectorBlock
+
+    rng = np.random.default_rng(3)
+    R_GI, p_IinG, R_CI, p_IinC, p_f, R_A, p_A, theta = _anchored_setup(rng)
+    ext = Extrinsics(R_CI[None], p_IinC[None])
+    sm = StateManager(ImuState(0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)), np.eye(15) * 1e-3)
+    for k, (R, p) in enumerate(((R_A, p_A), (R_GI, p_IinG))):
+        sm.imu.R, sm.imu.p = R, p
+        sm.imu.set_fej()
+        sm.clone_imu(k)
+    old, new = sm.clones[0], sm.clones[1]
+    block = VectorBlock(theta, name="slam_1")
+    sm.add_block(block, np.diag([1e-4, 1e-4, 1e-3]), 1e-4 * rng.normal(size=(sm.dim, 3)) * 0.05)
+    A = rng.normal(size=(sm.dim, sm.dim)) * 1e-2
+    sm.P = sm.P + A @ A.T
+    slam = SlamManager(SlamParams(max_features=3, min_track=3, sigma_norm=1e-3,
+                                  parametrization="anchored_inverse_depth"), ext, [0])
+    slam.landmarks[1] = Landmark(1, block, anchor=old)
+
+    def cov_pG_and_rest(anchor):
+        # Jacobian of p_FinG w.r.t. [θ, anchor clone] mapped into the whole state, plus the IMU rows
+        _, J_A, J_t = anchored_point(block.value, anchor.R, anchor.p, R_CI, p_IinC)
+        G = np.zeros((3 + 15, sm.dim))
+        G[:3, block.slice] = J_t
+        G[:3, anchor.slice] = J_A
+        G[3:, sm.imu.slice] = np.eye(15)
+        return G @ sm.P @ G.T
+
+    before = cov_pG_and_rest(old)
+    p_before = slam.positions()[0]
+    assert slam.change_anchors(sm, old, new) == 1
+    assert slam.landmarks[1].anchor is new
+    np.testing.assert_allclose(slam.positions()[0], p_before, atol=1e-10)
+    np.testing.assert_allclose(cov_pG_and_rest(new), before, rtol=1e-8, atol=1e-14)
+    assert sm.is_spd()
+    # the old anchor can go now: the landmark no longer depends on it
+    sm.marginalize(old)
+    assert sm.is_spd() and block.offset is not None
+
+
 def test_config_validation():
     with pytest.raises(ConfigError):
         EstimatorConfig(max_slam_features=-1).validate()
     with pytest.raises(ConfigError):
         EstimatorConfig(max_slam_features=5, slam_pixel_noise=0.0).validate()
+    with pytest.raises(ConfigError):
+        EstimatorConfig(max_slam_features=5, slam_parametrization="xyz").validate()
 
 
 @pytest.fixture(scope="module")
