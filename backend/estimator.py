@@ -85,6 +85,7 @@ class EstimatorConfig(Options):
     slam_pixel_noise: float = 1.0         # measurement std of landmark observations [px]
     slam_max_fails: int = 3               # consecutive χ² failures before a landmark is marginalised
     slam_parametrization: str = "global"  # "global" (p_FinG) or "anchored_inverse_depth" (anchor = a clone)
+    slam_selection: str = "track_length"  # candidates first: "track_length" (longest) or "spread" (in the image)
 
     def validate(self) -> None:
         if self.window_size < 3:
@@ -99,6 +100,8 @@ class EstimatorConfig(Options):
                               "slam_max_fails >= 1")
         if self.slam_parametrization not in ("global", "anchored_inverse_depth"):
             raise ConfigError("slam_parametrization must be 'global' or 'anchored_inverse_depth'")
+        if self.slam_selection not in ("track_length", "spread"):
+            raise ConfigError("slam_selection must be 'track_length' or 'spread'")
 
 
 _STATUS = {USED: "msckf", REJ_TRI: "rejected_triangulation", REJ_CHI2: "rejected_chi2"}
@@ -144,7 +147,8 @@ class Estimator:
                 sigma_norm=c.slam_pixel_noise / self.focal, chi2_multiplier=c.chi2_multiplier,
                 max_fails=c.slam_max_fails, min_depth=c.min_depth, max_depth=c.max_depth,
                 min_parallax_rad=self.params.min_parallax_rad, max_reproj=self.params.max_reproj,
-                use_fej=c.use_fej, parametrization=c.slam_parametrization, window_size=c.window_size),
+                use_fej=c.use_fej, parametrization=c.slam_parametrization, window_size=c.window_size,
+                selection=c.slam_selection),
                 self.ext, self.cam_ids)
 
     # ------------------------------------------------------------------------------------------

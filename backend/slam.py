@@ -54,6 +54,7 @@ class SlamParams:
     use_fej: bool = True
     parametrization: str = "global"     # "global" (p_FinG) or "anchored_inverse_depth" ((α, β, ρ) in a clone)
     window_size: int = 0                # clones kept; anchors in the oldest clone move before it is dropped
+    selection: str = "track_length"     # which candidates first: "track_length" or "spread" (in the image)
 
 
 PARAMETRIZATIONS = ("global", "anchored_inverse_depth")
@@ -382,6 +383,28 @@ class SlamManager:
             cand = np.union1d(cand, db.frame_ids(int(t_ns)))
         return np.setdiff1d(np.asarray(cand, dtype=np.int64), self.ids)
 
+    def _spread_order(self, obs, newest: PoseClone, K: int, n: int) -> IntArray:
+        """Greedy farthest-point choice of ``n`` candidates in the newest image (first camera): each next one
+        is the candidate farthest from the landmarks already in the state and those chosen before it."""
+        here = (obs.clone_idx == K - 1) & (obs.cam_idx == 0) & obs.mask
+        has = here.any(axis=1)
+        xy = np.where(has[:, None], obs.xy[np.arange(len(obs)), np.argmax(here, axis=1)], np.inf)
+        if self.landmarks:
+            pf = self.positions()
+            P_C = (self.ext.R_CI[0] @ newest.R.T @ (pf - newest.p).T).T + self.ext.p_IinC[0]
+            ref = P_C[:, :2] / np.maximum(P_C[:, 2:3], 1e-6)
+            dmin = np.min(np.linalg.norm(xy[:, None] - ref[None], axis=-1), axis=1)
+        else:
+            dmin = np.full(len(obs), np.inf)
+        dmin = np.where(has, dmin, -1.0)           # candidates not in the newest image come last
+        order = []
+        for _ in range(min(n, len(obs))):
+            j = int(np.argmax(np.where(np.isposinf(dmin), 1e9, dmin)))
+            order.append(j)
+            dmin = np.minimum(dmin, np.linalg.norm(xy - xy[j], axis=1) if has[j] else dmin)
+            dmin[j] = -np.inf
+        return np.array(order, dtype=np.int64)
+
     def initialize(self, sm: StateManager, clones: list[PoseClone], db: FeatureDatabase, cand: IntArray,
                    status: dict[int, str], t_ns: int | None = None) -> IntArray:
         """Turn up to the free room of the candidate feature ids ``cand`` (long tracks; see
@@ -399,12 +422,21 @@ class SlamManager:
         if not np.any(ok):
             return np.zeros(0, dtype=np.int64)
         obs = obs.subset(ok)
-        if len(obs) > 2 * room:  # longest tracks first, then most observations (2x room: some fail below)
-            order = np.lexsort((-obs.mask.sum(axis=1), -obs.n_clones))[:2 * room]
+        K = len(clones)
+        if len(obs) > 2 * room:  # 2x room: some fail the checks below
+            if p.selection == "spread":
+                order = self._spread_order(obs, clones[-1], K, 2 * room)
+            else:  # longest tracks first, then most observations
+                order = np.lexsort((-obs.mask.sum(axis=1), -obs.n_clones))[:2 * room]
             keep = np.zeros(len(obs), dtype=bool)
             keep[order] = True
             obs = obs.subset(keep)
-        K = len(clones)
+            if p.selection == "spread":  # keep the greedy order (subset sorts by id)
+                rank = np.empty(len(order), dtype=np.int64)
+                rank[np.argsort(order)] = np.arange(len(order))
+                perm = np.argsort(rank)
+                obs = type(obs)(obs.ids[perm], obs.clone_idx[perm], obs.cam_idx[perm], obs.xy[perm],
+                                obs.mask[perm], obs.n_clones[perm])
         ext = self.ext
         R_GI = np.stack([c.R for c in clones])
         p_I = np.stack([c.p for c in clones])

@@ -204,9 +204,15 @@ def _run(sim, config):
             "spd": spd, "statuses": statuses}
 
 
-def test_hybrid_estimator(sim):
-    base = _run(sim, EstimatorConfig())
-    hyb = _run(sim, EstimatorConfig(max_slam_features=25))
+@pytest.fixture(scope="module")
+def base_run(sim):
+    return _run(sim, EstimatorConfig())
+
+
+@pytest.mark.parametrize("param", ["global", pytest.param("anchored_inverse_depth", marks=pytest.mark.slow)])
+def test_hybrid_estimator(sim, base_run, param):
+    base = base_run
+    hyb = _run(sim, EstimatorConfig(max_slam_features=25, slam_parametrization=param))
     est = hyb["est"]
     assert all(hyb["spd"]) and len(hyb["spd"]) > 5
     assert est.sm.is_spd(exclude=[next(reversed(est.sm.clones.values()))])
@@ -219,6 +225,8 @@ def test_hybrid_estimator(sim):
     for fid, lm in est.slam.landmarks.items():
         assert lm.block in est.sm.blocks and lm.block.size == 3
         assert fid not in est.db.all_ids()
+    if param == "anchored_inverse_depth":
+        assert est.slam.total_anchor_changes > 10
     assert "slam" in hyb["statuses"]
     assert "slam" not in base["statuses"]
     # accuracy and consistency
@@ -228,9 +236,11 @@ def test_hybrid_estimator(sim):
     # landmarks close to the truth? the simulated world points are not exposed: check reprojection instead
     sm = est.sm
     clone = next(reversed(sm.clones.values()))
-    for lm in list(est.slam.landmarks.values())[:5]:
-        d = np.linalg.norm(lm.block.value - clone.p)
+    for lm, pf in zip(list(est.slam.landmarks.values())[:5], est.slam.positions()[:5]):
+        d = np.linalg.norm(pf - clone.p)
         assert 0.2 < d < 60.0
+        if param == "anchored_inverse_depth":   # anchors are clones of the window, θ has a positive depth
+            assert lm.anchor in est.sm.clones.values() and lm.block.value[2] > 0
         assert np.all(np.linalg.eigvalsh(sm.cov([lm.block])) > 0)
 
 
