@@ -85,7 +85,7 @@ class EstimatorConfig(Options):
     slam_pixel_noise: float = 1.0         # measurement std of landmark observations [px]
     slam_max_fails: int = 3               # consecutive χ² failures before a landmark is marginalised
     slam_parametrization: str = "global"  # "global" (p_FinG) or "anchored_inverse_depth" (anchor = a clone)
-    slam_selection: str = "track_length"  # candidates first: "track_length" (longest) or "spread" (in the image)
+    slam_selection: str = "spread"        # candidates first: "spread" (in the image) or "track_length" (longest)
 
     def validate(self) -> None:
         if self.window_size < 3:

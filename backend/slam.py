@@ -4,17 +4,28 @@ The lecture's "EKF with feature points in the state", in OpenVINS's hybrid desig
 
 * **Selection.** A feature whose track spans the whole window (it would be an MSCKF feature of the oldest
   clone, ``min_track`` distinct clones) becomes a SLAM landmark while there is room (``max_features``).
-* **Parametrisation.** A global 3D position ``p_FinG`` (:class:`~backend.state.VectorBlock`, 3 dof,
-  additive). Chosen over anchored inverse depth because it does not depend on a clone, so marginalising
-  the oldest clone needs no anchor change. FEJ: the landmark's first estimate (its triangulated value)
-  is used in the Jacobians, together with the clones' first estimates.
+  ``selection="track_length"``: longest tracks first; ``"spread"``: greedy farthest-point choice in the
+  newest image, away from the landmarks already in the state (better conditioned, see ``docs/backend.md``).
+  With ``min_track`` shorter than the window, every feature of the newest frame is a candidate.
+* **Parametrisation** (``parametrization``).
+  ``"global"``: ``p_FinG`` (:class:`~backend.state.VectorBlock`, 3 dof, additive); FEJ: the landmark's
+  first estimate (its initialised value) in the Jacobians, with the clones' first estimates.
+  ``"anchored_inverse_depth"`` (OpenVINS ``ANCHORED_MSCKF_INVERSE_DEPTH``): ``(α, β, ρ)`` with
+  ``p_FinA = [α, β, 1] / ρ`` in the first camera of an anchor clone (the newest clone at initialisation);
+  Jacobians w.r.t. the observing clone, the anchor clone and ``θ``; FEJ: clones and anchor at their first
+  estimates, ``θ`` at its current value (so far / low-parallax points are linearised where they are).
+  Before the anchor clone is marginalised (it is the oldest of a full window) the landmark moves to the
+  newest clone: ``θ' = g(θ, x_A, x_B)`` (same ``p_FinG``), covariance through
+  :meth:`StateManager.reparametrize` with ``J = ∂θ'/∂[θ, x_A, x_B]`` (:func:`anchor_change`).
 * **Initialisation** (OpenVINS ``StateHelper::initialize``). The feature's stacked observations over the
   window give ``r = H_x δx + H_f δf + n``. A QR of ``H_f`` (``Qᵀ H_f = [R_f; 0]``) splits the rows: the
   last ``2n - 3`` (the MSCKF null-space part) update the clones, χ²-gated like an MSCKF feature; the first
   three, ``r₁ = R_f δf + H_x1 δx + n₁`` with invertible ``R_f``, initialise the landmark after that update:
   ``P_ff = R_f⁻¹ (H_x1 P H_x1ᵀ + σ² I) R_f⁻ᵀ``, ``P_xf = −P H_x1ᵀ R_f⁻ᵀ``, ``f += R_f⁻¹ (r₁ − H_x1 δx)``.
+  The same for both parametrisations (anchored: ``H_f = H_θ``, the anchor's columns join ``H_x``).
 * **Update.** Each frame, every landmark seen in the new image (mono or stereo: 2 or 4 rows) is linearised
-  at the newest clone; each passes a χ² gate at 95 % on its own rows, then one stacked EKF update.
+  at the newest clone (batched Jacobians); each passes a χ² gate at 95 % on its own rows, then one stacked
+  :meth:`StateManager.update` over ``[clone, anchors, landmarks]``.
 * **Marginalisation.** A landmark not seen in the new image, behind the camera, or failing the gate
   ``max_fails`` frames in a row is marginalised (:meth:`StateManager.marginalize`).
 
@@ -54,7 +65,7 @@ class SlamParams:
     use_fej: bool = True
     parametrization: str = "global"     # "global" (p_FinG) or "anchored_inverse_depth" ((α, β, ρ) in a clone)
     window_size: int = 0                # clones kept; anchors in the oldest clone move before it is dropped
-    selection: str = "track_length"     # which candidates first: "track_length" or "spread" (in the image)
+    selection: str = "spread"           # which candidates first: "spread" (in the image) or "track_length"
 
 
 PARAMETRIZATIONS = ("global", "anchored_inverse_depth")

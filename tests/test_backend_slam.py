@@ -165,6 +165,8 @@ def test_config_validation():
         EstimatorConfig(max_slam_features=5, slam_pixel_noise=0.0).validate()
     with pytest.raises(ConfigError):
         EstimatorConfig(max_slam_features=5, slam_parametrization="xyz").validate()
+    with pytest.raises(ConfigError):
+        EstimatorConfig(max_slam_features=5, slam_selection="random").validate()
 
 
 @pytest.fixture(scope="module")
@@ -294,11 +296,13 @@ def test_initialization_equals_batch_posterior():
     assert slam.ids.tolist() == [7] and 7 not in db.all_ids()
 
 
-def test_hybrid_mono():
+@pytest.mark.parametrize("param,selection", [
+    ("global", "track_length"), pytest.param("anchored_inverse_depth", "spread", marks=pytest.mark.slow)])
+def test_hybrid_mono(param, selection):
     sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=10, seed=2, features_only=True,
                                             static_s=2.0, stereo=False))
     assert len(sim.calibration.cam_ids) == 1
-    hyb = _run(sim, EstimatorConfig(max_slam_features=15))
+    hyb = _run(sim, EstimatorConfig(max_slam_features=15, slam_parametrization=param, slam_selection=selection))
     est = hyb["est"]
     assert all(hyb["spd"])
     assert max(hyb["n_lm"]) >= 5 and est.slam.total_marginalized > 5
