@@ -97,6 +97,8 @@ class EstimatorConfig(Options):
     slam_min_track_length: int = 0        # distinct clones a track needs to become a landmark; 0 = window_size + 1
     slam_pixel_noise: float = 1.0         # measurement std of landmark observations [px]
     slam_max_fails: int = 3               # consecutive χ² failures before a landmark is marginalised
+    slam_parametrization: str = "global"  # "global" (p_FinG) or "anchored_inverse_depth" (anchor = a clone)
+    slam_selection: str = "spread"        # candidates first: "spread" (in the image) or "track_length" (longest)
     # online calibration (backend/calibration.py; each part opt-in)
     calib_extrinsics: bool = False        # camera-IMU rotation and translation of every camera
     calib_time_offset: bool = False       # camera-IMU time offset t_d (t_imu = t_cam + t_d)
@@ -128,6 +130,10 @@ class EstimatorConfig(Options):
                 or self.slam_max_fails < 1:
             raise ConfigError("max_slam_features, slam_min_track_length must be >= 0, slam_pixel_noise > 0, "
                               "slam_max_fails >= 1")
+        if self.slam_parametrization not in ("global", "anchored_inverse_depth"):
+            raise ConfigError("slam_parametrization must be 'global' or 'anchored_inverse_depth'")
+        if self.slam_selection not in ("track_length", "spread"):
+            raise ConfigError("slam_selection must be 'track_length' or 'spread'")
         sig = {k: getattr(self, k) for k in ("calib_sigma_ext_rot", "calib_sigma_ext_pos", "calib_sigma_time_offset",
                                              "calib_sigma_focal", "calib_sigma_center", "calib_sigma_distortion")}
         bad = [k for k, v in sig.items() if not v > 0]
@@ -214,7 +220,9 @@ class Estimator:
                 sigma_norm=c.slam_pixel_noise / self.focal, chi2_multiplier=c.chi2_multiplier,
                 max_fails=c.slam_max_fails, min_depth=c.min_depth, max_depth=c.max_depth,
                 min_parallax_rad=self.params.min_parallax_rad, max_reproj=self.params.max_reproj,
-                use_fej=c.use_fej), self.ext, self.cam_ids)
+                use_fej=c.use_fej, parametrization=c.slam_parametrization, window_size=c.window_size,
+                selection=c.slam_selection),
+                self.ext, self.cam_ids)
 
     # ------------------------------------------------------------------------------------------
     @property
