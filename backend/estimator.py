@@ -134,6 +134,13 @@ class EstimatorConfig(Options):
             raise ConfigError("slam_parametrization must be 'global' or 'anchored_inverse_depth'")
         if self.slam_selection not in ("track_length", "spread"):
             raise ConfigError("slam_selection must be 'track_length' or 'spread'")
+        if self.max_slam_features > 0 and self.calib_intrinsics:
+            raise ConfigError("max_slam_features > 0 with calib_intrinsics is not supported (landmark updates carry "
+                              "no intrinsic Jacobian): estimate the intrinsics in a run without SLAM features")
+        if (self.max_slam_features > 0 and self.calib_extrinsics
+                and self.slam_parametrization == "anchored_inverse_depth"):
+            raise ConfigError("calib_extrinsics with SLAM features needs slam_parametrization: global (anchored "
+                              "landmarks carry no extrinsic Jacobian)")
         sig = {k: getattr(self, k) for k in ("calib_sigma_ext_rot", "calib_sigma_ext_pos", "calib_sigma_time_offset",
                                              "calib_sigma_focal", "calib_sigma_center", "calib_sigma_distortion")}
         bad = [k for k, v in sig.items() if not v > 0]
@@ -223,6 +230,8 @@ class Estimator:
                 use_fej=c.use_fej, parametrization=c.slam_parametrization, window_size=c.window_size,
                 selection=c.slam_selection),
                 self.ext, self.cam_ids)
+            if self.online_calib is not None:
+                self.slam.ext_blocks = self.online_calib.ext_blocks
 
     # ------------------------------------------------------------------------------------------
     @property
@@ -462,10 +471,14 @@ class Estimator:
         status: dict[int, str] = {int(i): "tracked" for i in self.db.frame_ids(t_ns)}
         if self.slam is not None:  # --- SLAM hook 1: update/marginalise landmarks, drop their ids ---
             self.slam.update(sm, t_ns, self.db, status)
+            if oc is not None:
+                oc.sync()
         lost, old_ids = self._select_features(t_ns, full)
         if self.slam is not None and old_ids.size:  # --- SLAM hook 2: long tracks become landmarks ---
             new = self.slam.initialize(sm, list(sm.clones.values()), self.db, old_ids, status, t_ns=t_ns)
             old_ids = np.setdiff1d(old_ids, new, assume_unique=True)
+            if oc is not None:
+                oc.sync()
         cand = np.union1d(lost, old_ids)
         clone_list = list(sm.clones.values())
         stats: dict = {}

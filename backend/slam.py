@@ -197,6 +197,31 @@ class SlamManager:
         self.total_initialized = 0
         self.total_marginalized = 0
         self.total_anchor_changes = 0
+        #: Online camera-IMU extrinsic blocks (``backend/calibration.py``), one per camera or None; set by the
+        #: estimator. With them, landmark updates and initialisations carry the extrinsic Jacobian columns
+        #: (global parametrisation only).
+        self.ext_blocks: list = []
+
+    def _ext(self) -> tuple[list, NDArray[np.int64]]:
+        """The estimated extrinsic blocks and, per camera, the index of its block among them (−1: fixed)."""
+        blocks = [b for b in self.ext_blocks if b is not None and b.offset is not None]
+        pos = np.full(len(self.cam_ids), -1, dtype=np.int64)
+        n = 0
+        for c, b in enumerate(self.ext_blocks):
+            if b is not None and b.offset is not None:
+                pos[c] = n
+                n += 1
+        return blocks, pos
+
+    @staticmethod
+    def _ext_columns(He: Array, cam: NDArray[np.int64], pos: NDArray[np.int64], n_ext: int) -> Array:
+        """Per-observation extrinsic Jacobians ``He (n, 2, 6)`` placed in the slot of each observation's camera:
+        ``(n, 2, 6 n_ext)``."""
+        out = np.zeros(He.shape[:-1] + (6 * n_ext,))
+        for i in range(He.shape[0]):
+            if pos[cam[i]] >= 0:
+                out[i, :, 6 * pos[cam[i]]:6 * pos[cam[i]] + 6] = He[i]
+        return out
 
     @property
     def anchored(self) -> bool:
@@ -302,6 +327,7 @@ class SlamManager:
         li, ca, xy, R_CI, p_IinC = remap[li[keep_obs]], ca[keep_obs], xy[keep_obs], R_CI[keep_obs], p_IinC[keep_obs]
         lms = [all_lms[i] for i in live]
         L, C = len(lms), len(self.cam_ids)
+        ext_blocks, ext_pos = self._ext() if not self.anchored else ([], None)
         # batched Jacobians: columns [clone (6) | anchor clone (6), anchored only | landmark (3)]
         if self.anchored:
             theta = np.stack([lm.block.value for lm in lms])[li]
@@ -324,6 +350,11 @@ class SlamManager:
             else:
                 z, Hx, Hf = landmark_jacobians(clone.R, clone.p, R_CI, p_IinC, pfl[li])
             Hobs = np.concatenate([Hx, Hf], axis=-1)
+            if ext_blocks:
+                R_l, p_l = (clone.R_fej, clone.p_fej) if p.use_fej else (clone.R, clone.p)
+                pf_l = fej[li] if p.use_fej else pfl[li]
+                He = measurement_jacobians(R_l, p_l, R_CI, p_IinC, pf_l, with_extrinsic=True)[4]
+                Hobs = np.concatenate([Hobs, self._ext_columns(He, ca, ext_pos, len(ext_blocks))], axis=-1)
         D = Hobs.shape[-1]
         # padded per-landmark systems (L, 2C, D), zero rows where a camera is missing
         order = np.lexsort((ca, li))
@@ -340,7 +371,7 @@ class SlamManager:
         sigma2 = p.sigma_norm ** 2
         # per-landmark blocks and state indices (an anchor equal to the clone repeats its indices: the
         # repeated columns of H then add up, in the gate as in the stacked update)
-        blocks_l = [[clone, lm.anchor, lm.block] if self.anchored else [clone, lm.block] for lm in lms]
+        blocks_l = [[clone, lm.anchor, lm.block] if self.anchored else [clone, lm.block, *ext_blocks] for lm in lms]
         idx = np.stack([np.concatenate([np.arange(b.offset, b.offset + b.size) for b in bl]) for bl in blocks_l])
         Psub = sm.P[idx[:, :, None], idx[:, None, :]]     # (L, D, D)
         S = Hl @ Psub @ np.swapaxes(Hl, 1, 2)
@@ -461,7 +492,10 @@ class SlamManager:
         if not np.any(tri.ok):
             return np.zeros(0, dtype=np.int64)
         sigma2 = p.sigma_norm ** 2
-        P_cc = sm.cov(clones)
+        ext_blocks, ext_pos = self._ext() if not self.anchored else ([], None)
+        xblocks = list(clones) + ext_blocks          # the state the window's observations depend on
+        NE = 6 * len(ext_blocks)
+        P_cc = sm.cov(xblocks)
         R_fej = np.stack([c.R_fej for c in clones])
         p_fej = np.stack([c.p_fej for c in clones])
         anchor = clones[-1]
@@ -473,7 +507,7 @@ class SlamManager:
             k, c = ci[f][m], cc[f][m]
             pf = tri.p_G[f]
             n = int(m.sum())
-            A = np.zeros((2 * n, 3 + 6 * K + 1))
+            A = np.zeros((2 * n, 3 + 6 * K + NE + 1))
             Ax = A[:, 3:3 + 6 * K].reshape(n, 2, K, 6)
             if self.anchored:
                 P_FinA = ext.R_CI[0] @ (anchor.R.T @ (pf - anchor.p)) + ext.p_IinC[0]
@@ -493,6 +527,11 @@ class SlamManager:
                 else:
                     z, Hx, Hf = landmark_jacobians(R_GI[k], p_I[k], ext.R_CI[c], ext.p_IinC[c], pf)
                 Ax[np.arange(n), :, k, :] = Hx
+                if ext_blocks:
+                    R_l, p_l = (R_fej[k], p_fej[k]) if p.use_fej else (R_GI[k], p_I[k])
+                    He = measurement_jacobians(R_l, p_l, ext.R_CI[c], ext.p_IinC[c], pf, with_extrinsic=True)[4]
+                    Ae = self._ext_columns(He, c, ext_pos, len(ext_blocks))
+                    A[:, 3 + 6 * K:3 + 6 * K + NE] = Ae.reshape(2 * n, NE)
             A[:, 0:3] = Hf.reshape(2 * n, 3)
             A[:, -1] = (obs.xy[f][m] - z).reshape(-1)
             Q, _ = np.linalg.qr(A[:, 0:3], mode="complete")
@@ -508,16 +547,16 @@ class SlamManager:
         if not new:
             return np.zeros(0, dtype=np.int64)
         # 1. the null-space rows update the clones (exactly the MSCKF update of these features)
-        before = [(c.R.copy(), c.p.copy()) for c in clones]
+        before = [(c.R.copy(), c.p.copy()) for c in xblocks]
         Ab = np.concatenate(bottoms, axis=0)
         if Ab.shape[0] > Ab.shape[1]:
             Ab = compress(Ab)
-        sm.update(clones, Ab[:, :-1], Ab[:, -1], sigma2, t_ns=t_ns)
-        dth = so3_log(np.stack([R0.T @ c.R for c, (R0, _) in zip(clones, before)]))
-        dp = np.stack([c.p - p0 for c, (_, p0) in zip(clones, before)])
+        sm.update(xblocks, Ab[:, :-1], Ab[:, -1], sigma2, t_ns=t_ns)
+        dth = so3_log(np.stack([R0.T @ c.R for c, (R0, _) in zip(xblocks, before)]))
+        dp = np.stack([c.p - p0 for c, (_, p0) in zip(xblocks, before)])
         dx = np.concatenate([dth, dp], axis=1).reshape(-1)
         # 2. the three invertible rows initialise each landmark (P_ff, P_xf), one after the other
-        cidx = sm._index(clones)
+        cidx = sm._index(xblocks)
         for (fid, value), top in zip(new, tops):
             Rf, Hx1, r1 = top[:, 0:3], top[:, 3:-1], top[:, -1]
             Rf_inv = np.linalg.inv(Rf)

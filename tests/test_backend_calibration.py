@@ -218,3 +218,29 @@ def test_pipeline_writes_the_estimated_calibration(tmp_path, capsys):
                  "--calib", str(run_dir / "calibration_estimated.yaml")]) == 0
     assert not (run2 / "calibration.csv").exists()
     assert main(["run", str(seq), "--out", str(tmp_path / "run3"), "--calibrate", "extrinsics,wings"]) == 2
+
+
+@pytest.mark.slow
+def test_extrinsics_with_slam_landmarks(stereo_world):
+    """SLAM landmarks (global parametrisation) carry the extrinsic columns: from the perturbed start the
+    hybrid filter converges like the MSCKF-only one, and the state stays SPD."""
+    truth, seq = stereo_world
+    pert = _perturbed(truth)
+    pert.time_offset_s = 0.0
+    cfg = EstimatorConfig(calib_extrinsics=True, calib_time_offset=True, max_slam_features=20)
+    est, a = run(seq, pert, cfg)
+    assert est.slam.total_initialized > 0
+    err = _ext_errors(est, truth)
+    assert np.all(err[:, 0] < 0.1) and np.all(err[:, 1] < 0.008), err
+    assert abs(est.calibration_estimate()["time_offset_s"] - 0.010) < 2e-3
+    assert a < 0.05
+    assert est.sm.is_spd(exclude=[next(reversed(est.sm.clones.values()))])
+
+
+def test_unsupported_slam_calibration_combinations_are_refused():
+    with pytest.raises(ConfigError, match="calib_intrinsics"):
+        EstimatorConfig(max_slam_features=10, calib_intrinsics=True).validate()
+    with pytest.raises(ConfigError, match="global"):
+        EstimatorConfig(max_slam_features=10, calib_extrinsics=True,
+                        slam_parametrization="anchored_inverse_depth").validate()
+    EstimatorConfig(max_slam_features=10, calib_extrinsics=True, calib_time_offset=True).validate()
