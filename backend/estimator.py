@@ -2,14 +2,20 @@
 
 Per frame (``feed_tracks``):
 
-1. propagate the IMU state and covariance to the image time (``t_imu = t_cam + time_offset_s``);
-2. clone the IMU pose (a new :class:`~backend.state.PoseClone` keyed by the image time);
-3. zero-velocity update when the IMU and the image disparity both say "still";
+1. propagate the IMU state and covariance to the image time (``t_imu = t_cam + t_d``, ``t_d`` the configured
+   or, with ``calib_time_offset``, the estimated time offset; with ``calib_imu_intrinsics`` the readings are
+   corrected by the estimated ``D_ω, D_a, T_s``, ``backend/imu_intrinsics.py``);
+2. clone the IMU pose (a new :class:`~backend.state.PoseClone` keyed by the image time; with an estimated
+   ``t_d`` the clone also depends on it, ``backend/calibration.py``);
+3. zero-velocity update when the IMU and the image disparity both say "still" (``backend/zupt.py``);
 4. with ``max_slam_features > 0``: update the SLAM landmarks seen in this frame, marginalise lost ones
    (``backend/slam.py``);
 5. MSCKF update with the features that were lost in this frame and, when the window is full, with the
    features seen in the oldest clone (long tracks become SLAM landmarks when there is room);
 6. marginalise the oldest clone (sliding window of ``window_size`` clones).
+
+Online camera calibration (``calib_extrinsics``, ``calib_time_offset``, ``calib_intrinsics``) adds blocks to the
+state that the MSCKF and SLAM updates estimate jointly; :meth:`Estimator.calibration_estimate` reports them.
 
 Before initialisation IMU readings are buffered; static initialisation happens at the first frame for
 which the preceding ``init_window_s`` of IMU is still; while the device moves, the dynamic initialiser
