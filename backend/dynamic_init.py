@@ -64,14 +64,15 @@ Array = NDArray[np.float64]
 
 #: Reasons for not initialising (``info["reason"]``).
 REASONS = ("too_short", "no_imu", "static", "low_parallax", "low_excitation", "few_features",
-           "ill_conditioned", "gravity", "not_converged", "reprojection")
+           "ill_conditioned", "gravity", "linear_alignment", "not_converged", "reprojection", "uncertain")
 
 
 @dataclass(frozen=True)
 class DynamicInitConfig:
     """Settings of :func:`dynamic_initialize` (all times in seconds)."""
 
-    window_s: float = 1.5                 # use the frames of the last window_s before the newest frame
+    window_s: float = 2.0                 # use the frames of the last window_s before the newest frame (all since
+                                          # the first one until then: the window grows from min_window_s)
     min_window_s: float = 0.75            # shorter windows are "too_short"
     min_frames: int = 8
     frame_stride: int = 2                 # every n-th frame (newest, oldest always; less if < min_frames)
@@ -87,8 +88,11 @@ class DynamicInitConfig:
     max_condition: float = 1e6            # of the column-normalised velocity-gravity normal matrix
     max_gravity_residual_deg: float = 10.0  # angle between unconstrained and |g|-constrained gravity
     max_reproj_rms_px: float = 3.0        # after refinement
+    max_reproj_rms_px_linear: float = 8.0  # of the closed-form solution: beyond, the refinement starts too far
+    max_sigma_v: float = 0.1              # m/s: largest velocity std of the result (mono: scale barely observed)
     refine: bool = True
-    max_iterations: int = 30              # Levenberg-Marquardt iterations (not converged by then: None)
+    max_iterations: int = 100             # Levenberg-Marquardt trial steps (not converged by then: None)
+    converge_abs: float = 1e-3            # converged when a step decreases the cost (½χ²) by less than this
     huber_sigmas: float = 3.0             # Huber threshold in whitened units
     outlier_sigmas: float = 5.0           # observations beyond this (whitened) are dropped, then refined again
     bg_prior_sigma: float = 0.05          # rad/s (weak prior towards 0)
@@ -525,42 +529,45 @@ class _Problem:
         return np.concatenate([dx, df.ravel()]), S
 
     def solve(self, s: _State, max_iter: int) -> tuple[_State, int, bool]:
-        """Levenberg-Marquardt with Huber (IRLS) weights; returns the state, the number of iterations and
-        whether it converged (relative cost decrease of the last step below ``1e-4``, or no step decreases
-        the cost)."""
-        lam = 1e-4
+        """Levenberg-Marquardt with Huber (IRLS) weights and Nielsen's gain-ratio damping update; returns
+        the state, the number of iterations (trial steps) and whether it converged.
+
+        Converged: an accepted step decreased the cost by less than ``cfg.converge_abs`` (cost units are
+        ½χ², so this is statistically nothing) or by a relative ``1e-6``, or the step became tiny, or no
+        step decreases the cost any more (damping beyond ``1e8``). In a mono window with little
+        acceleration the scale/tilt direction is nearly flat in the linearisation but curved in the cost;
+        the gain-ratio update tracks the damping that the curvature allows instead of bouncing by 10x,
+        which took 3-4x more iterations."""
+        lam, nu = 1e-4, 2.0
         r = self.residuals(s)
         c = self.cost(r)
+        H, b = self._normal(s, r)
         it = 0
-        converged = False
-        c_new = c
-        for _ in range(max_iter):
+        while it < max_iter:
             it += 1
-            H, b = self._normal(s, r)
-            improved = False
-            for _ in range(8):
-                try:
-                    dx, _ = self._schur(H, b, lam)
-                except np.linalg.LinAlgError:
-                    lam *= 10.0
-                    continue
-                s_new = self.retract(s, dx)
-                r_new = self.residuals(s_new)
-                c_new = self.cost(r_new)
-                if np.isfinite(c_new) and c_new <= c:
-                    improved = True
-                    break
-                lam *= 10.0
-            if not improved:
-                converged = True
-                break
-            rel = (c - c_new) / max(c, 1e-12)
-            s, r, c = s_new, r_new, c_new
-            lam = max(lam / 10.0, 1e-8)
-            converged = rel < 1e-4
-            if rel < 1e-7 or np.max(np.abs(dx)) < 1e-9:
-                break
-        return s, it, converged
+            try:
+                dx, _ = self._schur(H, b, lam)
+            except np.linalg.LinAlgError:
+                lam, nu = lam * nu, nu * 2.0
+                continue
+            s_new = self.retract(s, dx)
+            r_new = self.residuals(s_new)
+            c_new = self.cost(r_new)
+            pred = float(dx @ b - 0.5 * dx @ H @ dx)            # decrease predicted by the quadratic model
+            if np.isfinite(c_new) and c_new < c and pred > 0:
+                rho = (c - c_new) / pred
+                dec = c - c_new
+                s, r, c = s_new, r_new, c_new
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                nu = 2.0
+                if dec < self.cfg.converge_abs or dec < 1e-6 * c or np.max(np.abs(dx)) < 1e-9:
+                    return s, it, True
+                H, b = self._normal(s, r)
+            else:
+                lam, nu = lam * nu, nu * 2.0
+                if lam > 1e8:
+                    return s, it, True
+        return s, it, False
 
     def information(self, s: _State, r: Array) -> Array:
         """Marginal information (features eliminated) of the non-feature parameters at ``s``."""
@@ -707,6 +714,10 @@ def dynamic_initialize(imu: ImuData, tracks: list[FrameTracks], calib: Calibrati
     n_img = prob.n_img
     r_lin = prob.residuals(state)
     figures["reproj_rms_px_linear"] = float(np.sqrt(np.mean(r_lin[:n_img] ** 2)) * cfg.pixel_sigma)
+    if cfg.refine and not figures["reproj_rms_px_linear"] <= cfg.max_reproj_rms_px_linear:
+        # a poor closed-form start (short mono window with little acceleration): the refinement can settle
+        # in a wrong minimum with a plausible cost (seen: scale -58 %, NEES 330); wait for a longer window
+        return _fail(info, "linear_alignment", **figures)
     iters = 0
     n_outliers = 0
     if cfg.refine:
@@ -768,6 +779,12 @@ def dynamic_initialize(imu: ImuData, tracks: list[FrameTracks], calib: Calibrati
         d = np.diagonal(C)[sl]
         C[sl, sl] += np.diag(np.maximum(s ** 2 - d, 0.0))
     C = 0.5 * (C + C.T)
+    sigma_v = float(np.sqrt(max(np.linalg.eigvalsh(C[6:9, 6:9])[-1], 0.0)))
+    figures["sigma_v"] = sigma_v
+    if sigma_v > cfg.max_sigma_v:
+        # consistent but too uncertain to start a filter (mono, gentle accelerations: the scale, hence the
+        # velocity, is still poorly determined); a longer window will do better
+        return _fail(info, "uncertain", **figures)
     g_dir_I0 = R[0].T @ G_VEC
     figures["gravity_refine_change_deg"] = float(np.degrees(np.arccos(np.clip(
         g_dir_I0 @ g0 / GRAVITY ** 2, -1.0, 1.0))))

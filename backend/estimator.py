@@ -96,7 +96,7 @@ class EstimatorConfig(Options):
     zupt_skip_msckf: bool = False         # while still: drop the features lost instead of an MSCKF update
     # dynamic initialisation (sequences that start in motion; backend/dynamic_init.py)
     dynamic_init: bool = True             # try a visual-inertial alignment when the IMU is not still
-    dynamic_init_window_s: float = 1.5    # frames of the last window used by the alignment
+    dynamic_init_window_s: float = 2.0    # frames of the last window used by the alignment
     dynamic_init_every: int = 5           # frames between attempts (an attempt costs ~0.1-0.3 s)
     # SLAM features (backend/slam.py; opt-in, 0 = MSCKF only)
     max_slam_features: int = 0            # landmarks kept in the state (e.g. 25); 0 = off
