@@ -540,13 +540,17 @@ class Estimator:
         while frames and tracks.t_ns - frames[0].t_ns > keep_ns:
             frames.popleft()
         dcfg = DynamicInitConfig(window_s=c.dynamic_init_window_s)
-        if (tracks.t_ns - frames[0].t_ns < dcfg.min_window_s * 1e9 or self.imu_buf.n == 0
-                or self.frames % max(c.dynamic_init_every, 1)):
+        if tracks.t_ns - frames[0].t_ns < dcfg.min_window_s * 1e9 - 1e6 or self.imu_buf.n == 0:
+            return False
+        # first attempt as soon as the window is long enough, then every dynamic_init_every frames
+        last = self.init_info.get("attempt_frame")
+        if last is not None and self.frames - last < max(c.dynamic_init_every, 1):
             return False
         buf = self.imu_buf
         imu = ImuData(buf.t[:buf.n].copy(), buf.w[:buf.n].copy(), buf.a[:buf.n].copy())
         info: dict = {}
         res = dynamic_initialize(imu, list(frames), self.calib, dcfg, info)
+        info["attempt_frame"] = self.frames
         self.init_info = info
         if res is None:
             log.debug("dynamic initialisation at t=%.3f s not possible: %s", tracks.t_ns * 1e-9, info.get("reason"))

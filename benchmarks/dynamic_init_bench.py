@@ -124,22 +124,11 @@ def run_case(traj: str, seed: int, cfg: DynamicInitConfig, stereo: bool) -> dict
     return out
 
 
-def start_estimator(est, res, frames) -> None:
-    """The hand-off recipe of docs/dynamic_init.md: state + clones from the result, the keyframes' tracks
-    into the feature database (uses the estimator's attributes ``sm``, ``db``, ``_history``)."""
-    from backend.dynamic_init import build_state
-
-    est.sm = build_state(res, max_clones=est.config.window_size)
-    by_cam_time = {int(f.t_ns): f for f in frames}
-    for f in res.frames:
-        if f.t_ns in est.sm.clones:
-            est.db.add_frame(f.t_ns, by_cam_time[f.t_cam_ns])
-            est._history.append(dict(est.db.frames[f.t_ns]))
-
-
-def estimator_run(traj: str, seed: int, seconds: float, cfg: DynamicInitConfig) -> dict:
-    """ATE of the estimator started by dynamic initialisation vs started at the same frame from the true
-    state with the static initialiser's covariance (the "static-start" reference: a still start knows v = 0)."""
+def estimator_run(traj: str, seed: int, seconds: float, stereo: bool = True) -> dict:
+    """ATE of :class:`backend.estimator.Estimator` started by its own dynamic initialisation (fed every frame
+    from the first one; it tries the static initialiser, then ``dynamic_initialize`` from 0.75 s on, every
+    ``dynamic_init_every`` frames) vs the same estimator started at the same frame from the true state with the
+    static initialiser's covariance (the "static-start" reference: a still start knows v = 0)."""
     from backend.estimator import Estimator
     from backend.state import ImuState, StateManager
     from vio.eval.align import align_posyaw
@@ -151,29 +140,19 @@ def estimator_run(traj: str, seed: int, seconds: float, cfg: DynamicInitConfig) 
         path = EUROC / f"{traj}.txt"
         spec, start = str(path), moving_start(path, rng, length_s=seconds)
     sim = make_sequence_in_memory(SimConfig(trajectory=spec, start_s=start, duration_s=seconds, seed=seed,
-                                            features_only=True))
+                                            features_only=True, stereo=stereo))
     tracks, imu, gt = sim.tracks, sim.imu, sim.groundtruth
     t0 = tracks[0].t_ns
     out = {"traj": traj, "seed": seed}
     for mode in ("dynamic", "truth"):
         est = Estimator(sim.calibration)
         j, started, pos, ref = 0, False, [], []
-        for k, fr in enumerate(tracks):
+        for fr in tracks:
             while j < len(imu) and imu.t_ns[j] <= fr.t_ns:
                 est.feed_imu(imu[j])
                 j += 1
-            if not started:
-                if mode == "dynamic":
-                    if fr.t_ns - t0 < cfg.min_window_s * 1e9 - 1e6 or (k % 5 and fr.t_ns - t0 > 1e9):
-                        continue
-                    res = dynamic_initialize(imu, tracks[:k + 1], sim.calibration, cfg)
-                    if res is None:
-                        continue
-                    start_estimator(est, res, tracks[:k + 1])
-                    out["t_init_s"] = (fr.t_ns - t0) * 1e-9
-                    started = True
-                    continue
-                if fr.t_ns - t0 < out.get("t_init_s", 0.75) * 1e9 - 1e6:
+            if mode == "truth" and not started:
+                if "t_init_s" not in out or fr.t_ns - t0 < out["t_init_s"] * 1e9 - 1e6:
                     continue
                 R, p, v, b = truth_at(gt, fr.t_ns)
                 c = est.config
@@ -186,6 +165,12 @@ def estimator_run(traj: str, seed: int, seconds: float, cfg: DynamicInitConfig) 
                 est.sm = StateManager(ImuState(fr.t_ns, R, p, v, b[:3], b[3:]), P)
                 started = True
             e = est.feed_tracks(fr)
+            if e is None:
+                continue
+            if mode == "dynamic" and not started:
+                out["t_init_s"] = (fr.t_ns - t0) * 1e-9
+                out["reason"] = est.init_info.get("reason")
+                started = True
             pos.append(e.p_IinG)
             ref.append(truth_at(gt, e.t_ns)[1])
         if len(pos) < 10:
@@ -223,10 +208,13 @@ def main() -> None:
         kw[key] = (val.lower() in ("1", "true", "yes")) if isinstance(default, bool) else type(default)(val)
     cfg = DynamicInitConfig(**kw)
     if args.estimator:
-        runs = [estimator_run(t, s, args.estimator, cfg) for t in args.trajectories.split(",")
+        if kw:
+            raise SystemExit("--estimator uses the estimator's own configuration (no --window/--stride/--set)")
+        runs = [estimator_run(t, s, args.estimator, not args.mono) for t in args.trajectories.split(",")
                 for s in range(args.seeds)]
+        rig = "mono" if args.mono else "stereo"
         print(f"\n### Estimator ATE after a dynamic start vs a start from the true state ({args.estimator:g} s, "
-              "stereo, position+yaw alignment)\n")
+              f"{rig}, position+yaw alignment)\n")
         print("| trajectory | seed | t_init [s] | ATE dynamic [m] | ATE true-state start [m] | ratio |")
         print("|---|---|---|---|---|---|")
         for r in runs:

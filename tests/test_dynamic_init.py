@@ -127,7 +127,7 @@ def _window(sim, seconds: float):
     return [f for f in sim.tracks if f.t_ns - t0 <= seconds * 1e9 + 1e6]
 
 
-def _check_accuracy(sim, res, v_tol=0.1, g_tol_deg=1.0):
+def _check_accuracy(sim, res, v_tol=0.1, g_tol_deg=1.0, scale_tol=0.03):
     gt = sim.groundtruth
     R, p, v, b = _truth(gt, res.t_ns)
     R0, p0, _, _ = _truth(gt, res.frames[0].t_ns)
@@ -140,7 +140,7 @@ def _check_accuracy(sim, res, v_tol=0.1, g_tol_deg=1.0):
     assert np.linalg.norm(res.bg - b[:3]) < 3e-3
     assert np.linalg.norm(res.ba - b[3:]) < 0.25
     scale = np.linalg.norm(res.p_IinG - res.frames[0].p_IinG) / np.linalg.norm(p - p0)
-    assert abs(scale - 1) < 0.03
+    assert abs(scale - 1) < scale_tol, scale
     # every frame's rotation and velocity (relative to the first, so the yaw gauge drops out)
     for f in res.frames:
         Rt, _, vt, _ = _truth(gt, f.t_ns)
@@ -194,6 +194,35 @@ def test_moving_window_recorded_trajectory_mono():
     res = dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration, DynamicInitConfig(), info)
     assert res is not None, info
     _check_accuracy(sim, res)
+
+
+def test_moving_window_gentle_mono_figure8():
+    """One camera on the figure-8 (≈ 0.3 m/s² accelerations: scale barely observable). The refinement needs
+    ~50-70 iterations along the nearly flat scale/tilt valley (it used to stop at 30: "not_converged"); the
+    0.75 s window's closed-form start is too poor (> 8 px) and is refused rather than refined into a wrong
+    minimum; at 1.5 s the result is within the bounds and its covariance covers the error."""
+    sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=1.6, seed=0, features_only=True,
+                                            stereo=False))
+    info: dict = {}
+    assert dynamic_initialize(sim.imu, _window(sim, 0.75), sim.calibration, DynamicInitConfig(), info) is None
+    assert info["reason"] == "linear_alignment" and info["reproj_rms_px_linear"] > 8.0
+    res = dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration, DynamicInitConfig(), info)
+    assert res is not None, info
+    assert info["iterations"] > 30 and info["accel_excitation"] < 0.25
+    _check_accuracy(sim, res, v_tol=0.1, scale_tol=0.1)
+    assert info["sigma_v"] <= DynamicInitConfig().max_sigma_v
+    # NEES of [δθ, δv] at the newest frame (truth rotated into the estimate's yaw gauge): 6 dof, < 99.9 % bound
+    R, _, v, _ = _truth(sim.groundtruth, res.t_ns)
+    R0 = _truth(sim.groundtruth, res.frames[0].t_ns)[0]
+    D = res.frames[0].R_GI @ R0.T
+    Ry = so3_exp(np.array([0.0, 0.0, np.arctan2(D[1, 0] - D[0, 1], D[0, 0] + D[1, 1])]))
+    e = np.concatenate([so3_log(res.R_GI.T @ Ry @ R), Ry @ v - res.v_IinG])
+    idx = np.r_[0:3, 6:9]
+    assert e @ np.linalg.solve(res.cov[np.ix_(idx, idx)], e) < 22.5
+    # a velocity std beyond the gate is refused (reason "uncertain"), not returned
+    assert dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration,
+                              DynamicInitConfig(max_sigma_v=0.5 * info["sigma_v"]), info) is None
+    assert info["reason"] == "uncertain"
 
 
 def test_static_window_returns_none_static():
