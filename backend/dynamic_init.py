@@ -89,7 +89,8 @@ class DynamicInitConfig:
     max_gravity_residual_deg: float = 10.0  # angle between unconstrained and |g|-constrained gravity
     max_reproj_rms_px: float = 3.0        # after refinement
     max_reproj_rms_px_linear: float = 8.0  # of the closed-form solution: beyond, the refinement starts too far
-    max_sigma_v: float = 0.1              # m/s: largest velocity std of the result (mono: scale barely observed)
+    max_sigma_v: float = 0.05             # m/s: largest velocity std of the result while the window still grows
+    max_sigma_v_full: float = 0.1         # m/s: the same once the window spans window_s (waiting adds nothing)
     refine: bool = True
     max_iterations: int = 100             # Levenberg-Marquardt trial steps (not converged by then: None)
     converge_abs: float = 1e-3            # converged when a step decreases the cost (½χ²) by less than this
@@ -781,9 +782,11 @@ def dynamic_initialize(imu: ImuData, tracks: list[FrameTracks], calib: Calibrati
     C = 0.5 * (C + C.T)
     sigma_v = float(np.sqrt(max(np.linalg.eigvalsh(C[6:9, 6:9])[-1], 0.0)))
     figures["sigma_v"] = sigma_v
-    if sigma_v > cfg.max_sigma_v:
+    full = span >= cfg.window_s * 0.999
+    if sigma_v > (cfg.max_sigma_v_full if full else cfg.max_sigma_v):
         # consistent but too uncertain to start a filter (mono, gentle accelerations: the scale, hence the
-        # velocity, is still poorly determined); a longer window will do better
+        # velocity, is still poorly determined): a longer window will do better, so wait while it grows; a
+        # velocity error of ~0.1 m/s at the start costs the estimator 1.5-2.5x the ATE of an exact start
         return _fail(info, "uncertain", **figures)
     g_dir_I0 = R[0].T @ G_VEC
     figures["gravity_refine_change_deg"] = float(np.degrees(np.arccos(np.clip(

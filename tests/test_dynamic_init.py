@@ -197,20 +197,24 @@ def test_moving_window_recorded_trajectory_mono():
 
 
 def test_moving_window_gentle_mono_figure8():
-    """One camera on the figure-8 (≈ 0.3 m/s² accelerations: scale barely observable). The refinement needs
-    ~50-70 iterations along the nearly flat scale/tilt valley (it used to stop at 30: "not_converged"); the
-    0.75 s window's closed-form start is too poor (> 8 px) and is refused rather than refined into a wrong
-    minimum; at 1.5 s the result is within the bounds and its covariance covers the error."""
-    sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=1.6, seed=0, features_only=True,
+    """One camera on the figure-8 (≈ 0.3 m/s² accelerations: scale barely observable). The 0.75 s window's
+    closed-form start is too poor (> 8 px) and is refused rather than refined into a wrong minimum; at 1.5 s
+    the refinement converges but the velocity std is beyond the growing-window gate ("uncertain"); at 2 s
+    (full window) it initialises after many iterations along the nearly flat scale/tilt valley (the former
+    solver stopped at 30: "not_converged"), within the bounds, and its covariance covers the error."""
+    sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=2.1, seed=0, features_only=True,
                                             stereo=False))
+    cfg = DynamicInitConfig()
     info: dict = {}
-    assert dynamic_initialize(sim.imu, _window(sim, 0.75), sim.calibration, DynamicInitConfig(), info) is None
-    assert info["reason"] == "linear_alignment" and info["reproj_rms_px_linear"] > 8.0
-    res = dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration, DynamicInitConfig(), info)
+    assert dynamic_initialize(sim.imu, _window(sim, 0.75), sim.calibration, cfg, info) is None
+    assert info["reason"] == "linear_alignment" and info["reproj_rms_px_linear"] > cfg.max_reproj_rms_px_linear
+    assert dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration, cfg, info) is None
+    assert info["reason"] == "uncertain" and cfg.max_sigma_v < info["sigma_v"] < 1.0
+    res = dynamic_initialize(sim.imu, _window(sim, 2.0), sim.calibration, cfg, info)
     assert res is not None, info
-    assert info["iterations"] > 30 and info["accel_excitation"] < 0.25
+    assert info["iterations"] > 20 and info["accel_excitation"] < 0.25 and info["window_s"] > 1.99
     _check_accuracy(sim, res, v_tol=0.1, scale_tol=0.1)
-    assert info["sigma_v"] <= DynamicInitConfig().max_sigma_v
+    assert info["sigma_v"] <= cfg.max_sigma_v_full
     # NEES of [δθ, δv] at the newest frame (truth rotated into the estimate's yaw gauge): 6 dof, < 99.9 % bound
     R, _, v, _ = _truth(sim.groundtruth, res.t_ns)
     R0 = _truth(sim.groundtruth, res.frames[0].t_ns)[0]
@@ -219,10 +223,6 @@ def test_moving_window_gentle_mono_figure8():
     e = np.concatenate([so3_log(res.R_GI.T @ Ry @ R), Ry @ v - res.v_IinG])
     idx = np.r_[0:3, 6:9]
     assert e @ np.linalg.solve(res.cov[np.ix_(idx, idx)], e) < 22.5
-    # a velocity std beyond the gate is refused (reason "uncertain"), not returned
-    assert dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration,
-                              DynamicInitConfig(max_sigma_v=0.5 * info["sigma_v"]), info) is None
-    assert info["reason"] == "uncertain"
 
 
 def test_static_window_returns_none_static():
