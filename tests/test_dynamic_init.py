@@ -285,7 +285,8 @@ def test_refinement_jacobian_matches_numerical(moving, monkeypatch):
 
     monkeypatch.setattr(di._Problem, "solve", spy)
     res = dynamic_initialize(moving.imu, _window(moving, 0.8), moving.calibration,
-                             DynamicInitConfig(max_features=8, min_features=5, min_window_s=0.5, frame_stride=2))
+                             DynamicInitConfig(max_features=8, min_features=5, min_window_s=0.5, frame_stride=2,
+                                               max_sigma_v=1.0))   # 8 features: σ_v ≈ 0.05, not what is tested
     assert res is not None
     prob, s = captured["problem"], captured["state"]
     r = np.random.default_rng(0)
