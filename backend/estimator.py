@@ -96,7 +96,7 @@ class EstimatorConfig(Options):
     zupt_skip_msckf: bool = False         # while still: drop the features lost instead of an MSCKF update
     # dynamic initialisation (sequences that start in motion; backend/dynamic_init.py)
     dynamic_init: bool = True             # try a visual-inertial alignment when the IMU is not still
-    dynamic_init_window_s: float = 1.5    # frames of the last window used by the alignment
+    dynamic_init_window_s: float = 2.0    # frames of the last window used by the alignment
     dynamic_init_every: int = 5           # frames between attempts (an attempt costs ~0.1-0.3 s)
     # SLAM features (backend/slam.py; opt-in, 0 = MSCKF only)
     max_slam_features: int = 0            # landmarks kept in the state (e.g. 25); 0 = off
@@ -540,13 +540,17 @@ class Estimator:
         while frames and tracks.t_ns - frames[0].t_ns > keep_ns:
             frames.popleft()
         dcfg = DynamicInitConfig(window_s=c.dynamic_init_window_s)
-        if (tracks.t_ns - frames[0].t_ns < dcfg.min_window_s * 1e9 or self.imu_buf.n == 0
-                or self.frames % max(c.dynamic_init_every, 1)):
+        if tracks.t_ns - frames[0].t_ns < dcfg.min_window_s * 1e9 - 1e6 or self.imu_buf.n == 0:
+            return False
+        # first attempt as soon as the window is long enough, then every dynamic_init_every frames
+        last = self.init_info.get("attempt_frame")
+        if last is not None and self.frames - last < max(c.dynamic_init_every, 1):
             return False
         buf = self.imu_buf
         imu = ImuData(buf.t[:buf.n].copy(), buf.w[:buf.n].copy(), buf.a[:buf.n].copy())
         info: dict = {}
         res = dynamic_initialize(imu, list(frames), self.calib, dcfg, info)
+        info["attempt_frame"] = self.frames
         self.init_info = info
         if res is None:
             log.debug("dynamic initialisation at t=%.3f s not possible: %s", tracks.t_ns * 1e-9, info.get("reason"))

@@ -127,7 +127,7 @@ def _window(sim, seconds: float):
     return [f for f in sim.tracks if f.t_ns - t0 <= seconds * 1e9 + 1e6]
 
 
-def _check_accuracy(sim, res, v_tol=0.1, g_tol_deg=1.0):
+def _check_accuracy(sim, res, v_tol=0.1, g_tol_deg=1.0, scale_tol=0.03):
     gt = sim.groundtruth
     R, p, v, b = _truth(gt, res.t_ns)
     R0, p0, _, _ = _truth(gt, res.frames[0].t_ns)
@@ -140,7 +140,7 @@ def _check_accuracy(sim, res, v_tol=0.1, g_tol_deg=1.0):
     assert np.linalg.norm(res.bg - b[:3]) < 3e-3
     assert np.linalg.norm(res.ba - b[3:]) < 0.25
     scale = np.linalg.norm(res.p_IinG - res.frames[0].p_IinG) / np.linalg.norm(p - p0)
-    assert abs(scale - 1) < 0.03
+    assert abs(scale - 1) < scale_tol, scale
     # every frame's rotation and velocity (relative to the first, so the yaw gauge drops out)
     for f in res.frames:
         Rt, _, vt, _ = _truth(gt, f.t_ns)
@@ -194,6 +194,35 @@ def test_moving_window_recorded_trajectory_mono():
     res = dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration, DynamicInitConfig(), info)
     assert res is not None, info
     _check_accuracy(sim, res)
+
+
+def test_moving_window_gentle_mono_figure8():
+    """One camera on the figure-8 (≈ 0.3 m/s² accelerations: scale barely observable). The 0.75 s window's
+    closed-form start is too poor (> 8 px) and is refused rather than refined into a wrong minimum; at 1.5 s
+    the refinement converges but the velocity std is beyond the growing-window gate ("uncertain"); at 2 s
+    (full window) it initialises after many iterations along the nearly flat scale/tilt valley (the former
+    solver stopped at 30: "not_converged"), within the bounds, and its covariance covers the error."""
+    sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=2.1, seed=0, features_only=True,
+                                            stereo=False))
+    cfg = DynamicInitConfig()
+    info: dict = {}
+    assert dynamic_initialize(sim.imu, _window(sim, 0.75), sim.calibration, cfg, info) is None
+    assert info["reason"] == "linear_alignment" and info["reproj_rms_px_linear"] > cfg.max_reproj_rms_px_linear
+    assert dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration, cfg, info) is None
+    assert info["reason"] == "uncertain" and cfg.max_sigma_v < info["sigma_v"] < 1.0
+    res = dynamic_initialize(sim.imu, _window(sim, 2.0), sim.calibration, cfg, info)
+    assert res is not None, info
+    assert info["iterations"] > 20 and info["accel_excitation"] < 0.25 and info["window_s"] > 1.99
+    _check_accuracy(sim, res, v_tol=0.1, scale_tol=0.1)
+    assert info["sigma_v"] <= cfg.max_sigma_v_full
+    # NEES of [δθ, δv] at the newest frame (truth rotated into the estimate's yaw gauge): 6 dof, < 99.9 % bound
+    R, _, v, _ = _truth(sim.groundtruth, res.t_ns)
+    R0 = _truth(sim.groundtruth, res.frames[0].t_ns)[0]
+    D = res.frames[0].R_GI @ R0.T
+    Ry = so3_exp(np.array([0.0, 0.0, np.arctan2(D[1, 0] - D[0, 1], D[0, 0] + D[1, 1])]))
+    e = np.concatenate([so3_log(res.R_GI.T @ Ry @ R), Ry @ v - res.v_IinG])
+    idx = np.r_[0:3, 6:9]
+    assert e @ np.linalg.solve(res.cov[np.ix_(idx, idx)], e) < 22.5
 
 
 def test_static_window_returns_none_static():
@@ -256,7 +285,8 @@ def test_refinement_jacobian_matches_numerical(moving, monkeypatch):
 
     monkeypatch.setattr(di._Problem, "solve", spy)
     res = dynamic_initialize(moving.imu, _window(moving, 0.8), moving.calibration,
-                             DynamicInitConfig(max_features=8, min_features=5, min_window_s=0.5, frame_stride=2))
+                             DynamicInitConfig(max_features=8, min_features=5, min_window_s=0.5, frame_stride=2,
+                                               max_sigma_v=1.0))   # 8 features: σ_v ≈ 0.05, not what is tested
     assert res is not None
     prob, s = captured["problem"], captured["state"]
     r = np.random.default_rng(0)
