@@ -10,13 +10,17 @@ Cases:
 * ``g_sens``: g-sensitivity only (``T_s`` entries ~ 1e-3 rad/s per m/s²); filter with ``calib_g_sensitivity``;
 * ``full``: both; filter with both options.
 
-Two trajectories: ``default`` (``AnalyticTrajectory`` with a 2 s still start: ±0.35 rad about the vertical,
+Trajectories: ``default`` (``AnalyticTrajectory`` with a 2 s still start: ±0.35 rad about the vertical,
 ±0.12 rad tilt) and ``excited`` (±0.8 / ±0.5 / ±0.5 rad, faster rotation) to show how excitation drives the
-observability. Printed per case: final scale error (max over axes) [%] for gyro and accel, misalignment error
+observability; and the EuRoC ground truths ``V1_01``, ``V1_02``, ``V2_01``, ``MH_01`` (``vio.sim``
+features-only, 200 features, from 3 s before take-off, as ``backend_bench.py`` and ``calib_bench.py``; random
+initial biases), the benchmark sequences of the other back-end targets.
+Printed per case: final scale error (max over axes) [%] for gyro and accel, misalignment error
 (max) [mrad], T_s error (RMS) [1e-4 rad/s/(m/s²)], ATE with / without calibration [m], NEES of the intrinsic
 block (per dof, averaged over the runs), position NEES, back-end time per frame.
 
     .venv/bin/python benchmarks/imu_intrinsics_bench.py [--runs 2] [--duration 30] [--modes stereo mono]
+        [--trajectories default excited V1_01 V1_02 V2_01 MH_01] [--cases scale g_sens full]
 """
 
 from __future__ import annotations
@@ -29,12 +33,16 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+from backend_bench import GT_DIR, SEQUENCES, motion_start_s  # noqa: E402
 
 from backend.estimator import Estimator, EstimatorConfig  # noqa: E402
 from backend.imu_intrinsics import intrinsics_from_lecture  # noqa: E402
@@ -48,6 +56,7 @@ TRAJECTORIES = {
     "excited": AnalyticTrajectory(still_s=2.0, ramp_s=2.0, rot_amp=np.array([0.8, 0.5, 0.5]),
                                   rot_freq=np.array([0.19, 0.27, 0.23])),
 }
+EUROC = {name: GT_DIR / f for name, f in SEQUENCES.items()}
 T_G = np.array([[1.01, 0.0, 0.0], [0.003, 0.99, 0.0], [-0.002, 0.004, 1.01]])
 T_A = np.array([[0.99, 0.0, 0.0], [-0.003, 1.01, 0.0], [0.002, 0.003, 0.99]])
 T_S = np.array([[1.0, -0.5, 0.8], [0.6, -1.2, 0.3], [-0.4, 0.9, 1.1]]) * 1e-3
@@ -57,6 +66,33 @@ CASES = {  # truth, filter options
     "full": (ImuErrorModel(T_a=T_A, T_g=T_G, T_s=T_S), dict(calib_imu_intrinsics=True, calib_g_sensitivity=True)),
 }
 LOWER = (np.array([1, 2, 2]), np.array([0, 0, 1]))
+
+
+@dataclass
+class SimSeq:
+    """A ``vio.sim`` features-only sequence in the shape ``run`` reads (``backend.synthetic`` names)."""
+
+    imu: object
+    frames: list
+    truth_t_ns: np.ndarray
+    truth_R: np.ndarray
+    truth_p: np.ndarray
+
+
+def make_sequence(traj_name: str, stereo: bool, duration: float, seed: int, truth: ImuErrorModel):
+    """(sequence, calibration) for one trajectory: the analytic world or a simulated EuRoC ground truth."""
+    if traj_name in TRAJECTORIES:
+        calib = euroc_calibration(stereo)
+        return generate(calib, duration, TRAJECTORIES[traj_name], seed=seed, imu_error=truth), calib
+    from vio.sim.simulate import SimConfig, make_sequence_in_memory
+
+    path = EUROC[traj_name]
+    biases = ImuErrorModel.random(np.random.default_rng([seed, 3]))
+    model = ImuErrorModel(truth.T_a, truth.T_g, truth.T_s, biases.bg0, biases.ba0)
+    res = make_sequence_in_memory(SimConfig(trajectory=str(path), start_s=motion_start_s(path), duration_s=duration,
+                                            features_only=True, stereo=stereo, seed=seed, imu_error=model))
+    R, p = res.spline.pose(res.camera_times_ns)
+    return SimSeq(res.imu, res.tracks, res.camera_times_ns, R, p), res.calibration
 
 
 def run(seq, calib, cfg: EstimatorConfig, truth: ImuErrorModel) -> dict:
@@ -111,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--modes", nargs="*", default=["stereo", "mono"])
     ap.add_argument("--cases", nargs="*", default=list(CASES))
-    ap.add_argument("--trajectories", nargs="*", default=list(TRAJECTORIES))
+    ap.add_argument("--trajectories", nargs="*", default=list(TRAJECTORIES),
+                    choices=list(TRAJECTORIES) + list(EUROC))
     ap.add_argument("--plot", default=str(ROOT / "docs" / "img" / "imu_intrinsics.png"))
     args = ap.parse_args(argv)
 
@@ -122,10 +159,9 @@ def main(argv: list[str] | None = None) -> int:
         for case in args.cases:
             truth, opts = CASES[case]
             for mode in args.modes:
-                calib = euroc_calibration(mode == "stereo")
                 ons, offs = [], []
                 for seed in range(args.runs):
-                    seq = generate(calib, args.duration, TRAJECTORIES[traj_name], seed=100 + seed, imu_error=truth)
+                    seq, calib = make_sequence(traj_name, mode == "stereo", args.duration, 100 + seed, truth)
                     offs.append(run(seq, calib, EstimatorConfig(), truth))
                     ons.append(run(seq, calib, EstimatorConfig(**opts), truth))
                     o = ons[-1]
@@ -140,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
     def mean(rs, k):
         return float(np.mean([r[k] for r in rs])) if k in rs[0] else None
 
-    print(f"\nIMU intrinsics online (MSCKF, EuRoC rig/noise, analytic synthetic world), {args.duration:g} s, "
+    print(f"\nIMU intrinsics online (MSCKF, EuRoC rig/noise; analytic world or vio.sim), {args.duration:g} s, "
           f"filter from identity, {args.runs} run(s) per row (mean), {elapsed:.0f} s total\n")
     print("| trajectory | case | mode | gyro scale err [%] | accel scale err [%] | misalign. err [mrad] | "
           "T_s err RMS [1e-4] | ATE calib [m] | ATE no calib [m] | NEES_x / dof | NEES pos | ms/frame |")

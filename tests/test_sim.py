@@ -269,6 +269,28 @@ def test_imu_rate_and_noise_scale() -> None:
     assert np.allclose(res.imu.gyro, res.spline.angular_velocity_body(res.imu.t_ns), atol=1e-12)
 
 
+def test_explicit_imu_error_model(tmp_path) -> None:
+    """``SimConfig.imu_error`` replaces the preset: the noise-free readings are exactly the lecture's model
+    applied to the true motion, and the folder's simulation.yaml records it."""
+    from vio.imu import ImuErrorModel
+
+    T_a = np.array([[1.01, 0, 0], [0.003, 0.99, 0], [0, 0, 1.0]])
+    T_g = np.array([[0.99, 0, 0], [0, 1.0, 0], [0.002, 0, 1.01]])
+    T_s = np.full((3, 3), 1e-3)
+    model = ImuErrorModel(T_a, T_g, T_s, bg0=np.array([1e-3, 0, 0]), ba0=np.array([0, 0.02, 0]))
+    cfg = SimConfig(trajectory="figure8", duration_s=1.0, noise_scale=0.0, imu_error=model, features_only=True)
+    res = make_sequence_in_memory(cfg)
+    f = res.spline.specific_force(res.imu.t_ns)
+    w = res.spline.angular_velocity_body(res.imu.t_ns)
+    assert np.allclose(res.imu.accel, f @ T_a.T + model.ba0, atol=1e-12)
+    assert np.allclose(res.imu.gyro, w @ T_g.T + f @ T_s.T + model.bg0, atol=1e-12)
+    simulate(cfg, tmp_path / "seq")
+    import yaml
+
+    saved = yaml.safe_load((tmp_path / "seq" / "simulation.yaml").read_text())
+    assert np.allclose(saved["imu_error"]["T_a"], T_a)
+
+
 def test_bad_input(tmp_path) -> None:
     with pytest.raises(InputError):
         make_sequence_in_memory(SimConfig(trajectory="no_such_shape_or_file"))

@@ -55,7 +55,9 @@ class SimConfig:
     start) of feature-poor images; ``exposure_variation``: relative amplitude of slow gain changes;
     ``motion_blur_s``: exposure time averaged over ``motion_blur_samples`` sub-renders (0: off);
     ``static_s``: built-in shapes stand still this long first (for a static initialisation of the back end;
-    ``vio simulate`` uses 2 s by default, the API 0).
+    ``vio simulate`` uses 2 s by default, the API 0); ``imu_error``: an explicit
+    :class:`vio.imu.ImuErrorModel` (``T_a``, ``T_ω``, ``T_s``, initial biases as given) used instead of the
+    ``imu_model`` preset (API only).
     """
 
     trajectory: str = "figure8"
@@ -81,6 +83,7 @@ class SimConfig:
     tracks: TrackOptions = field(default_factory=TrackOptions)
     calibration: Calibration | None = None
     overwrite: bool = False
+    imu_error: ImuErrorModel | None = None
 
     def resolved_calibration(self) -> Calibration:
         from vio.calib import euroc_calibration
@@ -254,7 +257,8 @@ def make_sequence_in_memory(config: SimConfig) -> SimResult:
     else:
         t_imu = _imu_times(spline, config.imu_rate_hz)
         k = spline.kinematics(t_imu)
-        model = ImuErrorModel.preset(config.imu_model, np.random.default_rng([config.seed, 3]))
+        model = (config.imu_error if config.imu_error is not None
+                 else ImuErrorModel.preset(config.imu_model, np.random.default_rng([config.seed, 3])))
         imu, biases = synthesize_imu(k["omega_I"], k["a_G"], k["R_GI"], t_imu, cal.imu, model,
                                      np.random.default_rng([config.seed, 4]))
     Rg, pg = spline.pose(imu.t_ns)
@@ -344,6 +348,8 @@ def _config_yaml(cfg: SimConfig) -> str:
 
     d = asdict(cfg)
     d.pop("calibration", None)
+    if cfg.imu_error is not None:
+        d["imu_error"] = {k: np.asarray(v).tolist() for k, v in d["imu_error"].items()}
     d["blank"] = [list(b) for b in cfg.blank]
     return yaml.safe_dump(d, sort_keys=False)
 
