@@ -99,7 +99,7 @@ class EstimatorConfig(Options):
     dynamic_init_window_s: float = 1.5    # frames of the last window used by the alignment
     dynamic_init_every: int = 5           # frames between attempts (an attempt costs ~0.1-0.3 s)
     # SLAM features (backend/slam.py; opt-in, 0 = MSCKF only)
-    max_slam_features: int = 0            # landmarks kept in the state (e.g. 25); 0 = off
+    max_slam_features: int = 0            # landmarks kept in the state (measured choice 40); 0 = off
     slam_min_track_length: int = 0        # distinct clones a track needs to become a landmark; 0 = window_size + 1
     slam_pixel_noise: float = 1.0         # measurement std of landmark observations [px]
     slam_max_fails: int = 3               # consecutive χ² failures before a landmark is marginalised

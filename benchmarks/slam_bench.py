@@ -8,7 +8,7 @@ run with the default configuration (``max_slam_features=0``, MSCKF only) and wit
 only (per sequence: of the seed means; the **mean** row: the mean of the per-sequence changes and the
 change of the mean ATE).
 
-    .venv/bin/python benchmarks/slam_bench.py [--slam 25] [--duration 60] [--runs 1] [--modes stereo mono]
+    .venv/bin/python benchmarks/slam_bench.py [--slam 40] [--duration 60] [--runs 1] [--modes stereo mono]
         [--variant NAME:key=value,key=value ...]     # e.g. --variant aid:slam_parametrization=anchored_inverse_depth
 """
 
@@ -54,7 +54,7 @@ def parse_variant(text: str, base: EstimatorConfig) -> tuple[str, EstimatorConfi
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--slam", type=int, default=25, help="max_slam_features of the hybrid runs")
+    ap.add_argument("--slam", type=int, default=40, help="max_slam_features of the hybrid runs")
     ap.add_argument("--runs", type=int, default=1, help="Monte Carlo seeds per sequence and mode")
     ap.add_argument("--seed0", type=int, default=0, help="first seed")
     ap.add_argument("--duration", type=float, default=60.0)
