@@ -214,7 +214,7 @@ def base_run(sim):
 @pytest.mark.parametrize("param", ["global", pytest.param("anchored_inverse_depth", marks=pytest.mark.slow)])
 def test_hybrid_estimator(sim, base_run, param):
     base = base_run
-    hyb = _run(sim, EstimatorConfig(max_slam_features=25, slam_parametrization=param))
+    hyb = _run(sim, EstimatorConfig(max_slam_features=40, slam_parametrization=param))  # measured choice
     est = hyb["est"]
     assert all(hyb["spd"]) and len(hyb["spd"]) > 5
     assert est.sm.is_spd(exclude=[next(reversed(est.sm.clones.values()))])
