@@ -308,3 +308,39 @@ def test_hybrid_mono(param, selection):
     assert max(hyb["n_lm"]) >= 5 and est.slam.total_marginalized > 5
     assert hyb["ate"] < 0.05
     assert 0.3 < hyb["nees_p"] < 8.0 and 0.3 < hyb["nees_t"] < 8.0
+
+
+@pytest.mark.slow
+def test_vio_run_slam_option_logs_landmarks(tmp_path, capsys):
+    """`vio run --slam N`: landmarks are initialised (summary.json counts them) and, with `--rerun`, logged to
+    `world/landmarks` near the simulated scene; a negative N is a configuration error (exit code 2)."""
+    import json
+
+    pytest.importorskip("rerun")
+    from rerun.chunk import RrdReader
+
+    from vio.cli import main
+    from vio.sim import simulate
+
+    seq = tmp_path / "feat"
+    simulate(SimConfig(trajectory="handheld", duration_s=6.0, seed=2, features_only=True, static_s=1.5), seq)
+    run_dir, rrd = tmp_path / "run", tmp_path / "run.rrd"
+    assert main(["run", str(seq), "--out", str(run_dir), "--tracks", str(seq / "tracks.csv"), "--no-progress",
+                 "--slam", "20", "--rerun", str(rrd)]) == 0
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["status"] == "finished"
+    assert summary["slam_landmarks_initialised"] > 0
+    assert 0 < summary["slam_landmarks_at_end"] <= 20
+    store = RrdReader(rrd).stream().collect()
+    pts = []
+    for ch in store.stream().to_chunks():
+        if ch.entity_path == "/world/landmarks" and not ch.is_static:
+            d = ch.to_record_batch().to_pydict()
+            key = next(k for k in d if k.endswith("Points3D:positions"))
+            pts.extend(p for batch in d[key] if batch is not None for p in batch)
+    assert len(pts) > 0
+    pts = np.asarray(pts, dtype=float)
+    assert np.all(np.isfinite(pts)) and np.max(np.linalg.norm(pts, axis=1)) < 100.0
+    capsys.readouterr()
+    assert main(["run", str(seq), "--out", str(tmp_path / "run2"), "--tracks", str(seq / "tracks.csv"),
+                 "--slam", "-1"]) == 2

@@ -189,6 +189,14 @@ class Pipeline:
                     f"from {fit.points} points ({fit.ranges} ranges), rms {fit.rms_m:.2f} m")
         return fit
 
+    def slam_landmarks(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(ids, p_FinG (L, 3))`` of the SLAM landmarks now in the state (the filter's world frame), or
+        None when SLAM features are off (``backend.max_slam_features: 0``)."""
+        slam = getattr(self.estimator, "slam", None)
+        if slam is None:
+            return None
+        return slam.ids, slam.positions()
+
     def aiding_stats(self) -> dict[str, dict[str, int]]:
         """Per kind (fix, range, ...) counts of used / rejected / too_old (over resets); the measurements
         buffered for the automatic alignment are counted under ``"alignment": {"buffered": n}``."""
@@ -712,6 +720,9 @@ def _run(sequence: Any, config: VioConfig | str | Path | None, out_dir: str | Pa
                     writer.write_calibration(r.t_ns, cal_fn())
             if rerun is not None:
                 rerun.log_frame(item, r.tracks, r.estimate, r.feature_status, r.timing)
+                lms = pipe.slam_landmarks()
+                if lms is not None and r.estimate is not None:
+                    rerun.log_landmarks(*lms)
             if bar is not None:
                 wall = time.perf_counter() - wall0
                 seq_s = (t_seq1 - t_seq0) * 1e-9
@@ -746,6 +757,9 @@ def _run(sequence: Any, config: VioConfig | str | Path | None, out_dir: str | Pa
             "resets": pipe.resets,
             "events": [{"t_ns": e.t_ns, "kind": e.kind, "message": e.message} for e in pipe.events],
             "skipped_frames": getattr(seq, "skipped", None),
+            **({"slam_landmarks_initialised": int(pipe.estimator.slam.total_initialized),
+                "slam_landmarks_at_end": len(pipe.estimator.slam.landmarks)}
+               if getattr(pipe.estimator, "slam", None) is not None else {}),
             **({"aiding": pipe.aiding_stats(),
                 "aiding_alignment": [a.to_dict() for a in pipe.alignments]} if pipe.aiding_active else {}),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

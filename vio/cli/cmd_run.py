@@ -25,6 +25,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--calibrate", default=None, metavar="PARTS",
                    help="estimate the calibration online, comma-separated: extrinsics, time-offset, intrinsics, "
                         "imu (IMU scale/misalignment), g-sensitivity, or all (sets the backend calib_* options)")
+    p.add_argument("--slam", type=int, default=None, metavar="N",
+                   help="keep up to N SLAM landmarks in the state next to the MSCKF features (backend "
+                        "max_slam_features; 40 is the measured choice, 0 = MSCKF only)")
     p.add_argument("--start", type=float, default=None, help="skip this many seconds at the start")
     p.add_argument("--duration", type=float, default=None, help="process only this many seconds")
     p.add_argument("--force", action="store_true", help="replace an existing run directory")
@@ -84,8 +87,11 @@ def run(args: argparse.Namespace) -> int:
         over["progress"] = False
     if over:
         cfg = cfg.replace(pipeline=over)
-    if args.calibrate:
-        cfg = cfg.replace(backend=calibrate_options(args.calibrate))
+    backend = calibrate_options(args.calibrate) if args.calibrate else {}
+    if args.slam is not None:
+        backend["max_slam_features"] = args.slam
+    if backend:
+        cfg = cfg.replace(backend=backend)
     seq = open_sequence(args.sequence, cameras=[0] if cfg.pipeline.cameras == "mono" else None,
                         **({"calib": args.calib} if args.calib else {}))
     logger = make_rerun_logger(args, select_calibration(seq, cfg.pipeline.cameras), cfg.pipeline.rerun_image_every)
