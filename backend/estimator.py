@@ -105,6 +105,8 @@ class EstimatorConfig(Options):
     slam_max_fails: int = 3               # consecutive χ² failures before a landmark is marginalised
     slam_parametrization: str = "global"  # "global" (p_FinG) or "anchored_inverse_depth" (anchor = a clone)
     slam_selection: str = "spread"        # candidates first: "spread" (in the image) or "track_length" (longest)
+    slam_max_updates: int = 0             # updates after which a landmark is marginalised (track restarts); 0 = never
+    slam_track_drift_px: float = 0.0      # landmark random walk [px per sqrt(frame)]: KLT track drift
     # online calibration (backend/calibration.py; each part opt-in)
     calib_extrinsics: bool = False        # camera-IMU rotation and translation of every camera
     calib_time_offset: bool = False       # camera-IMU time offset t_d (t_imu = t_cam + t_d)
@@ -234,7 +236,8 @@ class Estimator:
                 max_fails=c.slam_max_fails, min_depth=c.min_depth, max_depth=c.max_depth,
                 min_parallax_rad=self.params.min_parallax_rad, max_reproj=self.params.max_reproj,
                 use_fej=c.use_fej, parametrization=c.slam_parametrization, window_size=c.window_size,
-                selection=c.slam_selection),
+                selection=c.slam_selection, max_updates=c.slam_max_updates,
+                drift_norm=c.slam_track_drift_px / self.focal),
                 self.ext, self.cam_ids)
             if self.online_calib is not None:
                 self.slam.ext_blocks = self.online_calib.ext_blocks

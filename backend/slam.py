@@ -66,6 +66,8 @@ class SlamParams:
     parametrization: str = "global"     # "global" (p_FinG) or "anchored_inverse_depth" ((α, β, ρ) in a clone)
     window_size: int = 0                # clones kept; anchors in the oldest clone move before it is dropped
     selection: str = "spread"           # which candidates first: "spread" (in the image) or "track_length"
+    max_updates: int = 0                # accepted updates after which a landmark is marginalised; 0 = never
+    drift_norm: float = 0.0             # track drift per sqrt(frame), normalised units: landmark random walk
 
 
 PARAMETRIZATIONS = ("global", "anchored_inverse_depth")
@@ -201,6 +203,9 @@ class SlamManager:
         #: estimator. With them, landmark updates and initialisations carry the extrinsic Jacobian columns
         #: (global parametrisation only).
         self.ext_blocks: list = []
+        #: Diagnostics (off when None): set to a list and every landmark update appends
+        #: ``(t_ns, fid, updates_before, nis, dof, accepted)``, every initialisation ``(t_ns, fid, -1, nis, dof, ok)``.
+        self.diag: list | None = None
 
     def _ext(self) -> tuple[list, NDArray[np.int64]]:
         """The estimated extrinsic blocks and, per camera, the index of its block among them (−1: fixed)."""
@@ -270,6 +275,26 @@ class SlamManager:
         self.total_anchor_changes += len(lms)
         return len(lms)
 
+    def add_drift(self, sm: StateManager, clone: PoseClone) -> None:
+        """Process noise of the landmarks for one frame: a KLT track drifts over the surface (a slowly
+        growing, temporally correlated error, ~0.1 px per sqrt(frame) on rendered images; ``docs/backend.md``),
+        so the tracked point is modelled as a random walk of ``drift_norm`` (normalised image units) per
+        frame, i.e. ``drift_norm · range`` metres laterally; isotropic for ``p_FinG``, ``(drift_norm,
+        drift_norm, drift_norm · ρ)`` for ``(α, β, ρ)``. Old observations then lose weight like in a window."""
+        p = self.params
+        lms = [self.landmarks[int(i)] for i in self.ids]
+        if not lms:
+            return
+        if self.anchored:
+            rho = np.stack([lm.block.value[2] for lm in lms])
+            q = p.drift_norm ** 2 * np.stack([np.ones_like(rho), np.ones_like(rho), rho ** 2], axis=1)
+        else:
+            p_C = clone.p + clone.R @ (-self.ext.R_CI[0].T @ self.ext.p_IinC[0])
+            rng = np.linalg.norm(self.positions(lms) - p_C, axis=1)
+            q = np.repeat(((p.drift_norm * rng) ** 2)[:, None], 3, axis=1)
+        d = np.concatenate([lm.block.offset + np.arange(3) for lm in lms])
+        sm.P[d, d] += q.reshape(-1)
+
     # ------------------------------------------------------------------------------------------
     def update(self, sm: StateManager, t_ns: int, db: FeatureDatabase, status: dict[int, str]) -> SlamStats:
         """Update the landmarks with their observations in frame ``t_ns`` (the newest clone), marginalise
@@ -283,6 +308,8 @@ class SlamManager:
         clone = sm.clones[int(t_ns)]
         if self.anchored and p.window_size and len(sm.clones) > p.window_size:
             self.change_anchors(sm, next(iter(sm.clones.values())), clone)
+        if p.drift_norm > 0:
+            self.add_drift(sm, clone)
         rec = db.frames.get(int(t_ns), {})
         ids = self.ids
         lm_i, cam_i, xy_l = [], [], []
@@ -378,12 +405,17 @@ class SlamManager:
         S[:, np.arange(2 * C), np.arange(2 * C)] += sigma2
         gamma = np.einsum("li,li->l", rl, np.linalg.solve(S, rl[..., None])[..., 0])
         accept = gamma <= p.chi2_multiplier * chi2_95(2 * n_obs)
+        if self.diag is not None:
+            self.diag.extend((int(t_ns), lm.fid, lm.updates, float(g), int(2 * n), bool(a))
+                             for lm, g, n, a in zip(lms, gamma, n_obs, accept))
         failed = []
         for j, lm in enumerate(lms):
             if accept[j]:
                 lm.fails = 0
                 lm.updates += 1
                 status[lm.fid] = "slam"
+                if p.max_updates and lm.updates >= p.max_updates:
+                    failed.append(lm.fid)   # retired: the rest of its track becomes a new MSCKF feature
             else:
                 lm.fails += 1
                 st.rejected += 1
@@ -539,7 +571,10 @@ class SlamManager:
             Hb, rb = A[3:, 3:-1], A[3:, -1]
             S = Hb @ P_cc @ Hb.T + sigma2 * np.eye(Hb.shape[0])
             gamma = float(rb @ np.linalg.solve(S, rb))
-            if gamma > p.chi2_multiplier * float(chi2_95(np.array([Hb.shape[0]]))[0]):
+            gate_ok = gamma <= p.chi2_multiplier * float(chi2_95(np.array([Hb.shape[0]]))[0])
+            if self.diag is not None:
+                self.diag.append((int(t_ns or 0), int(obs.ids[f]), -1, gamma, int(Hb.shape[0]), gate_ok))
+            if not gate_ok:
                 continue  # left to the MSCKF, which gates it again
             tops.append(A[:3])
             bottoms.append(A[3:, 3:])
