@@ -50,6 +50,14 @@ log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
 
 
+#: SLAM track model of the KLT front end (``slam_track_drift_px`` / ``slam_max_updates`` = -1 with `vio run`):
+#: measured on rendered sequences, its tracks drift from a fixed surface point by ~0.1 px per sqrt(frame)
+#: (median; heavy-tailed, rms ~0.25), a temporally correlated error that an EKF landmark would otherwise
+#: average as if independent (docs/backend.md, "SLAM with the real front end").
+KLT_TRACK_DRIFT_PX = 0.2
+KLT_SLAM_MAX_UPDATES = 20
+
+
 @dataclass(frozen=True)
 class EstimatorConfig(Options):
     """Back-end settings; YAML keys are the field names."""
@@ -105,8 +113,11 @@ class EstimatorConfig(Options):
     slam_max_fails: int = 3               # consecutive χ² failures before a landmark is marginalised
     slam_parametrization: str = "global"  # "global" (p_FinG) or "anchored_inverse_depth" (anchor = a clone)
     slam_selection: str = "spread"        # candidates first: "spread" (in the image) or "track_length" (longest)
-    slam_max_updates: int = 0             # updates after which a landmark is marginalised (track restarts); 0 = never
-    slam_track_drift_px: float = 0.0      # landmark random walk [px per sqrt(frame)]: KLT track drift
+    slam_max_updates: int = -1            # updates after which a landmark is marginalised (its track restarts as
+    #                                       an MSCKF feature); 0 = never; -1 = auto (KLT_SLAM_MAX_UPDATES with the
+    #                                       KLT front end of `vio run`, else 0)
+    slam_track_drift_px: float = -1.0     # landmark random walk [px per sqrt(frame)] for KLT track drift; -1 = auto
+    #                                       (KLT_TRACK_DRIFT_PX with the KLT front end of `vio run`, else 0)
     # online calibration (backend/calibration.py; each part opt-in)
     calib_extrinsics: bool = False        # camera-IMU rotation and translation of every camera
     calib_time_offset: bool = False       # camera-IMU time offset t_d (t_imu = t_cam + t_d)
@@ -138,6 +149,8 @@ class EstimatorConfig(Options):
                 or self.slam_max_fails < 1:
             raise ConfigError("max_slam_features, slam_min_track_length must be >= 0, slam_pixel_noise > 0, "
                               "slam_max_fails >= 1")
+        if self.slam_max_updates < -1 or (self.slam_track_drift_px < 0 and self.slam_track_drift_px != -1):
+            raise ConfigError("slam_max_updates must be >= 0 or -1 (auto), slam_track_drift_px >= 0 or -1 (auto)")
         if self.slam_parametrization not in ("global", "anchored_inverse_depth"):
             raise ConfigError("slam_parametrization must be 'global' or 'anchored_inverse_depth'")
         if self.slam_selection not in ("track_length", "spread"):
@@ -174,6 +187,17 @@ class EstimatorConfig(Options):
                self.zupt_max_disparity_px) <= 0:
             raise ConfigError("zupt_sigma_*, zupt_*_multiplier, zupt_imu_threshold and zupt_max_disparity_px "
                               "must be positive")
+
+    def for_klt_front_end(self) -> EstimatorConfig:
+        """This configuration with the ``-1`` (auto) SLAM track-model options resolved for tracks of the KLT
+        front end (``frontend/``): its tracks drift slowly over the surface (``docs/backend.md``, "SLAM with the
+        real front end"). :class:`vio.pipeline.Pipeline` applies it when it runs the front end itself."""
+        kw = {}
+        if self.slam_track_drift_px < 0:
+            kw["slam_track_drift_px"] = KLT_TRACK_DRIFT_PX
+        if self.slam_max_updates < 0:
+            kw["slam_max_updates"] = KLT_SLAM_MAX_UPDATES
+        return replace(self, **kw) if kw else self
 
     def calib_options(self) -> CalibOptions:
         """The online-calibration part of the configuration."""
@@ -236,8 +260,8 @@ class Estimator:
                 max_fails=c.slam_max_fails, min_depth=c.min_depth, max_depth=c.max_depth,
                 min_parallax_rad=self.params.min_parallax_rad, max_reproj=self.params.max_reproj,
                 use_fej=c.use_fej, parametrization=c.slam_parametrization, window_size=c.window_size,
-                selection=c.slam_selection, max_updates=c.slam_max_updates,
-                drift_norm=c.slam_track_drift_px / self.focal),
+                selection=c.slam_selection, max_updates=max(c.slam_max_updates, 0),
+                drift_norm=max(c.slam_track_drift_px, 0.0) / self.focal),
                 self.ext, self.cam_ids)
             if self.online_calib is not None:
                 self.slam.ext_blocks = self.online_calib.ext_blocks

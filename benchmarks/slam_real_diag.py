@@ -69,8 +69,8 @@ def truth_errors(seq_dir: Path, tracks_csv: Path, cam_ids: list[int]) -> dict[tu
     """Pixel error vector of every track observation ``(t_ns, cam, fid)`` against the truth: the first left
     observation ray-cast onto the simulated scene at the true pose, projected into the later frames."""
     import yaml
-
     from frontend_bench import RayCaster
+
     from vio.imu import ImuNoise
     from vio.sim.features import TrackOptions
     from vio.sim.simulate import SimConfig, make_sequence_in_memory

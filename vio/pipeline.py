@@ -40,6 +40,7 @@ import time
 from collections import deque
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
+from dataclasses import replace as _replace
 from pathlib import Path
 from typing import Any
 
@@ -93,6 +94,9 @@ class Pipeline:
 
         self.calib = calib
         self.config = config or load_config(None)
+        if tracks_source is None and hasattr(self.config.backend, "for_klt_front_end"):
+            # our KLT front end: resolve the auto (-1) SLAM track-model options for its drifting tracks
+            self.config = _replace(self.config, backend=self.config.backend.for_klt_front_end())
         self._Estimator = Estimator
         self.tracker = None if tracks_source is not None else Tracker(calib, self.config.frontend)
         self._external = iter(tracks_source) if tracks_source is not None else None
