@@ -344,3 +344,162 @@ def test_vio_run_slam_option_logs_landmarks(tmp_path, capsys):
     capsys.readouterr()
     assert main(["run", str(seq), "--out", str(tmp_path / "run2"), "--tracks", str(seq / "tracks.csv"),
                  "--slam", "-1"]) == 2
+
+
+# ---- the track model of the KLT front end: landmark random walk (track drift) and a life cap -------------
+def _one_landmark(drift_norm: float, parametrization: str = "global", max_updates: int = 0):
+    """A state with one clone and one landmark initialised from six clones (as in the test above)."""
+    from backend.features import FeatureDatabase
+    from backend.msckf import Extrinsics
+    from backend.slam import SlamManager, SlamParams
+    from backend.state import ImuState, StateManager
+
+    rng = np.random.default_rng(3)
+    ext = Extrinsics(so3_exp(0.05 * rng.normal(size=3))[None], 0.03 * rng.normal(size=(1, 3)))
+    sm = StateManager(ImuState(0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)), np.eye(15) * 1e-4)
+    db = FeatureDatabase()
+    p_f = np.array([0.4, -0.3, 4.0])
+
+    def observe(k):
+        sm.imu.R = so3_exp(0.05 * rng.normal(size=3))
+        sm.imu.p = np.array([0.1 * k, 0.05 * k, 0.0])
+        sm.imu.set_fej()
+        c = sm.clone_imu(k)
+        P_C = ext.R_CI[0] @ c.R.T @ (p_f - c.p) + ext.p_IinC[0]
+        db.frames[k] = {0: (np.array([7]), (P_C[:2] / P_C[2])[None])}
+        return c
+
+    for k in range(6):
+        observe(k)
+    slam = SlamManager(SlamParams(max_features=5, min_track=6, sigma_norm=1.5e-3, max_reproj=0.1,
+                                  drift_norm=drift_norm, parametrization=parametrization,
+                                  max_updates=max_updates), ext, [0])
+    slam.initialize(sm, list(sm.clones.values()), db, np.array([7]), {})
+    return sm, slam, db, observe, p_f
+
+
+@pytest.mark.parametrize("param", ["global", "anchored_inverse_depth"])
+def test_track_drift_is_landmark_process_noise(param):
+    """``slam_track_drift_px``: each frame the landmark's covariance grows by the drift (``drift · range`` m
+    per axis for ``p_FinG``; ``drift, drift, drift · ρ`` for ``(α, β, ρ)``); nothing else in ``P`` changes."""
+    drift = 2e-3
+    sm, slam, _, observe, p_f = _one_landmark(drift, param)
+    lm = slam.landmarks[7]
+    clone = observe(6)
+    P0 = sm.P.copy()
+    slam.add_drift(sm, clone)
+    dP = sm.P - P0
+    s = lm.block.slice
+    if param == "global":
+        p_C = clone.p - clone.R @ slam.ext.R_CI[0].T @ slam.ext.p_IinC[0]
+        expect = np.full(3, (drift * np.linalg.norm(p_f - p_C)) ** 2)
+    else:
+        rho = lm.block.value[2]
+        expect = drift ** 2 * np.array([1.0, 1.0, rho ** 2])
+    np.testing.assert_allclose(np.diagonal(dP)[s], expect, rtol=1e-9)
+    dP[s, s] -= np.diag(expect)
+    assert np.abs(dP).max() < 1e-15
+    # and the update applies it: with drift the landmark keeps more uncertainty than without
+    sm0, slam0, db0, observe0, _ = _one_landmark(0.0, param)
+    for k in range(7, 12):
+        observe(k)
+        slam.update(sm, k, _db_with(slam, k, sm, p_f), {})
+        observe0(k)
+        slam0.update(sm0, k, _db_with(slam0, k, sm0, p_f), {})
+    assert np.trace(sm.cov([slam.landmarks[7].block])) > 1.5 * np.trace(sm0.cov([slam0.landmarks[7].block]))
+
+
+def _db_with(slam, k, sm, p_f):
+    """A feature database holding landmark 7's exact observation in clone ``k``."""
+    from backend.features import FeatureDatabase
+
+    db = FeatureDatabase()
+    c = sm.clones[k]
+    P_C = slam.ext.R_CI[0] @ c.R.T @ (p_f - c.p) + slam.ext.p_IinC[0]
+    db.frames[k] = {0: (np.array([7]), (P_C[:2] / P_C[2])[None])}
+    return db
+
+
+def test_max_updates_retires_landmark():
+    """``slam_max_updates``: a landmark is marginalised after that many accepted updates (its block leaves the
+    state, ``P`` stays positive semi-definite: the toy clones share one IMU state); without the cap it stays."""
+    for cap, alive in ((3, False), (0, True)):
+        sm, slam, _, observe, p_f = _one_landmark(0.0, max_updates=cap)
+        for k in range(6, 9):
+            observe(k)
+            status: dict[int, str] = {}
+            st = slam.update(sm, k, _db_with(slam, k, sm, p_f), status)
+            assert status[7] == "slam"
+        assert (7 in slam.landmarks) == alive
+        if not alive:
+            assert st.lost_ids == [7] and slam.total_marginalized == 1
+            assert all(getattr(b, "name", "") != "slam_7" for b in sm.blocks)
+        assert np.all(np.linalg.eigvalsh(sm.P) > -1e-12)
+
+
+def test_track_model_auto_options():
+    """-1 = auto: the Estimator (external or simulated i.i.d. tracks) uses neither the drift nor the cap; the
+    pipeline with its own KLT front end resolves them to the measured KLT values; explicit values stay."""
+    from backend.estimator import KLT_SLAM_MAX_UPDATES, KLT_TRACK_DRIFT_PX
+    from vio.config import load_config
+    from vio.pipeline import Pipeline
+
+    c = EstimatorConfig(max_slam_features=10)
+    assert c.slam_track_drift_px == -1 and c.slam_max_updates == -1
+    k = c.for_klt_front_end()
+    assert (k.slam_track_drift_px, k.slam_max_updates) == (KLT_TRACK_DRIFT_PX, KLT_SLAM_MAX_UPDATES) == (0.2, 20)
+    kept = EstimatorConfig(max_slam_features=10, slam_track_drift_px=0.0, slam_max_updates=7).for_klt_front_end()
+    assert (kept.slam_track_drift_px, kept.slam_max_updates) == (0.0, 7)
+    with pytest.raises(ConfigError):
+        EstimatorConfig(max_slam_features=5, slam_max_updates=-2).validate()
+    with pytest.raises(ConfigError):
+        EstimatorConfig(max_slam_features=5, slam_track_drift_px=-0.5).validate()
+    sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=1, seed=1, features_only=True))
+    est = Estimator(sim.calibration, c)
+    assert est.slam.params.drift_norm == 0.0 and est.slam.params.max_updates == 0
+    cfg = load_config(None).replace(backend={"max_slam_features": 10})
+    klt = Pipeline(sim.calibration, cfg).estimator.slam.params
+    assert klt.max_updates == 20 and klt.drift_norm == pytest.approx(0.2 / Estimator(sim.calibration, c).focal)
+    ext = Pipeline(sim.calibration, cfg, tracks_source=iter(sim.tracks)).estimator.slam.params
+    assert ext.drift_norm == 0.0 and ext.max_updates == 0
+
+
+def _drifted(tracks, calib, px: float, seed: int = 0):
+    """The tracks with a random walk of ``px`` pixels per sqrt(frame) and axis added to every track (per camera):
+    the slowly growing, temporally correlated error of KLT tracks on rendered images."""
+    from vio.types import CameraTracks, FrameTracks
+
+    rng = np.random.default_rng(seed)
+    f = float(np.mean([np.mean(calib.cameras[c].intrinsics[:2]) for c in calib.cam_ids]))
+    walk: dict[tuple[int, int], np.ndarray] = {}
+    out = []
+    for fr in tracks:
+        cams = {}
+        for c, ct in fr.cameras.items():
+            d = np.array([walk.get((c, int(i)), np.zeros(2)) for i in ct.ids]).reshape(-1, 2)
+            d = d + rng.normal(0.0, px / f, d.shape)
+            walk.update({(c, int(i)): v for i, v in zip(ct.ids, d)})
+            cams[c] = CameraTracks(c, ct.ids, ct.uv, ct.xy + d, ct.ages)
+        out.append(FrameTracks(fr.t_ns, cams, fr.frame_index))
+    return out
+
+
+@pytest.mark.slow
+def test_drifting_tracks_need_the_track_model():
+    """The cause of the real front end's problem, reproduced with features-only tracks: long tracks (mean 60
+    frames) with a 0.2 px/sqrt(frame) drift. Landmarks that treat every observation as independent are worse
+    than MSCKF only and overconfident; with the KLT track model (drift as landmark process noise, life cap)
+    they are better than MSCKF only and consistent. (~10 s)"""
+    from vio.sim.features import TrackOptions
+
+    sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=15, seed=1, features_only=True,
+                                            static_s=2.0, tracks=TrackOptions(pixel_sigma=0.2, mean_track_length=60)))
+    sim.tracks = _drifted(sim.tracks, sim.calibration, 0.2)
+    msckf = _run(sim, EstimatorConfig())
+    iid = _run(sim, EstimatorConfig(max_slam_features=40, slam_track_drift_px=0.0, slam_max_updates=0))
+    klt = _run(sim, EstimatorConfig(max_slam_features=40).for_klt_front_end())
+    assert iid["ate"] > msckf["ate"] and iid["nees_p"] > 1.3 * msckf["nees_p"]     # the problem
+    assert klt["ate"] < 0.9 * iid["ate"] and klt["ate"] <= msckf["ate"]              # the fix
+    assert klt["nees_p"] < 0.6 * iid["nees_p"] and klt["nees_p"] <= msckf["nees_p"]
+    assert all(klt["spd"])
+    assert max(lm.updates for lm in klt["est"].slam.landmarks.values()) <= 20
