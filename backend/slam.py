@@ -26,8 +26,14 @@ The lecture's "EKF with feature points in the state", in OpenVINS's hybrid desig
 * **Update.** Each frame, every landmark seen in the new image (mono or stereo: 2 or 4 rows) is linearised
   at the newest clone (batched Jacobians); each passes a χ² gate at 95 % on its own rows, then one stacked
   :meth:`StateManager.update` over ``[clone, anchors, landmarks]``.
-* **Marginalisation.** A landmark not seen in the new image, behind the camera, or failing the gate
-  ``max_fails`` frames in a row is marginalised (:meth:`StateManager.marginalize`).
+* **Marginalisation.** A landmark not seen in the new image, behind the camera, failing the gate
+  ``max_fails`` frames in a row, or (``max_updates > 0``) updated ``max_updates`` times is marginalised
+  (:meth:`StateManager.marginalize`); after the last, the rest of its track is a new MSCKF feature.
+* **Track drift** (``drift_norm > 0``): KLT tracks drift over the surface (a slowly growing, temporally
+  correlated error); each frame the landmarks get process noise (:meth:`SlamManager.add_drift`), so that
+  old observations lose weight instead of being averaged as independent. The KLT front end of the pipeline
+  turns this and ``max_updates`` on (``EstimatorConfig.for_klt_front_end``; ``docs/backend.md``, "SLAM with
+  the real front end").
 
 The feature database keeps no observations of SLAM ids, so a feature is never used twice.
 """

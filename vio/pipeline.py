@@ -667,7 +667,7 @@ def _run(sequence: Any, config: VioConfig | str | Path | None, out_dir: str | Pa
                                                                  if t_stop is not None else True)))
     summary: dict[str, Any] = {
         "status": "running", "sequence": str(getattr(seq, "path", sequence)), "cameras": calib.cam_ids,
-        "config": cfg.to_dict(), "versions": package_versions(),
+        "config": pipe.config.to_dict(), "versions": package_versions(),
         "input_fingerprint": input_fingerprint(Path(getattr(seq, "path", sequence))),
         "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
