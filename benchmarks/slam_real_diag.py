@@ -116,6 +116,31 @@ def truth_errors(seq_dir: Path, tracks_csv: Path, cam_ids: list[int]) -> dict[tu
     return out
 
 
+def track_error_table(errs: dict[tuple[int, int, int], np.ndarray]) -> None:
+    """Errors of all track observations against the truth by track age (frames since the first left
+    observation), per camera: median and rms of ``|e|`` and the signed mean (a bias would show there)."""
+    obs: dict[tuple[int, int], list] = {}
+    for (t, c, f), e in errs.items():
+        obs.setdefault((c, f), []).append((t, e))
+    rows = []
+    for (c, _), v in obs.items():
+        v.sort(key=lambda x: x[0])
+        rows.extend((c, a, e[0], e[1]) for a, (_, e) in enumerate(v))
+    r = np.array(rows)
+    r = r[np.isfinite(r[:, 2])]
+    print("| camera | age | observations | median \\|e\\| [px] | rms \\|e\\| [px] | mean e_x, e_y [px] |")
+    print("|---|---|---|---|---|---|")
+    for c in np.unique(r[:, 0]).astype(int):
+        for lo, hi in ((0, 1), (1, 5), (5, 10), (10, 20), (20, 40), (40, 10**9)):
+            m = (r[:, 0] == c) & (r[:, 1] >= lo) & (r[:, 1] < hi)
+            if m.any():
+                n = np.hypot(r[m, 2], r[m, 3])
+                age = f"{lo}-{hi - 1}" if hi < 10**9 else f"{lo}+"
+                print(f"| {c} | {age} | {int(m.sum())} | {np.median(n):.2f} | {np.sqrt(np.mean(n ** 2)):.2f} | "
+                      f"{r[m, 2].mean():+.3f}, {r[m, 3].mean():+.3f} |")
+    print()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("sequence")
@@ -136,6 +161,8 @@ def main() -> int:
         print(f"front end: {time.perf_counter() - t0:.1f} s -> {tracks}")
     errs = truth_errors(seq_dir, tracks, [0] if args.mode == "mono" else [0, 1]) if args.truth else None
     print(f"\n{seq_dir.name} {args.mode}\n")
+    if errs is not None:
+        track_error_table(errs)
     print("| variant | ATE [m] | rot [deg] | NEES pos | NEES rot | updates | rejected | NIS/dof by age "
           + " ".join(f"{a}-{b - 1}" if b < 10**9 else f"{a}+" for a, b in AGE_BINS) + " | init NIS/dof | s |")
     print("|---|---|---|---|---|---|---|---|---|---|")
