@@ -5,7 +5,9 @@ its tracks, and replays them through the pipeline with each ``--variant`` (``NAM
 options; ``msckf:max_slam_features=0`` is MSCKF only). Prints ATE (pos+yaw aligned), position / orientation
 NEES, and for SLAM variants the normalised innovation squared (NIS / dof, 1 when consistent) of the landmark
 updates by the number of updates the landmark had before (its age in frames after initialisation), the gate
-rejection rate, and the NIS of the initialisations. With ``--truth`` also the pixel error of every SLAM
+rejection rate, and the NIS of the initialisations. Replayed tracks are external tracks for the pipeline: the
+auto (-1) SLAM track model resolves to none (``slam_track_drift_px=0``, ``slam_max_updates=0``), so give the KLT
+values (0.2, 20) explicitly to reproduce ``vio run``. With ``--truth`` also the pixel error of every SLAM
 observation against the truth (the track's first left observation ray-cast onto the scene and re-projected).
 
     PYTHONPATH=. .venv/bin/python benchmarks/slam_real_diag.py SEQ [--mode stereo|mono] [--truth]
