@@ -567,6 +567,7 @@ class Estimator:
         while frames and tracks.t_ns - frames[0].t_ns > keep_ns:
             frames.popleft()
         dcfg = DynamicInitConfig(window_s=c.dynamic_init_window_s)
+        # (1 ms slack: frame stamps are quantised, a 0.75 s window at 20 Hz may measure 0.7499... s)
         if tracks.t_ns - frames[0].t_ns < dcfg.min_window_s * 1e9 - 1e6 or self.imu_buf.n == 0:
             return False
         # first attempt as soon as the window is long enough, then every dynamic_init_every frames

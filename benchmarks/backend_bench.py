@@ -57,6 +57,19 @@ def motion_start_s(path: Path, lead_s: float = 3.0) -> float:
     return 0.0
 
 
+def score(spline, t_ns, Rs: list, ps: list, covs: list) -> dict:
+    """Estimates (rotations, positions, 6x6 pose covariances at ``t_ns``) against the simulated truth
+    ``spline``: ATE after SE(3) alignment [m] and its rotation RMSE [deg], the per-pose position/orientation
+    NEES after the gauge alignment at the first pose, and the stacked arrays."""
+    t = np.asarray(t_ns, dtype=np.int64)
+    R, p, cov = np.stack(Rs), np.stack(ps), np.stack(covs)
+    Rt, pt = spline.pose(t)
+    a_m, a_d = ate(p, pt, R, Rt)
+    Rg, pg = gauge_align(Rt, pt, R[0], p[0], Rt[0], pt[0])
+    n_p, n_t = nees(R, p, Rg, pg, cov)
+    return {"ate": a_m, "rot": a_d, "n_p": n_p, "n_t": n_t, "t": t, "R": R, "p": p, "Rt": Rt, "pt": pt, "pg": pg}
+
+
 def run_one(res, calib, config: EstimatorConfig) -> dict:
     est = Estimator(calib, config)
     imu = res.imu
@@ -81,16 +94,12 @@ def run_one(res, calib, config: EstimatorConfig) -> dict:
         cpu.append(c1 - c0)
         if not (np.all(np.isfinite(e.p_IinG)) and np.all(np.isfinite(e.cov_pose))):
             raise RuntimeError("NaN in the estimate")
-    t = np.asarray(ts, dtype=np.int64)
-    R, p, cov = np.stack(Rs), np.stack(ps), np.stack(covs)
-    Rt, pt = res.spline.pose(t)
-    a_m, a_d = ate(p, pt, R, Rt)
-    Rg, pg = gauge_align(Rt, pt, R[0], p[0], Rt[0], pt[0])
-    n_p, n_t = nees(R, p, Rg, pg, cov)
+    sc = score(res.spline, ts, Rs, ps, covs)
     spd = est.sm.is_spd(exclude=[next(reversed(est.sm.clones.values()))])
-    return {"ate": a_m, "rot": a_d, "nees_p": float(n_p.mean()), "nees_t": float(n_t.mean()),
+    return {"ate": sc["ate"], "rot": sc["rot"], "nees_p": float(sc["n_p"].mean()), "nees_t": float(sc["n_t"].mean()),
             "wall_ms": 1e3 * float(np.median(wall)), "cpu_ms": 1e3 * float(np.median(cpu)),
-            "init_s": (t[0] - res.camera_times_ns[0]) * 1e-9, "spd": spd, "t": t, "p": p, "pt": pt, "R": R}
+            "init_s": (sc["t"][0] - res.camera_times_ns[0]) * 1e-9, "spd": spd, "t": sc["t"], "p": sc["p"],
+            "pt": sc["pt"], "R": sc["R"]}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -40,10 +40,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from backend_bench import GT_DIR, SEQUENCES, motion_start_s  # noqa: E402
+from backend_bench import GT_DIR, SEQUENCES, motion_start_s, score  # noqa: E402
 
 from backend.estimator import Estimator, EstimatorConfig  # noqa: E402
-from backend.synthetic import ate, gauge_align, nees  # noqa: E402
 from vio.geometry import quat_to_rot, so3_exp, so3_log  # noqa: E402
 
 
@@ -132,12 +131,8 @@ def run_one(res, calib, truth, config: EstimatorConfig, tracks: list | None = No
         h["t"] = (fr.t_ns - t_first) * 1e-9
         hist.append(h)
     t = np.asarray(ts, dtype=np.int64) + int(round(truth.time_offset_s * 1e9))   # image instants, IMU clock
-    R, p, cov = np.stack(Rs), np.stack(ps), np.stack(covs)
-    Rt, pt = res.spline.pose(t)
-    a_m, a_d = ate(p, pt, R, Rt)
-    Rg, pg = gauge_align(Rt, pt, R[0], p[0], Rt[0], pt[0])
-    n_p, n_t = nees(R, p, Rg, pg, cov)
-    return {"ate": a_m, "rot": a_d, "nees_p": float(n_p.mean()), "nees_t": float(n_t.mean()),
+    sc = score(res.spline, t, Rs, ps, covs)
+    return {"ate": sc["ate"], "rot": sc["rot"], "nees_p": float(sc["n_p"].mean()), "nees_t": float(sc["n_t"].mean()),
             "cpu_ms": 1e3 * float(np.median(cpu)), "hist": hist}
 
 

@@ -32,11 +32,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
-from backend_bench import GT_DIR, SEQUENCES, motion_start_s  # noqa: E402
+from backend_bench import GT_DIR, SEQUENCES, motion_start_s, score  # noqa: E402
 from slam_bench import parse_variant  # noqa: E402
 
 from backend.estimator import Estimator, EstimatorConfig  # noqa: E402
-from backend.synthetic import ate, gauge_align, nees  # noqa: E402
 from vio.geometry import quat_to_rot  # noqa: E402
 
 
@@ -75,12 +74,9 @@ def run_variant(res, cfg: EstimatorConfig) -> None:
                     o = lm.block.offset
                     rec.append((k, fid, lm.block.value.copy(), sm.P[o:o + 3, o:o + 3].copy(), sm.imu.p.copy(),
                                 sm.P[ip:ip + 3, ip:ip + 3].copy(), sm.P[o:o + 3, ip:ip + 3].copy()))
-    t = np.asarray(ts, dtype=np.int64)
-    R, p, cov = np.stack(Rs), np.stack(ps), np.stack(covs)
-    Rt, pt = res.spline.pose(t)
-    a_m, a_d = ate(p, pt, R, Rt)
-    Rg, pg = gauge_align(Rt, pt, R[0], p[0], Rt[0], pt[0])
-    n_p, n_t = nees(R, p, Rg, pg, cov)
+    sc = score(res.spline, ts, Rs, ps, covs)
+    a_m, a_d, n_p, n_t, t, R, p, Rt, pt, pg = (sc[k] for k in ("ate", "rot", "n_p", "n_t", "t", "R", "p", "Rt", "pt",
+                                                              "pg"))
     print(f"  ATE {a_m:.4f} m, rot {a_d:.3f} deg, NEES pos/rot {n_p.mean():.2f}/{n_t.mean():.2f}, "
           f"cpu {1e3 * np.median(cpu):.1f} ms/frame")
     print(f"  position NEES per sixth: {_sixths(n_p)}; gauge-aligned position error [cm] per sixth: "

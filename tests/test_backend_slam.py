@@ -246,28 +246,41 @@ def test_hybrid_estimator(sim, base_run, param):
         assert np.all(np.linalg.eigvalsh(sm.cov([lm.block])) > 0)
 
 
-def test_initialization_equals_batch_posterior():
-    """The QR split (null-space rows update the clones, three rows initialise the landmark) gives exactly
-    the joint Gaussian posterior of a flat landmark prior and the linearised observations."""
+def _landmark_world(seed: int):
+    """One mono camera with random extrinsics, an IMU state with a small prior, and ``observe(k)``: move the
+    IMU (random small rotation, a straight path), clone it at time ``k`` and record the exact projection of
+    the point ``p_f`` as feature 7. Returns ``(rng, ext, sm, db, p_f, observe)``."""
     from backend.features import FeatureDatabase
     from backend.msckf import Extrinsics
-    from backend.slam import SlamManager, SlamParams
     from backend.state import ImuState, StateManager
 
-    rng = np.random.default_rng(5)
+    rng = np.random.default_rng(seed)
     ext = Extrinsics(so3_exp(0.05 * rng.normal(size=3))[None], 0.03 * rng.normal(size=(1, 3)))
-    sm = StateManager(ImuState(0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)),
-                      np.eye(15) * 1e-4)
-    K = 6
+    sm = StateManager(ImuState(0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)), np.eye(15) * 1e-4)
     db = FeatureDatabase()
     p_f = np.array([0.4, -0.3, 4.0])
-    for k in range(K):
+
+    def observe(k):
         sm.imu.R = so3_exp(0.05 * rng.normal(size=3))
         sm.imu.p = np.array([0.1 * k, 0.05 * k, 0.0])
         sm.imu.set_fej()
         c = sm.clone_imu(k)
         P_C = ext.R_CI[0] @ c.R.T @ (p_f - c.p) + ext.p_IinC[0]
         db.frames[k] = {0: (np.array([7]), (P_C[:2] / P_C[2])[None])}
+        return c
+
+    return rng, ext, sm, db, p_f, observe
+
+
+def test_initialization_equals_batch_posterior():
+    """The QR split (null-space rows update the clones, three rows initialise the landmark) gives exactly
+    the joint Gaussian posterior of a flat landmark prior and the linearised observations."""
+    from backend.slam import SlamManager, SlamParams
+
+    rng, ext, sm, db, p_f, observe = _landmark_world(5)
+    K = 6
+    for k in range(K):
+        observe(k)
     A = rng.normal(size=(sm.dim, sm.dim)) * 3e-3
     sm.P = sm.P + A @ A.T  # a generic SPD prior
     P0 = sm.P.copy()
@@ -349,26 +362,9 @@ def test_vio_run_slam_option_logs_landmarks(tmp_path, capsys):
 # ---- the track model of the KLT front end: landmark random walk (track drift) and a life cap -------------
 def _one_landmark(drift_norm: float, parametrization: str = "global", max_updates: int = 0):
     """A state with one clone and one landmark initialised from six clones (as in the test above)."""
-    from backend.features import FeatureDatabase
-    from backend.msckf import Extrinsics
     from backend.slam import SlamManager, SlamParams
-    from backend.state import ImuState, StateManager
 
-    rng = np.random.default_rng(3)
-    ext = Extrinsics(so3_exp(0.05 * rng.normal(size=3))[None], 0.03 * rng.normal(size=(1, 3)))
-    sm = StateManager(ImuState(0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)), np.eye(15) * 1e-4)
-    db = FeatureDatabase()
-    p_f = np.array([0.4, -0.3, 4.0])
-
-    def observe(k):
-        sm.imu.R = so3_exp(0.05 * rng.normal(size=3))
-        sm.imu.p = np.array([0.1 * k, 0.05 * k, 0.0])
-        sm.imu.set_fej()
-        c = sm.clone_imu(k)
-        P_C = ext.R_CI[0] @ c.R.T @ (p_f - c.p) + ext.p_IinC[0]
-        db.frames[k] = {0: (np.array([7]), (P_C[:2] / P_C[2])[None])}
-        return c
-
+    _, ext, sm, db, p_f, observe = _landmark_world(3)
     for k in range(6):
         observe(k)
     slam = SlamManager(SlamParams(max_features=5, min_track=6, sigma_norm=1.5e-3, max_reproj=0.1,
