@@ -60,7 +60,7 @@ from numpy.typing import NDArray
 from scipy.stats import chi2
 
 from backend.estimator import Estimator, EstimatorConfig
-from backend.state import Block, ImuState, PoseClone
+from backend.state import Block, ImuState
 from vio.calib import Calibration
 from vio.errors import ConfigError, EstimationError, InputError
 from vio.geometry import hat, so3_exp, so3_left_jacobian_inv, so3_log, so3_right_jacobian, so3_right_jacobian_inv
@@ -349,39 +349,9 @@ class AidedEstimator(Estimator):
                  np.degrees(_yaw_of(Rz)), np.degrees(sigma_yaw_rad), np.round(t, 3), sigma_p)
 
     def _transform_state(self, Rz: Array, t: Array, s_yaw: float, s_p: float, pivot: Array) -> None:
-        sm = self.sm
-        poses: list[Block] = [b for b in sm.blocks if isinstance(b, (ImuState, PoseClone))]
-        T = np.eye(sm.dim)
-        for b in poses:
-            b.R, b.p = Rz @ b.R, Rz @ b.p + t
-            b.R_fej, b.p_fej = Rz @ b.R_fej, Rz @ b.p_fej + t
-            o = b.offset
-            T[o + 3:o + 6, o + 3:o + 6] = Rz
-            if isinstance(b, ImuState):
-                b.v, b.v_fej = Rz @ b.v, Rz @ b.v_fej
-                T[o + 6:o + 9, o + 6:o + 9] = Rz
-        # global yaw error δψ about the pivot c and translation δt: δθ = Rᵀ e_z δψ,
-        # δp = e_z × (p - c) δψ + δt, δv = e_z × v δψ
-        J = np.zeros((sm.dim, 4))
-        ez = np.array([0.0, 0.0, 1.0])
-        for b in poses:
-            o = b.offset
-            J[o:o + 3, 0] = b.R.T @ ez
-            J[o + 3:o + 6, 0] = np.cross(ez, b.p - pivot)
-            J[o + 3:o + 6, 1:4] = np.eye(3)
-            if isinstance(b, ImuState):
-                J[o + 6:o + 9, 0] = np.cross(ez, b.v)
-        # SLAM landmarks (global xyz, backend/slam.py) move with the frame: δp_F = e_z × (p_F - c) δψ + δt
-        slam = getattr(self, "slam", None)
-        for lm in (slam.landmarks.values() if slam is not None else ()):
-            b = lm.block
-            b.value, b.fej = Rz @ b.value + t, Rz @ b.fej + t
-            o = b.offset
-            T[o:o + 3, o:o + 3] = Rz
-            J[o:o + 3, 0] = np.cross(ez, b.value - pivot)
-            J[o:o + 3, 1:4] = np.eye(3)
-        P = T @ sm.P @ T.T + J @ np.diag([s_yaw ** 2, s_p ** 2, s_p ** 2, s_p ** 2]) @ J.T
-        sm.P = 0.5 * (P + P.T)
+        """Move the whole state (IMU, clones, global SLAM landmarks) into the aiding frame, with the move's
+        uncertainty (``StateManager.change_frame``)."""
+        self.sm.change_frame(Rz, t, pivot, s_yaw, s_p)
 
     # ------------------------------------------------------------------------------------------
     def feed_position_fix(self, fix: PositionFix) -> str:

@@ -183,14 +183,14 @@ class OnlineCalibration:
         """
         s_rot = s_pos = 0.0
         for b in self.ext_blocks:
-            if b is not None and b.offset is not None:
+            if b is not None and b.in_state:
                 d = np.sqrt(np.diagonal(sm.cov([b])))
                 s_rot, s_pos = max(s_rot, float(d[:3].max())), max(s_pos, float(d[3:].max()))
         return 3.0 * np.sqrt(2.0) * (s_rot + s_pos / 1.0)
 
     def clone_jacobian(self, omega_I: Array, v_IinG: Array) -> tuple[VectorBlock, Array] | None:
         """``(t_d block, ∂δx_clone/∂δt_d (6, 1))`` for :meth:`StateManager.clone_imu`, None without t_d."""
-        if self.td is None or self.td.offset is None:
+        if self.td is None or not self.td.in_state:
             return None
         return self.td, np.concatenate([omega_I, v_IinG]).reshape(6, 1)
 
@@ -200,7 +200,7 @@ class OnlineCalibration:
         ``time_offset_s``, per camera ``T_IC`` (4x4 list), ``q_IC_xyzw``, ``p_CinI``, ``intrinsics``,
         ``distortion`` and ``sigma_*``."""
         out: dict = {"time_offset_s": self.time_offset_s, "cameras": []}
-        if sm is not None and self.td is not None and self.td.offset is not None:
+        if sm is not None and self.td is not None and self.td.in_state:
             out["sigma_time_offset_s"] = float(np.sqrt(sm.cov([self.td])[0, 0]))
         for c, cam in enumerate(self.cameras):
             R_IC = self.R_CI[c].T
@@ -210,11 +210,11 @@ class OnlineCalibration:
             rec = {"T_IC": T.tolist(), "q_IC_xyzw": rot_to_quat(R_IC).tolist(), "p_CinI": p_CinI.tolist(),
                    "intrinsics": cam.intrinsics.tolist(), "distortion": cam.distortion.tolist()}
             b = self.ext_blocks[c]
-            if sm is not None and b is not None and b.offset is not None:
+            if sm is not None and b is not None and b.in_state:
                 s = np.sqrt(np.diagonal(sm.cov([b])))
                 rec["sigma_rot_rad"], rec["sigma_p_IinC_m"] = s[:3].tolist(), s[3:].tolist()
             b = self.intr_blocks[c]
-            if sm is not None and b is not None and b.offset is not None:
+            if sm is not None and b is not None and b.in_state:
                 rec["sigma_intrinsics"] = np.sqrt(np.diagonal(sm.cov([b]))).tolist()
             out["cameras"].append(rec)
         return out

@@ -809,20 +809,13 @@ def build_state(result: DynamicInitResult, max_clones: int | None = None):
     their joint covariance (dropping older clones is exact marginalisation of a Gaussian). Clones are added
     oldest first, so ``sm.clones`` is in time order and keyed by the IMU-clock ``t_ns``.
     """
-    from backend.state import ImuState, PoseClone, StateManager
+    from backend.state import Columns, ImuState, PoseClone, StateManager
 
     K = len(result.frames)
     keep = list(range(K)) if max_clones is None else list(range(max(0, K - max_clones), K))
     imu = ImuState(result.t_ns, result.R_GI, result.p_IinG, result.v_IinG, result.bg, result.ba)
-    C = result.cov_joint
-    sm = StateManager(imu, C[:15, :15].copy())
-    idx_prev = [np.arange(15)]
-    for k in keep:
-        f = result.frames[k]
-        c = PoseClone(f.t_ns, f.R_GI, f.p_IinG, f.R_GI, f.p_IinG)
-        ik = 15 + 6 * k + np.arange(6)
-        prev = np.concatenate(idx_prev)
-        sm.add_block(c, C[np.ix_(ik, ik)].copy(), C[np.ix_(prev, ik)].copy())
-        sm.clones[int(f.t_ns)] = c
-        idx_prev.append(ik)
-    return sm
+    clones = [PoseClone(f.t_ns, f.R_GI, f.p_IinG, f.R_GI, f.p_IinG) for f in result.frames]
+    cols = Columns([imu, *clones])           # the layout of result.cov_joint
+    kept = [imu] + [clones[k] for k in keep]
+    idx = np.concatenate([np.arange(cols[b].start, cols[b].stop) for b in kept])
+    return StateManager.from_joint(imu, kept[1:], result.cov_joint[np.ix_(idx, idx)])

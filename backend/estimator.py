@@ -301,11 +301,12 @@ class Estimator:
         P = np.zeros((15, 15))
         # roll/pitch/yaw in G, mapped to the body (right) perturbation: δθ = R_GIᵀ δθ_G
         Sg = np.diag([c.init_sigma_rollpitch ** 2, c.init_sigma_rollpitch ** 2, c.init_sigma_yaw ** 2])
-        P[0:3, 0:3] = R_GI.T @ Sg @ R_GI
-        P[3:6, 3:6] = np.eye(3) * c.init_sigma_p ** 2
-        P[6:9, 6:9] = np.eye(3) * c.init_sigma_v ** 2
-        P[9:12, 9:12] = np.eye(3) * c.init_sigma_bg ** 2
-        P[12:15, 12:15] = np.eye(3) * c.init_sigma_ba ** 2
+        S = ImuState
+        P[S.TH, S.TH] = R_GI.T @ Sg @ R_GI
+        P[S.P, S.P] = np.eye(3) * c.init_sigma_p ** 2
+        P[S.V, S.V] = np.eye(3) * c.init_sigma_v ** 2
+        P[S.BG, S.BG] = np.eye(3) * c.init_sigma_bg ** 2
+        P[S.BA, S.BA] = np.eye(3) * c.init_sigma_ba ** 2
         return P
 
     def _start(self, t_imu_ns: int, R_GI: Array, p: Array, v: Array, bg: Array, ba: Array, P: Array) -> None:
@@ -539,9 +540,9 @@ class Estimator:
         if oc is not None:
             oc.sync()
         if full:
-            oldest = next(iter(sm.clones))
-            sm.marginalize(sm.clones[oldest])
-            self.db.remove_frame(oldest)
+            oldest = sm.oldest_clone
+            sm.marginalize(oldest)
+            self.db.remove_frame(oldest.t_ns)
         self.imu_buf.discard_before(sm.imu.t_ns - int(2e9))
         sm.check(t_ns)
         t2 = time.perf_counter()
@@ -603,7 +604,7 @@ class Estimator:
         sm = self.sm
         imu = sm.imu
         P = sm.cov([imu])
-        idx = np.r_[3:6, 0:3]
+        idx = np.r_[np.arange(15)[ImuState.P], np.arange(15)[ImuState.TH]]   # pose covariance order [δp, δθ]
         cov = P[np.ix_(idx, idx)]
         t_cam = self._t_cam if self._t_cam is not None else imu.t_ns - self.offset_ns
         return Estimate(t_cam, rot_to_quat(imu.R), imu.p.copy(), imu.v.copy(), imu.bg.copy(),

@@ -30,7 +30,7 @@ from scipy.stats import chi2
 
 from backend.calibration import OnlineCalibration, intrinsic_jacobian
 from backend.features import FeatureObs
-from backend.state import PoseClone, StateManager
+from backend.state import Columns, PoseClone, StateManager
 from backend.triangulation import triangulate
 from vio.geometry import hat
 
@@ -227,18 +227,20 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
             z[sel] = cam.normalized_to_pixel(zn)
     w = mask.astype(float)
     n_obs = mask.sum(axis=1)
-    ncol = 6 * K + ncal
+    upd_blocks = list(clones) + cal_blocks
+    cols = Columns(upd_blocks, lead=3)
+    ncol = cols.state_size
     # one augmented system per feature: [H_f | H_x | H_calib | r], rows = observation slots x 2
-    A = np.zeros((Fg, M, 2, 3 + ncol + 1))
+    A = np.zeros((Fg, M, 2, cols.size + 1))
     A[..., 0:3] = H_f * w[..., None, None]
     A[..., -1] = (meas - z) * w[..., None]
-    Ax = A[..., 3:3 + 6 * K].reshape(Fg, M, 2, K, 6)                          # a view into A
+    Ax = A[..., cols.span(clones)].reshape(Fg, M, 2, K, 6)                    # a view into A
     fi, mi = np.nonzero(mask)
     kk = ci[fi, mi]
     Ax[fi, mi, :, kk, 0:3] = H_th[fi, mi]
     Ax[fi, mi, :, kk, 3:6] = H_p[fi, mi]
     if ncal:
-        Ac = A[..., 3 + 6 * K:3 + ncol]
+        Ac = A[..., cols.span(cal_blocks)]
         for c in range(ext_col.size):
             sel = mask & (cc == c)
             if ext_col[c] >= 0:
@@ -254,7 +256,6 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
     n_rows = 2 * n_obs - 3
     # Mahalanobis gating per feature, in buckets of similar size (padding rows cost time, not accuracy)
     sigma2 = sigma ** 2
-    upd_blocks = list(clones) + cal_blocks
     P_cc = sm.cov(upd_blocks)
     gamma = np.empty(Fg)
     order = np.argsort(n_rows, kind="stable")

@@ -48,7 +48,7 @@ from numpy.typing import NDArray
 
 from backend.features import FeatureDatabase
 from backend.msckf import Extrinsics, chi2_95, compress, measurement_jacobians
-from backend.state import PoseClone, StateManager, VectorBlock
+from backend.state import Columns, PoseClone, StateManager, VectorBlock
 from backend.triangulation import triangulate
 from vio.geometry import hat, so3_log
 
@@ -215,11 +215,11 @@ class SlamManager:
 
     def _ext(self) -> tuple[list, NDArray[np.int64]]:
         """The estimated extrinsic blocks and, per camera, the index of its block among them (−1: fixed)."""
-        blocks = [b for b in self.ext_blocks if b is not None and b.offset is not None]
+        blocks = [b for b in self.ext_blocks if b is not None and b.in_state]
         pos = np.full(len(self.cam_ids), -1, dtype=np.int64)
         n = 0
         for c, b in enumerate(self.ext_blocks):
-            if b is not None and b.offset is not None:
+            if b is not None and b.in_state:
                 pos[c] = n
                 n += 1
         return blocks, pos
@@ -298,8 +298,7 @@ class SlamManager:
             p_C = clone.p + clone.R @ (-self.ext.R_CI[0].T @ self.ext.p_IinC[0])
             rng = np.linalg.norm(self.positions(lms) - p_C, axis=1)
             q = np.repeat(((p.drift_norm * rng) ** 2)[:, None], 3, axis=1)
-        d = np.concatenate([lm.block.offset + np.arange(3) for lm in lms])
-        sm.P[d, d] += q.reshape(-1)
+        sm.add_noise([lm.block for lm in lms], q.reshape(-1))
 
     # ------------------------------------------------------------------------------------------
     def update(self, sm: StateManager, t_ns: int, db: FeatureDatabase, status: dict[int, str]) -> SlamStats:
@@ -405,8 +404,7 @@ class SlamManager:
         # per-landmark blocks and state indices (an anchor equal to the clone repeats its indices: the
         # repeated columns of H then add up, in the gate as in the stacked update)
         blocks_l = [[clone, lm.anchor, lm.block] if self.anchored else [clone, lm.block, *ext_blocks] for lm in lms]
-        idx = np.stack([np.concatenate([np.arange(b.offset, b.offset + b.size) for b in bl]) for bl in blocks_l])
-        Psub = sm.P[idx[:, :, None], idx[:, None, :]]     # (L, D, D)
+        Psub = sm.cov_batch(blocks_l)                      # (L, D, D)
         S = Hl @ Psub @ np.swapaxes(Hl, 1, 2)
         S[:, np.arange(2 * C), np.arange(2 * C)] += sigma2
         gamma = np.einsum("li,li->l", rl, np.linalg.solve(S, rl[..., None])[..., 0])
@@ -532,7 +530,7 @@ class SlamManager:
         sigma2 = p.sigma_norm ** 2
         ext_blocks, ext_pos = self._ext() if not self.anchored else ([], None)
         xblocks = list(clones) + ext_blocks          # the state the window's observations depend on
-        NE = 6 * len(ext_blocks)
+        cols = Columns(xblocks, lead=3)              # [H_f | clones | extrinsics]
         P_cc = sm.cov(xblocks)
         R_fej = np.stack([c.R_fej for c in clones])
         p_fej = np.stack([c.p_fej for c in clones])
@@ -545,8 +543,8 @@ class SlamManager:
             k, c = ci[f][m], cc[f][m]
             pf = tri.p_G[f]
             n = int(m.sum())
-            A = np.zeros((2 * n, 3 + 6 * K + NE + 1))
-            Ax = A[:, 3:3 + 6 * K].reshape(n, 2, K, 6)
+            A = np.zeros((2 * n, cols.size + 1))
+            Ax = A[:, cols.span(clones)].reshape(n, 2, K, 6)
             if self.anchored:
                 P_FinA = ext.R_CI[0] @ (anchor.R.T @ (pf - anchor.p)) + ext.p_IinC[0]
                 if P_FinA[2] < 0.5 * p.min_depth:
@@ -569,7 +567,7 @@ class SlamManager:
                     R_l, p_l = (R_fej[k], p_fej[k]) if p.use_fej else (R_GI[k], p_I[k])
                     He = measurement_jacobians(R_l, p_l, ext.R_CI[c], ext.p_IinC[c], pf, with_extrinsic=True)[4]
                     Ae = self._ext_columns(He, c, ext_pos, len(ext_blocks))
-                    A[:, 3 + 6 * K:3 + 6 * K + NE] = Ae.reshape(2 * n, NE)
+                    A[:, cols.span(ext_blocks)] = Ae.reshape(2 * n, -1)
             A[:, 0:3] = Hf.reshape(2 * n, 3)
             A[:, -1] = (obs.xy[f][m] - z).reshape(-1)
             Q, _ = np.linalg.qr(A[:, 0:3], mode="complete")
@@ -597,16 +595,11 @@ class SlamManager:
         dp = np.stack([c.p - p0 for c, (_, p0) in zip(xblocks, before)])
         dx = np.concatenate([dth, dp], axis=1).reshape(-1)
         # 2. the three invertible rows initialise each landmark (P_ff, P_xf), one after the other
-        cidx = sm._index(xblocks)
         for (fid, value), top in zip(new, tops):
             Rf, Hx1, r1 = top[:, 0:3], top[:, 3:-1], top[:, -1]
-            Rf_inv = np.linalg.inv(Rf)
-            PH = sm.P[:, cidx] @ Hx1.T                               # (dim, 3)
-            P_ff = Rf_inv @ (Hx1 @ PH[cidx] + sigma2 * np.eye(3)) @ Rf_inv.T
-            cross = -PH @ Rf_inv.T
-            value = value + Rf_inv @ (r1 - Hx1 @ dx)
-            block = VectorBlock(value, name=f"slam_{fid}")
-            sm.add_block(block, 0.5 * (P_ff + P_ff.T), cross)
+            value = value + np.linalg.solve(Rf, r1 - Hx1 @ dx)
+            block = VectorBlock(value, name=f"slam_{fid}", world_point=not self.anchored)
+            sm.add_invertible(block, xblocks, Rf, Hx1, r1, sigma2)
             self.landmarks[fid] = Landmark(fid, block, anchor=anchor if self.anchored else None)
             status[fid] = "slam"
         ids = np.array(sorted(f for f, _ in new), dtype=np.int64)

@@ -32,12 +32,21 @@ Array = NDArray[np.float64]
 
 
 class Block:
-    """One piece of the state: ``size`` error-state dimensions at ``offset`` in ``P``."""
+    """One piece of the state: ``size`` error-state dimensions at ``offset`` in ``P``.
+
+    ``in_world`` says whether the block holds quantities expressed in the world frame ``G`` (IMU state, pose
+    clones, global landmark positions): those move when :meth:`StateManager.change_frame` moves the world.
+    """
 
     size: int = 0
+    in_world: bool = False
 
     def __init__(self) -> None:
         self.offset: int | None = None
+
+    @property
+    def in_state(self) -> bool:
+        return self.offset is not None
 
     @property
     def slice(self) -> slice:
@@ -50,14 +59,20 @@ class Block:
 
 
 class VectorBlock(Block):
-    """A Euclidean parameter (time offset, intrinsics, landmark positions, ...), additive correction."""
+    """A Euclidean parameter (time offset, intrinsics, landmark positions, ...), additive correction.
 
-    def __init__(self, value: Array, name: str = "vector") -> None:
+    ``world_point=True``: the value is a point ``p_FinG`` (3) in the world frame (a global SLAM landmark).
+    """
+
+    def __init__(self, value: Array, name: str = "vector", world_point: bool = False) -> None:
         super().__init__()
         self.value = np.array(value, dtype=float).reshape(-1)
         self.size = int(self.value.size)
         self.name = name
         self.fej = self.value.copy()
+        if world_point and self.size != 3:
+            raise EstimationError(f"a world point block has 3 values, {name} has {self.size}")
+        self.in_world = bool(world_point)
 
     def apply(self, dx: Array) -> None:
         self.value = self.value + dx
@@ -86,6 +101,8 @@ class PoseBlock(Block):
 class PoseClone(PoseBlock):
     """The IMU pose ``R_GI, p_IinG`` stochastically cloned at image time ``t_ns``."""
 
+    in_world = True
+
     def __init__(self, t_ns: int, R: Array, p: Array, R_fej: Array, p_fej: Array) -> None:
         super().__init__(R, p)
         self.t_ns = int(t_ns)
@@ -97,6 +114,7 @@ class ImuState(Block):
     """``R_GI, p_IinG, v_IinG, bg, ba`` at time ``t_ns``; error ``[δθ, δp, δv, δbg, δba]``."""
 
     size = 15
+    in_world = True
     TH = slice(0, 3)
     P = slice(3, 6)
     V = slice(6, 9)
@@ -132,6 +150,53 @@ class ImuState(Block):
         return out
 
 
+class Columns:
+    """Column layout of a Jacobian over an ordered list of blocks (OpenVINS's ``Hx_mapping``).
+
+    Updaters build their ``H`` against a short list of blocks, never against global offsets: ``lead`` columns
+    first (e.g. a feature's 3 position columns that the null-space projection removes), then each block's
+    ``size`` columns in order. ``cols[b]`` is block ``b``'s slice, ``cols.part(b, ImuState.V)`` a part of it,
+    ``cols.span(bs)`` the slice covering consecutive blocks ``bs`` (to fill them in one vectorised
+    assignment, e.g. ``H[:, cols.span(clones)].reshape(n, K, 6)``).
+    """
+
+    def __init__(self, blocks: Sequence[Block], lead: int = 0) -> None:
+        self.blocks = list(blocks)
+        self.lead = int(lead)
+        self._start: dict[int, int] = {}
+        o = self.lead
+        for b in self.blocks:
+            self._start.setdefault(id(b), o)
+            o += b.size
+        self.size = o
+
+    @property
+    def state_size(self) -> int:
+        """Columns that belong to blocks (without the ``lead`` ones)."""
+        return self.size - self.lead
+
+    def __getitem__(self, block: Block) -> slice:
+        o = self._start[id(block)]
+        return slice(o, o + block.size)
+
+    def __contains__(self, block: Block) -> bool:
+        return id(block) in self._start
+
+    def part(self, block: Block, sub: slice) -> slice:
+        """Columns of the part ``sub`` (a slice within the block, e.g. ``ImuState.V``) of ``block``."""
+        o = self._start[id(block)]
+        return slice(o + sub.start, o + sub.stop)
+
+    def span(self, blocks: Sequence[Block]) -> slice:
+        """The columns of consecutive ``blocks`` of this layout as one slice."""
+        if not blocks:
+            return slice(self.lead, self.lead)
+        first, last = self[blocks[0]], self[blocks[-1]]
+        if last.stop - first.start != sum(b.size for b in blocks):
+            raise EstimationError("Columns.span() needs blocks that are consecutive in the layout")
+        return slice(first.start, last.stop)
+
+
 class StateManager:
     """Owns the covariance ``P`` and the ordered list of blocks in it.
 
@@ -146,10 +211,36 @@ class StateManager:
         self.P = np.zeros((0, 0))
         self.add_block(imu, P_imu)
 
+    @classmethod
+    def from_joint(cls, imu: ImuState, clones: Sequence[PoseClone], P_joint: Array) -> StateManager:
+        """A state holding ``imu`` and ``clones`` (oldest first) with the joint covariance ``P_joint`` over
+        ``[imu, clones...]`` in that order (e.g. the result of a visual-inertial alignment)."""
+        n = imu.size + sum(c.size for c in clones)
+        P_joint = np.asarray(P_joint, dtype=float)
+        if P_joint.shape != (n, n) or not np.all(np.isfinite(P_joint)):
+            raise EstimationError(f"from_joint(): the joint covariance must be a finite {n}x{n} matrix")
+        sm = cls(imu, P_joint[:imu.size, :imu.size].copy())
+        sm.P = 0.5 * (P_joint + P_joint.T)
+        o = imu.size
+        for c in clones:
+            c.offset = o
+            o += c.size
+            sm.blocks.append(c)
+            sm.clones[int(c.t_ns)] = c
+        return sm
+
     # ---------------------------------------------------------------------------------------
     @property
     def dim(self) -> int:
         return int(self.P.shape[0])
+
+    @property
+    def newest_clone(self) -> PoseClone | None:
+        return next(reversed(self.clones.values())) if self.clones else None
+
+    @property
+    def oldest_clone(self) -> PoseClone | None:
+        return next(iter(self.clones.values())) if self.clones else None
 
     def _index(self, blocks: Sequence[Block]) -> Array:
         return np.concatenate([np.arange(b.offset, b.offset + b.size) for b in blocks]) if blocks else \
@@ -159,6 +250,24 @@ class StateManager:
         """Marginal covariance of ``blocks`` (in the given order)."""
         idx = self._index(blocks)
         return self.P[np.ix_(idx, idx)]
+
+    def cov_batch(self, block_lists: Sequence[Sequence[Block]]) -> Array:
+        """Marginal covariances ``(L, D, D)`` of ``L`` lists of blocks of the same total size ``D`` (a block
+        repeated in a list repeats its rows and columns)."""
+        if not block_lists:
+            return np.zeros((0, 0, 0))
+        idx = np.stack([self._index(bl) for bl in block_lists])
+        return self.P[idx[:, :, None], idx[:, None, :]]
+
+    def add_noise(self, blocks: Sequence[Block], Q: Array) -> None:
+        """Process noise on ``blocks``: ``P[b, b] += Q`` (``Q`` a vector: the diagonal; or a full matrix over
+        the blocks in the given order), e.g. the random walk of landmarks whose tracks drift."""
+        idx = self._index(blocks)
+        Q = np.asarray(Q, dtype=float)
+        if Q.ndim == 1:
+            self.P[idx, idx] += Q
+        else:
+            self.P[np.ix_(idx, idx)] += 0.5 * (Q + Q.T)
 
     def add_block(self, block: Block, P_block: Array, cross: Array | None = None) -> None:
         """Append ``block`` with covariance ``P_block`` and cross-covariance ``cross`` (dim x size)."""
@@ -258,6 +367,56 @@ class StateManager:
         self.P[s, :] = rows
         self.P[:, s] = rows.T
         self.P[s, s] = 0.5 * (P_bb + P_bb.T)
+
+    def add_invertible(self, block: Block, blocks: Sequence[Block], H_f: Array, H_x: Array, r: Array,
+                       R: float | Array) -> None:
+        """Add ``block`` initialised from an invertible measurement ``r = H_f δf + H_x δx + n`` (``H_f``
+        square, ``δx`` the errors of ``blocks``, ``n ~ N(0, R)``), as OpenVINS's ``initialize_invertible``:
+        ``f += H_f⁻¹ r`` is applied by the caller's value; here ``P_ff = H_f⁻¹ (H_x P_xx H_xᵀ + R) H_f⁻ᵀ`` and
+        ``P_f· = -H_f⁻¹ H_x P_x·``. ``block.value`` must already hold the corrected value."""
+        idx = self._index(blocks)
+        k = H_f.shape[0]
+        Hf_inv = np.linalg.inv(H_f)
+        PH = self.P[:, idx] @ H_x.T                                  # (dim, k)
+        Rm = np.eye(k) * R if np.ndim(R) == 0 else (np.diag(R) if np.ndim(R) == 1 else np.asarray(R))
+        P_ff = Hf_inv @ (H_x @ PH[idx] + Rm) @ Hf_inv.T
+        self.add_block(block, 0.5 * (P_ff + P_ff.T), -PH @ Hf_inv.T)
+
+    def change_frame(self, R_z: Array, t: Array, pivot: Array | None = None, sigma_yaw: float = 0.0,
+                     sigma_p: float = 0.0) -> None:
+        """Move the world frame: ``p' = R_z p + t``, ``R' = R_z R`` for every world-frame block (IMU state,
+        clones, global landmarks; velocities rotate), first estimates included, and add the uncertainty of
+        the move: a yaw error ``sigma_yaw`` [rad] about ``pivot`` (a point in the new frame, default the
+        origin) and a translation error ``sigma_p`` [m] per axis. ``R_z`` is a rotation about z (the gauge
+        of a gravity-aligned world), so the body-frame orientation errors are unchanged."""
+        R_z = np.asarray(R_z, dtype=float)
+        t = np.asarray(t, dtype=float).reshape(3)
+        c = np.zeros(3) if pivot is None else np.asarray(pivot, dtype=float).reshape(3)
+        ez = np.array([0.0, 0.0, 1.0])
+        T = np.eye(self.dim)
+        J = np.zeros((self.dim, 4))       # error of the move [δψ, δt]: δθ = Rᵀ e_z δψ, δp = e_z × (p - c) δψ + δt
+        for b in self.blocks:
+            if not b.in_world:
+                continue
+            o = b.offset
+            if isinstance(b, VectorBlock):
+                b.value, b.fej = R_z @ b.value + t, R_z @ b.fej + t
+                T[o:o + 3, o:o + 3] = R_z
+                J[o:o + 3, 0] = np.cross(ez, b.value - c)
+                J[o:o + 3, 1:4] = np.eye(3)
+                continue
+            b.R, b.p = R_z @ b.R, R_z @ b.p + t
+            b.R_fej, b.p_fej = R_z @ b.R_fej, R_z @ b.p_fej + t
+            T[o + 3:o + 6, o + 3:o + 6] = R_z
+            J[o:o + 3, 0] = b.R.T @ ez
+            J[o + 3:o + 6, 0] = np.cross(ez, b.p - c)
+            J[o + 3:o + 6, 1:4] = np.eye(3)
+            if isinstance(b, ImuState):
+                b.v, b.v_fej = R_z @ b.v, R_z @ b.v_fej
+                T[o + 6:o + 9, o + 6:o + 9] = R_z
+                J[o + 6:o + 9, 0] = np.cross(ez, b.v)
+        P = T @ self.P @ T.T + J @ np.diag([sigma_yaw ** 2, sigma_p ** 2, sigma_p ** 2, sigma_p ** 2]) @ J.T
+        self.P = 0.5 * (P + P.T)
 
     # ---------------------------------------------------------------------------------------
     def update(self, blocks: Sequence[Block], H: Array, r: Array, R: float | Array,

@@ -52,7 +52,7 @@ from numpy.typing import NDArray
 from backend.features import FeatureDatabase
 from backend.init import imu_still_statistic
 from backend.msckf import chi2_95
-from backend.state import ImuState, PoseClone, StateManager
+from backend.state import Columns, ImuState, PoseClone, StateManager
 from vio.errors import ConfigError
 from vio.geometry import hat, so3_log, so3_right_jacobian_inv
 from vio.imu import ImuNoise
@@ -193,27 +193,28 @@ class ZeroVelocityUpdater:
         if anchor is None:
             anchor = prev
         hold = p.hold and anchor is not None and new is not None
-        ncols = 15 + (12 if hold else 0)
-        Hv = np.zeros((3, ncols))
-        Hv[:, ImuState.V] = np.eye(3)
+        if hold:
+            blocks += [anchor, new]
+        cols = Columns(blocks)
+        Hv = np.zeros((3, cols.size))
+        Hv[:, cols.part(imu, ImuState.V)] = np.eye(3)
         rows_H.append(Hv)
         rows_r.append(-imu.v)
         rows_R.append(np.full(3, p.sigma_v ** 2))
         if p.imu_update and gyro.shape[0]:
             H, r, R = imu_zero_motion_residual(gyro, accel, imu, self.noise, self.g, p.noise_multiplier, p.use_fej)
-            Hf = np.zeros((6, ncols))
-            Hf[:, :15] = H
+            Hf = np.zeros((6, cols.size))
+            Hf[:, cols[imu]] = H
             rows_H.append(Hf)
             rows_r.append(-r)       # measurement 0, prediction r
             rows_R.append(R)
         if hold:
             H, r = zero_motion_pose_residual(anchor, new, p.use_fej)
-            Hh = np.zeros((6, ncols))
-            Hh[:, 15:] = H
+            Hh = np.zeros((6, cols.size))
+            Hh[:, cols.span([anchor, new])] = H
             rows_H.append(Hh)
             rows_r.append(r)
             rows_R.append(np.r_[np.full(3, p.sigma_hold_theta ** 2), np.full(3, p.sigma_hold_p ** 2)])
-            blocks += [anchor, new]
         H = np.vstack(rows_H)
         r = np.concatenate(rows_r)
         gate = float(p.chi2_multiplier * chi2_95(np.array([r.size]))[0])
