@@ -59,13 +59,13 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.stats import chi2
 
-from backend.estimator import Estimator, EstimatorConfig
+from backend.config import AidingConfig, EstimatorConfig
+from backend.estimator import Estimator
 from backend.state import Block, ImuState
 from vio.calib import Calibration
 from vio.errors import ConfigError, EstimationError, InputError
 from vio.geometry import hat, so3_exp, so3_left_jacobian_inv, so3_log, so3_right_jacobian, so3_right_jacobian_inv
 from vio.io.aiding import PositionFix, RangeMeasurement
-from vio.options import Options
 from vio.types import Estimate, FrameTracks
 
 log = logging.getLogger(__name__)
@@ -198,67 +198,6 @@ def trilaterate(anchors: Array, ranges: Array, x0: Array | None = None, iteratio
 
 
 # ----------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class AidingConfig(Options):
-    """Aiding and motion-constraint options; YAML keys are the field names."""
-
-    SECTION = "aiding"
-
-    gnss_lever_arm: tuple[float, float, float] = (0.0, 0.0, 0.0)   # p_AinI of the antenna [m]
-    uwb_lever_arm: tuple[float, float, float] = (0.0, 0.0, 0.0)    # p_AinI of the UWB/WiFi tag [m]
-    gating: bool = True                  # χ² gate on fixes and ranges
-    gate_prob: float = 0.95              # quantile of the gate
-    timing: str = "measurement"          # "measurement": apply at t_m (clones); "arrival": at the newest pose
-    gnss_cov_inflation: float = 1.0      # multiplies each fix's covariance
-    range_sigma_inflation: float = 1.0   # multiplies each range's sigma
-    # ground vehicle: non-holonomic constraint (lateral/vertical body velocity ≈ 0)
-    nonholonomic: bool = False
-    nhc_sigma: float = 0.05              # m/s
-    vehicle_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)   # R_IV = Rz(y) Ry(p) Rx(r): V's axes in I
-    # planar motion: p_z ≈ planar_height (None: the height at initialisation)
-    planar: bool = False
-    planar_sigma: float = 0.02           # m
-    planar_height: float | None = None
-    # 1-DoF motion along a known path (polyline): distance to the path along its normals ≈ 0
-    path_file: str | None = None         # TUM/ASL trajectory whose positions form the path
-    path_sigma: float = 0.05             # m
-    path_window_m: float = 5.0           # search the match within this arc length of the previous one
-    constraint_gating: bool = False      # χ² gate also on the pseudo-measurements
-    constraint_every: int = 1            # apply the constraints every n-th frame
-    # automatic frame alignment (used by the pipeline, :class:`FrameAligner`): fit yaw + translation of the
-    # filter's gauge to G from the first fixes / ranges; until then aiding measurements are only buffered
-    auto_align: bool = True
-    align_min_path_m: float = 3.0        # filter path length spanned by the buffered measurements
-    align_min_points: int = 10           # fixes (or trilaterated UWB positions)
-    align_min_spread_m: float = 2.0      # horizontal extent of those points
-    align_max_sigma_yaw_deg: float = 5.0  # wait (more points) until the fitted yaw is this certain
-    align_sigma_scale: float = 2.0       # prior sigmas = this x the fit's standard deviations
-    align_range_window_s: float = 0.5    # ranges within this window form one trilaterated position
-    align_max_buffer_s: float = 120.0    # forget buffered measurements older than this (no alignment yet)
-
-    def validate(self) -> None:
-        if not 0.0 < self.gate_prob < 1.0:
-            raise ConfigError("gate_prob must be in (0, 1)")
-        if self.timing not in ("measurement", "arrival"):
-            raise ConfigError("timing must be 'measurement' or 'arrival'")
-        for name in ("gnss_cov_inflation", "range_sigma_inflation", "nhc_sigma", "planar_sigma", "path_sigma",
-                     "path_window_m"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{name} must be positive")
-        if self.constraint_every < 1:
-            raise ConfigError("constraint_every must be at least 1")
-        for name in ("align_min_spread_m", "align_max_sigma_yaw_deg", "align_sigma_scale", "align_range_window_s",
-                     "align_max_buffer_s"):
-            if not getattr(self, name) > 0:
-                raise ConfigError(f"{name} must be positive")
-        if self.align_min_points < 3 or self.align_min_path_m < 0:
-            raise ConfigError("align_min_points must be at least 3 and align_min_path_m not negative")
-
-    def R_IV(self) -> Array:
-        r, p, y = np.radians(self.vehicle_rpy_deg)
-        return so3_exp([0.0, 0.0, y]) @ so3_exp([0.0, p, 0.0]) @ so3_exp([r, 0.0, 0.0])
-
-
 def _yaw_of(M: Array) -> float:
     """Yaw (about G's z) of a rotation that is (close to) a pure yaw."""
     return float(np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1]))

@@ -25,36 +25,17 @@ The current values are written back (:meth:`OnlineCalibration.sync`) into the sh
 from __future__ import annotations
 
 import copy
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
+from backend.config import CalibConfig
 from backend.state import Block, PoseBlock, StateManager, VectorBlock
 from vio.camera import CameraModel
 from vio.errors import ConfigError
 from vio.geometry import rot_to_quat
 
 Array = NDArray[np.float64]
-
-
-@dataclass(frozen=True)
-class CalibOptions:
-    """Which calibration parts are estimated, and their prior standard deviations."""
-
-    extrinsics: bool = False
-    time_offset: bool = False
-    intrinsics: bool = False
-    sigma_ext_rot: float = 0.035      # rad (2°)
-    sigma_ext_pos: float = 0.02       # m
-    sigma_time_offset: float = 0.01   # s
-    sigma_focal: float = 5.0          # px
-    sigma_center: float = 5.0         # px
-    sigma_distortion: float = 0.01
-
-    @property
-    def any(self) -> bool:
-        return self.extrinsics or self.time_offset or self.intrinsics
 
 
 def intrinsic_jacobian(cam: CameraModel, xy: Array) -> Array:
@@ -98,7 +79,7 @@ class OnlineCalibration:
     :class:`~backend.msckf.Extrinsics` (updated in place); ``cameras`` the models in ``cam_ids`` order.
     """
 
-    def __init__(self, options: CalibOptions, R_CI: Array, p_IinC: Array, cameras: list[CameraModel],
+    def __init__(self, options: CalibConfig, R_CI: Array, p_IinC: Array, cameras: list[CameraModel],
                  time_offset_s: float) -> None:
         self.options = options
         self.R_CI = R_CI

@@ -51,10 +51,11 @@ from numpy.typing import NDArray
 from scipy.optimize import brentq
 from scipy.sparse import csr_matrix
 
+from backend.config import DynamicInitConfig
 from backend.init import gravity_aligned_rotation
 from backend.preintegration import Preintegrated, preintegrate
 from vio.calib import Calibration
-from vio.errors import ConfigError, InputError
+from vio.errors import InputError
 from vio.geometry import hat, so3_exp, so3_log, so3_right_jacobian, so3_right_jacobian_inv
 from vio.imu import G_VEC, GRAVITY
 from vio.types import FrameTracks, ImuData
@@ -65,51 +66,6 @@ Array = NDArray[np.float64]
 #: Reasons for not initialising (``info["reason"]``).
 REASONS = ("too_short", "no_imu", "static", "low_parallax", "low_excitation", "few_features",
            "ill_conditioned", "gravity", "linear_alignment", "not_converged", "reprojection", "uncertain")
-
-
-@dataclass(frozen=True)
-class DynamicInitConfig:
-    """Settings of :func:`dynamic_initialize` (all times in seconds)."""
-
-    window_s: float = 2.0                 # use the frames of the last window_s before the newest frame (all since
-                                          # the first one until then: the window grows from min_window_s)
-    min_window_s: float = 0.75            # shorter windows are "too_short"
-    min_frames: int = 8
-    frame_stride: int = 2                 # every n-th frame (newest, oldest always; less if < min_frames)
-    use_stereo: bool = True               # also use the other cameras' observations (shared ids)
-    min_track_frames: int = 4             # frames a feature must be seen in (any camera)
-    max_features: int = 80                # longest tracks first
-    min_features: int = 15
-    pixel_sigma: float = 1.0              # measurement std [px]
-    min_parallax_deg: float = 2.0         # median rotation-compensated parallax of the features
-    static_max_accel_std: float = 0.15    # m/s² per axis: IMU "still" (as the static initialiser)
-    static_max_gyro_std: float = 0.02     # rad/s per axis
-    min_accel_excitation: float = 0.05    # m/s²: std of the specific force in I0 (per axis, max), mono only
-    max_condition: float = 1e6            # of the column-normalised velocity-gravity normal matrix
-    max_gravity_residual_deg: float = 10.0  # angle between unconstrained and |g|-constrained gravity
-    max_reproj_rms_px: float = 3.0        # after refinement
-    max_reproj_rms_px_linear: float = 8.0  # of the closed-form solution: beyond, the refinement starts too far
-    max_sigma_v: float = 0.05             # m/s: largest velocity std of the result while the window still grows
-    max_sigma_v_full: float = 0.1         # m/s: the same once the window spans window_s (waiting adds nothing)
-    refine: bool = True
-    max_iterations: int = 100             # Levenberg-Marquardt trial steps (not converged by then: None)
-    converge_abs: float = 1e-3            # converged when a step decreases the cost (½χ²) by less than this
-    huber_sigmas: float = 3.0             # Huber threshold in whitened units
-    outlier_sigmas: float = 5.0           # observations beyond this (whitened) are dropped, then refined again
-    bg_prior_sigma: float = 0.05          # rad/s (weak prior towards 0)
-    ba_prior_sigma: float = 0.1           # m/s² (prior towards 0; see docs: tilt and b_a trade off)
-    cov_inflation: float = 1.0            # multiplies the covariance
-    gauge_sigma_yaw: float = 1e-4         # rad: global yaw uncertainty added (unobservable)
-    gauge_sigma_p: float = 1e-4           # m: global position uncertainty added (unobservable)
-    min_sigma_bias: tuple[float, float] = (1e-4, 1e-3)  # floor of the bias std (bg rad/s, ba m/s²)
-
-    def validate(self) -> None:
-        if self.window_s <= 0 or self.min_window_s <= 0 or self.min_window_s > self.window_s:
-            raise ConfigError("dynamic init: need 0 < min_window_s <= window_s")
-        if self.min_frames < 3 or self.frame_stride < 1 or self.min_track_frames < 2:
-            raise ConfigError("dynamic init: min_frames >= 3, frame_stride >= 1, min_track_frames >= 2")
-        if self.pixel_sigma <= 0 or self.cov_inflation <= 0 or self.max_features < 1:
-            raise ConfigError("dynamic init: pixel_sigma, cov_inflation and max_features must be positive")
 
 
 @dataclass

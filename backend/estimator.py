@@ -3,23 +3,23 @@
 Per frame (``feed_tracks``):
 
 1. propagate the IMU state and covariance to the image time (``t_imu = t_cam + t_d``, ``t_d`` the configured
-   or, with ``calib_time_offset``, the estimated time offset; with ``calib_imu_intrinsics`` the readings are
+   or, with ``calib.time_offset``, the estimated time offset; with ``calib.imu_intrinsics`` the readings are
    corrected by the estimated ``D_ω, D_a, T_s``, ``backend/imu_intrinsics.py``);
 2. clone the IMU pose (a new :class:`~backend.state.PoseClone` keyed by the image time; with an estimated
    ``t_d`` the clone also depends on it, ``backend/calibration.py``);
 3. zero-velocity update when the IMU and the image disparity both say "still" (``backend/zupt.py``);
-4. with ``max_slam_features > 0``: update the SLAM landmarks seen in this frame, marginalise lost ones
+4. with ``slam.max_features > 0``: update the SLAM landmarks seen in this frame, marginalise lost ones
    (``backend/slam.py``);
 5. MSCKF update with the features that were lost in this frame and, when the window is full, with the
    features seen in the oldest clone (long tracks become SLAM landmarks when there is room);
 6. marginalise the oldest clone (sliding window of ``window_size`` clones).
 
-Online camera calibration (``calib_extrinsics``, ``calib_time_offset``, ``calib_intrinsics``) adds blocks to the
+Online camera calibration (``calib.extrinsics``, ``calib.time_offset``, ``calib.intrinsics``) adds blocks to the
 state that the MSCKF and SLAM updates estimate jointly; :meth:`Estimator.calibration_estimate` reports them.
 
 Before initialisation IMU readings are buffered; static initialisation happens at the first frame for
-which the preceding ``init_window_s`` of IMU is still; while the device moves, the dynamic initialiser
-(``backend/dynamic_init.py``) is tried every ``dynamic_init_every`` frames.
+which the preceding ``init.window_s`` of IMU is still; while the device moves, the dynamic initialiser
+(``backend/dynamic_init.py``) is tried every ``dynamic_init.every`` frames.
 """
 
 from __future__ import annotations
@@ -27,12 +27,13 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 from numpy.typing import NDArray
 
-from backend.calibration import CalibOptions, OnlineCalibration
+from backend.calibration import OnlineCalibration
+from backend.config import EstimatorConfig
 from backend.features import FeatureDatabase
 from backend.imu_intrinsics import ImuIntrinsics, IntrinsicsEstimate, make_intrinsics, prior_covariance
 from backend.init import static_initialize
@@ -43,167 +44,10 @@ from vio.calib import Calibration
 from vio.errors import ConfigError, EstimationError
 from vio.geometry import rot_to_quat
 from vio.imu import G_VEC, GRAVITY
-from vio.options import Options
 from vio.types import CameraTracks, Estimate, FrameTracks, ImuData, ImuSample
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
-
-
-#: SLAM track model of the KLT front end (``slam_track_drift_px`` / ``slam_max_updates`` = -1 with `vio run`):
-#: measured on rendered sequences, its tracks drift from a fixed surface point by ~0.1 px per sqrt(frame)
-#: (median; heavy-tailed, rms ~0.25), a temporally correlated error that an EKF landmark would otherwise
-#: average as if independent (docs/backend.md, "SLAM with the real front end").
-KLT_TRACK_DRIFT_PX = 0.2
-KLT_SLAM_MAX_UPDATES = 20
-
-
-@dataclass(frozen=True)
-class EstimatorConfig(Options):
-    """Back-end settings; YAML keys are the field names."""
-
-    SECTION = "backend"
-
-    window_size: int = 11                 # m: number of clones kept
-    max_msckf_features: int = 80          # features per MSCKF update (longest tracks first)
-    min_track_length: int = 3             # distinct clones a feature needs for an update
-    pixel_noise: float = 1.0              # measurement std [px], converted with the focal length
-    chi2_multiplier: float = 1.0          # Mahalanobis gate = multiplier * chi2_95(dof)
-    imu_noise_inflation: float = 1.0      # multiplies every IMU noise density
-    use_fej: bool = True                  # first-estimate Jacobians (consistency)
-    min_depth: float = 0.2                # m
-    max_depth: float = 60.0               # m
-    min_parallax_deg: float = 0.3         # largest ray angle a feature must reach
-    max_reproj_px: float = 5.0            # triangulation reprojection gate [px]
-    # static initialisation
-    init_window_s: float = 1.0
-    init_max_accel_std: float = 0.15      # m/s², per axis over the window
-    init_max_gyro_std: float = 0.02       # rad/s, per axis
-    init_sigma_rollpitch: float = 0.01    # rad
-    init_sigma_yaw: float = 1e-4          # rad (gauge: yaw is unobservable)
-    init_sigma_p: float = 1e-4            # m (gauge)
-    init_sigma_v: float = 0.02            # m/s
-    init_sigma_bg: float = 2e-3           # rad/s
-    init_sigma_ba: float = 0.05           # m/s²
-    # zero-velocity update
-    zupt: bool = True
-    zupt_max_disparity_px: float = 2.0    # median feature motion over zupt_disparity_frames frames [px]
-    zupt_disparity_frames: int = 5        # baseline of the disparity test (frame noise does not accumulate)
-    zupt_imu_threshold: float = 10.0      # imu_still_statistic (≈1 when still), zupt_imu_test="statistic"
-    zupt_sigma_v: float = 0.01            # m/s
-    zupt_detector: str = "both"           # "both" (IMU and disparity), "imu", "disparity", "either" (backend/zupt.py)
-    zupt_imu_test: str = "chi2"           # "chi2": zero-motion residual with P vs χ²₀.₉₅(6); "statistic": older test
-    zupt_chi2_multiplier: float = 1.0     # gate of the IMU test and of the update
-    zupt_release_multiplier: float = 1.5  # IMU gate this much wider while already still (hysteresis)
-    zupt_noise_multiplier: float = 1.0    # inflates the IMU white-noise variance in the zero-motion residual
-    zupt_imu_update: bool = False         # also update with ω_m − b_g = 0, a_m − b_a + R_GIᵀ g = 0
-    zupt_hold: bool = True                # zero relative motion between clones; drop clones made while still
-    zupt_hold_to: str = "previous"        # hold to the "previous" clone or to the "anchor" (the clone before the stop)
-    zupt_sigma_hold_p: float = 1e-3       # m per frame
-    zupt_sigma_hold_theta: float = 1e-3   # rad per frame
-    zupt_skip_msckf: bool = False         # while still: drop the features lost instead of an MSCKF update
-    # dynamic initialisation (sequences that start in motion; backend/dynamic_init.py)
-    dynamic_init: bool = True             # try a visual-inertial alignment when the IMU is not still
-    dynamic_init_window_s: float = 2.0    # frames of the last window used by the alignment
-    dynamic_init_every: int = 5           # frames between attempts (an attempt costs ~0.1-0.3 s)
-    # SLAM features (backend/slam.py; opt-in, 0 = MSCKF only)
-    max_slam_features: int = 0            # landmarks kept in the state (measured choice 40); 0 = off
-    slam_min_track_length: int = 0        # distinct clones a track needs to become a landmark; 0 = window_size + 1
-    slam_pixel_noise: float = 1.0         # measurement std of landmark observations [px]
-    slam_max_fails: int = 3               # consecutive χ² failures before a landmark is marginalised
-    slam_parametrization: str = "global"  # "global" (p_FinG) or "anchored_inverse_depth" (anchor = a clone)
-    slam_selection: str = "spread"        # candidates first: "spread" (in the image) or "track_length" (longest)
-    slam_max_updates: int = -1            # updates after which a landmark is marginalised (its track restarts as
-    #                                       an MSCKF feature); 0 = never; -1 = auto (KLT_SLAM_MAX_UPDATES with the
-    #                                       KLT front end of `vio run`, else 0)
-    slam_track_drift_px: float = -1.0     # landmark random walk [px per sqrt(frame)] for KLT track drift; -1 = auto
-    #                                       (KLT_TRACK_DRIFT_PX with the KLT front end of `vio run`, else 0)
-    # online calibration (backend/calibration.py; each part opt-in)
-    calib_extrinsics: bool = False        # camera-IMU rotation and translation of every camera
-    calib_time_offset: bool = False       # camera-IMU time offset t_d (t_imu = t_cam + t_d)
-    calib_intrinsics: bool = False        # fx, fy, cx, cy and distortion (pixel-space MSCKF residuals)
-    calib_sigma_ext_rot: float = 0.035    # rad, prior std of the extrinsic rotation (2°)
-    calib_sigma_ext_pos: float = 0.02     # m, prior std of the extrinsic translation
-    calib_sigma_time_offset: float = 0.01  # s, prior std of t_d
-    calib_sigma_focal: float = 5.0        # px, prior std of fx, fy
-    calib_sigma_center: float = 5.0       # px, prior std of cx, cy
-    calib_sigma_distortion: float = 0.01  # prior std of each distortion coefficient
-    # IMU intrinsics (backend/imu_intrinsics.py; opt-in, docs/imu_intrinsics.md)
-    calib_imu_intrinsics: bool = False    # estimate D_ω = T_ω⁻¹, D_a = T_a⁻¹ (scale + misalignment, lower tri.)
-    calib_g_sensitivity: bool = False     # estimate the gyroscope g-sensitivity T_s
-    calib_sigma_imu_scale: float = 0.01   # prior std of the diagonal entries of D_ω, D_a
-    calib_sigma_imu_misalignment: float = 0.01  # prior std of the entries below the diagonal
-    calib_sigma_g_sensitivity: float = 1e-3  # prior std of each T_s entry [rad/s per m/s²]
-    calib_imu_init_T_g: tuple[float, ...] = ()  # initial T_ω, 9 values row-major (empty: identity)
-    calib_imu_init_T_a: tuple[float, ...] = ()  # initial T_a, 9 values row-major (empty: identity)
-    calib_imu_init_T_s: tuple[float, ...] = ()  # initial T_s, 9 values row-major (empty: zero)
-
-    def validate(self) -> None:
-        if self.window_size < 3:
-            raise ConfigError("window_size must be at least 3")
-        if self.min_track_length < 2:
-            raise ConfigError("min_track_length must be at least 2")
-        if self.pixel_noise <= 0 or self.chi2_multiplier <= 0 or self.imu_noise_inflation <= 0:
-            raise ConfigError("pixel_noise, chi2_multiplier and imu_noise_inflation must be positive")
-        if self.max_slam_features < 0 or self.slam_min_track_length < 0 or self.slam_pixel_noise <= 0 \
-                or self.slam_max_fails < 1:
-            raise ConfigError("max_slam_features, slam_min_track_length must be >= 0, slam_pixel_noise > 0, "
-                              "slam_max_fails >= 1")
-        if self.slam_max_updates < -1 or (self.slam_track_drift_px < 0 and self.slam_track_drift_px != -1):
-            raise ConfigError("slam_max_updates must be >= 0 or -1 (auto), slam_track_drift_px >= 0 or -1 (auto)")
-        if self.slam_parametrization not in ("global", "anchored_inverse_depth"):
-            raise ConfigError("slam_parametrization must be 'global' or 'anchored_inverse_depth'")
-        if self.slam_selection not in ("track_length", "spread"):
-            raise ConfigError("slam_selection must be 'track_length' or 'spread'")
-        if self.max_slam_features > 0 and self.calib_intrinsics:
-            raise ConfigError("max_slam_features > 0 with calib_intrinsics is not supported (landmark updates carry "
-                              "no intrinsic Jacobian): estimate the intrinsics in a run without SLAM features")
-        if (self.max_slam_features > 0 and self.calib_extrinsics
-                and self.slam_parametrization == "anchored_inverse_depth"):
-            raise ConfigError("calib_extrinsics with SLAM features needs slam_parametrization: global (anchored "
-                              "landmarks carry no extrinsic Jacobian)")
-        sig = {k: getattr(self, k) for k in ("calib_sigma_ext_rot", "calib_sigma_ext_pos", "calib_sigma_time_offset",
-                                             "calib_sigma_focal", "calib_sigma_center", "calib_sigma_distortion")}
-        bad = [k for k, v in sig.items() if not v > 0]
-        if bad:
-            raise ConfigError(f"{', '.join(bad)} must be positive")
-        if min(self.calib_sigma_imu_scale, self.calib_sigma_imu_misalignment, self.calib_sigma_g_sensitivity) <= 0:
-            raise ConfigError("calib_sigma_imu_scale, calib_sigma_imu_misalignment, calib_sigma_g_sensitivity "
-                              "must be positive")
-        if (self.calib_imu_init_T_g or self.calib_imu_init_T_a) and not self.calib_imu_intrinsics:
-            raise ConfigError("calib_imu_init_T_g/T_a need calib_imu_intrinsics: true")
-        if self.calib_imu_init_T_s and not self.calib_g_sensitivity:
-            raise ConfigError("calib_imu_init_T_s needs calib_g_sensitivity: true")
-        if self.calib_imu_intrinsics or self.calib_g_sensitivity:
-            make_intrinsics(self)  # raises ConfigError on bad initial values
-        from backend.zupt import DETECTORS, HOLD_TO, IMU_TESTS
-
-        if (self.zupt_detector not in DETECTORS or self.zupt_imu_test not in IMU_TESTS
-                or self.zupt_hold_to not in HOLD_TO):
-            raise ConfigError(f"zupt_detector must be one of {DETECTORS}, zupt_imu_test one of {IMU_TESTS}, "
-                              f"zupt_hold_to one of {HOLD_TO}")
-        if min(self.zupt_sigma_v, self.zupt_chi2_multiplier, self.zupt_release_multiplier, self.zupt_noise_multiplier,
-               self.zupt_sigma_hold_p, self.zupt_sigma_hold_theta, self.zupt_imu_threshold,
-               self.zupt_max_disparity_px) <= 0:
-            raise ConfigError("zupt_sigma_*, zupt_*_multiplier, zupt_imu_threshold and zupt_max_disparity_px "
-                              "must be positive")
-
-    def for_klt_front_end(self) -> EstimatorConfig:
-        """This configuration with the ``-1`` (auto) SLAM track-model options resolved for tracks of the KLT
-        front end (``frontend/``): its tracks drift slowly over the surface (``docs/backend.md``, "SLAM with the
-        real front end"). :class:`vio.pipeline.Pipeline` applies it when it runs the front end itself."""
-        kw = {}
-        if self.slam_track_drift_px < 0:
-            kw["slam_track_drift_px"] = KLT_TRACK_DRIFT_PX
-        if self.slam_max_updates < 0:
-            kw["slam_max_updates"] = KLT_SLAM_MAX_UPDATES
-        return replace(self, **kw) if kw else self
-
-    def calib_options(self) -> CalibOptions:
-        """The online-calibration part of the configuration."""
-        return CalibOptions(self.calib_extrinsics, self.calib_time_offset, self.calib_intrinsics,
-                            self.calib_sigma_ext_rot, self.calib_sigma_ext_pos, self.calib_sigma_time_offset,
-                            self.calib_sigma_focal, self.calib_sigma_center, self.calib_sigma_distortion)
 
 
 _STATUS = {USED: "msckf", REJ_TRI: "rejected_triangulation", REJ_CHI2: "rejected_chi2"}
@@ -221,20 +65,16 @@ class Estimator:
         self.noise = calib.imu.scaled(self.config.imu_noise_inflation)
         self.focal = float(np.mean([np.mean(calib.cameras[c].intrinsics[:2]) for c in self.cam_ids]))
         c = self.config
-        self.params = MsckfParams(sigma_norm=c.pixel_noise / self.focal, chi2_multiplier=c.chi2_multiplier,
-                                  min_depth=c.min_depth, max_depth=c.max_depth,
-                                  min_parallax_rad=float(np.deg2rad(c.min_parallax_deg)),
-                                  max_reproj=c.max_reproj_px / self.focal, use_fej=c.use_fej,
-                                  sigma_pixel=c.pixel_noise)
+        self.params = MsckfParams.from_config(c.msckf, self.focal, c.use_fej)
         self.offset_ns = int(round(calib.time_offset_s * 1e9))
         self.imu_buf = ImuBuffer()
         #: Online calibration blocks (None unless a ``calib_*`` option is on); ``self.ext`` follows them.
         self.online_calib: OnlineCalibration | None = None
-        if c.calib_options().any:
-            self.online_calib = OnlineCalibration(c.calib_options(), self.ext.R_CI, self.ext.p_IinC,
+        if c.calib.camera:
+            self.online_calib = OnlineCalibration(c.calib, self.ext.R_CI, self.ext.p_IinC,
                                                   [calib.cameras[k] for k in self.cam_ids], calib.time_offset_s)
         self._t_cam: int | None = None
-        self.db = FeatureDatabase(keep_uv=c.calib_intrinsics)
+        self.db = FeatureDatabase(keep_uv=c.calib.intrinsics)
         self.sm: StateManager | None = None
         self.timing: dict[str, float] = {}
         self._status: dict[int, str] = {}
@@ -242,27 +82,20 @@ class Estimator:
         self.frames = 0
         self.zupt_active = False
         self._history: deque[dict[int, tuple[NDArray[np.int64], Array]]] = deque(
-            maxlen=max(self.config.zupt_disparity_frames, 1) + 1)
+            maxlen=max(self.config.zupt.disparity_frames, 1) + 1)
         #: Frames kept before initialisation, for the dynamic initialiser.
         self._init_frames: deque[FrameTracks] = deque()
         self.init_info: dict = {}
-        #: Estimated IMU intrinsics (issue 8.4): None unless calib_imu_intrinsics / calib_g_sensitivity.
+        #: Estimated IMU intrinsics: None unless calib.imu_intrinsics / calib.g_sensitivity.
         self.intrinsics: ImuIntrinsics | None = None
         self._still_means: tuple[Array, Array] | None = None
-        # --- SLAM features hook (issue 8.1): None unless max_slam_features > 0 ---------------------
+        # SLAM landmarks (backend/slam.py): None unless slam.max_features > 0
         self.slam = None
-        if c.max_slam_features > 0:
+        if c.slam.max_features > 0:
             from backend.slam import SlamManager, SlamParams
 
-            self.slam = SlamManager(SlamParams(
-                max_features=c.max_slam_features, min_track=c.slam_min_track_length or c.window_size + 1,
-                sigma_norm=c.slam_pixel_noise / self.focal, chi2_multiplier=c.chi2_multiplier,
-                max_fails=c.slam_max_fails, min_depth=c.min_depth, max_depth=c.max_depth,
-                min_parallax_rad=self.params.min_parallax_rad, max_reproj=self.params.max_reproj,
-                use_fej=c.use_fej, parametrization=c.slam_parametrization, window_size=c.window_size,
-                selection=c.slam_selection, max_updates=max(c.slam_max_updates, 0),
-                drift_norm=max(c.slam_track_drift_px, 0.0) / self.focal),
-                self.ext, self.cam_ids)
+            self.slam = SlamManager(SlamParams.from_config(c.slam, c.msckf, self.focal, c.window_size, c.use_fej),
+                                    self.ext, self.cam_ids)
             if self.online_calib is not None:
                 self.slam.ext_blocks = self.online_calib.ext_blocks
 
@@ -282,10 +115,10 @@ class Estimator:
     def _try_init(self, t_ns: int) -> bool:
         c = self.config
         first = self.imu_buf.first_t
-        if first is None or t_ns - first < c.init_window_s * 1e9 * 0.95:
+        if first is None or t_ns - first < c.init.window_s * 1e9 * 0.95:
             return False
-        _, w, a = self.imu_buf.window(t_ns - int(c.init_window_s * 1e9), t_ns)
-        init = static_initialize(w, a, c.init_max_accel_std, c.init_max_gyro_std)
+        _, w, a = self.imu_buf.window(t_ns - int(c.init.window_s * 1e9), t_ns)
+        init = static_initialize(w, a, c.init.max_accel_std, c.init.max_gyro_std)
         if init is None:
             return False
         self._still_means = (w.mean(axis=0), a.mean(axis=0))  # IMU intrinsics: biases at rest depend on them
@@ -300,13 +133,13 @@ class Estimator:
         c = self.config
         P = np.zeros((15, 15))
         # roll/pitch/yaw in G, mapped to the body (right) perturbation: δθ = R_GIᵀ δθ_G
-        Sg = np.diag([c.init_sigma_rollpitch ** 2, c.init_sigma_rollpitch ** 2, c.init_sigma_yaw ** 2])
+        Sg = np.diag([c.init.sigma_rollpitch ** 2, c.init.sigma_rollpitch ** 2, c.init.sigma_yaw ** 2])
         S = ImuState
         P[S.TH, S.TH] = R_GI.T @ Sg @ R_GI
-        P[S.P, S.P] = np.eye(3) * c.init_sigma_p ** 2
-        P[S.V, S.V] = np.eye(3) * c.init_sigma_v ** 2
-        P[S.BG, S.BG] = np.eye(3) * c.init_sigma_bg ** 2
-        P[S.BA, S.BA] = np.eye(3) * c.init_sigma_ba ** 2
+        P[S.P, S.P] = np.eye(3) * c.init.sigma_p ** 2
+        P[S.V, S.V] = np.eye(3) * c.init.sigma_v ** 2
+        P[S.BG, S.BG] = np.eye(3) * c.init.sigma_bg ** 2
+        P[S.BA, S.BA] = np.eye(3) * c.init.sigma_ba ** 2
         return P
 
     def _start(self, t_imu_ns: int, R_GI: Array, p: Array, v: Array, bg: Array, ba: Array, P: Array) -> None:
@@ -344,11 +177,11 @@ class Estimator:
     def _add_imu_intrinsics(self) -> None:
         """Append the IMU-intrinsics block (with its prior) when enabled; no-op otherwise."""
         c = self.config
-        if not (c.calib_imu_intrinsics or c.calib_g_sensitivity):
+        if not c.calib.imu:
             return
-        self.intrinsics = x = make_intrinsics(c)
-        P_x = prior_covariance(x.layout, c.calib_sigma_imu_scale, c.calib_sigma_imu_misalignment,
-                               c.calib_sigma_g_sensitivity)
+        self.intrinsics = x = make_intrinsics(c.calib)
+        P_x = prior_covariance(x.layout, c.calib.sigma_imu_scale, c.calib.sigma_imu_misalignment,
+                               c.calib.sigma_g_sensitivity)
         still, self._still_means = self._still_means, None
         if still is None or self.sm.clones:
             self.sm.add_block(x, P_x)
@@ -435,17 +268,10 @@ class Estimator:
         c = self.config
         zu = getattr(self, "_zupter", None)
         if zu is None:
-            from backend.zupt import ZeroVelocityUpdater, ZuptParams
+            from backend.zupt import ZeroVelocityUpdater
 
-            zu = self._zupter = ZeroVelocityUpdater(ZuptParams(
-                detector=c.zupt_detector, imu_test=c.zupt_imu_test, imu_threshold=c.zupt_imu_threshold,
-                chi2_multiplier=c.zupt_chi2_multiplier, release_multiplier=c.zupt_release_multiplier,
-                noise_multiplier=c.zupt_noise_multiplier,
-                max_disparity_px=c.zupt_max_disparity_px, sigma_v=c.zupt_sigma_v, imu_update=c.zupt_imu_update,
-                hold=c.zupt_hold, hold_to=c.zupt_hold_to, skip_msckf=c.zupt_skip_msckf,
-                sigma_hold_p=c.zupt_sigma_hold_p, sigma_hold_theta=c.zupt_sigma_hold_theta,
-                use_fej=c.use_fej), self.noise, G_VEC)
-        if not c.zupt or t_prev is None:
+            zu = self._zupter = ZeroVelocityUpdater(c.zupt, self.noise, G_VEC, use_fej=c.use_fej)
+        if not c.zupt.enabled or t_prev is None:
             zu.reset()
             return False
         _, w, a = self.imu_buf.window(t_prev, t_ns)
@@ -518,13 +344,13 @@ class Estimator:
         stats: dict = {}
         if cand.size:
             obs = self.db.gather(cand, list(sm.clones), self.cam_ids)
-            enough = obs.n_clones >= self.config.min_track_length
+            enough = obs.n_clones >= self.config.msckf.min_track_length
             for i in obs.ids[~enough & np.isin(obs.ids, lost)]:
                 status[int(i)] = "lost"
             if np.any(enough):
                 use = obs.subset(enough)
-                if len(use) > self.config.max_msckf_features:
-                    order = np.argsort(-use.n_clones, kind="stable")[: self.config.max_msckf_features]
+                if len(use) > self.config.msckf.max_features:
+                    order = np.argsort(-use.n_clones, kind="stable")[: self.config.msckf.max_features]
                     keep = np.zeros(len(use), dtype=bool)
                     keep[order] = True
                     use = use.subset(keep)
@@ -558,22 +384,22 @@ class Estimator:
         initialiser cannot start). On success the state holds the IMU state and one clone per
         keyframe of the window, whose tracks enter the feature database."""
         c = self.config
-        if not c.dynamic_init:
+        if not c.dynamic_init.enabled:
             return False
-        from backend.dynamic_init import DynamicInitConfig, build_state, dynamic_initialize
+        from backend.dynamic_init import build_state, dynamic_initialize
 
         frames = self._init_frames
         frames.append(tracks)
-        keep_ns = int((c.dynamic_init_window_s + 0.5) * 1e9)
+        keep_ns = int((c.dynamic_init.window_s + 0.5) * 1e9)
         while frames and tracks.t_ns - frames[0].t_ns > keep_ns:
             frames.popleft()
-        dcfg = DynamicInitConfig(window_s=c.dynamic_init_window_s)
+        dcfg = c.dynamic_init
         # (1 ms slack: frame stamps are quantised, a 0.75 s window at 20 Hz may measure 0.7499... s)
         if tracks.t_ns - frames[0].t_ns < dcfg.min_window_s * 1e9 - 1e6 or self.imu_buf.n == 0:
             return False
         # first attempt as soon as the window is long enough, then every dynamic_init_every frames
         last = self.init_info.get("attempt_frame")
-        if last is not None and self.frames - last < max(c.dynamic_init_every, 1):
+        if last is not None and self.frames - last < c.dynamic_init.every:
             return False
         buf = self.imu_buf
         imu = ImuData(buf.t[:buf.n].copy(), buf.w[:buf.n].copy(), buf.a[:buf.n].copy())

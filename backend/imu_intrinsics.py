@@ -271,12 +271,11 @@ class IntrinsicsEstimate:
 
 
 def make_intrinsics(config) -> ImuIntrinsics:
-    """The block described by an :class:`backend.estimator.EstimatorConfig` (``calib_imu_intrinsics``,
-    ``calib_g_sensitivity``, initial values ``calib_imu_init_T_g/T_a/T_s``, 9 row-major values each)."""
-    layout = IntrinsicsLayout(bool(config.calib_imu_intrinsics), bool(config.calib_g_sensitivity))
+    """The block described by a :class:`backend.config.CalibConfig` (``imu_intrinsics``, ``g_sensitivity``,
+    initial values ``imu_init_T_g/T_a/T_s``, 9 row-major values each)."""
+    layout = IntrinsicsLayout(bool(config.imu_intrinsics), bool(config.g_sensitivity))
     eye = np.eye(3)
-    T_g = matrix_from_config(config.calib_imu_init_T_g, eye, "calib_imu_init_T_g")
-    T_a = matrix_from_config(config.calib_imu_init_T_a, eye, "calib_imu_init_T_a")
-    T_s = matrix_from_config(config.calib_imu_init_T_s, np.zeros((3, 3)), "calib_imu_init_T_s")
+    T_g = matrix_from_config(config.imu_init_T_g, eye, "backend.calib.imu_init_T_g")
+    T_a = matrix_from_config(config.imu_init_T_a, eye, "backend.calib.imu_init_T_a")
+    T_s = matrix_from_config(config.imu_init_T_s, np.zeros((3, 3)), "backend.calib.imu_init_T_s")
     return intrinsics_from_lecture(layout, T_g, T_a, T_s)
-

@@ -29,6 +29,7 @@ from scipy.linalg.lapack import dpstrf
 from scipy.stats import chi2
 
 from backend.calibration import OnlineCalibration, intrinsic_jacobian
+from backend.config import MsckfConfig
 from backend.features import FeatureObs
 from backend.state import Columns, PoseClone, StateManager
 from backend.triangulation import triangulate
@@ -60,6 +61,9 @@ def chi2_95(dof: NDArray[np.int64]) -> Array:
 
 @dataclass
 class MsckfParams:
+    """The update's settings in the units it works in (normalised image coordinates, radians); built from the
+    ``backend.msckf`` section with :meth:`from_config`."""
+
     sigma_norm: float                # measurement noise std in normalised image coordinates
     chi2_multiplier: float = 1.0
     min_depth: float = 0.2
@@ -68,6 +72,13 @@ class MsckfParams:
     max_reproj: float = 0.02         # normalised units
     use_fej: bool = True
     sigma_pixel: float = 1.0         # measurement noise std [px] of pixel residuals (online intrinsics)
+
+    @classmethod
+    def from_config(cls, c: MsckfConfig, focal_px: float, use_fej: bool = True) -> MsckfParams:
+        """Pixels converted with the mean focal length ``focal_px``, degrees to radians."""
+        return cls(sigma_norm=c.pixel_noise / focal_px, chi2_multiplier=c.chi2_multiplier, min_depth=c.min_depth,
+                   max_depth=c.max_depth, min_parallax_rad=float(np.deg2rad(c.min_parallax_deg)),
+                   max_reproj=c.max_reproj_px / focal_px, use_fej=use_fej, sigma_pixel=c.pixel_noise)
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""SLAM features: long-lived landmarks in the EKF state, hybrid with the MSCKF (issue 8, item 1).
+"""SLAM features: long-lived landmarks in the EKF state, hybrid with the MSCKF.
 
 The lecture's "EKF with feature points in the state", in OpenVINS's hybrid design:
 
@@ -46,6 +46,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from backend.config import MsckfConfig, SlamConfig
 from backend.features import FeatureDatabase
 from backend.msckf import Extrinsics, chi2_95, compress, measurement_jacobians
 from backend.state import Columns, PoseClone, StateManager, VectorBlock
@@ -74,6 +75,20 @@ class SlamParams:
     selection: str = "spread"           # which candidates first: "spread" (in the image) or "track_length"
     max_updates: int = 0                # accepted updates after which a landmark is marginalised; 0 = never
     drift_norm: float = 0.0             # track drift per sqrt(frame), normalised units: landmark random walk
+
+    @classmethod
+    def from_config(cls, c: SlamConfig, gates: MsckfConfig, focal_px: float, window_size: int,
+                    use_fej: bool = True) -> SlamParams:
+        """The ``backend.slam`` section in normalised units; triangulation gates and the χ² multiplier are the
+        MSCKF's (``backend.msckf``); auto (-1) track-model values count as 0 here (see
+        ``EstimatorConfig.for_klt_front_end``)."""
+        return cls(max_features=c.max_features, min_track=c.min_track_length or window_size + 1,
+                   sigma_norm=c.pixel_noise / focal_px, chi2_multiplier=gates.chi2_multiplier, max_fails=c.max_fails,
+                   min_depth=gates.min_depth, max_depth=gates.max_depth,
+                   min_parallax_rad=float(np.deg2rad(gates.min_parallax_deg)),
+                   max_reproj=gates.max_reproj_px / focal_px, use_fej=use_fej, parametrization=c.parametrization,
+                   window_size=window_size, selection=c.selection, max_updates=max(c.max_updates, 0),
+                   drift_norm=max(c.track_drift_px, 0.0) / focal_px)
 
 
 PARAMETRIZATIONS = ("global", "anchored_inverse_depth")

@@ -49,39 +49,15 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from backend.config import ZuptConfig
 from backend.features import FeatureDatabase
 from backend.init import imu_still_statistic
 from backend.msckf import chi2_95
 from backend.state import Columns, ImuState, PoseClone, StateManager
-from vio.errors import ConfigError
 from vio.geometry import hat, so3_log, so3_right_jacobian_inv
 from vio.imu import ImuNoise
 
 Array = NDArray[np.float64]
-
-DETECTORS = ("both", "imu", "disparity", "either")
-HOLD_TO = ("previous", "anchor")
-IMU_TESTS = ("chi2", "statistic")
-
-
-@dataclass(frozen=True)
-class ZuptParams:
-    detector: str = "both"
-    imu_test: str = "chi2"
-    imu_threshold: float = 10.0        # imu_test="statistic"
-    chi2_multiplier: float = 1.0       # IMU test and update gate
-    release_multiplier: float = 1.5    # hysteresis: the IMU gate is this much wider while already still
-    noise_multiplier: float = 1.0      # inflates the IMU white noise in the residual
-    max_disparity_px: float = 2.0
-    sigma_v: float = 0.01              # m/s
-    imu_update: bool = False
-    hold: bool = True
-    hold_to: str = "previous"          # "previous": the previous clone; "anchor": the clone before the stop
-    sigma_hold_p: float = 1e-3         # m, per frame
-    sigma_hold_theta: float = 1e-3     # rad, per frame
-    use_fej: bool = True
-    skip_msckf: bool = False           # drop features lost while held instead of an MSCKF update
-
 
 @dataclass
 class ZuptDecision:
@@ -130,14 +106,10 @@ def zero_motion_pose_residual(prev: PoseClone, new: PoseClone, use_fej: bool = T
 class ZeroVelocityUpdater:
     """Detects a standstill and updates the state (module docstring); one per estimator."""
 
-    def __init__(self, params: ZuptParams, noise: ImuNoise, g: Array) -> None:
-        if params.detector not in DETECTORS:
-            raise ConfigError(f"zupt detector must be one of {DETECTORS}")
-        if params.imu_test not in IMU_TESTS:
-            raise ConfigError(f"zupt imu test must be one of {IMU_TESTS}")
-        if params.hold_to not in HOLD_TO:
-            raise ConfigError(f"zupt hold_to must be one of {HOLD_TO}")
+    def __init__(self, params: ZuptConfig, noise: ImuNoise, g: Array, use_fej: bool = True) -> None:
+        params.validate()
         self.params = params
+        self.use_fej = bool(use_fej)
         self.noise = noise
         self.g = np.asarray(g, dtype=float)
         #: time of the newest clone if it was made during a standstill (it may be marginalised next frame)
@@ -162,7 +134,7 @@ class ZeroVelocityUpdater:
         if gyro.shape[0] == 0:
             return ZuptDecision(False, False, False, np.inf, np.inf, disparity_px)
         if p.imu_test == "chi2":
-            H, r, R = imu_zero_motion_residual(gyro, accel, imu, self.noise, self.g, p.noise_multiplier, p.use_fej)
+            H, r, R = imu_zero_motion_residual(gyro, accel, imu, self.noise, self.g, p.noise_multiplier, self.use_fej)
             S = H @ sm.cov([imu]) @ H.T + np.diag(R)
             stat = float(r @ np.linalg.solve(S, r))
             thr = float(p.chi2_multiplier * chi2_95(np.array([6]))[0])
@@ -202,14 +174,14 @@ class ZeroVelocityUpdater:
         rows_r.append(-imu.v)
         rows_R.append(np.full(3, p.sigma_v ** 2))
         if p.imu_update and gyro.shape[0]:
-            H, r, R = imu_zero_motion_residual(gyro, accel, imu, self.noise, self.g, p.noise_multiplier, p.use_fej)
+            H, r, R = imu_zero_motion_residual(gyro, accel, imu, self.noise, self.g, p.noise_multiplier, self.use_fej)
             Hf = np.zeros((6, cols.size))
             Hf[:, cols[imu]] = H
             rows_H.append(Hf)
             rows_r.append(-r)       # measurement 0, prediction r
             rows_R.append(R)
         if hold:
-            H, r = zero_motion_pose_residual(anchor, new, p.use_fej)
+            H, r = zero_motion_pose_residual(anchor, new, self.use_fej)
             Hh = np.zeros((6, cols.size))
             Hh[:, cols.span([anchor, new])] = H
             rows_H.append(Hh)

@@ -75,7 +75,7 @@ def _result(name: str, gt, t_out, p_out, sig_out, wall: float, est, frames: int)
 
 def run_variant(name: str, res, fixes, ranges, anchors, checkpoint: Path | None = None) -> dict:
     gt = res.groundtruth
-    econf = EstimatorConfig(window_size=8, max_msckf_features=40)
+    econf = EstimatorConfig().with_changes({"window_size": 8, "msckf.max_features": 40})
     est = AidedEstimator(res.calibration, econf, AidingConfig(), anchors=anchors)
     est.set_initial_pose(quat_to_rot(gt.quat_xyzw[0]), gt.positions_xyz[0], np.radians(1.0), 0.1)
     meas = by_arrival(fixes if name == "vio+fixes" else [], ranges if name == "vio+ranges" else [])
@@ -110,7 +110,8 @@ def run_imu_only(res, meas, aiding: AidingConfig, anchors=None, path=None, frame
 
     empty = {0: CameraTracks(0, np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)))}
     gt = res.groundtruth
-    est = AidedEstimator(res.calibration, EstimatorConfig(zupt=False), aiding, anchors=anchors, path=path)
+    est = AidedEstimator(res.calibration, EstimatorConfig().with_changes(
+        {"zupt.enabled": False}), aiding, anchors=anchors, path=path)
     est.set_initial_pose(quat_to_rot(gt.quat_xyzw[0]), gt.positions_xyz[0], np.radians(sigma_yaw_deg), sigma_p)
     meas = by_arrival(meas)
     imu = res.imu

@@ -159,8 +159,9 @@ def main(argv: list[str] | None = None) -> int:
         path = GT_DIR / SEQUENCES["V1_01"]
         start = motion_start_s(path)
         # the real drone vibrates on the ground (accelerometer std ≈ 0.2 m/s²): a looser stillness test
-        rcfg = EstimatorConfig(imu_noise_inflation=args.real_imu_inflation, init_max_accel_std=0.4,
-                               init_max_gyro_std=0.05)
+        rcfg = EstimatorConfig().with_changes({"imu_noise_inflation": args.real_imu_inflation,
+                                               "init.max_accel_std": 0.4,
+                                               "init.max_gyro_std": 0.05})
         for mode in args.modes:
             cfg = SimConfig(trajectory=str(path), start_s=start, duration_s=None, features_only=True,
                             stereo=(mode == "stereo"), seed=200, real_imu=str(imu_csv))

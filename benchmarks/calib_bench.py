@@ -159,7 +159,9 @@ def main(argv: list[str] | None = None) -> int:
     from vio.sim.simulate import SimConfig, make_sequence_in_memory
 
     base = EstimatorConfig()
-    online = EstimatorConfig(calib_extrinsics=True, calib_time_offset=True, calib_intrinsics=args.intrinsics)
+    online = EstimatorConfig().with_changes({"calib.extrinsics": True,
+                                             "calib.time_offset": True,
+                                             "calib.intrinsics": args.intrinsics})
     rows = []
     for name in args.sequences:
         path = GT_DIR / SEQUENCES[name]

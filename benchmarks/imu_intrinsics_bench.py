@@ -61,9 +61,9 @@ T_G = np.array([[1.01, 0.0, 0.0], [0.003, 0.99, 0.0], [-0.002, 0.004, 1.01]])
 T_A = np.array([[0.99, 0.0, 0.0], [-0.003, 1.01, 0.0], [0.002, 0.003, 0.99]])
 T_S = np.array([[1.0, -0.5, 0.8], [0.6, -1.2, 0.3], [-0.4, 0.9, 1.1]]) * 1e-3
 CASES = {  # truth, filter options
-    "scale": (ImuErrorModel(T_a=T_A, T_g=T_G), dict(calib_imu_intrinsics=True)),
-    "g_sens": (ImuErrorModel(T_s=T_S), dict(calib_g_sensitivity=True)),
-    "full": (ImuErrorModel(T_a=T_A, T_g=T_G, T_s=T_S), dict(calib_imu_intrinsics=True, calib_g_sensitivity=True)),
+    "scale": (ImuErrorModel(T_a=T_A, T_g=T_G), {"calib.imu_intrinsics": True}),
+    "g_sens": (ImuErrorModel(T_s=T_S), {"calib.g_sensitivity": True}),
+    "full": (ImuErrorModel(T_a=T_A, T_g=T_G, T_s=T_S), {"calib.imu_intrinsics": True, "calib.g_sensitivity": True}),
 }
 LOWER = (np.array([1, 2, 2]), np.array([0, 0, 1]))
 
@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
                 for seed in range(args.runs):
                     seq, calib = make_sequence(traj_name, mode == "stereo", args.duration, 100 + seed, truth)
                     offs.append(run(seq, calib, EstimatorConfig(), truth))
-                    ons.append(run(seq, calib, EstimatorConfig(**opts), truth))
+                    ons.append(run(seq, calib, EstimatorConfig().with_changes(opts), truth))
                     o = ons[-1]
                     print(f"  {traj_name} {case} {mode} seed {seed}: scale g/a {o.get('scale_g', 0):.3f}/"
                           f"{o.get('scale_a', 0):.3f} %, ATE {o['ate']:.4f} vs {offs[-1]['ate']:.4f} m, "

@@ -2,14 +2,14 @@
 
 The same simulated features-only sequences along the EuRoC ground truths as ``benchmarks/backend_bench.py``
 (EuRoC rig, ADIS16448 noise, 200 features, static start). Each sequence, mode and seed is simulated once and
-run with the default configuration (``max_slam_features=0``, MSCKF only) and with every hybrid variant
+run with the default configuration (``slam.max_features=0``, MSCKF only) and with every hybrid variant
 (``--slam N`` landmarks plus the ``--variant`` overrides). Prints a Markdown table per variant: ATE [m]
 (SE(3) alignment), rotation RMSE [deg], NEES, CPU time per frame (median), and the ATE change against MSCKF
 only (per sequence: of the seed means; the **mean** row: the mean of the per-sequence changes and the
 change of the mean ATE).
 
     .venv/bin/python benchmarks/slam_bench.py [--slam 40] [--duration 60] [--runs 1] [--modes stereo mono]
-        [--variant NAME:key=value,key=value ...]     # e.g. --variant aid:slam_parametrization=anchored_inverse_depth
+        [--variant NAME:key=value,key=value ...]     # e.g. --variant aid:slam.parametrization=anchored_inverse_depth
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from dataclasses import fields, replace  # noqa: E402
+from dataclasses import fields  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -37,24 +37,23 @@ from backend.estimator import EstimatorConfig  # noqa: E402
 
 
 def parse_variant(text: str, base: EstimatorConfig) -> tuple[str, EstimatorConfig]:
-    """``name:key=value,key=value`` -> (name, config); values typed like the field's default."""
+    """``name:key=value,key=value`` (dotted keys of the nested backend configuration, e.g.
+    ``slam.parametrization=anchored_inverse_depth``) -> (name, config); values read as YAML scalars."""
+    import yaml
+
+    from vio.errors import ConfigError
+
     name, _, body = text.partition(":")
-    types = {f.name: type(getattr(base, f.name)) for f in fields(base)}
-    kw: dict = {}
-    for item in filter(None, body.split(",")):
-        k, _, v = item.partition("=")
-        if k not in types:
-            raise SystemExit(f"unknown EstimatorConfig key {k!r} in --variant {text!r}")
-        t = types[k]
-        kw[k] = (v.lower() in ("1", "true", "yes")) if t is bool else t(v)
-    cfg = replace(base, **kw)
-    cfg.validate()
-    return name, cfg
+    kw = {k: yaml.safe_load(v) for k, _, v in (item.partition("=") for item in filter(None, body.split(",")))}
+    try:
+        return name, base.with_changes(kw)
+    except ConfigError as e:
+        raise SystemExit(f"--variant {text!r}: {e}") from None
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--slam", type=int, default=40, help="max_slam_features of the hybrid runs")
+    ap.add_argument("--slam", type=int, default=40, help="slam.max_features of the hybrid runs")
     ap.add_argument("--runs", type=int, default=1, help="Monte Carlo seeds per sequence and mode")
     ap.add_argument("--seed0", type=int, default=0, help="first seed")
     ap.add_argument("--duration", type=float, default=60.0)
@@ -67,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     from vio.sim.simulate import SimConfig, make_sequence_in_memory
 
     base = EstimatorConfig()
-    hyb = replace(base, max_slam_features=args.slam)
+    hyb = base.with_changes({"slam.max_features": args.slam})
     variants = [parse_variant(v, hyb) for v in (args.variant or ["hybrid:"])]
     t_start = time.strftime("%H:%M UTC", time.gmtime())
     results: dict[tuple[str, str, str], list[dict]] = {}
@@ -90,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
         return float(np.mean([r[k] for r in runs]))
 
     print(f"\nstarted {t_start}; {args.duration:g} s features-only simulations, seeds {args.seed0}.."
-          f"{args.seed0 + args.runs - 1}, max_slam_features={args.slam}")
+          f"{args.seed0 + args.runs - 1}, slam.max_features={args.slam}")
     for vname, vcfg in variants:
         diff = {f.name: getattr(vcfg, f.name) for f in fields(vcfg)
                 if getattr(vcfg, f.name) != getattr(base, f.name)}

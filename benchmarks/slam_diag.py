@@ -1,7 +1,8 @@
-"""SLAM diagnosis on one simulated sequence (issue 8.1): pose and landmark consistency, landmark lifetime.
+"""SLAM diagnosis on one simulated sequence: pose and landmark consistency, landmark lifetime.
 
 Simulates one features-only sequence of ``benchmarks/backend_bench.py`` and runs each ``--variant`` on it
-(``NAME:key=value,...`` over ``EstimatorConfig(max_slam_features=40)``; ``max_slam_features=0`` is MSCKF only).
+(``NAME:key=value,...`` over the default configuration with ``slam.max_features=40``; ``slam.max_features=0`` is
+MSCKF only).
 Prints, per variant: ATE, position/orientation NEES (mean and per sixth of the run), the gauge-aligned position
 error per sixth and, for global landmarks, the NEES of every landmark against its simulated world point —
 absolute, and relative to the current IMU position (covariance ``P_ff + P_pp − P_fp − P_pf``, free of the
@@ -9,7 +10,7 @@ pose's global drift) — at initialisation and over its life, its lifetime [fram
 initialisation and how often the slots are full.
 
     .venv/bin/python benchmarks/slam_diag.py [--sequence V2_01] [--mode stereo] [--seed 0] [--duration 60]
-        [--variant msckf:max_slam_features=0 hybrid:]
+        [--variant msckf:slam.max_features=0 hybrid:]
 """
 
 from __future__ import annotations
@@ -23,7 +24,6 @@ import argparse  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from collections import Counter  # noqa: E402
-from dataclasses import replace  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -69,7 +69,7 @@ def run_variant(res, cfg: EstimatorConfig) -> None:
             sm = est.sm
             ip = sm.imu.offset + 3
             n_lm.append(len(est.slam.landmarks))
-            if cfg.slam_parametrization == "global":
+            if cfg.slam.parametrization == "global":
                 for fid, lm in est.slam.landmarks.items():
                     o = lm.block.offset
                     rec.append((k, fid, lm.block.value.copy(), sm.P[o:o + 3, o:o + 3].copy(), sm.imu.p.copy(),
@@ -104,7 +104,7 @@ def run_variant(res, cfg: EstimatorConfig) -> None:
     dd = np.array(list(rng0.values()))
     ks = np.array([r[0] for r in rec])
     q = max(len(t) // 6, 1)
-    full = 100 * np.mean(np.array(n_lm) >= cfg.max_slam_features - 1)
+    full = 100 * np.mean(np.array(n_lm) >= cfg.slam.max_features - 1)
     print(f"  landmarks in the state: mean {np.mean(n_lm):.1f}, slots full {full:.0f} % of the frames; "
           f"initialised {est.slam.total_initialized}")
     print(f"  landmark NEES (3 dof) absolute: mean {np.mean(n_abs):.2f}, at initialisation {np.mean(first_abs):.2f}; "
@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--mode", default="stereo", choices=["stereo", "mono"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--duration", type=float, default=60.0)
-    ap.add_argument("--variant", nargs="*", default=["msckf:max_slam_features=0", "hybrid:"])
+    ap.add_argument("--variant", nargs="*", default=["msckf:slam.max_features=0", "hybrid:"])
     args = ap.parse_args(argv)
 
     from vio.sim.simulate import SimConfig, make_sequence_in_memory
@@ -131,10 +131,10 @@ def main(argv: list[str] | None = None) -> int:
     res = make_sequence_in_memory(SimConfig(trajectory=str(path), start_s=motion_start_s(path),
                                             duration_s=args.duration, features_only=True,
                                             stereo=(args.mode == "stereo"), seed=args.seed))
-    base = replace(EstimatorConfig(), max_slam_features=40)
+    base = EstimatorConfig().with_changes({"slam.max_features": 40})
     for v in args.variant:
         name, cfg = parse_variant(v, base)
-        print(f"{args.sequence} {args.mode} seed {args.seed} {name} (max_slam_features={cfg.max_slam_features})")
+        print(f"{args.sequence} {args.mode} seed {args.seed} {name} (slam.max_features={cfg.slam.max_features})")
         run_variant(res, cfg)
         sys.stdout.flush()
     return 0

@@ -2,16 +2,16 @@
 
 Runs the KLT front end once on a rendered sequence (``vio simulate`` / ``vio demo``; exact truth in it), saves
 its tracks, and replays them through the pipeline with each ``--variant`` (``NAME:key=value,...`` of backend
-options; ``msckf:max_slam_features=0`` is MSCKF only). Prints ATE (pos+yaw aligned), position / orientation
+options; ``msckf:slam.max_features=0`` is MSCKF only). Prints ATE (pos+yaw aligned), position / orientation
 NEES, and for SLAM variants the normalised innovation squared (NIS / dof, 1 when consistent) of the landmark
 updates by the number of updates the landmark had before (its age in frames after initialisation), the gate
 rejection rate, and the NIS of the initialisations. Replayed tracks are external tracks for the pipeline: the
-auto (-1) SLAM track model resolves to none (``slam_track_drift_px=0``, ``slam_max_updates=0``), so give the KLT
+auto (-1) SLAM track model resolves to none (``slam.track_drift_px=0``, ``slam.max_updates=0``), so give the KLT
 values (0.2, 20) explicitly to reproduce ``vio run``. With ``--truth`` also the pixel error of every SLAM
 observation against the truth (the track's first left observation ray-cast onto the scene and re-projected).
 
     PYTHONPATH=. .venv/bin/python benchmarks/slam_real_diag.py SEQ [--mode stereo|mono] [--truth]
-        [--variant msckf:max_slam_features=0 slam40:max_slam_features=40]
+        [--variant msckf:slam.max_features=0 slam40:slam.max_features=40]
 """
 
 from __future__ import annotations
@@ -148,7 +148,7 @@ def main() -> int:
     ap.add_argument("sequence")
     ap.add_argument("--mode", default="stereo", choices=["stereo", "mono"])
     ap.add_argument("--tracks", help="tracks.csv of an earlier run with this mode (default: run the front end)")
-    ap.add_argument("--variant", nargs="+", default=["msckf:max_slam_features=0", "slam40:max_slam_features=40"])
+    ap.add_argument("--variant", nargs="+", default=["msckf:slam.max_features=0", "slam40:slam.max_features=40"])
     ap.add_argument("--truth", action="store_true", help="also the SLAM observations' errors against the truth")
     args = ap.parse_args()
     seq_dir = Path(args.sequence)
@@ -158,7 +158,7 @@ def main() -> int:
     tmp = Path(tempfile.mkdtemp(prefix="slamdiag_"))
     if tracks is None:
         t0 = time.perf_counter()
-        run(seq, base.replace(backend={"max_slam_features": 0}), tmp / "frontend", force=True)
+        run(seq, base.replace(backend={"slam.max_features": 0}), tmp / "frontend", force=True)
         tracks = tmp / "frontend" / "tracks.csv"
         print(f"front end: {time.perf_counter() - t0:.1f} s -> {tracks}")
     errs = truth_errors(seq_dir, tracks, [0] if args.mode == "mono" else [0, 1]) if args.truth else None

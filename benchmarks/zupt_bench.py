@@ -16,7 +16,7 @@ Cases:
 Variants: ``on`` (the default ZUPT of ``backend/zupt.py``), ``on+imu`` (plus the IMU-residual update),
 ``legacy`` (the earlier velocity-only ZUPT:
 ``imu_still_statistic`` and disparity, ``v = 0``, no gate, no hold), ``off``; on request also ``anchor``
-(``zupt_hold_to: anchor``) and ``skip`` (``zupt_skip_msckf: true``).
+(``zupt.hold_to: anchor``) and ``skip`` (``zupt.skip_msckf: true``).
 
 ``.venv/bin/python benchmarks/zupt_bench.py [--seeds 0 1 2] [--modes stereo mono] [--cases ideal vibration]
 [--variants on on+imu legacy off anchor skip] [--plot docs/img/zupt.png]``
@@ -48,12 +48,12 @@ VIBRATION = 10.0
 
 VARIANTS = {
     "on": {},
-    "on+imu": {"zupt_imu_update": True},
-    "legacy": {"zupt_imu_test": "statistic", "zupt_imu_update": False, "zupt_hold": False,
-               "zupt_release_multiplier": 1.0, "zupt_chi2_multiplier": 1e9},
+    "on+imu": {"zupt.imu_update": True},
+    "legacy": {"zupt.imu_test": "statistic", "zupt.imu_update": False, "zupt.hold": False,
+               "zupt.release_multiplier": 1.0, "zupt.chi2_multiplier": 1e9},
     "off": {"zupt": False},
-    "anchor": {"zupt_hold_to": "anchor"},
-    "skip": {"zupt_skip_msckf": True},
+    "anchor": {"zupt.hold_to": "anchor"},
+    "skip": {"zupt.skip_msckf": True},
 }
 DEFAULT_VARIANTS = ["on", "on+imu", "legacy", "off"]
 
@@ -73,7 +73,7 @@ def case_setup(case: str, stereo: bool):
 def run_one(case: str, mode: str, variant: str, seed: int) -> StopRunResult:
     calib, noise, cfg = case_setup(case, mode == "stereo")
     seq = generate(calib, DURATION_S, TRAJ, noise=noise, seed=seed)
-    return run_stop_and_go(seq, TRAJ, calib, replace(cfg, **VARIANTS[variant]))
+    return run_stop_and_go(seq, TRAJ, calib, cfg.with_changes(VARIANTS[variant]))
 
 
 def fmt_row(case: str, mode: str, variant: str, rs: list[StopRunResult]) -> str:

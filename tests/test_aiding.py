@@ -137,7 +137,8 @@ def run(res, meas, aiding: AidingConfig | None = None, anchors=None, frame_dt_ns
         sigma_yaw_deg: float = 2.0, sigma_p: float = 0.5):
     """IMU + empty frames (no visual updates) + measurements fed in arrival order; per-frame error, NEES."""
     gt = res.groundtruth
-    est = AidedEstimator(res.calibration, EstimatorConfig(zupt=False), aiding or AidingConfig(), anchors=anchors)
+    est = AidedEstimator(res.calibration, EstimatorConfig().with_changes(
+        {"zupt.enabled": False}), aiding or AidingConfig(), anchors=anchors)
     est.set_initial_pose(quat_to_rot(gt.quat_xyzw[0]), gt.positions_xyz[0], np.radians(sigma_yaw_deg), sigma_p)
     meas = by_arrival(meas)
     imu = res.imu
@@ -253,7 +254,7 @@ def test_too_old_and_pending(seq):
 
 def test_set_initial_pose_aligns_state_and_prior(seq):
     gt = seq.groundtruth
-    est = AidedEstimator(seq.calibration, EstimatorConfig(zupt=False))
+    est = AidedEstimator(seq.calibration, EstimatorConfig().with_changes({"zupt.enabled": False}))
     R_true = quat_to_rot(gt.quat_xyzw[0])
     est.set_initial_pose(R_true, gt.positions_xyz[0] + [1.0, -2.0, 0.5], np.radians(3.0), 0.7)
     imu = seq.imu
@@ -288,7 +289,7 @@ def test_works_after_estimator_initialize(seq):
     gt = seq.groundtruth
     k0 = int(np.searchsorted(gt.t_ns, gt.t_ns[0] + int(5e9)))       # start in motion, 5 s in
     t0 = int(gt.t_ns[k0])
-    est = AidedEstimator(seq.calibration, EstimatorConfig(zupt=False))
+    est = AidedEstimator(seq.calibration, EstimatorConfig().with_changes({"zupt.enabled": False}))
     est.initialize(t0, quat_to_rot(gt.quat_xyzw[k0]), gt.positions_xyz[k0], gt.velocities[k0])
     fixes, _ = simulate_gnss(gt, GnssSimOptions(rate_hz=2.0, sigma_xy=0.1, sigma_z=0.1, start_s=5.0), seed=6)
     assert est.feed_position_fix(fixes[0]) == "pending"               # no clone yet

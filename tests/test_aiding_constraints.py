@@ -33,7 +33,7 @@ def car(tmp_path_factory):
 
 def run(res, aiding: AidingConfig, path=None, frame_dt_ns: int = 100_000_000):
     gt = res.groundtruth
-    est = AidedEstimator(res.calibration, EstimatorConfig(zupt=False), aiding, path=path)
+    est = AidedEstimator(res.calibration, EstimatorConfig().with_changes({"zupt.enabled": False}), aiding, path=path)
     est.set_initial_pose(quat_to_rot(gt.quat_xyzw[0]), gt.positions_xyz[0], np.radians(0.5), 0.05)
     imu = res.imu
     j = 0

@@ -8,7 +8,8 @@ import copy
 import numpy as np
 import pytest
 
-from backend.calibration import CalibOptions, OnlineCalibration, intrinsic_jacobian
+from backend.calibration import OnlineCalibration, intrinsic_jacobian
+from backend.config import CalibConfig
 from backend.estimator import Estimator, EstimatorConfig
 from backend.msckf import measurement_jacobians
 from backend.state import ImuState, StateManager
@@ -64,8 +65,8 @@ def test_intrinsics_need_a_supported_model():
     from vio.camera import DoubleSphere
     ds = DoubleSphere([150.0, 150.0, 250.0, 250.0], 512, 512, [-0.2, 0.6])
     with pytest.raises(ConfigError, match="pinhole"):
-        OnlineCalibration(CalibOptions(intrinsics=True), np.eye(3)[None], np.zeros((1, 3)), [ds], 0.0)
-    OnlineCalibration(CalibOptions(intrinsics=True), np.eye(3)[None], np.zeros((1, 3)), [cam], 0.0)
+        OnlineCalibration(CalibConfig(intrinsics=True), np.eye(3)[None], np.zeros((1, 3)), [ds], 0.0)
+    OnlineCalibration(CalibConfig(intrinsics=True), np.eye(3)[None], np.zeros((1, 3)), [cam], 0.0)
 
 
 def test_time_offset_clone_covariance():
@@ -73,7 +74,7 @@ def test_time_offset_clone_covariance():
     imu = ImuState(0, np.eye(3), np.zeros(3), np.ones(3), np.zeros(3), np.zeros(3))
     A = RNG.normal(size=(15, 15))
     sm = StateManager(imu, A @ A.T + np.eye(15))
-    oc = OnlineCalibration(CalibOptions(time_offset=True), np.eye(3)[None], np.zeros((1, 3)),
+    oc = OnlineCalibration(CalibConfig(time_offset=True), np.eye(3)[None], np.zeros((1, 3)),
                            [euroc_calibration(False).cameras[0]], 0.0)
     oc.add_to(sm)
     w, v = np.array([0.1, -0.3, 0.2]), np.array([0.5, 0.2, -0.1])
@@ -146,7 +147,7 @@ def test_extrinsics_and_time_offset_converge(stereo_world):
     truth, seq = stereo_world
     pert = _perturbed(truth)
     pert.time_offset_s = 0.0
-    est, a_on = run(seq, pert, EstimatorConfig(calib_extrinsics=True, calib_time_offset=True))
+    est, a_on = run(seq, pert, EstimatorConfig().with_changes({"calib.extrinsics": True, "calib.time_offset": True}))
     err = _ext_errors(est, truth)
     ce = est.calibration_estimate()
     assert np.all(err[:, 0] < 0.1), err            # from 2°
@@ -162,7 +163,7 @@ def test_extrinsics_and_time_offset_converge(stereo_world):
 @pytest.mark.slow
 def test_calibration_on_with_true_values_stays_put(stereo_world):
     truth, seq = stereo_world
-    est, a = run(seq, truth, EstimatorConfig(calib_extrinsics=True, calib_time_offset=True))
+    est, a = run(seq, truth, EstimatorConfig().with_changes({"calib.extrinsics": True, "calib.time_offset": True}))
     err = _ext_errors(est, truth)
     assert np.all(err[:, 0] < 0.1) and np.all(err[:, 1] < 0.008), err
     assert abs(est.calibration_estimate()["time_offset_s"] - 0.010) < 1e-3
@@ -175,7 +176,7 @@ def test_intrinsics_converge_mono():
     pert = copy.deepcopy(calib)
     cam = pert.cameras[0]
     cam.intrinsics = cam.intrinsics * np.array([1.01, 0.99, 1.0, 1.0]) + np.array([0.0, 0.0, 3.0, -3.0])
-    est, a = run(seq, pert, EstimatorConfig(calib_intrinsics=True))
+    est, a = run(seq, pert, EstimatorConfig().with_changes({"calib.intrinsics": True}))
     got = np.array(est.calibration_estimate()["cameras"][0]["intrinsics"])
     err0 = np.abs(cam.intrinsics - calib.cameras[0].intrinsics)
     err = np.abs(got - calib.cameras[0].intrinsics)
@@ -227,7 +228,7 @@ def test_extrinsics_with_slam_landmarks(stereo_world):
     truth, seq = stereo_world
     pert = _perturbed(truth)
     pert.time_offset_s = 0.0
-    cfg = EstimatorConfig(calib_extrinsics=True, calib_time_offset=True, max_slam_features=20)
+    cfg = EstimatorConfig().with_changes({"calib.extrinsics": True, "calib.time_offset": True, "slam.max_features": 20})
     est, a = run(seq, pert, cfg)
     assert est.slam.total_initialized > 0
     err = _ext_errors(est, truth)
@@ -238,9 +239,12 @@ def test_extrinsics_with_slam_landmarks(stereo_world):
 
 
 def test_unsupported_slam_calibration_combinations_are_refused():
-    with pytest.raises(ConfigError, match="calib_intrinsics"):
-        EstimatorConfig(max_slam_features=10, calib_intrinsics=True).validate()
+    with pytest.raises(ConfigError, match="calib.intrinsics"):
+        EstimatorConfig().with_changes({"slam.max_features": 10, "calib.intrinsics": True}).validate()
     with pytest.raises(ConfigError, match="global"):
-        EstimatorConfig(max_slam_features=10, calib_extrinsics=True,
-                        slam_parametrization="anchored_inverse_depth").validate()
-    EstimatorConfig(max_slam_features=10, calib_extrinsics=True, calib_time_offset=True).validate()
+        EstimatorConfig().with_changes({"slam.max_features": 10,
+                                        "calib.extrinsics": True,
+                                        "slam.parametrization": "anchored_inverse_depth"}).validate()
+    EstimatorConfig().with_changes({"slam.max_features": 10,
+                                    "calib.extrinsics": True,
+                                    "calib.time_offset": True}).validate()

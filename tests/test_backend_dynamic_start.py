@@ -39,5 +39,5 @@ def test_starts_in_motion(shape):
     v_err = np.linalg.norm(out[-1].v_IinG @ Rz.T - gt.velocities[-1])
     assert v_err < 0.1
     # with the dynamic initialiser switched off, a moving start never initialises
-    _, none = _run(sim, EstimatorConfig(dynamic_init=False))
+    _, none = _run(sim, EstimatorConfig().with_changes({"dynamic_init.enabled": False}))
     assert none == []

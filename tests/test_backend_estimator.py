@@ -121,10 +121,22 @@ def test_no_estimate_before_initialisation_and_divergence_error():
 
 
 def test_config_from_dict_validates():
-    cfg = EstimatorConfig.from_dict({"window_size": 8, "use_fej": False, "pixel_noise": 1})
-    assert cfg.window_size == 8 and cfg.use_fej is False and cfg.pixel_noise == 1.0
+    cfg = EstimatorConfig.from_dict({"window_size": 8, "use_fej": False, "msckf": {"pixel_noise": 1}})
+    assert cfg.window_size == 8 and cfg.use_fej is False and cfg.msckf.pixel_noise == 1.0
+    assert EstimatorConfig.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ConfigError, match="unknown"):
         EstimatorConfig.from_dict({"windowsize": 8})
+    with pytest.raises(ConfigError, match="unknown.*known keys: .*max_features"):
+        EstimatorConfig.from_dict({"slam": {"max_landmarks": 8}})
+    # the flat keys of earlier versions name their new place
+    with pytest.raises(ConfigError, match=r"'pixel_noise' is now 'backend\.msckf\.pixel_noise'"):
+        EstimatorConfig.from_dict({"pixel_noise": 1})
+    with pytest.raises(ConfigError, match=r"'max_slam_features' is now 'backend\.slam\.max_features'"):
+        EstimatorConfig.from_dict({"max_slam_features": 40})
+    with pytest.raises(ConfigError, match=r"backend\.zupt\.detector: expected one of"):
+        EstimatorConfig.from_dict({"zupt": {"detector": "sometimes"}})
+    with pytest.raises(ConfigError, match=r"backend\.window_size must be at least 3"):
+        EstimatorConfig.from_dict({"window_size": 2})
     with pytest.raises(ConfigError):
         EstimatorConfig.from_dict({"window_size": 2.5})
     with pytest.raises(ConfigError):

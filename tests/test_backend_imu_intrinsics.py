@@ -167,17 +167,19 @@ def test_propagate_with_equals_the_augmented_transition(rng):
 
 def test_config_validation():
     with pytest.raises(ConfigError):
-        EstimatorConfig(calib_imu_init_T_a=(1.0,) * 9).validate()           # needs calib_imu_intrinsics
+        EstimatorConfig().with_changes(
+            {"calib.imu_init_T_a": (1.0,) * 9}).validate()           # needs calib.imu_intrinsics
     with pytest.raises(ConfigError):
-        EstimatorConfig(calib_imu_intrinsics=True, calib_imu_init_T_a=(1.0, 0.0)).validate()
+        EstimatorConfig().with_changes({"calib.imu_intrinsics": True, "calib.imu_init_T_a": (1.0, 0.0)}).validate()
     with pytest.raises(ConfigError):                                           # upper-triangular T_ω
-        EstimatorConfig(calib_imu_intrinsics=True, calib_imu_init_T_g=(1, 0.01, 0, 0, 1, 0, 0, 0, 1)).validate()
+        EstimatorConfig().with_changes(
+            {"calib.imu_intrinsics": True, "calib.imu_init_T_g": (1, 0.01, 0, 0, 1, 0, 0, 0, 1)}).validate()
     with pytest.raises(ConfigError):
-        EstimatorConfig(calib_g_sensitivity=True, calib_sigma_g_sensitivity=0.0).validate()
-    cfg = EstimatorConfig.from_dict({"calib_imu_intrinsics": True,
-                                     "calib_imu_init_T_a": [1.01, 0, 0, 0, 1, 0, 0, 0, 1]})
+        EstimatorConfig().with_changes({"calib.g_sensitivity": True, "calib.sigma_g_sensitivity": 0.0}).validate()
+    cfg = EstimatorConfig.from_dict({"calib": {"imu_intrinsics": True,
+                                               "imu_init_T_a": [1.01, 0, 0, 0, 1, 0, 0, 0, 1]}})
     cfg.validate()
-    assert cfg.calib_imu_init_T_a[0] == 1.01
+    assert cfg.calib.imu_init_T_a[0] == 1.01
 
 
 # ---------------------------------------------------------------------------------------------
@@ -190,7 +192,8 @@ def test_identity_truth_same_trajectory_as_off():
     calib = euroc_calibration(True)
     seq = generate(calib, 6.0, GENTLE, seed=11)
     off = run_synthetic(seq, calib)
-    on = run_synthetic(seq, calib, EstimatorConfig(calib_imu_intrinsics=True, calib_g_sensitivity=True))
+    on = run_synthetic(seq, calib, EstimatorConfig().with_changes({"calib.imu_intrinsics": True,
+                                                                   "calib.g_sensitivity": True}))
     np.testing.assert_array_equal(on.frame_idx, off.frame_idx)
     assert np.max(np.linalg.norm(on.p - off.p, axis=1)) < 8e-3   # 5.1 mm measured with the stop-aware ZUPT
     assert abs(on.ate_m - off.ate_m) < 2e-3
@@ -201,7 +204,9 @@ def test_on_with_tight_prior_is_numerically_the_plain_filter():
     calib = euroc_calibration(True)
     seq = generate(calib, 4.0, GENTLE, seed=12)
     off = run_synthetic(seq, calib)
-    cfg = EstimatorConfig(calib_imu_intrinsics=True, calib_sigma_imu_scale=1e-12, calib_sigma_imu_misalignment=1e-12)
+    cfg = EstimatorConfig().with_changes({"calib.imu_intrinsics": True,
+                                          "calib.sigma_imu_scale": 1e-12,
+                                          "calib.sigma_imu_misalignment": 1e-12})
     on = run_synthetic(seq, calib, cfg)
     np.testing.assert_allclose(on.p, off.p, atol=1e-9)
     np.testing.assert_allclose(on.cov_pose, off.cov_pose, rtol=1e-6, atol=1e-15)
@@ -228,7 +233,7 @@ def test_scale_error_converges_stereo():
     T_a = np.array([[0.99, 0, 0], [-0.003, 1.01, 0], [0.002, 0.003, 0.99]])
     seq = generate(calib, 20.0, GENTLE, seed=13, imu_error=ImuErrorModel(T_a=T_a, T_g=T_g))
     off = run_synthetic(seq, calib)
-    cfg = EstimatorConfig(calib_imu_intrinsics=True)
+    cfg = EstimatorConfig().with_changes({"calib.imu_intrinsics": True})
     on = run_synthetic(seq, calib, cfg)
     est = _run_with_errors(calib, seq, cfg)
     e = est.imu_intrinsics_estimate()

@@ -160,13 +160,13 @@ def test_anchor_change_in_the_state_keeps_position_and_covariance():
 
 def test_config_validation():
     with pytest.raises(ConfigError):
-        EstimatorConfig(max_slam_features=-1).validate()
+        EstimatorConfig().with_changes({"slam.max_features": -1}).validate()
     with pytest.raises(ConfigError):
-        EstimatorConfig(max_slam_features=5, slam_pixel_noise=0.0).validate()
+        EstimatorConfig().with_changes({"slam.max_features": 5, "slam.pixel_noise": 0.0}).validate()
     with pytest.raises(ConfigError):
-        EstimatorConfig(max_slam_features=5, slam_parametrization="xyz").validate()
+        EstimatorConfig().with_changes({"slam.max_features": 5, "slam.parametrization": "xyz"}).validate()
     with pytest.raises(ConfigError):
-        EstimatorConfig(max_slam_features=5, slam_selection="random").validate()
+        EstimatorConfig().with_changes({"slam.max_features": 5, "slam.selection": "random"}).validate()
 
 
 @pytest.fixture(scope="module")
@@ -190,7 +190,7 @@ def _run(sim, config):
         statuses |= set(est.last_feature_status().values())
         if est.slam is not None:
             n_lm.append(len(est.slam.landmarks))
-            assert len(est.slam.landmarks) <= config.max_slam_features
+            assert len(est.slam.landmarks) <= config.slam.max_features
         if k % 25 == 0:
             spd.append(est.sm.is_spd(exclude=[next(reversed(est.sm.clones.values()))]))
     t = np.array([e.t_ns for e in out])
@@ -214,7 +214,8 @@ def base_run(sim):
 @pytest.mark.parametrize("param", ["global", pytest.param("anchored_inverse_depth", marks=pytest.mark.slow)])
 def test_hybrid_estimator(sim, base_run, param):
     base = base_run
-    hyb = _run(sim, EstimatorConfig(max_slam_features=40, slam_parametrization=param))  # measured choice
+    hyb = _run(sim, EstimatorConfig().with_changes({"slam.max_features": 40,
+                                                    "slam.parametrization": param}))  # measured choice
     est = hyb["est"]
     assert all(hyb["spd"]) and len(hyb["spd"]) > 5
     assert est.sm.is_spd(exclude=[next(reversed(est.sm.clones.values()))])
@@ -315,7 +316,9 @@ def test_hybrid_mono(param, selection):
     sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=10, seed=2, features_only=True,
                                             static_s=2.0, stereo=False))
     assert len(sim.calibration.cam_ids) == 1
-    hyb = _run(sim, EstimatorConfig(max_slam_features=15, slam_parametrization=param, slam_selection=selection))
+    hyb = _run(sim, EstimatorConfig().with_changes({"slam.max_features": 15,
+                                                    "slam.parametrization": param,
+                                                    "slam.selection": selection}))
     est = hyb["est"]
     assert all(hyb["spd"])
     assert max(hyb["n_lm"]) >= 5 and est.slam.total_marginalized > 5
@@ -436,24 +439,26 @@ def test_max_updates_retires_landmark():
 def test_track_model_auto_options():
     """-1 = auto: the Estimator (external or simulated i.i.d. tracks) uses neither the drift nor the cap; the
     pipeline with its own KLT front end resolves them to the measured KLT values; explicit values stay."""
-    from backend.estimator import KLT_SLAM_MAX_UPDATES, KLT_TRACK_DRIFT_PX
+    from backend.config import KLT_SLAM_MAX_UPDATES, KLT_TRACK_DRIFT_PX
     from vio.config import load_config
     from vio.pipeline import Pipeline
 
-    c = EstimatorConfig(max_slam_features=10)
-    assert c.slam_track_drift_px == -1 and c.slam_max_updates == -1
+    c = EstimatorConfig().with_changes({"slam.max_features": 10})
+    assert c.slam.track_drift_px == -1 and c.slam.max_updates == -1
     k = c.for_klt_front_end()
-    assert (k.slam_track_drift_px, k.slam_max_updates) == (KLT_TRACK_DRIFT_PX, KLT_SLAM_MAX_UPDATES) == (0.2, 20)
-    kept = EstimatorConfig(max_slam_features=10, slam_track_drift_px=0.0, slam_max_updates=7).for_klt_front_end()
-    assert (kept.slam_track_drift_px, kept.slam_max_updates) == (0.0, 7)
+    assert (k.slam.track_drift_px, k.slam.max_updates) == (KLT_TRACK_DRIFT_PX, KLT_SLAM_MAX_UPDATES) == (0.2, 20)
+    kept = EstimatorConfig().with_changes({"slam.max_features": 10,
+                                           "slam.track_drift_px": 0.0,
+                                           "slam.max_updates": 7}).for_klt_front_end()
+    assert (kept.slam.track_drift_px, kept.slam.max_updates) == (0.0, 7)
     with pytest.raises(ConfigError):
-        EstimatorConfig(max_slam_features=5, slam_max_updates=-2).validate()
+        EstimatorConfig().with_changes({"slam.max_features": 5, "slam.max_updates": -2}).validate()
     with pytest.raises(ConfigError):
-        EstimatorConfig(max_slam_features=5, slam_track_drift_px=-0.5).validate()
+        EstimatorConfig().with_changes({"slam.max_features": 5, "slam.track_drift_px": -0.5}).validate()
     sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=1, seed=1, features_only=True))
     est = Estimator(sim.calibration, c)
     assert est.slam.params.drift_norm == 0.0 and est.slam.params.max_updates == 0
-    cfg = load_config(None).replace(backend={"max_slam_features": 10})
+    cfg = load_config(None).replace(backend={"slam": {"max_features": 10}})
     klt = Pipeline(sim.calibration, cfg).estimator.slam.params
     assert klt.max_updates == 20 and klt.drift_norm == pytest.approx(0.2 / Estimator(sim.calibration, c).focal)
     ext = Pipeline(sim.calibration, cfg, tracks_source=iter(sim.tracks)).estimator.slam.params
@@ -492,8 +497,10 @@ def test_drifting_tracks_need_the_track_model():
                                             static_s=2.0, tracks=TrackOptions(pixel_sigma=0.2, mean_track_length=60)))
     sim.tracks = _drifted(sim.tracks, sim.calibration, 0.2)
     msckf = _run(sim, EstimatorConfig())
-    iid = _run(sim, EstimatorConfig(max_slam_features=40, slam_track_drift_px=0.0, slam_max_updates=0))
-    klt = _run(sim, EstimatorConfig(max_slam_features=40).for_klt_front_end())
+    iid = _run(sim, EstimatorConfig().with_changes({"slam.max_features": 40,
+                                                    "slam.track_drift_px": 0.0,
+                                                    "slam.max_updates": 0}))
+    klt = _run(sim, EstimatorConfig().with_changes({"slam.max_features": 40}).for_klt_front_end())
     assert iid["ate"] > msckf["ate"] and iid["nees_p"] > 1.3 * msckf["nees_p"]     # the problem
     assert klt["ate"] < 0.9 * iid["ate"] and klt["ate"] <= msckf["ate"]              # the fix
     assert klt["nees_p"] < 0.6 * iid["nees_p"] and klt["nees_p"] <= msckf["nees_p"]

@@ -110,7 +110,7 @@ def mono_runs():
     calib = euroc_calibration(False)
     seq = generate(calib, DURATION, TRAJ, seed=0)
     on = run_stop_and_go(seq, TRAJ, calib, EstimatorConfig())
-    off = run_stop_and_go(seq, TRAJ, calib, EstimatorConfig(zupt=False))
+    off = run_stop_and_go(seq, TRAJ, calib, EstimatorConfig().with_changes({"zupt.enabled": False}))
     return on, off
 
 
@@ -155,7 +155,7 @@ def test_clones_do_not_pile_up_and_window_keeps_pre_stop_clones():
 
     calib = euroc_calibration(False)
     seq = generate(calib, 10.0, TRAJ, seed=2)
-    est = Estimator(calib, EstimatorConfig(window_size=8))
+    est = Estimator(calib, EstimatorConfig().with_changes({"window_size": 8}))
     j = 0
     t1 = TRAJ.stop_interval_s[0]
     for fr in seq.frames:
@@ -172,7 +172,7 @@ def test_clones_do_not_pile_up_and_window_keeps_pre_stop_clones():
 
 def test_config_validation():
     with pytest.raises(ConfigError):
-        EstimatorConfig(zupt_detector="sometimes").validate()
+        EstimatorConfig().with_changes({"zupt.detector": "sometimes"}).validate()
     with pytest.raises(ConfigError):
-        EstimatorConfig(zupt_sigma_hold_p=0.0).validate()
-    EstimatorConfig(zupt_detector="either", zupt_imu_test="statistic").validate()
+        EstimatorConfig().with_changes({"zupt.sigma_hold_p": 0.0}).validate()
+    EstimatorConfig().with_changes({"zupt.detector": "either", "zupt.imu_test": "statistic"}).validate()

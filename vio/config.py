@@ -3,9 +3,11 @@
 A configuration has four sections whose YAML keys equal the dataclass field names::
 
     pipeline:  {...}   # PipelineOptions (this module)
-    frontend:  {...}   # frontend.TrackerConfig
-    backend:   {...}   # backend.estimator.EstimatorConfig
-    aiding:    {...}   # backend.aiding.AidingConfig (used when the sequence has mav0/gnss0 or mav0/uwb0)
+    frontend:  {...}   # frontend.config.TrackerConfig
+    backend:   {...}   # backend.config.EstimatorConfig, with a nested section per component (msckf, init, zupt, ...)
+    aiding:    {...}   # backend.config.AidingConfig (used when the sequence has mav0/gnss0 or mav0/uwb0)
+
+Loading a configuration imports neither OpenCV nor the filters: only the options modules.
 
 Presets (``euroc-mono``, ``euroc-stereo``, ``tumvi-stereo``, ``sim``) are YAML files in
 ``vio/data/presets``; a user file may start from one with ``preset: NAME`` and override fields.
@@ -13,7 +15,7 @@ Presets (``euroc-mono``, ``euroc-stereo``, ``tumvi-stereo``, ``sim``) are YAML f
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
@@ -21,7 +23,7 @@ from typing import Any, Literal
 import yaml
 
 from vio.errors import ConfigError
-from vio.options import options_from_dict
+from vio.options import as_plain_dict, merge_changes, options_from_dict
 
 
 @dataclass(frozen=True)
@@ -53,9 +55,8 @@ class PipelineOptions:
 
 
 def _load_sections() -> dict[str, type]:
-    from backend.aiding import AidingConfig
-    from backend.estimator import EstimatorConfig
-    from frontend import TrackerConfig
+    from backend.config import AidingConfig, EstimatorConfig
+    from frontend.config import TrackerConfig
 
     return {"pipeline": PipelineOptions, "frontend": TrackerConfig, "backend": EstimatorConfig,
             "aiding": AidingConfig}
@@ -83,8 +84,9 @@ class VioConfig:
             object.__setattr__(self, "aiding", secs["aiding"]())
 
     def to_dict(self) -> dict[str, Any]:
-        return {"preset": self.preset, "pipeline": _asdict(self.pipeline), "frontend": _asdict(self.frontend),
-                "backend": _asdict(self.backend), "aiding": _asdict(self.aiding)}
+        return {"preset": self.preset, "pipeline": as_plain_dict(self.pipeline),
+                "frontend": as_plain_dict(self.frontend), "backend": as_plain_dict(self.backend),
+                "aiding": as_plain_dict(self.aiding)}
 
     def to_yaml(self) -> str:
         return yaml.safe_dump(self.to_dict(), sort_keys=False)
@@ -95,20 +97,8 @@ class VioConfig:
         for name, over in sections.items():
             if name not in SECTIONS:
                 raise ConfigError(f"unknown configuration section '{name}'")
-            d[name] = {**d[name], **over}
+            d[name] = merge_changes(d[name], over)
         return from_dict(d)
-
-
-def _asdict(obj: Any) -> dict[str, Any]:
-    out = {}
-    for f in fields(obj):
-        v = getattr(obj, f.name)
-        if is_dataclass(v):
-            v = _asdict(v)
-        elif isinstance(v, tuple):
-            v = list(v)
-        out[f.name] = v
-    return out
 
 
 def from_dict(data: dict[str, Any], source: str = "config") -> VioConfig:
@@ -126,10 +116,13 @@ def from_dict(data: dict[str, Any], source: str = "config") -> VioConfig:
     secs = _load_sections()
     built = {}
     for name, cls in secs.items():
-        merged = {**(base.get(name) or {}), **(data.get(name) or {})}
+        merged = merge_changes(base.get(name) or {}, data.get(name) or {})
         built[name] = options_from_dict(cls, merged, f"{source}: {name}")
         if hasattr(built[name], "validate"):
-            built[name].validate()
+            try:
+                built[name].validate()
+            except ConfigError as e:
+                raise ConfigError(f"{source}: {e}") from None
     return VioConfig(pipeline=built["pipeline"], frontend=built["frontend"], backend=built["backend"],
                      aiding=built["aiding"], preset=preset)
 

@@ -80,6 +80,12 @@ def options_from_dict(cls: type[T], data: dict[str, Any] | None, where: str) -> 
     hints = typing.get_type_hints(cls)
     names = {f.name for f in fields(cls) if f.init}
     unknown = sorted(set(data) - names)
+    moved = getattr(cls, "MOVED", {})
+    renamed = [k for k in unknown if k in moved]
+    if renamed:
+        section = where.split(": ")[-1]
+        raise ConfigError(f"{where}: " + "; ".join(f"key '{k}' is now '{section}.{moved[k]}'" for k in renamed)
+                          + f" (nested sections: {section}: {{{moved[renamed[0]].split('.')[0]}: {{...}}}})")
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {', '.join(unknown)}; "
                           f"known keys: {', '.join(sorted(names))}")
@@ -122,4 +128,33 @@ class Options:
         return cls.from_dict(data or {}, str(path))
 
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        """The options as plain data (nested sections as mappings, tuples as lists): YAML- and JSON-ready."""
+        return as_plain_dict(self)
+
+
+def as_plain_dict(obj: Any) -> dict[str, Any]:
+    """A dataclass as a mapping of plain values (nested dataclasses as mappings, tuples as lists)."""
+    out = {}
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        if is_dataclass(v):
+            v = as_plain_dict(v)
+        elif isinstance(v, tuple):
+            v = list(v)
+        out[f.name] = v
+    return out
+
+
+def merge_changes(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``changes`` merged in: nested mappings merge key by key, and a dotted key
+    ``"zupt.enabled"`` stands for ``{"zupt": {"enabled": ...}}``."""
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in base.items()}
+    for key, value in changes.items():
+        head, _, rest = str(key).partition(".")
+        if rest:
+            value = {rest: value}
+        if isinstance(value, dict) and isinstance(out.get(head), dict):
+            out[head] = merge_changes(out[head], value)
+        else:
+            out[head] = value
+    return out

@@ -195,7 +195,7 @@ class Pipeline:
 
     def slam_landmarks(self) -> tuple[np.ndarray, np.ndarray] | None:
         """``(ids, p_FinG (L, 3))`` of the SLAM landmarks now in the state (the filter's world frame), or
-        None when SLAM features are off (``backend.max_slam_features: 0``)."""
+        None when SLAM features are off (``backend.slam.max_features: 0``)."""
         slam = getattr(self.estimator, "slam", None)
         if slam is None:
             return None
@@ -787,8 +787,8 @@ def imu_lead_ns(calib: Calibration, backend: Any) -> int:
     """How far past a frame's stamp the IMU must be given before the frame: the camera-IMU time offset
     when positive (``t_imu = t_cam + t_d``), plus 3σ of its prior when the filter estimates it."""
     lead = max(float(calib.time_offset_s), 0.0)
-    if getattr(backend, "calib_time_offset", False):
-        lead = max(float(calib.time_offset_s), 0.0) + 3.0 * float(backend.calib_sigma_time_offset)
+    if backend.calib.time_offset:
+        lead = max(float(calib.time_offset_s), 0.0) + 3.0 * float(backend.calib.sigma_time_offset)
     return int(round(lead * 1e9))
 
 

@@ -24,10 +24,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "calibration_estimated.yaml of an earlier run) or an ASL folder")
     p.add_argument("--calibrate", default=None, metavar="PARTS",
                    help="estimate the calibration online, comma-separated: extrinsics, time-offset, intrinsics, "
-                        "imu (IMU scale/misalignment), g-sensitivity, or all (sets the backend calib_* options)")
+                        "imu (IMU scale/misalignment), g-sensitivity, or all (sets the backend.calib options)")
     p.add_argument("--slam", type=int, default=None, metavar="N",
-                   help="keep up to N SLAM landmarks in the state next to the MSCKF features (backend "
-                        "max_slam_features; 40 is the measured choice, 0 = MSCKF only)")
+                   help="keep up to N SLAM landmarks in the state next to the MSCKF features "
+                        "(backend.slam.max_features; 40 is the measured choice, 0 = MSCKF only)")
     p.add_argument("--start", type=float, default=None, help="skip this many seconds at the start")
     p.add_argument("--duration", type=float, default=None, help="process only this many seconds")
     p.add_argument("--force", action="store_true", help="replace an existing run directory")
@@ -38,9 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rerun-serve", action="store_true", help="serve a rerun web viewer while running")
 
 
-_CALIB_PARTS = {"extrinsics": ["calib_extrinsics"], "time-offset": ["calib_time_offset"],
-                "intrinsics": ["calib_intrinsics"], "imu": ["calib_imu_intrinsics"],
-                "g-sensitivity": ["calib_g_sensitivity"]}
+_CALIB_PARTS = {"extrinsics": ["calib.extrinsics"], "time-offset": ["calib.time_offset"],
+                "intrinsics": ["calib.intrinsics"], "imu": ["calib.imu_intrinsics"],
+                "g-sensitivity": ["calib.g_sensitivity"]}
 
 
 def calibrate_options(parts: str) -> dict[str, bool]:
@@ -89,7 +89,7 @@ def run(args: argparse.Namespace) -> int:
         cfg = cfg.replace(pipeline=over)
     backend = calibrate_options(args.calibrate) if args.calibrate else {}
     if args.slam is not None:
-        backend["max_slam_features"] = args.slam
+        backend["slam.max_features"] = args.slam
     if backend:
         cfg = cfg.replace(backend=backend)
     seq = open_sequence(args.sequence, cameras=[0] if cfg.pipeline.cameras == "mono" else None,

@@ -3,5 +3,6 @@ pipeline:
   cameras: mono
 backend:
   # Rotor vibration on the EuRoC MAV: at rest the ADIS16448 shows 0.2-0.5 m/s² accelerometer std.
-  init_max_accel_std: 0.5
-  init_max_gyro_std: 0.05
+  init:
+    max_accel_std: 0.5
+    max_gyro_std: 0.05
