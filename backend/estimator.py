@@ -44,7 +44,7 @@ from vio.calib import Calibration
 from vio.errors import ConfigError, EstimationError
 from vio.geometry import rot_to_quat
 from vio.imu import G_VEC, GRAVITY
-from vio.types import CameraTracks, Estimate, FrameTracks, ImuData, ImuSample
+from vio.types import CameraTracks, Estimate, Event, FrameTracks, ImuData, ImuSample
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -86,6 +86,7 @@ class Estimator:
         #: Frames kept before initialisation, for the dynamic initialiser.
         self._init_frames: deque[FrameTracks] = deque()
         self.init_info: dict = {}
+        self._events: list[Event] = []
         #: Estimated IMU intrinsics: None unless calib.imu_intrinsics / calib.g_sensitivity.
         self.intrinsics: ImuIntrinsics | None = None
         self._still_means: tuple[Array, Array] | None = None
@@ -156,10 +157,37 @@ class Estimator:
         return int(round(oc.time_offset_s * 1e9))
 
     def calibration_estimate(self) -> dict | None:
-        """Online-calibration values and standard deviations (``OnlineCalibration.estimate``), None when off."""
-        if self.online_calib is None:
+        """Online-calibration values and standard deviations (``OnlineCalibration.estimate``), None when off or
+        not initialised."""
+        if self.online_calib is None or self.sm is None:
             return None
         return self.online_calib.estimate(self.sm)
+
+    def landmarks(self) -> tuple[NDArray[np.int64], Array] | None:
+        """``(ids, p_FinG (L, 3))`` of the SLAM landmarks in the state (the filter's world frame), None when SLAM
+        landmarks are off (``backend.slam.max_features: 0``)."""
+        if self.slam is None:
+            return None
+        return self.slam.ids, self.slam.positions()
+
+    def take_events(self) -> list[Event]:
+        """The events the back end recorded since the last call (IMU gaps, ...), oldest first."""
+        out, self._events = self._events, []
+        return out
+
+    def _event(self, t_ns: int, kind: str, message: str) -> None:
+        self._events.append(Event(int(t_ns), kind, message))
+
+    def summary(self) -> dict:
+        """Figures of the whole run for ``summary.json``: SLAM landmark counts, the last initialisation attempt."""
+        out: dict = {}
+        if self.slam is not None:
+            out["slam_landmarks_initialised"] = int(self.slam.total_initialized)
+            out["slam_landmarks_at_end"] = len(self.slam.landmarks)
+        if self.init_info:
+            out["dynamic_init_last_attempt"] = {k: v for k, v in self.init_info.items()
+                                               if isinstance(v, (int, float, str, bool))}
+        return out
 
     def _pixel_tracks(self, tracks: FrameTracks) -> FrameTracks:
         """With online intrinsics: normalised coordinates recomputed from the raw pixels with the current

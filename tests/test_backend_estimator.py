@@ -87,6 +87,8 @@ def test_api_predict_status_timing():
     assert est.sm.is_spd(exclude=[next(reversed(est.sm.clones.values()))])
     assert {"msckf", "tracked"} <= statuses
     assert set(est.timing) >= {"propagation", "update"}
+    assert est.landmarks() is None and est.calibration_estimate() is None     # both off by default
+    assert est.take_events() == [] and "slam_landmarks_initialised" not in est.summary()
     # predict() at IMU rate beyond the last frame, without touching the filter
     while j < n:
         est.feed_imu(seq.imu[j])

@@ -116,3 +116,14 @@ class Estimate:
     ba: NDArray[np.float64]
     cov_pose: NDArray[np.float64] | None = None
     info: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Event:
+    """Something a run should report with its time: ``kind`` is a short word (``initialised``, ``reset``,
+    ``imu_gap``, ``tracking_lost``, ``diverged``, ``not_initialised``, ``aligned``, ...), ``message`` the
+    sentence for the user. The back end emits them, the pipeline writes them to ``events.csv``."""
+
+    t_ns: int
+    kind: str
+    message: str
