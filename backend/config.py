@@ -68,20 +68,56 @@ class MsckfConfig:
 
 @dataclass(frozen=True)
 class InitConfig:
-    """Static initialisation (``backend/init.py``) and the initial standard deviations of the state."""
+    """Static initialisation (``backend/init.py``) and the initial standard deviations of the state.
+
+    Stillness is judged relative to the readings' own noise (``max_motion_ratio``, ≈1 at rest whatever the
+    vibration) and by the image (``max_disparity_px``), not by absolute standard deviations."""
+
+    MOVED: ClassVar[dict[str, str]] = {"max_accel_std": "max_motion_ratio", "max_gyro_std": "max_motion_ratio"}
 
     window_s: float = 1.0                 # still IMU window before the first frame used
-    max_accel_std: float = 0.15           # m/s², per axis over the window
-    max_gyro_std: float = 0.02            # rad/s, per axis
-    sigma_rollpitch: float = 0.01         # rad
+    chunk_s: float = 0.1                  # chunks of the stillness test (and τ of the noise read off the window)
+    max_motion_ratio: float = 3.0         # chunk-mean scatter / within-chunk noise per dof (≈1 at rest)
+    still_floor_gyro: float = 0.005       # rad/s: chunk means scattering less than this are still in any case
+    still_floor_accel: float = 0.05       # m/s²: (motion too small to matter for the initial state)
+    max_disparity_px: float = 1.5         # median feature motion over the window [px] (when tracks exist)
+    gravity_tolerance: float = 0.5        # | |mean specific force| - g | [m/s²]
+    sigma_rollpitch: float = 0.01         # rad (at least; more when the window's noise says so)
     sigma_yaw: float = 1e-4               # rad (gauge: yaw is unobservable)
     sigma_p: float = 1e-4                 # m (gauge)
     sigma_v: float = 0.02                 # m/s
-    sigma_bg: float = 2e-3                # rad/s
-    sigma_ba: float = 0.05                # m/s²
+    sigma_bg: float = 2e-3                # rad/s (at least)
+    sigma_ba: float = 0.05                # m/s² (at least)
 
     def validate(self) -> None:
         _positive("init", self, tuple(f.name for f in fields(self)))
+        if self.chunk_s * 3 > self.window_s:
+            raise ConfigError("backend.init.window_s must hold at least 3 chunks of backend.init.chunk_s")
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """The IMU noise the filter assumes: the calibration's (``imu0/sensor.yaml``), raised to what the data show.
+
+    ``from_still``: at a static initialisation the white-noise densities are read off the still window
+    (``backend/init.py``, Allan deviation at ``init.chunk_s``), vibration included; where they exceed the
+    calibration's, they replace them (the random walks scaled alike). ``adapt``: ``"nis"`` scales the IMU noise
+    online so that the MSCKF innovations have the spread their covariance predicts (``backend/noise.py``)."""
+
+    from_still: bool = True
+    adapt: Literal["none", "nis"] = "nis"
+    adapt_frames: int = 40                # frames of innovations per adaptation step
+    adapt_gain: float = 0.5               # a step multiplies the IMU noise by (measured / predicted)^gain
+    min_state_share: float = 0.05         # the IMU noise adapts only where tr(H P Hᵀ) is >= this share of the rows
+    max_scale: float = 10.0               # bounds of the online scale (relative to the noise at initialisation)
+    min_scale: float = 1.0
+
+    def validate(self) -> None:
+        if self.adapt_frames < 5:
+            raise ConfigError("backend.noise.adapt_frames must be at least 5")
+        _positive("noise", self, ("adapt_gain", "max_scale", "min_scale", "min_state_share"))
+        if self.min_scale > self.max_scale:
+            raise ConfigError("backend.noise.min_scale must not exceed backend.noise.max_scale")
 
 
 @dataclass(frozen=True)
@@ -239,6 +275,7 @@ def _moved() -> dict[str, str]:
     for name in ("min_track_length", "pixel_noise", "chi2_multiplier", "min_depth", "max_depth", "min_parallax_deg",
                  "max_reproj_px"):
         out[name] = f"msckf.{name}"
+    out["init_max_accel_std"] = out["init_max_gyro_std"] = "init.max_motion_ratio"
     for prefix, section, cls in (("init_", "init", InitConfig), ("zupt_", "zupt", ZuptConfig),
                                  ("slam_", "slam", SlamConfig), ("calib_", "calib", CalibConfig)):
         for f in fields(cls):
@@ -258,6 +295,7 @@ class EstimatorConfig(Options):
     imu_noise_inflation: float = 1.0      # multiplies every IMU noise density
     msckf: MsckfConfig = field(default_factory=MsckfConfig)
     init: InitConfig = field(default_factory=InitConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
     dynamic_init: DynamicInitConfig = field(default_factory=DynamicInitConfig)
     zupt: ZuptConfig = field(default_factory=ZuptConfig)
     slam: SlamConfig = field(default_factory=SlamConfig)

@@ -36,8 +36,9 @@ from backend.calibration import OnlineCalibration
 from backend.config import EstimatorConfig
 from backend.features import FeatureDatabase
 from backend.imu_intrinsics import ImuIntrinsics, IntrinsicsEstimate, make_intrinsics, prior_covariance
-from backend.init import static_initialize
+from backend.init import StaticInit, static_initialize
 from backend.msckf import REJ_CHI2, REJ_TRI, USED, Extrinsics, MsckfParams, msckf_update
+from backend.noise import NoiseAdapter
 from backend.propagation import ImuBuffer, integrate_mean, propagate
 from backend.state import ImuState, StateManager
 from vio.calib import Calibration
@@ -65,7 +66,8 @@ class Estimator:
         self.noise = calib.imu.scaled(self.config.imu_noise_inflation)
         self.focal = float(np.mean([np.mean(calib.cameras[c].intrinsics[:2]) for c in self.cam_ids]))
         c = self.config
-        self.params = MsckfParams.from_config(c.msckf, self.focal, c.use_fej)
+        self.params = self._params0 = MsckfParams.from_config(c.msckf, self.focal, c.use_fej)
+        self.adapter = NoiseAdapter(c.noise)
         self.offset_ns = int(round(calib.time_offset_s * 1e9))
         self.imu_buf = ImuBuffer()
         #: Online calibration blocks (None unless a ``calib_*`` option is on); ``self.ext`` follows them.
@@ -86,6 +88,10 @@ class Estimator:
         #: Frames kept before initialisation, for the dynamic initialiser.
         self._init_frames: deque[FrameTracks] = deque()
         self.init_info: dict = {}
+        #: the last static-initialisation test (reason, motion ratio, disparity)
+        self.static_info: dict = {}
+        #: white-noise densities read off the static-initialisation window (None before / without one)
+        self.noise_identified: dict | None = None
         self._events: list[Event] = []
         #: Estimated IMU intrinsics: None unless calib.imu_intrinsics / calib.g_sensitivity.
         self.intrinsics: ImuIntrinsics | None = None
@@ -97,6 +103,7 @@ class Estimator:
 
             self.slam = SlamManager(SlamParams.from_config(c.slam, c.msckf, self.focal, c.window_size, c.use_fej),
                                     self.ext, self.cam_ids)
+            self._slam_sigma0 = self.slam.params.sigma_norm
             if self.online_calib is not None:
                 self.slam.ext_blocks = self.online_calib.ext_blocks
 
@@ -114,36 +121,99 @@ class Estimator:
 
     # ------------------------------------------------------------------------------------------
     def _try_init(self, t_ns: int) -> bool:
+        """Static initialisation at IMU-clock time ``t_ns`` when the preceding ``init.window_s`` is still (IMU
+        relative to its own noise, and the image: ``backend/init.py``)."""
         c = self.config
         first = self.imu_buf.first_t
         if first is None or t_ns - first < c.init.window_s * 1e9 * 0.95:
             return False
         _, w, a = self.imu_buf.window(t_ns - int(c.init.window_s * 1e9), t_ns)
-        init = static_initialize(w, a, c.init.max_accel_std, c.init.max_gyro_std)
+        init, test = static_initialize(w, a, self.calib.imu.rate_hz, c.init, self._init_disparity_px())
+        self.static_info = {"reason": test.reason or "still", "motion_ratio": test.motion_ratio,
+                            "gravity_error": test.gravity_error, "disparity_px": test.disparity_px}
         if init is None:
             return False
         self._still_means = (w.mean(axis=0), a.mean(axis=0))  # IMU intrinsics: biases at rest depend on them
-        self._start(t_ns, init.R_GI, np.zeros(3), np.zeros(3), init.bg, init.ba,
-                    self.default_initial_covariance(init.R_GI))
-        log.info("static initialisation at t=%.3f s (accel std %.3g, gyro std %.3g)", t_ns * 1e-9,
-                 init.accel_std, init.gyro_std)
+        self._use_identified_noise(init)
+        P = self.default_initial_covariance(init.R_GI, sigma_tilt=init.sigma_tilt, sigma_bg=init.sigma_bg,
+                                            sigma_ba=init.sigma_ba)
+        self._start(t_ns, init.R_GI, np.zeros(3), np.zeros(3), init.bg, init.ba, P)
+        log.info("static initialisation at t=%.3f s (motion ratio %.2f, disparity %.2f px; noise read off the "
+                 "window: gyro %.3g rad/s/√Hz, accel %.3g m/s²/√Hz)", t_ns * 1e-9, test.motion_ratio,
+                 test.disparity_px, init.gyro_noise, init.accel_noise)
         return True
 
-    def default_initial_covariance(self, R_GI: Array) -> Array:
-        """15x15 initial covariance from the ``init_sigma_*`` options (roll/pitch/yaw given in G)."""
+    def _use_identified_noise(self, init: StaticInit) -> None:
+        """With ``noise.from_still``: the white-noise densities read off the still window where they exceed the
+        calibration's (vibration), the random walks scaled alike (they cannot be read off a short window)."""
         c = self.config
+        base = self.calib.imu.scaled(c.imu_noise_inflation)
+        self.noise_identified = {"gyro_noise": init.gyro_noise, "accel_noise": init.accel_noise}
+        if not c.noise.from_still:
+            return
+        fg = max(1.0, init.gyro_noise / base.gyro_noise)
+        fa = max(1.0, init.accel_noise / base.accel_noise)
+        self.noise = replace(base, gyro_noise=base.gyro_noise * fg, gyro_walk=base.gyro_walk * fg,
+                             accel_noise=base.accel_noise * fa, accel_walk=base.accel_walk * fa)
+
+    def _init_disparity_px(self) -> float:
+        """Median feature displacement [px] over the static-initialisation window (first camera): between the
+        newest buffered frame and the oldest one within ``init.window_s`` of it. NaN without any tracks (an
+        IMU-only decision), inf when the frames share too few features (the view changed)."""
+        frames = self._init_frames
+        if len(frames) < 2 or not any(len(ct) for ct in frames[-1].cameras.values()):
+            return float("nan")
+        newest = frames[-1]
+        t0 = newest.t_ns - int(self.config.init.window_s * 1e9)
+        oldest = next(f for f in frames if f.t_ns >= t0)
+        if oldest is newest:
+            return float("nan")
+        d = []
+        for cam, b in newest.cameras.items():
+            a = oldest.cameras.get(cam)
+            if a is None or not len(a) or not len(b):
+                continue
+            _, ka, kb = np.intersect1d(a.ids, b.ids, assume_unique=True, return_indices=True)
+            d.append(np.linalg.norm(np.asarray(a.xy)[ka] - np.asarray(b.xy)[kb], axis=1))
+            break                                        # the first camera with tracks
+        v = np.concatenate(d) if d else np.zeros(0)
+        return float(np.median(v) * self.focal) if v.size >= 5 else float("inf")
+
+    def default_initial_covariance(self, R_GI: Array, sigma_tilt: float = 0.0, sigma_bg: float = 0.0,
+                                   sigma_ba: float = 0.0) -> Array:
+        """15x15 initial covariance from the ``init.sigma_*`` options (roll/pitch/yaw given in G); the
+        ``sigma_*`` arguments raise the roll/pitch and bias terms when the data say they are less certain."""
+        c = self.config.init
         P = np.zeros((15, 15))
         # roll/pitch/yaw in G, mapped to the body (right) perturbation: δθ = R_GIᵀ δθ_G
-        Sg = np.diag([c.init.sigma_rollpitch ** 2, c.init.sigma_rollpitch ** 2, c.init.sigma_yaw ** 2])
+        s_rp = max(c.sigma_rollpitch, sigma_tilt)
+        Sg = np.diag([s_rp ** 2, s_rp ** 2, c.sigma_yaw ** 2])
         S = ImuState
         P[S.TH, S.TH] = R_GI.T @ Sg @ R_GI
-        P[S.P, S.P] = np.eye(3) * c.init.sigma_p ** 2
-        P[S.V, S.V] = np.eye(3) * c.init.sigma_v ** 2
-        P[S.BG, S.BG] = np.eye(3) * c.init.sigma_bg ** 2
-        P[S.BA, S.BA] = np.eye(3) * c.init.sigma_ba ** 2
+        P[S.P, S.P] = np.eye(3) * c.sigma_p ** 2
+        P[S.V, S.V] = np.eye(3) * c.sigma_v ** 2
+        P[S.BG, S.BG] = np.eye(3) * max(c.sigma_bg, sigma_bg) ** 2
+        P[S.BA, S.BA] = np.eye(3) * max(c.sigma_ba, sigma_ba) ** 2
         return P
 
+    def _apply_noise_scales(self) -> None:
+        """The noise the adapter asks for (``backend/noise.py``): the initial IMU noise times its scale, never
+        below the calibration's; the pixel noise of the MSCKF and SLAM updates times the square root of its
+        variance scale."""
+        a, base = self.adapter, self.calib.imu.scaled(self.config.imu_noise_inflation)
+        n = self._noise0.scaled(a.imu_scale)
+        self.noise = replace(n, **{k: max(getattr(n, k), getattr(base, k))
+                                   for k in ("gyro_noise", "gyro_walk", "accel_noise", "accel_walk")})
+        f = float(np.sqrt(a.pixel_var_scale))
+        self.params = replace(self._params0, sigma_norm=self._params0.sigma_norm * f,
+                              sigma_pixel=self._params0.sigma_pixel * f)
+        if self.slam is not None:
+            self.slam.params = replace(self.slam.params, sigma_norm=self._slam_sigma0 * f)
+        if getattr(self, "_zupter", None) is not None:
+            self._zupter.noise = self.noise
+
     def _start(self, t_imu_ns: int, R_GI: Array, p: Array, v: Array, bg: Array, ba: Array, P: Array) -> None:
+        self._noise0 = self.noise                     # the noise at initialisation: what the adapter scales
         self.sm = StateManager(ImuState(t_imu_ns, R_GI, p, v, bg, ba), P)
         if self.online_calib is not None:
             self.online_calib.add_to(self.sm)
@@ -187,6 +257,13 @@ class Estimator:
         if self.init_info:
             out["dynamic_init_last_attempt"] = {k: v for k, v in self.init_info.items()
                                                if isinstance(v, (int, float, str, bool))}
+        if self.static_info:
+            out["static_init_last_test"] = dict(self.static_info)
+        n = self.noise
+        out["imu_noise"] = {"gyro_noise": n.gyro_noise, "gyro_walk": n.gyro_walk, "accel_noise": n.accel_noise,
+                            "accel_walk": n.accel_walk, "identified": self.noise_identified,
+                            "adapted_scale": self.adapter.imu_scale, "adaptation_steps": len(self.adapter.history)}
+        out["pixel_noise_px"] = float(self.params.sigma_pixel)
         return out
 
     def _pixel_tracks(self, tracks: FrameTracks) -> FrameTracks:
@@ -325,6 +402,7 @@ class Estimator:
         t0 = time.perf_counter()
         self.frames += 1
         if self.sm is None:
+            self._keep_init_frame(tracks)
             if not self._try_init(t_ns):
                 self._status = {int(i): "tracked" for ct in tracks.cameras.values() for i in ct.ids}
                 if self._try_dynamic_init(tracks):
@@ -386,6 +464,8 @@ class Estimator:
                 if oc is not None and oc.options.extrinsics:
                     params = replace(params, max_reproj=params.max_reproj + oc.reprojection_slack(sm))
                 outcome, stats = msckf_update(sm, clone_list, use, self.ext, params, t_ns=t_ns, calib=oc)
+                if "innovation" in stats:
+                    self.adapter.add(*stats["innovation"])
                 for i, o in zip(use.ids, outcome):
                     status[int(i)] = _STATUS[int(o)]
                 self.db.remove_features(np.union1d(use.ids, lost))
@@ -398,6 +478,8 @@ class Estimator:
             sm.marginalize(oldest)
             self.db.remove_frame(oldest.t_ns)
         self.imu_buf.discard_before(sm.imu.t_ns - int(2e9))
+        if self.adapter.end_frame(t_ns):
+            self._apply_noise_scales()
         sm.check(t_ns)
         t2 = time.perf_counter()
         self.timing = {"propagation": t1 - t0, "update": t2 - t1, "total": t2 - t0,
@@ -406,6 +488,15 @@ class Estimator:
         self._status = status
         self._last = self._estimate()
         return self._last
+
+    def _keep_init_frame(self, tracks: FrameTracks) -> None:
+        """Buffer the tracks of a frame before initialisation: the windows of both initialisers."""
+        c = self.config
+        frames = self._init_frames
+        frames.append(tracks)
+        keep_ns = int((max(c.dynamic_init.window_s, c.init.window_s) + 0.5) * 1e9)
+        while frames and tracks.t_ns - frames[0].t_ns > keep_ns:
+            frames.popleft()
 
     def _try_dynamic_init(self, tracks: FrameTracks) -> bool:
         """Visual-inertial alignment over the last frames (the device is moving, so the static
@@ -417,10 +508,6 @@ class Estimator:
         from backend.dynamic_init import build_state, dynamic_initialize
 
         frames = self._init_frames
-        frames.append(tracks)
-        keep_ns = int((c.dynamic_init.window_s + 0.5) * 1e9)
-        while frames and tracks.t_ns - frames[0].t_ns > keep_ns:
-            frames.popleft()
         dcfg = c.dynamic_init
         # (1 ms slack: frame stamps are quantised, a 0.75 s window at 20 Hz may measure 0.7499... s)
         if tracks.t_ns - frames[0].t_ns < dcfg.min_window_s * 1e9 - 1e6 or self.imu_buf.n == 0:
@@ -439,6 +526,7 @@ class Estimator:
             log.debug("dynamic initialisation at t=%.3f s not possible: %s", tracks.t_ns * 1e-9, info.get("reason"))
             return False
         self.sm = build_state(res, max_clones=c.window_size)
+        self._noise0 = self.noise
         if self.online_calib is not None:
             self.online_calib.add_to(self.sm)
         self._t_cam = int(tracks.t_ns)

@@ -269,6 +269,7 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
     sigma2 = sigma ** 2
     P_cc = sm.cov(upd_blocks)
     gamma = np.empty(Fg)
+    hph = np.empty(Fg)
     order = np.argsort(n_rows, kind="stable")
     for sel in np.array_split(order, min(3, Fg)):
         if sel.size == 0:
@@ -278,6 +279,7 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
         rb = proj[sel, :nr, -1]
         HP = (Hb.reshape(-1, ncol) @ P_cc).reshape(Hb.shape)         # one large GEMM instead of F small ones
         S = HP @ np.swapaxes(Hb, 1, 2)
+        hph[sel] = np.einsum("fii->f", S) / sigma2                  # tr(H P Hᵀ), whitened (padded rows are 0)
         S[:, np.arange(nr), np.arange(nr)] += sigma2
         gamma[sel] = np.einsum("fi,fi->f", rb, np.linalg.solve(S, rb[..., None])[..., 0])
     accept = gamma < params.chi2_multiplier * chi2_95(n_rows)
@@ -285,6 +287,8 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
     stats["t_chi2"] = t2 - t1 - stats["t_nullspace"]
     outcome[gidx] = np.where(accept, USED, REJ_CHI2)
     stats["gamma"] = gamma
+    # the innovation terms of every triangulated feature, before the gate (backend/noise.py)
+    stats["innovation"] = (np.einsum("fi,fi->f", proj[:, :, -1], proj[:, :, -1]) / sigma2, hph, n_rows)
     if not np.any(accept):
         return outcome, stats
     Ab = proj[accept].reshape(-1, ncol + 1)           # padded rows are exactly zero and add nothing
