@@ -116,7 +116,11 @@ def from_dict(data: dict[str, Any], source: str = "config") -> VioConfig:
     secs = _load_sections()
     built = {}
     for name, cls in secs.items():
-        merged = merge_changes(base.get(name) or {}, data.get(name) or {})
+        section = data.get(name)
+        if section is not None and not isinstance(section, dict):
+            raise ConfigError(f"{source}: section '{name}' must be a mapping of keys to values, "
+                              f"got {type(section).__name__} {section!r}")
+        merged = merge_changes(base.get(name) or {}, section or {})
         built[name] = options_from_dict(cls, merged, f"{source}: {name}")
         if hasattr(built[name], "validate"):
             try:
