@@ -5,17 +5,25 @@ gyroscope:     ``ω_m = T_ω ω_I + T_s a_I + ω_b + ω_n``,   ``ω̇_b = ω_w``
 
 Noise parameters are continuous-time densities (Kalibr/EuRoC ``sensor.yaml``). Sampling at rate ``f``:
 white noise ``σ_d = σ_c √f``, random-walk increment per step ``σ_d = σ_c / √f``.
+
+On top of that model, real sensors on a vehicle vibrate: :class:`VibrationSpectrum` tabulates the noise
+density of that vibration over frequency (the bundled table is the EuRoC MAV's, measured on V1_01 by
+``benchmarks/imu_spectrum.py``), and :func:`synthesize_vibration` makes coloured noise with it.
 """
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 
-from vio.errors import ConfigError
+from vio.errors import ConfigError, InputError
 from vio.types import ImuData
+
+log = logging.getLogger(__name__)
 
 #: Gravity in the world frame G (z up), m/s².
 GRAVITY = 9.81
@@ -169,3 +177,220 @@ def synthesize_imu(omega_I: NDArray[np.float64], accel_G: NDArray[np.float64], R
     if d["accel_noise"] > 0:
         accel = accel + rng.normal(0.0, d["accel_noise"], (n, 3))
     return ImuData(t, gyro, accel), np.hstack([bg, ba])
+
+
+# ----------------------------------------------------------------------------------------------
+# Vibration: coloured noise with a measured spectrum, on top of the lecture's error model
+# ----------------------------------------------------------------------------------------------
+#: Columns of a vibration density table: gyroscope x, y, z [rad/s/√Hz], accelerometer x, y, z [m/s²/√Hz].
+VIBRATION_AXES = ("gx", "gy", "gz", "ax", "ay", "az")
+#: Name of the bundled spectrum (EuRoC MAV, ADIS16448, measured on V1_01_easy; ``vio/data/imu/``).
+EUROC_V101_VIBRATION = "euroc-v101"
+_BUNDLED_VIBRATION = {EUROC_V101_VIBRATION: "euroc_v101_vibration.csv"}
+
+
+@dataclass(frozen=True)
+class VibrationSpectrum:
+    """Noise density of IMU vibration per regime, tabulated over frequency.
+
+    ``density[regime]`` (F, 6) holds ``[gyro x, y, z [rad/s/√Hz], accel x, y, z [m/s²/√Hz]]`` at
+    ``freq_hz`` (F,), in the datasheet (Kalibr) convention: white noise of density ``σ`` (per-sample std
+    ``σ √f``) has the value ``σ`` at every frequency, and the variance in a band ``[f1, f2]`` is
+    ``∫ 2 σ(f)² df`` (``σ²`` is half the one-sided power spectral density). Between the tabulated
+    frequencies the power ``σ²`` is interpolated linearly; beyond the last one it stays constant.
+    ``rate_hz`` is the sampling rate the table was measured at. Regimes of the bundled EuRoC table:
+    ``ground`` (rotors on, standing) and ``flying``.
+    """
+
+    freq_hz: NDArray[np.float64]
+    density: dict[str, NDArray[np.float64]]
+    rate_hz: float
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        f = np.asarray(self.freq_hz, dtype=float).reshape(-1)
+        if f.size < 2 or not np.all(np.diff(f) > 0) or f[0] < 0:
+            raise ConfigError("vibration spectrum: frequencies must be >= 0 and increasing (at least two)")
+        if not self.density:
+            raise ConfigError("vibration spectrum: no regime")
+        dens = {}
+        for name, d in self.density.items():
+            a = np.asarray(d, dtype=float)
+            if a.shape != (f.size, len(VIBRATION_AXES)):
+                raise ConfigError(f"vibration spectrum '{name}': expected shape ({f.size}, 6), got {a.shape}")
+            if not np.all(np.isfinite(a)) or np.any(a < 0):
+                raise ConfigError(f"vibration spectrum '{name}': densities must be finite and >= 0")
+            dens[str(name)] = a
+        if self.rate_hz <= 0:
+            raise ConfigError("vibration spectrum: the sampling rate must be positive")
+        object.__setattr__(self, "freq_hz", f)
+        object.__setattr__(self, "density", dens)
+
+    @property
+    def regimes(self) -> list[str]:
+        return list(self.density)
+
+    def _regime(self, regime: str) -> NDArray[np.float64]:
+        if regime not in self.density:
+            raise ConfigError(f"unknown vibration regime '{regime}' (this spectrum has {', '.join(self.density)})")
+        return self.density[regime]
+
+    def density_at(self, regime: str, freq_hz: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Densities (len(freq_hz), 6) at arbitrary frequencies (power interpolated linearly)."""
+        p = self._regime(regime) ** 2
+        f = np.asarray(freq_hz, dtype=float)
+        return np.sqrt(np.column_stack([np.interp(f, self.freq_hz, p[:, j]) for j in range(p.shape[1])]))
+
+    def band_rms(self, regime: str, f_lo: float, f_hi: float) -> NDArray[np.float64]:
+        """RMS (6,) of the vibration in ``[f_lo, f_hi]`` Hz: ``sqrt(∫ 2 σ² df)``."""
+        if f_hi <= f_lo:
+            raise ConfigError("band_rms: f_hi must exceed f_lo")
+        f = np.linspace(f_lo, f_hi, 2001)
+        return np.sqrt(np.trapezoid(2.0 * self.density_at(regime, f) ** 2, f, axis=0))
+
+    def above_floor(self, noise: ImuNoise) -> VibrationSpectrum:
+        """The part above white noise of ``noise``'s densities: ``σ_v² = max(σ² - σ_white², 0)``, so that
+        white noise + this vibration has the tabulated total spectrum (where it is above the floor)."""
+        floor2 = np.array([noise.gyro_noise] * 3 + [noise.accel_noise] * 3) ** 2
+        dens = {k: np.sqrt(np.maximum(d ** 2 - floor2, 0.0)) for k, d in self.density.items()}
+        return VibrationSpectrum(self.freq_hz, dens, self.rate_hz, self.source)
+
+    def scaled(self, factor: float) -> VibrationSpectrum:
+        """All densities multiplied by ``factor`` (amplitude)."""
+        if factor < 0:
+            raise ConfigError("vibration scale must be >= 0")
+        return VibrationSpectrum(self.freq_hz, {k: d * factor for k, d in self.density.items()}, self.rate_hz,
+                                 self.source)
+
+
+def measure_noise_density(x: NDArray[np.float64], rate_hz: float, nperseg: int = 200
+                          ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Welch estimate of the noise density of ``x`` (N,) or (N, k) sampled at ``rate_hz``, in the convention
+    of :class:`VibrationSpectrum` (``sqrt`` of half the one-sided PSD; each segment linearly detrended).
+    Returns ``(freq_hz (F,), density (F,) or (F, k))``; the DC bin copies its neighbour."""
+    from scipy.signal import welch
+
+    a = np.asarray(x, dtype=float)
+    if a.shape[0] < nperseg:
+        raise ConfigError(f"noise density: {a.shape[0]} samples, need at least nperseg = {nperseg}")
+    f, p = welch(a, fs=rate_hz, nperseg=nperseg, axis=0, detrend="linear")
+    p = np.array(p)
+    p[0] = p[1]
+    if nperseg % 2 == 0:
+        p[-1] = 2.0 * p[-1]        # the Nyquist bin is not doubled in scipy's one-sided estimate
+    return f, np.sqrt(p / 2.0)
+
+
+def coloured_noise(freq_hz: NDArray[np.float64], density: NDArray[np.float64], n: int, rate_hz: float,
+                   rng: np.random.Generator) -> NDArray[np.float64]:
+    """``n`` samples at ``rate_hz`` of Gaussian noise with the noise density ``density`` (F,) or (F, k) given
+    at ``freq_hz`` (:class:`VibrationSpectrum` convention; power interpolated linearly, constant beyond
+    the table): unit white noise filtered in the frequency domain by ``|H(f)| = σ(f) √rate`` (circular)."""
+    d = np.asarray(density, dtype=float)
+    one = d.ndim == 1
+    d = d.reshape(d.shape[0], -1)
+    if n < 2:
+        raise ConfigError("coloured noise needs at least two samples")
+    fk = np.fft.rfftfreq(n, 1.0 / rate_hz)
+    gain = np.sqrt(np.column_stack([np.interp(fk, freq_hz, d[:, j] ** 2) for j in range(d.shape[1])]) * rate_hz)
+    w = rng.standard_normal((n, d.shape[1]))
+    out = np.fft.irfft(np.fft.rfft(w, axis=0) * gain, n=n, axis=0)
+    return out[:, 0] if one else out
+
+
+def synthesize_vibration(spectrum: VibrationSpectrum, n: int, rate_hz: float, rng: np.random.Generator,
+                         regime: str | dict[str, NDArray[np.float64]] = "flying") -> NDArray[np.float64]:
+    """Vibration (n, 6) ``[gyro xyz, accel xyz]`` to add to IMU readings sampled at ``rate_hz``.
+
+    ``regime``: one regime of ``spectrum``, or ``{regime: weight (n,)}`` with weights in [0, 1] summing to 1
+    per sample: each regime's noise is generated independently and mixed with ``sqrt(weight)``, so the power
+    is the weighted mean of the regimes' (smooth changes, e.g. take-off)."""
+    if rate_hz / 2.0 > spectrum.freq_hz[-1] * 1.01:
+        log.warning("vibration spectrum tabulated up to %.1f Hz (measured at %g Hz); at %g Hz the density above "
+                    "it is held constant", spectrum.freq_hz[-1], spectrum.rate_hz, rate_hz)
+    weights = {regime: np.ones(n)} if isinstance(regime, str) else regime
+    out = np.zeros((n, len(VIBRATION_AXES)))
+    for name, w in weights.items():
+        w = np.asarray(w, dtype=float).reshape(-1)
+        if w.shape != (n,):
+            raise ConfigError(f"vibration weights of '{name}' must have {n} samples, got {w.size}")
+        if not np.any(w > 0):
+            continue
+        x = coloured_noise(spectrum.freq_hz, spectrum._regime(name), n, rate_hz, rng)
+        out += np.sqrt(np.clip(w, 0.0, 1.0))[:, None] * x
+    return out
+
+
+def load_vibration_spectrum(path: str | Path | None = None) -> VibrationSpectrum:
+    """Read a vibration table (``None`` or ``"euroc-v101"``: the bundled EuRoC V1_01 spectrum).
+
+    Format (CSV, ``#`` comment lines): a ``# rate_hz: R`` line, a header ``#f [Hz],<regime>_gx,...,<regime>_az``
+    (six columns per regime, in :data:`VIBRATION_AXES` order), then one row per frequency."""
+    if path is None or str(path) in _BUNDLED_VIBRATION:
+        from importlib import resources
+
+        name = _BUNDLED_VIBRATION[str(path or EUROC_V101_VIBRATION)]
+        ref = resources.files("vio").joinpath("data", "imu", name)
+        return _parse_vibration(ref.read_text(), f"vio/data/imu/{name}")
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise InputError(f"cannot read the vibration spectrum ({e.strerror})", file=p) from None
+    return _parse_vibration(text, str(p))
+
+
+def _parse_vibration(text: str, source: str) -> VibrationSpectrum:
+    rate, header, rows, row_lines = None, None, [], []
+    for k, raw in enumerate(text.splitlines(), start=1):
+        line = raw.strip()
+        if not line:
+            continue
+        if line.startswith("#"):
+            body = line[1:].strip()
+            if body.startswith("rate_hz:"):
+                try:
+                    rate = float(body.split(":", 1)[1])
+                except ValueError:
+                    raise InputError("expected '# rate_hz: <number>'", file=source, line=k, field="rate_hz") from None
+            elif body.lower().startswith("f [hz]") or body.lower().startswith("f,"):
+                header = [c.strip() for c in body.split(",")]
+            continue
+        try:
+            vals = [float(v) for v in line.split(",")]
+        except ValueError:
+            raise InputError("expected numbers separated by commas", file=source, line=k) from None
+        rows.append(vals)
+        row_lines.append(k)
+    if rate is None:
+        raise InputError("missing the '# rate_hz: R' line", file=source, field="rate_hz")
+    if header is None or (len(header) - 1) % 6 or len(header) < 7:
+        raise InputError("missing the header '#f [Hz],<regime>_gx,...,<regime>_az' (six columns per regime)",
+                         file=source)
+    regimes = []
+    for j in range(1, len(header), 6):
+        names = header[j:j + 6]
+        reg = names[0].rsplit("_", 1)[0]
+        if names != [f"{reg}_{a}" for a in VIBRATION_AXES]:
+            raise InputError(f"columns {names} are not <regime>_gx ... <regime>_az", file=source, field=names[0])
+        regimes.append(reg)
+    for vals, k in zip(rows, row_lines):
+        if len(vals) != len(header):
+            raise InputError(f"expected {len(header)} values, got {len(vals)}", file=source, line=k)
+    if len(rows) < 2:
+        raise InputError("a vibration spectrum needs at least two frequency rows", file=source)
+    a = np.array(rows)
+    try:
+        return VibrationSpectrum(a[:, 0], {r: a[:, 1 + 6 * i:7 + 6 * i] for i, r in enumerate(regimes)}, rate, source)
+    except ConfigError as e:
+        raise InputError(str(e), file=source) from None
+
+
+def write_vibration_spectrum(path: str | Path, spectrum: VibrationSpectrum, comments: list[str] = ()) -> None:
+    """Write ``spectrum`` in the format :func:`load_vibration_spectrum` reads (``comments``: ``#`` lines first)."""
+    lines = [f"# {c}" for c in comments] + [f"# rate_hz: {spectrum.rate_hz:g}"]
+    lines.append("#f [Hz]," + ",".join(f"{r}_{a}" for r in spectrum.regimes for a in VIBRATION_AXES))
+    for i, f in enumerate(spectrum.freq_hz):
+        vals = np.concatenate([spectrum.density[r][i] for r in spectrum.regimes])
+        lines.append(f"{f:g}," + ",".join(f"{v:.4e}" for v in vals))
+    Path(path).write_text("\n".join(lines) + "\n")

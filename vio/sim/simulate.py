@@ -31,9 +31,16 @@ from numpy.typing import NDArray
 from vio.calib import Calibration
 from vio.errors import ConfigError, InputError
 from vio.geometry import rot_to_quat
-from vio.imu import EUROC_ADIS16448, ImuErrorModel, ImuNoise, synthesize_imu
+from vio.imu import (
+    ImuErrorModel,
+    ImuNoise,
+    load_vibration_spectrum,
+    synthesize_imu,
+    synthesize_vibration,
+)
 from vio.motion.bspline import SE3BSpline
-from vio.sim.features import TrackOptions, simulate_tracks, write_tracks_csv
+from vio.sim.features import SimTracks, TrackOptions, simulate_tracks, write_outliers_csv, write_tracks_csv
+from vio.sim.realism import VibrationOptions, check_realism, regime_weights, rig_calibration
 from vio.sim.render import RenderOptions, StereoRenderer
 from vio.sim.scene import Scene, build_scene
 from vio.sim.trajectories import make_trajectory
@@ -49,7 +56,13 @@ class SimConfig:
 
     ``trajectory``: a built-in shape (``figure8``, ``handheld``, ``drone``) or a TUM/ASL file;
     ``start_s``/``duration_s``: the window (for files: seconds after the first pose; ``None`` = all);
-    ``imu_model``: ``ideal``, ``biased`` (random initial biases; default) or ``full`` (+ T_a, T_ω, T_s);
+    ``realism``: ``ideal`` (the datasheet world, default) or ``real`` (recorded-sensor errors: full IMU error
+    model + measured vibration, realistic tracks; see :mod:`vio.sim.realism`), which sets the defaults of the
+    fields left ``None``: ``imu_model`` (``ideal``, ``biased``: random initial biases, ``full``: + T_a, T_ω,
+    T_s; default ``biased``, real ``full``), ``vibration`` (:class:`VibrationOptions`; default off, real
+    the EuRoC V1_01 spectrum) and ``tracks`` (:class:`TrackOptions`; real ``TrackOptions.realistic()``);
+    ``rig``: ``euroc`` (default), ``tumvi`` or a calibration file/folder (``calibration``, a
+    :class:`Calibration`, overrides it); ``imu_noise``: the IMU densities (``None``: the rig's);
     ``noise_scale`` multiplies the IMU noise densities (0: noise-free); ``real_imu``: an ASL ``imu0/data.csv``
     replayed instead of synthesising; ``blank``: ``(start, duration)`` windows (relative to the sequence
     start) of feature-poor images; ``exposure_variation``: relative amplitude of slow gain changes;
@@ -67,8 +80,8 @@ class SimConfig:
     stereo: bool = True
     imu_rate_hz: float = 200.0
     camera_rate_hz: float = 20.0
-    imu_noise: ImuNoise = field(default_factory=lambda: EUROC_ADIS16448)
-    imu_model: str = "biased"
+    imu_noise: ImuNoise | None = None
+    imu_model: str | None = None
     noise_scale: float = 1.0
     real_imu: str | None = None
     time_offset_s: float = 0.0
@@ -80,19 +93,65 @@ class SimConfig:
     motion_blur_samples: int = 4
     static_s: float = 0.0
     knot_dt_s: float = 0.1
-    tracks: TrackOptions = field(default_factory=TrackOptions)
+    tracks: TrackOptions | None = None
     calibration: Calibration | None = None
     overwrite: bool = False
     imu_error: ImuErrorModel | None = None
+    realism: str = "ideal"
+    rig: str = "euroc"
+    vibration: VibrationOptions | None = None
+
+    def resolved(self) -> SimConfig:
+        """A copy with every ``None`` default filled in for ``realism`` and ``rig`` (what is simulated, and
+        what ``simulation.yaml`` records). Nested options given as mappings (a YAML file read back) are
+        converted."""
+        check_realism(self.realism)
+        real = self.realism == "real"
+        cal = self.calibration or rig_calibration(self.rig)
+        noise = self.imu_noise if self.imu_noise is not None else cal.imu
+        if isinstance(noise, dict):
+            noise = ImuNoise(**noise)
+        tracks = self.tracks if self.tracks is not None else (TrackOptions.realistic() if real else TrackOptions())
+        if isinstance(tracks, dict):
+            tracks = TrackOptions(**{k: tuple(v) if isinstance(v, list) else v for k, v in tracks.items()})
+        vib = self.vibration if self.vibration is not None else (VibrationOptions() if real else None)
+        if isinstance(vib, dict):
+            vib = VibrationOptions(**vib)
+        if vib is not None:
+            vib.check()
+        model = self.imu_model if self.imu_model is not None else ("full" if real else "biased")
+        return replace(self, imu_noise=noise, imu_model=model, tracks=tracks, vibration=vib, calibration=cal)
 
     def resolved_calibration(self) -> Calibration:
-        from vio.calib import euroc_calibration
-
-        cal = self.calibration or euroc_calibration(stereo=True)
-        if not self.stereo:
+        cfg = self.resolved()
+        cal = cfg.calibration
+        if not cfg.stereo:
             cal = cal.mono(cal.cam_ids[0])
-        noise = replace(self.imu_noise.scaled(self.noise_scale), rate_hz=self.imu_rate_hz)
-        return Calibration(dict(cal.cameras), dict(cal.T_IC), noise, self.time_offset_s, self.camera_rate_hz)
+        noise = replace(cfg.imu_noise.scaled(cfg.noise_scale), rate_hz=cfg.imu_rate_hz)
+        return Calibration(dict(cal.cameras), dict(cal.T_IC), noise, cfg.time_offset_s, cfg.camera_rate_hz)
+
+
+def load_sim_config(path: str | Path) -> SimConfig:
+    """The resolved :class:`SimConfig` of a ``simulation.yaml`` (a sequence folder or the file): the same
+    sequence is made again by ``make_sequence_in_memory(load_sim_config(DIR))``."""
+    import yaml
+
+    p = Path(path)
+    if p.is_dir():
+        p = p / "simulation.yaml"
+    try:
+        d = yaml.safe_load(p.read_text())
+    except (OSError, yaml.YAMLError) as e:
+        raise InputError(f"cannot read the simulation configuration ({e})", file=p) from None
+    if not isinstance(d, dict):
+        raise InputError("expected a mapping of SimConfig fields", file=p)
+    d["blank"] = [tuple(b) for b in d.get("blank") or []]
+    if d.get("imu_error") is not None:
+        d["imu_error"] = ImuErrorModel(**{k: np.asarray(v) for k, v in d["imu_error"].items()})
+    unknown = sorted(set(d) - set(SimConfig.__dataclass_fields__))
+    if unknown:
+        raise InputError(f"unknown field(s) {unknown}", file=p)
+    return SimConfig(**d).resolved()
 
 
 @dataclass
@@ -108,6 +167,7 @@ class SimResult:
     camera_times_ns: NDArray[np.int64]   # image stamps (camera clock)
     tracks: list[FrameTracks] | None = None
     track_landmarks: dict[int, int] | None = None
+    track_outliers: list[dict[int, NDArray[np.int8]]] | None = None   # outlier kind per observation
     out_dir: Path | None = None
     stats: dict = field(default_factory=dict)
     _renderer: StereoRenderer | None = field(default=None, repr=False)
@@ -234,15 +294,58 @@ def _recorded_biases(trajectory: str, t_ns: NDArray[np.int64]) -> NDArray[np.flo
     return np.column_stack([np.interp(rel, knots, traj.biases[:, j]) for j in range(6)])
 
 
-def make_sequence_in_memory(config: SimConfig) -> SimResult:
-    """Trajectory, scene, IMU (or tracks) in memory; images are rendered lazily by ``SimResult.frames``."""
-    cal = config.resolved_calibration()
+def _imu(config: SimConfig, cal: Calibration, spline: SE3BSpline) -> tuple[ImuData, NDArray[np.float64]]:
+    """IMU readings (synthesised, or the recorded ones replayed) and the true biases (N, 6)."""
+    if config.real_imu:
+        imu = _read_real_imu(config.real_imu, spline.t_min_ns, spline.t_max_ns)
+        return imu, _recorded_biases(config.trajectory, imu.t_ns)
+    t_imu = _imu_times(spline, config.imu_rate_hz)
+    k = spline.kinematics(t_imu)
+    model = (config.imu_error if config.imu_error is not None
+             else ImuErrorModel.preset(config.imu_model, np.random.default_rng([config.seed, 3])))
+    imu, biases = synthesize_imu(k["omega_I"], k["a_G"], k["R_GI"], t_imu, cal.imu, model,
+                                 np.random.default_rng([config.seed, 4]))
+    vib = config.vibration
+    if vib is not None and vib.scale > 0:
+        spectrum = load_vibration_spectrum(vib.model).above_floor(cal.imu).scaled(vib.scale)
+        weights = regime_weights(t_imu, np.linalg.norm(k["v"], axis=1), vib)
+        x = synthesize_vibration(spectrum, len(t_imu), 1e9 * (len(t_imu) - 1) / float(t_imu[-1] - t_imu[0]),
+                                 np.random.default_rng([config.seed, 6]), weights)
+        imu = ImuData(imu.t_ns, imu.gyro + x[:, :3], imu.accel + x[:, 3:])
+    return imu, biases
+
+
+def simulate_imu(config: SimConfig) -> tuple[ImuData, Trajectory, SE3BSpline]:
+    """Only the IMU part of a simulation (no scene, no images or tracks): ``(imu, groundtruth, spline)``,
+    the same readings as :func:`make_sequence_in_memory` gives for this configuration."""
+    cfg = config.resolved()
+    cal = cfg.resolved_calibration()
+    spline = _spline(cfg, cal)
+    imu, biases = _imu(cfg, cal, spline)
+    return imu, _groundtruth(spline, imu, biases), spline
+
+
+def _spline(config: SimConfig, cal: Calibration) -> SE3BSpline:
     if config.duration_s is not None and config.duration_s <= 0:
         raise ConfigError("duration must be positive")
     if config.duration_s is None and _is_shape(config.trajectory):
         raise ConfigError("a built-in shape needs a duration")
-    spline = make_trajectory(config.trajectory, config.duration_s, config.start_s, config.seed, config.static_s,
-                             cal.T_IC[cal.cam_ids[0]], config.knot_dt_s)
+    return make_trajectory(config.trajectory, config.duration_s, config.start_s, config.seed, config.static_s,
+                           cal.T_IC[cal.cam_ids[0]], config.knot_dt_s)
+
+
+def _groundtruth(spline: SE3BSpline, imu: ImuData, biases: NDArray[np.float64]) -> Trajectory:
+    Rg, pg = spline.pose(imu.t_ns)
+    return Trajectory(imu.t_ns, pg, rot_to_quat(Rg), velocities=spline.velocity(imu.t_ns), biases=biases,
+                      name="groundtruth")
+
+
+def make_sequence_in_memory(config: SimConfig) -> SimResult:
+    """Trajectory, scene, IMU (or tracks) in memory; images are rendered lazily by ``SimResult.frames``.
+    ``SimResult.config`` is the resolved configuration (:meth:`SimConfig.resolved`)."""
+    config = config.resolved()
+    cal = config.resolved_calibration()
+    spline = _spline(config, cal)
     offset_ns = int(round(config.time_offset_s * 1e9))
     t_cam = _camera_times(spline, config.camera_rate_hz, offset_ns)
     # scene around the cameras' path
@@ -250,54 +353,44 @@ def make_sequence_in_memory(config: SimConfig) -> SimResult:
     R, p = spline.pose(t_path)
     cam_path = np.concatenate([R @ cal.T_IC[c][:3, 3] + p for c in cal.cam_ids])
     scene = build_scene(cam_path, seed=config.seed)
-    # IMU
-    if config.real_imu:
-        imu = _read_real_imu(config.real_imu, spline.t_min_ns, spline.t_max_ns)
-        biases = _recorded_biases(config.trajectory, imu.t_ns)
-    else:
-        t_imu = _imu_times(spline, config.imu_rate_hz)
-        k = spline.kinematics(t_imu)
-        model = (config.imu_error if config.imu_error is not None
-                 else ImuErrorModel.preset(config.imu_model, np.random.default_rng([config.seed, 3])))
-        imu, biases = synthesize_imu(k["omega_I"], k["a_G"], k["R_GI"], t_imu, cal.imu, model,
-                                     np.random.default_rng([config.seed, 4]))
-    Rg, pg = spline.pose(imu.t_ns)
-    gt = Trajectory(imu.t_ns, pg, rot_to_quat(Rg), velocities=spline.velocity(imu.t_ns), biases=biases,
-                    name="groundtruth")
-    res = SimResult(config, cal, spline, scene, imu, gt, t_cam)
+    imu, biases = _imu(config, cal, spline)
+    res = SimResult(config, cal, spline, scene, imu, _groundtruth(spline, imu, biases), t_cam)
     if config.features_only:
         tt = t_cam + offset_ns
-        tracks, truth = simulate_tracks(scene, cal, t_cam, spline.pose(tt), config.tracks,
-                                        np.random.default_rng([config.seed, 5]))
+        sim = simulate_tracks(scene, cal, t_cam, spline.pose(tt), config.tracks,
+                              np.random.default_rng([config.seed, 5]))
         if config.blank:
-            tracks, truth = _blank_tracks(tracks, truth, t_cam, config.blank)
-        res.tracks, res.track_landmarks = tracks, truth
+            sim = _blank_tracks(sim, t_cam, config.blank)
+        res.tracks, res.track_landmarks, res.track_outliers = sim.tracks, sim.truth, sim.outliers
     return res
 
 
-def _blank_tracks(tracks: list, truth: dict[int, int], t_cam: NDArray[np.int64], blank: list[tuple[float, float]]
-                  ) -> tuple[list, dict[int, int]]:
+def _blank_tracks(sim: SimTracks, t_cam: NDArray[np.int64], blank: list[tuple[float, float]]) -> SimTracks:
     """Features-only blank windows: no observation inside a window, and the tracks after it are new tracks
     (ids shifted by 10⁷ per window passed), as a front end would restart them."""
     from vio.types import CameraTracks, FrameTracks
 
     t_rel = (t_cam - t_cam[0]) * 1e-9
     shift = 10_000_000
-    out, truth_out = [], dict(truth)
-    for k, fr in enumerate(tracks):
+    truth = sim.truth
+    out, flags_out, truth_out = [], [], dict(truth)
+    for k, (fr, flags) in enumerate(zip(sim.tracks, sim.outliers)):
         inside = any(s_ <= t_rel[k] < s_ + d for s_, d in blank)
         passed = sum(1 for s_, d in blank if t_rel[k] >= s_ + d)
-        cams = {}
+        cams, fl = {}, {}
         for c, ct in fr.cameras.items():
             if inside:
                 cams[c] = CameraTracks(c, ct.ids[:0], ct.uv[:0], ct.xy[:0], None if ct.ages is None else ct.ages[:0])
+                fl[c] = flags[c][:0]
             else:
                 ids = ct.ids + passed * shift
                 if passed:
                     truth_out.update({int(i) + passed * shift: truth[int(i)] for i in ct.ids if int(i) in truth})
                 cams[c] = CameraTracks(c, ids, ct.uv, ct.xy, ct.ages)
+                fl[c] = flags[c]
         out.append(FrameTracks(fr.t_ns, cams, fr.frame_index))
-    return out, truth_out
+        flags_out.append(fl)
+    return SimTracks(out, truth_out, flags_out)
 
 
 def _is_shape(name: str) -> bool:
@@ -346,12 +439,18 @@ def write_kalibr(out: Path, cal: Calibration, noise: ImuNoise) -> None:
 def _config_yaml(cfg: SimConfig) -> str:
     import yaml
 
+    def plain(v):
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [plain(x) for x in v]
+        if isinstance(v, np.ndarray):
+            return v.tolist()
+        return v
+
     d = asdict(cfg)
     d.pop("calibration", None)
-    if cfg.imu_error is not None:
-        d["imu_error"] = {k: np.asarray(v).tolist() for k, v in d["imu_error"].items()}
-    d["blank"] = [list(b) for b in cfg.blank]
-    return yaml.safe_dump(d, sort_keys=False)
+    return yaml.safe_dump(plain(d), sort_keys=False)
 
 
 def simulate(config: SimConfig, out_dir: str | Path, progress: bool = False) -> SimResult:
@@ -361,6 +460,7 @@ def simulate(config: SimConfig, out_dir: str | Path, progress: bool = False) -> 
     out = Path(out_dir)
     t_start = time.perf_counter()
     res = make_sequence_in_memory(config)
+    config = res.config
     res.out_dir = out
     cal = res.calibration
     out.mkdir(parents=True, exist_ok=True)
@@ -369,7 +469,7 @@ def simulate(config: SimConfig, out_dir: str | Path, progress: bool = False) -> 
         import shutil
 
         shutil.rmtree(out / "mav0")
-        for name in ("tracks.csv", "track_landmarks.csv"):
+        for name in ("tracks.csv", "track_landmarks.csv", "track_outliers.csv"):
             (out / name).unlink(missing_ok=True)
     writer = AslWriter(out, overwrite=config.overwrite)
     with writer:
@@ -388,6 +488,8 @@ def simulate(config: SimConfig, out_dir: str | Path, progress: bool = False) -> 
             write_tracks_csv(out / "tracks.csv", res.tracks or [])
             (out / "track_landmarks.csv").write_text(
                 "#feature_id,landmark_id\n" + "".join(f"{f},{lm}\n" for f, lm in (res.track_landmarks or {}).items()))
+            write_outliers_csv(out / "track_outliers.csv",
+                               SimTracks(res.tracks or [], res.track_landmarks or {}, res.track_outliers or []))
             # uniform placeholder images keep the folder a valid sequence (``vio info``, ``vio run --tracks``)
             for c in cal.cam_ids:
                 cam = cal.cameras[c]
