@@ -154,11 +154,13 @@ def main() -> None:
     masks = segments(gt, t)
     rate = rate_of(t)
     rec = measure(res, masks, rate)
-    span = {k: f"{(t[m][0] - imu.t_ns[0]) * 1e-9:.1f}-{(t[m][-1] - imu.t_ns[0]) * 1e-9:.1f} s" for k, m in masks.items()}
+    t0 = imu.t_ns[0]
+    span = {k: f"{(t[m][0] - t0) * 1e-9:.1f}-{(t[m][-1] - t0) * 1e-9:.1f} s" for k, m in masks.items()}
     if args.write:
         write_vibration_spectrum(args.write, model_from(rec), [
             "IMU vibration of the EuRoC MAV (ADIS16448 at 200 Hz), measured on V1_01_easy (ETH ASL EuRoC dataset):",
-            "imu0/data.csv minus the readings of the ground truth V1_01_easy.csv (SE3BSpline, 0.1 s knots, its biases).",
+            "imu0/data.csv minus the readings of the ground truth V1_01_easy.csv (SE3BSpline, 0.1 s knots, its",
+            "biases).",
             f"ground: rotors on, standing ({span['ground']} after the first IMU sample); "
             f"flying: {span['flying']}.",
             f"Welch, {NPERSEG}-sample segments, linear detrend. Below {MOTION_BAND_HZ:g} Hz the flying columns repeat "

@@ -73,11 +73,13 @@ class TrackOptions:
 
     @classmethod
     def realistic(cls, **overrides) -> TrackOptions:
-        """The errors of a real mono/stereo KLT front end (``vio simulate --realism real``): 20-30 tracks per
-        frame, drift 0.085 px per frame and axis (median track; the project's KLT measured ~0.1 px·√age median
-        error, rms ~2.5x the median), 0.2 % jumps per track and frame, 3 % bad tracks, 1 % gross outliers."""
-        base = dict(pixel_sigma=0.1, max_features=30, min_features=20, mean_track_length=25.0, outlier_prob=0.01,
-                    drift_px=0.085, drift_spread=0.8, jump_prob=0.002, bad_track_prob=0.03)
+        """The errors of a real KLT front end (``vio simulate --realism real``): 20-30 tracks per frame (a sparse
+        mono front end), white noise 0.05 px, drift 0.085 px per frame and axis for the median track with a
+        log-normal spread of 0.7 (the project's KLT: median error ~0.1 px·√age, rms ~2.5x the median; the real
+        EuRoC still slice: 0.09 px per frame, white part <= 0.05 px), jumps 0.05 % per track and frame, 2 % bad
+        tracks and 1 % gross outliers (about 4 % outlier observations in all)."""
+        base = dict(pixel_sigma=0.05, max_features=30, min_features=20, mean_track_length=25.0, outlier_prob=0.01,
+                    drift_px=0.085, drift_spread=0.7, jump_prob=0.0005, bad_track_prob=0.02)
         base.update(overrides)
         return cls(**base)
 

@@ -59,8 +59,46 @@ def _undistorted_grid(camera: CameraModel) -> NDArray[np.float64]:
     return xy
 
 
+#: Cameras whose undistorted field reaches beyond this angle from the optical axis (or whose pixels do not
+#: all undistort, i.e. beyond 90°) are rendered through cube-map faces instead of one pinhole canvas.
+MAX_CANVAS_HALF_ANGLE_DEG = 60.0
+
+# Cube-map faces: (view z axis, view x axis) in the camera frame; the view's y axis is z × x.
+_FACES = {"front": ((0, 0, 1), (1, 0, 0)), "right": ((1, 0, 0), (0, 0, -1)), "left": ((-1, 0, 0), (0, 0, 1)),
+          "down": ((0, 1, 0), (1, 0, 0)), "up": ((0, -1, 0), (1, 0, 0))}
+
+
+@dataclass
+class _View:
+    """One pinhole view drawn into the atlas: axes ``R_CV`` (view -> camera), intrinsics ``K``, ``size``
+    ``(W, H)`` and its top-left corner ``offset`` ``(x, y)`` in the atlas."""
+
+    R_CV: Array
+    K: Array
+    size: tuple[int, int]
+    offset: tuple[int, int]
+
+
+def _view_for(xy: NDArray[np.float64], fx: float, fy: float, margin_px: int, R_CV: Array, offset_y: int) -> _View:
+    """A pinhole view (focal lengths ``fx``, ``fy``) covering the normalised view coordinates ``xy`` (N, 2)
+    with a margin."""
+    x0, x1 = float(xy[:, 0].min()), float(xy[:, 0].max())
+    y0, y1 = float(xy[:, 1].min()), float(xy[:, 1].max())
+    cx, cy = -x0 * fx + margin_px, -y0 * fy + margin_px
+    size = (int(np.ceil((x1 - x0) * fx)) + 2 * margin_px + 1, int(np.ceil((y1 - y0) * fy)) + 2 * margin_px + 1)
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return _View(np.asarray(R_CV, dtype=float), K, size, (0, offset_y))
+
+
 class CameraRenderer:
-    """Renders one camera. Build once per camera (the distortion maps are precomputed)."""
+    """Renders one camera. Build once per camera (the distortion maps are precomputed).
+
+    Normal lenses: one undistorted pinhole canvas covering the field of view. Wide-angle and fisheye lenses
+    (beyond ±60°, see :data:`MAX_CANVAS_HALF_ANGLE_DEG`): up to five cube-map faces (front, right, left,
+    down, up; 90° pinhole views with the camera's focal length) stacked into one atlas, and the remap reads
+    each raw pixel from the face its bearing falls in. Pixels the camera model cannot unproject (beyond 90°
+    for :class:`~vio.camera.PinholeEquidistant`) stay dark, like the border of a fisheye's image circle.
+    """
 
     def __init__(self, scene: Scene, camera: CameraModel, margin_px: int = 4) -> None:
         import cv2
@@ -68,19 +106,53 @@ class CameraRenderer:
         self.scene = scene
         self.camera = camera
         xy = _undistorted_grid(camera)
-        fx, fy = camera.intrinsics[:2]
-        x0, x1 = float(xy[..., 0].min()), float(xy[..., 0].max())
-        y0, y1 = float(xy[..., 1].min()), float(xy[..., 1].max())
-        cx = -x0 * fx + margin_px
-        cy = -y0 * fy + margin_px
-        self.canvas_size = (int(np.ceil((x1 - x0) * fx)) + 2 * margin_px + 1,
-                            int(np.ceil((y1 - y0) * fy)) + 2 * margin_px + 1)
-        self.K_canvas = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-        mx = (fx * xy[..., 0] + cx).astype(np.float32)
-        my = (fy * xy[..., 1] + cy).astype(np.float32)
+        fx, fy = (float(v) for v in camera.intrinsics[:2])
+        valid = np.all(np.isfinite(xy), axis=-1)
+        r = np.linalg.norm(np.where(valid[..., None], xy, 0.0), axis=-1)
+        wide = (not valid.all()) or float(r.max()) > np.tan(np.radians(MAX_CANVAS_HALF_ANGLE_DEG))
+        H, W = camera.height, camera.width
+        self.views: list[_View] = []
+        self._depth_scale: NDArray[np.float32] | None = None
+        if not wide:
+            v = _view_for(xy.reshape(-1, 2), fx, fy, margin_px, np.eye(3), 0)
+            self.views.append(v)
+            mx = (fx * xy[..., 0] + v.K[0, 2]).astype(np.float32)
+            my = (fy * xy[..., 1] + v.K[1, 2]).astype(np.float32)
+            self.atlas_size = v.size
+        else:
+            b = np.concatenate([np.where(valid[..., None], xy, 0.0), np.ones((H, W, 1))], axis=-1)
+            b /= np.linalg.norm(b, axis=-1, keepdims=True)
+            mx = np.zeros((H, W), np.float32)
+            my = np.zeros((H, W), np.float32)
+            scale = np.ones((H, W), np.float32)
+            axes = {name: (np.array(z, float), np.array(x, float)) for name, (z, x) in _FACES.items()}
+            score = np.stack([b @ z for z, _ in axes.values()], axis=-1)
+            best = np.argmax(score, axis=-1)
+            y_off = 0
+            for j, (z, x) in enumerate(axes.values()):
+                m = valid & (best == j)
+                if not m.any():
+                    continue
+                R_CV = np.column_stack([x, np.cross(z, x), z])
+                bv = b[m] @ R_CV
+                xyv = bv[:, :2] / bv[:, 2:3]
+                v = _view_for(xyv, fx, fy, margin_px, R_CV, y_off)
+                self.views.append(v)
+                mx[m] = fx * xyv[:, 0] + v.K[0, 2]
+                my[m] = fy * xyv[:, 1] + v.K[1, 2] + y_off
+                scale[m] = b[m][:, 2] / bv[:, 2]          # camera Z per view Z along the same ray
+                y_off += v.size[1]
+            # pixels outside the lens' field read a dark 5x5 block below the faces
+            self._dark = (y_off, 5)
+            mx[~valid], my[~valid] = 2.0, y_off + 2.0
+            scale[~valid] = np.inf
+            self.atlas_size = (max(max(v.size[0] for v in self.views), 5), y_off + 5)
+            self._depth_scale = scale
+        self.K_canvas = self.views[0].K
+        self.canvas_size = self.views[0].size
         self._map1, self._map2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
         self._mx, self._my = mx, my
-        self._fx = float(fx)
+        self._fx = fx
         self._tiles = scene.tiles
         T = len(scene.tiles)
         self._normals = np.array([t.normal for t in scene.tiles]).reshape(T, 3)
@@ -94,6 +166,10 @@ class CameraRenderer:
         self._nlev = np.array([len(t.levels) for t in scene.tiles])
         self._box = np.array([t.box for t in scene.tiles], dtype=np.int64)
         self._box_centres = np.array([b.center for b in scene.boxes]).reshape(-1, 3)
+
+    @property
+    def is_cube_map(self) -> bool:
+        return self._depth_scale is not None
 
     # ------------------------------------------------------------------------------------------
     def render(self, R_GC: Array, p_GC: Array, options: RenderOptions | None = None,
@@ -119,25 +195,42 @@ class CameraRenderer:
 
     def render_depth(self, R_GC: Array, p_GC: Array) -> NDArray[np.float32]:
         """Depth ``Z`` [m] (camera frame) of the surface seen at every raw pixel, the same visibility as
-        :meth:`render` (truth for optical flow and for checking triangulated depths)."""
+        :meth:`render` (truth for optical flow and for checking triangulated depths; ``inf`` outside the lens'
+        field)."""
         import cv2
 
-        W, H = self.canvas_size
+        W, H = self.atlas_size
         depth = np.full((H, W), np.inf, dtype=np.float32)
         self.render_canvas(R_GC, p_GC, RenderOptions(noise_sigma=0.0), depth_out=depth)
-        return cv2.remap(depth, self._mx, self._my, interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+        out = cv2.remap(depth, self._mx, self._my, interpolation=cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+        return out if self._depth_scale is None else out * self._depth_scale
 
     def render_canvas(self, R_GC: Array, p_GC: Array, opt: RenderOptions,
                       depth_out: NDArray[np.float32] | None = None) -> NDArray[np.uint8]:
-        """The undistorted pinhole canvas (``K_canvas``, ``canvas_size``); with ``depth_out`` (canvas-sized
-        float32) the surfaces' depths are painted into it instead of the textures."""
+        """The atlas of undistorted pinhole views (one canvas, or the cube-map faces stacked vertically; see
+        :attr:`views`); with ``depth_out`` (atlas-sized float32) each view's depths along its own z axis are
+        painted into it instead of the textures."""
+        W, H = self.atlas_size
+        atlas = np.full((H, W), 90, dtype=np.uint8)
+        R_GC = np.asarray(R_GC, dtype=float)
+        for v in self.views:
+            (ox, oy), (w, h) = v.offset, v.size
+            sub = atlas[oy:oy + h, ox:ox + w]
+            dsub = None if depth_out is None else depth_out[oy:oy + h, ox:ox + w]
+            self._draw_view(sub, R_GC @ v.R_CV, p_GC, v.K, opt, dsub)
+        if self._depth_scale is not None:
+            y, n = self._dark
+            atlas[y:y + n, :n] = 0
+        return atlas
+
+    def _draw_view(self, canvas: NDArray[np.uint8], R_GV: Array, p_GC: Array, K: Array, opt: RenderOptions,
+                   depth_out: NDArray[np.float32] | None) -> None:
+        """Paint the tiles seen by a pinhole view ``(R_GV, p_GC, K)`` into ``canvas`` (its size is the view's)."""
         import cv2
 
-        W, H = self.canvas_size
-        canvas = np.full((H, W), 90, dtype=np.uint8)
-        R_CG = np.asarray(R_GC, dtype=float).T
+        H, W = canvas.shape
+        R_CG = np.asarray(R_GV, dtype=float).T
         p = np.asarray(p_GC, dtype=float)
-        K = self.K_canvas
         fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
         # vectorised culling: back faces, behind the camera, outside the canvas
         to_cam = p - self._origins
@@ -158,7 +251,7 @@ class CameraRenderer:
         cand &= ~off
         idx = np.flatnonzero(cand)
         if idx.size == 0:
-            return canvas
+            return
         # mip level from the footprint at each tile's closest point
         d = p - self._corners[idx, 0]
         a = np.clip(np.einsum("ij,ij->i", d, self._eu[idx]), 0.0, self._wh[idx, 0])
@@ -235,7 +328,6 @@ class CameraRenderer:
             pts = np.round((uv - [x0, y0]) * 16).astype(np.int32)
             cv2.fillConvexPoly(mask, pts, 255, shift=4)
             cv2.copyTo(tmp, mask, roi)
-        return canvas
 
 
 def _clip_near(P: Array, z_near: float = Z_NEAR) -> Array:

@@ -151,6 +151,7 @@ def _within_fov(camera, P_C: Array) -> NDArray[np.bool_]:
     if lim is None:
         u, v = np.meshgrid(np.linspace(0, camera.width - 1, 64), np.linspace(0, camera.height - 1, 48))
         xy = camera.pixel_to_normalized(np.stack([u.ravel(), v.ravel()], -1))
+        xy = xy[np.all(np.isfinite(xy), axis=1)]          # fisheye pixels beyond 90° do not undistort
         lim = (xy[:, 0].min(), xy[:, 0].max(), xy[:, 1].min(), xy[:, 1].max())
         try:
             camera._vio_fov_limits = lim
