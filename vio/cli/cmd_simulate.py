@@ -36,9 +36,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mono", action="store_true", help="cam0 only")
     p.add_argument("--imu-rate", type=float, default=200.0, help="IMU rate in Hz (default 200)")
     p.add_argument("--camera-rate", type=float, default=20.0, help="camera rate in Hz (default 20)")
-    p.add_argument("--imu-model", choices=["ideal", "biased", "full"], default="biased",
+    p.add_argument("--imu-model", choices=["ideal", "biased", "full"], default=None,
                    help="deterministic IMU errors: ideal (none), biased (random initial biases; default), "
-                        "full (+ scale, misalignment, g-sensitivity)")
+                        "full (+ scale, misalignment, g-sensitivity; default with --realism real)")
     p.add_argument("--noise-scale", type=float, default=1.0,
                    help="multiply the IMU noise densities (0 = noise-free IMU; default 1 = ADIS16448)")
     p.add_argument("--real-imu", metavar="FILE", help="replay this recorded imu0/data.csv instead of synthesising")
@@ -46,12 +46,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="camera-IMU time offset in seconds (t_imu = t_cam + offset)")
     p.add_argument("--features-only", action="store_true",
                    help="no images: write noisy feature tracks (tracks.csv) of the scene's landmarks")
-    p.add_argument("--pixel-noise", type=float, default=0.5, help="features-only pixel noise sigma (default 0.5)")
-    p.add_argument("--max-features", type=int, default=200, help="features-only: tracks per frame (default 200)")
-    p.add_argument("--track-length", type=float, default=25.0,
+    p.add_argument("--pixel-noise", type=float, default=None,
+                   help="features-only pixel noise sigma (default 0.5; --realism real: 0.05)")
+    p.add_argument("--max-features", type=int, default=None,
+                   help="features-only: tracks per frame (default 200; --realism real: 30)")
+    p.add_argument("--track-length", type=float, default=None,
                    help="features-only: mean track length in frames (default 25)")
-    p.add_argument("--outliers", type=float, default=0.0, metavar="P",
-                   help="features-only: probability of a gross outlier observation (default 0)")
+    p.add_argument("--outliers", type=float, default=None, metavar="P",
+                   help="features-only: probability of a gross outlier observation (default 0; --realism real: 0.01)")
     p.add_argument("--blank", type=_blank, action="append", default=[], metavar="START:DUR",
                    help="feature-poor images from START for DUR seconds (relative; repeatable)")
     p.add_argument("--image-noise", type=float, default=2.0, help="image noise sigma in gray levels (default 2)")
@@ -64,6 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "initialisation (default 2; 0 = moving from the first sample)")
     p.add_argument("--knot-dt", type=float, default=0.1, help="spline knot spacing for recorded trajectories [s]")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_realism_arguments(p)
     g = p.add_argument_group("aiding (written beside imu0: mav0/gnss0, mav0/uwb0; see docs/aiding.md)")
     g.add_argument("--gnss", action="store_true", help="GNSS-like position fixes of the IMU (mav0/gnss0)")
     g.add_argument("--gnss-sigma", type=float, default=0.5, metavar="S",
@@ -81,8 +84,61 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--uwb-latency", type=float, default=0.0, metavar="S", help="range latency [s] (default 0)")
 
 
+def _add_realism_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("realism and rig (see docs/simulator.md)")
+    g.add_argument("--realism", choices=["ideal", "real"], default="ideal",
+                   help="ideal: datasheet IMU, white track noise (default); real: + the full IMU error model, "
+                        "IMU vibration measured on EuRoC V1_01, and (features-only) 20-30 drifting tracks per "
+                        "frame with outliers")
+    g.add_argument("--rig", default="euroc", metavar="NAME|FILE",
+                   help="euroc (pinhole radtan 752x480 stereo; default), tumvi (equidistant fisheye 512x512 "
+                        "stereo), or a Kalibr camchain.yaml / ASL folder")
+    g.add_argument("--vibration", type=float, default=None, metavar="SCALE",
+                   help="IMU vibration amplitude factor (default: 0 = none; --realism real: 1)")
+    g.add_argument("--vibration-regime", choices=["auto", "ground", "flying"], default="auto",
+                   help="auto: ground (rotors on, standing) before the first and after the last motion, flying "
+                        "in between (default)")
+    g.add_argument("--min-features", type=int, default=None, metavar="N",
+                   help="features-only: detect new tracks when fewer than N remain (default: --max-features; "
+                        "--realism real: 20)")
+    g.add_argument("--track-drift", type=float, default=None, metavar="PX",
+                   help="features-only: random walk of the tracked point, px per frame and axis (default 0; "
+                        "--realism real: 0.085)")
+    g.add_argument("--jumps", type=float, default=None, metavar="P",
+                   help="features-only: probability per track and frame of a jump to a wrong point (default 0; "
+                        "--realism real: 0.0005)")
+    g.add_argument("--bad-tracks", type=float, default=None, metavar="P",
+                   help="features-only: fraction of tracks sliding over the surface (default 0; --realism real: "
+                        "0.02)")
+
+
+def _tracks(args: argparse.Namespace):
+    from dataclasses import replace
+
+    from vio.sim import TrackOptions
+
+    base = TrackOptions.realistic() if args.realism == "real" else TrackOptions()
+    given = {"pixel_sigma": args.pixel_noise, "max_features": args.max_features,
+             "mean_track_length": args.track_length, "outlier_prob": args.outliers,
+             "min_features": args.min_features, "drift_px": args.track_drift, "jump_prob": args.jumps,
+             "bad_track_prob": args.bad_tracks}
+    opts = replace(base, **{k: v for k, v in given.items() if v is not None})
+    if opts.min_features is not None and opts.min_features > opts.max_features:
+        opts = replace(opts, min_features=opts.max_features)
+    return opts
+
+
+def _vibration(args: argparse.Namespace):
+    from vio.sim.realism import VibrationOptions
+
+    if args.vibration is None and args.realism == "ideal":
+        return None
+    scale = 1.0 if args.vibration is None else args.vibration
+    return VibrationOptions(scale=scale, regime=args.vibration_regime)
+
+
 def run(args: argparse.Namespace) -> int:
-    from vio.sim import SimConfig, TrackOptions, simulate
+    from vio.sim import SimConfig, simulate
     from vio.sim.trajectories import SHAPES
 
     duration = args.duration
@@ -91,11 +147,11 @@ def run(args: argparse.Namespace) -> int:
     cfg = SimConfig(trajectory=args.trajectory, start_s=args.start, duration_s=duration, seed=args.seed,
                     stereo=not args.mono, imu_rate_hz=args.imu_rate, camera_rate_hz=args.camera_rate,
                     imu_model=args.imu_model, noise_scale=args.noise_scale, real_imu=args.real_imu,
+                    realism=args.realism, rig=args.rig, vibration=_vibration(args),
                     time_offset_s=args.time_offset, features_only=args.features_only, blank=list(args.blank),
                     image_noise=args.image_noise, exposure_variation=args.exposure_variation,
                     motion_blur_s=args.motion_blur, static_s=args.static, knot_dt_s=args.knot_dt,
-                    tracks=TrackOptions(pixel_sigma=args.pixel_noise, max_features=args.max_features,
-                                        mean_track_length=args.track_length, outlier_prob=args.outliers),
+                    tracks=_tracks(args),
                     overwrite=args.overwrite)
     for name in ("gnss_sigma", "gnss_rate", "uwb_sigma", "uwb_rate"):
         if getattr(args, name) <= 0:
