@@ -256,13 +256,16 @@ def _observe(camera, pose, visible_idx, active: dict[int, _Track], options: Trac
         uvs = uvs.copy()
         uvs[bad] += _ring(rng, int(bad.sum()), options.outlier_px)
         kinds[bad & (kinds == 0)] = 1
+    xy = np.zeros((0, 2))
     if len(ids):
         keep = np.all(np.isfinite(uvs), axis=1) & camera.in_image(uvs)
         ids, uvs, kinds = ids[keep], uvs[keep], kinds[keep]
+        xy = camera.pixel_to_normalized(uvs) if len(ids) else xy
+        # a front end drops what its camera model cannot undistort (a fisheye beyond 90°)
+        ok = np.all(np.isfinite(xy), axis=1)
+        ids, uvs, kinds, xy = ids[ok], uvs[ok], kinds[ok], xy[ok]
     order = np.argsort(ids)
-    ids, uvs, kinds = ids[order], uvs[order].reshape(-1, 2), kinds[order]
-    xy = camera.pixel_to_normalized(uvs) if len(ids) else np.zeros((0, 2))
-    return CameraTracks(c, ids, uvs, xy), kinds
+    return CameraTracks(c, ids[order], uvs[order].reshape(-1, 2), xy[order].reshape(-1, 2)), kinds[order]
 
 
 def write_tracks_csv(path: str | Path, frames: list[FrameTracks]) -> int:
