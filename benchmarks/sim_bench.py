@@ -33,8 +33,8 @@ def klt_kept(a: np.ndarray, b: np.ndarray, max_corners: int = 400) -> tuple[int,
     return int(len(pts)), int(ok.sum()), pts.reshape(-1, 2)[ok], nxt.reshape(-1, 2)[ok]
 
 
-def bench(shape: str, frames: int, seed: int) -> dict:
-    cfg = SimConfig(trajectory=shape, duration_s=frames / 20.0 + 0.2, seed=seed, static_s=0.0)
+def bench(shape: str, frames: int, seed: int, rig: str = "euroc") -> dict:
+    cfg = SimConfig(trajectory=shape, duration_s=frames / 20.0 + 0.2, seed=seed, static_s=0.0, rig=rig)
     t0 = time.perf_counter()
     res = make_sequence_in_memory(cfg)
     _ = res.renderer
@@ -45,7 +45,8 @@ def bench(shape: str, frames: int, seed: int) -> dict:
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     ncam = len(res.calibration.cam_ids)
     kept = [klt_kept(imgs[k - 1][0], imgs[k][0])[1] for k in range(1, n)]
-    return {"shape": shape, "frames": n, "cams": ncam, "setup_s": setup, "wall_fps": n * ncam / wall,
+    name = shape if rig == "euroc" else f"{shape} ({rig} rig)"
+    return {"shape": name, "frames": n, "cams": ncam, "setup_s": setup, "wall_fps": n * ncam / wall,
             "cpu_fps": n * ncam / cpu, "klt_min": int(np.min(kept)), "klt_median": float(np.median(kept)),
             "imgs": imgs, "res": res}
 
@@ -54,6 +55,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--frames", type=int, default=100)
     ap.add_argument("--shapes", default="figure8,handheld,drone")
+    ap.add_argument("--rigs", default="euroc,tumvi", help="rigs; the first shape is also rendered with the others")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=1, help="OpenCV threads (1 = the one-core figure)")
     args = ap.parse_args()
@@ -64,7 +66,11 @@ def main() -> None:
         r = bench(shape, args.frames, args.seed)
         rows.append(r)
         first = first or r
-    print(f"Simulator benchmark: {args.frames} stereo frames per shape, 752x480, OpenCV threads = {args.threads}\n")
+    others = [rg for rg in args.rigs.split(",") if rg != "euroc"]
+    extra = {rg: bench(args.shapes.split(",")[0], args.frames, args.seed, rg) for rg in others}
+    rows += list(extra.values())
+    print(f"Simulator benchmark: {args.frames} stereo frames per shape (EuRoC rig 752x480, TUM-VI rig 512x512 "
+          f"fisheye), OpenCV threads = {args.threads}\n")
     print("| trajectory | frames x cams | set-up [s] | frames/s per camera (CPU) | frames/s per camera (wall) "
           "| KLT kept min | KLT kept median |")
     print("|---|---|---|---|---|---|---|")
@@ -75,6 +81,9 @@ def main() -> None:
     img_dir.mkdir(parents=True, exist_ok=True)
     pair = first["imgs"][len(first["imgs"]) // 2]
     cv2.imwrite(str(img_dir / "sim_frame.png"), np.hstack([pair[0], pair[min(1, len(pair) - 1)]]))
+    if "tumvi" in extra:
+        fe = extra["tumvi"]["imgs"][len(extra["tumvi"]["imgs"]) // 2]
+        cv2.imwrite(str(img_dir / "sim_tumvi_frame.png"), np.hstack([fe[0], fe[min(1, len(fe) - 1)]]))
     k = len(first["imgs"]) // 2
     a, b = first["imgs"][k - 1][0], first["imgs"][k][0]
     _, _, p0, p1 = klt_kept(a, b)
