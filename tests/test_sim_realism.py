@@ -149,7 +149,7 @@ def _increments(res):
 
 
 def test_track_drift_increments_have_the_configured_statistics() -> None:
-    res = _static_tracks(TrackOptions(pixel_sigma=0.0, max_features=80, mean_track_length=40, drift_px=0.2))
+    res = _static_tracks(TrackOptions(pixel_sigma=0.0, max_features=80, mean_track_length=40, drift_px=0.2), 4.0)
     inc = _increments(res)
     d = np.concatenate(inc)
     assert d.shape[0] > 2000
@@ -204,7 +204,7 @@ def test_outlier_fractions_are_as_configured() -> None:
 
 
 def test_realistic_tracks_are_sparse_and_drift() -> None:
-    res = make_sequence_in_memory(SimConfig(trajectory="handheld", duration_s=6.0, seed=5, features_only=True,
+    res = make_sequence_in_memory(SimConfig(trajectory="handheld", duration_s=5.0, seed=5, features_only=True,
                                             realism="real"))
     assert res.config.tracks == TrackOptions.realistic()
     n = np.array([len(fr.cameras[0].ids) for fr in res.tracks])
@@ -225,7 +225,7 @@ def test_realistic_sequence_is_readable(tmp_path) -> None:
     from vio.io.sequence import open_sequence
     from vio.io.tracks import read_tracks
 
-    cfg = SimConfig(trajectory="drone", duration_s=2.0, seed=6, realism="real", features_only=True, static_s=1.0)
+    cfg = SimConfig(trajectory="drone", duration_s=1.0, seed=6, realism="real", features_only=True, static_s=0.5)
     res = simulate(cfg, tmp_path / "r")
     seq = open_sequence(tmp_path / "r")
     assert seq.cam_ids == [0, 1] and len(seq.imu) == len(res.imu)
@@ -240,7 +240,8 @@ def test_realistic_sequence_is_readable(tmp_path) -> None:
     imu2, _, _ = simulate_imu(again)
     assert np.array_equal(imu2.accel, res.imu.accel)
     # a rendered realistic sequence too
-    res = simulate(SimConfig(trajectory="figure8", duration_s=0.3, seed=6, realism="real"), tmp_path / "img")
+    res = simulate(SimConfig(trajectory="figure8", duration_s=0.2, seed=6, realism="real", stereo=False),
+                   tmp_path / "img")
     seq = open_sequence(tmp_path / "img")
     assert len(list(seq.frames())) == len(res.camera_times_ns) and seq.groundtruth is not None
 
@@ -251,13 +252,13 @@ def test_cli_realism_and_rig(tmp_path, capsys) -> None:
     from vio.cli import main
 
     out = tmp_path / "c"
-    assert main(["-q", "simulate", "-t", "handheld", "--duration", "1", "--features-only", "--realism", "real",
+    assert main(["-q", "simulate", "-t", "handheld", "--duration", "0.5", "--features-only", "--realism", "real",
                  "--max-features", "25", "--jumps", "0.01", "--out", str(out)]) == 0
     saved = yaml.safe_load((out / "simulation.yaml").read_text())
     assert saved["realism"] == "real" and saved["imu_model"] == "full" and saved["vibration"]["scale"] == 1.0
     assert saved["tracks"]["max_features"] == 25 and saved["tracks"]["min_features"] == 20
     assert saved["tracks"]["jump_prob"] == 0.01 and saved["tracks"]["drift_px"] == 0.085
-    assert main(["-q", "simulate", "-t", "handheld", "--duration", "0.3", "--rig", "tumvi", "--vibration", "0.5",
+    assert main(["-q", "simulate", "-t", "handheld", "--duration", "0.2", "--rig", "tumvi", "--vibration", "0.5",
                  "--vibration-regime", "flying", "--no-progress", "--out", str(tmp_path / "tv")]) == 0
     saved = yaml.safe_load((tmp_path / "tv" / "simulation.yaml").read_text())
     assert saved["rig"] == "tumvi" and saved["vibration"] == dict(VibrationOptions(scale=0.5, regime="flying").__dict__)

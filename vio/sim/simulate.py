@@ -10,6 +10,10 @@
     out_dir/camchain-imucam.yaml, imu.yaml               (Kalibr form of the calibration, with the time offset)
     out_dir/tracks.csv, track_landmarks.csv              (features-only mode; the images are then uniform
                                                           placeholders, so the folder stays a valid sequence)
+    out_dir/track_outliers.csv                           (features-only: every outlier observation and its kind)
+
+``SimConfig.realism`` (``ideal`` or ``real``) and ``SimConfig.rig`` (``euroc``, ``tumvi`` or a calibration
+file) choose the world and the sensors (:mod:`vio.sim.realism`).
 
 Clocks: ground truth and IMU are on the IMU clock; an image stamped ``t`` was exposed at the true time
 ``t + time_offset_s`` (``t_imu = t_cam + time_offset_s``, Kalibr's convention, as in :mod:`vio.calib`).
