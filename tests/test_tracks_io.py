@@ -101,7 +101,48 @@ def test_wrong_form_and_missing_file(tmp_path):
         read_tracks(p2, calib, normalized=True)
     with pytest.raises(InputError, match="not found"):
         read_tracks(tmp_path / "nope.csv", calib)
-    assert read_tracks(write(tmp_path, HEADER_PIXELS + "\n"), calib) == []
+    for empty in ("", HEADER_PIXELS + "\n", "\n# just a comment\n"):
+        with pytest.raises(InputError, match="no observations") as e:
+            read_tracks(write(tmp_path, empty), calib)
+        assert e.value.file is not None
     # no header, blank lines and comments between rows are fine
     frames = read_tracks(write(tmp_path, "1000,0,1,10,20\n\n# note\n2000,0,1,11,20\n"), calib)
     assert [f.cameras[0].ages.tolist() for f in frames] == [[1], [2]]
+
+
+@pytest.mark.parametrize("last, kept", [
+    ("2000,0,1,11.0000,20.0000", True),    # complete, only the line end is missing
+    ("2000,0,1,11.0000,20.00", False),     # cut in v: fewer decimals than the row before
+    ("2000,0,1,11.00", False),             # cut in u: 4 values
+    ("2000,0,", False),                    # cut in the ids
+    ("20", False),                         # cut in the timestamp
+])
+def test_last_line_cut_mid_line_is_dropped_with_a_warning(tmp_path, caplog, last, kept):
+    calib = euroc_calibration(False)
+    p = write(tmp_path, HEADER_PIXELS + "\n1000,0,1,10.0000,20.0000\n1000,0,2,30.0000,40.0000\n" + last)
+    frames = read_tracks(p, calib)
+    assert len(frames) == (2 if kept else 1)
+    assert ("cut" in caplog.text) == (not kept)
+    if not kept:
+        assert "last line 4 is cut" in caplog.text and str(p) in caplog.text
+
+
+def test_a_bad_line_with_a_line_end_is_still_an_error(tmp_path):
+    p = write(tmp_path, HEADER_PIXELS + "\n1000,0,1,10.0000,20.0000\n2000,0,1,11.00\n")
+    with pytest.raises(InputError, match="expected 5") as e:
+        read_tracks(p, euroc_calibration(False))
+    assert e.value.line == 3
+
+
+def test_check_track_times(tmp_path, caplog):
+    from vio.io.tracks import check_track_times
+
+    p = write(tmp_path, HEADER_PIXELS + "\n1000,0,1,10,20\n2000,0,1,11,20\n")
+    assert check_track_times(p, np.array([1000, 2000, 3000])) == 2
+    assert "only" not in caplog.text
+    assert check_track_times(p, np.array([1000, 1500, 1700, 3000])) == 1
+    assert "only 1 of the sequence's 4 frames have tracks" in caplog.text
+    with pytest.raises(InputError, match="another sequence") as e:
+        check_track_times(p, np.array([5, 6]))
+    assert e.value.field == "timestamp"
+    assert check_track_times(write(tmp_path, "1000.5,0,1,10,20\n"), np.array([1000])) == -1  # read_tracks reports

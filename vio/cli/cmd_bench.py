@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from vio.cli.common import positive_int
+
 COMMAND = "bench"
 HELP = "run a matrix of sequences x configs x seeds on Dask (local cluster or --scheduler) and tabulate"
 DESCRIPTION = """Run the tasks of MATRIX.yaml (see docs/evaluation.md) on a Dask local cluster (processes) or an
@@ -14,7 +16,7 @@ OUT/summary.md and OUT/summary.csv. With --scheduler, OUT must be on a file syst
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("matrix", metavar="MATRIX.yaml")
     p.add_argument("--scheduler", metavar="tcp://HOST:8786", help="an existing Dask scheduler")
-    p.add_argument("--workers", type=int, default=2, metavar="N", help="local cluster workers (default 2)")
+    p.add_argument("--workers", type=positive_int, default=2, metavar="N", help="local cluster workers (default 2)")
     p.add_argument("--threads", action="store_true", help="local workers as threads instead of processes")
     p.add_argument("--out", metavar="DIR", help="output directory (default: bench-<matrix name> beside it)")
     p.add_argument("--skip-failed", action="store_true", help="do not retry tasks whose record says failed")

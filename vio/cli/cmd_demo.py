@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import time
 
+from vio.cli.common import check_output_dir, positive
+
 COMMAND = "demo"
 HELP = "the whole pipeline on a simulated sequence: simulate, run, evaluate, plot, rerun recording"
 DESCRIPTION = (
@@ -19,7 +21,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", default=None, help="output folder (default: runs/demo-<date>-<time>; never reused)")
     p.add_argument("--trajectory", default=BUNDLED,
                    help=f"'{BUNDLED}' (bundled EuRoC V1_02 ground truth), figure8, handheld, drone, or a TUM/ASL file")
-    p.add_argument("--duration", type=float, default=30.0, help="seconds to simulate (default 30)")
+    p.add_argument("--duration", type=positive, default=30.0, help="seconds to simulate (default 30)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mono", action="store_true", help="mono instead of stereo")
     p.add_argument("--config", default="sim", help="preset or YAML file for the run (default: sim)")
@@ -38,6 +40,7 @@ def run(args: argparse.Namespace) -> int:
     from vio.errors import InputError
 
     out = Path(args.out) if args.out else Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")
+    check_output_dir(out)
     if out.exists() and any(out.iterdir()):
         raise InputError("output folder exists and is not empty; the demo never overwrites: choose another",
                          file=out)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from vio.cli.common import check_output_dir, check_output_file, positive, positive_int
+
 COMMAND = "eval"
 HELP = "evaluate trajectories against a reference: ATE, RPE, NEES; JSON, Markdown and plots"
 DESCRIPTION = """Evaluate EST against REF (TUM/ASL/KITTI files, run directories with covariance.csv, or a
@@ -14,16 +16,22 @@ DESCRIPTION = """Evaluate EST against REF (TUM/ASL/KITTI files, run directories 
 
 def _floats(text: str) -> list[float]:
     try:
-        return [float(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got '{text}'") from None
+        out = [positive(v) for v in text.split(",") if v.strip()]
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive numbers, got '{text}'") from None
+    if not out:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive numbers, got '{text}'")
+    return out
 
 
 def _ints(text: str) -> list[int]:
     try:
-        return [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got '{text}'") from None
+        out = [positive_int(v) for v in text.split(",") if v.strip()]
+    except argparse.ArgumentTypeError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got '{text}'") from None
+    if not out:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got '{text}'")
+    return out
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -33,9 +41,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ref", help="reference for --compare")
     p.add_argument("--align", default="auto", choices=["auto", "se3", "sim3", "posyaw", "none"],
                    help="alignment (auto: posyaw, or sim3 when the reference has no metric scale)")
-    p.add_argument("--align-frames", type=int, default=None, metavar="N",
+    p.add_argument("--align-frames", type=positive_int, default=None, metavar="N",
                    help="align on the first N associated poses (default: all)")
-    p.add_argument("--max-dt", type=float, default=0.01, metavar="S",
+    p.add_argument("--max-dt", type=positive, default=0.01, metavar="S",
                    help="association tolerance in seconds (default 0.01)")
     p.add_argument("--interpolate", action="store_true",
                    help="interpolate the reference at the estimate times instead of taking the nearest pose")
@@ -73,6 +81,11 @@ def run(args: argparse.Namespace) -> int:
         if len(args.paths) != 2:
             raise InputError(f"expected EST REF (two paths), got {len(args.paths)}")
         ests, ref = [args.paths[0]], args.paths[1]
+    for opt, path in (("--json", args.json), ("--markdown", args.markdown)):
+        if path:
+            check_output_file(path, opt)
+    if args.plot:
+        check_output_dir(args.plot, "--plot")
     kw = dict(align=args.align, align_frames=args.align_frames, max_dt_s=args.max_dt,
               association=f"interpolate:{args.interp_method}" if args.interpolate else "nearest",
               rpe_distances_m=args.rpe_distances, rpe_fractions=args.rpe_fractions, rpe_time_deltas_s=args.rpe_times,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from vio.cli.common import non_negative, positive, positive_int
+
 COMMAND = "imu"
 HELP = "IMU tools: 'allan' estimates white-noise density and bias random walk from a static recording"
 DESCRIPTION = (
@@ -17,11 +19,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="imu_command", metavar="TOOL", required=True)
     p = sub.add_parser("allan", help="Allan deviation and noise densities of a static recording")
     p.add_argument("file", metavar="FILE", help="ASL imu0/data.csv, or the imu0/ or mav0/ folder")
-    p.add_argument("--start", type=float, default=0.0, metavar="S", help="skip the first S seconds")
-    p.add_argument("--duration", type=float, default=None, metavar="S", help="use S seconds (default: all)")
+    p.add_argument("--start", type=non_negative, default=0.0, metavar="S", help="skip the first S seconds")
+    p.add_argument("--duration", type=positive, default=None, metavar="S", help="use S seconds (default: all)")
     p.add_argument("--method", default="fit", choices=("fit", "slope"),
                    help="fit: joint least squares of both lines (default); slope: classic slope reading")
-    p.add_argument("--per-octave", type=int, default=2, metavar="K", help="taus per factor 2 (default 2)")
+    p.add_argument("--per-octave", type=positive_int, default=2, metavar="K", help="taus per factor 2 (default 2)")
     p.add_argument("--plot", metavar="PNG", default=None, help="save the Allan plot")
     p.add_argument("--yaml", action="store_true", help="print the result as Kalibr-style imu YAML keys")
 

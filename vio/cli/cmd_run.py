@@ -4,6 +4,18 @@ from __future__ import annotations
 
 import argparse
 
+from vio.cli.common import (
+    LOOPBACK,
+    bind_address,
+    check_output_dir,
+    check_serve_options,
+    non_negative,
+    non_negative_int,
+    port,
+    positive,
+    print_serving,
+)
+
 COMMAND = "run"
 HELP = "run visual-inertial odometry on a sequence (ASL folder or ROS bag)"
 
@@ -15,27 +27,40 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--mono", action="store_true", help="use cam0 only")
     g.add_argument("--stereo", action="store_true", help="use cam0 and cam1")
-    p.add_argument("--tracks", default=None, help="external track file (#timestamp [ns],cam_id,feature_id,u,v) "
-                   "instead of the front end")
+    p.add_argument("--tracks", default=None, metavar="FILE",
+                   help="external track file instead of the front end: header #timestamp [ns],cam_id,feature_id,u,v "
+                        "with pixels u,v (with --tracks-normalized: ...,x,y)")
     p.add_argument("--tracks-normalized", action="store_true",
-                   help="the track file holds undistorted normalised coordinates, not pixels")
+                   help="the track file holds undistorted normalised coordinates x,y (header "
+                        "#timestamp [ns],cam_id,feature_id,x,y), not pixels")
+    p.add_argument("--missing-images", choices=("error", "skip"), default="error",
+                   help="listed images that do not exist: error (default) or skip the frame (counted, with a warning)")
     p.add_argument("--calib", default=None, metavar="FILE",
                    help="calibration to use instead of the sequence's own: a Kalibr camchain (e.g. the "
                         "calibration_estimated.yaml of an earlier run) or an ASL folder")
     p.add_argument("--calibrate", default=None, metavar="PARTS",
                    help="estimate the calibration online, comma-separated: extrinsics, time-offset, intrinsics, "
                         "imu (IMU scale/misalignment), g-sensitivity, or all (sets the backend.calib options)")
-    p.add_argument("--slam", type=int, default=None, metavar="N",
+    p.add_argument("--slam", type=non_negative_int, default=None, metavar="N",
                    help="keep up to N SLAM landmarks in the state next to the MSCKF features "
                         "(backend.slam.max_features; 40 is the measured choice, 0 = MSCKF only)")
-    p.add_argument("--start", type=float, default=None, help="skip this many seconds at the start")
-    p.add_argument("--duration", type=float, default=None, help="process only this many seconds")
+    p.add_argument("--start", type=non_negative, default=None, help="skip this many seconds at the start")
+    p.add_argument("--duration", type=positive, default=None, help="process only this many seconds")
     p.add_argument("--force", action="store_true", help="replace an existing run directory")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--rerun", metavar="OUT.rrd", default=None, help="write a rerun recording")
     p.add_argument("--rerun-connect", metavar="ADDR", nargs="?", const="", default=None,
                    help="stream to a running rerun viewer (optionally its address)")
-    p.add_argument("--rerun-serve", action="store_true", help="serve a rerun web viewer while running")
+    p.add_argument("--rerun-serve", action="store_true",
+                   help="serve the recording live (gRPC) with a web viewer, on this machine only (127.0.0.1) "
+                        "unless --rerun-host says otherwise; keeps serving after the run until Ctrl-C")
+    p.add_argument("--rerun-host", type=bind_address, default=None, metavar="ADDR",
+                   help="with --rerun-serve: listen on ADDR instead of 127.0.0.1 (0.0.0.0: every interface); "
+                        "anyone on that network can then watch the images and the trajectory")
+    p.add_argument("--rerun-grpc-port", type=port, default=None, metavar="PORT",
+                   help="with --rerun-serve: gRPC data port (default 9876, or a free one if taken; 0: a free one)")
+    p.add_argument("--rerun-web-port", type=port, default=None, metavar="PORT",
+                   help="with --rerun-serve: web viewer port (default 9090, or a free one if taken; 0: a free one)")
 
 
 _CALIB_PARTS = {"extrinsics": ["calib.extrinsics"], "time-offset": ["calib.time_offset"],
@@ -62,7 +87,8 @@ def make_rerun_logger(args, calib, image_every: int):
     from vio.viz.rerun_log import RunLogger
 
     return RunLogger(calib, save=args.rerun, connect=args.rerun_connect, serve=args.rerun_serve,
-                     image_every=image_every)
+                     image_every=image_every, host=args.rerun_host or LOOPBACK, grpc_port=args.rerun_grpc_port,
+                     web_port=args.rerun_web_port)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -73,6 +99,8 @@ def run(args: argparse.Namespace) -> int:
     from vio.pipeline import run as run_pipeline
     from vio.pipeline import select_calibration
 
+    check_output_dir(args.out)
+    check_serve_options(args, args.rerun_serve, "--rerun-serve")
     cfg = load_config(args.config)
     over = {}
     if args.mono:
@@ -93,18 +121,24 @@ def run(args: argparse.Namespace) -> int:
     if backend:
         cfg = cfg.replace(backend=backend)
     seq = open_sequence(args.sequence, cameras=[0] if cfg.pipeline.cameras == "mono" else None,
-                        **({"calib": args.calib} if args.calib else {}))
+                        missing_images=args.missing_images, **({"calib": args.calib} if args.calib else {}))
+    if args.tracks:
+        from vio.io.tracks import check_track_times
+
+        check_track_times(args.tracks, seq.frame_times_ns)
     logger = make_rerun_logger(args, select_calibration(seq, cfg.pipeline.cameras), cfg.pipeline.rerun_image_every)
     if logger is not None and seq.groundtruth is not None:
         logger.log_reference(seq.groundtruth)
+    if logger is not None and args.rerun_serve:
+        print_serving(logger, "serving the run live")
     try:
         res = run_pipeline(seq, cfg, args.out, force=args.force, tracks_file=args.tracks,
                            tracks_normalized=args.tracks_normalized, rerun=logger)
         if logger is not None and args.rerun_serve:
             import time
 
-            print("run finished; still serving the web viewer on http://localhost:9090 — Ctrl-C to stop",
-                  file=sys.stderr)
+            logger.flush()
+            print_serving(logger, "run finished; still serving", " — Ctrl-C to stop")
             try:
                 while True:
                     time.sleep(1)

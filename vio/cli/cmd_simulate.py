@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from vio.cli.common import check_output_dir, finite, non_negative, positive, positive_int, probability
+
 COMMAND = "simulate"
 HELP = "simulate a stereo camera + IMU sequence (ASL folder with exact ground truth)"
 DESCRIPTION = (
@@ -19,7 +21,7 @@ def _blank(text: str) -> tuple[float, float]:
         s, d = float(a), float(b)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected START:DURATION in seconds, got '{text}'") from None
-    if d <= 0 or s < 0:
+    if not (d > 0 and s >= 0 and d < float("inf") and s < float("inf")):
         raise argparse.ArgumentTypeError("START must be >= 0 and DURATION > 0")
     return s, d
 
@@ -27,61 +29,62 @@ def _blank(text: str) -> tuple[float, float]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--trajectory", "-t", default="figure8",
                    help="figure8, handheld, drone or a TUM/ASL trajectory file (default figure8)")
-    p.add_argument("--start", type=float, default=0.0, help="start in seconds after the file's first pose")
-    p.add_argument("--duration", type=float, default=None,
+    p.add_argument("--start", type=non_negative, default=0.0, help="start in seconds after the file's first pose")
+    p.add_argument("--duration", type=positive, default=None,
                    help="duration in seconds (default: 30 for built-in shapes, the whole file otherwise)")
     p.add_argument("--seed", type=int, default=0, help="random seed (scene, noise); same seed, same output")
     p.add_argument("--out", "-o", required=True, help="output folder")
-    p.add_argument("--overwrite", action="store_true", help="replace an existing sequence in --out")
+    p.add_argument("--force", action="store_true", help="replace an existing sequence in --out")
+    p.add_argument("--overwrite", action="store_true", dest="force", help=argparse.SUPPRESS)  # a synonym of --force
     p.add_argument("--mono", action="store_true", help="cam0 only")
-    p.add_argument("--imu-rate", type=float, default=200.0, help="IMU rate in Hz (default 200)")
-    p.add_argument("--camera-rate", type=float, default=20.0, help="camera rate in Hz (default 20)")
+    p.add_argument("--imu-rate", type=positive, default=200.0, help="IMU rate in Hz (default 200)")
+    p.add_argument("--camera-rate", type=positive, default=20.0, help="camera rate in Hz (default 20)")
     p.add_argument("--imu-model", choices=["ideal", "biased", "full"], default=None,
                    help="deterministic IMU errors: ideal (none), biased (random initial biases; default), "
                         "full (+ scale, misalignment, g-sensitivity; default with --realism real)")
-    p.add_argument("--noise-scale", type=float, default=1.0,
+    p.add_argument("--noise-scale", type=non_negative, default=1.0,
                    help="multiply the IMU noise densities (0 = noise-free IMU; default 1 = ADIS16448)")
     p.add_argument("--real-imu", metavar="FILE", help="replay this recorded imu0/data.csv instead of synthesising")
-    p.add_argument("--time-offset", type=float, default=0.0,
+    p.add_argument("--time-offset", type=finite, default=0.0,
                    help="camera-IMU time offset in seconds (t_imu = t_cam + offset)")
     p.add_argument("--features-only", action="store_true",
                    help="no images: write noisy feature tracks (tracks.csv) of the scene's landmarks")
-    p.add_argument("--pixel-noise", type=float, default=None,
+    p.add_argument("--pixel-noise", type=non_negative, default=None,
                    help="features-only pixel noise sigma (default 0.5; --realism real: 0.05)")
-    p.add_argument("--max-features", type=int, default=None,
+    p.add_argument("--max-features", type=positive_int, default=None,
                    help="features-only: tracks per frame (default 200; --realism real: 30)")
-    p.add_argument("--track-length", type=float, default=None,
+    p.add_argument("--track-length", type=positive, default=None,
                    help="features-only: mean track length in frames (default 25)")
-    p.add_argument("--outliers", type=float, default=None, metavar="P",
+    p.add_argument("--outliers", type=probability, default=None, metavar="P",
                    help="features-only: probability of a gross outlier observation (default 0; --realism real: 0.01)")
     p.add_argument("--blank", type=_blank, action="append", default=[], metavar="START:DUR",
                    help="feature-poor images from START for DUR seconds (relative; repeatable)")
-    p.add_argument("--image-noise", type=float, default=2.0, help="image noise sigma in gray levels (default 2)")
-    p.add_argument("--exposure-variation", type=float, default=0.0,
+    p.add_argument("--image-noise", type=non_negative, default=2.0, help="image noise sigma in gray levels (default 2)")
+    p.add_argument("--exposure-variation", type=non_negative, default=0.0,
                    help="relative amplitude of slow exposure (gain) changes, e.g. 0.2")
-    p.add_argument("--motion-blur", type=float, default=0.0, metavar="EXPOSURE_S",
+    p.add_argument("--motion-blur", type=non_negative, default=0.0, metavar="EXPOSURE_S",
                    help="motion blur over this exposure time (4 sub-renders per image; slower)")
-    p.add_argument("--static", type=float, default=2.0,
+    p.add_argument("--static", type=non_negative, default=2.0,
                    help="built-in shapes: stand still for this many seconds at the start, for static "
                         "initialisation (default 2; 0 = moving from the first sample)")
-    p.add_argument("--knot-dt", type=float, default=0.1, help="spline knot spacing for recorded trajectories [s]")
+    p.add_argument("--knot-dt", type=positive, default=0.1, help="spline knot spacing for recorded trajectories [s]")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_realism_arguments(p)
     g = p.add_argument_group("aiding (written beside imu0: mav0/gnss0, mav0/uwb0; see docs/aiding.md)")
     g.add_argument("--gnss", action="store_true", help="GNSS-like position fixes of the IMU (mav0/gnss0)")
-    g.add_argument("--gnss-sigma", type=float, default=0.5, metavar="S",
+    g.add_argument("--gnss-sigma", type=positive, default=0.5, metavar="S",
                    help="horizontal fix noise sigma [m] (vertical: twice; default 0.5)")
-    g.add_argument("--gnss-rate", type=float, default=1.0, metavar="HZ", help="fix rate [Hz] (default 1)")
-    g.add_argument("--gnss-latency", type=float, default=0.0, metavar="S",
+    g.add_argument("--gnss-rate", type=positive, default=1.0, metavar="HZ", help="fix rate [Hz] (default 1)")
+    g.add_argument("--gnss-latency", type=non_negative, default=0.0, metavar="S",
                    help="fix latency [s] (arrival = measurement time + this; default 0)")
-    g.add_argument("--gnss-outliers", type=float, default=0.0, metavar="P",
+    g.add_argument("--gnss-outliers", type=probability, default=0.0, metavar="P",
                    help="probability of a gross fix outlier (a 20 m jump; default 0)")
     g.add_argument("--uwb", action="store_true", help="UWB ranges to anchors around the trajectory (mav0/uwb0)")
-    g.add_argument("--anchors", type=int, default=6, metavar="N", help="number of UWB anchors (default 6)")
-    g.add_argument("--uwb-sigma", type=float, default=0.1, metavar="S", help="range noise sigma [m] (default 0.1)")
-    g.add_argument("--uwb-rate", type=float, default=10.0, metavar="HZ",
+    g.add_argument("--anchors", type=positive_int, default=6, metavar="N", help="number of UWB anchors (default 6)")
+    g.add_argument("--uwb-sigma", type=positive, default=0.1, metavar="S", help="range noise sigma [m] (default 0.1)")
+    g.add_argument("--uwb-rate", type=positive, default=10.0, metavar="HZ",
                    help="ranges per second over all anchors, round robin (default 10)")
-    g.add_argument("--uwb-latency", type=float, default=0.0, metavar="S", help="range latency [s] (default 0)")
+    g.add_argument("--uwb-latency", type=non_negative, default=0.0, metavar="S", help="range latency [s] (default 0)")
 
 
 def _add_realism_arguments(p: argparse.ArgumentParser) -> None:
@@ -93,21 +96,21 @@ def _add_realism_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--rig", default="euroc", metavar="NAME|FILE",
                    help="euroc (pinhole radtan 752x480 stereo; default), tumvi (equidistant fisheye 512x512 "
                         "stereo), or a Kalibr camchain.yaml / ASL folder")
-    g.add_argument("--vibration", type=float, default=None, metavar="SCALE",
+    g.add_argument("--vibration", type=non_negative, default=None, metavar="SCALE",
                    help="IMU vibration amplitude factor (default: 0 = none; --realism real: 1)")
     g.add_argument("--vibration-regime", choices=["auto", "ground", "flying"], default="auto",
                    help="auto: ground (rotors on, standing) before the first and after the last motion, flying "
                         "in between (default)")
-    g.add_argument("--min-features", type=int, default=None, metavar="N",
+    g.add_argument("--min-features", type=positive_int, default=None, metavar="N",
                    help="features-only: detect new tracks when fewer than N remain (default: --max-features; "
                         "--realism real: 20)")
-    g.add_argument("--track-drift", type=float, default=None, metavar="PX",
+    g.add_argument("--track-drift", type=non_negative, default=None, metavar="PX",
                    help="features-only: random walk of the tracked point, px per frame and axis (default 0; "
                         "--realism real: 0.085)")
-    g.add_argument("--jumps", type=float, default=None, metavar="P",
+    g.add_argument("--jumps", type=probability, default=None, metavar="P",
                    help="features-only: probability per track and frame of a jump to a wrong point (default 0; "
                         "--realism real: 0.0005)")
-    g.add_argument("--bad-tracks", type=float, default=None, metavar="P",
+    g.add_argument("--bad-tracks", type=probability, default=None, metavar="P",
                    help="features-only: fraction of tracks sliding over the surface (default 0; --realism real: "
                         "0.02)")
 
@@ -138,8 +141,13 @@ def _vibration(args: argparse.Namespace):
 
 
 def run(args: argparse.Namespace) -> int:
+    from vio.errors import InputError
     from vio.sim import SimConfig, simulate
     from vio.sim.trajectories import SHAPES
+
+    check_output_dir(args.out)
+    if args.uwb and args.anchors < 3:
+        raise InputError(f"expected at least 3 UWB anchors, got {args.anchors}", field="--anchors")
 
     duration = args.duration
     if duration is None and args.trajectory in SHAPES:
@@ -152,14 +160,7 @@ def run(args: argparse.Namespace) -> int:
                     image_noise=args.image_noise, exposure_variation=args.exposure_variation,
                     motion_blur_s=args.motion_blur, static_s=args.static, knot_dt_s=args.knot_dt,
                     tracks=_tracks(args),
-                    overwrite=args.overwrite)
-    for name in ("gnss_sigma", "gnss_rate", "uwb_sigma", "uwb_rate"):
-        if getattr(args, name) <= 0:
-            raise SystemExit(f"vio simulate: --{name.replace('_', '-')} must be positive")
-    if args.gnss_latency < 0 or args.uwb_latency < 0 or not 0 <= args.gnss_outliers <= 1:
-        raise SystemExit("vio simulate: latencies must not be negative, --gnss-outliers must be in [0, 1]")
-    if args.uwb and args.anchors < 3:
-        raise SystemExit("vio simulate: --anchors must be at least 3")
+                    overwrite=args.force)
     res = simulate(cfg, args.out, progress=not args.no_progress and not args.features_only)
     s = res.stats
     aiding_msg = ""

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from vio.cli.common import check_output_file, finite, positive, positive_int
+
 COMMAND = "traj"
 HELP = "resample / interpolate / extrapolate a trajectory (linear, quadratic, cubic, bspline; cv/ca prediction)"
 DESCRIPTION = (
@@ -20,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("input", metavar="IN", help="trajectory file (TUM, ASL, KITTI) or run/ASL folder")
     parser.add_argument("output", metavar="OUT", help="output trajectory file")
     when = parser.add_mutually_exclusive_group()
-    when.add_argument("--rate", type=float, metavar="HZ", help="regular output rate over the input's time span")
+    when.add_argument("--rate", type=positive, metavar="HZ", help="regular output rate over the input's time span")
     when.add_argument("--times", metavar="FILE", help="file of query times (s with a decimal point, or int ns)")
     parser.add_argument("--method", default="cubic", choices=("linear", "quadratic", "cubic", "bspline"),
                         help="interpolation method (default cubic)")
@@ -29,15 +31,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="closing condition of the quadratic spline (default first_linear, the lecture's)")
     parser.add_argument("--bc", default="not-a-knot", choices=("not-a-knot", "natural"),
                         help="boundary condition of the cubic spline (default not-a-knot)")
-    parser.add_argument("--knot-dt", type=float, default=None, metavar="S",
+    parser.add_argument("--knot-dt", type=positive, default=None, metavar="S",
                         help="bspline knot spacing in seconds (default: the median sample spacing)")
     parser.add_argument("--extrapolate", action="store_true", help="allow query times outside the input")
-    parser.add_argument("--latency", type=float, default=None, metavar="S",
+    parser.add_argument("--latency", type=finite, default=None, metavar="S",
                         help="constant-latency compensation: predict each fix S seconds forward "
                              "(output at t_k + S, or at --times/--rate, from the fixes arrived by then)")
     parser.add_argument("--model", default="cv", choices=("cv", "ca"),
                         help="prediction model for --latency: constant velocity or constant acceleration")
-    parser.add_argument("--steps", type=int, default=1, metavar="I",
+    parser.add_argument("--steps", type=positive_int, default=1, metavar="I",
                         help="velocity averaged over the last I steps for --latency (default 1)")
     parser.add_argument("--rotation", default="constant_rate", choices=("constant_rate", "hold"),
                         help="orientation prediction for --latency")
@@ -81,21 +83,37 @@ def read_times(path: str | Path):
     return t
 
 
-def run(args: argparse.Namespace) -> int:
+#: More output poses than this is a mistake, not a request (a TUM line is ~80 bytes: 800 MB of text).
+MAX_POSES = 10_000_000
+
+
+def regular_times(t0_ns: int, t1_ns: int, rate_hz: float):
+    """``t0, t0 + 1/rate, ...`` up to ``t1`` (int64 ns); an InputError naming ``--rate`` when the step rounds to
+    0 ns or the result would exceed :data:`MAX_POSES`."""
     import numpy as np
 
+    from vio.errors import InputError
+
+    span_s = (t1_ns - t0_ns) * 1e-9
+    n = int(span_s * rate_hz) + 1
+    step = int(round(1e9 / rate_hz))
+    if step < 1 or n > MAX_POSES:
+        raise InputError(f"{rate_hz:g} Hz over the input's {span_s:.3f} s would be {n:.3g} poses; expected at most "
+                         f"{MAX_POSES:.0e} (a lower rate, or --times FILE)", field="--rate")
+    return t0_ns + step * np.arange((t1_ns - t0_ns) // step + 1, dtype=np.int64)
+
+
+def run(args: argparse.Namespace) -> int:
     from vio.errors import VioError
     from vio.motion.extrapolation import compensate_latency
     from vio.motion.interpolation import interpolate
     from vio.trajectory import read_trajectory, write_trajectory
 
+    check_output_file(args.output, "OUT")
     traj = read_trajectory(args.input, args.in_format)
     traj.check(str(args.input))
     if args.rate is not None:
-        if args.rate <= 0:
-            raise VioError(f"--rate must be positive, got {args.rate}")
-        step = int(round(1e9 / args.rate))
-        t_q = traj.t_ns[0] + step * np.arange((traj.t_ns[-1] - traj.t_ns[0]) // step + 1, dtype=np.int64)
+        t_q = regular_times(int(traj.t_ns[0]), int(traj.t_ns[-1]), args.rate)
     elif args.times is not None:
         t_q = read_times(args.times)
     else:

@@ -16,6 +16,7 @@ of the calibration, and the ages (the number of frames the feature has been seen
 
 from __future__ import annotations
 
+import logging
 import math
 from collections.abc import Iterable
 from pathlib import Path
@@ -26,6 +27,8 @@ import numpy as np
 from vio.calib import Calibration
 from vio.errors import InputError
 from vio.types import CameraTracks, FrameTracks
+
+log = logging.getLogger(__name__)
 
 HEADER_PIXELS = "#timestamp [ns],cam_id,feature_id,u,v"
 HEADER_NORMALIZED = "#timestamp [ns],cam_id,feature_id,x,y"
@@ -84,10 +87,72 @@ def _header_columns(line: str) -> list[str]:
     return [c.strip().lower() for c in line.lstrip("#").split(",")]
 
 
+def _decimals(tok: str) -> int:
+    tok = tok.strip()
+    return len(tok) - tok.index(".") - 1 if "." in tok else 0
+
+
+def _parse_row(parts: list[str], path: Path, lineno: int, calib: Calibration, coord: tuple[str, str]
+               ) -> tuple[int, int, int, float, float]:
+    """One data row -> (t, cam_id, feature_id, a, b); InputError naming the line and field."""
+    if len(parts) != 5:
+        raise InputError(f"expected 5 comma-separated values (timestamp [ns], cam_id, feature_id, "
+                         f"{coord[0]}, {coord[1]}), got {len(parts)}", file=path, line=lineno)
+    try:
+        t = int(parts[0])
+    except ValueError:
+        raise InputError(f"timestamp must be an integer number of nanoseconds, got '{parts[0].strip()}'",
+                         file=path, line=lineno, field="timestamp") from None
+    try:
+        cam = int(parts[1])
+    except ValueError:
+        raise InputError(f"cam_id must be an integer, got '{parts[1].strip()}'", file=path, line=lineno,
+                         field="cam_id") from None
+    if cam not in calib.cameras:
+        raise InputError(f"camera {cam} is not in the calibration (cameras: "
+                         f"{', '.join(map(str, calib.cam_ids))})", file=path, line=lineno, field="cam_id")
+    try:
+        fid = int(parts[2])
+    except ValueError:
+        raise InputError(f"feature_id must be an integer, got '{parts[2].strip()}'", file=path,
+                         line=lineno, field="feature_id") from None
+    if fid < 0:
+        raise InputError(f"feature_id must be >= 0, got {fid}", file=path, line=lineno, field="feature_id")
+    vals = []
+    for k, name in ((3, coord[0]), (4, coord[1])):
+        try:
+            v = float(parts[k])
+        except ValueError:
+            v = math.nan
+        if not math.isfinite(v):
+            raise InputError(f"{name} must be a finite number, got '{parts[k].strip()}'", file=path,
+                             line=lineno, field=name)
+        vals.append(v)
+    return t, cam, fid, vals[0], vals[1]
+
+
+def _check_header(line: str, path: Path, lineno: int, normalized: bool) -> None:
+    cols = _header_columns(line)
+    if len(cols) != 5:
+        return
+    names = tuple(c.split()[0] if c else c for c in cols[3:])
+    if names == ("x", "y") and not normalized:
+        raise InputError("the header names normalised coordinates (x, y), but pixels (u, v) were expected: read "
+                         "the file as normalised (vio run --tracks-normalized; normalized=True)", file=path,
+                         line=lineno)
+    if names == ("u", "v") and normalized:
+        raise InputError("the header names pixel coordinates (u, v), but normalised coordinates (x, y) were "
+                         "expected: read the file as pixels (vio run without --tracks-normalized; "
+                         "normalized=False)", file=path, line=lineno)
+
+
 def read_tracks(path: str | Path, calib: Calibration, normalized: bool = False) -> list[FrameTracks]:
     """Read a track file; every problem raises :class:`InputError` naming the file, line and field.
 
-    ``normalized``: the file holds ``x, y`` (undistorted normalised) instead of ``u, v`` (pixels).
+    ``normalized``: the file holds ``x, y`` (undistorted normalised) instead of ``u, v`` (pixels). A file
+    without any observation row is an error. A last line without a line end is taken as cut by an
+    interrupted writer when it does not parse or its coordinates have fewer decimals than the row before:
+    it is dropped with a warning.
     """
     path = Path(path)
     if not path.is_file():
@@ -101,58 +166,32 @@ def read_tracks(path: str | Path, calib: Calibration, normalized: bool = False) 
     line_list: list[int] = []
     seen_frame: set[tuple[int, int]] = set()
     last_t: int | None = None
+    prev_decimals: tuple[int, int] | None = None
     with open(path, encoding="utf-8", errors="replace") as fh:
         for lineno, raw in enumerate(fh, start=1):
             line = raw.strip()
             if not line:
                 continue
             if line.startswith("#"):
-                if t_list:
-                    continue  # a comment between data rows
-                cols = _header_columns(line)
-                if len(cols) == 5:
-                    names = tuple(c.split()[0] if c else c for c in cols[3:])
-                    if names == ("x", "y") and not normalized:
-                        raise InputError("the file holds normalised coordinates (x, y); read it with "
-                                         "normalized=True", file=path, line=lineno)
-                    if names == ("u", "v") and normalized:
-                        raise InputError("the file holds pixel coordinates (u, v); read it with normalized=False",
-                                         file=path, line=lineno)
+                if not t_list:  # the header (a comment between data rows is skipped)
+                    _check_header(line, path, lineno, normalized)
                 continue
             parts = line.split(",")
-            if len(parts) != 5:
-                raise InputError(f"expected 5 comma-separated values (timestamp [ns], cam_id, feature_id, "
-                                 f"{coord[0]}, {coord[1]}), got {len(parts)}", file=path, line=lineno)
+            cut = not raw.endswith("\n")  # only the last line can lack its line end
             try:
-                t = int(parts[0])
-            except ValueError:
-                raise InputError(f"timestamp must be an integer number of nanoseconds, got '{parts[0].strip()}'",
-                                 file=path, line=lineno, field="timestamp") from None
-            try:
-                cam = int(parts[1])
-            except ValueError:
-                raise InputError(f"cam_id must be an integer, got '{parts[1].strip()}'", file=path, line=lineno,
-                                 field="cam_id") from None
-            if cam not in calib.cameras:
-                raise InputError(f"camera {cam} is not in the calibration (cameras: "
-                                 f"{', '.join(map(str, calib.cam_ids))})", file=path, line=lineno, field="cam_id")
-            try:
-                fid = int(parts[2])
-            except ValueError:
-                raise InputError(f"feature_id must be an integer, got '{parts[2].strip()}'", file=path,
-                                 line=lineno, field="feature_id") from None
-            if fid < 0:
-                raise InputError(f"feature_id must be >= 0, got {fid}", file=path, line=lineno, field="feature_id")
-            vals = []
-            for k, name in ((3, coord[0]), (4, coord[1])):
-                try:
-                    v = float(parts[k])
-                except ValueError:
-                    v = math.nan
-                if not math.isfinite(v):
-                    raise InputError(f"{name} must be a finite number, got '{parts[k].strip()}'", file=path,
-                                     line=lineno, field=name)
-                vals.append(v)
+                t, cam, fid, a, b = _parse_row(parts, path, lineno, calib, coord)
+            except InputError as e:
+                if not cut:
+                    raise
+                log.warning("%s: last line %d is cut (no line end) and dropped: %s", path, lineno, e.reason)
+                break
+            decimals = (_decimals(parts[3]), _decimals(parts[4]))
+            if cut and prev_decimals is not None and (decimals[0] < prev_decimals[0]
+                                                      or decimals[1] < prev_decimals[1]):
+                log.warning("%s: last line %d is cut (no line end, %s has fewer decimals than the line before) "
+                            "and dropped", path, lineno, coord[1] if decimals[1] < prev_decimals[1] else coord[0])
+                break
+            prev_decimals = decimals
             if last_t is not None and t < last_t:
                 raise InputError(f"timestamp {t} is before the previous row's ({last_t}); rows must be in time "
                                  "order", file=path, line=lineno, field="timestamp")
@@ -167,12 +206,14 @@ def read_tracks(path: str | Path, calib: Calibration, normalized: bool = False) 
             t_list.append(t)
             cam_list.append(cam)
             id_list.append(fid)
-            a_list.append(vals[0])
-            b_list.append(vals[1])
+            a_list.append(a)
+            b_list.append(b)
             line_list.append(lineno)
 
     if not t_list:
-        return []
+        raise InputError(f"no observations (expected a header line and rows timestamp [ns],cam_id,feature_id,"
+                         f"{coord[0]},{coord[1]})", file=path)
+
     t_arr = np.array(t_list, dtype=np.int64)
     cam_arr = np.array(cam_list, dtype=np.int64)
     id_arr = np.array(id_list, dtype=np.int64)
@@ -226,3 +267,35 @@ def read_tracks(path: str | Path, calib: Calibration, normalized: bool = False) 
             cams[int(cam_id)] = CameraTracks(int(cam_id), ids, uv[sel].copy(), xy[sel].copy(), ages)
         frames.append(FrameTracks(int(t_arr[s]), cams, frame_index=k))
     return frames
+
+
+def check_track_times(path: str | Path, frame_times_ns: np.ndarray) -> int:
+    """How many of ``frame_times_ns`` have rows in the track file (rows match a frame on its exact timestamp).
+
+    Reads the timestamp column only (fast). An :class:`InputError` when no frame matches (tracks of another
+    sequence, or another clock); a warning when fewer than half do. When the column cannot be read this
+    way the check is left to :func:`read_tracks` (which names the bad line) and -1 is returned."""
+    import warnings
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("track file not found", file=path)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # an empty file: read_tracks says so
+            t = np.loadtxt(path, delimiter=",", usecols=0, dtype=np.int64, comments="#", ndmin=1)
+    except (ValueError, OverflowError, UnicodeDecodeError):
+        return -1
+    frames = np.asarray(frame_times_ns, dtype=np.int64)
+    if t.size == 0 or frames.size == 0:
+        return -1
+    times = np.unique(t)
+    matched = int(np.count_nonzero(np.isin(frames, times)))
+    if matched == 0:
+        raise InputError(f"no track timestamp is the time of a frame of the sequence (tracks {times[0]} .. "
+                         f"{times[-1]} ns, frames {frames[0]} .. {frames[-1]} ns): tracks of another sequence?",
+                         file=path, field="timestamp")
+    if matched < 0.5 * frames.size:
+        log.warning("%s: only %d of the sequence's %d frames have tracks; the others get none (IMU only)", path,
+                    matched, frames.size)
+    return matched

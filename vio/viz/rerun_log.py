@@ -29,7 +29,16 @@ unless ``jpeg_quality=None``.
 
 from __future__ import annotations
 
+import atexit
 import logging
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+import urllib.parse
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -37,7 +46,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vio.errors import ConfigError
+from vio.errors import ConfigError, VioError
 
 if TYPE_CHECKING:
     from vio.calib import Calibration
@@ -58,6 +67,14 @@ SERIES_FLUSH_FRAMES = 10
 
 #: Longest wait for the stream to drain on flush/close (a viewer that went away must not hang the run).
 FLUSH_TIMEOUT_S = 30.0
+
+#: rerun's ports: the gRPC data server and the web viewer (a busy default port is replaced by a free one).
+GRPC_PORT = 9876
+WEB_PORT = 9090
+#: The address servers bind unless told otherwise: this machine only.
+LOOPBACK = "127.0.0.1"
+#: Longest wait for the web viewer process to listen.
+WEB_VIEWER_START_S = 20.0
 
 #: Sensor times at or above this many nanoseconds (~11.6 days) are treated as epoch timestamps.
 EPOCH_THRESHOLD_NS = 10**15
@@ -157,20 +174,151 @@ def ellipsoid_from_covariance(cov: ArrayLike, n_sigma: float = 3.0) -> tuple[NDA
     return n_sigma * np.sqrt(np.clip(vals, 0.0, None)), rot_to_quat(vecs)
 
 
+# ----------------------------------------------------------------------------------------------
+# serving: a gRPC data server in this process and the web viewer (static files) in a rerun process,
+# both bound to one address (loopback unless asked)
+# ----------------------------------------------------------------------------------------------
+def rerun_binary() -> str | None:
+    """The rerun viewer/CLI executable of the installed rerun-sdk (the binary itself, not a Python wrapper),
+    or one on the PATH; ``None`` when there is none."""
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).parent / "rerun"
+        if exe.exists():
+            return str(exe)
+    except ImportError:
+        pass
+    return shutil.which("rerun")
+
+
+def rerun_command() -> str:
+    """How a user starts the viewer: the ``rerun`` beside this Python (a venv's ``bin/rerun``, which need not be
+    on the PATH), else ``rerun`` from the PATH, else ``python -m rerun_cli``."""
+    beside = Path(sys.executable).parent / "rerun"
+    if beside.exists():
+        return str(beside)
+    if shutil.which("rerun"):
+        return "rerun"
+    return f"{sys.executable} -m rerun_cli"
+
+
+def _is_unspecified(host: str) -> bool:
+    return host in ("0.0.0.0", "::")
+
+
+def url_host(host: str) -> str:
+    """The host part of a URL that reaches a server bound to ``host`` from this machine."""
+    if _is_unspecified(host):
+        return LOOPBACK
+    return f"[{host}]" if ":" in host else host
+
+
+def free_port(host: str, preferred: int | None = None) -> int:
+    """``preferred`` when it can be bound on ``host`` now, else a port the system picks."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    for port in ([preferred] if preferred else []) + [0]:
+        with socket.socket(family, socket.SOCK_STREAM) as s:
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            try:
+                s.bind((host, port))
+            except OSError:
+                continue
+            return int(s.getsockname()[1])
+    raise VioError(f"cannot listen on {host}: no free port")
+
+
+def _die_with_parent() -> Any:
+    """A ``preexec_fn`` that makes the child get SIGTERM when this process dies (Linux), resolved before fork."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+        import signal
+
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    return lambda: prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+
+
+class WebViewer:
+    """rerun's web viewer (HTML + Wasm, no data) served by a ``rerun --serve-web --bind HOST`` process, pointed
+    at a gRPC data server. The SDK's own ``serve_web_viewer`` cannot choose its address (it listens on every
+    interface), the rerun executable can."""
+
+    def __init__(self, host: str, port: int, grpc_url: str) -> None:
+        exe = rerun_binary()
+        if exe is None:
+            raise VioError("cannot serve the web viewer: no rerun executable (it comes with the rerun-sdk package)")
+        self.host, self.port, self.grpc_url = host, int(port), grpc_url
+        self._log = tempfile.TemporaryFile()  # noqa: SIM115 - closed in stop()
+        cmd = [exe, "--serve-web", "--bind", host, "--web-viewer-port", str(self.port), grpc_url]
+        self.proc: subprocess.Popen | None = subprocess.Popen(
+            cmd, stdin=subprocess.DEVNULL, stdout=self._log, stderr=subprocess.STDOUT,
+            env={**os.environ, "BROWSER": "true"}, preexec_fn=_die_with_parent())
+        atexit.register(self.stop)
+        self._wait_listening()
+
+    @property
+    def url(self) -> str:
+        """The page to open: the viewer, told where the data is."""
+        return f"http://{url_host(self.host)}:{self.port}/?url={urllib.parse.quote(self.grpc_url, safe='')}"
+
+    def _output(self) -> str:
+        self._log.seek(0)
+        return self._log.read().decode("utf-8", "replace").strip()
+
+    def _wait_listening(self) -> None:
+        t0 = time.monotonic()
+        while True:
+            if self.proc.poll() is not None:
+                out = self._output().splitlines()
+                self.stop()
+                raise VioError(f"the rerun web viewer did not start on {self.host}:{self.port}: "
+                               f"{out[-1] if out else 'exit code ' + str(self.proc.returncode)}")
+            try:
+                with socket.create_connection((url_host(self.host).strip("[]"), self.port), timeout=0.5):
+                    return
+            except OSError:
+                if time.monotonic() - t0 > WEB_VIEWER_START_S:
+                    self.stop()
+                    raise VioError(f"the rerun web viewer did not listen on {self.host}:{self.port} within "
+                                   f"{WEB_VIEWER_START_S:g} s") from None
+                time.sleep(0.1)
+
+    def stop(self) -> None:
+        """Stop the viewer process (safe to call twice)."""
+        proc, self.proc = self.proc, None
+        if proc is not None and proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        if proc is not None:
+            self._log.close()
+
+
+
 class RunLogger:
     """Send a VIO run to rerun. See the module docstring for what goes where.
 
     ``save`` writes an ``.rrd`` file, ``connect`` streams to a running viewer (a ``rerun+http://.../proxy``
-    URL, or ``""`` for the default local viewer), ``serve`` hosts a gRPC server plus a web viewer on
-    ``web_port`` (open ``http://localhost:9090``); several may be combined. With none of them, a native
-    viewer is spawned (as rerun's own scripts do). ``calib`` gives the camera frusta and extrinsics; with
-    ``None`` images are still logged, just not placed in 3D.
+    URL, or ``""`` for the default local viewer), ``serve`` hosts a gRPC data server on ``grpc_port`` plus a
+    web viewer on ``web_port`` (None: rerun's 9876 and 9090, or a free port when taken; 0: a free port), both
+    listening on ``host`` only — this machine (127.0.0.1) unless another address is given; :attr:`viewer_url`
+    and :attr:`grpc_url` say where. Several may be combined. With none of them, a native viewer is spawned
+    (as rerun's own scripts do). ``calib`` gives the camera frusta and extrinsics; with ``None`` images are
+    still logged, just not placed in 3D.
     """
 
     def __init__(self, calib: Calibration | None, *, save: str | Path | None = None, connect: str | None = None,
                  serve: bool = False, image_every: int = 1, app_id: str = "vio", enabled: bool = True,
-                 jpeg_quality: int | None = 80, grpc_port: int = 9876, web_port: int = 9090,
-                 recording_id: str | None = None, image_plane_distance: float = 0.15) -> None:
+                 jpeg_quality: int | None = 80, host: str = LOOPBACK, grpc_port: int | None = None,
+                 web_port: int | None = None, recording_id: str | None = None,
+                 image_plane_distance: float = 0.15) -> None:
         self.enabled = bool(enabled)
         if image_every < 1:
             raise ConfigError(f"image_every must be >= 1, got {image_every}")
@@ -180,6 +328,9 @@ class RunLogger:
         self.image_plane_distance = float(image_plane_distance)
         self.frames_logged = 0
         self._rec = None
+        self._web: WebViewer | None = None
+        self.grpc_url: str | None = None
+        self.viewer_url: str | None = None
         if not self.enabled:
             return
         import rerun as rr
@@ -210,18 +361,30 @@ class RunLogger:
         if connect is not None:
             sinks.append(rr.GrpcSink(connect or None))
         if serve:
-            server = rr.GrpcServerSink(port=grpc_port)
-            sinks.append(server)
+            sinks.append(self._serve(host, grpc_port, web_port))
         if sinks:
             self._rec.set_sinks(*sinks, default_blueprint=blueprint)
         else:
             self._rec.spawn(default_blueprint=blueprint)
-        if serve:
-            rr.serve_web_viewer(web_port=web_port, open_browser=False, connect_to=server.uri)
-            log.info("rerun web viewer on http://localhost:%d (data at %s)", web_port, server.uri)
         self._log_static()
         for k in cam_ids if calib is not None else []:
             self._setup_camera(k)
+
+    def _serve(self, host: str, grpc_port: int | None, web_port: int | None) -> Any:
+        """Start the web viewer process and make the gRPC server sink, both on ``host``."""
+        g = free_port(host, GRPC_PORT) if grpc_port is None else (grpc_port or free_port(host))
+        w = free_port(host, WEB_PORT) if web_port is None else (web_port or free_port(host))
+        self.grpc_url = f"rerun+http://{url_host(host)}:{g}/proxy"
+        # the viewer page (from http://HOST:w) fetches the data from the gRPC server: allow that origin
+        origins = [f"http://*:{w}"] if _is_unspecified(host) else [f"http://{url_host(host)}:{w}"]
+        try:
+            server = self._rr.GrpcServerSink(bind_ip=host, port=g, cors_allow_origin=origins)
+        except RuntimeError as e:
+            raise VioError(f"cannot serve the recording on {host}:{g}: {e}") from None
+        self._web = WebViewer(host, w, self.grpc_url)
+        self.viewer_url = self._web.url
+        log.info("rerun web viewer on %s (data at %s)", self.viewer_url, self.grpc_url)
+        return server
 
     # ------------------------------------------------------------------------------------------
     # helpers
@@ -596,6 +759,9 @@ class RunLogger:
                 log.warning("rerun: disconnect failed: %s", e)
             self._rec = None
             self.enabled = False
+            if self._web is not None:
+                self._web.stop()
+                self._web = None
 
     def __enter__(self) -> RunLogger:
         return self
