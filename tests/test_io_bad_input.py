@@ -209,15 +209,37 @@ def test_image_size_differs_from_calibration(seq_root):
     assert e.file.endswith(".png")
 
 
-def test_image_size_differs_later(seq_root):
+def test_image_size_differs_later_is_skipped_like_a_corrupt_one(seq_root, caplog):
     import cv2
+
+    from vio.io.asl import load_checked_image
+    from vio.io.sequence import SkipReport
 
     imgs = sorted((seq_root / "mav0" / "cam0" / "data").iterdir())
     cv2.imwrite(str(imgs[2]), np.zeros((10, 20), np.uint8))
     seq = open_sequence(seq_root)
+    assert seq.scan_images() == 1  # seen without decoding (what `vio info` reports)
+    assert seq.skipped.frames[0].reason == "image is 20x10 but the calibration of cam0 says 64x48"
+    seq = open_sequence(seq_root)
     frames = list(seq.frames())
-    with pytest.raises(InputError, match="image is 20x10 but the calibration of cam0 says 64x48"):
-        frames[2].image(0)
+    assert len(frames) == seq.num_frames - 1 and seq.skipped.count == 1
+    assert "image is 20x10 but the calibration of cam0 says 64x48" in caplog.text
+    # a decoder that finds the wrong size (formats without a size in the header) skips it the same way
+    rep = SkipReport()
+    with pytest.raises(CorruptImageError, match="image is 20x10"):
+        load_checked_image(str(imgs[2]), 0, 7, (64, 48), rep)
+    assert rep.count == 1
+
+
+def test_skip_warnings_are_limited(caplog):
+    from vio.io.sequence import SKIP_WARNINGS, SkipReport
+
+    rep = SkipReport()
+    for i in range(3 * SKIP_WARNINGS):
+        rep.add(i * 1000, 0, f"img{i}.png", "truncated PNG")
+    assert rep.count == 3 * SKIP_WARNINGS
+    assert caplog.text.count("skipping frame") == SKIP_WARNINGS
+    assert caplog.text.count("counted, not logged") == 1
 
 
 # -- calibration ------------------------------------------------------------------------------

@@ -429,12 +429,19 @@ def detect_format(path: str | Path) -> str:
     raise InputError("no data lines to detect the trajectory format from", file=path)
 
 
+#: Recordings that are not trajectories (ROS 1 / ROS 2 bags).
+BAG_SUFFIXES = (".bag", ".db3", ".mcap")
+
+
 def resolve_trajectory_path(path: str | Path) -> Path:
     """A run directory (``trajectory.txt``), an ASL sequence (``mav0/state_groundtruth_estimate0``),
     a reference directory or a file."""
     path = Path(path)
     if not path.exists():
         raise InputError("no such file or directory", file=path)
+    if path.suffix.lower() in BAG_SUFFIXES or (path.is_dir() and (path / "metadata.yaml").is_file()):
+        raise InputError("a ROS bag is a recording, not a trajectory: run vio on it (vio run BAG --out RUN) and "
+                         "evaluate RUN, or give a trajectory file (TUM, ASL, KITTI)", file=path)
     if path.is_file():
         return path
     for cand in ("trajectory.txt", "mav0/state_groundtruth_estimate0/data.csv",

@@ -7,8 +7,9 @@ from typing import Any
 
 COMMAND = "info"
 HELP = "show what a sequence (ASL folder or ROS 1/2 bag) holds: sensors, rates, durations, gaps, calibration"
-DESCRIPTION = HELP + (". With --check every image is decoded and corrupt frames are counted "
-                      "(the skip policy of docs/io.md).")
+DESCRIPTION = HELP + (". The header and end of every image file are checked (truncated files, sizes that differ "
+                      "from the calibration); with --check every image is also decoded. Frames that would be "
+                      "skipped are counted (the skip policy of docs/io.md).")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -67,7 +68,8 @@ def format_info(info: dict[str, Any]) -> str:
         lines.append(f"skipped frames: {sk['count']} (first t={first['t_ns']} ns cam{first['cam_id']} "
                      f"{first['path']}: {first['reason']})")
     else:
-        lines.append("skipped frames: none" + ("" if info.get("checked") else " so far (use --check to decode all)"))
+        lines.append("skipped frames: none" + ("" if info.get("checked") else
+                                               " (file headers checked; --check decodes every image)"))
     return "\n".join(lines)
 
 
@@ -97,8 +99,13 @@ def run(args: argparse.Namespace) -> int:
             opts["image_topics"] = topics
     seq = open_sequence(args.sequence, args.cameras, **opts)
     if args.check:
-        for _ in seq.frames(decode=True):
-            pass
+        from vio.progress import Progress
+
+        with Progress(seq.num_frames, "decoding", "frame") as bar:
+            for _ in seq.frames(decode=True):
+                bar.update(1)
+    elif hasattr(seq, "scan_images"):
+        seq.scan_images()
     info = seq.info()
     info["checked"] = bool(args.check)
     if args.json:

@@ -34,6 +34,7 @@ from vio.io.sequence import (
     file_image_check,
     match_stereo,
     read_image_file,
+    report_unmatched,
 )
 from vio.trajectory import Trajectory, read_asl_groundtruth, read_trajectory
 from vio.types import CameraFrame, ImuData
@@ -169,9 +170,15 @@ def load_checked_image(path: str, cam_id: int, t_ns: int, size: tuple[int, int],
             skipped.add(t_ns, cam_id, path, e.reason)
         raise
     if (img.shape[1], img.shape[0]) != tuple(size):
-        raise InputError(f"image is {img.shape[1]}x{img.shape[0]} but the calibration of cam{cam_id} says "
-                         f"{size[0]}x{size[1]}", file=path)
+        reason = _size_problem((img.shape[1], img.shape[0]), size, cam_id)
+        if skipped is not None:
+            skipped.add(t_ns, cam_id, path, reason)
+        raise CorruptImageError(reason, file=path)
     return img
+
+
+def _size_problem(size: tuple[int, int], want: tuple[int, int], cam_id: int) -> str:
+    return f"image is {size[0]}x{size[1]} but the calibration of cam{cam_id} says {want[0]}x{want[1]}"
 
 
 def find_mav0(path: str | Path) -> Path:
@@ -222,10 +229,7 @@ class AslSequence(Sequence):
             times[k], self._names[k], self._lines[k] = t, names, lines
             self._dirs[k] = str(mav0 / f"cam{k}" / "data")
         frame_t, idx, unmatched = match_stereo(times, stereo_tolerance_ns)
-        for k, u in unmatched.items():
-            if len(u):
-                log.warning("cam%d: %d image(s) without a partner in cams %s (first t=%d ns)", k, len(u),
-                            cam_ids, int(u[0]))
+        report_unmatched(unmatched, {k: len(t) for k, t in times.items()}, len(frame_t))
         self._idx = idx
         self._cam_csv = {k: str(mav0 / f"cam{k}" / "data.csv") for k in cam_ids}
 
@@ -244,6 +248,7 @@ class AslSequence(Sequence):
                     break
         super().__init__(root, calib_obj, cam_ids, imu, frame_t, gt, unmatched, gaps)
         self._mav0 = mav0
+        self._check_size = bool(check_image_size)
 
         keep = self._check_files(missing_images)
         if keep is not None:
@@ -264,9 +269,9 @@ class AslSequence(Sequence):
                 p = self._path(k, int(j))
                 if not exists(p):
                     if policy == "error":
-                        raise InputError(f"image {p} is listed but does not exist (pass missing_images='skip' "
-                                         "to skip such frames)", file=self._cam_csv[k], line=self._lines[k][int(j)],
-                                         field="filename")
+                        raise InputError(f"image {p} is listed but does not exist (to skip such frames: "
+                                         "--missing-images skip; missing_images='skip')", file=self._cam_csv[k],
+                                         line=self._lines[k][int(j)], field="filename")
                     keep[i] = False
                     self.skipped.add(int(self.frame_times_ns[i]), k, p, "image listed but missing")
         return None if keep.all() else keep
@@ -295,13 +300,38 @@ class AslSequence(Sequence):
         f = CameraFrame(t_ns=t, index=i)
         for k in self.cam_ids:
             p = self._path(k, int(self._idx[k][i]))
-            _, _, problem = file_image_check(p)
+            problem = self._file_problem(k, p)
             if problem:
                 self.skipped.add(t, k, p, problem)
                 return None
             f.loaders[k] = self._loader(k, p, t)
             f.paths[k] = p
         return f
+
+    def _file_problem(self, k: int, path: str) -> str | None:
+        """What the cheap check (header and trailer, no decoding) finds wrong with an image file, or None."""
+        _, size, problem = file_image_check(path)
+        cam = self.calib.cameras[k]
+        if problem is None and self._check_size and size is not None and size != (cam.width, cam.height):
+            problem = _size_problem(size, (cam.width, cam.height), k)
+        return problem
+
+    def scan_images(self) -> int:
+        """Run the cheap check of every frame's images now (what streaming does frame by frame): unusable
+        files are counted in ``skipped``. Returns the number of frames that would be skipped."""
+        before = self.skipped.count
+        bad = 0
+        for i in range(self.num_frames):
+            t = int(self.frame_times_ns[i])
+            for k in self.cam_ids:
+                p = self._path(k, int(self._idx[k][i]))
+                problem = self._file_problem(k, p)
+                if problem:
+                    self.skipped.add(t, k, p, problem)
+                    bad += 1
+                    break
+        log.debug("%s: image scan: %d new skipped frame(s)", self.path, self.skipped.count - before)
+        return bad
 
     def image_path(self, i: int, cam_id: int) -> str:
         """Path of frame ``i``'s image of camera ``cam_id``."""

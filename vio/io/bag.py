@@ -38,6 +38,7 @@ from vio.io.sequence import (
     decode_image,
     drop_duplicate_times,
     match_stereo,
+    report_unmatched,
 )
 from vio.trajectory import Trajectory, read_trajectory
 from vio.types import CameraFrame, ImuData
@@ -255,9 +256,7 @@ class BagSequence(Sequence):
             imu, _ = drop_duplicate_times(imu, f"{path} [{imu_topic}]")
         gaps = check_imu(imu, f"{path} [{imu_topic}]", None, max_imu_gap_s)
         frame_t, idx, unmatched = match_stereo(times, stereo_tolerance_ns)
-        for k, u in unmatched.items():
-            if len(u):
-                log.warning("cam%d: %d image(s) without a partner in cams %s", k, len(u), cam_ids)
+        report_unmatched(unmatched, {k: len(t) for k, t in times.items()}, len(frame_t))
         self._idx = idx
         self._times = times
         if calib_obj is None and require_calib:
@@ -428,8 +427,10 @@ class BagSequence(Sequence):
                 skipped.add(t_ns, k, where, e.reason)
                 raise
             if cam is not None and (img.shape[1], img.shape[0]) != (cam.width, cam.height):
-                raise InputError(f"image is {img.shape[1]}x{img.shape[0]} but the calibration of cam{k} says "
-                                 f"{cam.width}x{cam.height}", file=where)
+                reason = (f"image is {img.shape[1]}x{img.shape[0]} but the calibration of cam{k} says "
+                          f"{cam.width}x{cam.height}")
+                skipped.add(t_ns, k, where, reason)
+                raise CorruptImageError(reason, file=where)
             return img
 
         return load

@@ -14,8 +14,11 @@ Policies (see docs/io.md):
 
 * frames hold every requested camera; stereo images are matched on equal timestamps (or within
   ``stereo_tolerance_ns``); the unmatched ones are counted in ``unmatched`` and :meth:`Sequence.info`;
-* a listed image that is missing raises :class:`InputError` at open (``missing_images="skip"`` skips the frame);
-* a truncated or undecodable image: the frame is skipped, counted in ``skipped`` and logged (warning);
+* a listed image that is missing raises :class:`InputError` at open (``missing_images="skip"``, the CLI's
+  ``--missing-images skip``, skips the frame);
+* a truncated or undecodable image, or one whose size is not the calibration's (the first image of each camera
+  must match, or the sequence does not open): the frame is skipped, counted in ``skipped`` and logged (a
+  warning for each of the first :data:`SKIP_WARNINGS`, then one line saying the rest are only counted);
   with lazy loading (the default) the cheap integrity check (file header and trailer) runs while streaming,
   and a decoder failure found later by a loader raises :class:`vio.io.sequence.CorruptImageError`
   (an :class:`InputError`) and is counted too; ``frames(decode=True)`` decodes while streaming and skips those;
@@ -36,7 +39,7 @@ from numpy.typing import NDArray
 
 from vio.calib import Calibration
 from vio.errors import InputError
-from vio.trajectory import Trajectory
+from vio.trajectory import BAG_SUFFIXES, Trajectory
 from vio.types import CameraFrame, ImuData, ImuSample
 
 log = logging.getLogger(__name__)
@@ -44,9 +47,13 @@ log = logging.getLogger(__name__)
 #: An IMU gap longer than this many nominal periods is reported.
 GAP_FACTOR = 5.0
 
+#: Skipped frames logged one by one; later ones are counted (``skipped``, ``info()``, the run summary).
+SKIP_WARNINGS = 10
+
 
 class CorruptImageError(InputError):
-    """An image file that cannot be decoded (truncated, wrong format, corrupt)."""
+    """An image that cannot be used: it cannot be decoded (truncated, wrong format, corrupt) or its size is
+    not the calibration's. The frame is skipped (the module policy)."""
 
 
 @dataclass
@@ -74,7 +81,11 @@ class SkipReport:
         if any(f.t_ns == t_ns and f.cam_id == cam_id for f in self.frames[-4:]):
             return
         self.frames.append(SkippedFrame(int(t_ns), int(cam_id), str(path), reason))
-        log.warning("skipping frame t=%d ns (cam%d): %s: %s", t_ns, cam_id, path, reason)
+        if self.count <= SKIP_WARNINGS:
+            log.warning("skipping frame t=%d ns (cam%d): %s: %s", t_ns, cam_id, path, reason)
+        if self.count == SKIP_WARNINGS:
+            log.warning("%d frames skipped; further skipped frames are counted, not logged one by one",
+                        SKIP_WARNINGS)
 
     def summary(self) -> str:
         if not self.frames:
@@ -140,6 +151,24 @@ def check_imu(imu: ImuData, source: str, lines: NDArray[np.int64] | None = None,
             raise InputError(msg + f" (max_imu_gap_s={max_gap_s:g})", file=source, line=line(i), field="timestamp")
         log.warning("%s: %s", source, msg)
     return gaps
+
+
+def report_unmatched(unmatched: dict[int, NDArray[np.int64]], listed: dict[int, int], frames: int) -> None:
+    """Warn about images without a partner: what the stereo stream drops, and, when the first camera loses
+    images, how to keep them (mono)."""
+    cams = sorted(listed)
+    if len(cams) < 2:
+        return
+    for k in cams:
+        u = unmatched.get(k, np.zeros(0, dtype=np.int64))
+        if not len(u):
+            continue
+        others = "+".join(f"cam{c}" for c in cams if c != k)
+        msg = (f"cam{k}: {len(u)} of its {listed[k]} images have no {others} partner (first t={int(u[0])} ns) and "
+               f"are dropped: the stereo stream has {frames} frames")
+        if k == cams[0]:
+            msg += f"; to use all {listed[k]} images of cam{k}, run mono (vio run --mono; cameras=[{k}])"
+        log.warning("%s", msg)
 
 
 def match_stereo(times: dict[int, NDArray[np.int64]], tolerance_ns: int = 0
@@ -343,7 +372,7 @@ def open_sequence(path: str | Path, cameras: list[int] | None = None, **opts: An
             return BagSequence(p, cameras, **opts)
         raise InputError("folder is neither an ASL sequence (mav0/cam0, mav0/imu0) nor a ROS 2 bag "
                          "(metadata.yaml)", file=p)
-    if p.suffix.lower() in (".bag", ".db3", ".mcap"):
+    if p.suffix.lower() in BAG_SUFFIXES:
         from vio.io.bag import BagSequence
 
         return BagSequence(p, cameras, **opts)
