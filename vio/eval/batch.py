@@ -336,21 +336,30 @@ class BenchSummary:
     csv_path: Path
 
 
-def _client(scheduler: str | None, workers: int, processes: bool):
+def _client(scheduler: str | None, workers: int, processes: bool, host: str = "127.0.0.1"):
+    """A client of ``scheduler``, or of a new local cluster whose scheduler, workers and dashboard listen on
+    ``host`` only (this machine unless another address is given) on free ports."""
     from dask.distributed import Client, LocalCluster
 
     if scheduler:
         log.info("connecting to the Dask scheduler at %s", scheduler)
         return Client(scheduler), None
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=processes, dashboard_address=None)
-    log.info("local Dask cluster: %d %s", workers, "processes" if processes else "threads")
-    return Client(cluster), cluster
+    h = f"[{host}]" if ":" in host else host
+    # thread workers talk in-process (no socket); process workers over TCP on ``host``
+    where = {"host": host} if processes else {}
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=processes,
+                           dashboard_address=f"{h}:0", **where)
+    client = Client(cluster)
+    log.info("local Dask cluster: %d %s on %s, dashboard %s", workers, "processes" if processes else "threads",
+             host, client.dashboard_link)
+    return client, cluster
 
 
 def run_bench(matrix: Matrix | str | Path, out_dir: str | Path, *, scheduler: str | None = None, workers: int = 2,
-              processes: bool = True, rerun_failed: bool = True, progress: Callable[[dict], None] | None = None
-              ) -> BenchSummary:
-    """Run the matrix's unfinished tasks on Dask (a new LocalCluster, or ``scheduler``) and collect."""
+              processes: bool = True, rerun_failed: bool = True, progress: Callable[[dict], None] | None = None,
+              host: str = "127.0.0.1") -> BenchSummary:
+    """Run the matrix's unfinished tasks on Dask (a new LocalCluster listening on ``host``, or ``scheduler``)
+    and collect."""
     m = matrix if isinstance(matrix, Matrix) else load_matrix(matrix)
     resolve_task_kind(m.kind)  # fail early on an unknown kind
     out = Path(out_dir).resolve()
@@ -371,7 +380,7 @@ def run_bench(matrix: Matrix | str | Path, out_dir: str | Path, *, scheduler: st
         if not log.isEnabledFor(logging.DEBUG):  # Dask logs every worker start and stop at INFO
             logging.getLogger("distributed").setLevel(logging.WARNING)
 
-        client, cluster = _client(scheduler, workers, processes)
+        client, cluster = _client(scheduler, workers, processes, host)
         try:
             futures = {client.submit(execute_task, t, str(out), key=f"vio-bench-{t.task_id}-{time.time_ns()}",
                                      pure=False): t for t in todo}
