@@ -348,11 +348,17 @@ def _client(scheduler: str | None, workers: int, processes: bool, host: str = "1
     # thread workers talk in-process (no socket); process workers over TCP on ``host``
     where = {"host": host} if processes else {}
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=processes,
-                           dashboard_address=f"{h}:0", **where)
+                           dashboard_address=f"{h}:0", worker_dashboard_address=f"{h}:0", **where)
     client = Client(cluster)
     log.info("local Dask cluster: %d %s on %s, dashboard %s", workers, "processes" if processes else "threads",
-             host, client.dashboard_link)
+             host, dashboard_url(cluster, host))
     return client, cluster
+
+
+def dashboard_url(cluster: Any, host: str) -> str:
+    """The dashboard address that works (Dask names the machine's address for in-process clusters)."""
+    h = "127.0.0.1" if host in ("0.0.0.0", "::") else (f"[{host}]" if ":" in host else host)
+    return f"http://{h}:{cluster.scheduler.http_server.port}/status"
 
 
 def run_bench(matrix: Matrix | str | Path, out_dir: str | Path, *, scheduler: str | None = None, workers: int = 2,

@@ -360,31 +360,36 @@ class RunLogger:
             sinks.append(rr.FileSink(str(save)))
         if connect is not None:
             sinks.append(rr.GrpcSink(connect or None))
+        web = None
         if serve:
-            sinks.append(self._serve(host, grpc_port, web_port))
+            server, web = self._grpc_server(host, grpc_port, web_port)
+            sinks.append(server)
         if sinks:
-            self._rec.set_sinks(*sinks, default_blueprint=blueprint)
+            try:
+                self._rec.set_sinks(*sinks, default_blueprint=blueprint)
+            except RuntimeError as e:  # e.g. the gRPC port is taken
+                raise VioError(f"rerun: {e}") from None
         else:
             self._rec.spawn(default_blueprint=blueprint)
+        if web is not None:
+            self._web = WebViewer(host, web, self.grpc_url)
+            self.viewer_url = self._web.url
+            log.info("rerun web viewer on %s (data at %s)", self.viewer_url, self.grpc_url)
         self._log_static()
         for k in cam_ids if calib is not None else []:
             self._setup_camera(k)
 
-    def _serve(self, host: str, grpc_port: int | None, web_port: int | None) -> Any:
-        """Start the web viewer process and make the gRPC server sink, both on ``host``."""
+    def _grpc_server(self, host: str, grpc_port: int | None, web_port: int | None) -> tuple[Any, int]:
+        """The gRPC server sink on ``host`` and the port the web viewer will use (its page fetches the data
+        from the server: that origin is allowed)."""
         g = free_port(host, GRPC_PORT) if grpc_port is None else (grpc_port or free_port(host))
         w = free_port(host, WEB_PORT) if web_port is None else (web_port or free_port(host))
         self.grpc_url = f"rerun+http://{url_host(host)}:{g}/proxy"
-        # the viewer page (from http://HOST:w) fetches the data from the gRPC server: allow that origin
         origins = [f"http://*:{w}"] if _is_unspecified(host) else [f"http://{url_host(host)}:{w}"]
         try:
-            server = self._rr.GrpcServerSink(bind_ip=host, port=g, cors_allow_origin=origins)
+            return self._rr.GrpcServerSink(bind_ip=host, port=g, cors_allow_origin=origins), w
         except RuntimeError as e:
-            raise VioError(f"cannot serve the recording on {host}:{g}: {e}") from None
-        self._web = WebViewer(host, w, self.grpc_url)
-        self.viewer_url = self._web.url
-        log.info("rerun web viewer on %s (data at %s)", self.viewer_url, self.grpc_url)
-        return server
+            raise VioError(f"rerun: cannot serve on {host}:{g}: {e}") from None
 
     # ------------------------------------------------------------------------------------------
     # helpers
