@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from vio.errors import VioError
+from vio.progress import Progress
 from vio.trajectory import Trajectory
 from vio.viz.rerun_log import RunLogger
 from vio.viz.run_dir import Comparison, RunData, compare_to_reference, load_run, nearest_index
@@ -95,9 +96,9 @@ def play_run(run_dir: str | Path, *, reference: str | Path | Trajectory | None =
              sequence: str | Path | None = None, points: str | Path | None = None, align: str = "posyaw",
              save: str | Path | None = None,
              connect: str | None = None, serve: bool = False, image_every: int = 1, max_frames: int | None = None,
-             logger: RunLogger | None = None) -> PlayResult:
+             logger: RunLogger | None = None, progress: bool = True) -> PlayResult:
     """Replay ``run_dir`` into a :class:`RunLogger` (made from ``save``/``connect``/``serve`` unless given;
-    a logger passed in is not closed)."""
+    a logger passed in is not closed). ``progress``: report it (:class:`vio.progress.Progress`)."""
     from vio.trajectory import attach_covariances, read_trajectory
     from vio.types import CameraTracks, Estimate, FrameTracks
 
@@ -176,9 +177,12 @@ def play_run(run_dir: str | Path, *, reference: str | Path | Trajectory | None =
         stage_cols = [c for c in (tim or {}) if c.endswith("_s")]
         nees_t = comp.t_ns if comp is not None and comp.nees_pos is not None else np.zeros(0, np.int64)
 
+        total = len(all_times) if max_frames is None else min(len(all_times), max_frames)
+        bar = Progress(total, "replaying", "frame", enabled=progress)
         for n, t in enumerate(all_times.tolist()):
             if max_frames is not None and n >= max_frames:
                 break
+            bar.update(1)
             frame = None
             while pending is not None and pending.t_ns < t - MATCH_TOL_NS:
                 pending = next(frames, None)
@@ -218,6 +222,7 @@ def play_run(run_dir: str | Path, *, reference: str | Path | Trajectory | None =
             if (i := nearest_index(nees_t, t, MATCH_TOL_NS)) is not None:
                 logger.log_truth_at(t, float(comp.nees_pos[i]), float(comp.nees_rot[i]))
             res.frames += 1
+        bar.close()
     finally:
         if own:
             logger.close()

@@ -5,7 +5,7 @@ chromium``), which vio does not install. Usage::
 
     .venv/bin/python -m vio.viz.screenshot RECORDING.rrd docs/img/viewer.png [--wait 60]
 
-What it does: starts ``rerun --web-viewer RECORDING.rrd`` (the SDK-bundled web viewer on
+What it does: starts ``rerun --web-viewer RECORDING.rrd --bind 127.0.0.1`` (the SDK-bundled web viewer on
 ``http://127.0.0.1:<web_port>`` fed by a gRPC server on ``<grpc_port>``), starts Chromium headless with the
 DevTools protocol, opens the viewer, waits ``wait`` seconds of *real* time (the viewer is a WebAssembly app
 rendered by SwiftShader, Chromium's software WebGL; ``--virtual-time-budget`` does not give it time to
@@ -33,15 +33,9 @@ CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-background-networking
 
 
 def _rerun_binary() -> str:
-    try:
-        import rerun_cli
+    from vio.viz.rerun_log import rerun_binary
 
-        exe = Path(rerun_cli.__file__).parent / "rerun"
-        if exe.exists():
-            return str(exe)
-    except ImportError:
-        pass
-    exe = shutil.which("rerun")
+    exe = rerun_binary()
     if exe is None:
         raise RuntimeError("no rerun binary found (pip install rerun-sdk)")
     return exe
@@ -137,7 +131,7 @@ def screenshot_recording(rrd: str | Path, out_png: str | Path, *, wait_s: float 
         rrd = opt
     env = dict(os.environ, BROWSER="true")  # rerun must not try to open a browser itself
     cmd = [_rerun_binary(), "--web-viewer", str(rrd), "--web-viewer-port", str(web_port), "--port", str(grpc_port),
-           "--renderer", "webgl", "--hide-welcome-screen"]
+           "--bind", "127.0.0.1", "--renderer", "webgl", "--hide-welcome-screen"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env,
                             start_new_session=True)
     try:
