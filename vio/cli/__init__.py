@@ -67,15 +67,18 @@ def main(argv: list[str] | None = None) -> int:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
     except OSError as e:  # the file system said no (no space, permission, read-only, not a directory)
-        print(f"vio {args.command}: error: {os_error_text(e)}", file=sys.stderr)
+        print(f"vio {args.command}: error: {os_error_text(e, getattr(args, 'out', None))}", file=sys.stderr)
         return 2
 
 
-def os_error_text(e: OSError) -> str:
-    """``PATH: No space left on device`` (the path and the system's reason, without a traceback)."""
+def os_error_text(e: OSError, out: object = None) -> str:
+    """``PATH: No space left on device``: the path and the system's reason, without a traceback. A write
+    error carries no path: then the command's output (``out``) is named."""
     where = ": ".join(str(f) for f in (e.filename, e.filename2) if f is not None)
     reason = e.strerror or str(e)
-    return f"{where}: {reason}" if where else reason
+    if where:
+        return f"{where}: {reason}"
+    return f"{out}: {reason} (writing the output)" if out else reason
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -72,7 +72,8 @@ class AslWriter:
         self.root = Path(root)
         self.mav0 = self.root / "mav0"
         if self.mav0.exists() and any(self.mav0.iterdir()) and not overwrite:
-            raise InputError("already holds a sequence (mav0/); choose another folder or allow overwriting",
+            raise InputError("already holds a sequence (mav0/); choose another folder or replace it (vio simulate "
+                             "--force; overwrite=True)",
                              file=self.root)
         self.mav0.mkdir(parents=True, exist_ok=True)
         (self.mav0 / "body.yaml").write_text("%YAML:1.0\ncomment: 'written by vio'\n")
