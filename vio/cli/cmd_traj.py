@@ -66,7 +66,10 @@ def read_times(path: str | Path):
         s = line.strip()
         if not s or s[0] in "#%":
             continue
-        tok = s.replace(",", " ").split()[0]
+        fields = s.replace(",", " ").split()
+        if not fields:
+            raise InputError(f"expected a time, found '{s}'", file=p, line=ln, field="t")
+        tok = fields[0]
         try:
             t_ns = parse_time_seconds_to_ns(tok) if any(c in tok for c in ".eE") else int(tok)
         except ValueError:
