@@ -377,6 +377,9 @@ CASES = [
                                  str(ROOT / "vio" / "data" / "trajectories" / "euroc_V1_02_medium_40s.txt")], 2,
          [r"no matching timestamps between"], slow=True),
     # -- play -------------------------------------------------------------------------------------------
+    Case("play-prints-a-rerun-that-exists", ["play", "{tmp}/run"], 0, [r"open it with: \S+ .*play\.rrd"],
+         base=None, mutate=lambda s, t: _fake_run(t / "run"), check=lambda t, o: _command_exists(
+             re.search(r"open it with: (\S+)", o).group(1))),
     Case("play-not-a-run", ["play", "{tmp}/empty"], 2, [r"empty: run directory holds none of trajectory\.txt"],
          base=None,
          mutate=lambda s, t: (t / "empty").mkdir()),
@@ -402,6 +405,16 @@ CASES = [
     Case("moving-slice-too-short-says-why", ["run", "{seq}", "--config", "euroc-stereo", "--out", "{out}"], (0, 1),
          [r"(?i)(WARNING|error).*(not|never) initiali[sz]ed"], base="moving", xfail=True, slow=True),
 ]
+
+
+def _fake_run(where: Path) -> None:
+    from test_viz_rerun import write_run_dir
+
+    write_run_dir(where, n=3)
+
+
+def _command_exists(cmd: str) -> None:
+    assert Path(cmd).is_file() or shutil.which(cmd), f"'{cmd}' is neither a file nor on the PATH"
 
 
 def _small_tmpfs(where: Path) -> None:

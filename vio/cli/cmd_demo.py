@@ -62,7 +62,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"  outputs in {out}/: sequence/, run/, eval.json, eval.md, plots/*.png"
           + (", demo.rrd" if not args.no_rerun else ""))
     if not args.no_rerun:
-        print(f"  open the recording with:  .venv/bin/rerun {out / 'demo.rrd'}   (or vio play {out / 'run'})")
+        from vio.viz.rerun_log import rerun_command
+
+        print(f"  open the recording with:  {rerun_command()} {out / 'demo.rrd'}   (or vio play {out / 'run'})")
     return 0 if summary["status"] == "finished" else 1
 
 
