@@ -174,6 +174,62 @@ def test_busy_port_is_a_clear_error():
             RunLogger(None, serve=True, grpc_port=port, web_port=0)
 
 
+STAND_IN_VIEWER = """#!{python}
+import argparse, socket, time
+p = argparse.ArgumentParser()
+p.add_argument("--port", type=int)
+p.add_argument("--bind", default="0.0.0.0")  # the real viewer's default
+p.add_argument("--expect-data-soon", action="store_true")
+a = p.parse_args()
+s = socket.socket()
+s.bind((a.bind, a.port))
+s.listen()
+time.sleep(60)
+"""
+
+
+def test_spawned_native_viewer_listens_on_loopback(tmp_path, monkeypatch):
+    """Without a display the real viewer cannot start here: a stand-in with the viewer's --port/--bind options
+    shows what vio asks for."""
+    pytest.importorskip("rerun")
+    from vio.viz import rerun_log
+
+    exe = tmp_path / "rerun"
+    exe.write_text(STAND_IN_VIEWER.format(python=sys.executable))
+    exe.chmod(0o755)
+    monkeypatch.setattr(rerun_log, "rerun_binary", lambda: str(exe))
+    before = listening()
+    port = _free_port()
+    try:
+        assert rerun_log.spawn_viewer(port) == f"rerun+http://127.0.0.1:{port}/proxy"
+        new = listening() - before
+        assert new == {("127.0.0.1", port)}
+        assert rerun_log.spawn_viewer(port).endswith(f":{port}/proxy")  # a viewer already there is reused
+        assert listening() - before == new
+    finally:
+        for pid in _tree(os.getpid()) - {os.getpid()}:
+            if Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[1:2] == [str(exe).encode()]:
+                os.kill(pid, signal.SIGTERM)
+
+
+def test_run_logger_without_sinks_spawns_through_spawn_viewer(monkeypatch):
+    pytest.importorskip("rerun")
+    from vio.viz import rerun_log
+
+    import rerun as rr
+
+    port = _free_port()
+    viewer = rr.RecordingStream("stand-in viewer")  # a gRPC server where the spawned viewer would listen
+    viewer.set_sinks(rr.GrpcServerSink(bind_ip="127.0.0.1", port=port))
+    calls = []
+    monkeypatch.setattr(rerun_log, "spawn_viewer", lambda: calls.append(1) or f"rerun+http://127.0.0.1:{port}/proxy")
+    lg = rerun_log.RunLogger(None)
+    lg.log_text("x")
+    lg.close()
+    viewer.disconnect()
+    assert calls == [1]
+
+
 # -- the CLI: vio play --serve -------------------------------------------------------------------------
 def _free_port() -> int:
     with socket.socket() as s:

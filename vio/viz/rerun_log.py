@@ -242,6 +242,34 @@ def _die_with_parent() -> Any:
     return lambda: prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
 
 
+def _accepts(host: str, port: int) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=0.3):
+            return True
+    except OSError:
+        return False
+
+
+def spawn_viewer(port: int = GRPC_PORT, wait_s: float = 5.0) -> str:
+    """A native rerun viewer listening on 127.0.0.1:``port`` (rerun's own ``spawn`` listens on every interface);
+    one already listening there is reused. Returns its URL. The viewer outlives this process, as rerun's does."""
+    url = f"rerun+http://{LOOPBACK}:{port}/proxy"
+    if _accepts(LOOPBACK, port):
+        return url
+    exe = rerun_binary()
+    if exe is None:
+        raise VioError("cannot spawn a rerun viewer: no rerun executable (it comes with the rerun-sdk package)")
+    subprocess.Popen([exe, "--port", str(port), "--bind", LOOPBACK, "--expect-data-soon"], stdin=subprocess.DEVNULL,
+                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    t0 = time.monotonic()
+    while not _accepts(LOOPBACK, port):
+        if time.monotonic() - t0 > wait_s:
+            log.warning("the rerun viewer did not start within %g s (no display?); logging to %s anyway", wait_s, url)
+            break
+        time.sleep(0.1)
+    return url
+
+
 class WebViewer:
     """rerun's web viewer (HTML + Wasm, no data) served by a ``rerun --serve-web --bind HOST`` process, pointed
     at a gRPC data server. The SDK's own ``serve_web_viewer`` cannot choose its address (it listens on every
@@ -310,8 +338,8 @@ class RunLogger:
     web viewer on ``web_port`` (None: rerun's 9876 and 9090, or a free port when taken; 0: a free port), both
     listening on ``host`` only — this machine (127.0.0.1) unless another address is given; :attr:`viewer_url`
     and :attr:`grpc_url` say where. Several may be combined. With none of them, a native viewer is spawned
-    (as rerun's own scripts do). ``calib`` gives the camera frusta and extrinsics; with ``None`` images are
-    still logged, just not placed in 3D.
+    (as rerun's own scripts do, but listening on 127.0.0.1 only: :func:`spawn_viewer`). ``calib`` gives the
+    camera frusta and extrinsics; with ``None`` images are still logged, just not placed in 3D.
     """
 
     def __init__(self, calib: Calibration | None, *, save: str | Path | None = None, connect: str | None = None,
@@ -370,7 +398,7 @@ class RunLogger:
             except RuntimeError as e:  # e.g. the gRPC port is taken
                 raise VioError(f"rerun: {e}") from None
         else:
-            self._rec.spawn(default_blueprint=blueprint)
+            self._rec.set_sinks(self._rr.GrpcSink(spawn_viewer()), default_blueprint=blueprint)
         if web is not None:
             self._web = WebViewer(host, web, self.grpc_url)
             self.viewer_url = self._web.url
