@@ -214,9 +214,9 @@ def test_spawned_native_viewer_listens_on_loopback(tmp_path, monkeypatch):
 
 def test_run_logger_without_sinks_spawns_through_spawn_viewer(monkeypatch):
     pytest.importorskip("rerun")
-    from vio.viz import rerun_log
-
     import rerun as rr
+
+    from vio.viz import rerun_log
 
     port = _free_port()
     viewer = rr.RecordingStream("stand-in viewer")  # a gRPC server where the spawned viewer would listen
