@@ -291,8 +291,10 @@ CASES = [
          [r"c\.yaml: pipeline\.max_lost_s: expected a number, got 'abc'"],
          mutate=lambda s, t: put(t / "c.yaml", "pipeline:\n  max_lost_s: abc\n"), slow=True),
     Case("config-bad-value-names-file-and-section", RUN + ["--config", "{tmp}/c.yaml"], 2,
-         [r"c\.yaml.*backend.*window_size.*at least 3"],
-         mutate=lambda s, t: put(t / "c.yaml", "backend:\n  window_size: -3\n"), xfail=True),
+         [r"c\.yaml: backend\.window_size must be at least 3"],
+         mutate=lambda s, t: put(t / "c.yaml", "backend:\n  window_size: -3\n")),
+    Case("config-section-not-a-mapping", RUN + ["--config", "{tmp}/c.yaml"], 2, [r"c\.yaml.*aiding"],
+         mutate=lambda s, t: put(t / "c.yaml", "aiding: true\n"), xfail=True),
     Case("calibrate-unknown-part", RUN + ["--calibrate", "extrinsics,wheels"], 2,
          [r"--calibrate: unknown part\(s\) \['wheels'\]"], slow=True),
     # -- external tracks ----------------------------------------------------------------------------------

@@ -275,7 +275,7 @@ def test_config_from_dict_random(data):
 
 
 @pytest.mark.xfail(strict=True, reason="vio/config.py from_dict: a section that is not a mapping (e.g. "
-                   "'aiding: true') raises TypeError, not ConfigError: lead")
+                   "'aiding: true') raises AttributeError/TypeError, not ConfigError: lead")
 @FEWER
 @given(data=_config_dicts(sections_are_mappings=False))
 def test_config_section_that_is_not_a_mapping(data):
