@@ -151,6 +151,8 @@ def run(args: argparse.Namespace) -> int:
     print(f"{s['frames']} frames, {s['duration_s']:.1f} s of data in {s['wall_time_s']:.1f} s "
           f"({s['real_time_factor'] or 0:.2f}x real time; median frame {s['frame_time_median_ms']:.1f} ms, "
           f"p95 {s['frame_time_p95_ms']:.1f} ms); status: {s['status']}")
+    if seq.skipped.count:
+        print(f"  {seq.skipped.summary()}", file=sys.stderr)
     for ev in s["events"]:
         if ev["kind"] != "initialised":
             print(f"  t={ev['t_ns'] * 1e-9:.3f} s {ev['kind']}: {ev['message']}", file=sys.stderr)
