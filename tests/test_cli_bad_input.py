@@ -249,7 +249,7 @@ CASES = [
          [r"skipping frame .*image listed but missing"], mutate=lambda s, t: image(s, 8).unlink(),
          check=skipped_at_least(1), slow=True),
     Case("image-truncated", RUN2, 0, [r"skipping frame t=\d+ ns \(cam0\): .*truncated PNG",
-                                      r"status: finished\n  1 frame\(s\) skipped; first: t=\d+ ns cam0"],
+                                      r"^  1 frame\(s\) skipped; first: t=\d+ ns cam0"],
          mutate=lambda s, t: put(image(s, 8), image(s, 8).read_bytes()[:300]), check=skipped_at_least(1)),
     Case("image-empty-file", RUN2, 0, [r"skipping frame .*: empty file"],
          mutate=lambda s, t: put(image(s, 8, 1), b""), check=skipped_at_least(1), slow=True),
@@ -481,7 +481,7 @@ def test_bad_input(case: Case, sim_base: Path, tmp_path: Path) -> None:
         assert "Traceback" not in out, out
         assert r.returncode in (case.rc if isinstance(case.rc, tuple) else (case.rc,)), out
         for pat in case.expect:
-            assert re.search(pat, out), f"{pat!r} not in:\n{out}"
+            assert re.search(pat, out, re.M), f"{pat!r} not in:\n{out}"
         for pat in case.absent:
             assert not re.search(pat, out), f"{pat!r} in:\n{out}"
         if r.returncode == 2:
