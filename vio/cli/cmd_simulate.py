@@ -101,16 +101,16 @@ def _add_realism_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--vibration-regime", choices=["auto", "ground", "flying"], default="auto",
                    help="auto: ground (rotors on, standing) before the first and after the last motion, flying "
                         "in between (default)")
-    g.add_argument("--min-features", type=positive_int, default=None, metavar="N",
+    g.add_argument("--min-features", type=int, default=None, metavar="N",
                    help="features-only: detect new tracks when fewer than N remain (default: --max-features; "
                         "--realism real: 20)")
     g.add_argument("--track-drift", type=non_negative, default=None, metavar="PX",
                    help="features-only: random walk of the tracked point, px per frame and axis (default 0; "
                         "--realism real: 0.085)")
-    g.add_argument("--jumps", type=probability, default=None, metavar="P",
+    g.add_argument("--jumps", type=float, default=None, metavar="P",
                    help="features-only: probability per track and frame of a jump to a wrong point (default 0; "
                         "--realism real: 0.0005)")
-    g.add_argument("--bad-tracks", type=probability, default=None, metavar="P",
+    g.add_argument("--bad-tracks", type=float, default=None, metavar="P",
                    help="features-only: fraction of tracks sliding over the surface (default 0; --realism real: "
                         "0.02)")
 
