@@ -295,7 +295,7 @@ CASES = [
          [r"c\.yaml: backend\.window_size must be at least 3"],
          mutate=lambda s, t: put(t / "c.yaml", "backend:\n  window_size: -3\n")),
     Case("config-section-not-a-mapping", RUN + ["--config", "{tmp}/c.yaml"], 2, [r"c\.yaml.*aiding"],
-         mutate=lambda s, t: put(t / "c.yaml", "aiding: true\n"), xfail=True),
+         mutate=lambda s, t: put(t / "c.yaml", "aiding: true\n")),
     Case("calibrate-unknown-part", RUN + ["--calibrate", "extrinsics,wheels"], 2,
          [r"--calibrate: unknown part\(s\) \['wheels'\]"], slow=True),
     # -- external tracks ----------------------------------------------------------------------------------
