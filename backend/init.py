@@ -130,13 +130,14 @@ def still_test(gyro: Array, accel: Array, rate_hz: float, config: InitConfig,
 
 def identify_noise(gyro: Array, accel: Array, rate_hz: float, tau_s: float) -> tuple[float, float]:
     """White-noise densities ``(gyro [rad/s/√Hz], accel [m/s²/√Hz])`` of still readings: the Allan deviation at
-    ``τ = tau_s`` times ``√τ`` (for white noise of density ``N``, ``σ(τ) = N / √τ``), the largest axis."""
+    ``τ = tau_s`` times ``√τ`` (for white noise of density ``N``, ``σ(τ) = N / √τ``), the root mean square of the
+    three axes (the filter assumes one density per sensor; the RMS keeps the total noise power)."""
     m = max(int(round(tau_s * rate_hz)), 1)
     if 2 * m >= gyro.shape[0]:
         raise EstimationError(f"identify_noise(): a {gyro.shape[0]}-sample window is too short for τ = {tau_s} s")
     tau, adev, _ = allan_deviation(np.hstack([gyro, accel]), rate_hz, m=[m])
     dens = adev[0] * np.sqrt(tau[0])
-    return float(dens[:3].max()), float(dens[3:].max())
+    return float(np.sqrt(np.mean(dens[:3] ** 2))), float(np.sqrt(np.mean(dens[3:] ** 2)))
 
 
 def static_initialize(gyro: Array, accel: Array, rate_hz: float, config: InitConfig,
