@@ -22,9 +22,10 @@ from vio.reference import (
     select_frames,
     stereo_from_extrinsics,
 )
-from vio.reference.build import body_poses, gravity_up, rotation_to_z
+from vio.reference.build import body_poses, gravity_up, rotate_world, rotation_to_z
 from vio.reference.cloud import clean_cloud
 from vio.reference.colmap import ColmapOptions, colmap_camera_params, image_set
+from vio.reference.keyframes import KeyframeOptions, klt_track, select_keyframes
 from vio.reference.pairs import keyframes, sequential_offsets
 from vio.reference.poses import motion_extent, rigid_to_matrix
 
@@ -211,6 +212,9 @@ def test_pairs_sequential_stereo_and_loops():
     far = [p for p in loops if p[1][0] - p[0][0] > 2]
     assert len(far) == 15  # 6 keyframes, all 15 pairs are far apart
     assert ((0, 0), (99, 0)) in loops  # the loop-closing pair first-last
+    # retrieval candidates are added as first-camera pairs, whichever way round, once
+    extra = make_pairs(20, [0, 1], PairOptions(overlap=2), loops=[(15, 3), (3, 15), (5, 5), (4, 40)])
+    assert set(extra) - set(cam0_only) == {((3, 0), (15, 0))}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -360,7 +364,7 @@ def test_still_monocular_camera_raises_degenerate_motion(tmp_path):
     pytest.importorskip("pycolmap")
     import cv2
 
-    from vio.reference import ColmapOptions, ReferenceOptions, build_reference
+    from vio.reference import ColmapOptions, KeyframeOptions, ReferenceOptions, build_reference
 
     src = shared_path("euroc", "V1_01_easy_moving", "mav0", "cam0", "data")
     base = cv2.imread(str(src / sorted(os.listdir(src))[0]), cv2.IMREAD_GRAYSCALE)
@@ -368,7 +372,9 @@ def test_still_monocular_camera_raises_degenerate_motion(tmp_path):
     imgs = [np.clip(base.astype(int) + rng.integers(-2, 3, size=base.shape), 0, 255).astype(np.uint8)
             for _ in range(3)]
     seq = _asl_copy(tmp_path, imgs, stereo=False)
-    opts = ReferenceOptions(colmap=ColmapOptions(max_features=500, num_threads=2, first_octave=0))
+    # every frame a keyframe: the test is about the diagnosis, not the keyframe choice
+    opts = ReferenceOptions(keyframes=KeyframeOptions(flow_px=0),
+                            colmap=ColmapOptions(max_features=500, num_threads=2, first_octave=0))
     with pytest.raises(DegenerateMotionError) as ei:
         build_reference(seq, tmp_path / "ref", opts)
     assert ei.value.median_flow_px < 1.0 and ei.value.num_pairs == 2
@@ -398,7 +404,7 @@ def test_cli_passes_the_options_and_prints_the_report(monkeypatch, capsys, tmp_p
     def fake_build(seq, out, opts):
         seen.update(seq=seq, out=out, opts=opts)
         report = {"frames_registered": 9, "frames_given": 10, "images_registered": 18, "images_given": 20,
-                  "models_found": 1, "mean_reprojection_error_px": 0.4, "mean_track_length": 5.0, "points": 100,
+                  "keyframes": {"count": 4, "registered": 4}, "localized": {"frames": 5}, "models_found": 1, "mean_reprojection_error_px": 0.4, "mean_track_length": 5.0, "points": 100,
                   "cloud": {"points_final": 80}, "metric_scale": True, "scale_source": "rig",
                   "gravity": {"aligned": True}, "motion": {"degenerate": True, "translation_extent": 0.002,
                                                            "units": "m", "median_depth": 2.0},
@@ -408,12 +414,14 @@ def test_cli_passes_the_options_and_prints_the_report(monkeypatch, capsys, tmp_p
 
     monkeypatch.setattr(ref_pkg, "build_reference", fake_build)
     rc = main(["reference", "SEQ", "--out", str(tmp_path), "--every", "3", "--cameras", "cam0", "--max-frames", "50",
-               "--force", "--no-rig", "--overlap", "7"])
+               "--force", "--no-rig", "--overlap", "7", "--keyframe-flow", "25", "--keyframe-gap", "6",
+               "--retrieval", "4"])
     assert rc == 0
     o = seen["opts"]
     assert (o.every, o.cameras, o.max_frames, o.force, o.use_rig, o.pairs.overlap) == (3, [0], 50, True, False, 7)
+    assert (o.keyframes.flow_px, o.keyframes.max_gap, o.pairs.retrieval) == (25.0, 6, 4)
     out = capsys.readouterr().out
-    assert "registered 9/10 frames" in out and "degenerate motion" in out and "cache: extraction reused" in out
+    assert "registered 9/10 frames" in out and "4/4 keyframes" in out and "5 frames localised" in out and "degenerate motion" in out and "cache: extraction reused" in out
 
 
 def test_cli_turns_reference_errors_into_exit_code_2(monkeypatch, capsys, tmp_path):
@@ -426,3 +434,107 @@ def test_cli_turns_reference_errors_into_exit_code_2(monkeypatch, capsys, tmp_pa
     monkeypatch.setattr(ref_pkg, "build_reference", failing)
     assert main(["reference", "SEQ", "--out", str(tmp_path)]) == 2
     assert "too few frames registered: 2 of 40" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------------------------
+# keyframes, retrieval, localisation
+# ----------------------------------------------------------------------------------------------
+def _texture(rng: np.random.Generator, h: int = 200, w: int = 400) -> np.ndarray:
+    import cv2
+
+    img = cv2.GaussianBlur(rng.normal(size=(h, w)).astype(np.float32), (0, 0), 2.0)
+    img = (img - img.min()) / (img.max() - img.min())
+    return (255 * img).astype(np.uint8)
+
+
+def _shifted_images(tmp_path, shifts: list[int], rng) -> list[str]:
+    import cv2
+
+    tex = _texture(rng)
+    paths = []
+    for i, s in enumerate(shifts):
+        p = tmp_path / f"{i:03d}.png"
+        cv2.imwrite(str(p), tex[20:180, s:s + 200])
+        paths.append(str(p))
+    return paths
+
+
+def test_klt_track_recovers_a_known_shift_and_drops_lost_points(rng):
+    tex = _texture(rng)
+    a, b = tex[20:180, 10:210], tex[20:180, 13:213]           # the scene moves 3 px left
+    pts = np.array([[40.0, 50.0], [100.0, 80.0], [150.0, 120.0], [1.0, 60.0]])
+    q, ok = klt_track(a, b, pts)
+    assert ok[:3].all() and not ok[3]                          # the last point leaves the image
+    np.testing.assert_allclose(q[:3], pts[:3] - [3.0, 0.0], atol=0.05)
+
+
+def test_keyframes_follow_the_image_motion_and_the_gap_limit(tmp_path, rng):
+    moving = _shifted_images(tmp_path, [4 * i for i in range(31)], rng)
+    kf = select_keyframes(moving, KeyframeOptions(flow_px=30.0, min_tracked=0.0, max_gap=100), progress=False)
+    # a keyframe once the median displacement exceeds 30 px: every 8 frames (32 px), plus the last frame
+    assert kf.tolist() == [0, 8, 16, 24, 30]
+    (tmp_path / "still").mkdir()
+    still = _shifted_images(tmp_path / "still", [0] * 12, rng)
+    assert select_keyframes(still, KeyframeOptions(max_gap=5), progress=False).tolist() == [0, 5, 10, 11]
+    assert select_keyframes(still, KeyframeOptions(flow_px=0), progress=False).tolist() == list(range(12))
+
+
+def test_retrieval_finds_the_revisited_place_and_keeps_the_gap(rng):
+    from vio.reference.retrieval import bow_vectors, retrieval_pairs
+
+    places = [rng.integers(0, 256, size=(80, 128)).astype(np.float32) for _ in range(3)]
+    route = [0] * 5 + [1] * 5 + [2] * 5 + [0] * 5   # images 15-19 come back to place 0
+
+    def image(place: int) -> np.ndarray:
+        pick = rng.choice(80, 60, replace=False)
+        return np.clip(places[place][pick] + rng.normal(0, 4, size=(60, 128)), 0, 255)
+
+    desc = [image(p) for p in route]
+    V = bow_vectors(desc, words=64, seed=0)
+    np.testing.assert_allclose(np.linalg.norm(V, axis=1), 1.0)
+    pairs = retrieval_pairs(V, top_k=1, min_gap=6)
+    assert all(j - i >= 6 for i, j in pairs)
+    for j in range(15, 20):   # every image of the revisit is paired with the first visit
+        assert any(b == j and a < 5 for a, b in pairs), (j, pairs)
+    assert retrieval_pairs(V, top_k=0, min_gap=6) == []
+
+
+def test_rig_pose_from_2d_3d_correspondences_with_outliers(rng):
+    pycolmap = pytest.importorskip("pycolmap")
+    from vio.calib import EUROC_T_IC0, EUROC_T_IC1
+    from vio.camera import euroc_camera
+    from vio.reference.colmap import _camera
+    from vio.reference.localize import LocalizeOptions, estimate_rig_pose
+
+    cams = [_camera(pycolmap, euroc_camera(k)) for k in (0, 1)]
+    T_C1C0 = stereo_from_extrinsics(EUROC_T_IC0, EUROC_T_IC1)
+    rigs = [pycolmap.Rigid3d(), pycolmap.Rigid3d(pycolmap.Rotation3d(T_C1C0[:3, :3]), T_C1C0[:3, 3])]
+    T_RW = make_transform(so3_exp([0.1, -0.3, 0.2]), [0.5, -0.2, 1.0])
+    xy, xyz, idx = [], [], []
+    for c, T_CR in enumerate((np.eye(4), T_C1C0)):
+        T_CW = T_CR @ T_RW
+        p_C = np.column_stack([rng.uniform(-2, 2, 400), rng.uniform(-1.5, 1.5, 400), rng.uniform(1.5, 6, 400)])
+        uv = cams[c].img_from_cam(p_C)
+        inside = (uv[:, 0] > 0) & (uv[:, 0] < 752) & (uv[:, 1] > 0) & (uv[:, 1] < 480)
+        xy.append(uv[inside] + rng.normal(0, 0.3, size=(inside.sum(), 2)))
+        xyz.append(transform_points(transform_inverse(T_CW), p_C[inside]))
+        idx.append(np.full(inside.sum(), c))
+    xy, xyz, idx = np.concatenate(xy), np.concatenate(xyz), np.concatenate(idx)
+    bad = rng.random(len(xy)) < 0.2
+    xy[bad] += rng.uniform(20, 80, size=(bad.sum(), 2))
+    T, inliers, err = estimate_rig_pose(xy, xyz, idx, rigs, cams, LocalizeOptions(ransac_max_error_px=2.0))
+    assert abs(inliers - (~bad).sum()) <= 0.01 * len(xy)
+    assert 0.2 < err < 0.6
+    dT = transform_inverse(T) @ T_RW
+    assert np.linalg.norm(dT[:3, 3]) < 2e-3
+    assert np.degrees(np.arccos(np.clip((np.trace(dT[:3, :3]) - 1) / 2, -1, 1))) < 0.05
+    # too few correspondences: no pose
+    assert estimate_rig_pose(xy[:20], xyz[:20], idx[:20], rigs, cams) is None
+
+
+def test_rotate_world_moves_the_cameras_with_the_points(rng):
+    T_CW = _random_T(rng)
+    R = so3_exp(rng.normal(size=3))
+    frames = rotate_world({3: {0: T_CW}}, R)
+    p = rng.normal(size=(5, 3))
+    np.testing.assert_allclose(transform_points(frames[3][0], p @ R.T), transform_points(T_CW, p), atol=1e-12)

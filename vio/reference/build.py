@@ -48,6 +48,8 @@ from vio.reference.errors import (
     ReferenceError,
     TooFewRegisteredError,
 )
+from vio.reference.keyframes import KeyframeOptions, select_keyframes
+from vio.reference.localize import LocalizeOptions, localize_frames
 from vio.reference.pairs import PairOptions, make_pairs
 from vio.reference.poses import (
     body_from_camera_pose,
@@ -75,8 +77,10 @@ class ReferenceOptions:
     cameras: list[int] | None = None     #: camera ids (None: every camera of the sequence)
     max_frames: int | None = None        #: at most N frames (after ``every``)
     use_rig: bool = True                 #: stereo as a rig with fixed calibrated baseline (else Sim(3) from baseline)
+    keyframes: KeyframeOptions = field(default_factory=KeyframeOptions)
     pairs: PairOptions = field(default_factory=PairOptions)
     colmap: ColmapOptions = field(default_factory=ColmapOptions)
+    localize: LocalizeOptions = field(default_factory=LocalizeOptions)
     min_registered_ratio: float = 0.5    #: below: TooFewRegisteredError / DisconnectedModelsError
     outlier_neighbors: int = 20
     outlier_std_ratio: float = 2.0
@@ -84,6 +88,7 @@ class ReferenceOptions:
     gravity_align: bool = True
     force: bool = False                  #: ignore the feature/match cache
     keep_models: bool = False            #: keep every model mapping found under models/
+    progress: bool = True                #: progress with an ETA for every long stage (vio.progress)
 
 
 @dataclass
@@ -169,10 +174,11 @@ def body_poses(frames: dict[int, dict[int, NDArray[np.float64]]], T_IC: dict[int
 def _median_depth(rec, max_images: int = 30) -> float:
     depths = []
     ids = list(rec.reg_image_ids())
+    xyz = {pid: p.xyz for pid, p in rec.points3D.items()}   # indexing rec.points3D from Python is slow
     for iid in ids[:: max(1, len(ids) // max_images)]:
         img = rec.images[iid]
         T = rigid_to_matrix(img.cam_from_world())
-        pts = [rec.points3D[p.point3D_id].xyz for p in img.points2D if p.has_point3D()]
+        pts = [xyz[p.point3D_id] for p in img.points2D if p.has_point3D()]
         if pts:
             P = np.asarray(pts) @ T[:3, :3].T + T[:3, 3]
             depths.append(float(np.median(P[:, 2])))
@@ -301,90 +307,56 @@ def _build(seq_path: str | Path, out_dir: str | Path, options: ReferenceOptions 
         "rig": "stereo rig, fixed calibrated sensor_from_rig" if rig else (
             "independent cameras, scale from the stereo baseline" if stereo else "monocular"),
         "metric_scale": False, "time_s": {}, "pycolmap": pycolmap.__version__,
-        "options": {"use_rig": opts.use_rig, "pairs": asdict(opts.pairs), "colmap": asdict(opts.colmap),
+        "options": {"use_rig": opts.use_rig, "keyframes": asdict(opts.keyframes), "pairs": asdict(opts.pairs),
+                    "colmap": asdict(opts.colmap), "localize": asdict(opts.localize),
                     "min_registered_ratio": opts.min_registered_ratio, "voxel_size": opts.voxel_size},
     }
     log.info("reference of %s: %d frames x %d cameras (every %d of %d)", inp.path, n, len(cams), opts.every,
              inp.frames_total)
 
-    images = image_set(inp.paths, inp.t_ns, out / "images")
-    db_path, cache = prepare_database(out, images, inp.calib.cameras, opts.colmap, force=opts.force)
+    # -- keyframes, features, pairs, matches -----------------------------------------------------
+    t0 = time.perf_counter()
+    kf = select_keyframes(inp.paths[cams[0]], opts.keyframes, progress=opts.progress)
+    report["time_s"]["keyframes"] = time.perf_counter() - t0
+    report["keyframes"] = {"count": len(kf), "of_frames": n}
+    images = image_set({k: [inp.paths[k][i] for i in kf] for k in cams}, inp.t_ns[kf], out / "images")
+    db_path, cache = prepare_database(out, images, inp.calib.cameras, opts.colmap, force=opts.force,
+                                      progress=opts.progress)
     configure_rig(db_path, images, inp.calib.cameras, inp.calib.T_IC, rig)
-    idx_pairs = make_pairs(n, cams, opts.pairs)
+    t0 = time.perf_counter()
+    loops = loop_candidates(db_path, images.names[cams[0]], opts.pairs)
+    report["time_s"]["retrieval"] = time.perf_counter() - t0
+    idx_pairs = make_pairs(len(kf), cams, opts.pairs, loops)
     name_pairs = [(images.names[ka][ia], images.names[kb][ib]) for (ia, ka), (ib, kb) in idx_pairs]
-    match_pairs(db_path, out, name_pairs, opts.colmap, cache)
+    match_pairs(db_path, out, name_pairs, opts.colmap, cache, progress=opts.progress)
     report["pairs"] = len(name_pairs)
+    report["loop_pairs"] = len(loops)
 
+    # -- mapping of the keyframes ------------------------------------------------------------------
     t0 = time.perf_counter()
     work = out / "models"
     if work.exists():
         shutil.rmtree(work)
-    recs = run_mapping(db_path, images, work, opts.colmap, stereo_rig=rig)
+    recs = run_mapping(db_path, images, work, opts.colmap, stereo_rig=rig, progress=opts.progress)
     cache.timings_s["mapping"] = time.perf_counter() - t0
     report["cache"] = _cache_dict(cache)
     report["time_s"].update(cache.timings_s)
-
-    per_model = {i: model_frames(r, images) for i, r in recs.items()}
-    sizes = sorted(((len(f), i) for i, f in per_model.items()), reverse=True)
-    report["models_found"] = len(recs)
-    report["model_sizes_frames"] = [s for s, _ in sizes]
-    flow, flow_pairs, configs = consecutive_flow(db_path, images.names[cams[0]])
-    report["consecutive_flow_px"] = {"median": flow, "pairs": flow_pairs, "configurations": configs}
     if not keep_dir(opts) and work.exists():
         shutil.rmtree(work)
+    rec, frames = _choose_model(recs, images, kf, db_path, cams, rig, opts, report, out, t_start)
 
-    if not sizes or sizes[0][0] == 0:
-        report.update(frames_registered=0, images_registered=0, registered_ratio=0.0)
-        homography = configs.get("PLANAR_OR_PANORAMIC", 0) + configs.get("PANORAMIC", 0)
-        if flow_pairs > 0 and not rig and (flow < STILL_FLOW_PX or homography > flow_pairs / 2):
-            why = ("the camera is (almost) still" if flow < STILL_FLOW_PX else
-                   f"{homography} of {flow_pairs} consecutive pairs are related by a homography (nearly pure "
-                   f"rotation, or too little translation for the scene depth)")
-            raise _fail(out, report, DegenerateMotionError(
-                flow, flow_pairs, f"no model could be initialised: {why}"), t_start)
-        raise _fail(out, report, TooFewRegisteredError(0, n, opts.min_registered_ratio,
-                                                        hint="no model could be built"), t_start)
+    # -- scale ---------------------------------------------------------------------------------
+    frames = _scale(rec, frames, images, kf, inp, rig, report)
 
-    best = sizes[0][1]
-    rec = recs[best]
-    frames = per_model[best]
-    report["model_chosen"] = int(best)
+    # -- the frames between keyframes ------------------------------------------------------------
+    t0 = time.perf_counter()
+    frames = _localize(rec, frames, images, kf, inp, opts, report)
+    report["time_s"]["localization"] = time.perf_counter() - t0
     report["frames_registered"] = len(frames)
     report["images_registered"] = int(sum(len(v) for v in frames.values()))
     report["registered_ratio"] = len(frames) / n
-    report["mean_reprojection_error_px"] = float(rec.compute_mean_reprojection_error())
-    report["mean_track_length"] = float(rec.compute_mean_track_length())
-    report["points"] = int(rec.num_points3D())
     if len(frames) < opts.min_registered_ratio * n:
-        err: ReferenceError
-        if len(sizes) > 1:
-            err = DisconnectedModelsError([s for s, _ in sizes], n, opts.min_registered_ratio)
-        else:
-            err = TooFewRegisteredError(len(frames), n, opts.min_registered_ratio)
-        raise _fail(out, report, err, t_start)
-    if len(sizes) > 1:
-        log.warning("%d models found (frames: %s); keeping the largest", len(sizes), report["model_sizes_frames"])
-
-    # -- scale ---------------------------------------------------------------------------------
-    both = sorted(i for i, f in frames.items() if all(k in f for k in cams[:2])) if stereo else []
-    baseline: dict = {}
-    if stereo:
-        T_C1C0 = stereo_from_extrinsics(inp.calib.T_IC[cams[0]], inp.calib.T_IC[cams[1]])
-        b = float(np.linalg.norm(T_C1C0[:3, 3]))
-        baseline = {"calibrated_m": b, "pairs": len(both)}
-        if both:
-            s, spread, _ = scale_from_baseline([frames[i][cams[0]] for i in both],
-                                               [frames[i][cams[1]] for i in both], b)
-            baseline.update(model_scale=s, spread=spread)
-            if not rig:
-                rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(), np.zeros(3)))
-                frames = model_frames(rec, images)
-                baseline["scale_applied"] = s
-            report["metric_scale"] = True
-        report["scale_source"] = ("rig" if rig else "stereo baseline (Sim(3) applied)") if both else "none"
-    else:
-        report["scale_source"] = "none (monocular)"
-    report["baseline"] = baseline
+        raise _fail(out, report, TooFewRegisteredError(len(frames), n, opts.min_registered_ratio), t_start)
 
     # -- gravity ---------------------------------------------------------------------------------
     idx, T_GI = body_poses(frames, inp.calib.T_IC)
@@ -395,7 +367,7 @@ def _build(seq_path: str | Path, out_dir: str | Path, options: ReferenceOptions 
         if used >= 1 and np.all(np.isfinite(up)):
             R = rotation_to_z(up)
             rec.transform(pycolmap.Sim3d(1.0, pycolmap.Rotation3d(R), np.zeros(3)))
-            frames = model_frames(rec, images)
+            frames = rotate_world(frames, R)
             idx, T_GI = body_poses(frames, inp.calib.T_IC)
             gravity = {"aligned": True, "tilt_corrected_deg": float(np.degrees(np.arccos(np.clip(up[2], -1, 1)))),
                        "spread_deg": spread_deg, "frames": used,
@@ -415,9 +387,148 @@ def _build(seq_path: str | Path, out_dir: str | Path, options: ReferenceOptions 
                     dist, report["motion"]["units"], depth, 100 * ratio,
                     "; the stereo rig still fixes the poses" if stereo else "; a monocular model is unreliable")
 
-    # -- outputs -------------------------------------------------------------------------------
+    traj = _write_outputs(out, rec, inp.t_ns[idx], T_GI, opts, report)
+    total = time.perf_counter() - t_start
+    report["time_s"]["total"] = total
+    report["time_s"]["per_image"] = total / max(1, n * len(cams))
+    # CPU time of every thread: on a busy machine this, not the wall time, says what a run costs
+    report["time_s"]["cpu_total"] = time.process_time() - cpu_start
+    report["time_s"]["cpu_per_image"] = report["time_s"]["cpu_total"] / max(1, n * len(cams))
+    report["status"] = "ok"
+    _write_report(out, report)
+    log.info("reference: %d/%d frames registered (%d keyframes), %.3f px reprojection error, %d points, %.1f s",
+             len(frames), n, len(kf), report["mean_reprojection_error_px"], report["points"], total)
+    return ReferenceResult(out, traj, report, rec)
+
+
+def _choose_model(recs: dict, images: ImageSet, kf: NDArray[np.int64], db_path: Path, cams: list[int], rig: bool,
+                  opts: ReferenceOptions, report: dict, out: Path, t_start: float):
+    """The largest model and its registered keyframes ``{frame_index: {cam: T_CW}}``, or a failure."""
+    nk = len(kf)
+    per_model = {i: keyframe_poses(r, images, kf) for i, r in recs.items()}
+    sizes = sorted(((len(f), i) for i, f in per_model.items()), reverse=True)
+    report["models_found"] = len(recs)
+    report["model_sizes_frames"] = [s for s, _ in sizes]
+    flow, flow_pairs, configs = consecutive_flow(db_path, images.names[cams[0]])
+    report["consecutive_flow_px"] = {"median": flow, "pairs": flow_pairs, "configurations": configs}
+    if not sizes or sizes[0][0] == 0:
+        report.update(frames_registered=0, images_registered=0, registered_ratio=0.0)
+        homography = configs.get("PLANAR_OR_PANORAMIC", 0) + configs.get("PANORAMIC", 0)
+        if flow_pairs > 0 and not rig and (flow < STILL_FLOW_PX or homography > flow_pairs / 2):
+            why = ("the camera is (almost) still" if flow < STILL_FLOW_PX else
+                   f"{homography} of {flow_pairs} consecutive pairs are related by a homography (nearly pure "
+                   f"rotation, or too little translation for the scene depth)")
+            raise _fail(out, report, DegenerateMotionError(
+                flow, flow_pairs, f"no model could be initialised: {why}"), t_start)
+        raise _fail(out, report, TooFewRegisteredError(0, report["frames_given"], opts.min_registered_ratio,
+                                                        hint="no model could be built"), t_start)
+    best = sizes[0][1]
+    rec = recs[best]
+    frames = per_model[best]
+    report["model_chosen"] = int(best)
+    report["keyframes"]["registered"] = len(frames)
+    report["frames_registered"] = len(frames)
+    report["images_registered"] = int(sum(len(v) for v in frames.values()))
+    report["registered_ratio"] = len(frames) / nk
+    report["mean_reprojection_error_px"] = float(rec.compute_mean_reprojection_error())
+    report["mean_track_length"] = float(rec.compute_mean_track_length())
+    report["points"] = int(rec.num_points3D())
+    if len(frames) < opts.min_registered_ratio * nk:
+        err: ReferenceError
+        if len(sizes) > 1:
+            err = DisconnectedModelsError([s for s, _ in sizes], nk, opts.min_registered_ratio)
+        else:
+            err = TooFewRegisteredError(len(frames), nk, opts.min_registered_ratio,
+                                        hint=f"of the {nk} keyframes" if nk < report["frames_given"] else "")
+        raise _fail(out, report, err, t_start)
+    if len(sizes) > 1:
+        log.warning("%d models found (keyframes: %s); keeping the largest", len(sizes), report["model_sizes_frames"])
+    return rec, frames
+
+
+def _scale(rec, frames: dict, images: ImageSet, kf: NDArray[np.int64], inp: _Input, rig: bool, report: dict
+           ) -> dict:
+    """Metric scale: fixed by the rig, or measured from the stereo baseline and applied to ``rec``."""
+    import pycolmap
+
+    cams = inp.cam_ids
+    stereo = len(cams) > 1
+    both = sorted(i for i, f in frames.items() if all(k in f for k in cams[:2])) if stereo else []
+    baseline: dict = {}
+    if stereo:
+        b = float(np.linalg.norm(stereo_from_extrinsics(inp.calib.T_IC[cams[0]], inp.calib.T_IC[cams[1]])[:3, 3]))
+        baseline = {"calibrated_m": b, "pairs": len(both)}
+        if both:
+            s, spread, _ = scale_from_baseline([frames[i][cams[0]] for i in both],
+                                               [frames[i][cams[1]] for i in both], b)
+            baseline.update(model_scale=s, spread=spread)
+            if not rig:
+                rec.transform(pycolmap.Sim3d(s, pycolmap.Rotation3d(), np.zeros(3)))
+                frames = keyframe_poses(rec, images, kf)
+                baseline["scale_applied"] = s
+            report["metric_scale"] = True
+        report["scale_source"] = ("rig" if rig else "stereo baseline (Sim(3) applied)") if both else "none"
+    else:
+        report["scale_source"] = "none (monocular)"
+    report["baseline"] = baseline
+    return frames
+
+
+def _localize(rec, frames: dict, images: ImageSet, kf: NDArray[np.int64], inp: _Input, opts: ReferenceOptions,
+              report: dict) -> dict:
+    """Add the frames between keyframes, localised against ``rec`` (:mod:`vio.reference.localize`)."""
+    cams = inp.cam_ids
+    T_IC = inp.calib.T_IC
+    rigs = {k: stereo_from_extrinsics(T_IC[cams[0]], T_IC[k]) for k in cams}
+    if len(kf) == len(inp.t_ns):
+        report["localized"] = {"frames": 0, "failed": 0}
+        return frames
+    loc = localize_frames(rec, images.names, kf, inp.paths, rigs, opts.localize, progress=opts.progress)
+    out = dict(frames)
+    for f, T_RW in loc.poses.items():
+        out[f] = {k: rigs[k] @ T_RW for k in cams}
+    inl = np.array(list(loc.inliers.values()), dtype=float)
+    err = np.array(list(loc.reproj_px.values()), dtype=float)
+    report["localized"] = {
+        "frames": len(loc.poses), "failed": len(loc.failed),
+        "median_inliers": float(np.median(inl)) if len(inl) else None,
+        "mean_reprojection_error_px": float(np.mean(err)) if len(err) else None,
+        "max_reprojection_error_px": float(np.max(err)) if len(err) else None}
+    return dict(sorted(out.items()))
+
+
+def keyframe_poses(rec, images: ImageSet, kf: NDArray[np.int64]) -> dict[int, dict[int, NDArray[np.float64]]]:
+    """:func:`model_frames` keyed by frame index (``kf[j]`` for keyframe ``j``)."""
+    return {int(kf[j]): v for j, v in model_frames(rec, images).items()}
+
+
+def rotate_world(frames: dict[int, dict[int, NDArray[np.float64]]], R: NDArray[np.float64]
+                 ) -> dict[int, dict[int, NDArray[np.float64]]]:
+    """``T_CW`` of every camera after the world is rotated by ``R`` (``p_W' = R p_W``)."""
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(R, dtype=float).T
+    return {i: {k: T_CW @ T for k, T_CW in v.items()} for i, v in frames.items()}
+
+
+def loop_candidates(db_path: Path, names: list[str], opts: PairOptions) -> list[tuple[int, int]]:
+    """Loop-closing image pairs (indices into ``names``) by bag-of-words retrieval on their descriptors."""
+    if opts.retrieval <= 0 or len(names) < 3:
+        return []
+    import pycolmap
+
+    from vio.reference.retrieval import bow_vectors, retrieval_pairs
+
+    with pycolmap.Database.open(db_path) as db:
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        desc = [np.asarray(db.read_descriptors(ids[nm]).data) for nm in names]
+    V = bow_vectors(desc, seed=0)
+    return retrieval_pairs(V, opts.retrieval, opts.loop_min_gap or opts.overlap + 1)
+
+
+def _write_outputs(out: Path, rec, t_ns: NDArray[np.int64], T_GI: NDArray[np.float64], opts: ReferenceOptions,
+                   report: dict) -> Trajectory:
     t0 = time.perf_counter()
-    traj = Trajectory.from_transforms(inp.t_ns[idx], T_GI, name="reference")
+    traj = Trajectory.from_transforms(t_ns, T_GI, name="reference")
     write_tum(traj, out / "trajectory.txt")
     sparse = out / "sparse"
     if sparse.exists():
@@ -432,17 +543,7 @@ def _build(seq_path: str | Path, out_dir: str | Path, options: ReferenceOptions 
     write_cloud(pcd, out / "points.ply")
     report["cloud"] = cloud
     report["time_s"]["output"] = time.perf_counter() - t0
-    total = time.perf_counter() - t_start
-    report["time_s"]["total"] = total
-    report["time_s"]["per_image"] = total / max(1, n * len(cams))
-    # CPU time of every thread: on a busy machine this, not the wall time, says what a run costs
-    report["time_s"]["cpu_total"] = time.process_time() - cpu_start
-    report["time_s"]["cpu_per_image"] = report["time_s"]["cpu_total"] / max(1, n * len(cams))
-    report["status"] = "ok"
-    _write_report(out, report)
-    log.info("reference: %d/%d frames registered, %.3f px reprojection error, %d points, %.1f s",
-             len(frames), n, report["mean_reprojection_error_px"], report["points"], total)
-    return ReferenceResult(out, traj, report, rec)
+    return traj
 
 
 def keep_dir(opts: ReferenceOptions) -> bool:

@@ -30,10 +30,14 @@ from numpy.typing import NDArray
 
 from vio.camera import CameraModel
 from vio.errors import ConfigError
+from vio.progress import Progress
 
 log = logging.getLogger(__name__)
 
 CACHE_VERSION = 1
+#: images per pycolmap extraction call and pairs per matching call (the progress granularity)
+EXTRACT_CHUNK = 16
+MATCH_CHUNK = 64
 #: initial-pair triangulation angle [deg] with a stereo rig (COLMAP's default: 16)
 INIT_TRI_ANGLE_RIG_DEG = 4.0
 
@@ -53,6 +57,7 @@ class ColmapOptions:
     refine_intrinsics: bool = False
     seed: int = 0
     extract_colors: bool = True
+    ba_global_frames_ratio: float = 1.1   #: global bundle adjustment when the model grew by this factor
 
     def extraction_dict(self) -> dict:
         return {"max_features": self.max_features, "first_octave": self.first_octave,
@@ -183,7 +188,7 @@ def _camera(pc, cam: CameraModel):
 
 
 def prepare_database(out_dir: Path, images: ImageSet, cameras: dict[int, CameraModel], opts: ColmapOptions,
-                     force: bool = False) -> tuple[Path, CacheState]:
+                     force: bool = False, *, progress: bool = True) -> tuple[Path, CacheState]:
     """Create or reuse ``out_dir/database.db`` holding features of every image in ``images``."""
     pc = _pycolmap()
     db_path = out_dir / "database.db"
@@ -224,17 +229,23 @@ def prepare_database(out_dir: Path, images: ImageSet, cameras: dict[int, CameraM
         if str(k) in cache["camera_ids"]:
             ro.existing_camera_id = int(cache["camera_ids"][str(k)])
         log.info("extracting SIFT features of %d cam%d images (max %d features)", len(todo), k, opts.max_features)
-        pc.extract_features(db_path, images.root, image_names=todo, camera_mode=pc.CameraMode.SINGLE,
-                            reader_options=ro, extraction_options=ext, device=pc.Device.cpu)
-        state.extracted_images += len(todo)
-        with pc.Database.open(db_path) as db:
-            img = db.read_image_with_name(todo[0])
-            if img is None:
-                raise ConfigError(f"pycolmap did not import {images.root / todo[0]}")
-            cache["camera_ids"][str(k)] = int(img.camera_id)
-        have.update(todo)
-        cache["images"] = sorted(have)
-        cache_path.write_text(json.dumps(cache, indent=1))
+        with Progress(len(todo), f"extracting cam{k}", unit="image", enabled=progress) as bar:
+            for c0 in range(0, len(todo), EXTRACT_CHUNK):
+                chunk = todo[c0:c0 + EXTRACT_CHUNK]
+                pc.extract_features(db_path, images.root, image_names=chunk, camera_mode=pc.CameraMode.SINGLE,
+                                    reader_options=ro, extraction_options=ext, device=pc.Device.cpu)
+                if str(k) not in cache["camera_ids"]:
+                    with pc.Database.open(db_path) as db:
+                        img = db.read_image_with_name(chunk[0])
+                        if img is None:
+                            raise ConfigError(f"pycolmap did not import {images.root / chunk[0]}")
+                        cache["camera_ids"][str(k)] = int(img.camera_id)
+                    ro.existing_camera_id = int(cache["camera_ids"][str(k)])
+                state.extracted_images += len(chunk)
+                have.update(chunk)
+                cache["images"] = sorted(have)
+                cache_path.write_text(json.dumps(cache, indent=1))
+                bar.update(len(chunk))
     state.timings_s["extraction"] = time.perf_counter() - t0
     if state.extracted_images == 0:
         state.extraction = "reused"
@@ -280,7 +291,7 @@ def configure_rig(db_path: Path, images: ImageSet, cameras: dict[int, CameraMode
 
 
 def match_pairs(db_path: Path, out_dir: Path, pairs: list[tuple[str, str]], opts: ColmapOptions,
-                state: CacheState) -> None:
+                state: CacheState, *, progress: bool = True) -> None:
     """Match (and geometrically verify) ``pairs`` of image names; pairs already in the database are kept."""
     pc = _pycolmap()
     t0 = time.perf_counter()
@@ -292,7 +303,6 @@ def match_pairs(db_path: Path, out_dir: Path, pairs: list[tuple[str, str]], opts
     state.matching = "fresh" if not state.reused_pairs else ("reused" if not todo else "partial")
     if todo:
         pairs_path = out_dir / "pairs.txt"
-        pairs_path.write_text("".join(f"{a} {b}\n" for a, b in todo))
         mo = pc.FeatureMatchingOptions()
         mo.num_threads = opts.num_threads
         mo.sift.max_ratio = opts.max_ratio
@@ -304,12 +314,18 @@ def match_pairs(db_path: Path, out_dir: Path, pairs: list[tuple[str, str]], opts
         vo.ransac.max_error = opts.ransac_max_error
         vo.ransac.random_seed = opts.seed
         log.info("matching %d image pairs (%d kept from an earlier run)", len(todo), state.reused_pairs)
-        pc.match_image_pairs(db_path, matching_options=mo, pairing_options=po, verification_options=vo,
-                             device=pc.Device.cpu)
+        with Progress(len(todo), "matching", unit="pair", enabled=progress) as bar:
+            for c0 in range(0, len(todo), MATCH_CHUNK):
+                chunk = todo[c0:c0 + MATCH_CHUNK]
+                pairs_path.write_text("".join(f"{a} {b}\n" for a, b in chunk))
+                pc.match_image_pairs(db_path, matching_options=mo, pairing_options=po, verification_options=vo,
+                                     device=pc.Device.cpu)
+                bar.update(len(chunk))
     state.timings_s["matching"] = time.perf_counter() - t0
 
 
-def run_mapping(db_path: Path, images: ImageSet, work_dir: Path, opts: ColmapOptions, stereo_rig: bool = False):
+def run_mapping(db_path: Path, images: ImageSet, work_dir: Path, opts: ColmapOptions, stereo_rig: bool = False,
+                *, progress: bool = True):
     """Incremental mapping over ``images`` then a final global bundle adjustment of every model.
 
     With a stereo rig the initial pair may be the two images of one frame, whose triangulation angle
@@ -326,6 +342,7 @@ def run_mapping(db_path: Path, images: ImageSet, work_dir: Path, opts: ColmapOpt
     mo.mapper.random_seed = opts.seed
     mo.triangulation.random_seed = opts.seed
     mo.image_names = images.all_names()
+    mo.image_path = str(images.root)
     mo.extract_colors = opts.extract_colors
     refine = opts.refine_intrinsics
     mo.ba_refine_focal_length = refine
@@ -337,8 +354,26 @@ def run_mapping(db_path: Path, images: ImageSet, work_dir: Path, opts: ColmapOpt
     mo.min_model_size = 3
     if stereo_rig:
         mo.mapper.init_min_tri_angle = INIT_TRI_ANGLE_RIG_DEG
+    mo.ba_global_frames_ratio = opts.ba_global_frames_ratio
+    mo.ba_global_points_ratio = opts.ba_global_frames_ratio
     work_dir.mkdir(parents=True, exist_ok=True)
-    recs = pc.incremental_mapping(db_path, images.root, work_dir, mo)
+    mgr = pc.ReconstructionManager()
+    total = len({n.split("/")[-1] for n in mo.image_names})    # frames: the images of one frame share a name
+    with pc.Database.open(db_path) as db, Progress(total, "mapping", unit="frame", enabled=progress) as bar:
+        pipe = pc.IncrementalPipeline(mo, db, mgr)
+
+        def registered() -> None:
+            done = sum(mgr.get(i).num_reg_frames() for i in range(mgr.size()))
+            bar.update(done - bar.n, status=f"{mgr.size()} model(s)")
+
+        for cb in (pc.IncrementalPipelineCallback.INITIAL_IMAGE_PAIR_REG_CALLBACK,
+                   pc.IncrementalPipelineCallback.NEXT_IMAGE_REG_CALLBACK):
+            pipe.add_callback(cb, registered)
+        pipe.run()
+    recs = {i: mgr.get(i) for i in range(mgr.size())}
+    for i, rec in recs.items():   # what COLMAP's mapper writes: one folder per model
+        (work_dir / str(i)).mkdir(exist_ok=True)
+        rec.write(work_dir / str(i))
     ba = pc.BundleAdjustmentOptions()
     ba.refine_focal_length = refine
     ba.refine_extra_params = refine

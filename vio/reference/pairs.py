@@ -1,8 +1,9 @@
-"""Which image pairs to match: stereo pairs, sequential neighbours (linear + quadratic), loop closures.
+"""Which image pairs to match: stereo pairs, sequential neighbours, loop closures.
 
-Frames are numbered ``0..n-1`` in time order; a pair is ``((frame_i, cam_a), (frame_j, cam_b))``.
-Without a vocabulary tree (none is available offline), loop-closing pairs are the exhaustive pairs
-among evenly spaced keyframes, which stays cheap because the keyframe count is capped.
+Images are numbered ``0..n-1`` in time order (the keyframes of a reference); a pair is
+``((i, cam_a), (j, cam_b))``. Loop-closing pairs come from image retrieval
+(:mod:`vio.reference.retrieval`, passed in as ``loops``); the older alternatives stay available:
+offsets ``2^k`` ahead (``quadratic``) and all pairs among evenly spaced images (``loop_keyframes``).
 """
 
 from __future__ import annotations
@@ -15,10 +16,11 @@ Pair = tuple[tuple[int, int], tuple[int, int]]
 
 @dataclass(frozen=True)
 class PairOptions:
-    overlap: int = 5                 #: every frame is matched with its next ``overlap`` frames ...
-    quadratic: bool = True           #: ... and with the frames ``2^k`` ahead beyond that
-    loop_keyframes: int = 30         #: at most this many keyframes matched exhaustively (0: no loops)
-    loop_min_gap: int = 0            #: keyframe pairs closer than this (in frames) are skipped; 0: overlap
+    overlap: int = 5                 #: every image is matched with its next ``overlap`` images ...
+    quadratic: bool = False          #: ... and with the images ``2^k`` ahead beyond that
+    retrieval: int = 3               #: loop pairs: each image's N most similar images (bag of words; 0: none)
+    loop_keyframes: int = 0          #: at most this many evenly spaced images matched exhaustively (0: none)
+    loop_min_gap: int = 0            #: loop pairs closer than this (in images) are skipped; 0: overlap + 1
     stereo: bool = True              #: match the cameras of one frame with each other
     all_cameras_temporal: bool = False  #: sequential pairs for every camera (default: only the first)
 
@@ -43,8 +45,10 @@ def keyframes(n: int, max_keyframes: int) -> list[int]:
     return sorted({round(i * (n - 1) / (m - 1)) for i in range(m)})
 
 
-def make_pairs(n: int, cam_ids: Sequence[int], opts: PairOptions = PairOptions()) -> list[Pair]:
-    """All pairs to match for ``n`` frames seen by ``cam_ids`` (sorted, no duplicates)."""
+def make_pairs(n: int, cam_ids: Sequence[int], opts: PairOptions = PairOptions(),
+               loops: Sequence[tuple[int, int]] = ()) -> list[Pair]:
+    """All pairs to match for ``n`` images seen by ``cam_ids`` (sorted, no duplicates); ``loops`` adds
+    first-camera pairs ``(i, j)`` (retrieval candidates)."""
     cams = sorted(cam_ids)
     out: set[Pair] = set()
     if opts.stereo and len(cams) > 1:
@@ -64,4 +68,7 @@ def make_pairs(n: int, cam_ids: Sequence[int], opts: PairOptions = PairOptions()
             for b in range(a + 1, len(kf)):
                 if kf[b] - kf[a] >= gap:
                     out.add(((kf[a], cams[0]), (kf[b], cams[0])))
+    for i, j in loops:
+        if i != j and 0 <= i < n and 0 <= j < n:
+            out.add(((min(i, j), cams[0]), (max(i, j), cams[0])))
     return sorted(out)
