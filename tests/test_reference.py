@@ -404,7 +404,8 @@ def test_cli_passes_the_options_and_prints_the_report(monkeypatch, capsys, tmp_p
     def fake_build(seq, out, opts):
         seen.update(seq=seq, out=out, opts=opts)
         report = {"frames_registered": 9, "frames_given": 10, "images_registered": 18, "images_given": 20,
-                  "keyframes": {"count": 4, "registered": 4}, "localized": {"frames": 5}, "models_found": 1, "mean_reprojection_error_px": 0.4, "mean_track_length": 5.0, "points": 100,
+                  "keyframes": {"count": 4, "registered": 4}, "localized": {"frames": 5}, "models_found": 1,
+                  "mean_reprojection_error_px": 0.4, "mean_track_length": 5.0, "points": 100,
                   "cloud": {"points_final": 80}, "metric_scale": True, "scale_source": "rig",
                   "gravity": {"aligned": True}, "motion": {"degenerate": True, "translation_extent": 0.002,
                                                            "units": "m", "median_depth": 2.0},
@@ -421,7 +422,8 @@ def test_cli_passes_the_options_and_prints_the_report(monkeypatch, capsys, tmp_p
     assert (o.every, o.cameras, o.max_frames, o.force, o.use_rig, o.pairs.overlap) == (3, [0], 50, True, False, 7)
     assert (o.keyframes.flow_px, o.keyframes.max_gap, o.pairs.retrieval) == (25.0, 6, 4)
     out = capsys.readouterr().out
-    assert "registered 9/10 frames" in out and "4/4 keyframes" in out and "5 frames localised" in out and "degenerate motion" in out and "cache: extraction reused" in out
+    assert "registered 9/10 frames" in out and "4/4 keyframes" in out and "5 frames localised" in out
+    assert "degenerate motion" in out and "cache: extraction reused" in out
 
 
 def test_cli_turns_reference_errors_into_exit_code_2(monkeypatch, capsys, tmp_path):

@@ -14,7 +14,7 @@ pytest.importorskip("open3d")
 
 from vio.eval import evaluate  # noqa: E402
 from vio.io.sequence import open_sequence  # noqa: E402
-from vio.reference import PairOptions, ReferenceOptions, build_reference  # noqa: E402
+from vio.reference import KeyframeOptions, PairOptions, ReferenceOptions, build_reference  # noqa: E402
 from vio.reference.colmap import ColmapOptions  # noqa: E402
 
 
@@ -35,7 +35,9 @@ def test_reference_of_a_simulated_stereo_sequence_meets_the_ate_bounds(tmp_path)
     simulate(SimConfig(trajectory="figure8", duration_s=5.0, seed=1), sim)
     gt = open_sequence(sim).groundtruth
     ref = tmp_path / "ref"
-    opts = ReferenceOptions(every=4, pairs=PairOptions(loop_keyframes=10), colmap=ColmapOptions(max_features=1500))
+    # every frame a keyframe (the mapping-only path; keyframes and localisation: the next test)
+    opts = ReferenceOptions(every=4, keyframes=KeyframeOptions(flow_px=0), pairs=PairOptions(loop_keyframes=10),
+                            colmap=ColmapOptions(max_features=1500))
     res = build_reference(sim, ref, opts)
     rep = res.report
     _check_outputs(ref, rep)
@@ -61,6 +63,33 @@ def test_reference_of_a_simulated_stereo_sequence_meets_the_ate_bounds(tmp_path)
     res2 = build_reference(sim, ref, opts)
     assert res2.report["cache"]["extraction"] == "reused" and res2.report["cache"]["extracted_images"] == 0
     assert res2.report["frames_registered"] >= 0.95 * res2.report["frames_given"]
+
+
+@pytest.mark.slow
+def test_keyframes_and_localised_frames_of_a_20hz_stereo_render_meet_the_ate_bounds(tmp_path):
+    from vio.sim.simulate import SimConfig, simulate
+
+    sim = tmp_path / "sim"
+    simulate(SimConfig(trajectory="figure8", duration_s=3.0, seed=2), sim)
+    gt = open_sequence(sim).groundtruth
+    ref = tmp_path / "ref"
+    res = build_reference(sim, ref, ReferenceOptions(colmap=ColmapOptions(max_features=1000)))
+    rep = res.report
+    _check_outputs(ref, rep)
+    n = rep["frames_given"]
+    assert n == 61
+    # most frames are not keyframes: they come from the localisation, and so do most of the ATE's samples
+    assert rep["keyframes"]["count"] <= n / 2 and rep["keyframes"]["registered"] == rep["keyframes"]["count"]
+    assert rep["localized"]["frames"] >= 0.95 * (n - rep["keyframes"]["count"])
+    assert rep["frames_registered"] >= 0.95 * n
+    assert rep["localized"]["mean_reprojection_error_px"] < 1.0
+    assert rep["localized"]["median_inliers"] >= 100
+    sim3 = evaluate(ref / "trajectory.txt", gt, align="sim3")
+    se3 = evaluate(ref / "trajectory.txt", gt, align="se3")
+    assert sim3.ate_trans_rmse_m <= 0.01, sim3.ate_trans_rmse_m
+    assert se3.ate_trans_rmse_m <= 0.02, se3.ate_trans_rmse_m
+    assert abs(sim3.alignment.scale - 1.0) < 0.01
+    assert {"keyframes", "extraction", "matching", "mapping", "localization"} <= set(rep["cpu_s"])
 
 
 @pytest.mark.slow

@@ -18,6 +18,7 @@ the accelerometer at the registered frames) when the sequence has IMU data (``re
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import shutil
@@ -315,32 +316,30 @@ def _build(seq_path: str | Path, out_dir: str | Path, options: ReferenceOptions 
              inp.frames_total)
 
     # -- keyframes, features, pairs, matches -----------------------------------------------------
-    t0 = time.perf_counter()
-    kf = select_keyframes(inp.paths[cams[0]], opts.keyframes, progress=opts.progress)
-    report["time_s"]["keyframes"] = time.perf_counter() - t0
+    with _stage(report, "keyframes"):
+        kf = select_keyframes(inp.paths[cams[0]], opts.keyframes, progress=opts.progress)
     report["keyframes"] = {"count": len(kf), "of_frames": n}
     images = image_set({k: [inp.paths[k][i] for i in kf] for k in cams}, inp.t_ns[kf], out / "images")
-    db_path, cache = prepare_database(out, images, inp.calib.cameras, opts.colmap, force=opts.force,
-                                      progress=opts.progress)
+    with _stage(report, "extraction"):
+        db_path, cache = prepare_database(out, images, inp.calib.cameras, opts.colmap, force=opts.force,
+                                          progress=opts.progress)
     configure_rig(db_path, images, inp.calib.cameras, inp.calib.T_IC, rig)
-    t0 = time.perf_counter()
-    loops = loop_candidates(db_path, images.names[cams[0]], opts.pairs)
-    report["time_s"]["retrieval"] = time.perf_counter() - t0
+    with _stage(report, "retrieval"):
+        loops = loop_candidates(db_path, images.names[cams[0]], opts.pairs)
     idx_pairs = make_pairs(len(kf), cams, opts.pairs, loops)
     name_pairs = [(images.names[ka][ia], images.names[kb][ib]) for (ia, ka), (ib, kb) in idx_pairs]
-    match_pairs(db_path, out, name_pairs, opts.colmap, cache, progress=opts.progress)
+    with _stage(report, "matching"):
+        match_pairs(db_path, out, name_pairs, opts.colmap, cache, progress=opts.progress)
     report["pairs"] = len(name_pairs)
     report["loop_pairs"] = len(loops)
 
     # -- mapping of the keyframes ------------------------------------------------------------------
-    t0 = time.perf_counter()
     work = out / "models"
     if work.exists():
         shutil.rmtree(work)
-    recs = run_mapping(db_path, images, work, opts.colmap, stereo_rig=rig, progress=opts.progress)
-    cache.timings_s["mapping"] = time.perf_counter() - t0
+    with _stage(report, "mapping"):
+        recs = run_mapping(db_path, images, work, opts.colmap, stereo_rig=rig, progress=opts.progress)
     report["cache"] = _cache_dict(cache)
-    report["time_s"].update(cache.timings_s)
     if not keep_dir(opts) and work.exists():
         shutil.rmtree(work)
     rec, frames = _choose_model(recs, images, kf, db_path, cams, rig, opts, report, out, t_start)
@@ -349,9 +348,8 @@ def _build(seq_path: str | Path, out_dir: str | Path, options: ReferenceOptions 
     frames = _scale(rec, frames, images, kf, inp, rig, report)
 
     # -- the frames between keyframes ------------------------------------------------------------
-    t0 = time.perf_counter()
-    frames = _localize(rec, frames, images, kf, inp, opts, report)
-    report["time_s"]["localization"] = time.perf_counter() - t0
+    with _stage(report, "localization"):
+        frames = _localize(rec, frames, images, kf, inp, opts, report)
     report["frames_registered"] = len(frames)
     report["images_registered"] = int(sum(len(v) for v in frames.values()))
     report["registered_ratio"] = len(frames) / n
@@ -387,18 +385,31 @@ def _build(seq_path: str | Path, out_dir: str | Path, options: ReferenceOptions 
                     dist, report["motion"]["units"], depth, 100 * ratio,
                     "; the stereo rig still fixes the poses" if stereo else "; a monocular model is unreliable")
 
-    traj = _write_outputs(out, rec, inp.t_ns[idx], T_GI, opts, report)
+    with _stage(report, "output"):
+        traj = _write_outputs(out, rec, inp.t_ns[idx], T_GI, opts, report)
     total = time.perf_counter() - t_start
     report["time_s"]["total"] = total
     report["time_s"]["per_image"] = total / max(1, n * len(cams))
     # CPU time of every thread: on a busy machine this, not the wall time, says what a run costs
     report["time_s"]["cpu_total"] = time.process_time() - cpu_start
     report["time_s"]["cpu_per_image"] = report["time_s"]["cpu_total"] / max(1, n * len(cams))
+    report.setdefault("cpu_s", {})["total"] = report["time_s"]["cpu_total"]
     report["status"] = "ok"
     _write_report(out, report)
     log.info("reference: %d/%d frames registered (%d keyframes), %.3f px reprojection error, %d points, %.1f s",
              len(frames), n, len(kf), report["mean_reprojection_error_px"], report["points"], total)
     return ReferenceResult(out, traj, report, rec)
+
+
+@contextlib.contextmanager
+def _stage(report: dict, name: str):
+    """Wall time into ``report["time_s"][name]`` and process CPU time (every thread) into ``report["cpu_s"]``."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    try:
+        yield
+    finally:
+        report["time_s"][name] = time.perf_counter() - t0
+        report.setdefault("cpu_s", {})[name] = time.process_time() - c0
 
 
 def _choose_model(recs: dict, images: ImageSet, kf: NDArray[np.int64], db_path: Path, cams: list[int], rig: bool,
@@ -527,7 +538,6 @@ def loop_candidates(db_path: Path, names: list[str], opts: PairOptions) -> list[
 
 def _write_outputs(out: Path, rec, t_ns: NDArray[np.int64], T_GI: NDArray[np.float64], opts: ReferenceOptions,
                    report: dict) -> Trajectory:
-    t0 = time.perf_counter()
     traj = Trajectory.from_transforms(t_ns, T_GI, name="reference")
     write_tum(traj, out / "trajectory.txt")
     sparse = out / "sparse"
@@ -542,7 +552,6 @@ def _write_outputs(out: Path, rec, t_ns: NDArray[np.int64], T_GI: NDArray[np.flo
                              voxel_size=opts.voxel_size)
     write_cloud(pcd, out / "points.ply")
     report["cloud"] = cloud
-    report["time_s"]["output"] = time.perf_counter() - t0
     return traj
 
 

@@ -37,7 +37,7 @@ class KeyframeOptions:
     flow_px: float = 30.0        #: median corner displacement since the last keyframe [px]
     min_tracked: float = 0.7     #: ... or fewer than this share of its corners still tracked
     max_gap: int = 10            #: ... or this many frames since the last keyframe
-    corners: int = 500           #: Shi-Tomasi corners tracked for the decision
+    corners: int = 300           #: Shi-Tomasi corners tracked for the decision
 
     @property
     def enabled(self) -> bool:
@@ -53,10 +53,10 @@ def read_gray(path: str) -> NDArray[np.uint8]:
     return img
 
 
-def klt_track(prev: NDArray[np.uint8], img: NDArray[np.uint8], pts: NDArray[np.float64]
+def klt_track(prev: NDArray[np.uint8], img: NDArray[np.uint8], pts: NDArray[np.float64], check: bool = True
               ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
     """Track ``pts`` (N, 2) from ``prev`` into ``img``; returns the new positions and a mask of the tracks
-    that passed the forward-backward check (and stayed inside the image)."""
+    that were found, stayed inside the image and (``check``) passed the forward-backward check."""
     import cv2
 
     n = len(pts)
@@ -66,12 +66,12 @@ def klt_track(prev: NDArray[np.uint8], img: NDArray[np.uint8], pts: NDArray[np.f
     crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, *KLT_CRITERIA)
     lk = {"winSize": (KLT_WINDOW, KLT_WINDOW), "maxLevel": KLT_LEVELS, "criteria": crit}
     p1, st1, _ = cv2.calcOpticalFlowPyrLK(prev, img, p0, None, **lk)
-    p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img, prev, p1, None, **lk)
-    fb = np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1)
     q = p1.reshape(-1, 2).astype(np.float64)
     h, w = img.shape[:2]
-    ok = ((st1.ravel() == 1) & (st2.ravel() == 1) & (fb < KLT_FB_MAX_PX)
-          & (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] <= h - 1))
+    ok = (st1.ravel() == 1) & (q[:, 0] >= 0) & (q[:, 1] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] <= h - 1)
+    if check:
+        p0b, st2, _ = cv2.calcOpticalFlowPyrLK(img, prev, p1, None, **lk)
+        ok &= (st2.ravel() == 1) & (np.linalg.norm((p0b - p0).reshape(-1, 2), axis=1) < KLT_FB_MAX_PX)
     return q, ok
 
 
@@ -98,7 +98,7 @@ def select_keyframes(paths: Sequence[str], opts: KeyframeOptions = KeyframeOptio
         for i in range(1, n):
             img = read_gray(paths[i])
             idx = np.flatnonzero(alive)
-            q, ok = klt_track(prev, img, cur[idx])
+            q, ok = klt_track(prev, img, cur[idx], check=False)   # a median needs no per-track check
             cur[idx[ok]] = q[ok]
             alive[idx[~ok]] = False
             tracked = alive.sum() / max(1, len(ref))

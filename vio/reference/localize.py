@@ -24,8 +24,11 @@ from vio.reference.poses import rigid_to_matrix
 
 log = logging.getLogger(__name__)
 
-#: correspondences the RANSAC hypothesises on (a random subsample; the refinement uses all inliers)
-RANSAC_SAMPLE = 500
+#: correspondences per frame given to the RANSAC and refinement (a random subsample of the tracks)
+RANSAC_SAMPLE = 600
+#: 3D points of each keyframe image tracked into the frames around it (a random subsample: tracking all
+#: ~1000 costs about 4x as much and adds nothing the RANSAC sample would use)
+TRACK_POINTS = 300
 
 
 @dataclass(frozen=True)
@@ -45,17 +48,24 @@ class Localized:
     failed: list[int]
 
 
-def model_observations(rec) -> dict[str, tuple[NDArray, NDArray]]:
+def model_observations(rec, max_points: int | None = None) -> dict[str, tuple[NDArray, NDArray]]:
     """``{image name: (xy (N, 2), xyz (N, 3))}``: the image points of every registered image that have a 3D
-    point, with that point (read once: pycolmap's containers are slow to index from Python)."""
+    point, with that point (read once: pycolmap's containers are slow to index from Python); at most
+    ``max_points`` per image (a random subsample, seeded by the image id)."""
+    max_points = max_points or 1 << 62
     xyz = {pid: p.xyz for pid, p in rec.points3D.items()}
     out = {}
     for img in rec.images.values():
         if not img.has_pose:
             continue
-        pairs = [(p.xy, xyz[p.point3D_id]) for p in img.points2D if p.has_point3D()]
-        if pairs:
-            out[img.name] = (np.array([a for a, _ in pairs], dtype=float), np.array([b for _, b in pairs], dtype=float))
+        idx = img.get_observation_point2D_idxs()   # fast; converting all of points2D is not
+        if len(idx) > max_points:
+            idx = [idx[i] for i in np.sort(np.random.default_rng(img.image_id).choice(len(idx), max_points,
+                                                                                     replace=False))]
+        seen = [img.point2D(i) for i in idx]
+        if seen:
+            out[img.name] = (np.array([q.xy for q in seen], dtype=float),
+                             np.array([xyz[q.point3D_id] for q in seen], dtype=float))
     return out
 
 
@@ -87,7 +97,7 @@ def localize_frames(rec, keyframe_names: dict[int, list[str]], keyframe_idx: Seq
     cams = sorted(paths)
     kf = [int(i) for i in keyframe_idx]
     name_to_image = {im.name: im for im in rec.images.values()}
-    obs = model_observations(rec)
+    obs = model_observations(rec, TRACK_POINTS)
     cameras, rigs = [], []
     for k in cams:
         im = next((name_to_image[n] for n in keyframe_names[k] if n in name_to_image), None)
@@ -169,8 +179,8 @@ def estimate_rig_pose(xy: NDArray, xyz: NDArray, cam_idx: NDArray, rigs: list, c
     n = len(xy)
     if n < max(4, opts.min_inliers):
         return None
-    # LO-RANSAC grows faster than linearly with the correspondences: hypothesise on a fixed subsample,
-    # then refine on every correspondence within the threshold
+    # pycolmap's RANSAC and refinement cost about 0.1 ms per correspondence: both run on a fixed random
+    # subsample (a few hundred well-measured points fix six degrees of freedom); inliers are counted on all
     sub = np.arange(n)
     if n > RANSAC_SAMPLE:
         sub = np.sort(np.random.default_rng(seed).choice(n, RANSAC_SAMPLE, replace=False))
@@ -179,17 +189,13 @@ def estimate_rig_pose(xy: NDArray, xyz: NDArray, cam_idx: NDArray, rigs: list, c
         refinement_options=refine)
     if out is None:
         return None
-    err = _reprojection_errors(rigid_to_matrix(out["rig_from_world"]), xy, xyz, cam_idx, rigs, cameras)
+    T_RW = rigid_to_matrix(out["rig_from_world"])
+    err = _reprojection_errors(T_RW, xy, xyz, cam_idx, rigs, cameras)
     mask = err < opts.ransac_max_error_px
     ni = int(mask.sum())
     if ni < opts.min_inliers or ni < opts.min_inlier_ratio * n:
         return None
-    ref = pycolmap.refine_generalized_absolute_pose(out["rig_from_world"], xy, xyz, mask, cam_idx.tolist(), rigs,
-                                                    cameras, refinement_options=refine)
-    T_RW = rigid_to_matrix(ref["rig_from_world"] if ref is not None else out["rig_from_world"])
-    err = _reprojection_errors(T_RW, xy, xyz, cam_idx, rigs, cameras)
-    mask = err < opts.ransac_max_error_px
-    return T_RW, int(mask.sum()), float(np.mean(err[mask]))
+    return T_RW, ni, float(np.mean(err[mask]))
 
 
 def _reprojection_errors(T_RW: NDArray[np.float64], xy: NDArray, xyz: NDArray, cam_idx: NDArray, rigs: list,
