@@ -40,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="cam0 or cam0,cam1 (default: every camera of the sequence)")
     p.add_argument("--max-frames", type=int, default=None, metavar="N", help="at most N frames (after --every)")
     p.add_argument("--force", action="store_true", help="ignore the feature/match cache in REF_DIR")
-    p.add_argument("--max-features", type=int, default=2000, metavar="N", help="SIFT features per image (2000)")
+    p.add_argument("--max-features", type=int, default=1000, metavar="N", help="SIFT features per image (1000)")
     p.add_argument("--keyframe-flow", type=float, default=30.0, metavar="PX",
                    help="new keyframe after this median image motion (default 30; 0: every frame is a keyframe)")
     p.add_argument("--keyframe-gap", type=int, default=10, metavar="N",

@@ -125,12 +125,17 @@ def localize_frames(rec, keyframe_names: dict[int, list[str]], keyframe_idx: Seq
             for c, k in enumerate(cams):
                 if not usable[c]:
                     continue
-                imgs = [read_gray(paths[k][f]) for f in range(a, b + 1)]
-                fwd = _chain(imgs, obs.get(keyframe_names[k][j]))
-                bwd = _chain(imgs[::-1], obs.get(keyframe_names[k][j + 1]))
-                for f in range(a + 1, b):
-                    per_frame[f].append((c, *fwd[f - a - 1]))
-                    per_frame[f].append((c, *bwd[b - f - 1]))
+                src_a, src_b = obs.get(keyframe_names[k][j]), obs.get(keyframe_names[k][j + 1])
+                # each frame from its nearer keyframe (shorter tracks), the other one when that is missing
+                mid = (a + b) // 2 if src_a is not None and src_b is not None else (b - 1 if src_a is not None
+                                                                                   else a)
+                imgs = {f: read_gray(paths[k][f]) for f in range(a, b + 1)}
+                if mid > a:
+                    for f, tr in zip(range(a + 1, mid + 1), _chain([imgs[f] for f in range(a, mid + 1)], src_a)):
+                        per_frame[f].append((c, *tr))
+                if mid < b - 1:
+                    for f, tr in zip(range(b - 1, mid, -1), _chain([imgs[f] for f in range(b, mid, -1)], src_b)):
+                        per_frame[f].append((c, *tr))
             for f, corr in per_frame.items():
                 _solve(f, corr, cameras, rigs, ransac, refine, opts, res)
                 bar.update(1, status=f"{len(res.failed)} failed")
