@@ -450,7 +450,8 @@ def _choose_model(recs: dict, images: ImageSet, kf: NDArray[np.int64], db_path: 
             err = DisconnectedModelsError([s for s, _ in sizes], nk, opts.min_registered_ratio)
         else:
             err = TooFewRegisteredError(len(frames), nk, opts.min_registered_ratio,
-                                        hint=f"of the {nk} keyframes" if nk < report["frames_given"] else "")
+                                        hint="counted over the keyframes, against which the other frames would "
+                                             "be localised" if nk < report["frames_given"] else "")
         raise _fail(out, report, err, t_start)
     if len(sizes) > 1:
         log.warning("%d models found (keyframes: %s); keeping the largest", len(sizes), report["model_sizes_frames"])
