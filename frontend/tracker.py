@@ -47,6 +47,9 @@ from vio.types import CameraFrame, CameraTracks, FrameTracks, ImuData
 
 log = logging.getLogger(__name__)
 
+#: Per-feature arrays of the tracker (one row per feature, in the same order).
+_FEATURE_ARRAYS = ("ids", "uv", "xy", "ages", "hist", "stereo_offset", "has_offset", "slots", "retried")
+
 
 def long_baseline_inliers(cam, uv_old: NDArray, xy_now: NDArray, threshold: float, confidence: float = 0.99
                           ) -> NDArray[np.bool_]:
@@ -177,161 +180,197 @@ class Tracker:
     def _keep(self, m: NDArray[np.bool_]) -> None:
         if self.refs is not None:
             self.refs.release(self.slots[~m])
-        for name in ("ids", "uv", "xy", "ages", "hist", "stereo_offset", "has_offset", "slots", "retried"):
+        for name in _FEATURE_ARRAYS:
             setattr(self, name, getattr(self, name)[m])
 
     # ------------------------------------------------------------------------------------------
     def track(self, frame: CameraFrame, gyro: ImuData | None = None) -> FrameTracks:
         """Track the features into ``frame``; ``gyro``: IMU samples since the previous frame (or None)."""
-        cfg = self.config
-        tm: dict[str, float] = {}
-        st: dict[str, int | str] = {}
+        self.timing, self.stats = {}, {}
+        tm, st = self.timing, self.stats
         t_start = time.perf_counter()
-        cam = self.calib.cameras[self.cam0]
         img = self._image(frame, self.cam0)
-        t = time.perf_counter()
-        tm["preprocess"] = t - t_start
-
+        tm["preprocess"] = time.perf_counter() - t_start
         if self._prev_t is not None and frame.t_ns <= self._prev_t:
             raise InputError(f"frame time {frame.t_ns} ns is not after the previous frame ({self._prev_t} ns)",
                              file=frame.paths.get(self.cam0))
-        R_cp = None  # rotation previous camera -> current camera (b_cur ∝ R_cp b_prev)
-        if gyro is not None and len(gyro) > 0 and self._prev_t is not None:
-            off = int(round(self.calib.time_offset_s * 1e9))
-            R_I = integrate_gyro(gyro, self._prev_t + off, frame.t_ns + off)
-            R_cp = camera_rotation(R_I, self.calib.T_IC[self.cam0]).T
-        n_prev = len(self.ids)
-        st["previous"] = n_prev
-
-        if self._prev_img is not None and n_prev:
-            # ---- prediction
-            init = None
-            if R_cp is not None and cfg.gyro_prediction:
-                xy_pred, front = rotate_normalized(self.xy, R_cp)
-                init = cam.normalized_to_pixel(xy_pred).astype(np.float32)
-                inside = front & cam.in_image(init)
-                st["predicted_out"] = int(np.sum(~inside))
-                if not np.all(inside):
-                    self._keep(inside)
-                    init = init[inside]
-            t1 = time.perf_counter()
-            tm["predict"] = t1 - t
-            # ---- KLT forward / backward
-            params = self.lk_params_gyro if init is not None else self.lk_params
-            uv, keep, counts = track_fb(self._prev_img, img, self.uv, init, params, cfg.fb_threshold_px,
-                                        cfg.max_patch_error)
-            st.update(counts)
-            mask = self.masks.get(self.cam0)
-            if mask is not None:
-                ui = np.clip(np.round(uv[:, 0]).astype(np.intp), 0, cam.width - 1)
-                vi = np.clip(np.round(uv[:, 1]).astype(np.intp), 0, cam.height - 1)
-                inm = mask[vi, ui] > 0
-                st["masked"] = int(np.sum(keep & ~inm))
-                keep &= inm
-            xy_prev = self.xy
-            self._keep(keep)
-            uv = uv[keep]
-            xy_prev = xy_prev[keep]
-            t2 = time.perf_counter()
-            tm["klt"] = t2 - t1
-            if self.refs is not None and len(uv):
-                q, agree = self.refs.refine(img, uv, self.slots, cfg.reference_max_shift_px)
-                uv = np.where(agree[:, None], q, uv)
-                self.refs.store(img, uv[~agree], self.slots[~agree])
-                st["reanchored"] = int(np.sum(~agree))
-                t2b = time.perf_counter()
-                tm["reference"] = t2b - t2
-                t2 = t2b
-            xy = undistort_points(cam, uv)
-            good = np.all(np.isfinite(xy), axis=1)
-            t3 = time.perf_counter()
-            tm["undistort"] = t3 - t2
-            # ---- RANSAC
-            method = cfg.ransac
-            if method == "auto":
-                method = "2pt" if R_cp is not None else "fundamental"
-            thr = cfg.ransac_threshold_px / self._focal(self.cam0)
-            if method == "2pt":
-                inl, _, _ = ransac_2pt(xy_prev, xy, R_cp if R_cp is not None else np.eye(3), thr,
-                                       cfg.ransac_iterations, self.rng)
-            elif method == "fundamental":
-                inl = ransac_fundamental(xy_prev, xy, thr, cfg.ransac_confidence)
-            elif method == "essential":
-                inl = ransac_essential(xy_prev, xy, thr, cfg.ransac_confidence)
-            else:
-                inl = np.ones(len(xy), bool)
-            inl = inl & good
-            st["ransac"] = int(np.sum(~inl))
-            st["ransac_method"] = method
-            self._keep(inl)
-            self.uv = uv[inl]
-            self.xy = xy[inl]
-            self.ages = self.ages + 1
-            self.hist = np.concatenate([self.uv[:, None, :], self.hist[:, :-1]], axis=1)
-            self._frame_count += 1
-            if cfg.long_baseline_frames > 0 and self._frame_count % cfg.long_baseline_frames == 0:
-                # every long_baseline_frames frames: drift builds up slowly, checking more often costs time
-                keep_long = long_baseline_inliers(cam, self.hist[:, cfg.long_baseline_frames], self.xy, thr,
-                                                  cfg.ransac_confidence)
-                st["long_baseline"] = int(np.sum(~keep_long))
-                if not np.all(keep_long):
-                    self._keep(keep_long)
-            if cfg.max_track_length > 0:
-                young = self.ages <= cfg.max_track_length
-                st["too_long"] = int(np.sum(~young))
-                if not np.all(young):
-                    self._keep(young)
-            t = time.perf_counter()
-            tm["ransac"] = t - t3
+        R_cp = self._gyro_rotation(gyro, int(frame.t_ns))
+        st["previous"] = len(self.ids)
+        if self._prev_img is not None and len(self.ids):
+            self._track_temporal(img, R_cp)
         st["tracked"] = len(self.ids)
-
-        # ---- detection
-        t_det = time.perf_counter()
-        need = cfg.num_features - len(self.ids)
-        st["new"] = 0
-        if len(self.ids) < cfg.redetect_ratio * cfg.num_features and need > 0:
-            new = detect_features(img, self.uv, need, cfg, self.masks.get(self.cam0))
-            if len(new):
-                xy_new = undistort_points(cam, new)
-                ok = np.all(np.isfinite(xy_new), axis=1)
-                new, xy_new = new[ok], xy_new[ok]
-                k = len(new)
-                ids = np.arange(self._next_id, self._next_id + k, dtype=np.int64)
-                self._next_id += k
-                H = cfg.history
-                hist = np.full((k, H, 2), np.nan, np.float32)
-                hist[:, 0] = new
-                self.ids = np.concatenate([self.ids, ids])
-                self.uv = np.concatenate([self.uv, new.astype(np.float32)])
-                self.xy = np.concatenate([self.xy, xy_new])
-                self.ages = np.concatenate([self.ages, np.ones(k, np.int64)])
-                self.hist = np.concatenate([self.hist, hist])
-                self.stereo_offset = np.concatenate([self.stereo_offset, np.zeros((k, 2), np.float32)])
-                self.has_offset = np.concatenate([self.has_offset, np.zeros(k, bool)])
-                self.retried = np.concatenate([self.retried, np.zeros(k, bool)])
-                if self.refs is not None:
-                    slots = self.refs.allocate(k)
-                    self.refs.store(img, new, slots)
-                    self.slots = np.concatenate([self.slots, slots])
-                else:
-                    self.slots = np.concatenate([self.slots, np.zeros(k, np.intp)])
-                st["new"] = k
         t = time.perf_counter()
-        tm["detect"] = t - t_det
-
+        self._detect(img)
+        tm["detect"] = time.perf_counter() - t
+        t = time.perf_counter()
         cameras = {self.cam0: CameraTracks(self.cam0, self.ids.copy(), self.uv.astype(np.float64),
                                            self.xy.copy(), self.ages.copy())}
-        # ---- stereo
         if self.cam1 is not None:
             cameras[self.cam1] = self._stereo(frame, img, st)
             tm["stereo"] = time.perf_counter() - t
-
         self._prev_img = img
         self._prev_t = int(frame.t_ns)
         tm["total"] = time.perf_counter() - t_start
-        self.timing = tm
-        self.stats = st
         return FrameTracks(int(frame.t_ns), cameras, frame_index=int(frame.index))
+
+    def _gyro_rotation(self, gyro: ImuData | None, t_ns: int) -> NDArray[np.float64] | None:
+        """``R_cp``: rotation previous camera -> current camera (``b_cur ∝ R_cp b_prev``), None without gyro."""
+        if gyro is None or len(gyro) == 0 or self._prev_t is None:
+            return None
+        off = int(round(self.calib.time_offset_s * 1e9))
+        R_I = integrate_gyro(gyro, self._prev_t + off, t_ns + off)
+        return camera_rotation(R_I, self.calib.T_IC[self.cam0]).T
+
+    def _track_temporal(self, img: NDArray[np.uint8], R_cp: NDArray[np.float64] | None) -> None:
+        """Previous features -> this image: prediction, KLT, undistortion, RANSAC, track bookkeeping."""
+        tm = self.timing
+        t0 = time.perf_counter()
+        init = self._predict(R_cp)
+        t1 = time.perf_counter()
+        tm["predict"] = t1 - t0
+        xy_prev, uv = self._klt(img, init)
+        t2 = time.perf_counter()
+        tm["klt"] = t2 - t1
+        if self.refs is not None and len(uv):
+            uv = self._refine_reference(img, uv)
+            t = time.perf_counter()
+            tm["reference"] = t - t2
+            t2 = t
+        xy = undistort_points(self.calib.cameras[self.cam0], uv)
+        t3 = time.perf_counter()
+        tm["undistort"] = t3 - t2
+        inl = self._reject_outliers(xy_prev, xy, R_cp)
+        self._keep(inl)
+        self.uv, self.xy = uv[inl], xy[inl]
+        self._advance_tracks()
+        tm["ransac"] = time.perf_counter() - t3
+
+    def _predict(self, R_cp: NDArray[np.float64] | None) -> NDArray[np.float32] | None:
+        """Predicted positions of the features in the new image (initial flow of LK), or None.
+
+        Features the prediction puts behind the camera or outside the image are dropped."""
+        if R_cp is None or not self.config.gyro_prediction:
+            return None
+        cam = self.calib.cameras[self.cam0]
+        xy_pred, front = rotate_normalized(self.xy, R_cp)
+        init = cam.normalized_to_pixel(xy_pred).astype(np.float32)
+        inside = front & cam.in_image(init)
+        self.stats["predicted_out"] = int(np.sum(~inside))
+        if not np.all(inside):
+            self._keep(inside)
+            init = init[inside]
+        return init
+
+    def _klt(self, img: NDArray[np.uint8], init: NDArray[np.float32] | None
+             ) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
+        """LK forward / backward from the previous image and the mask check; drops the lost features.
+
+        Returns the previous normalised coordinates and the new pixel positions of the survivors."""
+        cfg = self.config
+        params = self.lk_params_gyro if init is not None else self.lk_params
+        uv, keep, counts = track_fb(self._prev_img, img, self.uv, init, params, cfg.fb_threshold_px,
+                                    cfg.max_patch_error)
+        self.stats.update(counts)
+        keep &= self._in_mask(self.cam0, uv, keep)
+        xy_prev = self.xy[keep]
+        self._keep(keep)
+        return xy_prev, uv[keep]
+
+    def _in_mask(self, cam_id: int, uv: NDArray, valid: NDArray[np.bool_]) -> NDArray[np.bool_]:
+        """Which of ``uv`` lie on the usable part of camera ``cam_id``'s mask (all when it has none)."""
+        mask = self.masks.get(cam_id)
+        if mask is None:
+            return np.ones(len(uv), bool)
+        h, w = mask.shape
+        ui = np.clip(np.round(uv[:, 0]).astype(np.intp), 0, w - 1)
+        vi = np.clip(np.round(uv[:, 1]).astype(np.intp), 0, h - 1)
+        inm = mask[vi, ui] > 0
+        if cam_id == self.cam0:
+            self.stats["masked"] = int(np.sum(valid & ~inm))
+        return inm
+
+    def _refine_reference(self, img: NDArray[np.uint8], uv: NDArray[np.float32]) -> NDArray[np.float32]:
+        """Drift correction against the anchor patches (``reference_patches``); re-anchors the others."""
+        q, agree = self.refs.refine(img, uv, self.slots, self.config.reference_max_shift_px)
+        uv = np.where(agree[:, None], q, uv)
+        self.refs.store(img, uv[~agree], self.slots[~agree])
+        self.stats["reanchored"] = int(np.sum(~agree))
+        return uv
+
+    def _reject_outliers(self, xy_prev: NDArray[np.float64], xy: NDArray[np.float64],
+                         R_cp: NDArray[np.float64] | None) -> NDArray[np.bool_]:
+        """Inlier mask of the temporal RANSAC (and of finite undistortion)."""
+        cfg = self.config
+        method = cfg.ransac
+        if method == "auto":
+            method = "2pt" if R_cp is not None else "fundamental"
+        thr = cfg.ransac_threshold_px / self._focal(self.cam0)
+        if method == "2pt":
+            inl, _, _ = ransac_2pt(xy_prev, xy, R_cp if R_cp is not None else np.eye(3), thr,
+                                   cfg.ransac_iterations, self.rng)
+        elif method == "fundamental":
+            inl = ransac_fundamental(xy_prev, xy, thr, cfg.ransac_confidence)
+        elif method == "essential":
+            inl = ransac_essential(xy_prev, xy, thr, cfg.ransac_confidence)
+        else:
+            inl = np.ones(len(xy), bool)
+        inl = inl & np.all(np.isfinite(xy), axis=1)
+        self.stats["ransac"] = int(np.sum(~inl))
+        self.stats["ransac_method"] = method
+        return inl
+
+    def _advance_tracks(self) -> None:
+        """Ages and history of the tracked features; the long-baseline check and the length cap."""
+        cfg = self.config
+        self.ages = self.ages + 1
+        self.hist = np.concatenate([self.uv[:, None, :], self.hist[:, :-1]], axis=1)
+        self._frame_count += 1
+        if cfg.long_baseline_frames > 0 and self._frame_count % cfg.long_baseline_frames == 0:
+            # every long_baseline_frames frames: drift builds up slowly, checking more often costs time
+            thr = cfg.ransac_threshold_px / self._focal(self.cam0)
+            keep_long = long_baseline_inliers(self.calib.cameras[self.cam0], self.hist[:, cfg.long_baseline_frames],
+                                              self.xy, thr, cfg.ransac_confidence)
+            self.stats["long_baseline"] = int(np.sum(~keep_long))
+            if not np.all(keep_long):
+                self._keep(keep_long)
+        if cfg.max_track_length > 0:
+            young = self.ages <= cfg.max_track_length
+            self.stats["too_long"] = int(np.sum(~young))
+            if not np.all(young):
+                self._keep(young)
+
+    def _detect(self, img: NDArray[np.uint8]) -> None:
+        """New features where tracks died, when fewer than ``redetect_ratio * num_features`` remain."""
+        cfg = self.config
+        need = cfg.num_features - len(self.ids)
+        self.stats["new"] = 0
+        if len(self.ids) >= cfg.redetect_ratio * cfg.num_features or need <= 0:
+            return
+        cam = self.calib.cameras[self.cam0]
+        new = detect_features(img, self.uv, need, cfg, self.masks.get(self.cam0))
+        if len(new) == 0:
+            return
+        xy_new = undistort_points(cam, new)
+        ok = np.all(np.isfinite(xy_new), axis=1)
+        self._add_features(img, new[ok].astype(np.float32), xy_new[ok])
+
+    def _add_features(self, img: NDArray[np.uint8], uv: NDArray[np.float32], xy: NDArray[np.float64]) -> None:
+        k = len(uv)
+        ids = np.arange(self._next_id, self._next_id + k, dtype=np.int64)
+        self._next_id += k
+        hist = np.full((k, self.config.history, 2), np.nan, np.float32)
+        hist[:, 0] = uv
+        if self.refs is not None:
+            slots = self.refs.allocate(k)
+            self.refs.store(img, uv, slots)
+        else:
+            slots = np.zeros(k, np.intp)
+        new = {"ids": ids, "uv": uv, "xy": xy, "ages": np.ones(k, np.int64), "hist": hist,
+               "stereo_offset": np.zeros((k, 2), np.float32), "has_offset": np.zeros(k, bool),
+               "retried": np.zeros(k, bool), "slots": slots}
+        for name in _FEATURE_ARRAYS:
+            setattr(self, name, np.concatenate([getattr(self, name), new[name]]))
+        self.stats["new"] = k
 
     # ------------------------------------------------------------------------------------------
     def _stereo(self, frame: CameraFrame, img0: NDArray[np.uint8], st: dict[str, int | str]) -> CameraTracks:
@@ -364,12 +403,7 @@ class Tracker:
                     uv1[idx_r[ok_r]] = uv_r[ok_r]
                     ok[idx_r[ok_r]] = True
                     st["stereo_retry"] = int(ok_r.sum())
-        h, w = img1.shape[:2]
-        mask1 = self.masks.get(c1)
-        if mask1 is not None:
-            ui = np.clip(np.round(uv1[:, 0]).astype(np.intp), 0, w - 1)
-            vi = np.clip(np.round(uv1[:, 1]).astype(np.intp), 0, h - 1)
-            ok &= mask1[vi, ui] > 0
+        ok &= self._in_mask(c1, uv1, ok)
         idx = np.flatnonzero(ok)
         xy1 = undistort_points(cam1, uv1[idx])
         f1 = self._focal(c1)
