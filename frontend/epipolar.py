@@ -98,20 +98,25 @@ def sampson_distance(E: Array, x0: NDArray, x1: NDArray) -> Array:
 def _sampson_translations(T: Array, a: Array, b1: Array, R: Array) -> Array:
     """Sampson distances ``(M, N)`` of ``E_m = [t_m]x R`` for many unit translations ``T (M, 3)``.
 
-    ``a = R b0``. ``E b0 = t × a``, ``Eᵀ b1 = -Rᵀ (t × b1)``, ``b1ᵀ E b0 = t · (a × b1)``; written out
-    component-wise on ``(M, N)`` arrays (about 20x faster than stacked 3x3 products).
+    ``a = R b0``. Every term is linear in ``t``: ``b1ᵀ E b0 = t · (a × b1)``, the first two components
+    of ``E b0 = t × a`` are ``t · (0, a_z, -a_y)`` and ``t · (-a_z, 0, a_x)``, those of
+    ``Eᵀ b1 = -Rᵀ (t × b1)`` are ``-t · (b1 × r_k)`` (``r_k``: column k of R). So one ``(M, 3) @ (3, 5N)``
+    product gives them all.
     """
-    tx, ty, tz = (T[:, k:k + 1] for k in range(3))
-    ax, ay, az = a[:, 0], a[:, 1], a[:, 2]
-    bx, by, bz = b1[:, 0], b1[:, 1], b1[:, 2]
-    num = T @ cross(a, b1).T
-    e0 = ty * az - tz * ay
-    e1 = tz * ax - tx * az
-    cx, cy, cz = ty * bz - tz * by, tz * bx - tx * bz, tx * by - ty * bx
-    f0 = cx * R[0, 0] + cy * R[1, 0] + cz * R[2, 0]
-    f1 = cx * R[0, 1] + cy * R[1, 1] + cz * R[2, 1]
-    den = e0 * e0 + e1 * e1 + f0 * f0 + f1 * f1
-    return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
+    N = len(a)
+    K = np.empty((3, 5 * N))
+    K[:, :N] = cross(a, b1).T
+    K[0, N:2 * N] = 0.0
+    K[1, N:2 * N] = a[:, 2]
+    K[2, N:2 * N] = -a[:, 1]
+    K[0, 2 * N:3 * N] = -a[:, 2]
+    K[1, 2 * N:3 * N] = 0.0
+    K[2, 2 * N:3 * N] = a[:, 0]
+    K[:, 3 * N:] = (b1 @ np.concatenate([hat(R[:, 0]), hat(R[:, 1])], axis=1)).T.reshape(2, 3, N) \
+        .transpose(1, 0, 2).reshape(3, 2 * N)
+    G = T @ K
+    den = np.einsum("mkn,mkn->mn", G[:, N:].reshape(-1, 4, N), G[:, N:].reshape(-1, 4, N))
+    return np.abs(G[:, :N]) / np.sqrt(np.maximum(den, 1e-300))
 
 
 def epipolar_line_distance(E: Array, x0: NDArray, x1: NDArray) -> Array:
@@ -199,14 +204,16 @@ def rotation_residual(R_10: Array, b0: Array, x1: Array) -> Array:
 
 
 def _refine_rotation(b0: Array, x1: Array, R: Array, k: float, iterations: int = 3) -> Array:
-    """Gauss-Newton (Huber) on ``R ← R Exp(δ)`` minimising the pure-rotation reprojection error."""
-    Hb = hat(b0)
+    """Gauss-Newton (Huber) on ``R ← R Exp(δ)`` minimising the pure-rotation reprojection error.
+
+    ``∂(R Exp(δ) b0)/∂δ = -R [b0]x``, whose row k is ``b0 × r_k`` (``r_k``: row k of R)."""
     for _ in range(iterations):
         p = b0 @ R.T
-        z = p[:, 2]
-        r = (p[:, :2] / z[:, None] - x1).reshape(-1)
-        dp = -(R @ Hb)  # ∂(R Exp(δ) b0)/∂δ = -R [b0]x, (N, 3, 3)
-        J = ((dp[:, :2, :] - (p[:, :2] / z[:, None])[:, :, None] * dp[:, 2:3, :]) / z[:, None, None]).reshape(-1, 3)
+        z = p[:, 2:3]
+        uv = p[:, :2] / z
+        r = (uv - x1).reshape(-1)
+        D = b0 @ np.concatenate([hat(R[0]), hat(R[1]), hat(R[2])], axis=1)  # (N, 9): rows of ∂p/∂δ
+        J = ((D[:, :6].reshape(-1, 2, 3) - uv[:, :, None] * D[:, None, 6:]) / z[:, :, None]).reshape(-1, 3)
         ra = np.abs(r)
         w = np.where(ra < k, 1.0, k / np.maximum(ra, 1e-300))
         H = J.T @ (J * w[:, None]) + 1e-12 * np.eye(3)
@@ -223,28 +230,31 @@ def _refine_pose(b0: Array, b1: Array, R: Array, t: Array, k: float, iterations:
 
     Residual ``r_i = t · (R b0_i × b1_i) / s_i`` with ``s_i`` the Sampson denominator at the current
     estimate (iteratively reweighted). ``∂r/∂δ = (b0 × Rᵀ (b1 × t)) / s``, ``∂r/∂w = (R b0 × b1)ᵀ B / s``.
+    With ``[t]x`` as a matrix: ``E b0 = a [t]xᵀ`` (rows, ``a = b0 Rᵀ``) and ``Eᵀ b1 = b1 [t]x R``, which is
+    also ``Rᵀ (b1 × t)``.
     """
     for _ in range(iterations):
         a = b0 @ R.T
         m = cross(a, b1)
         e = m @ t
-        Eb0 = cross(t, a)  # E b0 = t × R b0
-        Etb1 = -(cross(t, b1) @ R)  # Eᵀ b1 = -Rᵀ (t × b1)
-        s = np.sqrt(np.maximum(Eb0[:, 0] ** 2 + Eb0[:, 1] ** 2 + Etb1[:, 0] ** 2 + Etb1[:, 1] ** 2, 1e-18))
+        Ht = hat(t)
+        Eb0 = a @ Ht[:2].T  # first two components of t × R b0
+        Etb1 = b1 @ (Ht @ R)  # Eᵀ b1 = -Rᵀ (t × b1) = Rᵀ (b1 × t)
+        s = np.sqrt(np.maximum(np.einsum("ij,ij->i", Eb0, Eb0) + Etb1[:, 0] ** 2 + Etb1[:, 1] ** 2, 1e-18))
         r = e / s
         u = np.array([1.0, 0.0, 0.0]) if abs(t[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        B1 = cross(t, u)
-        B1 /= np.linalg.norm(B1)
-        B = np.stack([B1, cross(t, B1)], axis=1)  # (3, 2)
-        g = cross(b1, t) @ R  # rows: Rᵀ (b1 × t)
-        J = np.concatenate([cross(b0, g), m @ B], axis=1) / s[:, None]
-        w = np.where(np.abs(r) < k, 1.0, k / np.maximum(np.abs(r), 1e-300))
+        B1 = Ht @ u
+        B1 /= np.sqrt(B1 @ B1)
+        B = np.stack([B1, Ht @ B1], axis=1)  # (3, 2)
+        J = np.concatenate([cross(b0, Etb1), m @ B], axis=1) / s[:, None]
+        ra = np.abs(r)
+        w = np.where(ra < k, 1.0, k / np.maximum(ra, 1e-300))
         H = J.T @ (J * w[:, None])
         H += np.eye(5) * (1e-9 + 1e-4 * np.max(np.diag(H)))
         step = -np.linalg.solve(H, J.T @ (w * r))
         R = R @ so3_exp(step[:3])
         t = t + B @ step[3:]
-        t = t / np.linalg.norm(t)
+        t = t / np.sqrt(t @ t)
         if np.max(np.abs(step)) < 1e-9:
             break
     return R, t
