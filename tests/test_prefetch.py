@@ -33,8 +33,7 @@ def test_same_items_same_order(depth, batch_until) -> None:
 
 def test_error_raised_after_the_items_before_it() -> None:
     def reader():
-        for i in range(10):
-            yield i
+        yield from range(10)
         raise InputError("bad line", file="data.csv", line=11)
 
     for batch_until in (None, lambda x: x == 4):  # also a partial batch pending at the error
@@ -78,8 +77,7 @@ def test_keyboard_interrupt_in_the_consumer_stops_the_thread() -> None:
 
     def slow():
         try:
-            for i in range(10**6):
-                yield i
+            yield from range(10**6)
         finally:
             closed.set()
 

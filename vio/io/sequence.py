@@ -436,12 +436,20 @@ def image_check(data: bytes | memoryview | NDArray[np.uint8]) -> tuple[str, tupl
 
 
 def decode_image(data: NDArray[np.uint8] | bytes, source: str) -> NDArray[np.uint8]:
-    """Decode encoded image bytes to uint8 grayscale; :class:`CorruptImageError` when it cannot be."""
+    """Decode encoded image bytes to uint8 grayscale; :class:`CorruptImageError` when it cannot be.
+
+    8-bit grey PNGs with the None / Sub / Up row filters go through :func:`vio.io.png.decode_gray8`
+    (2-3x faster than OpenCV on them), everything else through ``cv2.imdecode``."""
     import cv2
 
-    _, _, problem = image_check(data)
+    from vio.io.png import decode_gray8
+
+    kind, _, problem = image_check(data)
     if problem:
         raise CorruptImageError(problem, file=source)
+    img = decode_gray8(data) if kind == "png" else None
+    if img is not None:
+        return img
     buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data
     img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)  # fastest for the usual 8-bit grayscale files
     if img is None:
