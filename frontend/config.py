@@ -53,6 +53,19 @@ class TrackerConfig(Options):
     pyramid_levels: int = 3
     pyramid_levels_gyro: int = 3
     stereo_pyramid_levels: int = 3
+    #: Pyramid levels of the first LK pass when the features' positions are predicted (gyro and/or
+    #: ``flow_prediction``); the features it loses get a second pass with ``pyramid_levels_gyro`` (with
+    #: the gyro) or ``pyramid_levels`` (see ``retry_lost_ratio``). Equal to those: a single pass. A good
+    #: prediction needs no large capture range, and coarse levels can pull a well-predicted feature off:
+    #: from the same predictions on four rendered flights, 1 level lost 20-30 % fewer tracks than 3 with
+    #: the same error against the true displacement (median, p99, share beyond 1 px); 0 levels is faster
+    #: still but had more beyond 3 px on figure8 (0.074 % against 0.050 %). See docs/frontend.md.
+    pyramid_levels_predicted: int = 1
+    #: The second pass runs only when the first loses more than this share of the features (a failed
+    #: prediction); fewer losses are tracks that end (occlusion, the image border), and a second pass
+    #: recovered almost none of them on rendered flights (0.01-0.07 of 1.4 per frame) at the cost of two
+    #: LK calls. 0: always.
+    retry_lost_ratio: float = 0.05
     #: LK window edge [px] (odd).
     window: int = 9
     #: LK termination: iterations and step size [px].
@@ -65,6 +78,11 @@ class TrackerConfig(Options):
     max_patch_error: float = 30.0
     #: Use the gyroscope samples between frames to predict feature positions (initial flow of LK).
     gyro_prediction: bool = True
+    #: Add to the prediction each feature's flow of the last frame that the rotation did not explain
+    #: (translation, gyro bias), or its whole last flow without the gyro; new features take the median
+    #: over the tracked ones. It changes slowly from frame to frame: on a rendered EuRoC V1_02 flight the
+    #: prediction error falls from 1.6 px (median; p90 7.6 px) with the gyro alone to 0.2 px (p90 0.9 px).
+    flow_prediction: bool = True
     #: End tracks after this many frames (0: never). KLT's error against the true projection grows with
     #: the viewpoint change since detection (docs/frontend.md: ~0.1 px after 2 frames, ~0.4 px after
     #: 10-20); shorter tracks trade length for accuracy.
@@ -132,6 +150,8 @@ class TrackerConfig(Options):
             (0 <= self.pyramid_levels <= 8, "pyramid_levels must be in 0..8"),
             (0 <= self.pyramid_levels_gyro <= 8, "pyramid_levels_gyro must be in 0..8"),
             (0 <= self.stereo_pyramid_levels <= 8, "stereo_pyramid_levels must be in 0..8"),
+            (0 <= self.pyramid_levels_predicted <= 8, "pyramid_levels_predicted must be in 0..8"),
+            (0.0 <= self.retry_lost_ratio <= 1.0, "retry_lost_ratio must be in [0, 1]"),
             (self.window >= 5 and self.window % 2 == 1, "window must be odd and >= 5"),
             (self.lk_iterations >= 1, "lk_iterations must be >= 1"),
             (self.lk_epsilon > 0, "lk_epsilon must be > 0"),

@@ -22,6 +22,8 @@ from frontend.config import TrackerConfig
 
 #: Resolution of the occupancy image used for the minimum-distance mask [px per cell].
 _OCC_SCALE = 2
+#: The 8 neighbouring cells ``(dy, dx)`` of the non-maximum suppression.
+_NEIGHBOURS = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx])
 
 
 def fast_candidates(image: NDArray[np.uint8], threshold: int, min_count: int = 0,
@@ -85,39 +87,32 @@ def suppress_non_max(pts: NDArray, resp: NDArray, min_distance: float) -> NDArra
     first = np.ones(n, bool)
     first[1:] = key[order][1:] != key[order][:-1]
     win = order[first]  # one per cell
-    # neighbour check among winners through a dense lookup of cell -> winner index
+    # neighbour check among winners through a dense lookup of cell -> winner index, all 8 neighbours at once
     H = int(cy.max()) + 3
     lut = np.full(W * H, -1, np.int64)
-    lut[key[win]] = win
-    keep = np.ones(len(win), bool)
-    pw, rw = pts[win], resp[win]
-    for dy in (-1, 0, 1):
-        for dx in (-1, 0, 1):
-            if dx == 0 and dy == 0:
-                continue
-            nb = lut[key[win] + dy * W + dx]
-            has = nb >= 0
-            nbs = np.where(has, nb, 0)
-            d2 = np.sum((pts[nbs] - pw) ** 2, axis=1)
-            stronger = (resp[nbs] > rw) | ((resp[nbs] == rw) & (nbs < win))
-            keep &= ~(has & stronger & (d2 < min_distance * min_distance))
-    return win[keep]
+    kw = key[win]
+    lut[kw] = win
+    nb = lut[kw[:, None] + (_NEIGHBOURS[:, 0] * W + _NEIGHBOURS[:, 1])[None, :]]  # (n_win, 8)
+    has = nb >= 0
+    nbs = np.where(has, nb, 0)
+    d2 = np.sum((pts[nbs] - pts[win][:, None, :]) ** 2, axis=2)
+    rn, rw = resp[nbs], resp[win][:, None]
+    stronger = (rn > rw) | ((rn == rw) & (nbs < win[:, None]))
+    beaten = np.any(has & stronger & (d2 < min_distance * min_distance), axis=1)
+    return win[~beaten]
 
 
-def select_on_grid(pts: NDArray, resp: NDArray, existing: NDArray, num_needed: int,
-                   shape: tuple[int, int], rows: int, cols: int) -> NDArray[np.intp]:
-    """Indices (at most ``num_needed``) of candidates, emptiest grid cells first, strongest first."""
-    if num_needed <= 0 or len(pts) == 0:
-        return np.zeros(0, np.intp)
+def _cell_of(p: NDArray, shape: tuple[int, int], rows: int, cols: int) -> NDArray[np.int64]:
     h, w = shape
+    c = np.clip((p[:, 0] * cols / w).astype(np.int64), 0, cols - 1)
+    r = np.clip((p[:, 1] * rows / h).astype(np.int64), 0, rows - 1)
+    return r * cols + c
 
-    def cell_of(p: NDArray) -> NDArray[np.int64]:
-        c = np.clip((p[:, 0] * cols / w).astype(np.int64), 0, cols - 1)
-        r = np.clip((p[:, 1] * rows / h).astype(np.int64), 0, rows - 1)
-        return r * cols + c
 
-    used = np.bincount(cell_of(existing), minlength=rows * cols) if len(existing) else np.zeros(rows * cols, int)
-    cells = cell_of(pts)
+def _grid_order(pts: NDArray, resp: NDArray, used: NDArray[np.int64], shape: tuple[int, int], rows: int,
+                cols: int) -> tuple[NDArray[np.intp], NDArray[np.int64]]:
+    """Candidates in the order the grid balance takes them, and the occupancy level each one fills."""
+    cells = _cell_of(pts, shape, rows, cols)
     order = np.lexsort((-resp, cells))
     sc = cells[order]
     start = np.searchsorted(sc, sc, side="left")
@@ -126,37 +121,153 @@ def select_on_grid(pts: NDArray, resp: NDArray, existing: NDArray, num_needed: i
     # fill the emptiest cells first (strongest first among equals): a cell gets another feature only
     # when no cell with fewer features has candidates left
     pick = np.lexsort((-resp[order], level))
-    return order[pick[:num_needed]]
+    return order[pick], level[pick]
+
+
+def select_on_grid(pts: NDArray, resp: NDArray, existing: NDArray, num_needed: int,
+                   shape: tuple[int, int], rows: int, cols: int) -> NDArray[np.intp]:
+    """Indices (at most ``num_needed``) of candidates, emptiest grid cells first, strongest first."""
+    if num_needed <= 0 or len(pts) == 0:
+        return np.zeros(0, np.intp)
+    used = np.bincount(_cell_of(np.asarray(existing).reshape(-1, 2), shape, rows, cols), minlength=rows * cols)
+    return _grid_order(pts, resp, used, shape, rows, cols)[0][:num_needed]
+
+
+def _filter(pts: NDArray[np.float32], shape: tuple[int, int], config: TrackerConfig, mask: NDArray | None,
+            occ: NDArray[np.uint8] | None) -> NDArray[np.bool_]:
+    """Candidates away from the border, inside the mask and away from existing features (``occ``)."""
+    h, w = shape
+    b = config.border_px
+    ok = (pts[:, 0] >= b) & (pts[:, 0] <= w - 1 - b) & (pts[:, 1] >= b) & (pts[:, 1] <= h - 1 - b)
+    if mask is not None:
+        ok &= mask[np.clip(pts[:, 1].astype(np.intp), 0, h - 1), np.clip(pts[:, 0].astype(np.intp), 0, w - 1)] > 0
+    if occ is not None:
+        ok &= occ[np.clip(np.round(pts[:, 1] / _OCC_SCALE).astype(np.intp), 0, occ.shape[0] - 1),
+                  np.clip(np.round(pts[:, 0] / _OCC_SCALE).astype(np.intp), 0, occ.shape[1] - 1)] == 0
+    return ok
+
+
+def _strips(cells: NDArray[np.bool_], shape: tuple[int, int], rows: int, cols: int
+            ) -> list[tuple[int, int, int, int]]:
+    """Pixel boxes ``(x0, y0, x1, y1)`` of the runs of selected cells along each grid row."""
+    h, w = shape
+    out = []
+    sel = cells.reshape(rows, cols).tolist()
+    for r in range(rows):
+        c = 0
+        while c < cols:
+            if not sel[r][c]:
+                c += 1
+                continue
+            c1 = c
+            while c1 + 1 < cols and sel[r][c1 + 1]:
+                c1 += 1
+            out.append((-(-c * w // cols), -(-r * h // rows), -(-(c1 + 1) * w // cols), -(-(r + 1) * h // rows)))
+            c = c1 + 1
+    return out
+
+
+def _fast_in_cells(image: NDArray[np.uint8], cells: NDArray[np.bool_], threshold: int, config: TrackerConfig,
+                   mask: NDArray | None, occ: NDArray[np.uint8] | None
+                   ) -> tuple[NDArray[np.float32], NDArray[np.float32], int]:
+    """Filtered FAST candidates inside the selected grid cells, and the number of raw corners there.
+
+    Each run of cells along a grid row is one FAST call on a view of the image with a 4 px margin
+    (FAST's circle and its 3x3 suppression), so the corners found are those of a whole-image run."""
+    h, w = image.shape[:2]
+    m = 4
+    det = cv2.FastFeatureDetector_create(int(threshold), True)
+    P, S, raw = [], [], 0
+    for x0, y0, x1, y1 in _strips(cells, (h, w), config.grid_rows, config.grid_cols):
+        ex0, ey0 = max(x0 - m, 0), max(y0 - m, 0)
+        kps = det.detect(image[ey0:min(y1 + m, h), ex0:min(x1 + m, w)])
+        if not kps:
+            continue
+        pts = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32) + np.float32([ex0, ey0])
+        core = (pts[:, 0] >= x0) & (pts[:, 0] < x1) & (pts[:, 1] >= y0) & (pts[:, 1] < y1)
+        raw += int(core.sum())
+        P.append(pts[core])
+        S.append(np.array([k.response for k, c in zip(kps, core) if c], np.float32))
+    if not P:
+        return np.zeros((0, 2), np.float32), np.zeros(0, np.float32), raw
+    pts, resp = np.concatenate(P), np.concatenate(S)
+    ok = _filter(pts, (h, w), config, mask, occ)
+    pts, resp = pts[ok], resp[ok]
+    keep = suppress_non_max(pts, resp, config.min_distance)
+    return pts[keep], resp[keep], raw
+
+
+def _first_cells(used: NDArray[np.int64], num_needed: int) -> NDArray[np.bool_]:
+    """The emptiest cells: those at the lowest occupancy levels that hold ``num_needed`` more features
+    when each is filled one level above the highest of them."""
+    for level in np.unique(used):
+        cells = used <= level
+        if np.sum(level + 1 - used[cells]) >= num_needed:
+            return cells
+    return np.ones(len(used), bool)
+
+
+def _detect_fast(image: NDArray[np.uint8], existing: NDArray, num_needed: int, config: TrackerConfig,
+                 mask: NDArray | None, occ: NDArray[np.uint8] | None) -> NDArray[np.float32]:
+    """FAST detection in the emptiest grid cells, widened until the grid balance is settled.
+
+    The grid balance takes candidates by the occupancy level they fill; a cell outside the searched
+    ones is fuller than all of them, so once every pick fills a level no higher than the fullest
+    searched cell, searching the other cells could not change the picks. Otherwise the search widens
+    to the cells up to the highest level picked (at most the whole image). The non-maximum suppression
+    runs over the searched cells only: a candidate next to a stronger one in an unsearched (fuller)
+    cell may be taken, at ``min_distance`` from existing features like every candidate."""
+    h, w = image.shape[:2]
+    rows, cols = config.grid_rows, config.grid_cols
+    used = np.bincount(_cell_of(existing, (h, w), rows, cols), minlength=rows * cols) if len(existing) \
+        else np.zeros(rows * cols, np.int64)
+    cells = _first_cells(used, num_needed)
+    done = np.zeros_like(cells)
+    th = int(config.fast_threshold)
+    P, S, raw_done = [], [], 0
+    while True:
+        new = cells & ~done
+        while True:  # lower the threshold (down to fast_threshold_min) while the cells have few corners
+            pts, resp, raw = _fast_in_cells(image, new, th, config, mask, occ)
+            if raw_done + raw >= 3 * num_needed or th <= config.fast_threshold_min:
+                break
+            th = max(config.fast_threshold_min, th // 2)
+        P.append(pts)
+        S.append(resp)
+        raw_done += raw
+        done |= new
+        pts, resp = np.concatenate(P), np.concatenate(S)
+        order, level = _grid_order(pts, resp, used, (h, w), rows, cols)
+        order, level = order[:num_needed], level[:num_needed]
+        if done.all() or (len(order) == num_needed and level.max() <= used[done].max()):
+            return pts[order]
+        # widen to the next occupancy level, or to the highest level picked
+        top = int(level.max()) if len(order) == num_needed else -1
+        cells = done | (used <= max(top, int(used[~done].min())))
 
 
 def detect_features(image: NDArray[np.uint8], existing: NDArray, num_needed: int, config: TrackerConfig,
                     mask: NDArray[np.uint8] | None = None) -> NDArray[np.float32]:
     """New feature positions ``(K, 2)`` (``K <= num_needed``) away from the ``existing`` ones.
 
-    ``mask``: optional uint8 image, nonzero where features may be detected.
+    ``mask``: optional uint8 image, nonzero where features may be detected. FAST runs only in the
+    emptiest grid cells (see :func:`_detect_fast`); Shi-Tomasi, whose quality threshold is relative to
+    the strongest corner of the image, on the whole image.
     """
     if num_needed <= 0:
         return np.zeros((0, 2), np.float32)
     h, w = image.shape[:2]
+    existing = np.asarray(existing, dtype=np.float64).reshape(-1, 2)
+    occ = occupancy_mask((h, w), existing, config.min_distance) if len(existing) and config.min_distance > 0 \
+        else None
     if config.detector == "fast":
-        pts, resp = fast_candidates(image, config.fast_threshold, min_count=3 * num_needed,
-                                    threshold_min=config.fast_threshold_min)
-    else:
-        pts, resp = shi_tomasi_candidates(image, config.shi_tomasi_quality, config.shi_tomasi_block)
+        return _detect_fast(image, existing, num_needed, config, mask, occ)
+    pts, resp = shi_tomasi_candidates(image, config.shi_tomasi_quality, config.shi_tomasi_block)
     if len(pts) == 0:
         return pts
-    b = config.border_px
-    ok = (pts[:, 0] >= b) & (pts[:, 0] <= w - 1 - b) & (pts[:, 1] >= b) & (pts[:, 1] <= h - 1 - b)
-    ui, vi = pts[:, 0].astype(np.intp), pts[:, 1].astype(np.intp)
-    if mask is not None:
-        ok &= mask[np.clip(vi, 0, h - 1), np.clip(ui, 0, w - 1)] > 0
-    if len(existing) and config.min_distance > 0:
-        occ = occupancy_mask((h, w), existing, config.min_distance)
-        ok &= occ[np.clip(np.round(pts[:, 1] / _OCC_SCALE).astype(np.intp), 0, occ.shape[0] - 1),
-                  np.clip(np.round(pts[:, 0] / _OCC_SCALE).astype(np.intp), 0, occ.shape[1] - 1)] == 0
+    ok = _filter(pts, (h, w), config, mask, occ)
     pts, resp = pts[ok], resp[ok]
     keep = suppress_non_max(pts, resp, config.min_distance)
     pts, resp = pts[keep], resp[keep]
-    sel = select_on_grid(pts, resp, np.asarray(existing).reshape(-1, 2), num_needed, (h, w),
-                         config.grid_rows, config.grid_cols)
+    sel = select_on_grid(pts, resp, existing, num_needed, (h, w), config.grid_rows, config.grid_cols)
     return pts[sel]

@@ -81,3 +81,32 @@ def track_fb(prev_img: NDArray[np.uint8], next_img: NDArray[np.uint8], pts: NDAr
         counts["forward_backward"] = int(np.sum(~good))
         keep[idx[~good]] = False
     return p1, keep, counts
+
+
+def track_fb_retry(prev_img: NDArray[np.uint8], next_img: NDArray[np.uint8], pts: NDArray, init: NDArray | None,
+                   first: LKParams, full: LKParams, fb_threshold: float, max_error: float = 0.0,
+                   retry_ratio: float = 0.0) -> tuple[NDArray[np.float32], NDArray[np.bool_], dict[str, int]]:
+    """:func:`track_fb` with ``first`` (few pyramid levels: a good prediction needs no large capture range),
+    then again with ``full`` for the features the first pass lost, when they are more than
+    ``retry_ratio`` of all (a failed prediction; fewer are tracks that end: occlusions, the border).
+
+    Same returns as :func:`track_fb`; the counts by reason are those of the second pass (the final
+    rejections) when it ran, plus ``lk_retried`` (features given the second pass) and ``lk_recovered``
+    (kept by it).
+    """
+    p1, keep, counts = track_fb(prev_img, next_img, pts, init, first, fb_threshold, max_error)
+    lost = np.flatnonzero(~keep)
+    if (first.levels >= full.levels and first.window == full.window) or len(lost) <= retry_ratio * len(keep):
+        return p1, keep, counts
+    counts = {k: 0 for k in counts}
+    counts["lk_retried"] = len(lost)
+    counts["lk_recovered"] = 0
+    if len(lost):
+        pts = np.asarray(pts, dtype=np.float32).reshape(-1, 2)
+        q, ok, c2 = track_fb(prev_img, next_img, pts[lost], None if init is None else np.asarray(init)[lost], full,
+                             fb_threshold, max_error)
+        p1[lost] = q
+        keep[lost] = ok
+        counts.update(c2)
+        counts["lk_recovered"] = int(ok.sum())
+    return p1, keep, counts

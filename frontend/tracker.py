@@ -38,7 +38,7 @@ from frontend.epipolar import (
     rotate_normalized,
     stereo_check,
 )
-from frontend.klt import LKParams, lk, track_fb
+from frontend.klt import LKParams, lk, track_fb, track_fb_retry
 from frontend.reference import ReferencePatches
 from frontend.undistort import undistort_points
 from vio.calib import Calibration
@@ -48,7 +48,8 @@ from vio.types import CameraFrame, CameraTracks, FrameTracks, ImuData
 log = logging.getLogger(__name__)
 
 #: Per-feature arrays of the tracker (one row per feature, in the same order).
-_FEATURE_ARRAYS = ("ids", "uv", "xy", "ages", "hist", "stereo_offset", "has_offset", "slots", "retried")
+_FEATURE_ARRAYS = ("ids", "uv", "xy", "ages", "hist", "stereo_offset", "has_offset", "slots", "retried", "flow",
+                   "has_flow")
 
 
 def long_baseline_inliers(cam, uv_old: NDArray, xy_now: NDArray, threshold: float, confidence: float = 0.99
@@ -93,6 +94,7 @@ class Tracker:
         self.cam1 = calib.cam_ids[1] if (cfg.stereo and len(calib.cam_ids) >= 2) else None
         self.lk_params = LKParams(cfg.window, cfg.pyramid_levels, cfg.lk_iterations, cfg.lk_epsilon)
         self.lk_params_gyro = LKParams(cfg.window, cfg.pyramid_levels_gyro, cfg.lk_iterations, cfg.lk_epsilon)
+        self.lk_params_first = LKParams(cfg.window, cfg.pyramid_levels_predicted, cfg.lk_iterations, cfg.lk_epsilon)
         self.stereo_params = LKParams(cfg.stereo_window, cfg.stereo_pyramid_levels, cfg.lk_iterations,
                                       cfg.lk_epsilon)
         self.masks: dict[int, NDArray[np.uint8]] = {}
@@ -133,6 +135,9 @@ class Tracker:
         self.has_offset = np.zeros(0, bool)
         self.retried = np.zeros(0, bool)
         self.slots = np.zeros(0, np.intp)
+        self.flow = np.zeros((0, 2), np.float32)  # last flow not explained by the rotation [px]
+        self.has_flow = np.zeros(0, bool)
+        self._median_flow = np.zeros(2, np.float32)
         cam0 = self.calib.cameras[self.cam0]
         self.refs = (ReferencePatches((cam0.height, cam0.width), self.config.window)
                      if self.config.reference_patches else None)
@@ -225,10 +230,10 @@ class Tracker:
         """Previous features -> this image: prediction, KLT, undistortion, RANSAC, track bookkeeping."""
         tm = self.timing
         t0 = time.perf_counter()
-        init = self._predict(R_cp)
+        base, init = self._predict(R_cp)
         t1 = time.perf_counter()
         tm["predict"] = t1 - t0
-        xy_prev, uv = self._klt(img, init)
+        xy_prev, uv = self._klt(img, base, init, R_cp is not None)
         t2 = time.perf_counter()
         tm["klt"] = t2 - t1
         if self.refs is not None and len(uv):
@@ -245,33 +250,54 @@ class Tracker:
         self._advance_tracks()
         tm["ransac"] = time.perf_counter() - t3
 
-    def _predict(self, R_cp: NDArray[np.float64] | None) -> NDArray[np.float32] | None:
-        """Predicted positions of the features in the new image (initial flow of LK), or None.
+    def _predict(self, R_cp: NDArray[np.float64] | None
+                 ) -> tuple[NDArray[np.float32] | None, NDArray[np.float32] | None]:
+        """``(rotation-only prediction, initial flow of LK)`` of the features in the new image.
 
-        Features the prediction puts behind the camera or outside the image are dropped."""
-        if R_cp is None or not self.config.gyro_prediction:
-            return None
-        cam = self.calib.cameras[self.cam0]
-        xy_pred, front = rotate_normalized(self.xy, R_cp)
-        init = cam.normalized_to_pixel(xy_pred).astype(np.float32)
-        inside = front & cam.in_image(init)
-        self.stats["predicted_out"] = int(np.sum(~inside))
-        if not np.all(inside):
-            self._keep(inside)
-            init = init[inside]
-        return init
+        The rotation-only prediction moves each feature as a point at infinity by ``R_cp`` (None without
+        gyro prediction: the previous position); the initial flow adds the feature's last unexplained
+        flow (``flow_prediction``), or is None when nothing is predicted. Features predicted behind the
+        camera or outside the image are dropped."""
+        cfg = self.config
+        base = None
+        if R_cp is not None and cfg.gyro_prediction:
+            cam = self.calib.cameras[self.cam0]
+            xy_pred, front = rotate_normalized(self.xy, R_cp)
+            base = cam.normalized_to_pixel(xy_pred).astype(np.float32)
+            inside = front & cam.in_image(base)
+            self.stats["predicted_out"] = int(np.sum(~inside))
+            if not np.all(inside):
+                self._keep(inside)
+                base = base[inside]
+        if not cfg.flow_prediction:
+            return base, base
+        start = self.uv if base is None else base
+        flow = np.where(self.has_flow[:, None], self.flow, self._median_flow)
+        return start, (start + flow).astype(np.float32)
 
-    def _klt(self, img: NDArray[np.uint8], init: NDArray[np.float32] | None
-             ) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
+    def _klt(self, img: NDArray[np.uint8], base: NDArray[np.float32] | None, init: NDArray[np.float32] | None,
+             gyro: bool) -> tuple[NDArray[np.float64], NDArray[np.float32]]:
         """LK forward / backward from the previous image and the mask check; drops the lost features.
 
-        Returns the previous normalised coordinates and the new pixel positions of the survivors."""
+        With a prediction (``init``), a first pass with ``pyramid_levels_predicted`` levels and a second
+        one with all levels for the features it lost. Stores the flow not explained by ``base`` for the
+        next prediction. Returns the previous normalised coordinates and the new pixel positions of the
+        survivors."""
         cfg = self.config
-        params = self.lk_params_gyro if init is not None else self.lk_params
-        uv, keep, counts = track_fb(self._prev_img, img, self.uv, init, params, cfg.fb_threshold_px,
-                                    cfg.max_patch_error)
+        full = self.lk_params_gyro if gyro else self.lk_params
+        if init is None:
+            uv, keep, counts = track_fb(self._prev_img, img, self.uv, None, full, cfg.fb_threshold_px,
+                                        cfg.max_patch_error)
+        else:
+            uv, keep, counts = track_fb_retry(self._prev_img, img, self.uv, init, self.lk_params_first, full,
+                                              cfg.fb_threshold_px, cfg.max_patch_error, cfg.retry_lost_ratio)
         self.stats.update(counts)
         keep &= self._in_mask(self.cam0, uv, keep)
+        if base is not None:
+            self.flow = uv - base
+            self.has_flow = keep.copy()
+            if np.any(keep):
+                self._median_flow = np.median(self.flow[keep], axis=0).astype(np.float32)
         xy_prev = self.xy[keep]
         self._keep(keep)
         return xy_prev, uv[keep]
@@ -367,7 +393,8 @@ class Tracker:
             slots = np.zeros(k, np.intp)
         new = {"ids": ids, "uv": uv, "xy": xy, "ages": np.ones(k, np.int64), "hist": hist,
                "stereo_offset": np.zeros((k, 2), np.float32), "has_offset": np.zeros(k, bool),
-               "retried": np.zeros(k, bool), "slots": slots}
+               "retried": np.zeros(k, bool), "slots": slots, "flow": np.zeros((k, 2), np.float32),
+               "has_flow": np.zeros(k, bool)}
         for name in _FEATURE_ARRAYS:
             setattr(self, name, np.concatenate([getattr(self, name), new[name]]))
         self.stats["new"] = k
