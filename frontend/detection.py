@@ -22,6 +22,8 @@ from frontend.config import TrackerConfig
 
 #: Resolution of the occupancy image used for the minimum-distance mask [px per cell].
 _OCC_SCALE = 2
+#: Beyond this share of the grid cells, FAST runs on the whole image (fewer, larger calls).
+_WHOLE_IMAGE_SHARE = 0.5
 #: The 8 neighbouring cells ``(dy, dx)`` of the non-maximum suppression.
 _NEIGHBOURS = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx])
 
@@ -79,26 +81,26 @@ def suppress_non_max(pts: NDArray, resp: NDArray, min_distance: float) -> NDArra
     n = len(pts)
     if n == 0 or min_distance <= 0:
         return np.arange(n)
-    cell = np.floor(pts / min_distance).astype(np.int64)
-    cx, cy = cell[:, 0], cell[:, 1]
+    x, y = np.ascontiguousarray(pts[:, 0]), np.ascontiguousarray(pts[:, 1])  # (short axes are slow)
+    cx, cy = np.floor(x / min_distance).astype(np.int64), np.floor(y / min_distance).astype(np.int64)
     W = int(cx.max()) + 3
     key = (cy + 1) * W + (cx + 1)
     order = np.lexsort((-resp, key))  # by cell, strongest first
     first = np.ones(n, bool)
-    first[1:] = key[order][1:] != key[order][:-1]
+    ko = key[order]
+    first[1:] = ko[1:] != ko[:-1]
     win = order[first]  # one per cell
     # neighbour check among winners through a dense lookup of cell -> winner index, all 8 neighbours at once
-    H = int(cy.max()) + 3
-    lut = np.full(W * H, -1, np.int64)
+    lut = np.full(W * (int(cy.max()) + 3), -1, np.int64)
     kw = key[win]
     lut[kw] = win
     nb = lut[kw[:, None] + (_NEIGHBOURS[:, 0] * W + _NEIGHBOURS[:, 1])[None, :]]  # (n_win, 8)
     has = nb >= 0
     nbs = np.where(has, nb, 0)
-    d2 = np.sum((pts[nbs] - pts[win][:, None, :]) ** 2, axis=2)
+    dx, dy = x[nbs] - x[win][:, None], y[nbs] - y[win][:, None]
     rn, rw = resp[nbs], resp[win][:, None]
     stronger = (rn > rw) | ((rn == rw) & (nbs < win[:, None]))
-    beaten = np.any(has & stronger & (d2 < min_distance * min_distance), axis=1)
+    beaten = np.any(has & stronger & (dx * dx + dy * dy < min_distance * min_distance), axis=1)
     return win[~beaten]
 
 
@@ -151,6 +153,8 @@ def _strips(cells: NDArray[np.bool_], shape: tuple[int, int], rows: int, cols: i
             ) -> list[tuple[int, int, int, int]]:
     """Pixel boxes ``(x0, y0, x1, y1)`` of the runs of selected cells along each grid row."""
     h, w = shape
+    if cells.all():
+        return [(0, 0, w, h)]
     out = []
     sel = cells.reshape(rows, cols).tolist()
     for r in range(rows):
@@ -187,7 +191,7 @@ def _fast_in_cells(image: NDArray[np.uint8], cells: NDArray[np.bool_], threshold
         core = (pts[:, 0] >= x0) & (pts[:, 0] < x1) & (pts[:, 1] >= y0) & (pts[:, 1] < y1)
         raw += int(core.sum())
         P.append(pts[core])
-        S.append(np.array([k.response for k, c in zip(kps, core) if c], np.float32))
+        S.append(np.array([k.response for k in kps], np.float32)[core])
     if not P:
         return np.zeros((0, 2), np.float32), np.zeros(0, np.float32), raw
     pts, resp = np.concatenate(P), np.concatenate(S)
@@ -200,10 +204,10 @@ def _fast_in_cells(image: NDArray[np.uint8], cells: NDArray[np.bool_], threshold
 def _first_cells(used: NDArray[np.int64], num_needed: int) -> NDArray[np.bool_]:
     """The emptiest cells: those at the lowest occupancy levels that hold ``num_needed`` more features
     when each is filled one level above the highest of them."""
-    for level in np.unique(used):
-        cells = used <= level
-        if np.sum(level + 1 - used[cells]) >= num_needed:
-            return cells
+    counts = used.tolist()
+    for level in sorted(set(counts)):
+        if sum(level + 1 - u for u in counts if u <= level) >= num_needed:
+            return used <= level
     return np.ones(len(used), bool)
 
 
@@ -211,10 +215,14 @@ def _detect_fast(image: NDArray[np.uint8], existing: NDArray, num_needed: int, c
                  mask: NDArray | None, occ: NDArray[np.uint8] | None) -> NDArray[np.float32]:
     """FAST detection in the emptiest grid cells, widened until the grid balance is settled.
 
+    When the whole image has fewer than ``3 * num_needed`` corners, the threshold is halved (down to
+    ``fast_threshold_min``) and the search starts again.
+
     The grid balance takes candidates by the occupancy level they fill; a cell outside the searched
     ones is fuller than all of them, so once every pick fills a level no higher than the fullest
     searched cell, searching the other cells could not change the picks. Otherwise the search widens
-    to the cells up to the highest level picked (at most the whole image). The non-maximum suppression
+    to the cells up to the highest level picked, or to the whole image when the searched cells gave
+    too few candidates. The non-maximum suppression
     runs over the searched cells only: a candidate next to a stronger one in an unsearched (fuller)
     cell may be taken, at ``min_distance`` from existing features like every candidate."""
     h, w = image.shape[:2]
@@ -222,28 +230,37 @@ def _detect_fast(image: NDArray[np.uint8], existing: NDArray, num_needed: int, c
     used = np.bincount(_cell_of(existing, (h, w), rows, cols), minlength=rows * cols) if len(existing) \
         else np.zeros(rows * cols, np.int64)
     cells = _first_cells(used, num_needed)
+    if cells.sum() > _WHOLE_IMAGE_SHARE * len(cells):
+        cells[:] = True
     done = np.zeros_like(cells)
     th = int(config.fast_threshold)
-    P, S, raw_done = [], [], 0
+    P, S, raw = [], [], 0
     while True:
-        new = cells & ~done
-        while True:  # lower the threshold (down to fast_threshold_min) while the cells have few corners
-            pts, resp, raw = _fast_in_cells(image, new, th, config, mask, occ)
-            if raw_done + raw >= 3 * num_needed or th <= config.fast_threshold_min:
-                break
-            th = max(config.fast_threshold_min, th // 2)
+        pts, resp, n_raw = _fast_in_cells(image, cells & ~done, th, config, mask, occ)
         P.append(pts)
         S.append(resp)
-        raw_done += raw
-        done |= new
+        raw += n_raw
+        done |= cells
         pts, resp = np.concatenate(P), np.concatenate(S)
         order, level = _grid_order(pts, resp, used, (h, w), rows, cols)
         order, level = order[:num_needed], level[:num_needed]
-        if done.all() or (len(order) == num_needed and level.max() <= used[done].max()):
+        if len(order) == num_needed and level.max() <= used[done].max():
             return pts[order]
-        # widen to the next occupancy level, or to the highest level picked
-        top = int(level.max()) if len(order) == num_needed else -1
-        cells = done | (used <= max(top, int(used[~done].min())))
+        if done.all():
+            if raw >= 3 * num_needed or th <= config.fast_threshold_min:
+                return pts[order]
+            # too few corners in the whole image: halve the threshold (down to fast_threshold_min), again
+            th = max(config.fast_threshold_min, th // 2)
+            P, S, raw = [], [], 0
+            done[:] = False
+            continue
+        # widen to the highest level picked when that settles it, else to the whole image (the emptiest
+        # cells are often textureless: widening level by level costs more FAST calls than it saves)
+        cells = done | (used <= int(level.max())) if len(order) == num_needed else np.ones_like(done)
+        if cells.sum() > _WHOLE_IMAGE_SHARE * len(cells):  # one FAST call costs less than many strips
+            cells[:] = True
+            done[:] = False
+            P, S, raw = [], [], 0
 
 
 def detect_features(image: NDArray[np.uint8], existing: NDArray, num_needed: int, config: TrackerConfig,
