@@ -315,17 +315,18 @@ def inverse_depth(x0: NDArray, x1: NDArray, R_10: Array, t_10: Array) -> Array:
 
 
 def stereo_check(x0: NDArray, x1: NDArray, R_10: Array, t_10: Array, epipolar_threshold: float,
-                 min_depth: float, parallax_tolerance: float) -> NDArray[np.bool_]:
+                 min_depth: float, parallax_tolerance: float, rho: Array | None = None) -> NDArray[np.bool_]:
     """Left-right match test: on the epipolar line and at a plausible depth.
 
     ``epipolar_threshold``: max distance to the epipolar line in view 1 (normalised units).
     ``min_depth``: matches closer than this [m] are rejected. ``parallax_tolerance``: matches behind the
     camera (negative inverse depth) are accepted only within this parallax (normalised units, i.e. noise
-    around infinity).
+    around infinity). ``rho``: :func:`inverse_depth` of the matches when the caller has it already.
     """
     E = essential_from_pose(R_10, t_10)
     ok = epipolar_line_distance(E, x0, x1) < epipolar_threshold
-    rho = inverse_depth(x0, x1, R_10, t_10)
+    if rho is None:
+        rho = inverse_depth(x0, x1, R_10, t_10)
     baseline = float(np.linalg.norm(t_10))
     rho_tol = parallax_tolerance / max(baseline, 1e-12)
     ok &= (rho > -rho_tol) & (rho < 1.0 / max(min_depth, 1e-9))

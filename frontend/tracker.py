@@ -32,6 +32,7 @@ from frontend.detection import detect_features
 from frontend.epipolar import (
     camera_rotation,
     integrate_gyro,
+    inverse_depth,
     ransac_2pt,
     ransac_essential,
     ransac_fundamental,
@@ -413,9 +414,11 @@ class Tracker:
             return empty
         # initial guess: last disparity of the feature, else the extrinsics at the typical depth
         rho = 1.0 / cfg.stereo_init_depth_m if cfg.stereo_init_depth_m > 0 else self._stereo_rho
-        guess, usable = self._stereo_guess(rho)
-        guess = np.where(self.has_offset[:, None], self.uv + self.stereo_offset, guess).astype(np.float32)
-        usable |= self.has_offset
+        guess = (self.uv + self.stereo_offset).astype(np.float32)
+        usable = self.has_offset.copy()
+        fresh = np.flatnonzero(~self.has_offset)
+        if len(fresh):
+            guess[fresh], usable[fresh] = self._stereo_guess(rho, fresh)
         uv1, ok, n_lk, n_fb = self._stereo_pass(img0, img1, guess, usable)
         st["stereo_lk_failed"], st["stereo_fb"] = n_lk, n_fb
         if cfg.stereo_retry_depth_m > 0:
@@ -434,31 +437,33 @@ class Tracker:
         idx = np.flatnonzero(ok)
         xy1 = undistort_points(cam1, uv1[idx])
         f1 = self._focal(c1)
-        geo = np.all(np.isfinite(xy1), axis=1)
-        geo[geo] = stereo_check(self.xy[idx[geo]], xy1[geo], self.R_10, self.t_10, cfg.stereo_epipolar_px / f1,
-                                cfg.stereo_min_depth_m, cfg.stereo_epipolar_px / f1)
-        st["stereo_epipolar"] = int(np.sum(~geo))
+        n_matched = len(idx)
+        finite = np.all(np.isfinite(xy1), axis=1)
+        idx, xy1 = idx[finite], xy1[finite]
+        rho_m = inverse_depth(self.xy[idx], xy1, self.R_10, self.t_10)
+        geo = stereo_check(self.xy[idx], xy1, self.R_10, self.t_10, cfg.stereo_epipolar_px / f1,
+                           cfg.stereo_min_depth_m, cfg.stereo_epipolar_px / f1, rho_m)
         idx, xy1 = idx[geo], xy1[geo]
+        st["stereo_epipolar"] = n_matched - len(idx)
         st["stereo"] = len(idx)
         self.has_offset[:] = False
         self.has_offset[idx] = True
         self.stereo_offset[idx] = uv1[idx] - self.uv[idx]
         if len(idx) >= 5:
-            from frontend.epipolar import inverse_depth
-
-            r = inverse_depth(self.xy[idx], xy1, self.R_10, self.t_10)
-            self._stereo_rho = float(max(np.median(r), 0.0))
+            self._stereo_rho = float(max(np.median(rho_m[geo]), 0.0))
         return CameraTracks(c1, self.ids[idx].copy(), uv1[idx].astype(np.float64), xy1, self.ages[idx].copy())
 
-    def _stereo_guess(self, rho: float) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
-        """Right-image positions of the left features at inverse depth ``rho`` (0: infinity)."""
+    def _stereo_guess(self, rho: float, idx: NDArray[np.intp] | None = None
+                      ) -> tuple[NDArray[np.float32], NDArray[np.bool_]]:
+        """Right-image positions of the left features (``idx``, default all) at inverse depth ``rho``
+        (0: infinity), and which are usable (in front of the right camera)."""
         cam1 = self.calib.cameras[self.cam1]
-        b0 = np.concatenate([self.xy, np.ones((len(self.xy), 1))], axis=1)
-        P1 = b0 @ self.R_10.T + rho * self.t_10
+        xy, uv = (self.xy, self.uv) if idx is None else (self.xy[idx], self.uv[idx])
+        P1 = xy @ self.R_10[:, :2].T + (self.R_10[:, 2] + rho * self.t_10)
         front = P1[:, 2] > 1e-6
         g = cam1.normalized_to_pixel(P1[:, :2] / np.where(front, P1[:, 2], 1.0)[:, None]).astype(np.float32)
         usable = front & np.all(np.isfinite(g), axis=1)
-        return np.where(usable[:, None], g, self.uv).astype(np.float32), usable
+        return np.where(usable[:, None], g, uv).astype(np.float32), usable
 
     def _stereo_pass(self, img0: NDArray[np.uint8], img1: NDArray[np.uint8], guess: NDArray[np.float32],
                      usable: NDArray[np.bool_], idx: NDArray[np.intp] | None = None
