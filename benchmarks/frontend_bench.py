@@ -13,14 +13,26 @@
 3. Speed: median ms per frame (752x480, 200 features), mono and stereo, with ``cv2.setNumThreads(1)``
    and OpenCV's default. Wall-clock time and, for one thread, the thread's CPU time (``time.thread_time``)
    — the machine is shared, so the CPU time is the figure that does not depend on the neighbours' load.
+4. ``--render DIR`` (an ASL folder from ``vio simulate``): ms per frame by stage on that render — image
+   decoding (``vio.io.sequence.read_image_file``), temporal KLT, RANSAC, detection, stereo, the whole
+   tracker and decoding + tracker — mono and stereo. Each figure is the median over frames of the
+   fastest of ``--passes`` passes (the work per frame is deterministic, so the fastest pass is the
+   least disturbed by other processes). ``--compare ROOT`` runs the same measurement with another
+   checkout of vio (``PYTHONPATH=ROOT``) in alternation with this one (``--ab-runs`` each) and prints
+   both, as medians over the runs. Then the effect of :class:`vio.io.prefetch.Prefetcher`: wall time of
+   ``Sequence.events()`` + tracking with lazy decoding in the loop against decoding in the prefetch
+   thread, on one core and on two (``os.sched_setaffinity``).
 
-Prints Markdown tables.
+Prints Markdown tables. Run it under ``taskset -c 1`` for one-core figures (the prefetch table sets its
+own affinity).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,7 +41,8 @@ import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if "--stage-worker" not in sys.argv:  # a worker measures the checkout on its PYTHONPATH
+    sys.path.insert(0, str(ROOT))
 
 from frontend import Tracker, TrackerConfig  # noqa: E402
 from vio.calib import Calibration, euroc_calibration  # noqa: E402
@@ -238,6 +251,129 @@ def sim_case(name: str, trajectory: str, duration: float, stereo: bool, configs:
 
 
 # ----------------------------------------------------------------------------------------------
+# speed by stage on a render, A/B against another checkout
+# ----------------------------------------------------------------------------------------------
+STAGES = ["decode", "klt", "ransac", "detect", "stereo", "tracker", "decode + tracker"]
+
+
+def stage_worker(render: str, mono: bool, frames: int, passes: int) -> dict:
+    """Per-stage ms per frame of the vio on ``sys.path`` (run in a subprocess by :func:`stage_ab`)."""
+    cv2.setNumThreads(1)
+    from vio.io.sequence import open_sequence, read_image_file
+
+    seq = open_sequence(render, cameras=[0] if mono else [0, 1])
+    n = min(frames, seq.num_frames)
+    paths = [[seq.image_path(i, k) for k in seq.cam_ids] for i in range(n)]
+    decode = np.full((passes, n), np.inf)
+    for p in range(passes):
+        for i, pp in enumerate(paths):
+            t = time.thread_time()
+            for q in pp:
+                read_image_file(q)
+            decode[p, i] = time.thread_time() - t
+    frame_list = [f for _, f in zip(range(n), seq.frames(decode=True))]
+    calib = seq.calib
+    stage = {k: np.full((passes, n), np.nan) for k in ("klt", "ransac", "detect", "stereo", "tracker")}
+    cpu = np.full((passes, n), np.nan)
+    feats, matches = [], []
+    for p in range(passes):
+        tracks, timing, _, c, _ = run_tracker(calib, TrackerConfig(), frame_list, seq.imu)
+        for i, tm in enumerate(timing):
+            for k in ("klt", "ransac", "detect", "stereo"):
+                stage[k][p, i] = tm.get(k, 0.0)
+            stage["tracker"][p, i] = tm["total"]
+        cpu[p] = c
+        feats = [len(t.cameras[seq.cam_ids[0]]) for t in tracks]
+        matches = [len(t.cameras[seq.cam_ids[1]]) for t in tracks] if not mono else [0]
+    best = {k: np.nanmin(v[:, 1:], axis=0) for k, v in stage.items()}  # first frame excluded
+    best["decode"] = decode[:, 1:].min(axis=0)
+    best["decode + tracker"] = best["decode"] + best["tracker"]
+    cpu_best = cpu[:, 1:].min(axis=0) + best["decode"]
+    out = {k: 1e3 * float(np.median(v)) for k, v in best.items()}
+    out["p95 decode + tracker (CPU)"] = 1e3 * float(np.percentile(cpu_best, 95))
+    out["median decode + tracker (CPU)"] = 1e3 * float(np.median(cpu_best))
+    out["features"] = float(np.mean(feats))
+    out["stereo matches"] = float(np.mean(matches))
+    return out
+
+
+def stage_ab(render: str, compare: str | None, runs: int, frames: int, passes: int) -> None:
+    """Print the per-stage table for this checkout (and ``compare``), mono and stereo, runs alternated."""
+    roots = {"this branch": str(ROOT)} | ({"compare": str(Path(compare).resolve())} if compare else {})
+    res: dict[tuple[str, bool], list[dict]] = {}
+    for _ in range(runs):
+        for label, root in roots.items():
+            for mono in (True, False):
+                env = dict(os.environ, PYTHONPATH=root)
+                arg = json.dumps({"render": render, "mono": mono, "frames": frames, "passes": passes})
+                r = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--stage-worker", arg], env=env,
+                                   capture_output=True, text=True, check=True)
+                res.setdefault((label, mono), []).append(json.loads(r.stdout.strip().splitlines()[-1]))
+    cols = STAGES + ["median decode + tracker (CPU)", "p95 decode + tracker (CPU)", "features", "stereo matches"]
+    rows = []
+    for (label, mono), rs in res.items():
+        name = roots[label] if label == "compare" else "this branch"
+        rows.append([name, "mono" if mono else "stereo"] + [float(np.median([r[c] for r in rs])) for c in cols])
+    print(f"## Speed by stage on {render} ({frames} frames, ms per frame, one OpenCV thread; median over "
+          f"{runs} alternated runs of the per-frame fastest of {passes} passes)\n")
+    print(table(["code", "mode"] + cols, rows))
+    print(f"\nload average now: {os.getloadavg()[0]:.2f}\n")
+
+
+def prefetch_effect(render: str, frames: int, repeats: int) -> None:
+    """Wall ms per frame of events() + tracking: lazy decoding in the loop vs the prefetch thread."""
+    from vio.io.prefetch import Prefetcher
+    from vio.io.sequence import open_sequence
+    from vio.types import CameraFrame as Frame
+
+    seq = open_sequence(render, cameras=[0, 1])
+    n = min(frames, seq.num_frames)
+    stop_ns = int(seq.frame_times_ns[n - 1])
+
+    def consume(events) -> tuple[float, float]:
+        tr = Tracker(seq.calib, TrackerConfig())
+        imu_t, imu_g, prev, k = [], [], None, 0
+        t0, c0 = time.perf_counter(), time.process_time()
+        for ev in events:
+            if isinstance(ev, Frame):
+                g = None
+                if prev is not None and imu_t:
+                    g = ImuData(np.array(imu_t, np.int64), np.array(imu_g), np.zeros((len(imu_t), 3)))
+                tr.track(ev, g)
+                prev, k = ev.t_ns, k + 1
+                imu_t, imu_g = imu_t[-1:], imu_g[-1:]
+                if ev.t_ns >= stop_ns:
+                    break
+            else:
+                imu_t.append(ev.t_ns)
+                imu_g.append(ev.gyro)
+        return (time.perf_counter() - t0) / k, (time.process_time() - c0) / k
+
+    rows = []
+    cores0 = os.sched_getaffinity(0)
+    for cores in ({1}, {0, 1}):
+        os.sched_setaffinity(0, cores)
+        cv2.setNumThreads(1)
+        for name in ("events(), lazy decoding in the loop", "Prefetcher(events(decode=True), depth=4)"):
+            walls, cpus = [], []
+            for _ in range(repeats):
+                if name.startswith("Prefetcher"):
+                    with Prefetcher(seq.events(decode=True), depth=4,
+                                    batch_until=lambda ev: isinstance(ev, Frame)) as it:
+                        w, c = consume(it)
+                else:
+                    w, c = consume(seq.events())
+                walls.append(w)
+                cpus.append(c)
+            wall = 1e3 * float(np.median(walls))
+            rows.append([len(cores), name, wall, 1e3 * float(np.median(cpus)), 50.0 / wall])
+    os.sched_setaffinity(0, cores0)
+    print(f"## Prefetch: Sequence.events() + stereo tracking on {render} ({n} frames; median of {repeats})\n")
+    print(table(["cores", "reading", "wall ms per frame", "process CPU ms per frame", "x real time (20 Hz)"], rows))
+    print(f"\nload average now: {os.getloadavg()[0]:.2f}\n")
+
+
+# ----------------------------------------------------------------------------------------------
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sim-duration", type=float, default=10.0, help="seconds per simulated sequence")
@@ -245,8 +381,20 @@ def main() -> int:
     ap.add_argument("--no-sim", action="store_true", help="skip the simulated part")
     ap.add_argument("--no-real", action="store_true", help="skip the real slices")
     ap.add_argument("--no-plot", action="store_true")
+    ap.add_argument("--render", help="ASL folder of a render (vio simulate): speed by stage and prefetch")
+    ap.add_argument("--compare", metavar="ROOT", help="another vio checkout to compare with (--render)")
+    ap.add_argument("--ab-runs", type=int, default=3, help="alternated runs per checkout (--render)")
+    ap.add_argument("--passes", type=int, default=3, help="passes per run (--render)")
+    ap.add_argument("--frames", type=int, default=200, help="frames of the render to use")
+    ap.add_argument("--stage-worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.stage_worker:
+        print(json.dumps(stage_worker(**json.loads(args.stage_worker))))
+        return 0
     print(f"load average at start: {os.getloadavg()[0]:.2f} (2 cores, shared machine)\n")
+    if args.render:
+        stage_ab(args.render, args.compare, args.ab_runs, args.frames, args.passes)
+        prefetch_effect(args.render, args.frames, args.ab_runs)
 
     # ---- real slices: behaviour
     slices = {"V1_01_easy_micro": DATA / "V1_01_easy_micro", "V1_01_easy_moving": DATA / "V1_01_easy_moving"}
@@ -275,7 +423,9 @@ def main() -> int:
                          f"{survival(tracks):.1%}", float(track_lengths(tracks).mean()), new, fb, rej])
             if stereo and name.endswith("moving"):
                 picture = tr.debug_image(frames[-1], tracks[-1])
-    print(f"## Real slices (reader: {next(iter(loaded.values()))[2] if loaded else '-'})\n")
+    if not loaded:
+        return 0 if args.no_sim else sim_part(args)
+    print(f"## Real slices (reader: {next(iter(loaded.values()))[2]})\n")
     print(table(["slice", "mode", "frames", "features/frame", "stereo matches/frame", "stereo share",
                  "survival first->last", "mean track length", "new/frame", "FB rejected/frame",
                  "RANSAC rejected/frame"], rows))
@@ -325,9 +475,11 @@ def main() -> int:
                  "total"], stage_rows))
     print()
 
-    # ---- simulated truth
-    if args.no_sim:
-        return 0
+    return 0 if args.no_sim else sim_part(args)
+
+
+def sim_part(args: argparse.Namespace) -> int:
+    """Track accuracy on simulated sequences against the true projections."""
     try:
         import vio.sim.simulate  # noqa: F401
     except ImportError:

@@ -203,11 +203,13 @@ def _fast_in_cells(image: NDArray[np.uint8], cells: NDArray[np.bool_], threshold
 
 def _first_cells(used: NDArray[np.int64], num_needed: int) -> NDArray[np.bool_]:
     """The emptiest cells: those at the lowest occupancy levels that hold ``num_needed`` more features
-    when each is filled one level above the highest of them."""
+    before they reach the occupancy of the next fuller cells."""
     counts = used.tolist()
-    for level in sorted(set(counts)):
-        if sum(level + 1 - u for u in counts if u <= level) >= num_needed:
-            return used <= level
+    levels = sorted(set(counts))
+    for v, nxt in zip(levels[:-1], levels[1:]):
+        # cells at most v full can be filled up to level nxt - 1 before any other cell competes
+        if sum(nxt - u for u in counts if u <= v) >= num_needed:
+            return used <= v
     return np.ones(len(used), bool)
 
 
@@ -219,8 +221,8 @@ def _detect_fast(image: NDArray[np.uint8], existing: NDArray, num_needed: int, c
     ``fast_threshold_min``) and the search starts again.
 
     The grid balance takes candidates by the occupancy level they fill; a cell outside the searched
-    ones is fuller than all of them, so once every pick fills a level no higher than the fullest
-    searched cell, searching the other cells could not change the picks. Otherwise the search widens
+    ones offers candidates from its own occupancy up, so once every pick fills a level below the
+    emptiest unsearched cell, searching the other cells could not change the picks. Otherwise the search widens
     to the cells up to the highest level picked, or to the whole image when the searched cells gave
     too few candidates. The non-maximum suppression
     runs over the searched cells only: a candidate next to a stronger one in an unsearched (fuller)
@@ -244,8 +246,8 @@ def _detect_fast(image: NDArray[np.uint8], existing: NDArray, num_needed: int, c
         pts, resp = np.concatenate(P), np.concatenate(S)
         order, level = _grid_order(pts, resp, used, (h, w), rows, cols)
         order, level = order[:num_needed], level[:num_needed]
-        if len(order) == num_needed and level.max() <= used[done].max():
-            return pts[order]
+        if len(order) == num_needed and (done.all() or level.max() < used[~done].min()):
+            return pts[order]  # no unsearched cell could offer a candidate at a level picked
         if done.all():
             if raw >= 3 * num_needed or th <= config.fast_threshold_min:
                 return pts[order]
@@ -254,8 +256,9 @@ def _detect_fast(image: NDArray[np.uint8], existing: NDArray, num_needed: int, c
             P, S, raw = [], [], 0
             done[:] = False
             continue
-        # widen to the highest level picked when that settles it, else to the whole image (the emptiest
-        # cells are often textureless: widening level by level costs more FAST calls than it saves)
+        # widen to the cells up to the highest level picked (at least the emptiest unsearched ones), or
+        # to the whole image when the searched cells gave too few candidates (the emptiest cells are
+        # often textureless: widening level by level would cost more FAST calls than it saves)
         cells = done | (used <= int(level.max())) if len(order) == num_needed else np.ones_like(done)
         if cells.sum() > _WHOLE_IMAGE_SHARE * len(cells):  # one FAST call costs less than many strips
             cells[:] = True

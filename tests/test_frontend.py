@@ -130,6 +130,58 @@ def test_detection_fills_up_when_texture_is_only_in_a_few_cells():
     assert np.all((pts[:, 0] < 250) & (pts[:, 1] < 200))
 
 
+def _whole_image_reference(img, existing, need, cfg):
+    """The selection over every FAST candidate of the image (what the cell-restricted search must match)."""
+    from frontend.detection import _filter, occupancy_mask, select_on_grid
+
+    kps = cv2.FastFeatureDetector_create(cfg.fast_threshold, True).detect(img)
+    pts = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32)
+    resp = np.array([k.response for k in kps], np.float32)
+    ok = _filter(pts, img.shape, cfg, None, occupancy_mask(img.shape, existing, cfg.min_distance))
+    pts, resp = pts[ok], resp[ok]
+    keep = suppress_non_max(pts, resp, cfg.min_distance)
+    return pts[keep][select_on_grid(pts[keep], resp[keep], existing, need, img.shape, cfg.grid_rows, cfg.grid_cols)]
+
+
+def test_detection_searches_the_emptiest_cells_and_matches_a_whole_image_search():
+    import frontend.detection as det
+
+    img = texture(5)
+    cfg = TrackerConfig(min_distance=8.0, num_features=400)
+    full = detect_features(img, np.zeros((0, 2)), 400, cfg)  # 8-9 per cell
+    existing = full[(full[:, 0] < 564) | (full[:, 1] < 400)]  # the two bottom-right cells lost theirs
+    need = 400 - len(existing)
+    assert need >= 12
+    searched = []
+    orig = det._fast_in_cells
+
+    def spy(image, cells, *a):
+        searched.append(cells.copy())
+        return orig(image, cells, *a)
+
+    det._fast_in_cells = spy
+    try:
+        new = detect_features(img, existing, need, cfg)
+    finally:
+        det._fast_in_cells = orig
+    assert len(searched) == 1 and searched[0].sum() == 2  # one round, the two empty cells
+    assert len(new) == need and np.all((new[:, 0] >= 564) & (new[:, 1] >= 400))
+    ref = _whole_image_reference(img, existing, need, cfg)
+    common = {tuple(p) for p in new.tolist()} & {tuple(p) for p in ref.tolist()}
+    assert len(common) >= need - 2  # differences only where the suppression meets an unsearched cell
+
+
+def test_detection_in_textureless_empty_cells_falls_back_to_the_whole_image():
+    img = texture(6)
+    img[240:, 376:] = 128  # the bottom-right quarter has no corners
+    cfg = TrackerConfig(min_distance=12.0)
+    full = detect_features(img, np.zeros((0, 2)), 150, cfg)
+    existing = full[12:]
+    new = detect_features(img, existing, 12, cfg)
+    ref = _whole_image_reference(img, existing, 12, cfg)
+    assert len(new) == 12 and {tuple(p) for p in new.tolist()} == {tuple(p) for p in ref.tolist()}
+
+
 def test_non_max_suppression_keeps_strongest():
     pts = np.array([[10.0, 10.0], [12.0, 10.0], [40.0, 40.0]])
     keep = suppress_non_max(pts, np.array([1.0, 5.0, 2.0]), 10.0)
@@ -413,6 +465,29 @@ def test_stereo_epipolar_check_rejects_a_misaligned_right_image():
 # ------------------------------------------------------------------------------------------------
 # tracker over a sequence, bad input, debug image, undistortion
 # ------------------------------------------------------------------------------------------------
+def test_flow_prediction_tracks_a_steady_shift_with_one_level():
+    """12 px per frame without gyro: the first frame needs the full pyramid (retry), later ones are
+    predicted from the last flow and tracked by the first pass with no pyramid at all."""
+    base = texture(7, W + 200, H)
+    cfg = TrackerConfig(pyramid_levels_predicted=0, retry_lost_ratio=0.05, stereo=False)
+    tr = Tracker(pinhole_rig(), cfg)
+    stats = []
+    for k in range(5):
+        img = np.ascontiguousarray(base[:, 12 * k:12 * k + W][:, ::-1])  # content moves 12 px right
+        tr.track(frame(k * 50_000_000, k, img))
+        stats.append(dict(tr.stats))
+    assert stats[1]["lk_retried"] > 0.5 * stats[1]["previous"]  # no prediction yet: the first pass fails
+    assert stats[1]["lk_recovered"] > 0.9 * stats[1]["lk_retried"]
+    for st in stats[2:]:
+        assert "lk_retried" not in st and st["tracked"] >= 0.9 * st["previous"]
+    assert np.allclose(np.median(tr.flow[tr.has_flow], axis=0), [12.0, 0.0], atol=0.2)
+    without = Tracker(pinhole_rig(), TrackerConfig(pyramid_levels_predicted=0, flow_prediction=False,
+                                                   pyramid_levels=0, stereo=False))
+    for k in range(3):
+        without.track(frame(k * 50_000_000, k, np.ascontiguousarray(base[:, 12 * k:12 * k + W][:, ::-1])))
+    assert without.stats["tracked"] < 0.3 * without.stats["previous"]  # 12 px is beyond one level's reach
+
+
 def test_tracker_sequence_keeps_count_ids_and_ages():
     big = texture(8, W + 200, H + 100)
     calib = pinhole_rig()
