@@ -1,7 +1,7 @@
 """Sequence I/O benchmark: image decoding throughput, open/parse times, bag reading, memory over a long sequence.
 
-Run: ``.venv/bin/python benchmarks/io_bench.py [--passes 3] [--long 3000]``. Prints Markdown tables and saves
-``docs/img/io_memory.png``. Uses ``../shared/data/euroc`` (V1_01_easy_micro, V1_01_easy_moving).
+Run: ``.venv/bin/python benchmarks/io_bench.py [--passes 3] [--long 3000] [--render DIR]``. Prints Markdown
+tables and saves ``docs/img/io_memory.png``. Uses ``../shared/data/euroc`` (V1_01_easy_micro, V1_01_easy_moving).
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ def bench_decode(path: Path, passes: int) -> list[tuple[str, float, float, int]]
     def run(name, fn):
         with Timer() as t:
             n = fn()
-        rows.append((name, n / t.cpu, n / t.wall, n))
+        rows.append((name, n / t.cpu if n else 0.0, n / t.wall if n else 0.0, n))
 
     def baseline(flag):
         n = 0
@@ -89,11 +89,25 @@ def bench_decode(path: Path, passes: int) -> list[tuple[str, float, float, int]]
                     n += 1
         return n
 
+    def fast_png():
+        from vio.io.png import decode_gray8
+
+        data = [(np.fromfile(a, np.uint8), np.fromfile(b, np.uint8)) for a, b in paths]
+        n = 0
+        for _ in range(passes):
+            for a, b in data:
+                if decode_gray8(a) is None or decode_gray8(b) is None:
+                    return 0  # not this decoder's kind of PNG
+                n += 1
+        return n
+
     run("cv2.imread UNCHANGED (baseline)", lambda: baseline(cv2.IMREAD_UNCHANGED))
     run("cv2.imread GRAYSCALE (baseline)", lambda: baseline(cv2.IMREAD_GRAYSCALE))
     run("Sequence.frames() + frame.image(k) (lazy)", lazy)
     run("Sequence.frames(decode=True)", eager)
     run("Sequence.events() (all IMU samples + frames)", events)
+    if paths and paths[0][0].lower().endswith(".png"):
+        run("vio.io.png.decode_gray8 (bytes in memory; 0 pairs: not its kind of PNG)", fast_png)
     return rows
 
 
@@ -200,6 +214,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--passes", type=int, default=3, help="passes over the 95 pairs")
     ap.add_argument("--long", type=int, default=3000, help="frames of the long synthetic sequence (memory)")
+    ap.add_argument("--render", help="also decode this ASL folder (a vio simulate render: OpenCV-written PNGs)")
     args = ap.parse_args()
     import cv2
 
@@ -217,6 +232,9 @@ def main() -> int:
         kind = "PNG" if name.endswith("micro") else "JPEG"
         for label, cpu, wall, n in bench_decode(DATA / name, passes):
             print(f"| {name} ({kind}) | {label} | {cpu:.0f} | {wall:.0f} | {n} |")
+    if args.render:
+        for label, cpu, wall, n in bench_decode(Path(args.render), 1):
+            print(f"| {Path(args.render).name} (render, PNG) | {label} | {cpu:.0f} | {wall:.0f} | {n} |")
     print("\n## Opening\n\n| what | ms (CPU time) | ms (wall) |\n|---|---:|---:|")
     for label, cpu, wall in bench_open():
         print(f"| {label} | {cpu:.0f} | {wall:.0f} |")
