@@ -254,10 +254,21 @@ def sim_case(name: str, trajectory: str, duration: float, stereo: bool, configs:
 # speed by stage on a render, A/B against another checkout
 # ----------------------------------------------------------------------------------------------
 STAGES = ["decode", "klt", "ransac", "detect", "stereo", "tracker", "decode + tracker"]
+#: Column titles of STAGES (medians over frames, detection: the mean).
+TITLES = ["decode", "temporal KLT", "RANSAC", "detection (mean)", "stereo", "tracker", "decode + tracker"]
 
 
 def stage_worker(render: str, mono: bool, frames: int, passes: int) -> dict:
-    """Per-stage ms per frame of the vio on ``sys.path`` (run in a subprocess by :func:`stage_ab`)."""
+    """Per-stage ms per frame of the vio on ``sys.path`` (run in a subprocess by :func:`stage_ab`).
+
+    The tracker's stage clock is switched to the thread's CPU time (``time.thread_time``; about 9 µs a
+    call here, ~0.1 ms per frame), so that the stages do not count the time other processes hold the core.
+    """
+    import types
+
+    import frontend.tracker
+
+    frontend.tracker.time = types.SimpleNamespace(perf_counter=time.thread_time)
     cv2.setNumThreads(1)
     from vio.io.sequence import open_sequence, read_image_file
 
@@ -274,24 +285,21 @@ def stage_worker(render: str, mono: bool, frames: int, passes: int) -> dict:
     frame_list = [f for _, f in zip(range(n), seq.frames(decode=True))]
     calib = seq.calib
     stage = {k: np.full((passes, n), np.nan) for k in ("klt", "ransac", "detect", "stereo", "tracker")}
-    cpu = np.full((passes, n), np.nan)
     feats, matches = [], []
     for p in range(passes):
-        tracks, timing, _, c, _ = run_tracker(calib, TrackerConfig(), frame_list, seq.imu)
+        tracks, timing, _, _, _ = run_tracker(calib, TrackerConfig(), frame_list, seq.imu)
         for i, tm in enumerate(timing):
             for k in ("klt", "ransac", "detect", "stereo"):
                 stage[k][p, i] = tm.get(k, 0.0)
             stage["tracker"][p, i] = tm["total"]
-        cpu[p] = c
         feats = [len(t.cameras[seq.cam_ids[0]]) for t in tracks]
         matches = [len(t.cameras[seq.cam_ids[1]]) for t in tracks] if not mono else [0]
     best = {k: np.nanmin(v[:, 1:], axis=0) for k, v in stage.items()}  # first frame excluded
     best["decode"] = decode[:, 1:].min(axis=0)
     best["decode + tracker"] = best["decode"] + best["tracker"]
-    cpu_best = cpu[:, 1:].min(axis=0) + best["decode"]
     out = {k: 1e3 * float(np.median(v)) for k, v in best.items()}
-    out["p95 decode + tracker (CPU)"] = 1e3 * float(np.percentile(cpu_best, 95))
-    out["median decode + tracker (CPU)"] = 1e3 * float(np.median(cpu_best))
+    out["detect"] = 1e3 * float(np.mean(best["detect"]))  # most frames detect nothing: the mean is the cost
+    out["p95 decode + tracker"] = 1e3 * float(np.percentile(best["decode + tracker"], 95))
     out["features"] = float(np.mean(feats))
     out["stereo matches"] = float(np.mean(matches))
     return out
@@ -309,14 +317,14 @@ def stage_ab(render: str, compare: str | None, runs: int, frames: int, passes: i
                 r = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--stage-worker", arg], env=env,
                                    capture_output=True, text=True, check=True)
                 res.setdefault((label, mono), []).append(json.loads(r.stdout.strip().splitlines()[-1]))
-    cols = STAGES + ["median decode + tracker (CPU)", "p95 decode + tracker (CPU)", "features", "stereo matches"]
+    cols = STAGES + ["p95 decode + tracker", "features", "stereo matches"]
     rows = []
     for (label, mono), rs in res.items():
         name = roots[label] if label == "compare" else "this branch"
         rows.append([name, "mono" if mono else "stereo"] + [float(np.median([r[c] for r in rs])) for c in cols])
-    print(f"## Speed by stage on {render} ({frames} frames, ms per frame, one OpenCV thread; median over "
+    print(f"## Speed by stage on {render} ({frames} frames, CPU ms per frame, one OpenCV thread; median over "
           f"{runs} alternated runs of the per-frame fastest of {passes} passes)\n")
-    print(table(["code", "mode"] + cols, rows))
+    print(table(["code", "mode"] + TITLES + cols[len(STAGES):], rows))
     print(f"\nload average now: {os.getloadavg()[0]:.2f}\n")
 
 
