@@ -251,6 +251,73 @@ def sim_case(name: str, trajectory: str, duration: float, stereo: bool, configs:
 
 
 # ----------------------------------------------------------------------------------------------
+# prediction quality and the first pass's pyramid levels, from the same inputs
+# ----------------------------------------------------------------------------------------------
+def levels_study(trajectory: str, duration: float, levels: tuple[int, ...] = (0, 1, 2, 3)) -> list[list]:
+    """Run the default tracker over a rendered mono sequence, recording each frame's LK inputs; then track
+    the same points from the same predictions with a first pass of each number of levels and compare
+    with the true displacement (ray-cast at the previous true pose, projected at the current one).
+    Also returns the prediction errors (rotation only; rotation + last unexplained flow)."""
+    import frontend.tracker as tracker_module
+    from frontend.klt import LKParams, track_fb
+    from frontend.undistort import undistort_points
+    from vio.sim.simulate import SimConfig, make_sequence_in_memory
+
+    res = make_sequence_in_memory(SimConfig(trajectory=trajectory, duration_s=duration, seed=1, stereo=False))
+    calib, cam = res.calibration, res.calibration.cameras[0]
+    frames = list(res.frames())
+    caster = RayCaster(res.scene)
+    poses = [res.renderer.camera_pose(0, *(a[0] for a in res.spline.pose([res.exposure_time_ns(k)])))
+             for k in range(len(frames))]
+    rec: list[tuple[int, np.ndarray, np.ndarray]] = []
+    pred_err: list[np.ndarray] = []
+    rot_err: list[np.ndarray] = []
+    orig = tracker_module.track_fb_retry
+    k_now = [0]
+
+    def spy(prev, nxt, pts, init, *a):
+        uv, keep, counts = orig(prev, nxt, pts, init, *a)
+        rec.append((k_now[0], np.array(pts, np.float32).reshape(-1, 2), np.array(init, np.float32).reshape(-1, 2)))
+        pred_err.append(np.linalg.norm(uv - init, axis=1)[keep])
+        return uv, keep, counts
+
+    tracker_module.track_fb_retry = spy
+    try:
+        tr = Tracker(calib, TrackerConfig())
+        prev = None
+        for k, f in enumerate(frames):
+            k_now[0] = k
+            tr.track(f, gyro_between(res.imu, prev, f.t_ns))
+            prev = f.t_ns
+            if tr.has_flow.any():
+                rot_err.append(np.linalg.norm(tr.flow[tr.has_flow], axis=1))
+    finally:
+        tracker_module.track_fb_retry = orig
+    imgs = [f.image(0) for f in frames]
+    name = Path(trajectory).stem
+
+    def row(what: str, lost: int | str, e: np.ndarray) -> list:
+        return [name, what, lost, e.size, float(np.median(e)), float(np.percentile(e, 90)),
+                float(np.percentile(e, 99)), f"{np.mean(e > 1):.3%}", f"{np.mean(e > 3):.3%}"]
+
+    rows = [row("prediction error, rotation only", "-", np.concatenate(rot_err)),
+            row("prediction error, rotation + last flow", "-", np.concatenate(pred_err))]
+    for L in levels:
+        errs, lost = [], 0
+        for k, pts, init in rec:
+            (R0, p0), (R1, p1) = poses[k - 1], poses[k]
+            X = caster.cast(p0, np.c_[undistort_points(cam, pts), np.ones(len(pts))] @ R0.T)
+            with np.errstate(invalid="ignore"):
+                truth = cam.project((X - p1) @ R1)
+            has_truth = np.all(np.isfinite(truth), axis=1)
+            uv, keep, _ = track_fb(imgs[k - 1], imgs[k], pts, init, LKParams(9, L, 15, 0.03), 0.5, 30.0)
+            errs.append(np.linalg.norm(uv - truth, axis=1)[keep & has_truth])
+            lost += int(np.sum(~keep & has_truth))
+        rows.append(row(f"first pass, {L} level(s): error", lost, np.concatenate(errs)))
+    return rows
+
+
+# ----------------------------------------------------------------------------------------------
 # speed by stage on a render, A/B against another checkout
 # ----------------------------------------------------------------------------------------------
 STAGES = ["decode", "klt", "ransac", "detect", "stereo", "tracker", "decode + tracker"]
@@ -394,10 +461,21 @@ def main() -> int:
     ap.add_argument("--ab-runs", type=int, default=3, help="alternated runs per checkout (--render)")
     ap.add_argument("--passes", type=int, default=3, help="passes per run (--render)")
     ap.add_argument("--frames", type=int, default=200, help="frames of the render to use")
+    ap.add_argument("--levels", action="store_true",
+                    help="only the prediction / pyramid-levels study on rendered mono sequences")
     ap.add_argument("--stage-worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.stage_worker:
         print(json.dumps(stage_worker(**json.loads(args.stage_worker))))
+        return 0
+    if args.levels:
+        rows = [r for t in ("figure8", "drone", "handheld", str(ROOT.parent / "shared" / "data" / "groundtruth"
+                                                             / "euroc_mav" / "V1_02_medium.txt"))
+                for r in levels_study(t, args.sim_duration)]
+        print(f"## Prediction and first-pass pyramid levels ({args.sim_duration:g} s rendered mono, seed 1; "
+              "the same inputs for every level; error against the true displacement)\n")
+        print(table(["sequence", "what", "lost", "kept", "median px", "p90 px", "p99 px", "beyond 1 px",
+                     "beyond 3 px"], rows))
         return 0
     print(f"load average at start: {os.getloadavg()[0]:.2f} (2 cores, shared machine)\n")
     if args.render:
