@@ -61,11 +61,11 @@ class TrackerConfig(Options):
     #: the same error against the true displacement (median, p99, share beyond 1 px); 0 levels is faster
     #: still but had more beyond 3 px on figure8 (0.074 % against 0.050 %). See docs/frontend.md.
     pyramid_levels_predicted: int = 1
-    #: The second pass runs only when the first loses more than this share of the features (a failed
-    #: prediction); fewer losses are tracks that end (occlusion, the image border), and a second pass
-    #: recovered almost none of them on rendered flights (0.01-0.07 of 1.4 per frame) at the cost of two
-    #: LK calls. 0: always.
-    retry_lost_ratio: float = 0.05
+    #: The second pass runs only when the first loses more than this share of the features (0: whenever
+    #: it loses any). On rendered flights it recovers almost none (0.01-0.07 of 1.4 lost per frame), and
+    #: 0.05 saves its two LK calls on most frames (~0.4 ms); on the real EuRoC moving slice it recovers
+    #: tracks (survival over the slice 81.5 % with 0, 79.0 % with 0.05), hence 0.
+    retry_lost_ratio: float = 0.0
     #: LK window edge [px] (odd).
     window: int = 9
     #: LK termination: iterations and step size [px].
