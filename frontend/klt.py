@@ -83,6 +83,63 @@ def track_fb(prev_img: NDArray[np.uint8], next_img: NDArray[np.uint8], pts: NDAr
     return p1, keep, counts
 
 
+#: At most this many features are tracked on crops of their own (:func:`track_fb_local`); more take
+#: one call on the whole images.
+LOCAL_MAX = 8
+
+
+def track_fb_local(prev_img: NDArray[np.uint8], next_img: NDArray[np.uint8], pts: NDArray, init: NDArray | None,
+                   params: LKParams, fb_threshold: float, max_error: float = 0.0
+                   ) -> tuple[NDArray[np.float32], NDArray[np.bool_], dict[str, int]]:
+    """:func:`track_fb` for a few features, each on a crop of both images around its start and prediction.
+
+    A call on the whole images costs about as much for one feature as for two hundred (the pyramids and
+    their derivatives are built for the whole image), a crop costs in proportion to its area. Each crop
+    reaches ``(window // 2 + 2) * 2**levels`` px beyond the start and the prediction (LK's reach at the
+    coarsest level) and starts on a multiple of ``2**levels``, so that its pyramid levels are those of the
+    whole image away from the crop's border. A feature that ends outside its crop is lost
+    (``left_image``). The loop runs over at most :data:`LOCAL_MAX` features.
+    """
+    pts = np.asarray(pts, dtype=np.float32).reshape(-1, 2)
+    init = pts if init is None else np.asarray(init, dtype=np.float32).reshape(-1, 2)
+    h, w = prev_img.shape[:2]
+    step = 2 ** params.levels
+    reach = (params.window // 2 + 2) * step + 2
+    win = (params.window, params.window)
+    kw = {"winSize": win, "maxLevel": params.levels, "criteria": params.criteria,
+          "flags": cv2.OPTFLOW_USE_INITIAL_FLOW, "minEigThreshold": params.min_eig}
+    out = pts.copy()
+    keep = np.zeros(len(pts), bool)
+    counts = {"lk_failed": 0, "left_image": 0, "patch_error": 0, "forward_backward": 0}
+    for i in range(len(pts)):  # plain Python per feature: a few scalars and two OpenCV calls
+        (px, py), (gx, gy) = pts[i].tolist(), init[i].tolist()
+        x0, y0 = max(int(min(px, gx) - reach) // step * step, 0), max(int(min(py, gy) - reach) // step * step, 0)
+        x1, y1 = min(int(max(px, gx) + reach) + 2, w), min(int(max(py, gy) + reach) + 2, h)
+        a, b = prev_img[y0:y1, x0:x1], next_img[y0:y1, x0:x1]
+        p0 = np.float32([[[px - x0, py - y0]]])
+        p1, st, err = cv2.calcOpticalFlowPyrLK(a, b, p0, np.float32([[[gx - x0, gy - y0]]]), **kw)
+        qx, qy = p1.ravel().tolist()
+        if st[0, 0] != 1 or not (np.isfinite(qx) and np.isfinite(qy)):
+            counts["lk_failed"] += 1
+            continue
+        if not (0 <= qx <= x1 - x0 - 1 and 0 <= qy <= y1 - y0 - 1):
+            counts["left_image"] += 1
+            continue
+        if max_error > 0 and float(err[0, 0]) > max_error:
+            counts["patch_error"] += 1
+            continue
+        out[i] = (qx + x0, qy + y0)
+        if fb_threshold > 0:
+            back = np.float32([[[qx - (gx - px), qy - (gy - py)]]])
+            p0b, stb, _ = cv2.calcOpticalFlowPyrLK(b, a, p1, back, **kw)
+            bx, by = p0b.ravel().tolist()
+            if stb[0, 0] != 1 or not np.hypot(bx - (px - x0), by - (py - y0)) < fb_threshold:
+                counts["forward_backward"] += 1
+                continue
+        keep[i] = True
+    return out, keep, counts
+
+
 def track_fb_retry(prev_img: NDArray[np.uint8], next_img: NDArray[np.uint8], pts: NDArray, init: NDArray | None,
                    first: LKParams, full: LKParams, fb_threshold: float, max_error: float = 0.0,
                    retry_ratio: float = 0.0) -> tuple[NDArray[np.float32], NDArray[np.bool_], dict[str, int]]:
@@ -103,8 +160,9 @@ def track_fb_retry(prev_img: NDArray[np.uint8], next_img: NDArray[np.uint8], pts
     counts["lk_recovered"] = 0
     if len(lost):
         pts = np.asarray(pts, dtype=np.float32).reshape(-1, 2)
-        q, ok, c2 = track_fb(prev_img, next_img, pts[lost], None if init is None else np.asarray(init)[lost], full,
-                             fb_threshold, max_error)
+        retry = track_fb_local if len(lost) <= LOCAL_MAX else track_fb
+        q, ok, c2 = retry(prev_img, next_img, pts[lost], None if init is None else np.asarray(init)[lost], full,
+                          fb_threshold, max_error)
         p1[lost] = q
         keep[lost] = ok
         counts.update(c2)

@@ -465,6 +465,22 @@ def test_stereo_epipolar_check_rejects_a_misaligned_right_image():
 # ------------------------------------------------------------------------------------------------
 # tracker over a sequence, bad input, debug image, undistortion
 # ------------------------------------------------------------------------------------------------
+def test_local_retry_on_crops_matches_the_whole_image():
+    from frontend.klt import track_fb_local
+
+    a, b, _ = occluded_pair()  # 3.3, -2.2 px shift with an occluded block
+    pts = detect_features(a, np.zeros((0, 2)), 120, TrackerConfig(min_distance=10.0))
+    init = pts + np.float32([1.5, -1.0])
+    params = LKParams(window=9, levels=3)
+    p_full, k_full, c_full = track_fb(a, b, pts, init, params, 0.5, 30.0)
+    p_loc, k_loc, c_loc = track_fb_local(a, b, pts, init, params, 0.5, 30.0)
+    inner = np.all((pts > 60) & (pts < [W - 60, H - 60]), axis=1)  # crops reach the border elsewhere
+    assert inner.sum() > 60 and (~k_full).sum() > 5
+    assert np.array_equal(k_full[inner], k_loc[inner])
+    assert np.abs(p_full[inner & k_full] - p_loc[inner & k_full]).max() < 0.01
+    assert sum(c_loc.values()) == (~k_loc).sum()
+
+
 def test_flow_prediction_tracks_a_steady_shift_with_one_level():
     """12 px per frame without gyro: the first frame needs the full pyramid (retry), later ones are
     predicted from the last flow and tracked by the first pass with no pyramid at all."""
