@@ -13,14 +13,26 @@
 3. Speed: median ms per frame (752x480, 200 features), mono and stereo, with ``cv2.setNumThreads(1)``
    and OpenCV's default. Wall-clock time and, for one thread, the thread's CPU time (``time.thread_time``)
    — the machine is shared, so the CPU time is the figure that does not depend on the neighbours' load.
+4. ``--render DIR`` (an ASL folder from ``vio simulate``): ms per frame by stage on that render — image
+   decoding (``vio.io.sequence.read_image_file``), temporal KLT, RANSAC, detection, stereo, the whole
+   tracker and decoding + tracker — mono and stereo. Each figure is the median over frames of the
+   fastest of ``--passes`` passes (the work per frame is deterministic, so the fastest pass is the
+   least disturbed by other processes). ``--compare ROOT`` runs the same measurement with another
+   checkout of vio (``PYTHONPATH=ROOT``) in alternation with this one (``--ab-runs`` each) and prints
+   both, as medians over the runs. Then the effect of :class:`vio.io.prefetch.Prefetcher`: wall time of
+   ``Sequence.events()`` + tracking with lazy decoding in the loop against decoding in the prefetch
+   thread, on one core and on two (``os.sched_setaffinity``).
 
-Prints Markdown tables.
+Prints Markdown tables. Run it under ``taskset -c 1`` for one-core figures (the prefetch table sets its
+own affinity).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,7 +41,8 @@ import cv2
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+if "--stage-worker" not in sys.argv:  # a worker measures the checkout on its PYTHONPATH
+    sys.path.insert(0, str(ROOT))
 
 from frontend import Tracker, TrackerConfig  # noqa: E402
 from vio.calib import Calibration, euroc_calibration  # noqa: E402
@@ -238,6 +251,204 @@ def sim_case(name: str, trajectory: str, duration: float, stereo: bool, configs:
 
 
 # ----------------------------------------------------------------------------------------------
+# prediction quality and the first pass's pyramid levels, from the same inputs
+# ----------------------------------------------------------------------------------------------
+def levels_study(trajectory: str, duration: float, levels: tuple[int, ...] = (0, 1, 2, 3)) -> list[list]:
+    """Run the default tracker over a rendered mono sequence, recording each frame's LK inputs; then track
+    the same points from the same predictions with a first pass of each number of levels and compare
+    with the true displacement (ray-cast at the previous true pose, projected at the current one).
+    Also returns the prediction errors (rotation only; rotation + last unexplained flow)."""
+    import frontend.tracker as tracker_module
+    from frontend.klt import LKParams, track_fb
+    from frontend.undistort import undistort_points
+    from vio.sim.simulate import SimConfig, make_sequence_in_memory
+
+    res = make_sequence_in_memory(SimConfig(trajectory=trajectory, duration_s=duration, seed=1, stereo=False))
+    calib, cam = res.calibration, res.calibration.cameras[0]
+    frames = list(res.frames())
+    caster = RayCaster(res.scene)
+    poses = [res.renderer.camera_pose(0, *(a[0] for a in res.spline.pose([res.exposure_time_ns(k)])))
+             for k in range(len(frames))]
+    rec: list[tuple[int, np.ndarray, np.ndarray]] = []
+    pred_err: list[np.ndarray] = []
+    rot_err: list[np.ndarray] = []
+    orig = tracker_module.track_fb_retry
+    k_now = [0]
+
+    def spy(prev, nxt, pts, init, *a):
+        uv, keep, counts = orig(prev, nxt, pts, init, *a)
+        rec.append((k_now[0], np.array(pts, np.float32).reshape(-1, 2), np.array(init, np.float32).reshape(-1, 2)))
+        pred_err.append(np.linalg.norm(uv - init, axis=1)[keep])
+        return uv, keep, counts
+
+    tracker_module.track_fb_retry = spy
+    try:
+        tr = Tracker(calib, TrackerConfig())
+        prev = None
+        for k, f in enumerate(frames):
+            k_now[0] = k
+            tr.track(f, gyro_between(res.imu, prev, f.t_ns))
+            prev = f.t_ns
+            if tr.has_flow.any():
+                rot_err.append(np.linalg.norm(tr.flow[tr.has_flow], axis=1))
+    finally:
+        tracker_module.track_fb_retry = orig
+    imgs = [f.image(0) for f in frames]
+    name = Path(trajectory).stem
+
+    def row(what: str, lost: int | str, e: np.ndarray) -> list:
+        return [name, what, lost, e.size, float(np.median(e)), float(np.percentile(e, 90)),
+                float(np.percentile(e, 99)), f"{np.mean(e > 1):.3%}", f"{np.mean(e > 3):.3%}"]
+
+    rows = [row("prediction error, rotation only", "-", np.concatenate(rot_err)),
+            row("prediction error, rotation + last flow", "-", np.concatenate(pred_err))]
+    for L in levels:
+        errs, lost = [], 0
+        for k, pts, init in rec:
+            (R0, p0), (R1, p1) = poses[k - 1], poses[k]
+            X = caster.cast(p0, np.c_[undistort_points(cam, pts), np.ones(len(pts))] @ R0.T)
+            with np.errstate(invalid="ignore"):
+                truth = cam.project((X - p1) @ R1)
+            has_truth = np.all(np.isfinite(truth), axis=1)
+            uv, keep, _ = track_fb(imgs[k - 1], imgs[k], pts, init, LKParams(9, L, 15, 0.03), 0.5, 30.0)
+            errs.append(np.linalg.norm(uv - truth, axis=1)[keep & has_truth])
+            lost += int(np.sum(~keep & has_truth))
+        rows.append(row(f"first pass, {L} level(s): error", lost, np.concatenate(errs)))
+    return rows
+
+
+# ----------------------------------------------------------------------------------------------
+# speed by stage on a render, A/B against another checkout
+# ----------------------------------------------------------------------------------------------
+STAGES = ["decode", "klt", "ransac", "detect", "stereo", "tracker", "decode + tracker"]
+#: Column titles of STAGES (medians over frames, detection: the mean).
+TITLES = ["decode", "temporal KLT", "RANSAC", "detection (mean)", "stereo", "tracker", "decode + tracker"]
+
+
+def stage_worker(render: str, mono: bool, frames: int, passes: int) -> dict:
+    """Per-stage ms per frame of the vio on ``sys.path`` (run in a subprocess by :func:`stage_ab`).
+
+    The tracker's stage clock is switched to the thread's CPU time (``time.thread_time``; about 9 µs a
+    call here, ~0.1 ms per frame), so that the stages do not count the time other processes hold the core.
+    """
+    import types
+
+    import frontend.tracker
+
+    frontend.tracker.time = types.SimpleNamespace(perf_counter=time.thread_time)
+    cv2.setNumThreads(1)
+    from vio.io.sequence import open_sequence, read_image_file
+
+    seq = open_sequence(render, cameras=[0] if mono else [0, 1])
+    n = min(frames, seq.num_frames)
+    paths = [[seq.image_path(i, k) for k in seq.cam_ids] for i in range(n)]
+    decode = np.full((passes, n), np.inf)
+    for p in range(passes):
+        for i, pp in enumerate(paths):
+            t = time.thread_time()
+            for q in pp:
+                read_image_file(q)
+            decode[p, i] = time.thread_time() - t
+    frame_list = [f for _, f in zip(range(n), seq.frames(decode=True))]
+    calib = seq.calib
+    stage = {k: np.full((passes, n), np.nan) for k in ("klt", "ransac", "detect", "stereo", "tracker")}
+    feats, matches = [], []
+    for p in range(passes):
+        tracks, timing, _, _, _ = run_tracker(calib, TrackerConfig(), frame_list, seq.imu)
+        for i, tm in enumerate(timing):
+            for k in ("klt", "ransac", "detect", "stereo"):
+                stage[k][p, i] = tm.get(k, 0.0)
+            stage["tracker"][p, i] = tm["total"]
+        feats = [len(t.cameras[seq.cam_ids[0]]) for t in tracks]
+        matches = [len(t.cameras[seq.cam_ids[1]]) for t in tracks] if not mono else [0]
+    best = {k: np.nanmin(v[:, 1:], axis=0) for k, v in stage.items()}  # first frame excluded
+    best["decode"] = decode[:, 1:].min(axis=0)
+    best["decode + tracker"] = best["decode"] + best["tracker"]
+    out = {k: 1e3 * float(np.median(v)) for k, v in best.items()}
+    out["detect"] = 1e3 * float(np.mean(best["detect"]))  # most frames detect nothing: the mean is the cost
+    out["p95 decode + tracker"] = 1e3 * float(np.percentile(best["decode + tracker"], 95))
+    out["features"] = float(np.mean(feats))
+    out["stereo matches"] = float(np.mean(matches))
+    return out
+
+
+def stage_ab(render: str, compare: str | None, runs: int, frames: int, passes: int) -> None:
+    """Print the per-stage table for this checkout (and ``compare``), mono and stereo, runs alternated."""
+    roots = {"this branch": str(ROOT)} | ({"compare": str(Path(compare).resolve())} if compare else {})
+    res: dict[tuple[str, bool], list[dict]] = {}
+    for _ in range(runs):
+        for label, root in roots.items():
+            for mono in (True, False):
+                env = dict(os.environ, PYTHONPATH=root)
+                arg = json.dumps({"render": render, "mono": mono, "frames": frames, "passes": passes})
+                r = subprocess.run([sys.executable, str(Path(__file__).resolve()), "--stage-worker", arg], env=env,
+                                   capture_output=True, text=True, check=True)
+                res.setdefault((label, mono), []).append(json.loads(r.stdout.strip().splitlines()[-1]))
+    cols = STAGES + ["p95 decode + tracker", "features", "stereo matches"]
+    rows = []
+    for (label, mono), rs in res.items():
+        name = roots[label] if label == "compare" else "this branch"
+        rows.append([name, "mono" if mono else "stereo"] + [float(np.median([r[c] for r in rs])) for c in cols])
+    print(f"## Speed by stage on {render} ({frames} frames, CPU ms per frame, one OpenCV thread; median over "
+          f"{runs} alternated runs of the per-frame fastest of {passes} passes)\n")
+    print(table(["code", "mode"] + TITLES + cols[len(STAGES):], rows))
+    print(f"\nload average now: {os.getloadavg()[0]:.2f}\n")
+
+
+def prefetch_effect(render: str, frames: int, repeats: int) -> None:
+    """Wall ms per frame of events() + tracking: lazy decoding in the loop vs the prefetch thread."""
+    from vio.io.prefetch import Prefetcher
+    from vio.io.sequence import open_sequence
+    from vio.types import CameraFrame as Frame
+
+    seq = open_sequence(render, cameras=[0, 1])
+    n = min(frames, seq.num_frames)
+    stop_ns = int(seq.frame_times_ns[n - 1])
+
+    def consume(events) -> tuple[float, float]:
+        tr = Tracker(seq.calib, TrackerConfig())
+        imu_t, imu_g, prev, k = [], [], None, 0
+        t0, c0 = time.perf_counter(), time.process_time()
+        for ev in events:
+            if isinstance(ev, Frame):
+                g = None
+                if prev is not None and imu_t:
+                    g = ImuData(np.array(imu_t, np.int64), np.array(imu_g), np.zeros((len(imu_t), 3)))
+                tr.track(ev, g)
+                prev, k = ev.t_ns, k + 1
+                imu_t, imu_g = imu_t[-1:], imu_g[-1:]
+                if ev.t_ns >= stop_ns:
+                    break
+            else:
+                imu_t.append(ev.t_ns)
+                imu_g.append(ev.gyro)
+        return (time.perf_counter() - t0) / k, (time.process_time() - c0) / k
+
+    rows = []
+    cores0 = os.sched_getaffinity(0)
+    for cores in ({1}, {0, 1}):
+        os.sched_setaffinity(0, cores)
+        cv2.setNumThreads(1)
+        for name in ("events(), lazy decoding in the loop", "Prefetcher(events(decode=True), depth=4)"):
+            walls, cpus = [], []
+            for _ in range(repeats):
+                if name.startswith("Prefetcher"):
+                    with Prefetcher(seq.events(decode=True), depth=4,
+                                    batch_until=lambda ev: isinstance(ev, Frame)) as it:
+                        w, c = consume(it)
+                else:
+                    w, c = consume(seq.events())
+                walls.append(w)
+                cpus.append(c)
+            wall = 1e3 * float(np.median(walls))
+            rows.append([len(cores), name, wall, 1e3 * float(np.median(cpus)), 50.0 / wall])
+    os.sched_setaffinity(0, cores0)
+    print(f"## Prefetch: Sequence.events() + stereo tracking on {render} ({n} frames; median of {repeats})\n")
+    print(table(["cores", "reading", "wall ms per frame", "process CPU ms per frame", "x real time (20 Hz)"], rows))
+    print(f"\nload average now: {os.getloadavg()[0]:.2f}\n")
+
+
+# ----------------------------------------------------------------------------------------------
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sim-duration", type=float, default=10.0, help="seconds per simulated sequence")
@@ -245,8 +456,31 @@ def main() -> int:
     ap.add_argument("--no-sim", action="store_true", help="skip the simulated part")
     ap.add_argument("--no-real", action="store_true", help="skip the real slices")
     ap.add_argument("--no-plot", action="store_true")
+    ap.add_argument("--render", help="ASL folder of a render (vio simulate): speed by stage and prefetch")
+    ap.add_argument("--compare", metavar="ROOT", help="another vio checkout to compare with (--render)")
+    ap.add_argument("--ab-runs", type=int, default=3, help="alternated runs per checkout (--render)")
+    ap.add_argument("--passes", type=int, default=3, help="passes per run (--render)")
+    ap.add_argument("--frames", type=int, default=200, help="frames of the render to use")
+    ap.add_argument("--levels", action="store_true",
+                    help="only the prediction / pyramid-levels study on rendered mono sequences")
+    ap.add_argument("--stage-worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.stage_worker:
+        print(json.dumps(stage_worker(**json.loads(args.stage_worker))))
+        return 0
+    if args.levels:
+        rows = [r for t in ("figure8", "drone", "handheld", str(ROOT.parent / "shared" / "data" / "groundtruth"
+                                                             / "euroc_mav" / "V1_02_medium.txt"))
+                for r in levels_study(t, args.sim_duration)]
+        print(f"## Prediction and first-pass pyramid levels ({args.sim_duration:g} s rendered mono, seed 1; "
+              "the same inputs for every level; error against the true displacement)\n")
+        print(table(["sequence", "what", "lost", "kept", "median px", "p90 px", "p99 px", "beyond 1 px",
+                     "beyond 3 px"], rows))
+        return 0
     print(f"load average at start: {os.getloadavg()[0]:.2f} (2 cores, shared machine)\n")
+    if args.render:
+        stage_ab(args.render, args.compare, args.ab_runs, args.frames, args.passes)
+        prefetch_effect(args.render, args.frames, args.ab_runs)
 
     # ---- real slices: behaviour
     slices = {"V1_01_easy_micro": DATA / "V1_01_easy_micro", "V1_01_easy_moving": DATA / "V1_01_easy_moving"}
@@ -275,7 +509,9 @@ def main() -> int:
                          f"{survival(tracks):.1%}", float(track_lengths(tracks).mean()), new, fb, rej])
             if stereo and name.endswith("moving"):
                 picture = tr.debug_image(frames[-1], tracks[-1])
-    print(f"## Real slices (reader: {next(iter(loaded.values()))[2] if loaded else '-'})\n")
+    if not loaded:
+        return 0 if args.no_sim else sim_part(args)
+    print(f"## Real slices (reader: {next(iter(loaded.values()))[2]})\n")
     print(table(["slice", "mode", "frames", "features/frame", "stereo matches/frame", "stereo share",
                  "survival first->last", "mean track length", "new/frame", "FB rejected/frame",
                  "RANSAC rejected/frame"], rows))
@@ -325,9 +561,11 @@ def main() -> int:
                  "total"], stage_rows))
     print()
 
-    # ---- simulated truth
-    if args.no_sim:
-        return 0
+    return 0 if args.no_sim else sim_part(args)
+
+
+def sim_part(args: argparse.Namespace) -> int:
+    """Track accuracy on simulated sequences against the true projections."""
     try:
         import vio.sim.simulate  # noqa: F401
     except ImportError:
