@@ -32,13 +32,12 @@ sys.path.insert(0, str(ROOT))
 from backend.aiding import AidedEstimator, AidingConfig  # noqa: E402
 from backend.estimator import EstimatorConfig  # noqa: E402
 from vio.geometry import quat_to_rot  # noqa: E402
-from vio.io.aiding import PositionFix  # noqa: E402
+from vio.io.aiding import PositionFix, by_arrival  # noqa: E402
 from vio.motion.interpolation import interpolate  # noqa: E402
 from vio.sim import SimConfig, TrackOptions, make_sequence_in_memory  # noqa: E402
 from vio.sim.aiding import (  # noqa: E402
     GnssSimOptions,
     UwbSimOptions,
-    by_arrival,
     default_anchors,
     simulate_gnss,
     simulate_ranges,

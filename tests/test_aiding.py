@@ -22,7 +22,8 @@ from vio.geometry import numerical_jacobian, quat_to_rot, so3_exp, so3_log
 from vio.io.aiding import PositionFix, RangeMeasurement
 from vio.motion.interpolation import interpolate
 from vio.sim import SimConfig, make_sequence_in_memory
-from vio.sim.aiding import GnssSimOptions, UwbSimOptions, by_arrival, default_anchors, simulate_gnss, simulate_ranges
+from vio.io.aiding import by_arrival
+from vio.sim.aiding import GnssSimOptions, UwbSimOptions, default_anchors, simulate_gnss, simulate_ranges
 from vio.types import CameraTracks, FrameTracks
 
 RNG = np.random.default_rng(7)

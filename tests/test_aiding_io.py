@@ -11,6 +11,7 @@ from vio.io.aiding import (
     AidingData,
     PositionFix,
     RangeMeasurement,
+    by_arrival,
     read_aiding,
     read_anchors_csv,
     read_gnss_csv,
@@ -20,7 +21,6 @@ from vio.io.aiding import (
 from vio.sim.aiding import (
     GnssSimOptions,
     UwbSimOptions,
-    by_arrival,
     default_anchors,
     simulate_aiding,
     simulate_gnss,

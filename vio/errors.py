@@ -43,3 +43,13 @@ class EstimationError(VioError):
         self.t_ns = t_ns
         when = f"at t={t_ns * 1e-9:.3f} s: " if t_ns is not None else ""
         super().__init__(f"{when}{message}")
+
+
+class OutputError(VioError):
+    """An output could not be written (no space left, permission, read-only file system): names the path and
+    the system's reason; what was written before stays valid."""
+
+    def __init__(self, message: str, *, path: object | None = None) -> None:
+        self.path = None if path is None else str(path)
+        self.reason = message
+        super().__init__(f"{path}: {message}" if path is not None else message)

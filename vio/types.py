@@ -8,9 +8,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from vio.trajectory import Trajectory
 
 
 @dataclass(frozen=True)
@@ -127,3 +131,44 @@ class Event:
     t_ns: int
     kind: str
     message: str
+
+
+@dataclass(frozen=True, eq=False)
+class FrameChange(Event):
+    """The back end moved its world frame (e.g. an automatic alignment to the aiding frame, ``kind`` ``aligned``).
+
+    The poses it gave at or after ``since_ns`` (camera clock; all when None) are, in the new frame,
+    ``p' = R p + t``, ``R_GI' = R R_GI``; :meth:`apply` moves a trajectory of them (writers rewrite what they
+    wrote, the pipeline its kept estimates). ``details``: figures of the change for ``summary.json``.
+    """
+
+    R: NDArray[np.float64] = field(default_factory=lambda: np.eye(3))
+    t: NDArray[np.float64] = field(default_factory=lambda: np.zeros(3))
+    since_ns: int | None = None
+    details: dict = field(default_factory=dict)
+
+    @property
+    def transform(self) -> NDArray[np.float64]:
+        """``[[R, t], [0, 1]]`` (4x4): the old world frame into the new one."""
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.R, self.t
+        return T
+
+    def applies_to(self, t_ns: NDArray[np.int64]) -> NDArray[np.bool_]:
+        """Which of the pose times ``t_ns`` this change moves."""
+        t = np.asarray(t_ns, dtype=np.int64)
+        return np.ones(t.shape, dtype=bool) if self.since_ns is None else t >= self.since_ns
+
+    def apply(self, traj: Trajectory) -> Trajectory:
+        """``traj`` with the poses this change applies to moved into the new frame
+        (:meth:`vio.trajectory.Trajectory.transformed`: velocities and the covariances' position block rotate)."""
+        m = self.applies_to(traj.t_ns)
+        if m.all():
+            return traj.transformed(self.transform)
+        out = traj.select(np.arange(len(traj)))            # a copy
+        moved = traj.select(m).transformed(self.transform)
+        for name in ("positions_xyz", "quat_xyzw", "velocities", "covariances"):
+            a = getattr(out, name)
+            if a is not None:
+                a[m] = getattr(moved, name)
+        return out

@@ -84,6 +84,13 @@ class AidingData:
     uwb_lever_arm: Array = field(default_factory=lambda: np.zeros(3))
 
 
+
+def by_arrival(*streams: list) -> list:
+    """Merge measurement lists (fixes, ranges) into arrival order (what a live system sees); ties by
+    measurement time."""
+    merged = [m for s in streams for m in s]
+    return sorted(merged, key=lambda m: (m.arrival, m.t_ns))
+
 # ----------------------------------------------------------------------------------------------
 def _rows(path: Path, n_fields: int, names: list[str]):
     if not path.is_file():

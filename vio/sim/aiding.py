@@ -209,9 +209,3 @@ def ground_vehicle_trajectory(duration_s: float = 24.0, still_s: float = 2.5, he
     z = np.zeros_like(yaw)
     q = rot_to_quat(so3_exp(np.stack([z, z, yaw], -1)))
     return Trajectory(t0_ns + np.round(t * 1e9).astype(np.int64), pos, q, name="ground_vehicle")
-
-
-def by_arrival(*streams: list) -> list:
-    """Merge measurement lists into arrival order (what a live system sees)."""
-    merged = [m for s in streams for m in s]
-    return sorted(merged, key=lambda m: (m.arrival, m.t_ns))
