@@ -43,16 +43,19 @@ and ranges make global position and (with motion) yaw observable, so there is no
 protect; the MSCKF's own FEJ is unaffected.
 
 Frames: fixes, anchors and paths are in the aiding frame ``G``. The estimator initialises with zero
-yaw and position (a gauge), so before aiding can be used ``G`` must be tied to the aiding frame:
+yaw and position (a gauge), so before aiding can be used the filter's frame must be tied to ``G``:
 :meth:`AidedEstimator.set_initial_pose` (heading from a compass or a known start, position from the
-first fix or :func:`trilaterate`) rotates/translates the state at initialisation and gives it a prior.
+first fix or :func:`trilaterate`) rotates/translates the state at initialisation and gives it a prior;
+without it (``aiding.auto_align``) :class:`FrameAligner` fits yaw + translation from the first measurements
+and the filter's own poses, the estimator moves itself into ``G`` and reports the move as a
+:class:`vio.types.FrameChange` event (``AidedEstimator.take_events``).
 """
 
 from __future__ import annotations
 
 import logging
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 
 import numpy as np
@@ -63,10 +66,10 @@ from backend.config import AidingConfig, EstimatorConfig
 from backend.estimator import Estimator
 from backend.state import Block, ImuState
 from vio.calib import Calibration
-from vio.errors import ConfigError, EstimationError, InputError
+from vio.errors import ConfigError, EstimationError
 from vio.geometry import hat, so3_exp, so3_left_jacobian_inv, so3_log, so3_right_jacobian, so3_right_jacobian_inv
-from vio.io.aiding import PositionFix, RangeMeasurement
-from vio.types import Estimate, FrameTracks
+from vio.io.aiding import AidingData, PositionFix, RangeMeasurement
+from vio.types import Estimate, Event, FrameChange, FrameTracks
 
 log = logging.getLogger(__name__)
 Array = NDArray[np.float64]
@@ -207,13 +210,24 @@ def _yaw_of(M: Array) -> float:
 class AidedEstimator(Estimator):
     """:class:`Estimator` plus position fixes, ranges and motion constraints.
 
-    Feed IMU and tracks as usual and, in arrival order, :meth:`feed_position_fix` /
-    :meth:`feed_range`; see the module docstring for when each is applied.
+    Feed IMU and tracks as usual and, in arrival order, :meth:`feed_aiding` (or :meth:`feed_position_fix` /
+    :meth:`feed_range`); see the module docstring for when each is applied.
+
+    **Frames.** Fixes, anchors and paths are in the aiding frame ``G``. The filter's frame is tied to ``G`` by
+    :meth:`set_initial_pose` or by starting it from a given state (:meth:`initialize`); otherwise it
+    initialises in its own gauge and, with ``aiding.auto_align`` (the default), aligns itself: until then
+    every fix / range is only buffered in a :class:`FrameAligner` (status ``"buffered"``), together with the
+    filter's own poses; once the fit is good enough the whole state moves into ``G``
+    (:meth:`apply_frame_alignment`) and the move is reported by :meth:`take_events` as a
+    :class:`vio.types.FrameChange` (kind ``aligned``) for the poses given before it, so that the outputs can
+    be moved too. ``carry_from``: the estimator this one replaces after a filter reset (its counts and
+    alignments continue in :meth:`summary`).
     """
 
     def __init__(self, calib: Calibration, config: EstimatorConfig | None = None,
                  aiding: AidingConfig | None = None, anchors: dict[int, Array] | None = None,
-                 path: Array | None = None, R_IV: Array | None = None) -> None:
+                 path: Array | None = None, R_IV: Array | None = None,
+                 carry_from: AidedEstimator | None = None) -> None:
         super().__init__(calib, config)
         self.aiding = aiding or AidingConfig()
         self.aiding.validate()
@@ -221,17 +235,14 @@ class AidedEstimator(Estimator):
         if path is None and self.aiding.path_file:
             from vio.trajectory import read_trajectory
 
-            try:
-                path = read_trajectory(self.aiding.path_file).positions_xyz
-            except InputError:
-                raise
+            path = read_trajectory(self.aiding.path_file).positions_xyz
         self.path = PathPolyline(path) if path is not None else None
         self.R_IV = np.asarray(R_IV, dtype=float) if R_IV is not None else self.aiding.R_IV()
         self._gnss_lever = np.asarray(self.aiding.gnss_lever_arm, dtype=float)
         self._uwb_lever = np.asarray(self.aiding.uwb_lever_arm, dtype=float)
         self._pending: list[PositionFix | RangeMeasurement] = []
         self._initial_pose: tuple[Array, Array, float, float] | None = None
-        self._aligned = False
+        self._started = False
         self._path_s: float | None = None
         self._planar_z: float | None = self.aiding.planar_height
         self._frames_since_init = 0
@@ -239,6 +250,31 @@ class AidedEstimator(Estimator):
         self.nis: dict[str, list[float]] = {k: [] for k in self.aiding_stats}
         #: per fix/range decision: ``(kind, t_ns, status)``, status ``used``/``rejected``/``too_old``
         self.decisions: list[tuple[str, int, str]] = []
+        # automatic frame alignment (see the class docstring)
+        self.aligner = FrameAligner(self.aiding, self.anchors, self.offset_ns) if self.aiding.auto_align else None
+        self._frame_given = False
+        #: the automatic alignment of this filter (None: not aligned yet)
+        self.alignment: FrameFit | None = None
+        #: the measurements buffered for the automatic alignment
+        self.buffered = 0
+        self._frames_since_try = 0
+        self._first_pose_ns: int | None = None
+        self._aiding_events: list[Event] = []
+        self._carried = _Totals.of(carry_from)
+
+    @classmethod
+    def for_data(cls, calib: Calibration, config: EstimatorConfig | None, aiding: AidingConfig | None,
+                 data: AidingData, carry_from: AidedEstimator | None = None) -> AidedEstimator:
+        """An estimator for a sequence's aiding data (``vio.io.aiding.read_aiding``): its anchors, and the lever
+        arms of its ``sensor.yaml`` files in place of the configured ones (the sequence's calibration wins,
+        as for the cameras)."""
+        a = aiding or AidingConfig()
+        over: dict[str, tuple[float, ...]] = {}
+        if data.fixes:
+            over["gnss_lever_arm"] = tuple(float(v) for v in data.gnss_lever_arm)
+        if data.ranges:
+            over["uwb_lever_arm"] = tuple(float(v) for v in data.uwb_lever_arm)
+        return cls(calib, config, replace(a, **over), anchors=data.anchors, carry_from=carry_from)
 
     # ------------------------------------------------------------------------------------------
     def set_initial_pose(self, R_GI: Array, p_IinG: Array, sigma_yaw_rad: float, sigma_p: float) -> None:
@@ -254,48 +290,55 @@ class AidedEstimator(Estimator):
             raise ConfigError("prior standard deviations must not be negative")
         self._initial_pose = (np.asarray(R_GI, dtype=float), np.asarray(p_IinG, dtype=float).reshape(3),
                               float(sigma_yaw_rad), float(sigma_p))
+        self._frame_given = True
+
+    def initialize(self, t_ns: int, R_GI: Array, p_IinG: Array, v_IinG: Array, bg: Array | None = None,
+                   ba: Array | None = None, P_imu: Array | None = None) -> None:
+        """:meth:`Estimator.initialize`; the given state is in the aiding frame (no automatic alignment)."""
+        super().initialize(t_ns, R_GI, p_IinG, v_IinG, bg, ba, P_imu)
+        self._frame_given = True
 
     def _align(self) -> None:
         """Rotate (about z) and translate the whole state onto the requested initial pose, add the prior."""
         R_t, p_t, s_yaw, s_p = self._initial_pose
         imu = self.sm.imu
         Rz = so3_exp([0.0, 0.0, _yaw_of(R_t @ imu.R.T)])
-        self._transform_state(Rz, p_t - Rz @ imu.p, s_yaw, s_p, pivot=np.zeros(3))
+        self.sm.change_frame(Rz, p_t - Rz @ imu.p, np.zeros(3), s_yaw, s_p)
         log.info("aligned the filter frame to the aiding frame (yaw %.2f deg, p %s)",
                  np.degrees(_yaw_of(Rz)), np.round(p_t, 3))
 
     def apply_frame_alignment(self, R_z: Array, t: Array, sigma_yaw_rad: float, sigma_p: float,
                               pivot: Array | None = None) -> None:
         """Map the running filter from its own gauge into ``G``: ``p_G = R_z p + t``, ``R_GI = R_z R``
-        (``R_z`` a rotation about z) for the IMU state and every clone, and add the alignment's uncertainty:
-        a yaw error ``sigma_yaw_rad`` about ``pivot`` (a point in ``G``, default the origin) and a
-        translation error ``sigma_p`` per axis. The equivalent of :meth:`set_initial_pose` after
-        initialisation (used by the pipeline's automatic alignment, :class:`FrameAligner`)."""
+        (``R_z`` a rotation about z) for the whole state (``StateManager.change_frame``: IMU, clones, SLAM
+        landmarks), and add the alignment's uncertainty: a yaw error ``sigma_yaw_rad`` about ``pivot`` (a point
+        in ``G``, default the origin) and a translation error ``sigma_p`` per axis. The equivalent of
+        :meth:`set_initial_pose` after initialisation (the automatic alignment uses it)."""
         if not self.initialized:
             raise EstimationError("apply_frame_alignment() needs an initialised filter")
         if sigma_yaw_rad < 0 or sigma_p < 0:
             raise ConfigError("prior standard deviations must not be negative")
         Rz = so3_exp([0.0, 0.0, _yaw_of(np.asarray(R_z, dtype=float))])
         t = np.asarray(t, dtype=float).reshape(3)
-        self._transform_state(Rz, t, float(sigma_yaw_rad), float(sigma_p),
-                              np.zeros(3) if pivot is None else np.asarray(pivot, dtype=float).reshape(3))
+        self.sm.change_frame(Rz, t, np.zeros(3) if pivot is None else np.asarray(pivot, dtype=float).reshape(3),
+                             float(sigma_yaw_rad), float(sigma_p))
         if self._planar_z is not None and self.aiding.planar_height is None:
             self._planar_z += float(t[2])       # the height at initialisation, moved along
         self._path_s = None
-        self._aligned = True
+        self._started = True
+        self._frame_given = True
         self._last = self._estimate()
         log.info("aligned the running filter to the aiding frame (yaw %.2f deg ± %.2f, t %s ± %.3f m)",
                  np.degrees(_yaw_of(Rz)), np.degrees(sigma_yaw_rad), np.round(t, 3), sigma_p)
 
-    def _transform_state(self, Rz: Array, t: Array, s_yaw: float, s_p: float, pivot: Array) -> None:
-        """Move the whole state (IMU, clones, global SLAM landmarks) into the aiding frame, with the move's
-        uncertainty (``StateManager.change_frame``)."""
-        self.sm.change_frame(Rz, t, pivot, s_yaw, s_p)
-
     # ------------------------------------------------------------------------------------------
+    def feed_aiding(self, m: PositionFix | RangeMeasurement) -> str:
+        """A fix or a range (in arrival order): :meth:`feed_position_fix` or :meth:`feed_range`."""
+        return self.feed_position_fix(m) if isinstance(m, PositionFix) else self.feed_range(m)
+
     def feed_position_fix(self, fix: PositionFix) -> str:
         """Queue a fix (in arrival order); returns its status now: ``used``, ``rejected``, ``pending``,
-        ``too_old``."""
+        ``too_old``, or ``buffered`` (for the automatic alignment)."""
         if fix.cov.shape != (3, 3) or fix.p_G.shape != (3,):
             raise EstimationError("a position fix needs p_G (3,) and cov (3,3)", t_ns=fix.t_ns)
         return self._feed(fix)
@@ -306,7 +349,16 @@ class AidedEstimator(Estimator):
             raise EstimationError(f"range to unknown anchor {meas.anchor_id}", t_ns=meas.t_ns)
         return self._feed(meas)
 
+    @property
+    def aligning(self) -> bool:
+        """Whether the filter is still in its own gauge, waiting for the automatic alignment."""
+        return self.aligner is not None and not self._frame_given
+
     def _feed(self, m: PositionFix | RangeMeasurement) -> str:
+        if self.aligning:
+            self.aligner.add(m)
+            self.buffered += 1
+            return "buffered"
         self._pending.append(m)
         if not self.initialized:
             return "pending"
@@ -316,15 +368,21 @@ class AidedEstimator(Estimator):
         return status
 
     def feed_tracks(self, tracks: FrameTracks) -> Estimate | None:
+        est = self._update(tracks)
+        if est is not None and self.aligning:
+            est = self._auto_align(int(tracks.t_ns), est)
+        return est
+
+    def _update(self, tracks: FrameTracks) -> Estimate | None:
         was = self.initialized
         t_before = self.sm.imu.t_ns if was else None
         est = super().feed_tracks(tracks)
         if not self.initialized or (was and self.sm.imu.t_ns == t_before):
             return est          # not initialised yet, or the frame was ignored (not after the previous one)
-        if not self._aligned:       # first frame of the filter (static init, or after Estimator.initialize())
+        if not self._started:       # first frame of the filter (static init, or after Estimator.initialize())
             if self._initial_pose is not None:
                 self._align()
-            self._aligned = True
+            self._started = True
         self._frames_since_init += 1
         changed = self._apply_constraints()
         if self._pending:
@@ -335,6 +393,46 @@ class AidedEstimator(Estimator):
             self._last = self._estimate()
             return self._last
         return est
+
+    def _auto_align(self, t_ns: int, est: Estimate) -> Estimate:
+        """Feed the aligner this frame's pose; every 5 frames, once enough is buffered, try the fit and, when
+        it is good, move the filter into ``G``. Returns the frame's estimate (in ``G`` after an alignment)."""
+        if not np.all(np.isfinite(est.p_IinG)):
+            return est
+        if self._first_pose_ns is None:
+            self._first_pose_ns = int(est.t_ns)
+        self.aligner.add_estimate(est)
+        self._frames_since_try += 1
+        if self._frames_since_try < 5 or self.aligner.buffered < self.aiding.align_min_points:
+            return est
+        self._frames_since_try = 0
+        fit = self.aligner.try_fit()
+        if fit is None:
+            return est
+        self.apply_frame_alignment(fit.R_z, fit.t, fit.sigma_yaw_rad, fit.sigma_p, pivot=fit.pivot)
+        self.alignment = fit = replace(fit, t_ns=t_ns)
+        msg = (f"aiding frame: yaw {fit.yaw_deg:.2f} deg ± {np.degrees(fit.sigma_yaw_rad):.2f}, "
+               f"t [{fit.t[0]:.2f}, {fit.t[1]:.2f}, {fit.t[2]:.2f}] m ± {fit.sigma_p:.2f} "
+               f"from {fit.points} points ({fit.ranges} ranges), rms {fit.rms_m:.2f} m")
+        self._aiding_events.append(FrameChange(t_ns, "aligned", msg, R=fit.R_z, t=fit.t,
+                                               since_ns=self._first_pose_ns, details=fit.to_dict()))
+        return self._last
+
+    def take_events(self) -> list[Event]:
+        """The back end's events since the last call, with the automatic alignments
+        (:class:`vio.types.FrameChange`), oldest first."""
+        out = super().take_events() + self._aiding_events
+        self._aiding_events = []
+        return sorted(out, key=lambda e: e.t_ns)
+
+    def summary(self) -> dict:
+        """:meth:`Estimator.summary` plus ``aiding`` (used / rejected / too_old per kind, and
+        ``alignment: {buffered, alignments}``) and ``aiding_alignment`` (the fits), over filter resets."""
+        tot = _Totals.of(self)
+        out = super().summary()
+        out["aiding"] = {**tot.stats, "alignment": {"buffered": tot.buffered, "alignments": len(tot.alignments)}}
+        out["aiding_alignment"] = [a.to_dict() for a in tot.alignments]
+        return out
 
     # ------------------------------------------------------------------------------------------
     def _process_pending(self, only: PositionFix | RangeMeasurement | None = None) -> str:
@@ -466,7 +564,30 @@ class AidedEstimator(Estimator):
         return len(self._pending)
 
     def stats_summary(self) -> dict[str, dict[str, int]]:
+        """This filter's counts per kind (``fix``, ``range``, ``nhc``, ...): used / rejected / too_old."""
         return {k: dict(v) for k, v in self.aiding_stats.items() if v}
+
+
+@dataclass(frozen=True)
+class _Totals:
+    """The aiding counts and alignments of an estimator and of those it replaced (filter resets)."""
+
+    stats: dict[str, dict[str, int]]
+    buffered: int
+    alignments: list[FrameFit]
+
+    @classmethod
+    def of(cls, est: AidedEstimator | None) -> _Totals:
+        if est is None:
+            return cls({}, 0, [])
+        prev = est._carried
+        stats = {k: dict(v) for k, v in prev.stats.items()}
+        for k, v in est.stats_summary().items():
+            d = stats.setdefault(k, {})
+            for s, n in v.items():
+                d[s] = d.get(s, 0) + int(n)
+        own = [est.alignment] if est.alignment is not None else []
+        return cls(stats, prev.buffered + est.buffered, prev.alignments + own)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import yaml
 
-from vio.errors import ConfigError, VioError
+from vio.errors import ConfigError
 from vio.eval.batch import (
     TASK_KINDS,
     BenchTask,
@@ -18,7 +18,6 @@ from vio.eval.batch import (
     record_path,
     register_task_kind,
     run_bench,
-    run_task,
 )
 from vio.geometry import quat_from_rotvec, so3_exp
 from vio.trajectory import Trajectory, write_tum
@@ -127,11 +126,19 @@ def test_registered_custom_kind(tmp_path):
         TASK_KINDS.pop("square_test", None)
 
 
-def test_run_kind_reports_missing_pipeline(tmp_path, monkeypatch):
-    monkeypatch.setitem(sys.modules, "vio.pipeline", None)  # import fails
-    t = BenchTask("run", "s", "c", 0, {"path": "seq"}, {}, {}, str(tmp_path))
-    with pytest.raises(VioError, match="run_and_evaluate"):
-        run_task(t, tmp_path)
+def test_builtin_run_kinds_are_named_not_imported():
+    """The engine (vio.eval) names the pipeline's task kinds by module path: importing it loads neither the
+    pipeline nor the simulator; resolving the kind imports vio.tasks."""
+    import subprocess
+
+    code = ("import sys, vio.eval.batch; "
+            "print([m for m in ('vio.pipeline', 'vio.sim', 'vio.tasks') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", (out.stdout, out.stderr)
+    from vio.eval.batch import resolve_task_kind
+    from vio.tasks import run_task, simulate_run_task
+
+    assert resolve_task_kind("run") is run_task and resolve_task_kind("simulate_run") is simulate_run_task
 
 
 def test_cli_bench_two_process_local_cluster(tmp_path, rng, capsys):
@@ -153,15 +160,15 @@ def test_cli_bench_two_process_local_cluster(tmp_path, rng, capsys):
 
 
 def test_run_kind_calls_pipeline_with_matrix_entries(tmp_path, monkeypatch):
-    import types
-
     calls = []
 
     def fake_run_and_evaluate(sequence, config, seed, out_dir, reference=None, align="se3"):
         calls.append((sequence, config, seed, out_dir, reference, align))
         return {"ate_trans_rmse_m": 0.1 * seed, "frames": 10}
 
-    monkeypatch.setitem(sys.modules, "vio.pipeline", types.SimpleNamespace(run_and_evaluate=fake_run_and_evaluate))
+    import vio.tasks
+
+    monkeypatch.setattr(vio.tasks, "run_and_evaluate", fake_run_and_evaluate)
     p = tmp_path / "m.yaml"
     p.write_text(yaml.safe_dump({"kind": "run", "options": {"align": "posyaw"},
                                  "sequences": {"V1": {"path": "data/{sequence}", "reference": "gt/{sequence}.txt"}},

@@ -124,7 +124,7 @@ def test_euroc_micro_static(tmp_path):
 
 
 def test_run_dir_refuses_foreign_directory(tmp_path):
-    from vio.pipeline import RunWriter
+    from vio.io.run_writer import RunWriter
 
     (tmp_path / "precious.txt").write_text("keep me")
     with pytest.raises(InputError, match="not empty"):

@@ -52,6 +52,13 @@ class PipelineOptions:
     progress: bool = True
     #: Use the sequence's aiding data (mav0/gnss0 position fixes, mav0/uwb0 ranges) when it has any.
     use_aiding: bool = True
+    #: A frame more than this many seconds after the last IMU sample is an IMU gap: an ``imu_gap`` event, and the
+    #: filter is reset (it never propagates across the gap).
+    max_imu_gap_s: float = 0.5
+
+    def validate(self) -> None:
+        if not self.max_imu_gap_s > 0:
+            raise ConfigError("pipeline.max_imu_gap_s must be positive")
 
 
 def _load_sections() -> dict[str, type]:

@@ -17,8 +17,10 @@ skips the tasks whose record says ``ok``. :func:`collect` turns the records into
 (``OUT/summary.md`` and ``OUT/summary.csv``), with mean and std over seeds per sequence and config.
 
 Task kinds are functions ``fn(task: BenchTask, out_dir: Path) -> dict`` (a flat dict of figures)
-registered with :func:`register_task_kind`; built in: ``eval``, ``run`` (``vio.pipeline.run_and_evaluate``) and
-``simulate_run`` (simulate with the task's seed, then run and evaluate).
+registered with :func:`register_task_kind`; built in: ``eval`` (this module), ``run`` (``vio.tasks.run_and_evaluate``)
+and ``simulate_run`` (simulate with the task's seed, then run and evaluate), which live above the pipeline and the
+simulator in :mod:`vio.tasks` and are named here by module path (:data:`BUILTIN_KINDS`), so that the evaluation
+imports neither.
 """
 
 from __future__ import annotations
@@ -45,6 +47,8 @@ log = logging.getLogger(__name__)
 
 TaskFn = Callable[["BenchTask", Path], dict]
 TASK_KINDS: dict[str, TaskFn] = {}
+#: Built-in kinds defined above this module, imported on demand (also on the workers).
+BUILTIN_KINDS = {"run": "vio.tasks:run_task", "simulate_run": "vio.tasks:simulate_run_task"}
 MATRIX_KEYS = {"kind", "name", "options", "sequences", "configs", "seeds"}
 #: Figures shown first in the tables (others follow in alphabetical order).
 PREFERRED = ("ate_trans_rmse_m", "ate_rot_rmse_deg", "rpe_trans_pct", "rpe_rot_deg_per_m", "scale_error_pct",
@@ -63,13 +67,14 @@ def resolve_task_kind(kind: str) -> TaskFn:
     """A registered kind, or ``"package.module:function"`` imported on demand (also on the workers)."""
     if kind in TASK_KINDS:
         return TASK_KINDS[kind]
+    kind = BUILTIN_KINDS.get(kind, kind)
     if ":" in kind:
         mod, _, fn = kind.partition(":")
         try:
             return getattr(importlib.import_module(mod), fn)
         except (ImportError, AttributeError) as e:
             raise ConfigError(f"task kind '{kind}': cannot import {fn} from {mod} ({e})") from None
-    raise ConfigError(f"unknown task kind '{kind}' (registered: {', '.join(sorted(TASK_KINDS))}; "
+    raise ConfigError(f"unknown task kind '{kind}' (registered: {', '.join(sorted([*TASK_KINDS, *BUILTIN_KINDS]))}; "
                       f"or give 'package.module:function')")
 
 
@@ -251,77 +256,6 @@ def eval_task(task: BenchTask, out_dir: Path) -> dict:
     detail = Path(out_dir) / "eval" / f"{task.task_id}.json"
     _write_atomic(detail, d)
     out["eval_json"] = str(detail)
-    return out
-
-
-@register_task_kind("run")
-def run_task(task: BenchTask, out_dir: Path) -> dict:
-    """Run the estimator on the sequence (``sequences.<s>.path``) with the config (``configs.<c>.path``,
-    or the defaults) and evaluate: ``vio.pipeline.run_and_evaluate(sequence, config, seed, out_dir)``."""
-    try:
-        from vio.pipeline import run_and_evaluate
-    except ImportError as e:
-        raise VioError(f"task kind 'run' needs vio.pipeline.run_and_evaluate, which is not available ({e})") from None
-    seq = task.sequence_spec.get("path")
-    if seq is None:
-        raise ConfigError(f"task {task.task_id}: kind 'run' needs sequences.<name>.path")
-    cfg = task.config_spec.get("path")
-    kwargs = dict(task.merged_options())
-    if "reference" in task.sequence_spec:
-        kwargs["reference"] = task.path(task.sequence_spec["reference"])
-    run_dir = Path(out_dir) / "runs" / task.task_id
-    result = run_and_evaluate(task.path(seq), task.path(cfg) if cfg is not None else None, task.seed, run_dir,
-                              **kwargs)
-    out = result.to_dict() if hasattr(result, "to_dict") else dict(result)
-    out.setdefault("run_dir", str(run_dir))
-    return out
-
-
-@register_task_kind("simulate_run")
-def simulate_run_task(task: BenchTask, out_dir: Path) -> dict:
-    """Simulate a sequence (``sequences.<s>``: ``trajectory``, ``start``, ``duration``, optional ``real_imu``,
-    ``static``, ``features_only``), seeded by the task's seed, then run and evaluate it like ``run``.
-
-    The simulated sequence goes to ``OUT/sims/<sequence>__s<seed>`` and is shared by the configs of the
-    same sequence and seed (written under a temporary name, then renamed, so a concurrent task never
-    reads half a sequence). ``configs.<c>``: ``path`` (preset or YAML) and ``cameras`` (mono/stereo).
-    """
-    import shutil
-
-    from vio.config import PRESETS, load_config
-    from vio.pipeline import run_and_evaluate
-    from vio.sim import SimConfig, simulate
-    from vio.sim.trajectories import SHAPES
-
-    spec = task.sequence_spec
-    if "trajectory" not in spec:
-        raise ConfigError(f"task {task.task_id}: kind 'simulate_run' needs sequences.<name>.trajectory")
-    traj = str(spec["trajectory"])
-    traj = traj if traj in SHAPES else str(task.path(traj))
-    sim_dir = Path(out_dir) / "sims" / f"{task.sequence}__s{task.seed}"
-    if not (sim_dir / "groundtruth.txt").is_file():
-        tmp = sim_dir.with_name(sim_dir.name + f".tmp-{os.getpid()}-{socket.gethostname()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        cfg = SimConfig(trajectory=traj, start_s=float(spec.get("start", 0.0)),
-                        duration_s=float(spec.get("duration", 60.0)), seed=int(task.seed),
-                        real_imu=str(task.path(spec["real_imu"])) if spec.get("real_imu") else None,
-                        static_s=float(spec.get("static", 0.0)), features_only=bool(spec.get("features_only", False)))
-        simulate(cfg, tmp)
-        try:
-            tmp.rename(sim_dir)
-        except OSError:  # another task finished the same sequence first
-            shutil.rmtree(tmp, ignore_errors=True)
-    cspec = task.config_spec
-    preset = cspec.get("path")
-    config = load_config(preset if preset is None or preset in PRESETS else task.path(preset))
-    over = {"progress": False}
-    if cspec.get("cameras"):
-        over["cameras"] = cspec["cameras"]
-    config = config.replace(pipeline=over)
-    run_dir = Path(out_dir) / "runs" / task.task_id
-    out = dict(run_and_evaluate(sim_dir, config, task.seed, run_dir, reference=sim_dir / "groundtruth.txt",
-                                **task.merged_options()))
-    out.setdefault("run_dir", str(run_dir))
     return out
 
 

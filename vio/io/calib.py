@@ -314,3 +314,35 @@ def read_calibration(path: str | Path, imu_yaml: str | Path | None = None,
         return Calibration({0: cam}, {0: T_BC}, ImuNoise(), 0.0, rate)
     raise InputError("not a calibration file: expected Kalibr keys cam0, cam1, ... or EuRoC camera fields",
                      file=path)
+
+
+def write_kalibr_camchain(path: str | Path, calib: Calibration, imu_path: str | Path | None = None, *,
+                          comment: str = "", imu_comment: str = "", rostopics: bool = False) -> Path:
+    """Write ``calib`` as a Kalibr ``camchain-imucam.yaml`` (``T_cam_imu`` = ``T_CI``, ``timeshift_cam_imu`` = the
+    time offset ``t_imu = t_cam + shift``) and, with ``imu_path``, its IMU noise as a Kalibr ``imu.yaml``;
+    :func:`read_kalibr_camchain` reads them back. ``comment``: a first line (``# ...``) of each file;
+    ``rostopics``: add ``/cam{k}/image_raw`` and ``/imu0`` topics."""
+    import yaml
+
+    from vio.geometry import transform_inverse
+
+    chain: dict[str, Any] = {}
+    for k in calib.cam_ids:
+        cam = calib.cameras[k]
+        chain[f"cam{k}"] = {"camera_model": cam.model_name, "intrinsics": [float(v) for v in cam.intrinsics],
+                            "distortion_model": cam.distortion_name,
+                            "distortion_coeffs": [float(v) for v in cam.distortion],
+                            "resolution": [int(cam.width), int(cam.height)],
+                            "T_cam_imu": [[float(v) for v in row] for row in transform_inverse(calib.T_IC[k])],
+                            "timeshift_cam_imu": float(calib.time_offset_s),
+                            **({"rostopic": f"/cam{k}/image_raw"} if rostopics else {})}
+    path = Path(path)
+    path.write_text((f"# {comment}\n" if comment else "") + yaml.safe_dump(chain, sort_keys=False))
+    if imu_path is not None:
+        n = calib.imu
+        imu = {"imu0": {"accelerometer_noise_density": n.accel_noise, "accelerometer_random_walk": n.accel_walk,
+                        "gyroscope_noise_density": n.gyro_noise, "gyroscope_random_walk": n.gyro_walk,
+                        "update_rate": n.rate_hz, **({"rostopic": "/imu0"} if rostopics else {})}}
+        Path(imu_path).write_text((f"# {imu_comment}\n" if imu_comment else "")
+                                  + yaml.safe_dump(imu, sort_keys=False))
+    return path
