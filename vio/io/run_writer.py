@@ -131,11 +131,25 @@ class _File:
         self.size += len(raw)
 
     def rewrite(self, text: str) -> None:
-        """Replace the rows after the header by ``text``."""
-        self.fh.seek(0)
-        self.fh.truncate()
-        self.size = 0
-        self.append(self.header + "\n" + text)
+        """Replace the rows after the header by ``text``: written beside the file, then renamed over it (on a
+        failure the file keeps its rows)."""
+        path = self.run_dir / self.name
+        tmp = path.with_name(path.name + ".tmp")
+        raw = (self.header + "\n" + text).encode()
+        try:
+            tmp.write_bytes(raw)
+        except OSError as e:
+            tmp.unlink(missing_ok=True)
+            raise OutputError(f"cannot rewrite {self.name}: {e.strerror or e}", path=self.run_dir) from e
+        self.fh.close()
+        os.replace(tmp, path)
+        self.fh = open(path, "ab", buffering=0)  # noqa: SIM115
+        self.size = len(raw)
+
+    def cut(self, size: int) -> None:
+        """Drop what was written after ``size`` bytes."""
+        self.size = size
+        self._restore()
 
     def _restore(self) -> None:
         try:
@@ -164,6 +178,11 @@ class RunWriter:
         self._files: list[_File] = []
         try:
             self._reserve.write_bytes(b"\0" * SUMMARY_RESERVE)
+        except OSError as e:
+            self._reserve.unlink(missing_ok=True)
+            log.warning("%s: no room to keep %d kB for the summary (%s)", self.dir, SUMMARY_RESERVE // 1024,
+                        e.strerror or e)
+        try:
             self.traj = self._open("trajectory.txt", TRAJECTORY_HEADER)
             self.imu_rate = self._open("trajectory_imu_rate.txt", IMU_RATE_HEADER)
             self.cov = self._open("covariance.csv", COVARIANCE_HEADER)
@@ -188,22 +207,31 @@ class RunWriter:
     # -- per frame ------------------------------------------------------------------------------------
     def write_frame(self, t_ns: int, frame_index: int, tracks: FrameTracks, estimate: Estimate | None,
                     feature_status: dict[int, str], timing: dict[str, float]) -> None:
-        """One camera frame: its timing row, its pose and covariance (when estimated), its tracks and statuses."""
+        """One camera frame: its timing row, its pose and covariance (when estimated), its tracks and statuses.
+        All or nothing: when a write fails, the rows of this frame already written are removed again."""
         tm = timing
-        self.timing.append(f"{t_ns},{frame_index},{tm['tracking_s']:.6f},{tm['propagation_s']:.6f},"
-                           f"{tm['update_s']:.6f},{tm['total_s']:.6f},{tracks.num_features}\n")
-        if estimate is not None:
-            e = estimate
+        rows = [(self.timing, f"{t_ns},{frame_index},{tm['tracking_s']:.6f},{tm['propagation_s']:.6f},"
+                              f"{tm['update_s']:.6f},{tm['total_s']:.6f},{tracks.num_features}\n")]
+        e = estimate
+        if e is not None:
             t = np.array([int(t_ns)], dtype=np.int64)
-            self.traj.append(tum_rows(t, e.p_IinG, e.quat_xyzw))
+            rows.append((self.traj, tum_rows(t, e.p_IinG, e.quat_xyzw)))
             if e.cov_pose is not None:
-                self.cov.append(covariance_rows(t, e.cov_pose))
-            if self.keep_poses:
-                self._frames.append((int(t_ns), np.array(e.p_IinG, dtype=float), np.array(e.quat_xyzw, dtype=float),
-                                     None if e.cov_pose is None else np.array(e.cov_pose, dtype=float)))
+                rows.append((self.cov, covariance_rows(t, e.cov_pose)))
         if self.tracks is not None:
-            self.tracks.append(track_rows(tracks))
-            self.status.append(status_rows(t_ns, feature_status))
+            rows += [(self.tracks, track_rows(tracks)), (self.status, status_rows(t_ns, feature_status))]
+        done: list[tuple[_File, int]] = []
+        try:
+            for f, text in rows:
+                done.append((f, f.size))
+                f.append(text)
+        except OutputError:
+            for f, size in done:
+                f.cut(size)
+            raise
+        if e is not None and self.keep_poses:
+            self._frames.append((int(t_ns), np.array(e.p_IinG, dtype=float), np.array(e.quat_xyzw, dtype=float),
+                                 None if e.cov_pose is None else np.array(e.cov_pose, dtype=float)))
 
     def write_imu_rate(self, estimates: list[Estimate]) -> None:
         """IMU-rate poses (predicted between frames), all in one write."""

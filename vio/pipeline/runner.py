@@ -172,18 +172,24 @@ class _SequenceRun:
         r = self.pipe.feed_frame(item)
         self._record(item, r)
         if self.frame_times and len(self.frame_times) % 10 == 0:
-            wall = time.perf_counter() - wall0
             seq_s = (self.t_last - self.t_first) * 1e-9
-            progress.update(1, f"{len(self.frame_times) / wall:.1f} frames/s, {seq_s / wall:.2f}x real time")
+            progress.update(1, f"{seq_s / (time.perf_counter() - wall0):.2f}x real time")
         else:
             progress.update(1)
 
     def _record(self, frame: CameraFrame, r: FrameResult) -> None:
-        """Keep, write and show one frame's result (the poses given before it first moved by its frame changes)."""
+        """Write, keep and show one frame's result (the poses given before it first moved by its frame changes);
+        a frame the writer could not write is not counted."""
         for change in r.frame_changes:
             if self.writer:
                 self.writer.apply_frame_change(change)
             self.estimates = moved_estimates(self.estimates, change)
+        if self.writer:
+            self.writer.write_frame(r.t_ns, r.frame_index, r.tracks, r.estimate, r.feature_status, r.timing)
+            self.writer.write_events(self.pipe.events)
+            cal = self.pipe.calibration_estimate() if r.estimate is not None else None
+            if cal is not None:
+                self.writer.write_calibration(r.t_ns, cal)
         self.t_first = r.t_ns if self.t_first is None else self.t_first
         self.t_last = r.t_ns
         self.frame_times.append(r.timing["total_s"])
@@ -192,12 +198,6 @@ class _SequenceRun:
             self.with_estimate += 1
             if self.keep_estimates:
                 self.estimates.append(r.estimate)
-        if self.writer:
-            self.writer.write_frame(r.t_ns, r.frame_index, r.tracks, r.estimate, r.feature_status, r.timing)
-            self.writer.write_events(self.pipe.events)
-            cal = self.pipe.calibration_estimate() if r.estimate is not None else None
-            if cal is not None:
-                self.writer.write_calibration(r.t_ns, cal)
         if self.rerun is not None:
             self.rerun.log_frame(frame, r.tracks, r.estimate, r.feature_status, r.timing)
             lms = self.pipe.landmarks()

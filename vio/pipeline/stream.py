@@ -4,10 +4,12 @@ Per frame: the front end (``frontend.Tracker``, or the external tracks of that f
 (``backend.estimator.Estimator``, or ``backend.aiding.AidedEstimator`` when the sequence has aiding data) ->
 the failure policy (divergence, tracking loss, no initialisation, IMU gaps) -> the events of the frame.
 
-The IMU stream is watched: a frame more than ``pipeline.max_imu_gap_s`` after the last IMU sample is an IMU gap
-(or the end of the IMU): one ``imu_gap`` event, and the filter is reset — the back end never propagates across
-the gap; it starts again from the samples after it. Frames before the first IMU sample are tracked but not
-given to the back end (one ``imu_late`` event says how late the IMU starts).
+The IMU stream is watched, so that the back end never sees a frame the IMU does not reach: a frame more than
+``pipeline.max_imu_gap_s`` after the last IMU sample is an IMU gap (or the end of the IMU): one ``imu_gap``
+event, and the filter is reset — it never propagates across the gap and starts again from the samples after
+it. A shorter dropout (frames more than :data:`IMU_LAG_S` behind the IMU) keeps those frames from the back end,
+which bridges the dropout at the next frame (one warning when the IMU resumes). Frames before the first IMU
+sample are tracked but not given to the back end (one ``imu_late`` event says how late the IMU starts).
 """
 
 from __future__ import annotations
@@ -32,6 +34,9 @@ log = logging.getLogger(__name__)
 
 #: Event kinds logged at INFO (the others are warnings).
 INFO_EVENTS = ("initialised", "aligned")
+#: A frame is given to the back end when the IMU reaches within this many seconds of it (a sample period
+#: or a few of jitter); further behind, the IMU has a dropout (bridged when it ends within max_imu_gap_s).
+IMU_LAG_S = 0.1
 
 
 @dataclass
@@ -94,6 +99,7 @@ class Pipeline:
         self._imu_last_ns: int | None = None
         self._in_imu_gap = False
         self._frames_before_imu = 0
+        self._frames_waiting = 0
 
     def _new_estimator(self, carry_from: Any = None) -> Any:
         """A new back end (``carry_from``: the one it replaces after a reset; an aided one continues its counts)."""
@@ -181,34 +187,44 @@ class Pipeline:
 
     # -- the IMU stream ----------------------------------------------------------------------------
     def _watch_imu(self, t_ns: int) -> None:
-        """Before a sample reaches the back end: the first one (late IMU), or the first after a gap."""
+        """Before a sample reaches the back end: the first one (late IMU), or the first after a gap or dropout."""
         last, self._imu_last_ns = self._imu_last_ns, t_ns
         if last is None:
             if self._frames_before_imu:
                 self._event(t_ns, "imu_late", f"the IMU starts {(t_ns - self._first_frame_ns) * 1e-9:.3f} s after "
                             f"the first image: the {self._frames_before_imu} frame(s) before it have no estimate")
             return
-        limit_ns = self.config.pipeline.max_imu_gap_s * 1e9
-        if t_ns - last <= limit_ns:
-            return
-        if self._in_imu_gap:
-            log.info("t=%.3f s: the IMU resumes after %.3f s without samples", t_ns * 1e-9, (t_ns - last) * 1e-9)
-        else:   # no frame fell into the gap
-            self._imu_gap(t_ns, f"no IMU samples for {(t_ns - last) * 1e-9:.3f} s (from t={last * 1e-9:.3f} s)")
+        gap_s = (t_ns - last) * 1e-9
+        if gap_s > self.config.pipeline.max_imu_gap_s:
+            if self._in_imu_gap:
+                log.info("t=%.3f s: the IMU resumes after %.3f s without samples", t_ns * 1e-9, gap_s)
+            else:   # no frame fell into the gap
+                self._imu_gap(t_ns, f"no IMU sample for {gap_s:.3f} s, from t={last * 1e-9:.3f} s to "
+                                    f"t={t_ns * 1e-9:.3f} s")
+        elif self._frames_waiting:
+            log.warning("t=%.3f s: IMU dropout of %.3f s: %d frame(s) without IMU not given to the filter, which "
+                        "bridges the dropout (shorter than pipeline.max_imu_gap_s)", t_ns * 1e-9, gap_s,
+                        self._frames_waiting)
         self._in_imu_gap = False
+        self._frames_waiting = 0
 
     def _imu_covers(self, t_frame_ns: int) -> bool:
-        """Whether the back end may take this frame: the IMU has started and is not in a gap."""
+        """Whether the back end may take this frame: the IMU has started and reaches the frame (within
+        :data:`IMU_LAG_S`); a frame further behind waits for nothing and is not given to it, and one more than
+        ``max_imu_gap_s`` behind starts an IMU gap."""
         if self._imu_last_ns is None:
             self._frames_before_imu += 1
             return False
-        lag = t_frame_ns - self._imu_last_ns
-        if lag <= self.config.pipeline.max_imu_gap_s * 1e9:
+        lag_s = (t_frame_ns - self._imu_last_ns) * 1e-9
+        limit = self.config.pipeline.max_imu_gap_s
+        if lag_s <= min(IMU_LAG_S, limit):
             return True
-        if not self._in_imu_gap:
+        if lag_s <= limit:
+            self._frames_waiting += 1
+        elif not self._in_imu_gap:
             self._in_imu_gap = True
-            self._imu_gap(t_frame_ns, f"no IMU samples for {lag * 1e-9:.3f} s before the frame at "
-                                      f"t={t_frame_ns * 1e-9:.3f} s (the last at t={self._imu_last_ns * 1e-9:.3f} s)")
+            self._imu_gap(t_frame_ns, f"no IMU sample since t={self._imu_last_ns * 1e-9:.3f} s, {lag_s:.3f} s "
+                                      f"before the frame at t={t_frame_ns * 1e-9:.3f} s")
         return False
 
     def _imu_gap(self, t_ns: int, what: str) -> None:
@@ -219,8 +235,9 @@ class Pipeline:
             then = "the filter is reset and starts again from the IMU samples after the gap"
         else:
             then = "the initialisation starts again from the IMU samples after the gap"
-        self._event(t_ns, "imu_gap", f"{what}, longer than pipeline.max_imu_gap_s = {limit:g} s: {then}")
+        self._event(t_ns, "imu_gap", f"{what} (more than pipeline.max_imu_gap_s = {limit:g} s): {then}")
         self._imu_history.clear()
+        self._frames_waiting = 0
         self._restart(t_ns, replay=False)
 
     # -- back end, failure policy ------------------------------------------------------------------
