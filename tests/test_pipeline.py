@@ -140,3 +140,110 @@ def test_cli_help_lists_commands(capsys):
     out = capsys.readouterr().out
     for cmd in ("run", "demo", "eval", "simulate", "info", "config", "traj", "imu", "reference", "play", "bench"):
         assert cmd in out
+
+
+# ----------------------------------------------------------------------------------------------
+# the run directory writer
+def _frame_tracks(rng, t_ns, n=50):
+    from vio.types import CameraTracks, FrameTracks
+
+    cams = {c: CameraTracks(c, np.sort(rng.choice(10**7, n, replace=False)).astype(np.int64),
+                            rng.uniform(0, 752, (n, 2)), rng.normal(size=(n, 2))) for c in (0, 1)}
+    return FrameTracks(t_ns, cams)
+
+
+def _estimate(rng, t_ns):
+    from vio.geometry import rot_to_quat, so3_exp
+    from vio.types import Estimate
+
+    A = rng.normal(size=(6, 6))
+    return Estimate(t_ns, rot_to_quat(so3_exp(rng.normal(size=3))), rng.normal(size=3), rng.normal(size=3),
+                    np.zeros(3), np.zeros(3), A @ A.T)
+
+
+def test_writer_rows_are_the_line_formats(rng):
+    """The vectorised rows are, to the byte, what the per-line formatters give (tum_line, covariance_line, and
+    the track/status rows of the external track format)."""
+    from vio.io.covariance import covariance_line
+    from vio.io.run_writer import covariance_rows, status_rows, track_rows, tum_rows
+    from vio.trajectory import tum_line
+
+    t = 1_403_715_273_262_142_976 + np.cumsum(rng.integers(1, 10**8, 20))
+    p, q = rng.normal(size=(20, 3)) * 10.0 ** rng.integers(-8, 4, (20, 1)), rng.normal(size=(20, 4))
+    assert tum_rows(t, p, q) == "".join(tum_line(a, b, c) + "\n" for a, b, c in zip(t, p, q))
+    cov = rng.normal(size=(20, 6, 6))
+    assert covariance_rows(t, cov) == "".join(covariance_line(a, c) + "\n" for a, c in zip(t, cov))
+    ft = _frame_tracks(rng, int(t[0]))
+    ft.cameras[1].uv[:3] = [[-0.0004, 0.0005], [751.9995, 1e-9], [0.0625, 12.3455]]      # rounding edge cases
+    assert track_rows(ft) == "".join(f"{ft.t_ns},{c},{int(i)},{u:.3f},{v:.3f}\n" for c, ct in ft.cameras.items()
+                                     for i, (u, v) in zip(ct.ids, ct.uv))
+    st = {int(i): s for i, s in zip(ft.cameras[0].ids, rng.choice(["msckf", "lost", "tracked"], 50))}
+    assert status_rows(ft.t_ns, st) == "".join(f"{ft.t_ns},{i},{s}\n" for i, s in st.items())
+    assert tum_rows(t[:0], p[:0], q[:0]) == covariance_rows(t[:0], cov[:0]) == status_rows(1, {}) == ""
+
+
+def test_writer_frame_change_moves_the_poses_written(tmp_path, rng):
+    """apply_frame_change rewrites trajectory, IMU-rate and covariance files: the poses at or after since_ns
+    moved by FrameChange.apply (Trajectory.transformed), the others untouched; then writing goes on."""
+    from vio.geometry import so3_exp
+    from vio.io.covariance import read_covariance_csv
+    from vio.io.run_writer import RunWriter
+    from vio.trajectory import read_trajectory
+    from vio.types import FrameChange
+
+    w = RunWriter(tmp_path / "run", keep_poses=True)
+    tm = {"tracking_s": 0.01, "propagation_s": 0.0, "update_s": 0.002, "total_s": 0.012}
+    ts = [1_600_000_000_000_000_000 + k * 50_000_000 for k in range(10)]
+    for k, t in enumerate(ts):
+        w.write_imu_rate([_estimate(rng, t - 25_000_000)] if k else [])
+        w.write_frame(t, k, _frame_tracks(rng, t), _estimate(rng, t), {}, tm)
+    before = read_trajectory(tmp_path / "run" / "trajectory.txt")
+    _, cov_before = read_covariance_csv(tmp_path / "run" / "covariance.csv")
+    imu_before = read_trajectory(tmp_path / "run" / "trajectory_imu_rate.txt")
+    ch = FrameChange(ts[-1], "aligned", "test", R=so3_exp([0, 0, 0.7]), t=np.array([1.0, -2.0, 0.5]), since_ns=ts[4])
+    assert w.apply_frame_change(ch) == 6
+    w.write_frame(ts[-1] + 50_000_000, 10, _frame_tracks(rng, ts[-1]), _estimate(rng, ts[-1] + 50_000_000), {}, tm)
+    w.close()
+    after = read_trajectory(tmp_path / "run" / "trajectory.txt")
+    t_c, cov_after = read_covariance_csv(tmp_path / "run" / "covariance.csv")
+    assert len(after) == 11 and len(t_c) == 11
+    moved = before.time_slice(ts[4]).transformed(ch.transform)
+    np.testing.assert_allclose(after.positions_xyz[4:10], moved.positions_xyz, atol=1e-12)
+    np.testing.assert_allclose(np.abs(after.quat_xyzw[4:10] @ moved.quat_xyzw.T).diagonal(), 1.0, atol=1e-12)
+    np.testing.assert_array_equal(after.positions_xyz[:4], before.positions_xyz[:4])
+    np.testing.assert_allclose(cov_after[4:10, :3, :3], ch.R @ cov_before[4:, :3, :3] @ ch.R.T, atol=1e-12)
+    np.testing.assert_allclose(cov_after[4:10, 3:, 3:], cov_before[4:, 3:, 3:], atol=1e-12)
+    imu_after = read_trajectory(tmp_path / "run" / "trajectory_imu_rate.txt")
+    m = imu_before.t_ns >= ts[4]
+    np.testing.assert_allclose(imu_after.positions_xyz[m], imu_before.positions_xyz[m] @ ch.R.T + ch.t, atol=1e-12)
+    np.testing.assert_array_equal(imu_after.positions_xyz[~m], imu_before.positions_xyz[~m])
+
+
+def test_moved_estimates_use_the_same_transform(rng):
+    from vio.pipeline.runner import moved_estimates
+    from vio.types import FrameChange
+
+    es = [_estimate(rng, 100 + k) for k in range(5)]
+    ch = FrameChange(0, "aligned", "", R=np.array([[0.0, -1, 0], [1, 0, 0], [0, 0, 1]]), t=np.ones(3), since_ns=102)
+    out = moved_estimates(es, ch)
+    assert [e.t_ns for e in out] == [e.t_ns for e in es]
+    np.testing.assert_array_equal(out[1].p_IinG, es[1].p_IinG)
+    np.testing.assert_allclose(out[3].p_IinG, ch.R @ es[3].p_IinG + 1.0)
+    np.testing.assert_allclose(out[3].v_IinG, ch.R @ es[3].v_IinG)
+    np.testing.assert_allclose(out[3].cov_pose[:3, :3], ch.R @ es[3].cov_pose[:3, :3] @ ch.R.T)
+
+
+def test_kalibr_camchain_round_trip(tmp_path):
+    from vio.calib import Calibration, euroc_calibration
+    from vio.io.calib import read_kalibr_camchain, write_kalibr_camchain
+
+    e = euroc_calibration()
+    cal = Calibration(e.cameras, e.T_IC, e.imu, 0.0042, e.camera_rate_hz)
+    write_kalibr_camchain(tmp_path / "c.yaml", cal, tmp_path / "imu.yaml", comment="test")
+    back = read_kalibr_camchain(tmp_path / "c.yaml", tmp_path / "imu.yaml")
+    assert back.cam_ids == cal.cam_ids and back.time_offset_s == 0.0042 and back.imu == cal.imu
+    for k in cal.cam_ids:
+        np.testing.assert_allclose(back.T_IC[k], cal.T_IC[k], atol=1e-12)
+        np.testing.assert_allclose(back.cameras[k].intrinsics, cal.cameras[k].intrinsics)
+        np.testing.assert_allclose(back.cameras[k].distortion, cal.cameras[k].distortion)
+    assert (tmp_path / "c.yaml").read_text().startswith("# test\n")

@@ -212,3 +212,34 @@ def test_realigned_after_a_reset(tmp_path, monkeypatch):
     assert before.sum() > 50 and after.sum() > 50
     assert np.sqrt(np.mean(err[after] ** 2)) < 0.3, np.sqrt(np.mean(err[after] ** 2))
     assert np.sqrt(np.mean(err[before] ** 2)) < 0.3
+
+
+@pytest.mark.slow
+def test_alignment_moves_the_poses_already_written(tmp_path):
+    """Until the automatic alignment the aided filter only buffers the ranges, so its poses are the unaided
+    filter's; the alignment (an ``aligned`` event) moves the poses already written by the fit, and a run
+    without aiding gives, before that time, exactly the aided poses mapped back."""
+    from vio.cli import main
+    from vio.geometry import so3_exp
+    from vio.io.covariance import read_covariance_csv
+
+    seq = tmp_path / "uwb"
+    short = [a if a != "30" else "11" for a in SIM]
+    assert main(["simulate", *short, "--uwb", "--anchors", "6", "--out", str(seq)]) == 0
+    off = tmp_path / "off.yaml"
+    off.write_text("pipeline:\n  use_aiding: false\n")
+    s = _run(seq, tmp_path / "aid")
+    _run(seq, tmp_path / "off", "--config", str(off))
+    (al,) = s["aiding_alignment"]
+    assert [e["kind"] for e in s["events"]].count("aligned") == 1 and s["aiding"]["alignment"]["buffered"] >= 10
+    R, t = so3_exp([0.0, 0.0, np.radians(al["yaw_deg"])]), np.array(al["t"])
+    for name in ("trajectory.txt", "trajectory_imu_rate.txt"):
+        a, b = read_trajectory(tmp_path / "aid" / name), read_trajectory(tmp_path / "off" / name)
+        early = a.t_ns < al["t_ns"]
+        assert early.sum() > 20 and np.array_equal(a.t_ns[early], b.t_ns[: early.sum()])
+        np.testing.assert_allclose(a.positions_xyz[early], b.positions_xyz[: early.sum()] @ R.T + t, atol=1e-9)
+        assert np.abs(a.positions_xyz[early] - b.positions_xyz[: early.sum()]).max() > 0.1   # really moved
+    (ta, ca), (_, cb) = (read_covariance_csv(tmp_path / d / "covariance.csv") for d in ("aid", "off"))
+    k = int(np.sum(ta < al["t_ns"]))
+    np.testing.assert_allclose(ca[:k, :3, :3], R @ cb[:k, :3, :3] @ R.T, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(ca[:k, 3:, 3:], cb[:k, 3:, 3:], rtol=1e-9, atol=1e-15)
