@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 from backend.aiding import AidedEstimator, AidingConfig  # noqa: E402
 from backend.estimator import EstimatorConfig  # noqa: E402
 from vio.geometry import quat_to_rot  # noqa: E402
-from vio.io.aiding import PositionFix, by_arrival  # noqa: E402
+from vio.io.aiding import by_arrival  # noqa: E402
 from vio.motion.interpolation import interpolate  # noqa: E402
 from vio.sim import SimConfig, TrackOptions, make_sequence_in_memory  # noqa: E402
 from vio.sim.aiding import (  # noqa: E402
@@ -88,7 +88,7 @@ def run_variant(name: str, res, fixes, ranges, anchors, checkpoint: Path | None 
             j += 1
         while mi < len(meas) and meas[mi].arrival <= fr.t_ns:
             m = meas[mi]
-            (est.feed_position_fix if isinstance(m, PositionFix) else est.feed_range)(m)
+            est.feed_aiding(m)
             mi += 1
         e = est.feed_tracks(fr)
         if e is not None:
@@ -122,7 +122,7 @@ def run_imu_only(res, meas, aiding: AidingConfig, anchors=None, path=None, frame
             j += 1
         while mi < len(meas) and meas[mi].arrival <= t:
             m = meas[mi]
-            (est.feed_position_fix if isinstance(m, PositionFix) else est.feed_range)(m)
+            est.feed_aiding(m)
             mi += 1
         e = est.feed_tracks(FrameTracks(t, empty))
         if e is not None:

@@ -19,10 +19,9 @@ from backend.aiding import (
 from backend.estimator import EstimatorConfig
 from vio.errors import ConfigError, EstimationError
 from vio.geometry import numerical_jacobian, quat_to_rot, so3_exp, so3_log
-from vio.io.aiding import PositionFix, RangeMeasurement
+from vio.io.aiding import PositionFix, RangeMeasurement, by_arrival
 from vio.motion.interpolation import interpolate
 from vio.sim import SimConfig, make_sequence_in_memory
-from vio.io.aiding import by_arrival
 from vio.sim.aiding import GnssSimOptions, UwbSimOptions, default_anchors, simulate_gnss, simulate_ranges
 from vio.types import CameraTracks, FrameTracks
 
@@ -151,7 +150,7 @@ def run(res, meas, aiding: AidingConfig | None = None, anchors=None, frame_dt_ns
             j += 1
         while mi < len(meas) and meas[mi].arrival <= t:
             m = meas[mi]
-            (est.feed_position_fix if isinstance(m, PositionFix) else est.feed_range)(m)
+            est.feed_aiding(m)
             mi += 1
         e = est.feed_tracks(FrameTracks(t, EMPTY))
         if e is not None:
