@@ -31,6 +31,7 @@ import json
 import logging
 import os
 import shutil
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
@@ -88,21 +89,17 @@ def track_rows(tracks: FrameTracks) -> str:
     out = []
     for cam_id, ct in tracks.cameras.items():
         n = len(ct)
-        if n == 0:
-            continue
-        vals = np.empty((n, 3), dtype=object)
-        vals[:, 0] = np.asarray(ct.ids, dtype=np.int64).tolist()
-        vals[:, 1:] = np.asarray(ct.uv, dtype=float).reshape(n, 2).tolist()
-        out.append(((f"{int(tracks.t_ns)},{int(cam_id)},%d,%.3f,%.3f\n") * n) % tuple(vals.ravel().tolist()))
+        if n:
+            uv = np.asarray(ct.uv, dtype=float).reshape(n, 2)
+            vals = chain.from_iterable(zip(np.asarray(ct.ids, dtype=np.int64).tolist(), uv[:, 0].tolist(),
+                                           uv[:, 1].tolist()))
+            out.append(((f"{int(tracks.t_ns)},{int(cam_id)},%d,%.3f,%.3f\n") * n) % tuple(vals))
     return "".join(out)
 
 
 def status_rows(t_ns: int, status: dict[int, str]) -> str:
     """``feature_status.csv`` lines of one frame."""
-    if not status:
-        return ""
-    flat = [x for kv in status.items() for x in kv]
-    return ((f"{int(t_ns)},%d,%s\n") * len(status)) % tuple(flat)
+    return ((f"{int(t_ns)},%d,%s\n") * len(status)) % tuple(chain.from_iterable(status.items()))
 
 
 # ----------------------------------------------------------------------------------------------
