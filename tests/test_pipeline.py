@@ -247,3 +247,13 @@ def test_kalibr_camchain_round_trip(tmp_path):
         np.testing.assert_allclose(back.cameras[k].intrinsics, cal.cameras[k].intrinsics)
         np.testing.assert_allclose(back.cameras[k].distortion, cal.cameras[k].distortion)
     assert (tmp_path / "c.yaml").read_text().startswith("# test\n")
+
+
+def test_pipeline_imports_neither_the_simulator_nor_the_evaluation():
+    import subprocess
+    import sys
+
+    code = ("import sys, vio.pipeline, vio.io.run_writer; "
+            "print(sorted({m.split('.')[1] for m in sys.modules if m.startswith(('vio.sim', 'vio.eval'))}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", (out.stdout, out.stderr)
