@@ -257,3 +257,26 @@ def test_pipeline_imports_neither_the_simulator_nor_the_evaluation():
             "print(sorted({m.split('.')[1] for m in sys.modules if m.startswith(('vio.sim', 'vio.eval'))}))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.strip() == "[]", (out.stdout, out.stderr)
+
+
+def test_prefetch_thread_gives_the_same_run(tmp_path, monkeypatch):
+    """Images read and decoded ahead in a thread (pipeline.prefetch) or in the loop: the same tracks."""
+    import vio
+    import vio.io.prefetch
+    from vio.config import load_config
+
+    seq = shared_path("euroc", "V1_01_easy_moving")
+    made = []
+    orig = vio.io.prefetch.Prefetcher.__init__
+
+    def spy(self, *a, **k):
+        made.append(k.get("depth"))
+        orig(self, *a, **k)
+
+    monkeypatch.setattr(vio.io.prefetch.Prefetcher, "__init__", spy)
+    cfg = load_config(None).replace(pipeline={"progress": False})
+    vio.run(seq, cfg, tmp_path / "a")
+    vio.run(seq, cfg.replace(pipeline={"prefetch": 0}), tmp_path / "b")
+    assert made == [4]
+    a, b = ((tmp_path / d / "tracks.csv").read_text() for d in "ab")
+    assert a == b and len(a.splitlines()) > 1000

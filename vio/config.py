@@ -55,10 +55,14 @@ class PipelineOptions:
     #: A frame more than this many seconds after the last IMU sample is an IMU gap: an ``imu_gap`` event, and the
     #: filter is reset (it never propagates across the gap).
     max_imu_gap_s: float = 0.5
+    #: Frames read and decoded ahead in a thread when the front end runs (0: decoded in the loop).
+    prefetch: int = 4
 
     def validate(self) -> None:
         if not self.max_imu_gap_s > 0:
             raise ConfigError("pipeline.max_imu_gap_s must be positive")
+        if self.prefetch < 0:
+            raise ConfigError("pipeline.prefetch must not be negative")
 
 
 def _load_sections() -> dict[str, type]:

@@ -14,6 +14,7 @@ import logging
 import platform
 import time
 from collections.abc import Iterator
+from contextlib import closing
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -106,10 +107,11 @@ class _SequenceRun:
         status, error = "finished", None
         wall0 = time.perf_counter()
         progress = Progress(self.frames_total, "vio run", "frame", enabled=self.opts.progress)
+        stream = self._stream()
         try:
             if self.writer:
                 self.writer.write_summary(summary)
-            for item in self._stream():
+            for item in stream:
                 self._feed(item, progress, wall0)
             ev = self.pipe.finish()
             if ev is not None:
@@ -127,6 +129,7 @@ class _SequenceRun:
                 raise
             log.error("%s", e)
         finally:
+            stream.close()
             progress.close()
             summary.update(self._end_summary(status, error, time.perf_counter() - wall0))
             if self.writer:
@@ -136,10 +139,21 @@ class _SequenceRun:
         return RunResult(self.out_dir, summary, self.estimates)
 
     def _stream(self) -> Iterator[Any]:
-        """The sequence's events in the run's window, with the aiding measurements in arrival order."""
-        # Image prefetch: when vio.io.prefetch is on main, this is the place to read and decode ahead in a
-        # thread (Prefetcher(events, batch_until=is_frame) around the window, frames decoded there).
-        events = _events_window(self.seq, self.t_start, self.t_stop, imu_lead_ns(self.calib, self.pipe.config.backend))
+        """The sequence's events in the run's window, with the aiding measurements in arrival order. When the front
+        end runs, the images are read and decoded ``pipeline.prefetch`` frames ahead in a thread
+        (:class:`vio.io.prefetch.Prefetcher`: decoding releases the GIL; frames with a corrupt image are skipped
+        there, by the reader's policy)."""
+        lead = imu_lead_ns(self.calib, self.pipe.config.backend)
+        decode = self.pipe.uses_images and self.opts.prefetch > 0
+        events = _events_window(self.seq, self.t_start, self.t_stop, lead, decode=decode)
+        if decode:
+            from vio.io.prefetch import Prefetcher
+
+            events = Prefetcher(events, depth=self.opts.prefetch, batch_until=_is_frame)
+        with closing(events):
+            yield from self._with_aiding(events)
+
+    def _with_aiding(self, events: Iterator[Any]) -> Iterator[Any]:
         if self.pipe.aiding is None:
             yield from events
             return
@@ -313,11 +327,16 @@ def imu_lead_ns(calib: Calibration, backend: Any) -> int:
     return int(round(lead * 1e9))
 
 
-def _events_window(seq, t_start: int, t_stop: int | None, lead_ns: int = 0) -> Iterator[ImuSample | CameraFrame]:
+def _is_frame(item: Any) -> bool:
+    return isinstance(item, CameraFrame)
+
+
+def _events_window(seq, t_start: int, t_stop: int | None, lead_ns: int = 0, decode: bool = False
+                   ) -> Iterator[ImuSample | CameraFrame]:
     """The sequence's time-ordered stream limited to [t_start - 1 s of IMU, t_stop]; frames are delayed until
-    the IMU reaches ``t_frame + lead_ns`` (see :func:`imu_lead_ns`)."""
+    the IMU reaches ``t_frame + lead_ns`` (see :func:`imu_lead_ns`); ``decode``: frames come with their images."""
     imu_from = t_start - 1_000_000_000
-    events = seq.events(lead_ns=lead_ns) if lead_ns > 0 else seq.events()
+    events = seq.events(decode=decode, lead_ns=lead_ns)
     for item in events:
         t = item.t_ns
         if t_stop is not None and t > t_stop and not isinstance(item, ImuSample):

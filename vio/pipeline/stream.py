@@ -101,6 +101,11 @@ class Pipeline:
         self._frames_before_imu = 0
         self._frames_waiting = 0
 
+    @property
+    def uses_images(self) -> bool:
+        """Whether the frames' images are used (the front end runs; external tracks need none)."""
+        return self.tracker is not None
+
     def _new_estimator(self, carry_from: Any = None) -> Any:
         """A new back end (``carry_from``: the one it replaces after a reset; an aided one continues its counts)."""
         if self.aiding is None:
