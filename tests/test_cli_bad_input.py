@@ -347,10 +347,11 @@ CASES = [
     Case("eval-json-under-a-file", ["eval", "{seq}/groundtruth.txt", "{seq}/groundtruth.txt", "--json",
                                     "{tmp}/mine.txt/e.json"], 2, [r"--json: '.*mine\.txt' is a file"],
          mutate=lambda s, t: put(t / "mine.txt", "mine\n"), check=untouched("mine.txt")),
-    Case("full-disk", RUN2, (1, 2), [E2 + r".*out.*No space left on device"], check=lambda t, o: (
-        summary(t)["status"] != "running" or pytest.fail("summary says running"),
-        not (t / "out" / "summary.json.tmp").exists() or pytest.fail("summary.json.tmp left")),
-        mutate=lambda s, t: _small_tmpfs(t / "out"), xfail=True, slow=True),
+    Case("full-disk", RUN2, 1, [r"^ERROR .*out: cannot write \S+: No space left on device; the run stops"],
+         check=lambda t, o: (
+             summary(t)["status"] == "failed" or pytest.fail(f"summary says {summary(t)['status']}"),
+             not (t / "out" / "summary.json.tmp").exists() or pytest.fail("summary.json.tmp left")),
+         mutate=lambda s, t: _small_tmpfs(t / "out"), slow=True),
     # -- numbers on the command line -------------------------------------------------------------------
     Case("traj-rate-nan", ["traj", "{seq}/groundtruth.txt", "{tmp}/up.txt", "--rate", "nan"], 2,
          [r"error: argument --rate: expected a finite number, got 'nan'"]),
@@ -388,25 +389,27 @@ CASES = [
          mutate=lambda s, t: (t / "empty").mkdir()),
     # -- the real EuRoC slice -------------------------------------------------------------------------------
     Case("micro-corrupt-png-body", ["run", "{seq}", "--config", "euroc-mono", "--mono", "--out", "{out}",
-                                    "--duration", "1"], 0, [r"skipping frame .*cannot decode image"], base="micro",
-         mutate=lambda s, t: _scramble_png_body(image(s, 5)), check=skipped_at_least(1), slow=True, xfail=True),
+                                    "--duration", "2.5"], 0, [r"skipping frame .*cannot decode image"], base="micro",
+         mutate=lambda s, t: _scramble_png_body(image(s, 5)), check=skipped_at_least(1), slow=True),
     Case("micro-imu-gaps-reported", INFO, 0, [r"IMU: \d+ samples at 200 Hz.*gaps > 5x period: 1, longest 0\.500 s"],
          base="micro", mutate=lambda s, t: keep_imu(s, lambda x: not 10.0 < x < 10.5)),
     Case("micro-cam1-extra-images", INFO, 0, [r"cam1: 4 of its 99 images have no cam0 partner"], base="micro",
          absent=[r"--mono"]),
-    # -- for the lead: these must become passes ------------------------------------------------------------
-    Case("imu-gap-while-moving-is-an-event", RUN, (0, 1), [], check=lambda t, o: re.search(r"(?i)gap", events(t))
-         or pytest.fail(f"no IMU-gap event in events.csv:\n{events(t)}"),
-         mutate=lambda s, t: keep_imu(s, lambda x: not 4.0 < x < 6.0), slow=True, xfail=True),
+    # -- the run: IMU gaps, an IMU that starts late, too short to initialise -----------------------------------
+    Case("imu-gap-while-moving-is-an-event", RUN, 0, [r"imu_gap: no IMU sample .*: the filter is reset"],
+         check=lambda t, o: re.search(r"(?i)gap", events(t)) or pytest.fail(
+             f"no IMU-gap event in events.csv:\n{events(t)}"),
+         mutate=lambda s, t: keep_imu(s, lambda x: not 4.0 < x < 6.0), slow=True),
     Case("imu-gap-while-standing-warns-once", RUN, 0, [], check=lambda t, o: len(
         [ln for ln in o.splitlines() if "WARNING" in ln and "IMU" in ln]) <= 2 or pytest.fail(
         "repeated IMU warnings:\n" + "\n".join(ln for ln in o.splitlines() if "WARNING" in ln)),
-        mutate=lambda s, t: keep_imu(s, lambda x: not 0.3 < x < 1.8), slow=True, xfail=True),
+        mutate=lambda s, t: keep_imu(s, lambda x: not 0.3 < x < 1.8), slow=True),
     Case("imu-starting-after-the-first-image-warns", RUN2, 0,
          [r"(?i)WARNING.*(first IMU sample|IMU (starts|begins)|before the IMU)"],
-         mutate=lambda s, t: keep_imu(s, lambda x: x >= 1.0), xfail=True, slow=True),
-    Case("moving-slice-too-short-says-why", ["run", "{seq}", "--config", "euroc-stereo", "--out", "{out}"], (0, 1),
-         [r"(?i)(WARNING|error).*(not|never) initiali[sz]ed"], base="moving", xfail=True, slow=True),
+         mutate=lambda s, t: keep_imu(s, lambda x: x >= 1.0), slow=True),
+    Case("moving-slice-too-short-says-why", ["run", "{seq}", "--config", "euroc-stereo", "--out", "{out}"], 1,
+         [r"(?i)(WARNING|error).*(not|never) initiali[sz]ed", r"status: not_initialised"], base="moving",
+         slow=True),
 ]
 
 

@@ -115,7 +115,8 @@ def test_too_short_to_initialise_says_why(tmp_path, caplog):
     assert main(["run", str(seq), "--out", str(tmp_path / "run"), "--no-progress"]) == 1
     s = json.loads((tmp_path / "run" / "summary.json").read_text())
     assert s["status"] == "not_initialised" and s["frames"] == 10 and s["frames_with_estimate"] == 0
-    assert "too short to initialise: 0.45 s of frames" in s["error"] and "backend.init.window_s" in s["error"]
+    assert s["error"].startswith("the filter never initialised: the sequence is too short, 0.45 s of frames")
+    assert "backend.init.window_s" in s["error"]
     assert [e["kind"] for e in s["events"]] == ["not_initialised"]
     assert any("too short" in m for m in _warnings(caplog, "vio.pipeline.stream"))
     assert "not_initialised" in (tmp_path / "run" / "events.csv").read_text()

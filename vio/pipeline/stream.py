@@ -329,9 +329,10 @@ class Pipeline:
                "(backend.dynamic_init.min_window_s)" if b.dynamic_init.enabled else "dynamic initialisation is off")
         need = min(b.init.window_s, b.dynamic_init.min_window_s if b.dynamic_init.enabled else np.inf)
         if span < need:
-            return f"the sequence is too short to initialise: {span:.2f} s of frames, but {static} and {dyn}"
+            return (f"the filter never initialised: the sequence is too short, {span:.2f} s of frames, but {static} "
+                    f"and {dyn}")
         last = self.estimator.summary().get("dynamic_init_last_attempt", {}).get("reason")
-        return (f"the filter did not initialise in {span:.2f} s of frames: {static} (the device moved) and "
+        return (f"the filter never initialised in {span:.2f} s of frames: {static} (the device moved) and "
                 f"{dyn}" + (f"; the last dynamic attempt: {last}" if last else ""))
 
     # -- events ------------------------------------------------------------------------------------
