@@ -35,6 +35,7 @@ ImuTest = Literal["chi2", "statistic"]
 HoldTo = Literal["previous", "anchor"]
 SlamParametrization = Literal["global", "anchored_inverse_depth"]
 SlamSelection = Literal["spread", "track_length"]
+RobustLoss = Literal["cauchy", "huber"]
 
 
 def _positive(section: str, obj: Any, names: tuple[str, ...]) -> None:
@@ -100,9 +101,10 @@ class DynamicInitConfig:
     max_features: int = 80                # longest tracks first
     min_features: int = 15
     pixel_sigma: float = 1.0              # measurement std [px]
-    min_parallax_deg: float = 2.0         # median rotation-compensated parallax of the features
-    static_max_accel_std: float = 0.15    # m/s² per axis: IMU "still" (as the static initialiser)
-    static_max_gyro_std: float = 0.02     # rad/s per axis
+    static_max_disparity_px: float = 2.0  # median feature displacement over the window below this: "static"
+    min_parallax_deg: float = 2.0         # median rotation-compensated parallax of the features (gyro bias from
+                                          # the images removed)
+    gyro_bias_iterations: int = 10        # Gauss-Newton steps of the gyro-bias estimate from the images (0: b_g = 0)
     min_accel_excitation: float = 0.05    # m/s²: std of the specific force in I0 (per axis, max), mono only
     max_condition: float = 1e6            # of the column-normalised velocity-gravity normal matrix
     max_gravity_residual_deg: float = 10.0  # angle between unconstrained and |g|-constrained gravity
@@ -110,10 +112,14 @@ class DynamicInitConfig:
     max_reproj_rms_px_linear: float = 8.0  # of the closed-form solution: beyond, the refinement starts too far
     max_sigma_v: float = 0.05             # m/s: largest velocity std of the result while the window still grows
     max_sigma_v_full: float = 0.1         # m/s: the same once the window spans window_s (waiting adds nothing)
+    ransac_iterations: int = 64           # most hypotheses of the linear alignment (adaptive; 0: no RANSAC)
+    ransac_subset: int = 5                # features per hypothesis
+    ransac_threshold_px: float = 4.0      # inlier reprojection error of the linear alignment [px]
     refine: bool = True
     max_iterations: int = 100             # Levenberg-Marquardt trial steps (not converged by then: None)
     converge_abs: float = 1e-3            # converged when a step decreases the cost (½χ²) by less than this
-    huber_sigmas: float = 3.0             # Huber threshold in whitened units
+    robust_loss: RobustLoss = "cauchy"    # loss on the reprojection errors of the refinement: "cauchy", "huber"
+    robust_sigmas: float = 3.0            # its scale in whitened units (also the Cauchy scale of the gyro-bias step)
     outlier_sigmas: float = 5.0           # observations beyond this (whitened) are dropped, then refined again
     bg_prior_sigma: float = 0.05          # rad/s (weak prior towards 0)
     ba_prior_sigma: float = 0.1           # m/s² (prior towards 0; see docs: tilt and b_a trade off)
@@ -130,6 +136,11 @@ class DynamicInitConfig:
                               "every >= 1")
         if self.pixel_sigma <= 0 or self.cov_inflation <= 0 or self.max_features < 1:
             raise ConfigError("backend.dynamic_init: pixel_sigma, cov_inflation and max_features must be positive")
+        if self.ransac_iterations < 0 or self.ransac_subset < 2 or self.gyro_bias_iterations < 0:
+            raise ConfigError("backend.dynamic_init: ransac_iterations >= 0, ransac_subset >= 2, "
+                              "gyro_bias_iterations >= 0")
+        _positive("dynamic_init", self, ("ransac_threshold_px", "robust_sigmas", "static_max_disparity_px",
+                                         "outlier_sigmas", "bg_prior_sigma", "ba_prior_sigma"))
 
 
 @dataclass(frozen=True)

@@ -65,6 +65,33 @@ class Preintegrated:
         dp = self.dp + self.J_p_bg @ dbg + self.J_p_ba @ dba
         return dR, dv, dp
 
+    def then(self, other: Preintegrated) -> Preintegrated:
+        """The increments over ``[self.t0, other.t1]``: ``self`` followed by ``other`` (contiguous, at the same
+        linearisation biases). Exact: the same recursion as integrating both intervals' readings in one go."""
+        if other.t0_ns != self.t1_ns or not (np.array_equal(self.bg, other.bg) and np.array_equal(self.ba, other.ba)):
+            raise InputError("Preintegrated.then(): intervals must be contiguous with equal linearisation biases",
+                             field="t0_ns")
+        Ra, Tb = self.dR, other.dt
+        hv, hp = hat(other.dv), hat(other.dp)
+        A = np.eye(9)
+        A[0:3, 0:3] = other.dR.T
+        A[3:6, 0:3] = -Ra @ hv
+        A[6:9, 0:3] = -Ra @ hp
+        A[6:9, 3:6] = np.eye(3) * Tb
+        B = np.zeros((9, 9))
+        B[0:3, 0:3] = np.eye(3)
+        B[3:6, 3:6] = Ra
+        B[6:9, 6:9] = Ra
+        cov = A @ self.cov @ A.T + B @ other.cov @ B.T
+        return Preintegrated(
+            self.t0_ns, other.t1_ns, Ra @ other.dR, self.dv + Ra @ other.dv, self.dp + self.dv * Tb + Ra @ other.dp,
+            other.dR.T @ self.J_R_bg + other.J_R_bg,
+            self.J_v_bg + Ra @ other.J_v_bg - Ra @ hv @ self.J_R_bg,
+            self.J_v_ba + Ra @ other.J_v_ba,
+            self.J_p_bg + self.J_v_bg * Tb + Ra @ other.J_p_bg - Ra @ hp @ self.J_R_bg,
+            self.J_p_ba + self.J_v_ba * Tb + Ra @ other.J_p_ba,
+            0.5 * (cov + cov.T), self.bg, self.ba)
+
 
 def imu_interval(imu: ImuData, t0_ns: int, t1_ns: int) -> tuple[Array, Array, Array]:
     """Sub-interval lengths ``dt (N,)`` [s] and mean readings ``w, a (N, 3)`` over ``[t0, t1]``.

@@ -207,7 +207,7 @@ def test_moving_window_gentle_mono_figure8():
     cfg = DynamicInitConfig()
     info: dict = {}
     assert dynamic_initialize(sim.imu, _window(sim, 0.75), sim.calibration, cfg, info) is None
-    assert info["reason"] == "linear_alignment" and info["reproj_rms_px_linear"] > cfg.max_reproj_rms_px_linear
+    assert info["reason"] in ("linear_alignment", "few_inliers"), info["reason"]
     assert dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration, cfg, info) is None
     assert info["reason"] == "uncertain" and cfg.max_sigma_v < info["sigma_v"] < 1.0
     res = dynamic_initialize(sim.imu, _window(sim, 2.0), sim.calibration, cfg, info)
@@ -231,7 +231,8 @@ def test_static_window_returns_none_static():
     info: dict = {}
     assert dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration, DynamicInitConfig(), info) is None
     assert info["reason"] == "static"
-    assert info["parallax_deg"] < DynamicInitConfig().min_parallax_deg
+    assert info["disparity_px"] < DynamicInitConfig().static_max_disparity_px
+    assert "gravity_residual_deg" not in info and "parallax_deg" not in info   # decided before any solve
 
 
 def test_pure_rotation_returns_none(tmp_path):
@@ -292,7 +293,7 @@ def test_refinement_jacobian_matches_numerical(moving, monkeypatch):
     r = np.random.default_rng(0)
     s = prob.retract(s, r.normal(0, 1e-2, prob.n))
     s.bg, s.ba = s.bg + 0.01, s.ba + 0.1
-    J = prob.jacobian(s).toarray()
+    J = prob.jacobian(s)
     N = numerical_jacobian(lambda x: prob.residuals(prob.retract(s, x)), np.zeros(prob.n), eps=1e-6)
     assert np.abs(J - N).max() < 1e-6 * max(1.0, np.abs(N).max())
     assert np.count_nonzero(np.abs(N) > 1e-9 * np.abs(N).max()) <= np.count_nonzero(J)
@@ -369,6 +370,6 @@ def test_outlier_observations_are_dropped(moving):
     info: dict = {}
     res = dynamic_initialize(moving.imu, frames, moving.calibration, DynamicInitConfig(), info)
     assert res is not None, info
-    assert info["outliers"] > 20
+    assert info["linear_outliers"] + info["outliers"] > 20
     assert info["reproj_rms_px"] < 1.0
     _check_accuracy(moving, res)
