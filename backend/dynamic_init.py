@@ -174,6 +174,7 @@ def _select_frames(tracks: list[FrameTracks], cfg: DynamicInitConfig) -> tuple[l
     t_new = int(tracks[-1].t_ns)
     win = [f for f in tracks if t_new - int(f.t_ns) <= cfg.window_s * 1e9 + 1e6]
     stride = min(cfg.frame_stride, max(1, len(win) // cfg.min_frames))   # slow cameras: fewer skipped frames
+    stride = max(stride, int(np.ceil((len(win) - 1) / max(cfg.max_keyframes - 1, 1))))   # long windows: bounded cost
     key = list(range(len(win) - 1, -1, -stride))[::-1]
     if key[0] != 0:
         key = [0] + key                         # keep the window's full span
@@ -261,36 +262,57 @@ _CACHE: OrderedDict[tuple, Preintegrated] = OrderedDict()
 _CACHE_SIZE = 2048
 
 
-def _frame_interval(imu: ImuData, t0_ns: int, t1_ns: int, noise: ImuNoise | None) -> Preintegrated:
-    """Zero-bias preintegration over ``[t0, t1]``, cached by interval and the readings' content (attempts
-    every few frames overlap: only the new frames are integrated)."""
-    dt, w, a = imu_interval(imu, t0_ns, t1_ns)
-    h = hashlib.blake2b(dt.tobytes(), digest_size=16)
-    h.update(w.tobytes())
-    h.update(a.tobytes())
-    nk = (noise.gyro_noise, noise.accel_noise) if noise is not None else None
-    key = (int(t0_ns), int(t1_ns), h.digest(), nk)
+def _cached(key: tuple, make) -> Preintegrated:
     hit = _CACHE.get(key)
     if hit is not None:
         _CACHE.move_to_end(key)
         return hit
-    zeros = np.zeros(3)
-    pre = preintegrate_readings(dt, w, a, zeros, zeros, noise, t0_ns, t1_ns)
+    pre = make()
     _CACHE[key] = pre
     if len(_CACHE) > _CACHE_SIZE:
         _CACHE.popitem(last=False)
     return pre
 
 
+def _interval_key(imu: ImuData, t0_ns: int, t1_ns: int, noise: ImuNoise | None) -> tuple:
+    """Cache key of a zero-bias preintegration: the interval and a digest of the readings it uses."""
+    i0 = int(np.searchsorted(imu.t_ns, t0_ns, side="left")) - 1
+    i1 = int(np.searchsorted(imu.t_ns, t1_ns, side="right")) + 1
+    sl = slice(max(i0, 0), i1)
+    h = hashlib.blake2b(np.ascontiguousarray(imu.t_ns[sl]).tobytes(), digest_size=16)
+    h.update(np.ascontiguousarray(imu.gyro[sl]).tobytes())
+    h.update(np.ascontiguousarray(imu.accel[sl]).tobytes())
+    nk = (noise.gyro_noise, noise.accel_noise) if noise is not None else None
+    return int(t0_ns), int(t1_ns), h.digest(), nk
+
+
+def _frame_interval(imu: ImuData, t0_ns: int, t1_ns: int, noise: ImuNoise | None) -> Preintegrated:
+    """Zero-bias preintegration over ``[t0, t1]`` (one camera-frame interval), cached."""
+    zeros = np.zeros(3)
+
+    def make() -> Preintegrated:
+        dt, w, a = imu_interval(imu, t0_ns, t1_ns)
+        return preintegrate_readings(dt, w, a, zeros, zeros, noise, t0_ns, t1_ns)
+
+    return _cached(_interval_key(imu, t0_ns, t1_ns, noise), make)
+
+
 def _preintegrate_keyframes(imu: ImuData, t_frames: NDArray[np.int64], key: list[int],
                             noise: ImuNoise | None) -> list[Preintegrated]:
-    """Zero-bias increments between consecutive keyframes (IMU-clock frame times ``t_frames``)."""
+    """Zero-bias increments between consecutive keyframes (IMU-clock frame times ``t_frames``), composed from
+    the camera-frame intervals; both are cached by content, so consecutive attempts (overlapping windows)
+    integrate only the new frames' readings."""
     out = []
     for a, b in zip(key[:-1], key[1:]):
-        q = _frame_interval(imu, int(t_frames[a]), int(t_frames[a + 1]), noise)
-        for j in range(a + 1, b):
-            q = q.then(_frame_interval(imu, int(t_frames[j]), int(t_frames[j + 1]), noise))
-        out.append(q)
+        def make(a: int = a, b: int = b) -> Preintegrated:
+            q = _frame_interval(imu, int(t_frames[a]), int(t_frames[a + 1]), noise)
+            for j in range(a + 1, b):
+                q = q.then(_frame_interval(imu, int(t_frames[j]), int(t_frames[j + 1]), noise))
+            return q
+
+        span_key = ("span", tuple(int(t) for t in t_frames[a:b + 1])) + _interval_key(
+            imu, int(t_frames[a]), int(t_frames[b]), noise)
+        out.append(_cached(span_key, make))
     return out
 
 
@@ -361,17 +383,21 @@ class _Epipolar:
     def __len__(self) -> int:
         return int(self.p.size)
 
-    def evaluate(self, bg: Array, w: Array, jac: bool) -> tuple[Array, Array | None]:
+    def evaluate(self, bg: Array, w: Array, jac: bool) -> tuple[Array, Array | None, Array | None]:
+        """Residuals at ``b_g`` (translation directions re-solved with weights ``w``) and, with ``jac``,
+        their Jacobians wrt ``b_g`` and wrt each pair's direction ``t`` (2 tangent dimensions)."""
         Rp = (self.dR @ so3_exp(self.JR @ bg))[self.p]                              # ΔR(b_g) per observation
         RfI = np.einsum("nij,nj->ni", Rp, self.fjI)                                 # f_j rotated into I_k
         n = np.cross(RfI @ self.R_CI.T, self.fi)
-        t = np.linalg.eigh(self.by_pair(w[:, None, None] * n[:, :, None] * n[:, None, :]))[1][:, :, 0]
-        r = np.einsum("ni,ni->n", t[self.p], n)
+        V = np.linalg.eigh(self.by_pair(w[:, None, None] * n[:, :, None] * n[:, None, :]))[1][self.p]
+        t = V[:, :, 0]
+        r = np.einsum("ni,ni->n", t, n)
         if not jac:
-            return r, None
-        # d n / d b_g = hat(f_i) R_CI ΔR(b_g) hat(f_j in I) J_R  (first order in the bias change)
-        dn = hat(self.fi) @ (self.R_CI @ Rp) @ hat(self.fjI) @ self.JR[self.p]
-        return r, np.einsum("ni,nij->nj", t[self.p], dn)
+            return r, None, None
+        # d r / d b_g = tᵀ hat(f_i) R_CI ΔR(b_g) hat(f_j in I) J_R (first order), as vector products
+        u = np.einsum("nji,nj->ni", Rp, np.cross(t, self.fi) @ self.R_CI)
+        Jb = np.einsum("ni,nij->nj", np.cross(u, self.fjI), self.JR[self.p])
+        return r, Jb, np.einsum("ni,nij->nj", n, V[:, :, 1:])                      # t moved in its tangent plane
 
 
 def _gyro_bias(obs: _Obs, pre: list[Preintegrated], rig: _Rig, cfg: DynamicInitConfig) -> tuple[Array, float]:
@@ -386,16 +412,23 @@ def _gyro_bias(obs: _Obs, pre: list[Preintegrated], rig: _Rig, cfg: DynamicInitC
     w = np.ones(len(ep))
 
     def cost(b: Array, w: Array) -> float:
-        r, _ = ep.evaluate(b, w, False)
+        r = ep.evaluate(b, w, False)[0]
         return float(np.sum(w * r ** 2) / s2 + ip * b @ b)
 
     lam = 1e-3
     for _ in range(cfg.gyro_bias_iterations):
-        r, J = ep.evaluate(bg, w, True)
+        r, Jb, Jt = ep.evaluate(bg, w, True)
         w = 1.0 / (1.0 + r ** 2 / c2)
         c0 = float(np.sum(w * r ** 2) / s2 + ip * bg @ bg)
-        H = (J * w[:, None]).T @ J / s2 + np.eye(3) * ip
-        g = (J * w[:, None]).T @ r / s2 + ip * bg
+        # Gauss-Newton over (b_g, t of every pair), the directions eliminated per pair (2x2 blocks): with t
+        # held fixed the steps are far too short (t follows b_g and flattens the cost)
+        wt = w[:, None] / s2
+        A = ep.by_pair((Jt * wt)[:, :, None] * Jt[:, None, :]) + np.eye(2) * 1e-12
+        C = ep.by_pair((Jt * wt)[:, :, None] * Jb[:, None, :])
+        gt = ep.by_pair(Jt * wt * r[:, None])
+        CtAi = np.swapaxes(C, 1, 2) @ np.linalg.inv(A)
+        H = (Jb * wt).T @ Jb - np.sum(CtAi @ C, axis=0) + np.eye(3) * ip
+        g = (Jb * wt).T @ r - np.einsum("pij,pj->i", CtAi, gt) + ip * bg
         while lam < 1e6:
             step = np.linalg.solve(H + lam * np.diag(np.diagonal(H)), g)
             if cost(bg - step, w) < c0:
@@ -404,9 +437,9 @@ def _gyro_bias(obs: _Obs, pre: list[Preintegrated], rig: _Rig, cfg: DynamicInitC
             lam *= 4.0
         else:
             break
-        if np.max(np.abs(step)) < 1e-6:
+        if np.max(np.abs(step)) < 1e-5:      # rad/s: far below what the window can tell
             break
-    r, _ = ep.evaluate(bg, w, False)
+    r = ep.evaluate(bg, w, False)[0]
     return bg, float(np.sqrt(np.sum(w * r ** 2) / np.sum(w)) * rig.focal)
 
 
@@ -478,17 +511,15 @@ def _sphere_min(M: Array, m: Array, radius: float) -> Array:
     for _ in range(60):            # Newton on 1/r - 1/|g(μ)| (nearly linear), kept inside the bracket
         q = mt / (lam - mu[:, None])
         nq = np.linalg.norm(q, axis=1)
+        if np.all((np.abs(nq - radius) <= 1e-11 * radius) | ~ok):      # (not ok: hard case, handled below)
+            break
         pos = nq > radius
         hi = np.where(pos, mu, hi)
         lo = np.where(pos, lo, mu)
         dn = np.sum(q ** 2 / (lam - mu[:, None]), axis=1) / np.maximum(nq, 1e-300)     # d|g|/dμ
         psi = 1.0 / radius - 1.0 / np.maximum(nq, 1e-300)
         new = mu - psi * nq ** 2 / np.maximum(dn, 1e-300)
-        new = np.where((new > lo) & (new < hi), new, 0.5 * (lo + hi))
-        if np.all(np.abs(new - mu) <= 1e-13 * np.maximum(1.0, np.abs(mu))):
-            mu = new
-            break
-        mu = new
+        mu = np.where((new > lo) & (new < hi), new, 0.5 * (lo + hi))
     lo = mu
     g = np.einsum("hij,hj->hi", Q, mt / (lam - lo[:, None]))
     if not np.all(ok):

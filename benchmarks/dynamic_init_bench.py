@@ -1,14 +1,24 @@
-"""Dynamic initialisation benchmark: simulated windows that start at speed, on every benchmark trajectory.
+"""Dynamic initialisation benchmark: simulated windows that start at speed, in an ideal and in a hard world.
 
-Run: ``.venv/bin/python benchmarks/dynamic_init_bench.py [--seeds 5] [--mono] [--trajectories a,b] [-v]``
-(``-v`` prints every case; ``--set key=value`` overrides a :class:`DynamicInitConfig` field). Saves
-``docs/img/dynamic_init_errors_{stereo,mono}.png``.
+Run: ``.venv/bin/python benchmarks/dynamic_init_bench.py [--seeds 5] [--mono] [--world ideal|hard]
+[--trajectories a,b] [-v]`` (``-v`` prints every case; ``--set key=value`` overrides a
+:class:`DynamicInitConfig` field). Saves ``docs/img/dynamic_init_errors_{stereo,mono}[_hard].png``.
 
-For each trajectory and seed a features-only sequence of 2.3 s is simulated (``vio.sim``, EuRoC rig and
-IMU, random biases); on EuRoC ground truths the start is drawn among the first 60 s of the moving part
-at a time where the speed is ≥ 0.5 m/s. :func:`backend.dynamic_init.dynamic_initialize` is called as the
-estimator would: from 0.75 s after the first frame, every 5 frames, until it returns a state (or 2 s have
-passed). Errors are at the initialisation frame against the simulator's truth:
+Worlds (features-only sequences of 2.3 s, ``vio.sim``, EuRoC rig):
+
+* ``ideal``: simulated ADIS16448 IMU with random biases, 200 tracks per frame, 0.5 px white noise; the built-in
+  shapes at t = 0 and the EuRoC ground truths at a random time in their first 60 s of motion where the speed
+  is ≥ 0.5 m/s.
+* ``hard``: the **recorded** V1_01 IMU (``../shared/data/euroc/V1_01_easy_micro/mav0/imu0/data.csv``: real
+  vibration and a 0.08 rad/s gyro bias) along the V1_01 ground truth (the only trajectory recorded with that
+  IMU) at random moving starts; tracks sparse (25 per frame in mono, 60 in stereo) and corrupted like a real
+  front end's (:func:`corrupt`): 15 % of the tracks jump by 5-40 px at a random frame and follow the wrong
+  point from then on, 2 % slide at 0.3-2 px per frame, 1 % of the observations are off by 5-30 px for one
+  frame.
+
+:func:`backend.dynamic_init.dynamic_initialize` is called as the estimator would: from 0.75 s after the first
+frame, every 5 frames, until it returns a state (or 2 s have passed). Errors are at the initialisation frame
+against the simulator's truth:
 
 * velocity error: ``|R̂ᵀ v̂ - Rᵀ v|`` (body frame, independent of the yaw gauge) [m/s];
 * gravity direction error: angle between the estimated and the true up vector in the body [deg];
@@ -18,10 +28,9 @@ passed). Errors are at the initialisation frame against the simulator's truth:
 * ok: initialised within 2 s with velocity error < 0.1 m/s and gravity error < 1°.
 
 Columns with two numbers are median / worst (largest magnitude) over the initialised cases; the start speed
-is the true speed at the first frame (min / mean over the seeds).
-
-The machine is shared: BLAS is pinned to one thread (``OPENBLAS_NUM_THREADS=1``) and both wall-clock and
-process CPU time per call are reported.
+is the true speed at the first frame (min / mean over the seeds). Time per attempt: process CPU time of each
+call, median / max over all calls (refused ones included), with BLAS pinned to one thread
+(``OPENBLAS_NUM_THREADS=1``, as ``vio`` does).
 """
 
 from __future__ import annotations
@@ -42,10 +51,77 @@ from backend.dynamic_init import DynamicInitConfig, dynamic_initialize  # noqa: 
 from vio.geometry import quat_to_rot, so3_exp, so3_log  # noqa: E402
 from vio.sim import SimConfig, make_sequence_in_memory  # noqa: E402
 from vio.trajectory import read_trajectory  # noqa: E402
+from vio.types import CameraTracks, FrameTracks  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 EUROC = ROOT.parent / "shared" / "data" / "groundtruth" / "euroc_mav"
+REAL_IMU = ROOT.parent / "shared" / "data" / "euroc" / "V1_01_easy_micro" / "mav0" / "imu0" / "data.csv"
 TRAJECTORIES = ["figure8", "handheld", "drone", "V1_01_easy", "V1_02_medium", "V2_01_easy", "MH_01_easy"]
+
+
+def corrupt(tracks: list[FrameTracks], focal: float, rng: np.random.Generator, jump_frac: float = 0.15,
+            slide_frac: float = 0.02, gross_prob: float = 0.01) -> list[FrameTracks]:
+    """Tracks with the errors of a real front end (module doc): jumped, sliding and gross-outlier
+    observations; the same image offset is applied in every camera that shares the feature id."""
+    ids = np.unique(np.concatenate([ct.ids for f in tracks for ct in f.cameras.values()]))
+    start = {int(f): None for f in ids}
+    for f in tracks:                                   # first frame of each track
+        for ct in f.cameras.values():
+            for i in ct.ids:
+                if start[int(i)] is None:
+                    start[int(i)] = f.t_ns
+    u = rng.random(ids.size)
+    jump = {int(i): (start[int(i)] + int(rng.uniform(0.1, 1.5) * 1e9), _ring(rng, 5.0, 40.0))
+            for i in ids[u < jump_frac]}
+    slide = {int(i): _ring(rng, 0.3, 2.0) for i in ids[(u >= jump_frac) & (u < jump_frac + slide_frac)]}
+    out = []
+    for f in tracks:
+        gross = {}
+        cams = {}
+        for c, ct in f.cameras.items():
+            xy = ct.xy.copy()
+            for n, i in enumerate(ct.ids):
+                i = int(i)
+                d = np.zeros(2)
+                if i in jump and f.t_ns >= jump[i][0]:
+                    d += jump[i][1]
+                if i in slide:
+                    d += slide[i] * round((f.t_ns - start[i]) / 5e7)
+                if i not in gross:
+                    gross[i] = _ring(rng, 5.0, 30.0) if rng.random() < gross_prob else np.zeros(2)
+                xy[n] += (d + gross[i]) / focal
+            cams[c] = CameraTracks(c, ct.ids, ct.uv, xy, ct.ages)
+        out.append(FrameTracks(f.t_ns, cams, f.frame_index))
+    return out
+
+
+def _ring(rng: np.random.Generator, lo: float, hi: float) -> np.ndarray:
+    a = rng.uniform(0, 2 * np.pi)
+    return rng.uniform(lo, hi) * np.array([np.cos(a), np.sin(a)])
+
+
+def make_window(traj: str, seed: int, stereo: bool, world: str, seconds: float = 2.3):
+    """The simulated sequence of one case and its start time [s] (module doc)."""
+    from vio.sim.features import TrackOptions
+
+    rng = np.random.default_rng([seed, 99])
+    if world == "hard":
+        path = EUROC / "V1_01_easy.csv"
+        start = moving_start(path, rng, length_s=seconds)
+        sim = make_sequence_in_memory(SimConfig(trajectory=str(path), start_s=start, duration_s=seconds + 0.1,
+                                                seed=seed, features_only=True, stereo=stereo, real_imu=str(REAL_IMU),
+                                                tracks=TrackOptions(max_features=60 if stereo else 25)))
+        sim.tracks = [f for f in sim.tracks if f.t_ns >= sim.imu.t_ns[0]]
+        focal = float(sim.calibration.cameras[sim.calibration.cam_ids[0]].intrinsics[0])
+        sim.tracks = corrupt(sim.tracks, focal, np.random.default_rng([seed, 7]))
+        return sim, start
+    if traj in ("figure8", "handheld", "drone"):
+        spec, start = traj, 0.0
+    else:
+        path = EUROC / f"{traj}.txt"
+        spec, start = str(path), moving_start(path, rng, length_s=seconds)
+    return make_sequence_in_memory(SimConfig(trajectory=spec, start_s=start, duration_s=seconds, seed=seed,
+                                             features_only=True, stereo=stereo)), start
 
 
 def moving_start(path: Path, rng: np.random.Generator, min_speed: float = 0.5, span_s: float = 60.0,
@@ -88,15 +164,8 @@ def errors(res, gt) -> dict:
     }
 
 
-def run_case(traj: str, seed: int, cfg: DynamicInitConfig, stereo: bool) -> dict:
-    rng = np.random.default_rng([seed, 99])
-    if traj in ("figure8", "handheld", "drone"):
-        spec, start = traj, 0.0
-    else:
-        path = EUROC / f"{traj}.txt"
-        spec, start = str(path), moving_start(path, rng)
-    sim = make_sequence_in_memory(SimConfig(trajectory=spec, start_s=start, duration_s=2.3, seed=seed,
-                                            features_only=True, stereo=stereo))
+def run_case(traj: str, seed: int, cfg: DynamicInitConfig, stereo: bool, world: str = "ideal") -> dict:
+    sim, start = make_window(traj, seed, stereo, world)
     tracks = sim.tracks
     t0 = tracks[0].t_ns
     out = {"traj": traj, "seed": seed, "start_s": start, "ok": False, "initialised": False, "calls": 0,
@@ -124,7 +193,7 @@ def run_case(traj: str, seed: int, cfg: DynamicInitConfig, stereo: bool) -> dict
     return out
 
 
-def estimator_run(traj: str, seed: int, seconds: float, stereo: bool = True) -> dict:
+def estimator_run(traj: str, seed: int, seconds: float, stereo: bool = True, world: str = "ideal") -> dict:
     """ATE of :class:`backend.estimator.Estimator` started by its own dynamic initialisation (fed every frame
     from the first one; it tries the static initialiser, then ``dynamic_initialize`` from 0.75 s on, every
     ``dynamic_init_every`` frames) vs the same estimator started at the same frame from the true state with the
@@ -133,14 +202,7 @@ def estimator_run(traj: str, seed: int, seconds: float, stereo: bool = True) -> 
     from backend.state import ImuState, StateManager
     from vio.eval.align import align_posyaw
 
-    rng = np.random.default_rng([seed, 99])
-    if traj in ("figure8", "handheld", "drone"):
-        spec, start = traj, 0.0
-    else:
-        path = EUROC / f"{traj}.txt"
-        spec, start = str(path), moving_start(path, rng, length_s=seconds)
-    sim = make_sequence_in_memory(SimConfig(trajectory=spec, start_s=start, duration_s=seconds, seed=seed,
-                                            features_only=True, stereo=stereo))
+    sim, _ = make_window(traj, seed, stereo, world, seconds)
     tracks, imu, gt = sim.tracks, sim.imu, sim.groundtruth
     t0 = tracks[0].t_ns
     out = {"traj": traj, "seed": seed}
@@ -155,13 +217,13 @@ def estimator_run(traj: str, seed: int, seconds: float, stereo: bool = True) -> 
                 if "t_init_s" not in out or fr.t_ns - t0 < out["t_init_s"] * 1e9 - 1e6:
                     continue
                 R, p, v, b = truth_at(gt, fr.t_ns)
-                c = est.config
+                c = est.config.init
                 P = np.zeros((15, 15))
-                P[0:3, 0:3] = R.T @ np.diag([c.init_sigma_rollpitch ** 2] * 2 + [c.init_sigma_yaw ** 2]) @ R
-                P[3:6, 3:6] = np.eye(3) * c.init_sigma_p ** 2
-                P[6:9, 6:9] = np.eye(3) * c.init_sigma_v ** 2
-                P[9:12, 9:12] = np.eye(3) * c.init_sigma_bg ** 2
-                P[12:15, 12:15] = np.eye(3) * c.init_sigma_ba ** 2
+                P[ImuState.TH, ImuState.TH] = R.T @ np.diag([c.sigma_rollpitch ** 2] * 2 + [c.sigma_yaw ** 2]) @ R
+                P[ImuState.P, ImuState.P] = np.eye(3) * c.sigma_p ** 2
+                P[ImuState.V, ImuState.V] = np.eye(3) * c.sigma_v ** 2
+                P[ImuState.BG, ImuState.BG] = np.eye(3) * c.sigma_bg ** 2
+                P[ImuState.BA, ImuState.BA] = np.eye(3) * c.sigma_ba ** 2
                 est.sm = StateManager(ImuState(fr.t_ns, R, p, v, b[:3], b[3:]), P)
                 started = True
             e = est.feed_tracks(fr)
@@ -186,6 +248,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--mono", action="store_true", help="first camera only")
+    ap.add_argument("--world", choices=("ideal", "hard"), default="ideal",
+                    help="hard: recorded IMU, sparse and corrupted tracks (module doc)")
     ap.add_argument("--trajectories", default=",".join(TRAJECTORIES))
     ap.add_argument("--window", type=float, default=None, help="DynamicInitConfig.window_s")
     ap.add_argument("--stride", type=int, default=None, help="DynamicInitConfig.frame_stride")
@@ -207,10 +271,11 @@ def main() -> None:
         default = getattr(DynamicInitConfig, key)
         kw[key] = (val.lower() in ("1", "true", "yes")) if isinstance(default, bool) else type(default)(val)
     cfg = DynamicInitConfig(**kw)
+    trajectories = args.trajectories.split(",") if args.world == "ideal" else ["V1_01_easy"]
     if args.estimator:
         if kw:
             raise SystemExit("--estimator uses the estimator's own configuration (no --window/--stride/--set)")
-        runs = [estimator_run(t, s, args.estimator, not args.mono) for t in args.trajectories.split(",")
+        runs = [estimator_run(t, s, args.estimator, not args.mono, args.world) for t in trajectories
                 for s in range(args.seeds)]
         rig = "mono" if args.mono else "stereo"
         print(f"\n### Estimator ATE after a dynamic start vs a start from the true state ({args.estimator:g} s, "
@@ -222,8 +287,8 @@ def main() -> None:
                   f"{r['truth']:.4f} | {r['dynamic'] / r['truth']:.2f} |")
         return
     rows = []
-    for traj in args.trajectories.split(","):
-        cases = [run_case(traj, s, cfg, not args.mono) for s in range(args.seeds)]
+    for traj in trajectories:
+        cases = [run_case(traj, s, cfg, not args.mono, args.world) for s in range(args.seeds)]
         rows.append((traj, cases))
         for c in cases:
             if args.verbose or not c["ok"]:
@@ -233,10 +298,10 @@ def main() -> None:
                          f"{c['reasons']}" if c["initialised"] else
                          f"not initialised ({c['reason']})"))
     rig = "mono" if args.mono else "stereo"
-    print(f"\n### Dynamic initialisation, {rig}, {args.seeds} seeds per trajectory "
+    print(f"\n### Dynamic initialisation, {rig}, {args.world} world, {args.seeds} seeds per trajectory "
           f"(window {cfg.window_s:g} s, stride {cfg.frame_stride})\n")
     print("| trajectory | start speed min / mean [m/s] | ok | init'd | t_init [s] | v err [m/s] | g err [deg] "
-          "| bg err [rad/s] | ba err [m/s²] | scale err | NEES θ,v (6) | reproj [px] | call wall / CPU [s] |")
+          "| bg err [rad/s] | ba err [m/s²] | scale err | NEES θ,v (6) | reproj [px] | ms per attempt |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     allc = []
     for traj, cases in rows:
@@ -244,7 +309,8 @@ def main() -> None:
         print(_row(traj, cases))
     print(_row("**all**", allc))
     if not args.no_plot:
-        out = ROOT / "docs" / "img" / f"dynamic_init_errors_{rig}.png"
+        suffix = "" if args.world == "ideal" else f"_{args.world}"
+        out = ROOT / "docs" / "img" / f"dynamic_init_errors_{rig}{suffix}.png"
         plot(rows, out)
         print(f"\nplot: {out.relative_to(ROOT)}")
 
@@ -284,14 +350,14 @@ def _row(name: str, cases: list[dict]) -> str:
             return "-"
         return f"{np.median(vals):{fmt}} / {np.max(np.abs(vals)):{fmt}}"
 
-    wall = np.mean([w for c in cases for w in c["wall_s"]]) if cases else np.nan
-    cpu = np.mean([w for c in cases for w in c["cpu_s"]]) if cases else np.nan
+    cpu = np.array([w for c in cases for w in c["cpu_s"]]) * 1e3
     nees = f"{np.mean([c['nees'] for c in ini]):.1f}" if ini else "-"
     speeds = [c["speed"] for c in cases]
     return (f"| {name} | {np.min(speeds):.2f} / {np.mean(speeds):.2f} | "
             f"{sum(c['ok'] for c in cases)}/{n} | {len(ini)}/{n} | {med('t_init_s', '.2f')} | {med('v_err', '.3f')} | "
             f"{med('g_err_deg', '.2f')} | {med('bg_err', '.1e')} | {med('ba_err', '.3f')} | "
-            f"{med('scale_err', '+.3f')} | {nees} | {med('reproj_px', '.2f')} | {wall:.2f} / {cpu:.2f} |")
+            f"{med('scale_err', '+.3f')} | {nees} | {med('reproj_px', '.2f')} | "
+            f"{np.median(cpu):.0f} / {np.max(cpu):.0f} |")
 
 
 if __name__ == "__main__":
