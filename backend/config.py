@@ -103,7 +103,7 @@ class DynamicInitConfig:
     min_features: int = 15
     pixel_sigma: float = 1.0              # measurement std [px]
     static_max_disparity_px: float = 2.0  # median feature displacement over the window below this: "static"
-    min_parallax_deg: float = 2.0         # median rotation-compensated parallax of the features (gyro bias from
+    min_parallax_deg: float = 1.0         # median rotation-compensated parallax of the features (gyro bias from
                                           # the images removed)
     gyro_bias_iterations: int = 8         # Gauss-Newton steps of the gyro-bias estimate from the images (0: b_g = 0)
     min_accel_excitation: float = 0.05    # m/s²: std of the specific force in I0 (per axis, max), mono only
@@ -122,6 +122,7 @@ class DynamicInitConfig:
     robust_loss: RobustLoss = "cauchy"    # loss on the reprojection errors of the refinement: "cauchy", "huber"
     robust_sigmas: float = 3.0            # its scale in whitened units (also the Cauchy scale of the gyro-bias step)
     outlier_sigmas: float = 5.0           # observations beyond this (whitened) are dropped, then refined again
+    outlier_track_sigmas: float = 3.0     # and whole tracks whose RMS error is beyond this times the noise level
     bg_prior_sigma: float = 0.05          # rad/s (weak prior towards 0)
     ba_prior_sigma: float = 0.1           # m/s² (prior towards 0; see docs: tilt and b_a trade off)
     cov_inflation: float = 1.0            # multiplies the covariance
@@ -142,7 +143,7 @@ class DynamicInitConfig:
             raise ConfigError("backend.dynamic_init: ransac_iterations >= 0, ransac_subset >= 2, "
                               "gyro_bias_iterations >= 0")
         _positive("dynamic_init", self, ("ransac_threshold_px", "robust_sigmas", "static_max_disparity_px",
-                                         "outlier_sigmas", "bg_prior_sigma", "ba_prior_sigma"))
+                                         "outlier_sigmas", "outlier_track_sigmas", "bg_prior_sigma", "ba_prior_sigma"))
 
 
 @dataclass(frozen=True)

@@ -233,13 +233,21 @@ def _median_max_per_feature(vals: Array, f: NDArray[np.int64], n_feat: int, seen
 
 
 def _disparity_px(obs: _Obs, n_feat: int, focal: float) -> float:
-    """Median over features of the largest raw image displacement from the feature's first observation [px]."""
+    """Median over features of the raw image displacement between their first and last observation [px] (the
+    first camera's); a still rig sees only the tracker's noise, whatever its IMU does."""
     if n_feat == 0:
         return 0.0
     m, first = _first_obs(obs, n_feat)
-    f = obs.f[m]
-    d = np.linalg.norm(obs.xy[m] - obs.xy[first[f]], axis=1) * focal
-    return _median_max_per_feature(d, f, n_feat, f)
+    idx = np.nonzero(m)[0]
+    order = idx[np.lexsort((obs.k[idx], obs.f[idx]))]
+    f_sorted = obs.f[order]
+    ends = np.r_[f_sorted[1:] != f_sorted[:-1], True]
+    last = np.full(n_feat, -1)
+    last[f_sorted[ends]] = order[ends]
+    ok = (first >= 0) & (last != first)
+    if not np.any(ok):
+        return 0.0
+    return float(np.median(np.linalg.norm(obs.xy[last[ok]] - obs.xy[first[ok]], axis=1)) * focal)
 
 
 def _parallax_deg(obs: _Obs, n_feat: int, R_0k: Array, R_IC: Array) -> float:
@@ -350,7 +358,8 @@ class _Epipolar:
     smallest eigenvector of ``Σ w n nᵀ`` (which makes ``Σ w r²`` the sum of the pairs' smallest eigenvalues).
     Longer gaps see the bias as a larger rotation for the same pixel noise."""
 
-    def __init__(self, obs: _Obs, pre: list[Preintegrated], rig: _Rig, gaps: tuple[int, ...] = (1, 2, 4)) -> None:
+    def __init__(self, obs: _Obs, pre: list[Preintegrated], rig: _Rig, gaps: tuple[int, ...] = (1, 2, 4),
+                 max_pairs: int = 300) -> None:
         K = len(pre) + 1
         dR1 = np.array([q.dR for q in pre])
         JR1 = np.array([q.J_R_bg for q in pre])
@@ -360,6 +369,9 @@ class _Epipolar:
             if gap >= K:
                 continue
             i, j = _pairs(obs, K, gap)
+            if i.size > max_pairs:        # enough for three parameters; keeps the cost bounded in stereo
+                keep = np.linspace(0, i.size - 1, max_pairs).astype(int)
+                i, j = i[keep], j[keep]
             # span (k, k + gap): ΔR = ΔR_k ... ΔR_{k+gap-1}, J_R = ΔR_bcᵀ J_ab + J_bc composed
             D, J = dR1[:K - gap].copy(), JR1[:K - gap].copy()
             for m in range(1, gap):
@@ -641,19 +653,22 @@ def _robust_alignment(obs: _Obs, feat_ids: NDArray[np.int64], kin: _Kin, rig: _R
     tau = cfg.ransac_threshold_px / rig.focal
     keep_f = _inlier_features(obs, n_feat, inl, cfg.min_track_frames)
     lin: dict = {}
+    changed = True
     if keep_f.sum() >= 2:       # refit on the inliers, re-classify the kept features' observations against it
         remap = np.cumsum(keep_f) - 1
         lin = _linear_alignment(obs.subset(inl & keep_f[obs.f], remap), int(keep_f.sum()), kin, rig)
         all_k = keep_f[obs.f]
+        prev = inl & all_k
         inl = np.zeros(len(obs), dtype=bool)
         inl[all_k] = _classify(obs.subset(all_k, remap), int(keep_f.sum()),
                                _point_errors(obs.subset(all_k, remap), kin, rig, lin), tau)
+        changed = not np.array_equal(inl, prev)
     keep_f = _inlier_features(obs, n_feat, inl, cfg.min_track_frames)
     remap = np.cumsum(keep_f) - 1
     o = obs.subset(inl & keep_f[obs.f], remap)
     figures = {"ransac_hypotheses": n_hyp, "inlier_features": int(keep_f.sum()), "linear_outliers": len(obs) - len(o),
                "inlier_ratio": float(np.mean(inl & keep_f[obs.f])) if len(obs) else 0.0}
-    if keep_f.sum() >= 2:
+    if keep_f.sum() >= 2 and (not lin or changed):
         lin = _linear_alignment(o, int(keep_f.sum()), kin, rig)
     return o, feat_ids[keep_f], lin, figures
 
@@ -998,17 +1013,25 @@ class _Problem:
 # ----------------------------------------------------------------------------------------------
 def _refine(prob: _Problem, state: _State, obs: _Obs, feat_ids: NDArray[np.int64], cfg: DynamicInitConfig,
             figures: dict) -> tuple[_Problem, _State, NDArray[np.int64]] | str:
-    """Levenberg-Marquardt, then the observations beyond ``outlier_sigmas`` dropped (and features left with
-    fewer than 3) and refined again; back to the yaw-0 gauge. Returns the problem, the state and the
-    feature ids, or the reason of a failure."""
+    """Levenberg-Marquardt, then the outliers dropped and refined again; back to the yaw-0 gauge. Outliers:
+    observations beyond ``outlier_sigmas`` and whole tracks whose RMS error exceeds ``outlier_track_sigmas``
+    times the window's own noise level (the robust scale of all errors: a sliding or drifting track is
+    wrong by a little in every frame); features left with fewer than 3 observations go too. Returns the
+    problem, the state and the feature ids, or the reason of a failure."""
     state, iters, converged = prob.solve(state, cfg.max_iterations)
-    figures.update(iterations=iters, outliers=0)
+    figures.update(iterations=iters, outliers=0, outlier_tracks=0)
     if not converged:
         return "not_converged"
     err = np.linalg.norm(prob.residuals(state)[:prob.n_img].reshape(-1, 2), axis=1)
-    bad = err > cfg.outlier_sigmas
+    sigma = max(float(np.median(err)) / 1.1774, 0.05)            # per axis: the median of a 2-D norm is 1.1774σ
+    n_f = np.bincount(obs.f, minlength=prob.F)
+    rms_f = np.sqrt(np.bincount(obs.f, err ** 2, minlength=prob.F) / np.maximum(2 * n_f, 1))
+    bad_track = rms_f > cfg.outlier_track_sigmas * sigma
+    bad = (err > cfg.outlier_sigmas) | bad_track[obs.f]
+    figures["noise_px"] = sigma * cfg.pixel_sigma
     if np.any(bad):
         figures["outliers"] = int(bad.sum())
+        figures["outlier_tracks"] = int(bad_track.sum())
         keep = ~bad
         counts = np.bincount(obs.f[keep], minlength=prob.F)
         keep &= counts[obs.f] >= 3

@@ -123,58 +123,89 @@ def imu_interval(imu: ImuData, t0_ns: int, t1_ns: int) -> tuple[Array, Array, Ar
 
 def preintegrate_readings(dt: Array, w: Array, a: Array, bg: Array, ba: Array, noise: ImuNoise | None = None,
                           t0_ns: int = 0, t1_ns: int | None = None) -> Preintegrated:
-    """Preintegrate sub-intervals ``dt`` with mean readings ``w, a`` at biases ``bg, ba`` (see module doc)."""
+    """Preintegrate sub-intervals ``dt`` with mean readings ``w, a`` at biases ``bg, ba`` (see module doc).
+
+    The recursion of the module doc, evaluated in closed form over all sub-intervals at once: with the
+    rotations ``ΔR_k`` before step ``k`` (the only sequential product), the increments and bias Jacobians are
+    prefix sums, and the covariance is ``Σ_k F_k Q_k F_kᵀ`` with ``F_k`` the effect of step ``k``'s noise on
+    the final ``[δθ, δv, δp]`` (suffix sums)."""
     bg = np.asarray(bg, dtype=float).copy()
     ba = np.asarray(ba, dtype=float).copy()
+    dt = np.asarray(dt, dtype=float)
     n = int(dt.shape[0])
+    h = dt[:, None, None]
     wh = (np.asarray(w, dtype=float) - bg) * dt[:, None]
     ah = np.asarray(a, dtype=float) - ba
-    dRk = so3_exp(wh)
-    Jr = so3_right_jacobian(wh)
-    half = so3_exp(0.5 * wh)
-    Jr_half = so3_right_jacobian(0.5 * wh)
+    dRk, Jr = so3_exp(wh), so3_right_jacobian(wh)
+    half, Jr_half = so3_exp(0.5 * wh), so3_right_jacobian(0.5 * wh)
     b = np.einsum("nij,nj->ni", half, ah)
-    dR = np.eye(3)
-    dv = np.zeros(3)
-    dp = np.zeros(3)
-    J_R = np.zeros((3, 3))
-    J_vg = np.zeros((3, 3))
-    J_va = np.zeros((3, 3))
-    J_pg = np.zeros((3, 3))
-    J_pa = np.zeros((3, 3))
-    cov = np.zeros((9, 9))
-    qg = qa = 0.0
-    if noise is not None:
-        qg, qa = noise.gyro_noise ** 2, noise.accel_noise ** 2
+    Rc = np.empty((n + 1, 3, 3))                       # ΔR before each step, and the final one
+    Rc[0] = np.eye(3)
     for k in range(n):
-        h = dt[k]
-        Rb = dR @ b[k]
-        # d(ΔR b_k)/dbg: through ΔR (right perturbation) and through the half-step rotation
-        dRb_g = -dR @ hat(b[k]) @ J_R + dR @ half[k] @ hat(ah[k]) @ Jr_half[k] * (0.5 * h)
-        dRb_a = -dR @ half[k]
-        if noise is not None:
-            A = np.eye(9)
-            A[0:3, 0:3] = dRk[k].T
-            A[3:6, 0:3] = -dR @ hat(b[k]) * h
-            A[6:9, 0:3] = -0.5 * dR @ hat(b[k]) * h * h
-            A[6:9, 3:6] = np.eye(3) * h
-            B = np.zeros((9, 6))
-            B[0:3, 0:3] = -Jr[k] * h
-            B[3:6, 3:6] = -dR @ half[k] * h
-            B[6:9, 3:6] = -0.5 * dR @ half[k] * h * h
-            Qd = np.diag([qg / h] * 3 + [qa / h] * 3)
-            cov = A @ cov @ A.T + B @ Qd @ B.T
-        dp = dp + dv * h + 0.5 * Rb * h * h
-        J_pg = J_pg + J_vg * h + 0.5 * dRb_g * h * h
-        J_pa = J_pa + J_va * h + 0.5 * dRb_a * h * h
-        dv = dv + Rb * h
-        J_vg = J_vg + dRb_g * h
-        J_va = J_va + dRb_a * h
-        dR = dR @ dRk[k]
-        J_R = dRk[k].T @ J_R - Jr[k] * h
+        Rc[k + 1] = Rc[k] @ dRk[k]
+    R = Rc[:-1]
+    Rb = np.einsum("nij,nj->ni", R, b)
+
+    def before(x: Array) -> Array:
+        """Exclusive prefix sums ``Σ_{m<k} x_m`` for k = 0..n (n + 1 entries)."""
+        out = np.zeros((n + 1,) + x.shape[1:])
+        np.cumsum(x, axis=0, out=out[1:])
+        return out
+
+    V = before(Rb * dt[:, None])                       # Δv before each step
+    dp = np.sum(V[:-1] * dt[:, None] + 0.5 * Rb * dt[:, None] ** 2, axis=0)
+    S = before(Rc[1:] @ Jr * h)
+    J_Rk = -np.swapaxes(Rc, 1, 2) @ S                  # J_R before each step, and the final one
+    dRb_g = -R @ hat(b) @ J_Rk[:-1] + R @ half @ hat(ah) @ Jr_half * (0.5 * h)
+    dRb_a = -R @ half
+    Jvg, Jva = before(dRb_g * h), before(dRb_a * h)
+    J_pg = np.sum(Jvg[:-1] * h + 0.5 * dRb_g * h * h, axis=0)
+    J_pa = np.sum(Jva[:-1] * h + 0.5 * dRb_a * h * h, axis=0)
+    cov = np.zeros((9, 9))
+    if noise is not None and n:
+        cov = _noise_covariance(dt, Rc, Rb, Jr, half, noise)
     T = float(dt.sum())
     t1 = t0_ns + int(round(T * 1e9)) if t1_ns is None else int(t1_ns)
-    return Preintegrated(int(t0_ns), t1, dR, dv, dp, J_R, J_vg, J_va, J_pg, J_pa, 0.5 * (cov + cov.T), bg, ba)
+    return Preintegrated(int(t0_ns), t1, Rc[n], V[n], dp, J_Rk[n], Jvg[n], Jva[n], J_pg, J_pa,
+                         0.5 * (cov + cov.T), bg, ba)
+
+
+def _noise_covariance(dt: Array, Rc: Array, Rb: Array, Jr: Array, half: Array, noise: ImuNoise) -> Array:
+    """Covariance of the final ``[δθ, δv, δp]`` from the white noise of every step (``preintegrate_readings``).
+
+    The error recursion ``δθ' = ΔR_kᵀ δθ``, ``δv' = δv - ΔR hat(b) h δθ``, ``δp' = δp + h δv - ½ ΔR hat(b) h² δθ``
+    has the transition from after step ``k`` to the end ``Φ_θθ = ΔR_Nᵀ ΔR_{k+1}``,
+    ``Φ_vθ = -Σ_{m>k} h_m hat(ΔR_m b_m) ΔR_{k+1}``,
+    ``Φ_pθ = -Σ_{m>k} (½ h_m² + h_m (T - t_{m+1})) hat(ΔR_m b_m) ΔR_{k+1}``, ``Φ_vv = Φ_pp = I``,
+    ``Φ_pv = (T - t_{k+1}) I``; step ``k``'s noise enters through
+    ``B_k = [[-J_r h, 0], [0, -ΔR half h], [0, -½ ΔR half h²]]``."""
+    n = dt.shape[0]
+    h = dt[:, None, None]
+    t_after = np.cumsum(dt)                              # t_{k+1}
+    rest = t_after[-1] - t_after                         # T - t_{k+1}
+    Hb = hat(Rb)
+
+    def after(x: Array) -> Array:
+        """Suffix sums ``Σ_{m>k} x_m`` for k = 0..n-1."""
+        out = np.zeros_like(x)
+        out[:-1] = np.cumsum(x[::-1], axis=0)[::-1][1:]
+        return out
+
+    R1 = Rc[1:]                                          # ΔR_{k+1}
+    Phi_th = np.swapaxes(Rc[n], 0, 1)[None] @ R1
+    Phi_vth = -after(Hb * h) @ R1
+    Phi_pth = -after(Hb * (0.5 * h * h + h * rest[:, None, None])) @ R1
+    G = -Jr * h                                          # gyro noise -> δθ after the step
+    Av = -(Rc[:-1] @ half) * h                           # accel noise -> δv after the step
+    F = np.zeros((n, 9, 6))
+    F[:, 0:3, 0:3] = Phi_th @ G
+    F[:, 3:6, 0:3] = Phi_vth @ G
+    F[:, 6:9, 0:3] = Phi_pth @ G
+    F[:, 3:6, 3:6] = Av
+    F[:, 6:9, 3:6] = Av * (0.5 * h + rest[:, None, None])
+    q = np.concatenate([np.full((n, 3), noise.gyro_noise ** 2), np.full((n, 3), noise.accel_noise ** 2)], axis=1)
+    Fq = F * (q / dt[:, None])[:, None, :]
+    return np.einsum("nij,nkj->ik", Fq, F)
 
 
 def preintegrate(imu: ImuData, t0_ns: int, t1_ns: int, bg: Array, ba: Array,

@@ -1,5 +1,7 @@
-"""Dynamic initialisation: preintegration Jacobians and noise, the refinement Jacobian, accuracy on moving
-simulated windows, None (with the reason) on static / pure-rotation / short windows, the estimator hand-off."""
+"""Dynamic initialisation: preintegration Jacobians, noise and composition, the refinement Jacobian, accuracy on
+moving simulated windows (with outlier tracks, sparse mono tracks, a large gyro bias), covariance consistency over
+seeds, None (with the reason) on static (also with the recorded vibrating IMU) / pure-rotation / short windows
+and on windows whose tracks are mostly wrong, the estimator hand-off."""
 
 from __future__ import annotations
 
@@ -7,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import shared_path
 
 import backend.dynamic_init as di
 from backend.dynamic_init import DynamicInitConfig, build_state, dynamic_initialize
@@ -14,9 +17,10 @@ from backend.preintegration import imu_interval, preintegrate, preintegrate_read
 from backend.propagation import integrate_mean
 from vio.errors import ConfigError, InputError
 from vio.geometry import numerical_jacobian, quat_to_rot, so3_exp, so3_log
-from vio.imu import G_VEC, ImuNoise
+from vio.imu import G_VEC, ImuErrorModel, ImuNoise
 from vio.sim import SimConfig, make_sequence_in_memory
-from vio.types import ImuData
+from vio.sim.features import TrackOptions
+from vio.types import CameraTracks, FrameTracks, ImuData
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -87,6 +91,24 @@ def test_preintegration_covariance_matches_monte_carlo(rng):
     sd, sd_mc = np.sqrt(np.diagonal(pre.cov)), np.sqrt(np.diagonal(C))
     np.testing.assert_allclose(sd_mc, sd, rtol=0.2)
     assert np.all(sd > 0)
+
+
+def test_preintegration_composition_is_exact(rng):
+    """``a.then(b)`` equals integrating both intervals' readings at once (increments, bias Jacobians, noise)."""
+    dt, w, a = _readings(rng)
+    bg, ba = rng.normal(0, 0.01, 3), rng.normal(0, 0.1, 3)
+    noise = ImuNoise(gyro_noise=0.01, accel_noise=0.1)
+    whole = preintegrate_readings(dt, w, a, bg, ba, noise, 0, int(round(dt.sum() * 1e9)))
+    t_mid = int(round(dt[:17].sum() * 1e9))
+    first = preintegrate_readings(dt[:17], w[:17], a[:17], bg, ba, noise, 0, t_mid)
+    second = preintegrate_readings(dt[17:], w[17:], a[17:], bg, ba, noise, t_mid, whole.t1_ns)
+    both = first.then(second)
+    for name in ("dR", "dv", "J_R_bg", "J_v_bg", "J_v_ba", "cov"):
+        np.testing.assert_allclose(getattr(both, name), getattr(whole, name), atol=1e-12, err_msg=name)
+    for name in ("dp", "J_p_bg", "J_p_ba"):         # T from integer ns: the split rounds the time by < 1 ns
+        np.testing.assert_allclose(getattr(both, name), getattr(whole, name), atol=1e-8, err_msg=name)
+    with pytest.raises(InputError):
+        second.then(first)
 
 
 def test_imu_interval_interpolates_and_checks_coverage():
@@ -236,7 +258,8 @@ def test_static_window_returns_none_static():
 
 
 def test_pure_rotation_returns_none(tmp_path):
-    """Rotating in place (no translation): no parallax, whatever the IMU says."""
+    """Rotating in place (no translation of the IMU): with one camera too little parallax, whatever the IMU
+    says."""
     t = np.arange(0, 4.0, 0.01)
     yaw = 0.4 * np.sin(2 * np.pi * 0.4 * t)
     pitch = 0.15 * np.sin(2 * np.pi * 0.3 * t + 1.0)
@@ -248,11 +271,16 @@ def test_pure_rotation_returns_none(tmp_path):
     path = tmp_path / "rotation.txt"
     path.write_text("\n".join(lines) + "\n")
     sim = make_sequence_in_memory(SimConfig(trajectory=str(path), start_s=1.0, duration_s=1.6, seed=0,
-                                            features_only=True))
+                                            features_only=True, stereo=False))
     info: dict = {}
     assert dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration, DynamicInitConfig(), info) is None
     assert info["reason"] == "low_parallax"
-    assert info["gyro_std"] > 0.05          # the IMU does move: not "static"
+    assert info["gyro_std"] > 0.05 and info["disparity_px"] > 20   # the IMU and the image move: not "static"
+    # the stereo rig sees the lever-arm parallax between the cameras and may start; then it is right (v = 0)
+    sim = make_sequence_in_memory(SimConfig(trajectory=str(path), start_s=1.0, duration_s=1.6, seed=0,
+                                            features_only=True))
+    res = dynamic_initialize(sim.imu, _window(sim, 1.5), sim.calibration, DynamicInitConfig(), info)
+    assert (res is None and info["reason"] == "low_parallax") or np.linalg.norm(res.v_IinG) < 0.02
 
 
 def test_short_window_returns_none(moving):
@@ -373,3 +401,168 @@ def test_outlier_observations_are_dropped(moving):
     assert info["linear_outliers"] + info["outliers"] > 20
     assert info["reproj_rms_px"] < 1.0
     _check_accuracy(moving, res)
+
+
+# ----------------------------------------------------------------------------------------------
+# real-track errors: outliers, sparse tracks, a large gyro bias, covariance consistency
+# ----------------------------------------------------------------------------------------------
+FOCAL = 458.654
+
+
+def _corrupt(frames, rng, jump_frac=0.15, slide_frac=0.0, jump_px=(5.0, 40.0)):
+    """Jumped tracks (from a random frame on, the track follows a point ``jump_px`` away) and sliding tracks
+    (0.3-2 px per frame: no static point fits); the same image offset in every camera of the id."""
+    ids = np.unique(np.concatenate([ct.ids for f in frames for ct in f.cameras.values()]))
+    u = rng.random(ids.size)
+
+    def ring(lo, hi, n):
+        ang = rng.uniform(0, 2 * np.pi, n)
+        return rng.uniform(lo, hi, n)[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
+
+    jumped = dict(zip(ids[u < jump_frac].tolist(), zip(rng.integers(1, 12, ids.size), ring(*jump_px, ids.size))))
+    sliding = dict(zip(ids[(u >= jump_frac) & (u < jump_frac + slide_frac)].tolist(), ring(0.3, 2.0, ids.size)))
+    age: dict[int, int] = {}
+    out = []
+    for f in frames:
+        cams = {}
+        seen = set()
+        for c, ct in f.cameras.items():
+            xy = ct.xy.copy()
+            for n, i in enumerate(ct.ids.tolist()):
+                a = age.get(i, 0)
+                seen.add(i)
+                if i in jumped and a >= jumped[i][0]:
+                    xy[n] += jumped[i][1] / FOCAL
+                if i in sliding:
+                    xy[n] += sliding[i] * a / FOCAL
+            cams[c] = CameraTracks(c, ct.ids, ct.uv, xy)
+        for i in seen:
+            age[i] = age.get(i, 0) + 1
+        out.append(FrameTracks(f.t_ns, cams, f.frame_index))
+    return out, set(jumped) | set(sliding)
+
+
+def _nees(sim, res):
+    """NEES of ``[δθ, δv]`` at the newest frame, the truth rotated into the estimate's yaw gauge."""
+    R, _, v, _ = _truth(sim.groundtruth, res.t_ns)
+    R0 = _truth(sim.groundtruth, res.frames[0].t_ns)[0]
+    D = res.frames[0].R_GI @ R0.T
+    Ry = so3_exp(np.array([0.0, 0.0, np.arctan2(D[1, 0] - D[0, 1], D[0, 0] + D[1, 1])]))
+    e = np.concatenate([so3_log(res.R_GI.T @ Ry @ R), Ry @ v - res.v_IinG])
+    idx = np.r_[0:3, 6:9]
+    return float(e @ np.linalg.solve(res.cov[np.ix_(idx, idx)], e))
+
+
+def test_outlier_tracks_stereo(moving):
+    """15 % of the tracks jump by 5-40 px and follow the wrong point, 5 % slide: the RANSAC alignment drops
+    them (or the refinement does), and the result is as accurate as on clean tracks."""
+    frames, bad = _corrupt(_window(moving, 1.5), np.random.default_rng(3), jump_frac=0.15, slide_frac=0.05)
+    info: dict = {}
+    res = dynamic_initialize(moving.imu, frames, moving.calibration, DynamicInitConfig(), info)
+    assert res is not None, info
+    _check_accuracy(moving, res)
+    assert info["linear_outliers"] > 50 and info["reproj_rms_px"] < 1.0
+    kept_bad = len(set(res.feature_ids.tolist()) & bad)
+    assert kept_bad <= 0.3 * len(bad & set(_gather_ids(_window(moving, 1.5))))   # most wrong tracks are out
+
+
+def _gather_ids(frames):
+    return np.unique(np.concatenate([f.cameras[0].ids for f in frames])).tolist()
+
+
+def test_outlier_tracks_without_robust_alignment_hurt(moving):
+    """The same corrupted window with RANSAC, the inlier classification, the robust loss and the outlier
+    rejection all off: a visibly worse fit and an overconfident covariance (what the robust parts prevent)."""
+    frames, _ = _corrupt(_window(moving, 1.5), np.random.default_rng(3), jump_frac=0.15, slide_frac=0.05)
+    off = DynamicInitConfig(ransac_iterations=0, ransac_threshold_px=1e6, robust_loss="huber", robust_sigmas=1e6,
+                            outlier_sigmas=1e6, outlier_track_sigmas=1e6, max_reproj_rms_px=1e6,
+                            max_reproj_rms_px_linear=1e6, max_sigma_v=1e6, max_sigma_v_full=1e6)
+    info: dict = {}
+    res = dynamic_initialize(moving.imu, frames, moving.calibration, off, info)
+    assert res is not None, info
+    assert info["reproj_rms_px"] > 1.5 and _nees(moving, res) > 12.0
+    res = dynamic_initialize(moving.imu, frames, moving.calibration, DynamicInitConfig(), info)
+    assert info["reproj_rms_px"] < 1.0 and _nees(moving, res) < 12.0
+
+
+def test_sparse_mono_tracks_with_outliers():
+    """25 tracks per frame, one camera, 15 % of them jumped: initialises within the bounds."""
+    traj = REPO / "vio" / "data" / "trajectories" / "euroc_V1_02_medium_40s.txt"
+    sim = make_sequence_in_memory(SimConfig(trajectory=str(traj), start_s=10.0, duration_s=2.1, seed=0,
+                                            features_only=True, stereo=False, tracks=TrackOptions(max_features=25)))
+    frames, _ = _corrupt(_window(sim, 2.0), np.random.default_rng(0))
+    assert max(len(f.cameras[0]) for f in frames) <= 25
+    info: dict = {}
+    res = dynamic_initialize(sim.imu, frames, sim.calibration, DynamicInitConfig(), info)
+    assert res is not None, info
+    _check_accuracy(sim, res, v_tol=0.1, scale_tol=0.1)
+    assert _nees(sim, res) < 22.5
+
+
+def test_large_gyro_bias_from_the_images():
+    """A real MEMS gyro bias (0.08 rad/s, as the recorded EuRoC ADIS16448): the images give it to a few
+    mrad/s before the linear alignment, which without it misfits by tens of pixels."""
+    bias = np.array([-0.002, 0.021, 0.077])
+    sim = make_sequence_in_memory(SimConfig(trajectory="drone", duration_s=2.1, seed=1, features_only=True,
+                                            imu_error=ImuErrorModel(bg0=bias)))
+    frames = _window(sim, 2.0)
+    info: dict = {}
+    res = dynamic_initialize(sim.imu, frames, sim.calibration, DynamicInitConfig(), info)
+    assert res is not None, info
+    assert np.linalg.norm(np.array(info["gyro_bias_images"]) - bias) < 0.005
+    assert info["reproj_rms_px_linear"] < 2.0
+    _check_accuracy(sim, res)
+    assert info["linear_outliers"] < 0.05 * info["observations"]
+    # at b_g = 0 the closed form misfits: a third of the observations look like outliers, or it is refused
+    info0: dict = {}
+    dynamic_initialize(sim.imu, frames, sim.calibration, DynamicInitConfig(gyro_bias_iterations=0), info0)
+    assert (info0["reason"] in ("few_inliers", "linear_alignment")
+            or info0["linear_outliers"] > 0.3 * info["observations"])
+
+
+def test_mostly_wrong_tracks_are_refused():
+    """When most tracks are wrong associations (every observation somewhere else in the image), no hypothesis
+    finds enough inliers: refused with a reason instead of a wrong state."""
+    sim = make_sequence_in_memory(SimConfig(trajectory="drone", duration_s=1.6, seed=2, features_only=True))
+    rng = np.random.default_rng(5)
+    frames = []
+    for f in _window(sim, 1.5):
+        ct = f.cameras[0]
+        xy = ct.xy.copy()
+        wrong = (ct.ids % 10) < 8                                  # 80 % of the tracks
+        xy[wrong] = rng.uniform([-0.7, -0.5], [0.7, 0.5], (int(wrong.sum()), 2))
+        frames.append(FrameTracks(f.t_ns, {0: CameraTracks(0, ct.ids, ct.uv, xy)}, f.frame_index))
+    info: dict = {}
+    assert dynamic_initialize(sim.imu, frames, sim.calibration, DynamicInitConfig(), info) is None
+    assert info["reason"] in ("few_inliers", "low_parallax", "linear_alignment"), info["reason"]
+
+
+@pytest.mark.slow
+def test_covariance_consistent_over_seeds():
+    """NEES of ``[δθ, δv]`` over seeds, stereo with 15 % jumped tracks: every run below the 99.9 % bound of
+    χ²(6) and the mean at most twice the 6 expected (the pixel sigma of 1 px is above the simulated 0.5 px)."""
+    nees = []
+    for seed in range(4):
+        sim = make_sequence_in_memory(SimConfig(trajectory="handheld", duration_s=1.1, seed=seed,
+                                                features_only=True))
+        frames, _ = _corrupt(_window(sim, 1.0), np.random.default_rng(seed))
+        res = dynamic_initialize(sim.imu, frames, sim.calibration, DynamicInitConfig(), {})
+        assert res is not None
+        nees.append(_nees(sim, res))
+    assert max(nees) < 22.5 and np.mean(nees) < 12.0, nees
+
+
+def test_still_rig_with_recorded_imu_is_static():
+    """The recorded V1_01 IMU while the drone stands (vibrating, a 0.08 rad/s gyro bias that fakes 4° of
+    parallax over 2 s): "static" from the image disparity alone, before any preintegration or solve."""
+    imu_csv = shared_path("euroc", "V1_01_easy_micro", "mav0", "imu0", "data.csv")
+    gt = shared_path("groundtruth", "euroc_mav", "V1_01_easy.csv")
+    sim = make_sequence_in_memory(SimConfig(trajectory=str(gt), start_s=0.5, duration_s=2.2, seed=0,
+                                            features_only=True, stereo=False, real_imu=str(imu_csv)))
+    frames = [f for f in sim.tracks if f.t_ns >= sim.imu.t_ns[0]]
+    frames = [f for f in frames if f.t_ns - frames[0].t_ns <= 2.0e9 + 1e6]
+    info: dict = {}
+    assert dynamic_initialize(sim.imu, frames, sim.calibration, DynamicInitConfig(), info) is None
+    assert info["reason"] == "static" and info["window_s"] > 1.99
+    assert info["disparity_px"] < DynamicInitConfig().static_max_disparity_px
+    assert not {"gyro_bias_images", "parallax_deg", "gravity_residual_deg"} & set(info)
