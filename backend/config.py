@@ -102,7 +102,7 @@ class DynamicInitConfig:
     max_features: int = 80                # longest tracks first
     min_features: int = 15
     pixel_sigma: float = 1.0              # measurement std [px]
-    static_max_disparity_px: float = 2.0  # median feature displacement over the window below this: "static"
+    static_max_disparity_px: float = 4.0  # median first-to-last feature displacement below this: "static"
     min_parallax_deg: float = 1.0         # median rotation-compensated parallax of the features (gyro bias from
                                           # the images removed)
     gyro_bias_iterations: int = 8         # Gauss-Newton steps of the gyro-bias estimate from the images (0: b_g = 0)
