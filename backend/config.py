@@ -96,7 +96,8 @@ class DynamicInitConfig:
     min_window_s: float = 0.75            # shorter windows are "too_short"
     min_frames: int = 8
     frame_stride: int = 2                 # every n-th frame (newest, oldest always; less if < min_frames)
-    max_keyframes: int = 11               # more only in long windows: the stride grows (the cost stays bounded)
+    max_keyframes_stereo: int = 11        # stereo rigs: the stride grows in long windows (bounded cost); mono rigs
+                                          # keep frame_stride (their scale needs the frames)
     use_stereo: bool = True               # also use the other cameras' observations (shared ids)
     min_track_frames: int = 4             # frames a feature must be seen in (any camera)
     max_features: int = 80                # longest tracks first
@@ -118,7 +119,7 @@ class DynamicInitConfig:
     ransac_threshold_px: float = 4.0      # inlier reprojection error of the linear alignment [px]
     refine: bool = True
     max_iterations: int = 100             # Levenberg-Marquardt trial steps (not converged by then: None)
-    converge_abs: float = 0.01            # converged when a step decreases the cost (½χ²) by less than this
+    converge_abs: float = 1e-3            # converged when a step decreases the cost (½χ²) by less than this
     robust_loss: RobustLoss = "cauchy"    # loss on the reprojection errors of the refinement: "cauchy", "huber"
     robust_sigmas: float = 3.0            # its scale in whitened units (also the Cauchy scale of the gyro-bias step)
     outlier_sigmas: float = 5.0           # observations beyond this (whitened) are dropped, then refined again
@@ -133,10 +134,10 @@ class DynamicInitConfig:
     def validate(self) -> None:
         if self.window_s <= 0 or self.min_window_s <= 0 or self.min_window_s > self.window_s:
             raise ConfigError("backend.dynamic_init: need 0 < min_window_s <= window_s")
-        if (self.min_frames < 3 or self.max_keyframes < self.min_frames or self.frame_stride < 1
+        if (self.min_frames < 3 or self.max_keyframes_stereo < self.min_frames or self.frame_stride < 1
                 or self.min_track_frames < 2 or self.every < 1):
-            raise ConfigError("backend.dynamic_init: min_frames >= 3, max_keyframes >= min_frames, frame_stride >= 1, "
-                              "min_track_frames >= 2, every >= 1")
+            raise ConfigError("backend.dynamic_init: min_frames >= 3, max_keyframes_stereo >= min_frames, "
+                              "frame_stride >= 1, min_track_frames >= 2, every >= 1")
         if self.pixel_sigma <= 0 or self.cov_inflation <= 0 or self.max_features < 1:
             raise ConfigError("backend.dynamic_init: pixel_sigma, cov_inflation and max_features must be positive")
         if self.ransac_iterations < 0 or self.ransac_subset < 2 or self.gyro_bias_iterations < 0:

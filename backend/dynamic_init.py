@@ -169,12 +169,14 @@ def _rig(calib: Calibration, cfg: DynamicInitConfig) -> tuple[list[int], _Rig]:
     return cam_ids, _Rig(R_IC, np.swapaxes(R_IC, 1, 2), p_CinI, focal, cfg.pixel_sigma / focal)
 
 
-def _select_frames(tracks: list[FrameTracks], cfg: DynamicInitConfig) -> tuple[list[FrameTracks], list[int]]:
+def _select_frames(tracks: list[FrameTracks], cfg: DynamicInitConfig, stereo: bool
+                   ) -> tuple[list[FrameTracks], list[int]]:
     """The window (frames of the last ``window_s``) and the indices of its keyframes in it."""
     t_new = int(tracks[-1].t_ns)
     win = [f for f in tracks if t_new - int(f.t_ns) <= cfg.window_s * 1e9 + 1e6]
     stride = min(cfg.frame_stride, max(1, len(win) // cfg.min_frames))   # slow cameras: fewer skipped frames
-    stride = max(stride, int(np.ceil((len(win) - 1) / max(cfg.max_keyframes - 1, 1))))   # long windows: bounded cost
+    if stereo:                                                            # long windows: bounded cost
+        stride = max(stride, int(np.ceil((len(win) - 1) / max(cfg.max_keyframes_stereo - 1, 1))))
     key = list(range(len(win) - 1, -1, -stride))[::-1]
     if key[0] != 0:
         key = [0] + key                         # keep the window's full span
@@ -928,12 +930,15 @@ class _Problem:
         """Levenberg-Marquardt with robust (IRLS) weights and Nielsen's gain-ratio damping update; returns
         the state, the number of iterations (trial steps) and whether it converged.
 
-        Converged: an accepted step decreased the cost by less than ``cfg.converge_abs`` (cost units are
-        ½χ², so this is statistically nothing) or by a relative ``1e-6``, or the step became tiny, or no
-        step decreases the cost any more (damping beyond ``1e8``). In a mono window with little
-        acceleration the scale/tilt direction is nearly flat in the linearisation but curved in the cost;
-        the gain-ratio update tracks the damping that the curvature allows instead of bouncing by 10x."""
-        lam, nu = 1e-4, 2.0
+        The damping starts nearly at Gauss-Newton (``λ = 1e-8`` times the diagonal): the problem has nearly
+        flat directions (scale with tilt and ``b_a``, strongest with one camera) made of parameters whose
+        diagonal entries are large, so any noticeable Marquardt damping shortens exactly those steps and the
+        solver crawls (``λ = 1e-4`` took 8 steps on a stereo window, 3 from here); where the cost is curved
+        along them a rejected step raises ``λ`` within a few trials. Converged: an accepted step decreased the
+        cost by less than ``cfg.converge_abs`` (cost units are ½χ², so this is statistically nothing) or by a
+        relative ``1e-6``, or the step became tiny, or no step decreases the cost any more (damping beyond
+        ``1e8``)."""
+        lam, nu = 1e-8, 2.0
         r = self.residuals(s)
         c = self.cost(r)
         H = self.normal(s, r)
@@ -1098,7 +1103,8 @@ def _prepare(imu: ImuData, tracks: list[FrameTracks], calib: Calibration, cfg: D
         raise InputError(f"frame timestamps must increase (frame {bad}: {t_cam[bad]} ns after {t_cam[bad - 1]} ns)",
                          field="tracks.t_ns")
     offset_ns = int(round(calib.time_offset_s * 1e9))
-    win, key = _select_frames(tracks, cfg)
+    cam_ids, rig = _rig(calib, cfg)
+    win, key = _select_frames(tracks, cfg, len(cam_ids) > 1)
     t_all = np.array([int(f.t_ns) for f in win], dtype=np.int64) + offset_ns
     frames = [win[k] for k in key]
     t_img = t_all[key]
@@ -1107,7 +1113,6 @@ def _prepare(imu: ImuData, tracks: list[FrameTracks], calib: Calibration, cfg: D
         return _fail(info, "too_short", window_s=float(span), frames=len(frames))
     if len(imu) < 2 or imu.t_ns[0] > t_img[0] or imu.t_ns[-1] < t_img[-1]:
         return _fail(info, "no_imu", window_s=float(span))
-    cam_ids, rig = _rig(calib, cfg)
     feat_ids, obs = _gather(frames, cam_ids, cfg)
     n_feat = int(feat_ids.size)
     figures = {"window_s": float(span), "frames": len(frames), "features": n_feat, "observations": len(obs),
