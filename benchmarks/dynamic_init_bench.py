@@ -257,6 +257,8 @@ def main() -> None:
                     help="any other DynamicInitConfig field (float/int/bool)")
     ap.add_argument("--estimator", type=float, default=None, metavar="SECONDS",
                     help="instead: ATE of the estimator started dynamically vs from the true state")
+    ap.add_argument("--summary", action="store_true",
+                    help="one table: ideal stereo (5 seeds), ideal mono (3), hard stereo (8), hard mono (8)")
     ap.add_argument("--no-plot", action="store_true", help="do not write docs/img/dynamic_init_errors_*.png")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args()
@@ -272,6 +274,9 @@ def main() -> None:
         kw[key] = (val.lower() in ("1", "true", "yes")) if isinstance(default, bool) else type(default)(val)
     cfg = DynamicInitConfig(**kw)
     trajectories = args.trajectories.split(",") if args.world == "ideal" else ["V1_01_easy"]
+    if args.summary:
+        summary(cfg)
+        return
     if args.estimator:
         if kw:
             raise SystemExit("--estimator uses the estimator's own configuration (no --window/--stride/--set)")
@@ -313,6 +318,19 @@ def main() -> None:
         out = ROOT / "docs" / "img" / f"dynamic_init_errors_{rig}{suffix}.png"
         plot(rows, out)
         print(f"\nplot: {out.relative_to(ROOT)}")
+
+
+def summary(cfg: DynamicInitConfig) -> None:
+    """The docs' results table: every world and rig, all trajectories of the world pooled."""
+    print(f"\n### Dynamic initialisation (window {cfg.window_s:g} s; all trajectories of each world pooled)\n")
+    print("| world, rig | seeds x trajectories | start speed min / mean [m/s] | ok | init'd | t_init [s] | v err [m/s] "
+          "| g err [deg] | bg err [rad/s] | ba err [m/s²] | scale err | NEES θ,v (6) | reproj [px] | ms per attempt |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for world, stereo, seeds in (("ideal", True, 5), ("ideal", False, 3), ("hard", True, 8), ("hard", False, 8)):
+        trajs = TRAJECTORIES if world == "ideal" else ["V1_01_easy"]
+        cases = [run_case(t, s, cfg, stereo, world) for t in trajs for s in range(seeds)]
+        name = f"{world}, {'stereo' if stereo else 'mono'}"
+        print(_row(name, cases).replace(f"| {name} |", f"| {name} | {seeds} x {len(trajs)} |", 1), flush=True)
 
 
 def plot(rows: list, out: Path) -> None:
