@@ -425,13 +425,10 @@ def _gyro_bias(obs: _Obs, pre: list[Preintegrated], rig: _Rig, cfg: DynamicInitC
     s2, c2, ip = rig.sigma_xy ** 2, (cfg.robust_sigmas * rig.sigma_xy) ** 2, 1.0 / cfg.bg_prior_sigma ** 2
     w = np.ones(len(ep))
 
-    def cost(b: Array, w: Array) -> float:
-        r = ep.evaluate(b, w, False)[0]
-        return float(np.sum(w * r ** 2) / s2 + ip * b @ b)
-
     lam = 1e-3
+    lin = ep.evaluate(bg, w, True)
     for _ in range(cfg.gyro_bias_iterations):
-        r, Jb, Jt = ep.evaluate(bg, w, True)
+        r, Jb, Jt = lin
         w = 1.0 / (1.0 + r ** 2 / c2)
         c0 = float(np.sum(w * r ** 2) / s2 + ip * bg @ bg)
         # Gauss-Newton over (b_g, t of every pair), the directions eliminated per pair (2x2 blocks): with t
@@ -445,15 +442,16 @@ def _gyro_bias(obs: _Obs, pre: list[Preintegrated], rig: _Rig, cfg: DynamicInitC
         g = (Jb * wt).T @ r - np.einsum("pij,pj->i", CtAi, gt) + ip * bg
         while lam < 1e6:
             step = np.linalg.solve(H + lam * np.diag(np.diagonal(H)), g)
-            if cost(bg - step, w) < c0:
-                bg, lam = bg - step, max(lam / 3.0, 1e-6)
+            trial = ep.evaluate(bg - step, w, True)          # accepted: also the next linearisation
+            if float(np.sum(w * trial[0] ** 2) / s2 + ip * (bg - step) @ (bg - step)) < c0:
+                bg, lam, lin = bg - step, max(lam / 3.0, 1e-6), trial
                 break
             lam *= 4.0
         else:
             break
         if np.max(np.abs(step)) < 1e-5:      # rad/s: far below what the window can tell
             break
-    r = ep.evaluate(bg, w, False)[0]
+    r = lin[0]
     return bg, float(np.sqrt(np.sum(w * r ** 2) / np.sum(w)) * rig.focal)
 
 
