@@ -1088,6 +1088,27 @@ class _Window:
     feat_ids: NDArray[np.int64]
     obs: _Obs
     figures: dict
+    imu: ImuData
+
+
+def _window_imu(imu: ImuData, t0_ns: int, t1_ns: int) -> ImuData | None:
+    """The readings covering ``[t0, t1]`` (one sample beyond each end), or ``None``. A gap of at most two
+    sample periods at either end (a frame that arrived before the next IMU reading) is bridged by holding the
+    nearest reading, as the estimator's propagation does."""
+    t = np.asarray(imu.t_ns, dtype=np.int64)
+    if t.shape[0] < 2:
+        return None
+    period = float(np.median(np.diff(t[-min(t.shape[0], 50):])))
+    if t[0] - t0_ns > 2 * period or t1_ns - t[-1] > 2 * period:
+        return None
+    i0 = max(int(np.searchsorted(t, t0_ns, side="right")) - 1, 0)
+    i1 = min(int(np.searchsorted(t, t1_ns, side="left")) + 1, t.shape[0])
+    ts, w, a = t[i0:i1], imu.gyro[i0:i1], imu.accel[i0:i1]
+    if ts[0] > t0_ns:
+        ts, w, a = np.r_[t0_ns, ts], np.vstack([w[:1], w]), np.vstack([a[:1], a])
+    if ts[-1] < t1_ns:
+        ts, w, a = np.r_[ts, t1_ns], np.vstack([w, w[-1:]]), np.vstack([a, a[-1:]])
+    return ImuData(ts.astype(np.int64), w, a)
 
 
 def _prepare(imu: ImuData, tracks: list[FrameTracks], calib: Calibration, cfg: DynamicInitConfig,
@@ -1109,7 +1130,8 @@ def _prepare(imu: ImuData, tracks: list[FrameTracks], calib: Calibration, cfg: D
     span = (t_img[-1] - t_img[0]) * 1e-9
     if span < cfg.min_window_s * 0.999 or len(frames) < cfg.min_frames:
         return _fail(info, "too_short", window_s=float(span), frames=len(frames))
-    if len(imu) < 2 or imu.t_ns[0] > t_img[0] or imu.t_ns[-1] < t_img[-1]:
+    imu = _window_imu(imu, int(t_img[0]), int(t_img[-1]))
+    if imu is None:
         return _fail(info, "no_imu", window_s=float(span))
     feat_ids, obs = _gather(frames, cam_ids, cfg)
     n_feat = int(feat_ids.size)
@@ -1118,7 +1140,7 @@ def _prepare(imu: ImuData, tracks: list[FrameTracks], calib: Calibration, cfg: D
     if figures["disparity_px"] < cfg.static_max_disparity_px:
         return _fail(info, "static", **figures)
     pre = _preintegrate_keyframes(imu, t_all, key, calib.imu)
-    return _Window(frames, t_img, float(span), cam_ids, rig, feat_ids, obs, figures), pre
+    return _Window(frames, t_img, float(span), cam_ids, rig, feat_ids, obs, figures, imu), pre
 
 
 def _motion_gates(imu: ImuData, w: _Window, pre: list[Preintegrated], cfg: DynamicInitConfig,
@@ -1199,7 +1221,7 @@ def dynamic_initialize(imu: ImuData, tracks: list[FrameTracks], calib: Calibrati
     if prep is None:
         return None
     w, pre = prep
-    gates = _motion_gates(imu, w, pre, cfg, info)
+    gates = _motion_gates(w.imu, w, pre, cfg, info)
     if gates is None:
         return None
     bg, kin = gates

@@ -296,6 +296,23 @@ def test_short_window_returns_none(moving):
     assert info["reason"] == "no_imu"
 
 
+def test_imu_ending_just_before_the_newest_frame(moving_result, moving):
+    """A frame that arrives before the IMU reading after it (real IMU and camera clocks are not on one grid):
+    a gap of up to two sample periods is bridged by holding the last reading; a longer one is no_imu."""
+    frames = _window(moving, 1.5)
+    t_new = frames[-1].t_ns
+    for gap_ms, ok in ((4, True), (12, False)):
+        keep = moving.imu.t_ns <= t_new - gap_ms * 1_000_000
+        imu = ImuData(moving.imu.t_ns[keep], moving.imu.gyro[keep], moving.imu.accel[keep])
+        info: dict = {}
+        res = dynamic_initialize(imu, frames, moving.calibration, DynamicInitConfig(), info)
+        assert (res is not None) == ok, info["reason"]
+        if ok:
+            np.testing.assert_allclose(res.v_IinG, moving_result[0].v_IinG, atol=0.01)
+        else:
+            assert info["reason"] == "no_imu"
+
+
 def test_bad_input_and_config(moving):
     frames = _window(moving, 1.5)
     with pytest.raises(InputError):
