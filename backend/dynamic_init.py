@@ -61,7 +61,7 @@ from scipy.sparse import csr_matrix
 
 from backend.config import DynamicInitConfig
 from backend.init import gravity_aligned_rotation
-from backend.preintegration import Preintegrated, imu_interval, preintegrate_readings
+from backend.preintegration import Preintegrated, imu_interval, preintegrate_batch
 from backend.state import Columns, ImuState, PoseClone, StateManager
 from vio.calib import Calibration
 from vio.errors import InputError
@@ -296,28 +296,31 @@ def _interval_key(imu: ImuData, t0_ns: int, t1_ns: int, noise: ImuNoise | None) 
     return int(t0_ns), int(t1_ns), h.digest(), nk
 
 
-def _frame_interval(imu: ImuData, t0_ns: int, t1_ns: int, noise: ImuNoise | None) -> Preintegrated:
-    """Zero-bias preintegration over ``[t0, t1]`` (one camera-frame interval), cached."""
-    zeros = np.zeros(3)
-
-    def make() -> Preintegrated:
-        dt, w, a = imu_interval(imu, t0_ns, t1_ns)
-        return preintegrate_readings(dt, w, a, zeros, zeros, noise, t0_ns, t1_ns)
-
-    return _cached(_interval_key(imu, t0_ns, t1_ns, noise), make)
-
-
 def _preintegrate_keyframes(imu: ImuData, t_frames: NDArray[np.int64], key: list[int],
                             noise: ImuNoise | None) -> list[Preintegrated]:
     """Zero-bias increments between consecutive keyframes (IMU-clock frame times ``t_frames``), composed from
-    the camera-frame intervals; both are cached by content, so consecutive attempts (overlapping windows)
-    integrate only the new frames' readings."""
+    the camera-frame intervals. Both are cached by content, so consecutive attempts (overlapping windows)
+    integrate only the new frames' readings, all of them in one batch."""
+    zeros = np.zeros(3)
+    frame_keys = {j: _interval_key(imu, int(t_frames[j]), int(t_frames[j + 1]), noise)
+                  for j in range(key[0], key[-1])}
+    missing = [j for j, k in frame_keys.items() if k not in _CACHE]
+    if missing:
+        spans = [(int(t_frames[j]), int(t_frames[j + 1])) for j in missing]
+        new = preintegrate_batch([imu_interval(imu, t0, t1) for t0, t1 in spans], zeros, zeros, noise, spans)
+        for j, q in zip(missing, new):
+            _cached(frame_keys[j], lambda q=q: q)
+    def frame(j: int) -> Preintegrated:
+        t0, t1 = int(t_frames[j]), int(t_frames[j + 1])
+        return _cached(frame_keys[j], lambda: preintegrate_batch([imu_interval(imu, t0, t1)], zeros, zeros,
+                                                                 noise, [(t0, t1)])[0])
+
     out = []
     for a, b in zip(key[:-1], key[1:]):
         def make(a: int = a, b: int = b) -> Preintegrated:
-            q = _frame_interval(imu, int(t_frames[a]), int(t_frames[a + 1]), noise)
+            q = frame(a)
             for j in range(a + 1, b):
-                q = q.then(_frame_interval(imu, int(t_frames[j]), int(t_frames[j + 1]), noise))
+                q = q.then(frame(j))
             return q
 
         span_key = ("span", tuple(int(t) for t in t_frames[a:b + 1])) + _interval_key(

@@ -123,89 +123,100 @@ def imu_interval(imu: ImuData, t0_ns: int, t1_ns: int) -> tuple[Array, Array, Ar
 
 def preintegrate_readings(dt: Array, w: Array, a: Array, bg: Array, ba: Array, noise: ImuNoise | None = None,
                           t0_ns: int = 0, t1_ns: int | None = None) -> Preintegrated:
-    """Preintegrate sub-intervals ``dt`` with mean readings ``w, a`` at biases ``bg, ba`` (see module doc).
+    """Preintegrate sub-intervals ``dt`` with mean readings ``w, a`` at biases ``bg, ba`` (see module doc)."""
+    T = float(np.sum(dt))
+    t1 = t0_ns + int(round(T * 1e9)) if t1_ns is None else int(t1_ns)
+    return preintegrate_batch([(dt, w, a)], bg, ba, noise, [(int(t0_ns), t1)])[0]
 
-    The recursion of the module doc, evaluated in closed form over all sub-intervals at once: with the
-    rotations ``ΔR_k`` before step ``k`` (the only sequential product), the increments and bias Jacobians are
-    prefix sums, and the covariance is ``Σ_k F_k Q_k F_kᵀ`` with ``F_k`` the effect of step ``k``'s noise on
-    the final ``[δθ, δv, δp]`` (suffix sums)."""
+
+def preintegrate_batch(intervals: list[tuple[Array, Array, Array]], bg: Array, ba: Array,
+                       noise: ImuNoise | None, times: list[tuple[int, int]]) -> list[Preintegrated]:
+    """Several intervals at once (``intervals``: ``(dt, w, a)`` of each, ``times``: their ``(t0_ns, t1_ns)``).
+
+    The recursion of the module doc, evaluated in closed form over all sub-intervals: with the rotations
+    ``ΔR_k`` before step ``k`` (the only sequential product, done for all intervals together), the increments
+    and bias Jacobians are prefix sums, and the covariance is ``Σ_k F_k Q_k F_kᵀ`` with ``F_k`` the effect of
+    step ``k``'s noise on the final ``[δθ, δv, δp]`` (suffix sums). Intervals are padded to a common length
+    with empty sub-intervals (``dt = 0``), which change nothing."""
     bg = np.asarray(bg, dtype=float).copy()
     ba = np.asarray(ba, dtype=float).copy()
-    dt = np.asarray(dt, dtype=float)
-    n = int(dt.shape[0])
-    h = dt[:, None, None]
-    wh = (np.asarray(w, dtype=float) - bg) * dt[:, None]
-    ah = np.asarray(a, dtype=float) - ba
+    M, n = len(intervals), max(1, max(len(iv[0]) for iv in intervals))
+    dt = np.zeros((M, n))
+    w = np.zeros((M, n, 3))
+    a = np.zeros((M, n, 3))
+    for m, (d, wm, am) in enumerate(intervals):
+        dt[m, :len(d)], w[m, :len(d)], a[m, :len(d)] = d, wm, am
+    h = dt[..., None, None]
+    wh = (w - bg) * dt[..., None]
+    ah = a - ba
     dRk, Jr = so3_exp(wh), so3_right_jacobian(wh)
     half, Jr_half = so3_exp(0.5 * wh), so3_right_jacobian(0.5 * wh)
-    b = np.einsum("nij,nj->ni", half, ah)
-    Rc = np.empty((n + 1, 3, 3))                       # ΔR before each step, and the final one
-    Rc[0] = np.eye(3)
+    b = np.einsum("mnij,mnj->mni", half, ah)
+    Rc = np.empty((M, n + 1, 3, 3))                    # ΔR before each step, and the final one
+    Rc[:, 0] = np.eye(3)
     for k in range(n):
-        Rc[k + 1] = Rc[k] @ dRk[k]
-    R = Rc[:-1]
-    Rb = np.einsum("nij,nj->ni", R, b)
+        Rc[:, k + 1] = Rc[:, k] @ dRk[:, k]
+    R = Rc[:, :-1]
+    Rb = np.einsum("mnij,mnj->mni", R, b)
 
     def before(x: Array) -> Array:
-        """Exclusive prefix sums ``Σ_{m<k} x_m`` for k = 0..n (n + 1 entries)."""
-        out = np.zeros((n + 1,) + x.shape[1:])
-        np.cumsum(x, axis=0, out=out[1:])
+        """Exclusive prefix sums ``Σ_{m<k} x_m`` along the steps, k = 0..n (n + 1 entries)."""
+        out = np.zeros((M, n + 1) + x.shape[2:])
+        np.cumsum(x, axis=1, out=out[:, 1:])
         return out
 
-    V = before(Rb * dt[:, None])                       # Δv before each step
-    dp = np.sum(V[:-1] * dt[:, None] + 0.5 * Rb * dt[:, None] ** 2, axis=0)
-    S = before(Rc[1:] @ Jr * h)
-    J_Rk = -np.swapaxes(Rc, 1, 2) @ S                  # J_R before each step, and the final one
-    dRb_g = -R @ hat(b) @ J_Rk[:-1] + R @ half @ hat(ah) @ Jr_half * (0.5 * h)
+    V = before(Rb * dt[..., None])                     # Δv before each step
+    dp = np.sum(V[:, :-1] * dt[..., None] + 0.5 * Rb * dt[..., None] ** 2, axis=1)
+    S = before(Rc[:, 1:] @ Jr * h)
+    J_Rk = -np.swapaxes(Rc, -1, -2) @ S                # J_R before each step, and the final one
+    dRb_g = -R @ hat(b) @ J_Rk[:, :-1] + R @ half @ hat(ah) @ Jr_half * (0.5 * h)
     dRb_a = -R @ half
     Jvg, Jva = before(dRb_g * h), before(dRb_a * h)
-    J_pg = np.sum(Jvg[:-1] * h + 0.5 * dRb_g * h * h, axis=0)
-    J_pa = np.sum(Jva[:-1] * h + 0.5 * dRb_a * h * h, axis=0)
-    cov = np.zeros((9, 9))
-    if noise is not None and n:
-        cov = _noise_covariance(dt, Rc, Rb, Jr, half, noise)
-    T = float(dt.sum())
-    t1 = t0_ns + int(round(T * 1e9)) if t1_ns is None else int(t1_ns)
-    return Preintegrated(int(t0_ns), t1, Rc[n], V[n], dp, J_Rk[n], Jvg[n], Jva[n], J_pg, J_pa,
-                         0.5 * (cov + cov.T), bg, ba)
+    J_pg = np.sum(Jvg[:, :-1] * h + 0.5 * dRb_g * h * h, axis=1)
+    J_pa = np.sum(Jva[:, :-1] * h + 0.5 * dRb_a * h * h, axis=1)
+    cov = _noise_covariance(dt, Rc, Rb, Jr, half, noise) if noise is not None else np.zeros((M, 9, 9))
+    cov = 0.5 * (cov + np.swapaxes(cov, 1, 2))
+    return [Preintegrated(t0, t1, Rc[m, n], V[m, n], dp[m], J_Rk[m, n], Jvg[m, n], Jva[m, n], J_pg[m], J_pa[m],
+                          cov[m], bg, ba) for m, (t0, t1) in enumerate(times)]
 
 
 def _noise_covariance(dt: Array, Rc: Array, Rb: Array, Jr: Array, half: Array, noise: ImuNoise) -> Array:
-    """Covariance of the final ``[δθ, δv, δp]`` from the white noise of every step (``preintegrate_readings``).
+    """Covariance of the final ``[δθ, δv, δp]`` of each interval from the white noise of its steps.
 
     The error recursion ``δθ' = ΔR_kᵀ δθ``, ``δv' = δv - ΔR hat(b) h δθ``, ``δp' = δp + h δv - ½ ΔR hat(b) h² δθ``
     has the transition from after step ``k`` to the end ``Φ_θθ = ΔR_Nᵀ ΔR_{k+1}``,
     ``Φ_vθ = -Σ_{m>k} h_m hat(ΔR_m b_m) ΔR_{k+1}``,
     ``Φ_pθ = -Σ_{m>k} (½ h_m² + h_m (T - t_{m+1})) hat(ΔR_m b_m) ΔR_{k+1}``, ``Φ_vv = Φ_pp = I``,
     ``Φ_pv = (T - t_{k+1}) I``; step ``k``'s noise enters through
-    ``B_k = [[-J_r h, 0], [0, -ΔR half h], [0, -½ ΔR half h²]]``."""
-    n = dt.shape[0]
-    h = dt[:, None, None]
-    t_after = np.cumsum(dt)                              # t_{k+1}
-    rest = t_after[-1] - t_after                         # T - t_{k+1}
+    ``B_k = [[-J_r h, 0], [0, -ΔR half h], [0, -½ ΔR half h²]]``; empty steps (``h = 0``) add nothing."""
+    M, n = dt.shape
+    h = dt[..., None, None]
+    t_after = np.cumsum(dt, axis=1)                      # t_{k+1}
+    rest = (t_after[:, -1:] - t_after)[..., None, None]  # T - t_{k+1}
     Hb = hat(Rb)
 
     def after(x: Array) -> Array:
-        """Suffix sums ``Σ_{m>k} x_m`` for k = 0..n-1."""
+        """Suffix sums ``Σ_{m>k} x_m`` along the steps, k = 0..n-1."""
         out = np.zeros_like(x)
-        out[:-1] = np.cumsum(x[::-1], axis=0)[::-1][1:]
+        out[:, :-1] = np.cumsum(x[:, ::-1], axis=1)[:, ::-1][:, 1:]
         return out
 
-    R1 = Rc[1:]                                          # ΔR_{k+1}
-    Phi_th = np.swapaxes(Rc[n], 0, 1)[None] @ R1
+    R1 = Rc[:, 1:]                                       # ΔR_{k+1}
+    Phi_th = np.swapaxes(Rc[:, n], -1, -2)[:, None] @ R1
     Phi_vth = -after(Hb * h) @ R1
-    Phi_pth = -after(Hb * (0.5 * h * h + h * rest[:, None, None])) @ R1
+    Phi_pth = -after(Hb * (0.5 * h * h + h * rest)) @ R1
     G = -Jr * h                                          # gyro noise -> δθ after the step
-    Av = -(Rc[:-1] @ half) * h                           # accel noise -> δv after the step
-    F = np.zeros((n, 9, 6))
-    F[:, 0:3, 0:3] = Phi_th @ G
-    F[:, 3:6, 0:3] = Phi_vth @ G
-    F[:, 6:9, 0:3] = Phi_pth @ G
-    F[:, 3:6, 3:6] = Av
-    F[:, 6:9, 3:6] = Av * (0.5 * h + rest[:, None, None])
-    q = np.concatenate([np.full((n, 3), noise.gyro_noise ** 2), np.full((n, 3), noise.accel_noise ** 2)], axis=1)
-    Fq = F * (q / dt[:, None])[:, None, :]
-    return np.einsum("nij,nkj->ik", Fq, F)
+    Av = -(Rc[:, :-1] @ half) * h                        # accel noise -> δv after the step
+    F = np.zeros((M, n, 9, 6))
+    F[..., 0:3, 0:3] = Phi_th @ G
+    F[..., 3:6, 0:3] = Phi_vth @ G
+    F[..., 6:9, 0:3] = Phi_pth @ G
+    F[..., 3:6, 3:6] = Av
+    F[..., 6:9, 3:6] = Av * (0.5 * h + rest)
+    q = np.concatenate([np.full((M, n, 3), noise.gyro_noise ** 2), np.full((M, n, 3), noise.accel_noise ** 2)], -1)
+    inv_dt = np.divide(1.0, dt, out=np.zeros_like(dt), where=dt > 0)
+    Fq = F * (q * inv_dt[..., None])[:, :, None, :]
+    return np.einsum("mnij,mnkj->mik", Fq, F)
 
 
 def preintegrate(imu: ImuData, t0_ns: int, t1_ns: int, bg: Array, ba: Array,

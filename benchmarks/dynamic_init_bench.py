@@ -259,6 +259,8 @@ def main() -> None:
                     help="instead: ATE of the estimator started dynamically vs from the true state")
     ap.add_argument("--summary", action="store_true",
                     help="one table: ideal stereo (5 seeds), ideal mono (3), hard stereo (8), hard mono (8)")
+    ap.add_argument("--timing", action="store_true",
+                    help="CPU time per attempt on fixed windows, first call and with the preintegration cached")
     ap.add_argument("--no-plot", action="store_true", help="do not write docs/img/dynamic_init_errors_*.png")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args()
@@ -276,6 +278,9 @@ def main() -> None:
     trajectories = args.trajectories.split(",") if args.world == "ideal" else ["V1_01_easy"]
     if args.summary:
         summary(cfg)
+        return
+    if args.timing:
+        timing(cfg)
         return
     if args.estimator:
         if kw:
@@ -331,6 +336,39 @@ def summary(cfg: DynamicInitConfig) -> None:
         cases = [run_case(t, s, cfg, stereo, world) for t in trajs for s in range(seeds)]
         name = f"{world}, {'stereo' if stereo else 'mono'}"
         print(_row(name, cases).replace(f"| {name} |", f"| {name} | {seeds} x {len(trajs)} |", 1), flush=True)
+
+
+def timing(cfg: DynamicInitConfig, repeats: int = 5) -> None:
+    """CPU time of one attempt on fixed windows: the first call (nothing cached) and a repeated one (the
+    preintegration of the window's frames cached, as between the estimator's overlapping attempts)."""
+    import backend.dynamic_init as di
+    from vio.sim.features import TrackOptions
+
+    def shape(traj: str, stereo: bool, n: int):
+        return make_sequence_in_memory(SimConfig(trajectory=traj, duration_s=2.2, seed=1, features_only=True,
+                                                 stereo=stereo, tracks=TrackOptions(max_features=n)))
+
+    cases = [("stereo, 200 tracks, figure8", 2.0, lambda: shape("figure8", True, 200)),
+             ("stereo, 200 tracks, figure8", 0.75, lambda: shape("figure8", True, 200)),
+             ("mono, 25 tracks, drone", 2.0, lambda: shape("drone", False, 25)),
+             ("hard world, stereo (60 tracks)", 2.0, lambda: make_window("V1_01_easy", 1, True, "hard")[0]),
+             ("hard world, mono (25 tracks)", 2.0, lambda: make_window("V1_01_easy", 1, False, "hard")[0])]
+    print(f"\n### CPU time per attempt (median of {repeats})\n")
+    print("| window | length [s] | reason | first call [ms] | cached preintegration [ms] |")
+    print("|---|---|---|---|---|")
+    for name, length, make in cases:
+        sim = make()
+        tr = sim.tracks
+        k = next(i for i, f in enumerate(tr) if f.t_ns - tr[0].t_ns >= length * 1e9 - 1e6)
+        cold, warm, info = [], [], {}
+        for _ in range(repeats):
+            di._CACHE.clear()
+            for out in (cold, warm):
+                c0 = time.process_time()
+                dynamic_initialize(sim.imu, tr[:k + 1], sim.calibration, cfg, info)
+                out.append(time.process_time() - c0)
+        print(f"| {name} | {length:g} | {info['reason']} | {np.median(cold) * 1e3:.0f} | "
+              f"{np.median(warm) * 1e3:.0f} |", flush=True)
 
 
 def plot(rows: list, out: Path) -> None:
