@@ -13,7 +13,7 @@ from conftest import shared_path
 
 import backend.dynamic_init as di
 from backend.dynamic_init import DynamicInitConfig, build_state, dynamic_initialize
-from backend.preintegration import imu_interval, preintegrate, preintegrate_readings
+from backend.preintegration import imu_interval, preintegrate, preintegrate_batch, preintegrate_readings
 from backend.propagation import integrate_mean
 from vio.errors import ConfigError, InputError
 from vio.geometry import numerical_jacobian, quat_to_rot, so3_exp, so3_log
@@ -109,6 +109,18 @@ def test_preintegration_composition_is_exact(rng):
         np.testing.assert_allclose(getattr(both, name), getattr(whole, name), atol=1e-8, err_msg=name)
     with pytest.raises(InputError):
         second.then(first)
+
+
+def test_preintegration_batch_equals_one_by_one(rng):
+    """Intervals of different lengths in one pass (padded with empty steps) give what each gives alone."""
+    noise = ImuNoise(gyro_noise=0.01, accel_noise=0.1)
+    bg, ba = rng.normal(0, 0.01, 3), rng.normal(0, 0.1, 3)
+    ivs = [_readings(rng, n) for n in (3, 11, 7)]
+    times = [(0, int(round(iv[0].sum() * 1e9))) for iv in ivs]
+    for q, iv, (t0, t1) in zip(preintegrate_batch(ivs, bg, ba, noise, times), ivs, times):
+        one = preintegrate_readings(*iv, bg, ba, noise, t0, t1)
+        for name in ("dR", "dv", "dp", "J_R_bg", "J_v_bg", "J_v_ba", "J_p_bg", "J_p_ba", "cov"):
+            np.testing.assert_allclose(getattr(q, name), getattr(one, name), atol=1e-15, err_msg=name)
 
 
 def test_imu_interval_interpolates_and_checks_coverage():
