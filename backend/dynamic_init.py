@@ -8,15 +8,17 @@ triangulated features, a covariance, and quality figures. See ``docs/dynamic_ini
 Method (after Dong-Si & Mourikis 2012, OpenVINS's ``DynamicInitializer`` and the rotation-translation
 decoupling of He et al. 2023):
 
-1. **Gates** that cost microseconds: window length; the image does not move (median raw feature
-   displacement below ``static_max_disparity_px``: ``"static"``, the static initialiser's case).
+1. **Gates** that cost microseconds: window length, IMU coverage; the image does not move (median
+   first-to-last feature displacement below ``static_max_disparity_px``: ``"static"``, the static
+   initialiser's case), decided before any preintegration.
 2. **Preintegration** (:mod:`backend.preintegration`) between keyframes at ``b_g = b_a = 0``, composed from
-   per-frame intervals that are cached across attempts (consecutive windows overlap).
-3. **Gyroscope bias** from the images alone: for consecutive keyframes the epipolar constraint
+   per-frame intervals that are cached across attempts (consecutive windows overlap) and integrated in one
+   vectorised batch.
+3. **Gyroscope bias** from the images alone: for keyframe pairs the epipolar constraint
    ``tᵀ ((R_CI ΔR(b_g) R_IC f_j) × f_i) = 0`` with the translation direction ``t`` eliminated (smallest
-   eigenvector, Kneip & Lynen 2013); Gauss-Newton on ``b_g`` with Cauchy weights. A real MEMS gyro's bias
-   (0.08 rad/s on EuRoC) rotates a 2 s window by 9°: the linear alignment at zero gyro bias then misfits by
-   tens of pixels.
+   eigenvector, Kneip & Lynen 2013); Gauss-Newton on ``b_g`` and the directions with Cauchy weights. A real
+   MEMS gyro's bias (0.08 rad/s on EuRoC) rotates a 2 s window by 9°: the linear alignment at zero gyro bias
+   then misfits by tens of pixels.
 4. Gates on the bias-corrected rotation-compensated parallax (``"low_parallax"``), the accelerometer
    excitation of a mono rig (``"low_excitation"``) and the feature count (``"few_features"``).
 5. **Linear alignment** with RANSAC over features. Unknowns: first-frame velocity ``v_0``, gravity ``g_0``
@@ -26,17 +28,18 @@ decoupling of He et al. 2023):
    ``S R_CI R_kᵀ (P_f - v_0 t_k - ½ g_0 t_k² - Δp_{0k}) = S R_CI p_CinI``,  ``S = [[1,0,-x],[0,1,-y]]``.
    Each feature is eliminated once into a 6x6 normal block over ``(v_0, g_0)``; a hypothesis sums the blocks
    of ``ransac_subset`` random features and minimises the quadratic in ``g_0`` on the sphere ``|g_0| = 9.81``
-   (Lagrange multiplier: the secular equation solved by safeguarded Newton); hypotheses are scored by the reprojection
-   errors of all observations (truncated at ``ransac_threshold_px``). The best one's inliers are refitted
-   (reweighted by the inverse depths) and re-classified once.
+   (Lagrange multiplier: the secular equation solved by safeguarded Newton); hypotheses are scored by the
+   reprojection errors of all observations (truncated at ``ransac_threshold_px``). The best one's inliers are
+   refitted (reweighted by the inverse depths) and re-classified once.
 6. **Gravity-aligned frame.** ``R_GI0`` puts ``-g_0`` on +z with **yaw 0 for the first frame**; the first
    IMU frame is at the origin.
 7. **Refinement** by Levenberg-Marquardt over all keyframe poses, velocities, one gyro and one accelerometer
    bias and the features (eliminated by the Schur complement), with whitened reprojection residuals under a
    robust loss (``robust_loss``), preintegration residuals (bias-corrected to first order) and weak bias
    priors. The normal equations are assembled from per-observation blocks. The gauge (first position, first
-   yaw) is fixed: the first rotation moves only in roll/pitch. Observations beyond ``outlier_sigmas`` are
-   dropped and the refinement repeated.
+   yaw) is fixed: the first rotation moves only in roll/pitch. Observations beyond ``outlier_sigmas`` and
+   tracks beyond ``outlier_track_sigmas`` times the window's noise level are dropped and the refinement
+   repeated.
 8. **Covariance** of the refined problem (features marginalised), mapped to the error states of the
    estimator (``[δθ, δp, δv, δbg, δba]`` with right perturbation for the IMU, ``[δθ, δp]`` per clone, laid
    out by :class:`backend.state.Columns`) plus a small gauge term (global yaw and position).
