@@ -111,12 +111,14 @@ class NoiseConfig:
     adapt_gain: float = 0.5               # a step multiplies the IMU noise by (measured / predicted)^gain
     min_state_share: float = 0.05         # the IMU noise adapts only where tr(H P Hᵀ) is >= this share of the rows
     max_scale: float = 10.0               # bounds of the online scale (relative to the noise at initialisation)
+    gap_gyro: float = 0.5                 # rad/s: rotation rate the device may have had while the IMU was silent
+    gap_accel: float = 2.0                # m/s²: its acceleration (bridged gaps; long ones reset the filter)
     min_scale: float = 1.0
 
     def validate(self) -> None:
         if self.adapt_frames < 5:
             raise ConfigError("backend.noise.adapt_frames must be at least 5")
-        _positive("noise", self, ("adapt_gain", "max_scale", "min_scale", "min_state_share"))
+        _positive("noise", self, ("adapt_gain", "max_scale", "min_scale", "min_state_share", "gap_gyro", "gap_accel"))
         if self.min_scale > self.max_scale:
             raise ConfigError("backend.noise.min_scale must not exceed backend.noise.max_scale")
 
@@ -124,6 +126,10 @@ class NoiseConfig:
 @dataclass(frozen=True)
 class DynamicInitConfig:
     """Dynamic (in-motion) initialisation (``backend/dynamic_init.py``; all times in seconds)."""
+
+    MOVED: ClassVar[dict[str, str]] = {"huber_sigmas": "robust_sigmas",
+                                       "static_max_accel_std": "static_max_disparity_px",
+                                       "static_max_gyro_std": "static_max_disparity_px"}
 
     enabled: bool = True                  # try a visual-inertial alignment when the IMU is not still
     every: int = 5                        # frames between attempts

@@ -93,6 +93,7 @@ class Estimator:
         #: white-noise densities read off the static-initialisation window (None before / without one)
         self.noise_identified: dict | None = None
         self._events: list[Event] = []
+        self._gap_reported: int | None = None
         #: Estimated IMU intrinsics: None unless calib.imu_intrinsics / calib.g_sensitivity.
         self.intrinsics: ImuIntrinsics | None = None
         self._still_means: tuple[Array, Array] | None = None
@@ -333,10 +334,6 @@ class Estimator:
         imu = sm.imu
         if t_ns <= imu.t_ns:
             return
-        last = self.imu_buf.last_t
-        if last is not None and last < t_ns - 0.1e9:
-            log.warning("IMU ends %.3f s before the image at t=%.3f s; holding the last reading",
-                        (t_ns - last) * 1e-9, t_ns * 1e-9)
         dt, w, a = self.imu_buf.interval(imu.t_ns, t_ns)
         res = propagate(imu, dt, w, a, self.noise, use_fej=self.config.use_fej, intrinsics=self.intrinsics)
         if res.Phi_x is None:
@@ -345,6 +342,28 @@ class Estimator:
             sm.propagate_with(res.Phi, res.Phi_x, [self.intrinsics], res.Q)
         imu.R, imu.p, imu.v, imu.t_ns = res.R, res.p, res.v, int(t_ns)
         imu.set_fej()
+        self._bridge_gap(dt, t_ns)
+
+    def _bridge_gap(self, dt: Array, t_ns: int) -> None:
+        """Time without IMU readings in the last propagation (sub-intervals longer than 1.5 sample periods) was
+        bridged by holding a reading: add the uncertainty of the unmeasured motion (``noise.gap_gyro``,
+        ``noise.gap_accel``: rotation rate and acceleration the device may have had) and report the gap once."""
+        gap = float(np.sum(np.maximum(dt - 1.5 / self.calib.imu.rate_hz, 0.0)))
+        if gap <= 0.0:
+            return
+        c, S = self.config.noise, ImuState
+        q = np.zeros(15)
+        q[S.TH] = (c.gap_gyro * gap) ** 2
+        q[S.V] = (c.gap_accel * gap) ** 2
+        q[S.P] = (0.5 * c.gap_accel * gap ** 2) ** 2
+        self.sm.add_noise([self.sm.imu], q)
+        last = self.imu_buf.last_t
+        if gap > 0.05 and last != self._gap_reported:
+            self._gap_reported = last
+            msg = (f"{gap:.3f} s without IMU readings before the image at t={t_ns * 1e-9:.3f} s: bridged with the "
+                   f"uncertainty of {c.gap_gyro:g} rad/s and {c.gap_accel:g} m/s² of unmeasured motion")
+            log.warning("%s", msg)
+            self._event(t_ns, "imu_gap", msg)
 
     def _disparity_px(self) -> float:
         """Median feature displacement [px] between the newest frame and the one ``zupt_disparity_frames``
