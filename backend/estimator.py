@@ -129,7 +129,8 @@ class Estimator:
         if first is None or t_ns - first < c.init.window_s * 1e9 * 0.95:
             return False
         _, w, a = self.imu_buf.window(t_ns - int(c.init.window_s * 1e9), t_ns)
-        init, test = static_initialize(w, a, self.calib.imu.rate_hz, c.init, self._init_disparity_px())
+        disparity, jitter = self._init_disparity_px()
+        init, test = static_initialize(w, a, self.calib.imu.rate_hz, c.init, disparity, jitter)
         self.static_info = {"reason": test.reason or "still", "motion_ratio": test.motion_ratio,
                             "gravity_error": test.gravity_error, "disparity_px": test.disparity_px}
         if init is None:
@@ -157,28 +158,31 @@ class Estimator:
         self.noise = replace(base, gyro_noise=base.gyro_noise * fg, gyro_walk=base.gyro_walk * fg,
                              accel_noise=base.accel_noise * fa, accel_walk=base.accel_walk * fa)
 
-    def _init_disparity_px(self) -> float:
-        """Median feature displacement [px] over the static-initialisation window (first camera): between the
-        newest buffered frame and the oldest one within ``init.window_s`` of it. NaN without any tracks (an
-        IMU-only decision), inf when the frames share too few features (the view changed)."""
+    def _init_disparity_px(self) -> tuple[float, float]:
+        """Median feature displacement [px] over the static-initialisation window (first camera with tracks):
+        between the newest buffered frame and the oldest one within ``init.window_s`` of it, and between the
+        newest and the one before (the tracks' own frame-to-frame jitter). NaN without any tracks (an IMU-only
+        decision), inf when the frames share too few features (the view changed)."""
         frames = self._init_frames
+        nan = float("nan")
         if len(frames) < 2 or not any(len(ct) for ct in frames[-1].cameras.values()):
-            return float("nan")
+            return nan, nan
         newest = frames[-1]
         t0 = newest.t_ns - int(self.config.init.window_s * 1e9)
         oldest = next(f for f in frames if f.t_ns >= t0)
         if oldest is newest:
-            return float("nan")
-        d = []
-        for cam, b in newest.cameras.items():
-            a = oldest.cameras.get(cam)
-            if a is None or not len(a) or not len(b):
+            return nan, nan
+        return self._median_displacement_px(oldest, newest), self._median_displacement_px(frames[-2], newest)
+
+    def _median_displacement_px(self, a: FrameTracks, b: FrameTracks) -> float:
+        for cam, cb in b.cameras.items():
+            ca = a.cameras.get(cam)
+            if ca is None or not len(ca) or not len(cb):
                 continue
-            _, ka, kb = np.intersect1d(a.ids, b.ids, assume_unique=True, return_indices=True)
-            d.append(np.linalg.norm(np.asarray(a.xy)[ka] - np.asarray(b.xy)[kb], axis=1))
-            break                                        # the first camera with tracks
-        v = np.concatenate(d) if d else np.zeros(0)
-        return float(np.median(v) * self.focal) if v.size >= 5 else float("inf")
+            _, ka, kb = np.intersect1d(ca.ids, cb.ids, assume_unique=True, return_indices=True)
+            d = np.linalg.norm(np.asarray(ca.xy)[ka] - np.asarray(cb.xy)[kb], axis=1)
+            return float(np.median(d) * self.focal) if d.size >= 5 else float("inf")
+        return float("inf")
 
     def default_initial_covariance(self, R_GI: Array, sigma_tilt: float = 0.0, sigma_bg: float = 0.0,
                                    sigma_ba: float = 0.0) -> Array:
@@ -417,81 +421,27 @@ class Estimator:
         return lost, old_ids
 
     def feed_tracks(self, tracks: FrameTracks) -> Estimate | None:
+        """One camera frame's tracks: propagate to it, clone, ZUPT, SLAM and MSCKF updates, slide the window
+        (module docstring). Returns the estimate at the frame, None before initialisation."""
         t_ns = int(tracks.t_ns) + self.offset_ns
         t0 = time.perf_counter()
         self.frames += 1
         if self.sm is None:
-            self._keep_init_frame(tracks)
-            if not self._try_init(t_ns):
-                self._status = {int(i): "tracked" for ct in tracks.cameras.values() for i in ct.ids}
-                if self._try_dynamic_init(tracks):
-                    self._last = self._estimate()
-                    self.timing = {"propagation": 0.0, "update": time.perf_counter() - t0,
-                                   "total": time.perf_counter() - t0, "features_used": 0}
-                    return self._last
+            if not self._initialise(tracks, t_ns, t0):
                 return None
-            self._init_frames.clear()
+            if self.sm.clones:                  # the dynamic initialiser built the window from this frame
+                return self._last
         sm = self.sm
         if sm.clones and t_ns <= next(reversed(sm.clones)):
             log.warning("frame at t=%.3f s is not after the previous one; ignored", t_ns * 1e-9)
             return self._last
         t_prev = next(reversed(sm.clones)) if sm.clones else None
-        oc = self.online_calib
-        self._t_cam = int(tracks.t_ns)
-        self._propagate_to(int(tracks.t_ns) + self._td_ns())
+        self._add_frame(tracks, t_ns)
         t1 = time.perf_counter()
-        extra = None
-        if oc is not None and oc.td is not None:
-            w_m, a_m = self.imu_buf._interp(sm.imu.t_ns)
-            w_c, _, bg_c, _ = self._corrected(w_m[None], a_m[None], sm.imu)   # the body rate at the clone
-            extra = oc.clone_jacobian(w_c[0] - bg_c, sm.imu.v)
-        sm.clone_imu(t_ns, extra)
-        if oc is not None and oc.pixel_measurements:
-            tracks = self._pixel_tracks(tracks)
-        self.db.add_frame(t_ns, tracks)
-        self._history.append(dict(self.db.frames[t_ns]))
         self.zupt_active = self._zupt(t_prev, t_ns)
-        m = self.config.window_size
-        full = len(sm.clones) > m
+        full = len(sm.clones) > self.config.window_size
         status: dict[int, str] = {int(i): "tracked" for i in self.db.frame_ids(t_ns)}
-        if self.slam is not None:  # --- SLAM hook 1: update/marginalise landmarks, drop their ids ---
-            self.slam.update(sm, t_ns, self.db, status)
-            if oc is not None:
-                oc.sync()
-        lost, old_ids = self._select_features(t_ns, full)
-        if self.slam is not None and old_ids.size:  # --- SLAM hook 2: long tracks become landmarks ---
-            new = self.slam.initialize(sm, list(sm.clones.values()), self.db, old_ids, status, t_ns=t_ns)
-            old_ids = np.setdiff1d(old_ids, new, assume_unique=True)
-            if oc is not None:
-                oc.sync()
-        cand = np.union1d(lost, old_ids)
-        clone_list = list(sm.clones.values())
-        stats: dict = {}
-        if cand.size:
-            obs = self.db.gather(cand, list(sm.clones), self.cam_ids)
-            enough = obs.n_clones >= self.config.msckf.min_track_length
-            for i in obs.ids[~enough & np.isin(obs.ids, lost)]:
-                status[int(i)] = "lost"
-            if np.any(enough):
-                use = obs.subset(enough)
-                if len(use) > self.config.msckf.max_features:
-                    order = np.argsort(-use.n_clones, kind="stable")[: self.config.msckf.max_features]
-                    keep = np.zeros(len(use), dtype=bool)
-                    keep[order] = True
-                    use = use.subset(keep)
-                params = self.params
-                if oc is not None and oc.options.extrinsics:
-                    params = replace(params, max_reproj=params.max_reproj + oc.reprojection_slack(sm))
-                outcome, stats = msckf_update(sm, clone_list, use, self.ext, params, t_ns=t_ns, calib=oc)
-                if "innovation" in stats:
-                    self.adapter.add(*stats["innovation"])
-                for i, o in zip(use.ids, outcome):
-                    status[int(i)] = _STATUS[int(o)]
-                self.db.remove_features(np.union1d(use.ids, lost))
-            else:
-                self.db.remove_features(lost)
-        if oc is not None:
-            oc.sync()
+        stats = self._update(t_ns, full, status)
         if full:
             oldest = sm.oldest_clone
             sm.marginalize(oldest)
@@ -507,6 +457,86 @@ class Estimator:
         self._status = status
         self._last = self._estimate()
         return self._last
+
+    def _initialise(self, tracks: FrameTracks, t_ns: int, t0: float) -> bool:
+        """Before initialisation: buffer the frame and try the static, then the dynamic initialiser. True when
+        the filter runs from now on (after a dynamic start, ``_last`` is already the estimate at this frame)."""
+        self._keep_init_frame(tracks)
+        if self._try_init(t_ns):
+            self._init_frames.clear()
+            return True
+        self._status = {int(i): "tracked" for ct in tracks.cameras.values() for i in ct.ids}
+        if not self._try_dynamic_init(tracks):
+            return False
+        self._last = self._estimate()
+        self.timing = {"propagation": 0.0, "update": time.perf_counter() - t0, "total": time.perf_counter() - t0,
+                       "features_used": 0}
+        return True
+
+    def _add_frame(self, tracks: FrameTracks, t_ns: int) -> None:
+        """Propagate to the frame, clone the IMU pose (with the time-offset Jacobian when it is estimated) and
+        enter its tracks into the feature database."""
+        sm, oc = self.sm, self.online_calib
+        self._t_cam = int(tracks.t_ns)
+        self._propagate_to(int(tracks.t_ns) + self._td_ns())
+        extra = None
+        if oc is not None and oc.td is not None:
+            w_m, a_m = self.imu_buf._interp(sm.imu.t_ns)
+            w_c, _, bg_c, _ = self._corrected(w_m[None], a_m[None], sm.imu)   # the body rate at the clone
+            extra = oc.clone_jacobian(w_c[0] - bg_c, sm.imu.v)
+        sm.clone_imu(t_ns, extra)
+        if oc is not None and oc.pixel_measurements:
+            tracks = self._pixel_tracks(tracks)
+        self.db.add_frame(t_ns, tracks)
+        self._history.append(dict(self.db.frames[t_ns]))
+
+    def _update(self, t_ns: int, full: bool, status: dict[int, str]) -> dict:
+        """The frame's SLAM and MSCKF updates; ``status`` gets what happened to each feature. Returns the MSCKF
+        statistics."""
+        sm, oc = self.sm, self.online_calib
+        if self.slam is not None:      # update / marginalise the landmarks seen now, drop their ids
+            self.slam.update(sm, t_ns, self.db, status)
+            if oc is not None:
+                oc.sync()
+        lost, old_ids = self._select_features(t_ns, full)
+        if self.slam is not None and old_ids.size:     # long tracks become landmarks when there is room
+            new = self.slam.initialize(sm, list(sm.clones.values()), self.db, old_ids, status, t_ns=t_ns)
+            old_ids = np.setdiff1d(old_ids, new, assume_unique=True)
+            if oc is not None:
+                oc.sync()
+        stats = self._msckf(t_ns, lost, np.union1d(lost, old_ids), status)
+        if oc is not None:
+            oc.sync()
+        return stats
+
+    def _msckf(self, t_ns: int, lost: NDArray[np.int64], cand: NDArray[np.int64], status: dict[int, str]) -> dict:
+        """MSCKF update with the candidate features that have enough clones (longest tracks first, at most
+        ``msckf.max_features``); features lost with too few are dropped."""
+        if not cand.size:
+            return {}
+        sm, oc, c = self.sm, self.online_calib, self.config.msckf
+        obs = self.db.gather(cand, list(sm.clones), self.cam_ids)
+        enough = obs.n_clones >= c.min_track_length
+        for i in obs.ids[~enough & np.isin(obs.ids, lost)]:
+            status[int(i)] = "lost"
+        if not np.any(enough):
+            self.db.remove_features(lost)
+            return {}
+        use = obs.subset(enough)
+        if len(use) > c.max_features:
+            keep = np.zeros(len(use), dtype=bool)
+            keep[np.argsort(-use.n_clones, kind="stable")[: c.max_features]] = True
+            use = use.subset(keep)
+        params = self.params
+        if oc is not None and oc.options.extrinsics:
+            params = replace(params, max_reproj=params.max_reproj + oc.reprojection_slack(sm))
+        outcome, stats = msckf_update(sm, list(sm.clones.values()), use, self.ext, params, t_ns=t_ns, calib=oc)
+        if "innovation" in stats:
+            self.adapter.add(*stats["innovation"])
+        for i, o in zip(use.ids, outcome):
+            status[int(i)] = _STATUS[int(o)]
+        self.db.remove_features(np.union1d(use.ids, lost))
+        return stats
 
     def _keep_init_frame(self, tracks: FrameTracks) -> None:
         """Buffer the tracks of a frame before initialisation: the windows of both initialisers."""

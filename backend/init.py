@@ -111,8 +111,12 @@ def _below_floor(gyro: Array, accel: Array, chunk: int, config: InitConfig) -> b
 
 
 def still_test(gyro: Array, accel: Array, rate_hz: float, config: InitConfig,
-               disparity_px: float = float("nan")) -> StillTest:
-    """Whether the window of readings (and the image, when ``disparity_px`` is known) says "still"."""
+               disparity_px: float = float("nan"), jitter_px: float = 0.0) -> StillTest:
+    """Whether the window of readings (and the image, when ``disparity_px`` is known) says "still".
+
+    ``disparity_px``: median feature displacement over the window; ``jitter_px``: between consecutive frames.
+    Tracks with independent errors are displaced by about their jitter whatever the time apart, so the image
+    limit is the larger of ``max_disparity_px`` and 1.5 times the jitter (motion grows with the time apart)."""
     if gyro.shape[0] < 10:
         return StillTest(False, float("inf"), float("inf"), disparity_px, "short")
     chunk = int(round(config.chunk_s * rate_hz))
@@ -123,7 +127,8 @@ def still_test(gyro: Array, accel: Array, rate_hz: float, config: InitConfig,
         reason = "imu_motion"
     elif g_err > config.gravity_tolerance:
         reason = "gravity"
-    elif disparity_px == disparity_px and not disparity_px < config.max_disparity_px:   # NaN: no tracks
+    elif disparity_px == disparity_px and not disparity_px < max(config.max_disparity_px,  # NaN: no tracks
+                                                                  1.5 * np.nan_to_num(jitter_px, posinf=0.0)):
         reason = "disparity"
     return StillTest(not reason, ratio, g_err, disparity_px, reason)
 
@@ -141,7 +146,7 @@ def identify_noise(gyro: Array, accel: Array, rate_hz: float, tau_s: float) -> t
 
 
 def static_initialize(gyro: Array, accel: Array, rate_hz: float, config: InitConfig,
-                      disparity_px: float = float("nan"), bias_along_gravity: bool = True
+                      disparity_px: float = float("nan"), jitter_px: float = 0.0, bias_along_gravity: bool = True
                       ) -> tuple[StaticInit | None, StillTest]:
     """Static initialisation from a window of readings: ``(StaticInit, test)``, or ``(None, test)`` when the
     window is not still (``test.reason`` says why).
@@ -150,7 +155,7 @@ def static_initialize(gyro: Array, accel: Array, rate_hz: float, config: InitCon
     attributed to the accelerometer bias along the vertical (the horizontal bias components cannot be told
     apart from tilt and stay 0), so that the zero-motion model holds exactly at the start.
     """
-    test = still_test(gyro, accel, rate_hz, config, disparity_px)
+    test = still_test(gyro, accel, rate_hz, config, disparity_px, jitter_px)
     if not test.still:
         return None, test
     a_mean = accel.mean(axis=0)

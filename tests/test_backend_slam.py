@@ -358,8 +358,9 @@ def test_vio_run_slam_option_logs_landmarks(tmp_path, capsys):
     pts = np.asarray(pts, dtype=float)
     assert np.all(np.isfinite(pts)) and np.max(np.linalg.norm(pts, axis=1)) < 100.0
     capsys.readouterr()
-    assert main(["run", str(seq), "--out", str(tmp_path / "run2"), "--tracks", str(seq / "tracks.csv"),
-                 "--slam", "-1"]) == 2
+    with pytest.raises(SystemExit) as e:     # argparse refuses it before anything runs
+        main(["run", str(seq), "--out", str(tmp_path / "run2"), "--tracks", str(seq / "tracks.csv"), "--slam", "-1"])
+    assert e.value.code == 2 and "--slam" in capsys.readouterr().err
 
 
 # ---- the track model of the KLT front end: landmark random walk (track drift) and a life cap -------------

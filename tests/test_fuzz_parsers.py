@@ -274,8 +274,6 @@ def test_config_from_dict_random(data):
     assert from_dict(yaml.safe_load(cfg.to_yaml())).to_dict() == cfg.to_dict()  # what it shows, it reads back
 
 
-@pytest.mark.xfail(strict=True, reason="vio/config.py from_dict: a section that is not a mapping (e.g. "
-                   "'aiding: true') raises AttributeError/TypeError, not ConfigError: lead")
 @FEWER
 @given(data=_config_dicts(sections_are_mappings=False))
 def test_config_section_that_is_not_a_mapping(data):
