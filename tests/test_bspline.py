@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
+from vio.errors import OutOfRangeError
 from vio.geometry import quat_to_rot, so3_exp, so3_log
 from vio.imu import G_VEC
 from vio.motion.bspline import SE3BSpline, basis, interpolate_bspline
-from vio.motion.interpolation import OutOfRangeError
 from vio.trajectory import Trajectory, read_trajectory
 
 T0 = 1_403_715_524_907_140_000  # an epoch-like time, as in EuRoC

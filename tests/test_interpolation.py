@@ -7,9 +7,9 @@ import importlib.util
 import numpy as np
 import pytest
 
-from vio.errors import VioError
+from vio.errors import OutOfRangeError, VioError
 from vio.geometry import quat_from_rotvec, quat_to_rot, so3_exp, so3_log
-from vio.motion.interpolation import METHODS, OutOfRangeError, interpolate
+from vio.motion.interpolation import METHODS, interpolate
 from vio.motion.splines import (
     QUADRATIC_CLOSINGS,
     CubicSpline,

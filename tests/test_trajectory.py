@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from conftest import SHARED_DATA, shared_path
 
-from vio.errors import InputError
+from vio.errors import InputError, OutOfRangeError
 from vio.geometry import quat_to_rot, so3_exp
-from vio.motion.interpolation import OutOfRangeError, interpolate_linear
+from vio.motion.interpolation import interpolate_linear
 from vio.trajectory import (
     Trajectory,
     format_ns_as_seconds,

@@ -45,6 +45,10 @@ class EstimationError(VioError):
         super().__init__(f"{when}{message}")
 
 
+class OutOfRangeError(VioError):
+    """A query time lies outside the samples (of a trajectory, a spline) and extrapolation was not asked for."""
+
+
 class OutputError(VioError):
     """An output could not be written (no space left, permission, read-only file system): names the path and
     the system's reason; what was written before stays valid."""

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vio.errors import InputError, VioError
+from vio.errors import InputError, OutOfRangeError, VioError
 from vio.geometry import quat_slerp, quat_to_rot, rot_to_quat, so3_exp, so3_log
 from vio.trajectory import Trajectory
 
@@ -195,8 +195,6 @@ class SE3BSpline:
         if check and not extrapolate and t.size:
             out = (t < self.t_min_ns) | (t > self.t_max_ns)
             if np.any(out):
-                from vio.motion.interpolation import OutOfRangeError
-
                 bad = int(t[np.flatnonzero(out)[0]])
                 raise OutOfRangeError(f"query time {bad} ns is outside the spline's range "
                                       f"[{self.t_min_ns}, {self.t_max_ns}] ns")

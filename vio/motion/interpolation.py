@@ -11,13 +11,13 @@ One interface, ``interpolate(traj, t_ns, method, extrapolate, **options)``, over
 * ``"cubic"`` — C² cubic spline per position axis (option ``bc``: ``not-a-knot`` (default) or ``natural``),
   orientation by scipy's ``RotationSpline`` (cubic in the rotation vector relative to the previous knot,
   C² on SO(3)).
-* ``"bspline"`` — the smooth SE(3) cumulative cubic B-spline of :mod:`vio.motion.bspline` (imported lazily).
+* ``"bspline"`` — the smooth SE(3) cumulative cubic B-spline of :mod:`vio.motion.bspline`.
 
 Every method hits the knots exactly except ``bspline`` (a B-spline approximates its control poses).
 Spline methods return ``velocities`` = the analytic derivative of the position spline. Outside the samples
-:class:`OutOfRangeError` is raised unless ``extrapolate=True``; then the end segment is continued (linear:
-the last line and slerp; quadratic: the end parabola / SO(3) segment; cubic: the end cubic for position,
-constant angular rate for orientation).
+:class:`vio.errors.OutOfRangeError` is raised unless ``extrapolate=True``; then the end segment is continued
+(linear: the last line and slerp; quadratic: the end parabola / SO(3) segment; cubic: the end cubic for
+position, constant angular rate for orientation).
 """
 
 from __future__ import annotations
@@ -25,13 +25,10 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vio.errors import VioError
+from vio.errors import OutOfRangeError, VioError
 from vio.geometry import quat_slerp
+from vio.motion.bspline import interpolate_bspline as _bspline
 from vio.trajectory import Trajectory
-
-
-class OutOfRangeError(VioError):
-    """A query time lies outside the samples and extrapolation was not asked for."""
 
 
 def _check_range(t_knots: NDArray[np.int64], t_query: NDArray[np.int64], extrapolate: bool) -> None:
@@ -103,13 +100,8 @@ def interpolate_cubic(traj: Trajectory, t_ns: ArrayLike, extrapolate: bool = Fal
 
 def interpolate_bspline(traj: Trajectory, t_ns: ArrayLike, extrapolate: bool = False, **options) -> Trajectory:
     """Smooth SE(3) cumulative cubic B-spline fitted to ``traj``: delegates to
-    :func:`vio.motion.bspline.interpolate_bspline` (imported here, lazily; option ``knot_dt_s``, default the
-    median sample spacing, an almost interpolating C² fit)."""
-    try:
-        from vio.motion.bspline import interpolate_bspline as _bspline
-    except ImportError as e:
-        raise VioError(f"the SE(3) B-spline (vio.motion.bspline) is not available: {e}") from None
-
+    :func:`vio.motion.bspline.interpolate_bspline` (option ``knot_dt_s``, default the median sample spacing, an
+    almost interpolating C² fit)."""
     t_q = np.asarray(t_ns, dtype=np.int64).reshape(-1)
     _check_range(traj.t_ns, t_q, extrapolate)
     return _bspline(traj, t_q, extrapolate=extrapolate, **options)
