@@ -14,7 +14,7 @@
    and OpenCV's default. Wall-clock time and, for one thread, the thread's CPU time (``time.thread_time``)
    — the machine is shared, so the CPU time is the figure that does not depend on the neighbours' load.
 4. ``--render DIR`` (an ASL folder from ``vio simulate``): ms per frame by stage on that render — image
-   decoding (``vio.io.sequence.read_image_file``), temporal KLT, RANSAC, detection, stereo, the whole
+   decoding (``vio.io.images.read_image_file``), temporal KLT, RANSAC, detection, stereo, the whole
    tracker and decoding + tracker — mono and stereo. Each figure is the median over frames of the
    fastest of ``--passes`` passes (the work per frame is deterministic, so the fastest pass is the
    least disturbed by other processes). ``--compare ROOT`` runs the same measurement with another
@@ -337,7 +337,8 @@ def stage_worker(render: str, mono: bool, frames: int, passes: int) -> dict:
 
     frontend.tracker.time = types.SimpleNamespace(perf_counter=time.thread_time)
     cv2.setNumThreads(1)
-    from vio.io.sequence import open_sequence, read_image_file
+    from vio.io.images import read_image_file
+    from vio.io.sequence import open_sequence
 
     seq = open_sequence(render, cameras=[0] if mono else [0, 1])
     n = min(frames, seq.num_frames)

@@ -10,7 +10,8 @@ from io_testutil import T0, make_asl, small_camera, synth_image
 from vio.calib import EUROC_T_IC0
 from vio.cli import main
 from vio.io.asl import read_imu_csv
-from vio.io.sequence import match_stereo, open_sequence
+from vio.io.sequence import open_sequence
+from vio.io.sequence_base import match_stereo
 from vio.types import CameraFrame, ImuSample
 
 

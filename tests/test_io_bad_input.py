@@ -11,7 +11,8 @@ import pytest
 from io_testutil import make_asl
 
 from vio.errors import InputError
-from vio.io.sequence import CorruptImageError, open_sequence
+from vio.io.images import CorruptImageError
+from vio.io.sequence import open_sequence
 
 
 @pytest.fixture
@@ -213,7 +214,7 @@ def test_image_size_differs_later_is_skipped_like_a_corrupt_one(seq_root, caplog
     import cv2
 
     from vio.io.asl import load_checked_image
-    from vio.io.sequence import SkipReport
+    from vio.io.sequence_base import SkipReport
 
     imgs = sorted((seq_root / "mav0" / "cam0" / "data").iterdir())
     cv2.imwrite(str(imgs[2]), np.zeros((10, 20), np.uint8))
@@ -232,7 +233,7 @@ def test_image_size_differs_later_is_skipped_like_a_corrupt_one(seq_root, caplog
 
 
 def test_skip_warnings_are_limited(caplog):
-    from vio.io.sequence import SKIP_WARNINGS, SkipReport
+    from vio.io.sequence_base import SKIP_WARNINGS, SkipReport
 
     rep = SkipReport()
     for i in range(3 * SKIP_WARNINGS):

@@ -194,7 +194,7 @@ def test_image_encodings():
     assert np.array_equal(image_from_msg(msg("bgr8", bgr, 15), "x"), cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY))
     assert image_from_msg(msg("bayer_rggb8", gray, 5), "x").shape == (6, 5)
     from vio.errors import InputError
-    from vio.io.sequence import CorruptImageError
+    from vio.io.images import CorruptImageError
 
     with pytest.raises(InputError, match="unsupported image encoding 'yuv422'"):
         image_from_msg(msg("yuv422", gray, 10), "x")
@@ -255,7 +255,7 @@ def test_corrupt_image_message_skipped_and_counted(tmp_path):
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_typestore
 
-    from vio.io.sequence import CorruptImageError
+    from vio.io.images import CorruptImageError
 
     root = make_asl(tmp_path / "s", n_frames=3, cams=(0,))
     a = open_sequence(root)

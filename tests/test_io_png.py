@@ -12,7 +12,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from vio.io import png
-from vio.io.sequence import CorruptImageError, decode_image
+from vio.io.images import CorruptImageError, decode_image
 
 
 def _chunk(kind: bytes, payload: bytes) -> bytes:

@@ -37,9 +37,13 @@ class Calibration:
 
         return transform_inverse(self.T_IC[cam_id])
 
-    def mono(self, cam_id: int = 0) -> Calibration:
-        return Calibration({cam_id: self.cameras[cam_id]}, {cam_id: self.T_IC[cam_id]}, self.imu,
+    def restrict(self, cam_ids: list[int]) -> Calibration:
+        """The same rig with only the cameras ``cam_ids``."""
+        return Calibration({k: self.cameras[k] for k in cam_ids}, {k: self.T_IC[k] for k in cam_ids}, self.imu,
                            self.time_offset_s, self.camera_rate_hz)
+
+    def mono(self, cam_id: int = 0) -> Calibration:
+        return self.restrict([cam_id])
 
     def summary(self) -> str:
         lines = [f"IMU: {self.imu.rate_hz:g} Hz, gyro noise {self.imu.gyro_noise:.4g} rad/s/√Hz, "

@@ -8,7 +8,7 @@ Layout read::
     Kalibr *camchain*.yaml in mav0/, ROOT/ or ROOT/dso/ (TUM-VI) when a sensor.yaml is missing)
     ROOT/mav0/state_groundtruth_estimate0/data.csv or mocap0/data.csv                   (optional)
 
-``ROOT`` may also be the ``mav0`` folder itself. See :mod:`vio.io.sequence` for the policies.
+``ROOT`` may also be the ``mav0`` folder itself. See :mod:`vio.io.sequence_base` for the policies.
 """
 
 from __future__ import annotations
@@ -25,17 +25,8 @@ from numpy.typing import NDArray
 
 from vio.calib import Calibration
 from vio.errors import InputError
-from vio.io.sequence import (
-    CorruptImageError,
-    Sequence,
-    SkipReport,
-    check_imu,
-    drop_duplicate_times,
-    file_image_check,
-    match_stereo,
-    read_image_file,
-    report_unmatched,
-)
+from vio.io.images import CorruptImageError, file_image_check, read_image_file
+from vio.io.sequence_base import Sequence, SkipReport, check_imu, drop_duplicate_times, match_stereo, report_unmatched
 from vio.trajectory import Trajectory, read_asl_groundtruth, read_trajectory
 from vio.types import CameraFrame, ImuData
 
@@ -372,9 +363,4 @@ def _load_calib(calib: Calibration | str | Path | None, imu_calib: str | Path | 
     missing = [k for k in cam_ids if k not in c.cameras]
     if missing:
         raise InputError(f"no calibration for camera(s) {missing} (calibration has {c.cam_ids})", file=mav0)
-    return restrict_calibration(c, cam_ids)
-
-
-def restrict_calibration(c: Calibration, cam_ids: list[int]) -> Calibration:
-    return Calibration({k: c.cameras[k] for k in cam_ids}, {k: c.T_IC[k] for k in cam_ids}, c.imu,
-                       c.time_offset_s, c.camera_rate_hz)
+    return c.restrict(cam_ids)

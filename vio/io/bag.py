@@ -31,15 +31,8 @@ from numpy.typing import NDArray
 
 from vio.calib import Calibration
 from vio.errors import InputError
-from vio.io.sequence import (
-    CorruptImageError,
-    Sequence,
-    check_imu,
-    decode_image,
-    drop_duplicate_times,
-    match_stereo,
-    report_unmatched,
-)
+from vio.io.images import CorruptImageError, decode_image
+from vio.io.sequence_base import Sequence, check_imu, drop_duplicate_times, match_stereo, report_unmatched
 from vio.trajectory import Trajectory, read_trajectory
 from vio.types import CameraFrame, ImuData
 
@@ -267,9 +260,7 @@ class BagSequence(Sequence):
             if missing:
                 raise InputError(f"no calibration for camera(s) {missing} (calibration has {calib_obj.cam_ids})",
                                  file=calib_file or path)
-            from vio.io.asl import restrict_calibration
-
-            calib_obj = restrict_calibration(calib_obj, cam_ids)
+            calib_obj = calib_obj.restrict(cam_ids)
             if check_image_size:
                 for k, size in sizes.items():
                     cam = calib_obj.cameras[k]
