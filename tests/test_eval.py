@@ -20,8 +20,7 @@ from vio.eval.metrics import (
     pose_errors_right,
 )
 from vio.geometry import quat_from_rotvec, quat_multiply, so3_exp
-from vio.io.covariance import HEADER, covariance_line
-from vio.trajectory import Trajectory, write_tum
+from vio.trajectory import COVARIANCE_HEADER, Trajectory, covariance_line, write_tum
 
 
 def random_rotation(rng) -> np.ndarray:
@@ -308,7 +307,7 @@ def write_run_dir(path, est: Trajectory) -> None:
     path.mkdir(parents=True, exist_ok=True)
     write_tum(est, path / "trajectory.txt")
     with open(path / "covariance.csv", "w") as fh:
-        fh.write(HEADER + "\n")
+        fh.write(COVARIANCE_HEADER + "\n")
         for t, P in zip(est.t_ns, est.covariances):
             fh.write(covariance_line(int(t), P) + "\n")
 

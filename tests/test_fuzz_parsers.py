@@ -148,7 +148,7 @@ def test_query_times_random(tmp_path, body):
 @given(rows=st.lists(st.lists(_tokens, min_size=20, max_size=23).map(",".join), max_size=4),
        valid=st.integers(0, 2))
 def test_covariance_csv_random(tmp_path, rows, valid):
-    from vio.io.covariance import covariance_line, read_covariance_csv
+    from vio.trajectory import covariance_line, read_covariance_csv
 
     ok = [covariance_line(1000 + i, np.eye(6) * 0.01) for i in range(valid)]
     p = _write(tmp_path, "covariance.csv", "\n".join(["#timestamp [ns],c_00"] + ok + rows))

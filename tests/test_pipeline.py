@@ -164,9 +164,8 @@ def _estimate(rng, t_ns):
 def test_writer_rows_are_the_line_formats(rng):
     """The vectorised rows are, to the byte, what the per-line formatters give (tum_line, covariance_line, and
     the track/status rows of the external track format)."""
-    from vio.io.covariance import covariance_line
     from vio.io.run_writer import covariance_rows, status_rows, track_rows, tum_rows
-    from vio.trajectory import tum_line
+    from vio.trajectory import covariance_line, tum_line
 
     t = 1_403_715_273_262_142_976 + np.cumsum(rng.integers(1, 10**8, 20))
     p, q = rng.normal(size=(20, 3)) * 10.0 ** rng.integers(-8, 4, (20, 1)), rng.normal(size=(20, 4))
@@ -186,9 +185,8 @@ def test_writer_frame_change_moves_the_poses_written(tmp_path, rng):
     """apply_frame_change rewrites trajectory, IMU-rate and covariance files: the poses at or after since_ns
     moved by FrameChange.apply (Trajectory.transformed), the others untouched; then writing goes on."""
     from vio.geometry import so3_exp
-    from vio.io.covariance import read_covariance_csv
     from vio.io.run_writer import RunWriter
-    from vio.trajectory import read_trajectory
+    from vio.trajectory import read_covariance_csv, read_trajectory
     from vio.types import FrameChange
 
     w = RunWriter(tmp_path / "run", keep_poses=True)

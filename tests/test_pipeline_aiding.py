@@ -221,7 +221,7 @@ def test_alignment_moves_the_poses_already_written(tmp_path):
     without aiding gives, before that time, exactly the aided poses mapped back."""
     from vio.cli import main
     from vio.geometry import so3_exp
-    from vio.io.covariance import read_covariance_csv
+    from vio.trajectory import read_covariance_csv
 
     seq = tmp_path / "uwb"
     short = [a if a != "30" else "11" for a in SIM]

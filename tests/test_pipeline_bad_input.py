@@ -133,9 +133,8 @@ def test_out_naming_a_file(imu_cases, tmp_path, capsys):
 def _check_run_dir_valid(run, s):
     """Every file of a run directory parses, and holds the frames summary.json counts."""
     from vio.calib import Calibration, euroc_calibration
-    from vio.io.covariance import read_covariance_csv
     from vio.io.tracks import read_tracks
-    from vio.trajectory import read_trajectory
+    from vio.trajectory import read_covariance_csv, read_trajectory
 
     assert not list(run.glob("*.tmp")) and not (run / ".summary_reserve").exists()
     assert len((run / "timing.csv").read_text().splitlines()) - 1 == s["frames"]

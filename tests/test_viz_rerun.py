@@ -14,8 +14,7 @@ from vio.calib import Calibration
 from vio.camera import Pinhole
 from vio.errors import ConfigError, InputError
 from vio.geometry import quat_from_rotvec, quat_multiply, quat_to_rot, rot_to_quat
-from vio.io.covariance import covariance_line, write_covariance_header
-from vio.trajectory import Trajectory, tum_line
+from vio.trajectory import Trajectory, covariance_line, tum_line, write_covariance_header
 from vio.types import CameraFrame, CameraTracks, Estimate, FrameTracks
 from vio.viz import rerun_log
 from vio.viz.rerun_log import STATUS_COLORS, RunLogger, ellipsoid_from_covariance

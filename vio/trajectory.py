@@ -1,4 +1,4 @@
-"""The trajectory type and its file formats (TUM, EuRoC ASL ground truth, KITTI poses).
+"""The trajectory type and its file formats (TUM, EuRoC ASL ground truth, KITTI poses, ``covariance.csv``).
 
 A :class:`Trajectory` holds body poses ``T_GI`` (IMU/body frame I in the world G):
 ``positions_xyz[k] = p_IinG`` and ``quat_xyzw[k]`` of ``R_GI`` at ``t_ns[k]`` (int64 nanoseconds).
@@ -16,6 +16,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 from numpy.typing import NDArray
@@ -471,8 +472,6 @@ def read_trajectory(path: str | Path, fmt: str = "auto", duplicates: str = "erro
     # Run directories carry covariances beside the trajectory.
     cov = path.parent / "covariance.csv"
     if path.name == "trajectory.txt" and cov.is_file():
-        from vio.io.covariance import read_covariance_csv
-
         traj = attach_covariances(traj, *read_covariance_csv(cov))
     return traj
 
@@ -484,6 +483,50 @@ def attach_covariances(traj: Trajectory, t_ns: NDArray[np.int64], cov: NDArray[n
     ok = (idx < len(traj)) & (traj.t_ns[np.minimum(idx, len(traj) - 1)] == t_ns)
     full[idx[ok]] = cov[ok]
     return replace(traj, covariances=full)
+
+
+# ----------------------------------------------------------------------------------------------
+# covariance.csv: per-frame 6x6 pose covariance over [δp (G), δθ (right, body)], beside a run's trajectory.
+# One line per frame: t_ns then the 21 upper-triangle entries, row by row (c_00, c_01, ..., c_05, c_11, ..., c_55).
+_IU6 = np.triu_indices(6)
+COVARIANCE_HEADER = "#timestamp [ns]," + ",".join(f"c_{i}{j}" for i, j in zip(*_IU6))
+
+
+def covariance_line(t_ns: int, cov: NDArray[np.float64]) -> str:
+    return ",".join([str(int(t_ns))] + [repr(float(v)) for v in np.asarray(cov)[_IU6]])
+
+
+def write_covariance_header(fh: TextIO) -> None:
+    fh.write(COVARIANCE_HEADER + "\n")
+
+
+def read_covariance_csv(path: str | Path) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Return ``(t_ns (N,), cov (N, 6, 6))``."""
+    path = Path(path)
+    t, rows = [], []
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError("file not found", file=path) from None
+    for n, line in enumerate(text.splitlines(), start=1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        f = s.split(",")
+        if len(f) != 22:
+            raise InputError(f"expected 22 columns (t_ns + 21 upper-triangle entries), found {len(f)}",
+                             file=path, line=n)
+        try:
+            t.append(int(f[0]))
+            rows.append([float(v) for v in f[1:]])
+        except ValueError as e:
+            raise InputError(f"non-numeric value ({e})", file=path, line=n) from None
+    cov = np.zeros((len(rows), 6, 6))
+    if rows:
+        a = np.array(rows)
+        cov[:, _IU6[0], _IU6[1]] = a
+        cov[:, _IU6[1], _IU6[0]] = a
+    return np.array(t, dtype=np.int64), cov
 
 
 def write_trajectory(traj: Trajectory, path: str | Path, fmt: str = "tum") -> None:
@@ -500,5 +543,6 @@ def write_trajectory(traj: Trajectory, path: str | Path, fmt: str = "tum") -> No
 __all__ = [
     "Trajectory", "read_tum", "write_tum", "read_asl_groundtruth", "write_asl_groundtruth", "read_kitti",
     "write_kitti", "read_trajectory", "write_trajectory", "detect_format", "tum_line",
-    "format_ns_as_seconds", "parse_time_seconds_to_ns", "quat_normalize",
+    "format_ns_as_seconds", "parse_time_seconds_to_ns", "quat_normalize", "COVARIANCE_HEADER", "covariance_line",
+    "write_covariance_header", "read_covariance_csv", "attach_covariances",
 ]

@@ -4,7 +4,7 @@ Files::
 
     trajectory.txt            TUM, estimated IMU pose per camera frame
     trajectory_imu_rate.txt   TUM, IMU-rate poses propagated from the latest estimate
-    covariance.csv            per-frame 6x6 pose covariance (vio.io.covariance)
+    covariance.csv            per-frame 6x6 pose covariance (vio.trajectory.read_covariance_csv)
     timing.csv                per-frame seconds: tracking, propagation, update, total; number of tracks
     tracks.csv                the front end's tracks (external track format), if save_tracks
     feature_status.csv        what the filter did with each feature per frame, if save_tracks
@@ -40,8 +40,7 @@ from numpy.typing import NDArray
 
 from vio.calib import Calibration
 from vio.errors import InputError, OutputError, VioError
-from vio.io.covariance import HEADER as COVARIANCE_HEADER
-from vio.trajectory import Trajectory, format_ns_as_seconds
+from vio.trajectory import COVARIANCE_HEADER, Trajectory, format_ns_as_seconds
 from vio.types import Estimate, Event, FrameChange, FrameTracks
 
 log = logging.getLogger(__name__)
@@ -60,7 +59,7 @@ _IU = np.triu_indices(6)
 
 # ----------------------------------------------------------------------------------------------
 # rows of many poses / features at once (the same text as vio.trajectory.tum_line and
-# vio.io.covariance.covariance_line, formatted in one operation)
+# vio.trajectory.covariance_line, formatted in one operation)
 def tum_rows(t_ns: NDArray[np.int64], p: NDArray[np.float64], q_xyzw: NDArray[np.float64]) -> str:
     """TUM lines (time exact to the ns, numbers in round-trip precision) of ``N`` poses."""
     n = len(t_ns)

@@ -1,7 +1,7 @@
 """Read a finished run directory for playback and plots, and align a reference to it for display.
 
 A run directory (written by the pipeline) may hold: ``trajectory.txt`` (TUM, IMU pose per camera frame),
-``trajectory_imu_rate.txt`` (TUM), ``covariance.csv`` (:mod:`vio.io.covariance`), ``timing.csv``
+``trajectory_imu_rate.txt`` (TUM), ``covariance.csv`` (:func:`vio.trajectory.read_covariance_csv`), ``timing.csv``
 (``t_ns,frame,<stage>_s...,num_tracks``), ``summary.json``, ``tracks.csv`` (``#timestamp [ns],cam_id,
 feature_id,u,v``) and ``feature_status.csv`` (``t_ns,feature_id,status``). :func:`load_run` reads whatever
 exists; a malformed file raises :class:`~vio.errors.InputError` naming file and line.
@@ -148,8 +148,7 @@ def read_feature_status_csv(path: str | Path) -> dict[int, dict[int, str]]:
 
 def load_run(run_dir: str | Path) -> RunData:
     """Read every known file of a run directory that exists (see the module docstring)."""
-    from vio.io.covariance import read_covariance_csv
-    from vio.trajectory import read_tum
+    from vio.trajectory import read_covariance_csv, read_tum
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
