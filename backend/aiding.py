@@ -66,8 +66,8 @@ from backend.config import AidingConfig, EstimatorConfig
 from backend.estimator import Estimator
 from backend.state import Block, ImuState
 from vio.calib import Calibration
-from vio.errors import ConfigError, EstimationError
-from vio.geometry import hat, so3_exp, so3_left_jacobian_inv, so3_log, so3_right_jacobian, so3_right_jacobian_inv
+from vio.errors import AlignmentError, ConfigError, EstimationError
+from vio.geometry import align_posyaw, hat, interpolate_pose, rot_z, so3_exp, yaw_of
 from vio.io.aiding import AidingData, PositionFix, RangeMeasurement
 from vio.types import Estimate, Event, FrameChange, FrameTracks
 
@@ -76,7 +76,7 @@ Array = NDArray[np.float64]
 
 __all__ = ["AidedEstimator", "AidingConfig", "FrameAligner", "FrameFit", "PathPolyline", "PositionFix",
            "RangeMeasurement", "antenna_model",
-           "body_velocity_model", "chi2_gate", "interpolate_pose", "range_model", "trilaterate"]
+           "body_velocity_model", "chi2_gate", "range_model", "trilaterate"]
 
 
 @lru_cache(maxsize=256)
@@ -108,21 +108,6 @@ def body_velocity_model(R: Array, v: Array, R_IV: Array) -> tuple[Array, Array, 
     """Velocity in the vehicle frame ``h = R_IVᵀ Rᵀ v`` and ``H_θ = R_IVᵀ [Rᵀ v]×``, ``H_v = R_IVᵀ Rᵀ``."""
     vb = R.T @ v
     return R_IV.T @ vb, R_IV.T @ hat(vb), R_IV.T @ R.T
-
-
-def interpolate_pose(R0: Array, p0: Array, R1: Array, p1: Array, s: float
-                     ) -> tuple[Array, Array, Array, Array]:
-    """Pose at fraction ``s`` between two poses: ``R = R₀ Exp(s φ)``, ``φ = Log(R₀ᵀ R₁)``, ``p`` linear.
-
-    Returns ``R, p`` and the Jacobians ``J₀, J₁`` of the interpolated orientation error w.r.t. the two
-    orientation errors (right perturbations): ``δθ_s ≈ J₀ δθ₀ + J₁ δθ₁``; positions: ``(1-s) δp₀ + s δp₁``.
-    """
-    phi = so3_log(R0.T @ R1)
-    E = so3_exp(s * phi)
-    Jr_s = so3_right_jacobian(s * phi)
-    J0 = E.T - s * Jr_s @ so3_left_jacobian_inv(phi)
-    J1 = s * Jr_s @ so3_right_jacobian_inv(phi)
-    return R0 @ E, (1.0 - s) * p0 + s * p1, J0, J1
 
 
 class PathPolyline:
@@ -198,12 +183,6 @@ def trilaterate(anchors: Array, ranges: Array, x0: Array | None = None, iteratio
         if np.linalg.norm(dx) < 1e-9:
             break
     return x
-
-
-# ----------------------------------------------------------------------------------------------
-def _yaw_of(M: Array) -> float:
-    """Yaw (about G's z) of a rotation that is (close to) a pure yaw."""
-    return float(np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1]))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -302,10 +281,10 @@ class AidedEstimator(Estimator):
         """Rotate (about z) and translate the whole state onto the requested initial pose, add the prior."""
         R_t, p_t, s_yaw, s_p = self._initial_pose
         imu = self.sm.imu
-        Rz = so3_exp([0.0, 0.0, _yaw_of(R_t @ imu.R.T)])
+        Rz = so3_exp([0.0, 0.0, yaw_of(R_t @ imu.R.T)])
         self.sm.change_frame(Rz, p_t - Rz @ imu.p, np.zeros(3), s_yaw, s_p)
         log.info("aligned the filter frame to the aiding frame (yaw %.2f deg, p %s)",
-                 np.degrees(_yaw_of(Rz)), np.round(p_t, 3))
+                 np.degrees(yaw_of(Rz)), np.round(p_t, 3))
 
     def apply_frame_alignment(self, R_z: Array, t: Array, sigma_yaw_rad: float, sigma_p: float,
                               pivot: Array | None = None) -> None:
@@ -318,7 +297,7 @@ class AidedEstimator(Estimator):
             raise EstimationError("apply_frame_alignment() needs an initialised filter")
         if sigma_yaw_rad < 0 or sigma_p < 0:
             raise ConfigError("prior standard deviations must not be negative")
-        Rz = so3_exp([0.0, 0.0, _yaw_of(np.asarray(R_z, dtype=float))])
+        Rz = so3_exp([0.0, 0.0, yaw_of(np.asarray(R_z, dtype=float))])
         t = np.asarray(t, dtype=float).reshape(3)
         self.sm.change_frame(Rz, t, np.zeros(3) if pivot is None else np.asarray(pivot, dtype=float).reshape(3),
                              float(sigma_yaw_rad), float(sigma_p))
@@ -329,7 +308,7 @@ class AidedEstimator(Estimator):
         self._frame_given = True
         self._last = self._estimate()
         log.info("aligned the running filter to the aiding frame (yaw %.2f deg ± %.2f, t %s ± %.3f m)",
-                 np.degrees(_yaw_of(Rz)), np.degrees(sigma_yaw_rad), np.round(t, 3), sigma_p)
+                 np.degrees(yaw_of(Rz)), np.degrees(sigma_yaw_rad), np.round(t, 3), sigma_p)
 
     # ------------------------------------------------------------------------------------------
     def feed_aiding(self, m: PositionFix | RangeMeasurement) -> str:
@@ -611,7 +590,7 @@ class FrameFit:
 
     @property
     def yaw_deg(self) -> float:
-        return float(np.degrees(_yaw_of(self.R_z)))
+        return float(np.degrees(yaw_of(self.R_z)))
 
     def to_dict(self) -> dict:
         return {"yaw_deg": self.yaw_deg, "t": [float(v) for v in self.t], "pivot": [float(v) for v in self.pivot],
@@ -619,11 +598,6 @@ class FrameFit:
                 "rms_m": float(self.rms_m), "points": int(self.points), "ranges": int(self.ranges),
                 "rejected": int(self.rejected), "path_m": float(self.path_m), "spread_m": float(self.spread_m),
                 "t_ns": int(self.t_ns)}
-
-
-def _rz(yaw: float) -> Array:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 class FrameAligner:
@@ -637,7 +611,7 @@ class FrameAligner:
        (positions interpolated between frames); ranges binned into windows of ``align_range_window_s`` with
        ≥ 3 distinct anchors give a :func:`trilaterate` d position (paired with the tag position at the bin's
        mean time);
-    2. closed-form yaw + translation (:func:`vio.eval.align.align_posyaw`), with points whose residual exceeds
+    2. closed-form yaw + translation (:func:`vio.geometry.align_posyaw`), with points whose residual exceeds
        3x the robust (median) residual — and at least 1 m — dropped, twice;
     3. Gauss-Newton on the raw measurements (fixes weighted by their covariance, ranges by their sigma),
        parameters ``(ψ, c)`` of ``p_G = R_z(ψ) (x - x̄) + c``; measurements outside the 99.9 % χ² gate are
@@ -742,8 +716,6 @@ class FrameAligner:
 
     def try_fit(self) -> FrameFit | None:
         """A fit when the buffered data suffice (see the class docstring), else ``None`` (``last_reason``)."""
-        from vio.eval.align import AlignmentError, align_posyaw
-
         cfg = self.cfg
         self._prune()
         xs, ys, ts = self._points()
@@ -777,7 +749,7 @@ class FrameAligner:
             self.last_reason = f"path {path:.1f} m, spread {spread:.1f} m"
             return None
         xbar = Xk.mean(axis=0)
-        yaw = float(np.arctan2(R[1, 0], R[0, 0]))
+        yaw = yaw_of(R)
         c = R @ xbar + t
         out = self._refine(yaw, c, xbar)
         if out is None:
@@ -789,7 +761,7 @@ class FrameAligner:
         if np.degrees(sy) > cfg.align_max_sigma_yaw_deg:
             self.last_reason = f"yaw sigma {np.degrees(sy):.1f} deg"
             return None
-        Rz = _rz(yaw)
+        Rz = rot_z(yaw)
         self.last_reason = "aligned"
         return FrameFit(Rz, c - Rz @ xbar, c, sy, sp, rms, int(keep.sum()), n_rng, n_rej + int((~keep).sum()),
                         path, spread)
@@ -812,7 +784,7 @@ class FrameAligner:
         use = np.ones(len(rows), dtype=bool)
         theta = np.r_[yaw, c]
         for it in range(12):
-            Rz = _rz(theta[0])
+            Rz = rot_z(theta[0])
             dR = np.array([[-np.sin(theta[0]), -np.cos(theta[0]), 0.0], [np.cos(theta[0]), -np.sin(theta[0]), 0.0],
                            [0.0, 0.0, 0.0]])
             Js, rs, d2, pos = [], [], np.zeros(len(rows)), []
@@ -851,7 +823,7 @@ class FrameAligner:
         chi = float(np.sum(d2[use]))
         dof_all = sum(3 if rows[k][0] == "fix" else 1 for k in range(len(rows)) if use[k])
         C = np.linalg.inv(H) * max(1.0, chi / max(dof_all - 4, 1))
-        Rz = _rz(theta[0])
+        Rz = rot_z(theta[0])
         res = []
         for k, (kind, x, z, _Wh, a) in enumerate(rows):
             if not use[k]:

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from vio.geometry import rot_z, rotation_to_z
 from vio.imu import GRAVITY, ImuNoise
 
 Array = NDArray[np.float64]
@@ -35,14 +36,12 @@ class StaticInit:
 
 
 def gravity_aligned_rotation(accel_mean: Array) -> Array:
-    """``R_GI`` with zero yaw such that ``R_GI @ accel_mean`` points along +z of G."""
-    z = np.asarray(accel_mean, dtype=float)
-    z = z / np.linalg.norm(z)
-    e = np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    x = e - z * (z @ e)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    return np.stack([x, y, z])  # rows: the axes of G expressed in I
+    """``R_GI`` with zero yaw such that ``R_GI @ accel_mean`` points along +z of G: the body x axis (y when x is
+    within 26° of the vertical) points along +x of G, seen from above."""
+    a = np.asarray(accel_mean, dtype=float)
+    R = rotation_to_z(a)
+    k = 0 if abs(a[0]) < 0.9 * np.linalg.norm(a) else 1
+    return rot_z(-np.arctan2(R[1, k], R[0, k])) @ R
 
 
 def static_initialize(gyro: Array, accel: Array, max_accel_std: float, max_gyro_std: float,

@@ -12,7 +12,6 @@ from backend.aiding import (
     PathPolyline,
     antenna_model,
     body_velocity_model,
-    interpolate_pose,
     range_model,
     trilaterate,
 )
@@ -66,19 +65,6 @@ def test_body_velocity_jacobian():
     np.testing.assert_allclose(H_th, numerical_jacobian(lambda X: body_velocity_model(X, v, R_IV)[0], R,
                                                         plus=_rplus), atol=1e-7)
     np.testing.assert_allclose(H_v, numerical_jacobian(lambda x: body_velocity_model(R, x, R_IV)[0], v), atol=1e-7)
-
-
-@pytest.mark.parametrize("s", [0.0, 0.3, 0.75, 1.0])
-def test_interpolated_pose_jacobians(s):
-    R0 = so3_exp(RNG.normal(size=3))
-    R1 = R0 @ so3_exp(RNG.normal(size=3) * 0.4)
-    p0, p1 = RNG.normal(size=3), RNG.normal(size=3)
-    R, p, J0, J1 = interpolate_pose(R0, p0, R1, p1, s)
-    np.testing.assert_allclose(p, (1 - s) * p0 + s * p1)
-    n0 = numerical_jacobian(lambda X: interpolate_pose(X, p0, R1, p1, s)[0], R0, plus=_rplus, minus=_rminus)
-    n1 = numerical_jacobian(lambda X: interpolate_pose(R0, p0, X, p1, s)[0], R1, plus=_rplus, minus=_rminus)
-    np.testing.assert_allclose(J0, n0, atol=1e-6)
-    np.testing.assert_allclose(J1, n1, atol=1e-6)
 
 
 def test_path_residual_jacobian_and_branch_window():

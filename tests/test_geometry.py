@@ -151,3 +151,67 @@ def test_slerp_endpoints(rng):
 def test_zero_quaternion_raises():
     with pytest.raises(g.VioError):
         g.quat_normalize([0, 0, 0, 0])
+
+
+@pytest.mark.parametrize("s", [0.0, 0.3, 0.75, 1.0])
+def test_interpolated_pose_jacobians(s):
+    rng = np.random.default_rng(7)
+    R0 = g.so3_exp(rng.normal(size=3))
+    R1 = R0 @ g.so3_exp(rng.normal(size=3) * 0.4)
+    p0, p1 = rng.normal(size=3), rng.normal(size=3)
+    R, p, J0, J1 = g.interpolate_pose(R0, p0, R1, p1, s)
+    np.testing.assert_allclose(p, (1 - s) * p0 + s * p1)
+    q = g.quat_slerp(g.rot_to_quat(R0), g.rot_to_quat(R1), s)
+    np.testing.assert_allclose(R, g.quat_to_rot(q), atol=1e-12)
+    n0 = g.numerical_jacobian(lambda X: g.interpolate_pose(X, p0, R1, p1, s)[0], R0, plus=so3_plus, minus=so3_minus)
+    n1 = g.numerical_jacobian(lambda X: g.interpolate_pose(R0, p0, X, p1, s)[0], R1, plus=so3_plus, minus=so3_minus)
+    np.testing.assert_allclose(J0, n0, atol=1e-6)
+    np.testing.assert_allclose(J1, n1, atol=1e-6)
+
+
+def test_yaw_of_rot_z_and_the_twist_about_z(rng):
+    psi = rng.uniform(-np.pi, np.pi, 50)
+    np.testing.assert_allclose(g.yaw_of(g.rot_z(psi)), psi, atol=1e-12)
+    assert isinstance(g.yaw_of(g.rot_z(0.3)), float)
+    # a tilt after the yaw does not change it to first order; the twist of the quaternion is the same number
+    R = g.rot_z(psi) @ g.so3_exp(np.c_[rng.normal(size=(50, 2)) * 0.3, np.zeros(50)])
+    q = g.rot_to_quat(R)
+    twist = 2.0 * np.arctan2(q[:, 2], q[:, 3])
+    np.testing.assert_allclose(np.cos(g.yaw_of(R) - twist), 1.0, atol=1e-12)
+    # well defined with the body x axis vertical (the Euler yaw atan2(R10, R00) is not)
+    R_up = g.rot_z(0.7) @ g.so3_exp([0.0, -np.pi / 2, 0.0])
+    assert g.yaw_of(R_up) == pytest.approx(0.7, abs=1e-12)
+
+
+def test_rotation_to_z(rng):
+    for v in rng.normal(size=(20, 3)):
+        R = g.rotation_to_z(v)
+        np.testing.assert_allclose(R @ v / np.linalg.norm(v), [0, 0, 1], atol=1e-12)
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+        # the smallest such rotation: its axis is perpendicular to v and z
+        phi = g.so3_log(R)
+        assert abs(phi @ v) < 1e-9 and abs(phi[2]) < 1e-9
+    np.testing.assert_allclose(g.rotation_to_z([0, 0, -1]) @ [0, 0, -1], [0, 0, 1], atol=1e-12)
+    np.testing.assert_allclose(g.rotation_to_z([0, 0, 2]), np.eye(3), atol=1e-12)
+
+
+def test_yaw_transform_moves_one_pose_onto_another(rng):
+    R_b, p_b = g.so3_exp(rng.normal(size=3)), rng.normal(size=3)
+    Rz_true, t_true = g.rot_z(1.1), np.array([0.5, -2.0, 0.3])
+    R_a, p_a = Rz_true @ R_b, Rz_true @ p_b + t_true
+    Rz, t = g.yaw_transform(R_a, p_a, R_b, p_b)
+    np.testing.assert_allclose(Rz, Rz_true, atol=1e-12)
+    np.testing.assert_allclose(t, t_true, atol=1e-12)
+
+
+def test_align_posyaw_recovers_yaw_translation_and_scale(rng):
+    x = rng.normal(size=(30, 3))
+    y = 1.5 * x @ g.rot_z(-2.0).T + [1.0, 2.0, 3.0]
+    R, t, s = g.align_posyaw(x, y, with_scale=True)
+    np.testing.assert_allclose(R, g.rot_z(-2.0), atol=1e-12)
+    np.testing.assert_allclose(t, [1.0, 2.0, 3.0], atol=1e-12)
+    assert s == pytest.approx(1.5)
+    with pytest.raises(g.AlignmentError):
+        g.align_posyaw(np.zeros((5, 3)) + [0, 0, 1], np.zeros((5, 3)))
+    with pytest.raises(g.AlignmentError):
+        g.align_posyaw(x[:1], y[:1])

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import shared_path
 
-from vio.geometry import make_transform, so3_exp, transform_inverse, transform_points
+from vio.geometry import make_transform, rotation_to_z, so3_exp, transform_inverse, transform_points
 from vio.reference import (
     DegenerateMotionError,
     DisconnectedModelsError,
@@ -22,7 +22,7 @@ from vio.reference import (
     select_frames,
     stereo_from_extrinsics,
 )
-from vio.reference.build import body_poses, gravity_up, rotate_world, rotation_to_z
+from vio.reference.build import body_poses, gravity_up, rotate_world
 from vio.reference.cloud import clean_cloud
 from vio.reference.colmap import ColmapOptions, colmap_camera_params, image_set
 from vio.reference.keyframes import KeyframeOptions, klt_track, select_keyframes

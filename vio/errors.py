@@ -49,6 +49,14 @@ class OutOfRangeError(VioError):
     """A query time lies outside the samples (of a trajectory, a spline) and extrapolation was not asked for."""
 
 
+class AlignmentError(VioError):
+    """The points do not determine the asked-for alignment (too few or degenerate)."""
+
+
+class AssociationError(VioError):
+    """No (or too few) poses could be associated."""
+
+
 class OutputError(VioError):
     """An output could not be written (no space left, permission, read-only file system): names the path and
     the system's reason; what was written before stays valid."""

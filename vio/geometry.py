@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vio.errors import VioError
+from vio.errors import AlignmentError, VioError
 
 Array = NDArray[np.float64]
 
@@ -135,6 +135,69 @@ def normalize_rotation(R: ArrayLike) -> Array:
     D = np.ones(U.shape[:-1])
     D[..., -1] = np.sign(np.linalg.det(U @ Vt))
     return (U * D[..., None, :]) @ Vt
+
+
+# ----------------------------------------------------------------------------------------------
+# rotations about the vertical: yaw, the rotation taking a direction to z, yaw + translation fits
+# ----------------------------------------------------------------------------------------------
+def rot_z(yaw: ArrayLike) -> Array:
+    """Rotation by ``yaw`` (rad) about z."""
+    yaw = np.asarray(yaw, dtype=float)
+    c, s = np.cos(yaw), np.sin(yaw)
+    R = np.zeros(yaw.shape + (3, 3))
+    R[..., 0, 0], R[..., 0, 1], R[..., 1, 0], R[..., 1, 1], R[..., 2, 2] = c, -s, s, c, 1.0
+    return R
+
+
+def yaw_of(R: ArrayLike) -> Array | float:
+    """Yaw (rad) of the rotation about z nearest to ``R``: ``atan2(R₁₀ - R₀₁, R₀₀ + R₁₁)``, the twist about z
+    (``2 atan2(q_z, q_w)`` of its quaternion). ``yaw_of(rot_z(ψ)) = ψ``; unlike the Euler yaw
+    ``atan2(R₁₀, R₀₀)`` it stays well defined when the body x axis is near vertical."""
+    R = np.asarray(R, dtype=float)
+    y = np.arctan2(R[..., 1, 0] - R[..., 0, 1], R[..., 0, 0] + R[..., 1, 1])
+    return float(y) if y.ndim == 0 else y
+
+
+def rotation_to_z(v: ArrayLike) -> Array:
+    """The smallest rotation ``R`` with ``R @ v / |v| = [0, 0, 1]``."""
+    v = np.asarray(v, dtype=float) / np.linalg.norm(v)
+    z = np.array([0.0, 0.0, 1.0])
+    axis = np.cross(v, z)
+    s, c = np.linalg.norm(axis), float(v @ z)
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    return so3_exp(axis / s * np.arctan2(s, c))
+
+
+def yaw_transform(R_a: ArrayLike, p_a: ArrayLike, R_b: ArrayLike, p_b: ArrayLike) -> tuple[Array, Array]:
+    """``(R_z, t)``, a yaw about z and a translation that move pose ``b`` onto pose ``a``: ``t + R_z p_b = p_a``
+    and ``R_z = rot_z(yaw_of(R_a R_bᵀ))`` (roll and pitch differences stay). Maps a frame whose yaw and origin
+    are a gauge (a filter's world) onto another at one pose."""
+    R_z = rot_z(yaw_of(np.asarray(R_a, dtype=float) @ np.asarray(R_b, dtype=float).T))
+    return R_z, np.asarray(p_a, dtype=float) - R_z @ np.asarray(p_b, dtype=float)
+
+
+def align_posyaw(x: ArrayLike, y: ArrayLike, with_scale: bool = False) -> tuple[Array, Array, float]:
+    """Yaw about z and translation (and optionally scale) minimising ``Σ |y_i - (s R_z x_i + t)|²`` for ``(N, 3)``
+    points ``x`` and ``y`` (``N >= 2``); :class:`vio.errors.AlignmentError` when the yaw is undefined."""
+    x = np.asarray(x, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if x.shape != y.shape or x.ndim != 2 or x.shape[1] != 3:
+        raise AlignmentError(f"alignment needs two (N, 3) point sets of equal shape, got {x.shape} and {y.shape}")
+    if x.shape[0] < 2:
+        raise AlignmentError(f"alignment needs at least 2 associated poses, got {x.shape[0]}")
+    mx, my = x.mean(axis=0), y.mean(axis=0)
+    xc, yc = x - mx, y - my
+    a = float(np.sum(xc[:, 0] * yc[:, 0] + xc[:, 1] * yc[:, 1]))
+    b = float(np.sum(xc[:, 0] * yc[:, 1] - xc[:, 1] * yc[:, 0]))
+    if np.hypot(a, b) <= 1e-12 * max(1.0, float(np.sum(xc[:, :2] ** 2))):
+        raise AlignmentError("degenerate point set (no horizontal extent): the yaw is undefined")
+    R = rot_z(np.arctan2(b, a))
+    s = 1.0
+    if with_scale:
+        s = float(np.sum(yc * (xc @ R.T)) / np.sum(xc * xc))
+    t = my - s * R @ mx
+    return R, t, s
 
 
 # ----------------------------------------------------------------------------------------------
@@ -261,6 +324,22 @@ def quat_slerp(q0: ArrayLike, q1: ArrayLike, s: ArrayLike) -> Array:
     s = np.asarray(s, dtype=float)
     d = quat_multiply(quat_conjugate(q0), q1)
     return quat_normalize(quat_multiply(q0, quat_from_rotvec(quat_to_rotvec(d) * s[..., None])))
+
+
+def interpolate_pose(R0: Array, p0: Array, R1: Array, p1: Array, s: float
+                     ) -> tuple[Array, Array, Array, Array]:
+    """Pose at fraction ``s`` between two poses: ``R = R₀ Exp(s φ)``, ``φ = Log(R₀ᵀ R₁)`` (the slerp of
+    :func:`quat_slerp` on matrices), ``p`` linear.
+
+    Returns ``R, p`` and the Jacobians ``J₀, J₁`` of the interpolated orientation error w.r.t. the two
+    orientation errors (right perturbations): ``δθ_s ≈ J₀ δθ₀ + J₁ δθ₁``; positions: ``(1-s) δp₀ + s δp₁``.
+    """
+    phi = so3_log(R0.T @ R1)
+    E = so3_exp(s * phi)
+    Jr_s = so3_right_jacobian(s * phi)
+    J0 = E.T - s * Jr_s @ so3_left_jacobian_inv(phi)
+    J1 = s * Jr_s @ so3_right_jacobian_inv(phi)
+    return R0 @ E, (1.0 - s) * p0 + s * p1, J0, J1
 
 
 # ----------------------------------------------------------------------------------------------

@@ -18,15 +18,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vio.errors import VioError
-from vio.geometry import make_transform
+from vio.errors import AlignmentError
+from vio.geometry import align_posyaw, make_transform, yaw_of
 from vio.trajectory import Trajectory
 
 METHODS = ("se3", "sim3", "posyaw", "none")
-
-
-class AlignmentError(VioError):
-    """The points do not determine the asked-for alignment (too few or degenerate)."""
 
 
 @dataclass(frozen=True)
@@ -47,7 +43,7 @@ class Alignment:
 
     @property
     def yaw_deg(self) -> float:
-        return float(np.degrees(np.arctan2(self.rotation[1, 0], self.rotation[0, 0])))
+        return float(np.degrees(yaw_of(self.rotation)))
 
     def apply(self, traj: Trajectory) -> Trajectory:
         """The trajectory expressed in the reference frame (covariances rotated/scaled with it)."""
@@ -87,26 +83,6 @@ def umeyama(x: ArrayLike, y: ArrayLike, with_scale: bool = False
         S[2, 2] = -1.0
     R = U @ S @ Vt
     s = float(np.sum(d * np.diag(S)) / sigma_x) if with_scale else 1.0
-    t = my - s * R @ mx
-    return R, t, s
-
-
-def align_posyaw(x: ArrayLike, y: ArrayLike, with_scale: bool = False
-                 ) -> tuple[NDArray[np.float64], NDArray[np.float64], float]:
-    """Yaw about z and translation (and optionally scale) minimising ``Σ |y_i - (s R_z x_i + t)|²``."""
-    x, y = _check_points(x, y, 2)
-    mx, my = x.mean(axis=0), y.mean(axis=0)
-    xc, yc = x - mx, y - my
-    a = float(np.sum(xc[:, 0] * yc[:, 0] + xc[:, 1] * yc[:, 1]))
-    b = float(np.sum(xc[:, 0] * yc[:, 1] - xc[:, 1] * yc[:, 0]))
-    if np.hypot(a, b) <= 1e-12 * max(1.0, float(np.sum(xc[:, :2] ** 2))):
-        raise AlignmentError("degenerate point set (no horizontal extent): the yaw is undefined")
-    yaw = np.arctan2(b, a)
-    c, sn = np.cos(yaw), np.sin(yaw)
-    R = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
-    s = 1.0
-    if with_scale:
-        s = float(np.sum(yc * (xc @ R.T)) / np.sum(xc * xc))
     t = my - s * R @ mx
     return R, t, s
 

@@ -17,14 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from vio.errors import VioError
+from vio.errors import AssociationError
 from vio.trajectory import Trajectory
 
 log = logging.getLogger(__name__)
-
-
-class AssociationError(VioError):
-    """No (or too few) poses could be associated."""
 
 
 @dataclass(frozen=True)

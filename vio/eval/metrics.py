@@ -23,7 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vio.geometry import quat_conjugate, quat_multiply, quat_to_rot, quat_to_rotvec
+from vio.geometry import quat_conjugate, quat_multiply, quat_to_rot, quat_to_rotvec, yaw_of
 from vio.trajectory import Trajectory
 
 STAT_KEYS = ("rmse", "mean", "median", "std", "min", "max")
@@ -46,10 +46,6 @@ def _unit_quats(traj: Trajectory) -> NDArray[np.float64]:
 def quat_angle(q: NDArray[np.float64]) -> NDArray[np.float64]:
     """Rotation angle (rad, in ``[0, π]``) of unit quaternions; accurate for small angles."""
     return 2.0 * np.arctan2(np.linalg.norm(q[..., :3], axis=-1), np.abs(q[..., 3]))
-
-
-def wrap_angle(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def ate_errors(est: Trajectory, ref: Trajectory) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -190,9 +186,8 @@ def relative_errors(est: Trajectory, ref: Trajectory, i: NDArray[np.int64], j: N
     rot = np.degrees(quat_angle(quat_multiply(quat_conjugate(q_Q), q_P)))
     # Heading drift: the twist about G's z axis of the world-frame drift D = (R_Pj R_Piᵀ)(R_Qj R_Qiᵀ)ᵀ.
     # Unlike differences of Euler yaws it stays well defined when the body x axis is near vertical.
-    qD = quat_multiply(quat_multiply(g.qe[j], quat_conjugate(g.qe[i])),
-                       quat_conjugate(quat_multiply(g.qr[j], quat_conjugate(g.qr[i]))))
-    yaw = np.degrees(wrap_angle(2.0 * np.arctan2(qD[:, 2], qD[:, 3])))
+    D = (g.Re[j] @ np.swapaxes(g.Re[i], 1, 2)) @ np.swapaxes(g.Rr[j] @ np.swapaxes(g.Rr[i], 1, 2), 1, 2)
+    yaw = np.degrees(yaw_of(D))
     return trans, rot, yaw
 
 

@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 
 from vio.calib import Calibration
 from vio.errors import InputError
+from vio.geometry import rotation_to_z
 from vio.reference.colmap import (
     CacheState,
     ColmapOptions,
@@ -233,19 +234,6 @@ def gravity_up(T_GI: NDArray[np.float64], t_ns: NDArray[np.int64], imu_t_ns: NDA
     up = m / np.linalg.norm(m)
     ang = np.degrees(np.arccos(np.clip((V / np.linalg.norm(V, axis=1, keepdims=True)) @ up, -1, 1)))
     return up, float(np.median(ang)), len(vs)
-
-
-def rotation_to_z(up: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The smallest rotation ``R`` with ``R @ up = [0, 0, 1]``."""
-    from vio.geometry import so3_exp
-
-    up = np.asarray(up, dtype=float) / np.linalg.norm(up)
-    z = np.array([0.0, 0.0, 1.0])
-    axis = np.cross(up, z)
-    s, c = np.linalg.norm(axis), float(up @ z)
-    if s < 1e-12:
-        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
-    return so3_exp(axis / s * np.arctan2(s, c))
 
 
 # ----------------------------------------------------------------------------------------------

@@ -686,7 +686,7 @@ class RunLogger:
         self._log(f"{base}/pose", rr.Points3D.from_fields(colors=[color], radii=[-6.0]), static=True)
 
     def _align_to_first_estimate(self, traj: Trajectory, name: str) -> Trajectory:
-        from vio.geometry import make_transform, quat_to_rot
+        from vio.geometry import make_transform, quat_to_rot, yaw_of, yaw_transform
         from vio.motion.interpolation import interpolate
 
         est = self._first_estimate
@@ -694,17 +694,12 @@ class RunLogger:
             log.warning("reference '%s' does not cover the first estimate: shown unaligned", name)
             return traj
         at = interpolate(traj, np.array([est.t_ns], dtype=np.int64))
-        R_ref = at.rotations[0]
-        R_est = quat_to_rot(np.asarray(est.quat_xyzw, dtype=float))
-        # the rotation between the two (gravity-aligned) world frames, R_est = dR R_ref; its yaw is well defined
-        # whatever the body's attitude (a body x axis pointing up would make a per-pose yaw meaningless)
-        dR = R_est @ R_ref.T
-        dyaw = float(np.arctan2(dR[1, 0] - dR[0, 1], dR[0, 0] + dR[1, 1]))
-        c, sn = np.cos(dyaw), np.sin(dyaw)
-        Rz = np.array([[c, -sn, 0.0], [sn, c, 0.0], [0.0, 0.0, 1.0]])
-        t = np.asarray(est.p_IinG, dtype=float) - Rz @ at.positions_xyz[0]
-        self._log("log", self._rr.TextLog(f"reference '{name}' aligned to the first estimate "
-                                          f"(yaw {np.degrees(dyaw):+.1f}°, translation {np.round(t, 3).tolist()} m)",
+        # the yaw of the rotation between the two (gravity-aligned) world frames is well defined whatever the
+        # body's attitude (a body x axis pointing up would make a per-pose yaw meaningless)
+        Rz, t = yaw_transform(quat_to_rot(np.asarray(est.quat_xyzw, dtype=float)), est.p_IinG,
+                              at.rotations[0], at.positions_xyz[0])
+        self._log("log", self._rr.TextLog(f"reference '{name}' aligned to the first estimate (yaw "
+                                          f"{np.degrees(yaw_of(Rz)):+.1f}°, translation {np.round(t, 3).tolist()} m)",
                                           level="INFO"))
         aligned = traj.transformed(make_transform(Rz, t))
         if self._truth is None:
