@@ -109,7 +109,9 @@ def run(args: argparse.Namespace) -> int:
     info = seq.info()
     info["checked"] = bool(args.check)
     if args.json:
-        print(json.dumps(info, indent=2, default=str))
+        from vio.io.jsonio import json_default
+
+        print(json.dumps(info, indent=2, default=json_default))
     else:
         print(format_info(info))
     return 0

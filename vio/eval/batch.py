@@ -42,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from vio.errors import ConfigError, InputError, VioError
+from vio.io.jsonio import json_default
 
 log = logging.getLogger(__name__)
 
@@ -186,18 +187,8 @@ def record_path(out_dir: str | Path, task: BenchTask) -> Path:
 def _write_atomic(path: Path, data: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=_json_default) + "\n")
+    tmp.write_text(json.dumps(data, indent=2, default=json_default) + "\n")
     os.replace(tmp, path)
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def read_record(path: Path) -> dict | None:

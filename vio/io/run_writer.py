@@ -40,6 +40,7 @@ from numpy.typing import NDArray
 
 from vio.calib import Calibration
 from vio.errors import InputError, OutputError, VioError
+from vio.io.jsonio import json_default
 from vio.trajectory import COVARIANCE_HEADER, Trajectory, format_ns_as_seconds
 from vio.types import Estimate, Event, FrameChange, FrameTracks
 
@@ -355,15 +356,3 @@ def _prepare(run_dir: Path, force: bool) -> None:
         if e.errno in (errno.ENOTDIR, errno.EEXIST):
             raise InputError("cannot create the run directory: a file stands in its path", file=run_dir) from None
         raise OutputError(f"cannot create the run directory: {e.strerror or e}", path=run_dir) from e
-
-
-def json_default(o: Any) -> Any:
-    """``json.dumps(default=...)`` for numpy scalars and arrays, paths, and anything else as its ``str``."""
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (Path, os.PathLike)):
-        return os.fspath(o)
-    return str(o)
-

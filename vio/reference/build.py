@@ -32,6 +32,7 @@ from numpy.typing import NDArray
 from vio.calib import Calibration
 from vio.errors import InputError
 from vio.geometry import rotation_to_z
+from vio.io.jsonio import json_default
 from vio.reference.colmap import (
     CacheState,
     ColmapOptions,
@@ -238,19 +239,7 @@ def gravity_up(T_GI: NDArray[np.float64], t_ns: NDArray[np.int64], imu_t_ns: NDA
 
 # ----------------------------------------------------------------------------------------------
 def _write_report(out_dir: Path, report: dict) -> None:
-    (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
-
-
-def _json_default(x):
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.floating,)):
-        return None if not np.isfinite(x) else float(x)
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, Path):
-        return str(x)
-    raise TypeError(type(x))
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=json_default) + "\n")
 
 
 def _fail(out_dir: Path, report: dict, err: ReferenceError, t_start: float) -> ReferenceError:
