@@ -42,6 +42,7 @@ from vio.imu import (
     synthesize_imu,
     synthesize_vibration,
 )
+from vio.io.calib import write_kalibr_camchain
 from vio.motion.bspline import SE3BSpline
 from vio.sim.features import SimTracks, TrackOptions, simulate_tracks, write_outliers_csv, write_tracks_csv
 from vio.sim.realism import VibrationOptions, check_realism, regime_weights, rig_calibration
@@ -413,33 +414,6 @@ def write_landmarks(path: str | Path, scene: Scene) -> None:
     Path(path).write_text("\n".join(rows) + "\n")
 
 
-def write_kalibr(out: Path, cal: Calibration, noise: ImuNoise) -> None:
-    """``camchain-imucam.yaml`` + ``imu.yaml`` (Kalibr) beside the sequence: the same calibration as the
-    ``sensor.yaml`` files plus the camera-IMU time offset (``timeshift_cam_imu``, which EuRoC files lack)."""
-    import yaml
-
-    from vio.geometry import transform_inverse
-
-    chain = {}
-    for c in cal.cam_ids:
-        cam = cal.cameras[c]
-        chain[f"cam{c}"] = {
-            "T_cam_imu": transform_inverse(cal.T_IC[c]).tolist(),
-            "camera_model": cam.model_name,
-            "intrinsics": [float(v) for v in cam.intrinsics],
-            "distortion_model": cam.distortion_name,
-            "distortion_coeffs": [float(v) for v in cam.distortion],
-            "resolution": [int(cam.width), int(cam.height)],
-            "timeshift_cam_imu": float(cal.time_offset_s),
-            "rostopic": f"/cam{c}/image_raw",
-        }
-    (out / "camchain-imucam.yaml").write_text(yaml.safe_dump(chain, sort_keys=False))
-    imu = {"imu0": {"accelerometer_noise_density": noise.accel_noise, "accelerometer_random_walk": noise.accel_walk,
-                    "gyroscope_noise_density": noise.gyro_noise, "gyroscope_random_walk": noise.gyro_walk,
-                    "update_rate": noise.rate_hz, "rostopic": "/imu0"}}
-    (out / "imu.yaml").write_text(yaml.safe_dump(imu, sort_keys=False))
-
-
 def _config_yaml(cfg: SimConfig) -> str:
     import yaml
 
@@ -520,7 +494,9 @@ def simulate(config: SimConfig, out_dir: str | Path, progress: bool = False) -> 
                 bar.close()
     write_tum(res.groundtruth, out / "groundtruth.txt")
     write_landmarks(out / "landmarks.csv", res.scene)
-    write_kalibr(out, cal, yaml_noise)
+    # Kalibr files beside the sequence: the sensor.yaml calibration plus the camera-IMU time offset
+    # (timeshift_cam_imu, which EuRoC files lack)
+    write_kalibr_camchain(out / "camchain-imucam.yaml", replace(cal, imu=yaml_noise), out / "imu.yaml", rostopics=True)
     (out / "simulation.yaml").write_text(_config_yaml(config))
     res.stats = {"frames": n_frames, "cameras": len(cal.cam_ids), "imu_samples": len(res.imu),
                  "duration_s": (res.spline.t_max_ns - res.spline.t_min_ns) * 1e-9,
