@@ -8,6 +8,7 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vio.errors import InputError
 from vio.types import FrameTracks
 
 #: Colours (BGR) of well-known back-end statuses; other strings get a stable colour from their hash.
@@ -49,7 +50,7 @@ def draw_tracks(images: dict[int, NDArray], tracks: FrameTracks, history: dict[i
     """
     order = [k for k in (order or sorted(images)) if k in images]
     if not order:
-        raise ValueError("no image to draw on")
+        raise InputError("no image to draw on")
     panels = [_bgr(images[k]) for k in order]
     H = max(p.shape[0] for p in panels)
     panels = [np.pad(p, ((0, H - p.shape[0]), (0, 0), (0, 0))) for p in panels]

@@ -20,6 +20,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from vio.errors import VioError
+
 
 class ReferencePatches:
     """Slots of ``(window + 2 * margin)²`` pixels in a mosaic of the image's size ``shape = (h, w)``."""
@@ -48,7 +50,7 @@ class ReferencePatches:
 
     def allocate(self, n: int) -> NDArray[np.intp]:
         if n > len(self.free):
-            raise RuntimeError("reference patch slots exhausted")  # the tracker sizes the capacity
+            raise VioError("reference patch slots exhausted")  # the tracker sizes the capacity
         return np.array([self.free.pop() for _ in range(n)], dtype=np.intp)
 
     def release(self, slots: NDArray[np.intp]) -> None:

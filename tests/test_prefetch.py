@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from io_testutil import make_asl
 
-from vio.errors import InputError
+from vio.errors import ConfigError, InputError
 from vio.io.prefetch import Prefetcher
 from vio.io.sequence import open_sequence
 from vio.types import CameraFrame
@@ -120,5 +120,5 @@ def test_sequence_events_prefetched_equal_direct(tmp_path) -> None:
 
 
 def test_bad_arguments() -> None:
-    with pytest.raises(ValueError):
+    with pytest.raises(ConfigError):
         Prefetcher([], depth=0)

@@ -21,7 +21,7 @@ from typing import TextIO
 import numpy as np
 from numpy.typing import NDArray
 
-from vio.errors import InputError
+from vio.errors import ConfigError, InputError
 from vio.geometry import make_transform, quat_normalize, quat_to_rot, quat_wxyz_to_xyzw, rot_to_quat
 
 log = logging.getLogger(__name__)
@@ -155,13 +155,14 @@ def _data_lines(path: Path, delimiter: str | None) -> Iterator[tuple[int, list[s
 
 
 def parse_time_seconds_to_ns(token: str) -> int:
-    """Exact conversion of a decimal seconds string (``1403715273.262142976``, ``1.4e9``) to ns."""
+    """Exact conversion of a decimal seconds string (``1403715273.262142976``, ``1.4e9``) to ns;
+    :class:`InputError` (without a file: the caller's parser names it) when it is not a finite number."""
     try:
         d = Decimal(token)
     except InvalidOperation:
-        raise ValueError(f"'{token}' is not a number") from None
+        raise InputError(f"'{token}' is not a number") from None
     if not d.is_finite():
-        raise ValueError(f"'{token}' is not finite")
+        raise InputError(f"'{token}' is not finite")
     return int((d * 1_000_000_000).to_integral_value())
 
 
@@ -225,7 +226,7 @@ def _check_times(t_ns: NDArray[np.int64], lines: list[int], path: Path, duplicat
                              f"(line {lines[i - 1]})", file=path, line=lines[i], field="timestamp")
         return None
     elif duplicates != "error":
-        raise ValueError(f"duplicates must be 'error', 'drop' or 'keep', not '{duplicates}'")
+        raise ConfigError(f"duplicates must be 'error', 'drop' or 'keep', not '{duplicates}'")
     bad = np.flatnonzero(np.diff(t_ns) <= 0)
     if bad.size:
         i = int(bad[0]) + 1
@@ -259,8 +260,8 @@ def read_tum(path: str | Path, duplicates: str = "error") -> Trajectory:
             raise InputError(f"expected 8 columns (t px py pz qx qy qz qw), found {len(f)}", file=path, line=n)
         try:
             t.append(parse_time_seconds_to_ns(f[0]))
-        except ValueError as e:
-            raise InputError(str(e), file=path, line=n, field="timestamp") from None
+        except InputError as e:
+            raise InputError(e.reason, file=path, line=n, field="timestamp") from None
         vals.append(_floats(f[1:], path, n, _TUM_NAMES[1:]))
         lines.append(n)
     _require_nonempty(len(t), path)
@@ -393,8 +394,8 @@ def read_kitti(path: str | Path, times_path: str | Path | None = None) -> Trajec
         for n, f in _data_lines(tp, None):
             try:
                 t.append(parse_time_seconds_to_ns(f[0]))
-            except ValueError as e:
-                raise InputError(str(e), file=tp, line=n) from None
+            except InputError as e:
+                raise InputError(e.reason, file=tp, line=n) from None
         if len(t) != len(Ts):
             raise InputError(f"{len(t)} timestamps for {len(Ts)} poses in {path}", file=tp)
         t_ns = np.array(t, dtype=np.int64)

@@ -72,7 +72,7 @@ def read_times(path: str | Path):
         tok = fields[0]
         try:
             t_ns = parse_time_seconds_to_ns(tok) if any(c in tok for c in ".eE") else int(tok)
-        except ValueError:
+        except (ValueError, InputError):
             raise InputError(f"not a time: '{tok}'", file=p, line=ln, field="t") from None
         if abs(t_ns) >= 2**62:
             raise InputError(f"time '{tok}' is out of the int64 nanosecond range", file=p, line=ln, field="t")

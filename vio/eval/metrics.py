@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from vio.errors import ConfigError
 from vio.geometry import quat_conjugate, quat_multiply, quat_to_rot, quat_to_rotvec, yaw_of
 from vio.trajectory import Trajectory
 
@@ -67,7 +68,7 @@ def pairs_by_frames(n: int, delta: int, all_pairs: bool = False) -> tuple[NDArra
     """``(i, i + delta)``: consecutive non-overlapping pairs (evo's default) or every start."""
     delta = int(delta)
     if delta < 1:
-        raise ValueError("frame delta must be >= 1")
+        raise ConfigError("frame delta must be >= 1")
     i = np.arange(0, max(n - delta, 0)) if all_pairs else np.arange(0, n, delta)[:-1]
     i = i[i + delta < n]
     return i.astype(np.int64), (i + delta).astype(np.int64)
@@ -79,7 +80,7 @@ def pairs_by_time(t_ns: NDArray[np.int64], delta_s: float, rel_tol: float = 0.1
     t = np.asarray(t_ns, dtype=np.int64)
     d = int(round(delta_s * 1e9))
     if d <= 0:
-        raise ValueError("time delta must be > 0")
+        raise ConfigError("time delta must be > 0")
     if t.size < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     target = t + d
@@ -96,7 +97,7 @@ def pairs_by_distance(dist: NDArray[np.float64], length_m: float, step: int = 1
     """KITTI devkit rule: from every ``step``-th start, the first pose farther along the (reference)
     path than ``length_m``."""
     if length_m <= 0:
-        raise ValueError("segment length must be > 0")
+        raise ConfigError("segment length must be > 0")
     i = np.arange(0, len(dist), max(int(step), 1))
     j = np.searchsorted(dist, dist[i] + length_m, side="right")
     ok = j < len(dist)

@@ -35,6 +35,8 @@ import weakref
 from collections.abc import Callable, Iterable, Iterator
 from typing import Generic, TypeVar
 
+from vio.errors import ConfigError
+
 log = logging.getLogger(__name__)
 
 T = TypeVar("T")
@@ -122,7 +124,7 @@ class Prefetcher(Generic[T]):
     def __init__(self, source: Iterable[T], depth: int = 4, *, batch_until: Callable[[T], bool] | None = None,
                  max_batch: int = 256, name: str = "vio-prefetch") -> None:
         if depth < 1 or max_batch < 1:
-            raise ValueError("depth and max_batch must be >= 1")
+            raise ConfigError("depth and max_batch must be >= 1")
         self._queue: queue.Queue[list[T] | _End] = queue.Queue(maxsize=depth)
         self._stop = threading.Event()
         self._pending: list[T] = []

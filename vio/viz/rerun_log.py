@@ -535,7 +535,7 @@ class RunLogger:
                     t_ns = src.t_ns
                     break
             else:
-                raise ValueError("log_frame needs a frame, tracks, an estimate or t_ns")
+                raise VioError("log_frame needs a frame, tracks, an estimate or t_ns")
         if frame_index is None:
             frame_index = frame.index if frame is not None else (
                 tracks.frame_index if tracks is not None else self._frame_counter)

@@ -28,6 +28,8 @@ import urllib.parse
 import urllib.request
 from pathlib import Path
 
+from vio.errors import VioError
+
 CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-background-networking", "--disable-component-update",
                   "--disable-sync", "--no-first-run", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
 
@@ -37,7 +39,7 @@ def _rerun_binary() -> str:
 
     exe = rerun_binary()
     if exe is None:
-        raise RuntimeError("no rerun binary found (pip install rerun-sdk)")
+        raise VioError("no rerun binary found (pip install rerun-sdk)")
     return exe
 
 
@@ -49,7 +51,7 @@ def _wait_http(url: str, timeout_s: float) -> None:
             return
         except OSError:
             if time.time() - t0 > timeout_s:
-                raise RuntimeError(f"{url} did not come up within {timeout_s:.0f} s") from None
+                raise VioError(f"{url} did not come up within {timeout_s:.0f} s") from None
             time.sleep(0.3)
 
 
