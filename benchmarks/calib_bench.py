@@ -9,8 +9,8 @@ translation by ``--pos-mm`` (random directions), time offset 0, and (``--intrins
 * ``truth``: the true calibration, no online calibration (the reference ATE);
 * ``perturbed``: the perturbed calibration, no online calibration (with ``--intrinsics`` the tracks'
   normalised coordinates are undistorted with the perturbed intrinsics, as a front end using them would);
-* ``online``: the perturbed calibration with ``calib_extrinsics``, ``calib_time_offset`` (and
-  ``calib_intrinsics``) on.
+* ``online``: the perturbed calibration with ``calib.extrinsics``, ``calib.time_offset`` (and
+  ``calib.intrinsics``) on.
 
 Printed: the calibration errors at 10 s, 20 s and at the end (``--duration``, default 30 s) — worst
 camera's rotation [deg] and translation [mm] error, |t_d error| [ms], focal/centre error [px] —, the
@@ -31,19 +31,16 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import copy  # noqa: E402
 import sys  # noqa: E402
-import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
-from backend_bench import GT_DIR, SEQUENCES, motion_start_s, score  # noqa: E402
-
 from backend.estimator import Estimator, EstimatorConfig  # noqa: E402
-from vio.geometry import quat_to_rot, so3_exp, so3_log  # noqa: E402
+from vio.bench.runs import Step, record, truth_trajectory  # noqa: E402
+from vio.bench.scenarios import EUROC_SEQUENCES, REPO, euroc_features  # noqa: E402
+from vio.bench.score import score  # noqa: E402
+from vio.bench.table import markdown_table  # noqa: E402
+from vio.geometry import so3_exp, so3_log  # noqa: E402
 
 
 def perturb(calib, rot_deg: float, pos_m: float, intrinsics: bool, seed: int):
@@ -109,31 +106,22 @@ def calib_errors(est: Estimator, truth) -> dict:
 
 def run_one(res, calib, truth, config: EstimatorConfig, tracks: list | None = None) -> dict:
     est = Estimator(calib, config)
-    imu = res.imu
-    j = 0
-    ts, Rs, ps, covs, cpu, hist = [], [], [], [], [], []
+    hist = []
     t_first = res.camera_times_ns[0]
-    for fr in (res.tracks if tracks is None else tracks):
-        t_imu = fr.t_ns + int(round(truth.time_offset_s * 1e9))   # the IMU arrives on its own clock
-        while j < len(imu) and imu.t_ns[j] <= t_imu:
-            est.feed_imu(imu[j])
-            j += 1
-        c0 = time.process_time()
-        e = est.feed_tracks(fr)
-        cpu.append(time.process_time() - c0)
-        if e is None:
-            continue
-        ts.append(fr.t_ns)
-        Rs.append(quat_to_rot(e.quat_xyzw))
-        ps.append(e.p_IinG)
-        covs.append(e.cov_pose)
-        h = calib_errors(est, truth)
-        h["t"] = (fr.t_ns - t_first) * 1e-9
-        hist.append(h)
-    t = np.asarray(ts, dtype=np.int64) + int(round(truth.time_offset_s * 1e9))   # image instants, IMU clock
-    sc = score(res.spline, t, Rs, ps, covs)
-    return {"ate": sc["ate"], "rot": sc["rot"], "nees_p": float(sc["n_p"].mean()), "nees_t": float(sc["n_t"].mean()),
-            "cpu_ms": 1e3 * float(np.median(cpu)), "hist": hist}
+
+    def calibration(step: Step) -> None:
+        if step.estimate is not None:
+            h = calib_errors(est, truth)
+            h["t"] = (step.frame.t_ns - t_first) * 1e-9
+            hist.append(h)
+
+    # the IMU arrives on its own clock: the image instants are t_cam + t_d there
+    rec = record(est, res.imu, res.tracks if tracks is None else tracks,
+                 imu_offset_ns=int(round(truth.time_offset_s * 1e9)), on_step=calibration)
+    t = rec.estimate.t_ns
+    sc = score(rec.estimate, truth_trajectory(t, *res.spline.pose(t)))
+    return {"ate": sc.ate_m, "rot": sc.rot_deg, "nees_p": sc.nees_pos, "nees_t": sc.nees_rot,
+            "cpu_ms": 1e3 * float(np.median(rec.cpu_s)), "hist": hist}
 
 
 def at(hist: list[dict], t_s: float) -> dict:
@@ -146,17 +134,15 @@ def at(hist: list[dict], t_s: float) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=30.0)
-    ap.add_argument("--sequences", nargs="*", default=list(SEQUENCES))
+    ap.add_argument("--sequences", nargs="*", default=list(EUROC_SEQUENCES))
     ap.add_argument("--modes", nargs="*", default=["stereo", "mono"])
     ap.add_argument("--rot-deg", type=float, default=2.0)
     ap.add_argument("--pos-mm", type=float, default=20.0)
     ap.add_argument("--td-ms", type=float, default=10.0, help="true camera-IMU time offset (the filter starts at 0)")
     ap.add_argument("--intrinsics", action="store_true", help="also perturb and estimate the intrinsics")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--plot", default=str(ROOT / "docs" / "img" / "calib_convergence.png"))
+    ap.add_argument("--plot", default=str(REPO / "docs" / "img" / "calib_convergence.png"))
     args = ap.parse_args(argv)
-
-    from vio.sim.simulate import SimConfig, make_sequence_in_memory
 
     base = EstimatorConfig()
     online = EstimatorConfig().with_changes({"calib.extrinsics": True,
@@ -164,12 +150,9 @@ def main(argv: list[str] | None = None) -> int:
                                              "calib.intrinsics": args.intrinsics})
     rows = []
     for name in args.sequences:
-        path = GT_DIR / SEQUENCES[name]
-        start = motion_start_s(path)
         for mode in args.modes:
-            cfg = SimConfig(trajectory=str(path), start_s=start, duration_s=args.duration, features_only=True,
-                            stereo=(mode == "stereo"), seed=args.seed, time_offset_s=args.td_ms * 1e-3)
-            res = make_sequence_in_memory(cfg)
+            res = euroc_features(name, stereo=mode == "stereo", duration_s=args.duration, seed=args.seed,
+                                 time_offset_s=args.td_ms * 1e-3)
             truth = res.calibration
             pert = perturb(truth, args.rot_deg, args.pos_mm * 1e-3, args.intrinsics, args.seed)
             out = {}
@@ -189,21 +172,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"\nOnline calibration, {args.duration:g} s features-only simulations (EuRoC rig/noise, seed {args.seed}); "
           f"start: extrinsics off by {args.rot_deg:g}° / {args.pos_mm:g} mm, time offset off by {args.td_ms:g} ms"
           + (", focal ±1 %, centre ±3 px" if args.intrinsics else "") + "\n")
-    hdr = ("| sequence | mode | rot err [deg] 10 s / 20 s / end | pos err [mm] 10 s / 20 s / end | "
-           "t_d err [ms] 10 s / end |")
-    sep = "|---|---|---|---|---|"
-    if args.intrinsics:
-        hdr += " focal / centre err [px] end |"
-        sep += "---|"
-    hdr += (" NEES ext / t_d (2nd half) | ATE truth / perturbed / online [m] | NEES pos/rot online | "
-            "ms/frame cpu base / online |")
-    sep += "---|---|---|---|"
-    print(hdr)
-    print(sep)
+    header = ["sequence", "mode", "rot err [deg] 10 s / 20 s / end", "pos err [mm] 10 s / 20 s / end",
+              "t_d err [ms] 10 s / end"] + (["focal / centre err [px] end"] if args.intrinsics else []) + \
+             ["NEES ext / t_d (2nd half)", "ATE truth / perturbed / online [m]", "NEES pos/rot online",
+              "ms/frame cpu base / online"]
+    table = []
     for name, mode, out in rows:
         o = out["online"]
         if "error" in o:
-            print(f"| {name} | {mode} | failed: {o['error']} |")
+            table.append([name, mode, f"failed: {o['error']}"])
             continue
         hs = o["hist"]
         a, b, e = at(hs, 10), at(hs, 20), hs[-1]
@@ -214,14 +191,15 @@ def main(argv: list[str] | None = None) -> int:
         def ate_of(v, out=out):
             return f"{out[v]['ate']:.4f}" if "error" not in out[v] else "diverged"
 
-        line = (f"| {name} | {mode} | {a['rot_deg']:.3f} / {b['rot_deg']:.3f} / {e['rot_deg']:.3f} | "
-                f"{a['pos_mm']:.1f} / {b['pos_mm']:.1f} / {e['pos_mm']:.1f} | {a['td_ms']:.2f} / {e['td_ms']:.3f} |")
+        line = [name, mode, f"{a['rot_deg']:.3f} / {b['rot_deg']:.3f} / {e['rot_deg']:.3f}",
+                f"{a['pos_mm']:.1f} / {b['pos_mm']:.1f} / {e['pos_mm']:.1f}", f"{a['td_ms']:.2f} / {e['td_ms']:.3f}"]
         if args.intrinsics:
-            line += f" {e['focal_px']:.2f} / {e['center_px']:.2f} |"
+            line.append(f"{e['focal_px']:.2f} / {e['center_px']:.2f}")
         base_ms = out["truth"].get("cpu_ms", float("nan"))
-        line += (f" {ne:.2f} / {nt:.2f} | {ate_of('truth')} / {ate_of('perturbed')} / {ate_of('online')} | "
-                 f"{o['nees_p']:.2f} / {o['nees_t']:.2f} | {base_ms:.1f} / {o['cpu_ms']:.1f} |")
-        print(line)
+        line += [f"{ne:.2f} / {nt:.2f}", f"{ate_of('truth')} / {ate_of('perturbed')} / {ate_of('online')}",
+                 f"{o['nees_p']:.2f} / {o['nees_t']:.2f}", f"{base_ms:.1f} / {o['cpu_ms']:.1f}"]
+        table.append(line)
+    print(markdown_table(header, table))
 
     if args.plot and rows:
         try:

@@ -1,13 +1,13 @@
 """IMU-intrinsics benchmark: online calibration of T_ω, T_a (scale + misalignment) and T_s in the MSCKF.
 
-The analytic synthetic world of :mod:`backend.synthetic` (EuRoC rig and ADIS16448 noise from
+The analytic synthetic world of :mod:`vio.sim.analytic` (EuRoC rig and ADIS16448 noise from
 ``vio.calib.euroc_calibration``, 150 features, 20 Hz) generates ``--duration`` s with the lecture's IMU
 errors applied to the readings (``ImuErrorModel``); the filter starts from identity (``D = I``, ``T_s = 0``).
 Cases:
 
 * ``scale``: 1 % scale error on every gyroscope and accelerometer axis (signs alternate) plus a few mrad of
-  lower-triangular misalignment; filter with ``calib_imu_intrinsics``;
-* ``g_sens``: g-sensitivity only (``T_s`` entries ~ 1e-3 rad/s per m/s²); filter with ``calib_g_sensitivity``;
+  lower-triangular misalignment; filter with ``calib.imu_intrinsics``;
+* ``g_sens``: g-sensitivity only (``T_s`` entries ~ 1e-3 rad/s per m/s²); filter with ``calib.g_sensitivity``;
 * ``full``: both; filter with both options.
 
 Trajectories: ``default`` (``AnalyticTrajectory`` with a 2 s still start: ±0.35 rad about the vertical,
@@ -38,25 +38,21 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "benchmarks"))
-
-from backend_bench import GT_DIR, SEQUENCES, motion_start_s  # noqa: E402
-
 from backend.estimator import Estimator, EstimatorConfig  # noqa: E402
 from backend.imu_intrinsics import intrinsics_from_lecture  # noqa: E402
-from backend.synthetic import AnalyticTrajectory, ate, gauge_align, generate, nees  # noqa: E402
+from vio.bench.runs import Step, record, truth_trajectory  # noqa: E402
+from vio.bench.scenarios import EUROC_SEQUENCES, REPO, euroc_features  # noqa: E402
+from vio.bench.score import score  # noqa: E402
+from vio.bench.table import markdown_table  # noqa: E402
 from vio.calib import euroc_calibration  # noqa: E402
-from vio.geometry import quat_to_rot  # noqa: E402
 from vio.imu import ImuErrorModel  # noqa: E402
+from vio.sim.analytic import AnalyticTrajectory, generate  # noqa: E402
 
 TRAJECTORIES = {
     "default": AnalyticTrajectory(still_s=2.0, ramp_s=2.0),
     "excited": AnalyticTrajectory(still_s=2.0, ramp_s=2.0, rot_amp=np.array([0.8, 0.5, 0.5]),
                                   rot_freq=np.array([0.19, 0.27, 0.23])),
 }
-EUROC = {name: GT_DIR / f for name, f in SEQUENCES.items()}
 T_G = np.array([[1.01, 0.0, 0.0], [0.003, 0.99, 0.0], [-0.002, 0.004, 1.01]])
 T_A = np.array([[0.99, 0.0, 0.0], [-0.003, 1.01, 0.0], [0.002, 0.003, 0.99]])
 T_S = np.array([[1.0, -0.5, 0.8], [0.6, -1.2, 0.3], [-0.4, 0.9, 1.1]]) * 1e-3
@@ -70,7 +66,8 @@ LOWER = (np.array([1, 2, 2]), np.array([0, 0, 1]))
 
 @dataclass
 class SimSeq:
-    """A ``vio.sim`` features-only sequence in the shape ``run`` reads (``backend.synthetic`` names)."""
+    """A ``vio.sim`` features-only sequence in the shape ``run`` reads (the names of
+    :class:`vio.sim.analytic.SyntheticSequence`)."""
 
     imu: object
     frames: list
@@ -84,48 +81,31 @@ def make_sequence(traj_name: str, stereo: bool, duration: float, seed: int, trut
     if traj_name in TRAJECTORIES:
         calib = euroc_calibration(stereo)
         return generate(calib, duration, TRAJECTORIES[traj_name], seed=seed, imu_error=truth), calib
-    from vio.sim.simulate import SimConfig, make_sequence_in_memory
-
-    path = EUROC[traj_name]
     biases = ImuErrorModel.random(np.random.default_rng([seed, 3]))
     model = ImuErrorModel(truth.T_a, truth.T_g, truth.T_s, biases.bg0, biases.ba0)
-    res = make_sequence_in_memory(SimConfig(trajectory=str(path), start_s=motion_start_s(path), duration_s=duration,
-                                            features_only=True, stereo=stereo, seed=seed, imu_error=model))
+    res = euroc_features(traj_name, stereo=stereo, duration_s=duration, seed=seed, imu_error=model)
     R, p = res.spline.pose(res.camera_times_ns)
     return SimSeq(res.imu, res.tracks, res.camera_times_ns, R, p), res.calibration
 
 
 def run(seq, calib, cfg: EstimatorConfig, truth: ImuErrorModel) -> dict:
     est = Estimator(calib, cfg)
-    imu = seq.imu
-    j = 0
-    ks, Rs, ps, covs, ms, hist = [], [], [], [], [], []
+    hist = []
     x_true = None
-    for k, fr in enumerate(seq.frames):
-        while j < len(imu) and imu.t_ns[j] <= fr.t_ns:
-            est.feed_imu(imu[j])
-            j += 1
-        t0 = time.perf_counter()
-        e = est.feed_tracks(fr)
-        ms.append((time.perf_counter() - t0) * 1e3)
-        if e is None:
-            continue
-        ks.append(k)
-        Rs.append(quat_to_rot(e.quat_xyzw))
-        ps.append(e.p_IinG)
-        covs.append(e.cov_pose)
-        ie = est.imu_intrinsics_estimate()
+
+    def intrinsics(step: Step) -> None:
+        nonlocal x_true
+        ie = est.imu_intrinsics_estimate() if step.estimate is not None else None
         if ie is not None:
             if x_true is None:
                 x_true = intrinsics_from_lecture(ie.layout, truth.T_g, truth.T_a, truth.T_s).value
-            hist.append((seq.truth_t_ns[k], ie.T_g.copy(), ie.T_a.copy(), ie.T_s.copy(), ie.value - x_true,
+            hist.append((seq.truth_t_ns[step.index], ie.T_g.copy(), ie.T_a.copy(), ie.T_s.copy(), ie.value - x_true,
                          ie.cov.copy()))
-    ks = np.asarray(ks)
-    R, p, cov = np.stack(Rs), np.stack(ps), np.stack(covs)
-    Rt, pt = seq.truth_R[ks], seq.truth_p[ks]
-    a_m, _ = ate(p, pt, R, Rt)
-    Rg, pg = gauge_align(Rt, pt, R[0], p[0], Rt[0], pt[0])
-    n_p, _ = nees(R, p, Rg, pg, cov)
+
+    rec = record(est, seq.imu, seq.frames, on_step=intrinsics)
+    k = rec.frames
+    sc = score(rec.estimate, truth_trajectory(rec.estimate.t_ns, seq.truth_R[k], seq.truth_p[k]))
+    a_m, n_p, ms = sc.ate_m, sc.nees.pos, rec.wall_s * 1e3
     out = {"ate": a_m, "nees_p": float(n_p.mean()), "ms": float(np.median(ms)), "hist": hist}
     if hist:
         _, Tg, Ta, Ts, err, P = hist[-1]
@@ -148,8 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modes", nargs="*", default=["stereo", "mono"])
     ap.add_argument("--cases", nargs="*", default=list(CASES))
     ap.add_argument("--trajectories", nargs="*", default=list(TRAJECTORIES),
-                    choices=list(TRAJECTORIES) + list(EUROC))
-    ap.add_argument("--plot", default=str(ROOT / "docs" / "img" / "imu_intrinsics.png"))
+                    choices=list(TRAJECTORIES) + list(EUROC_SEQUENCES))
+    ap.add_argument("--plot", default=str(REPO / "docs" / "img" / "imu_intrinsics.png"))
     args = ap.parse_args(argv)
 
     rows = []
@@ -178,16 +158,18 @@ def main(argv: list[str] | None = None) -> int:
 
     print(f"\nIMU intrinsics online (MSCKF, EuRoC rig/noise; analytic world or vio.sim), {args.duration:g} s, "
           f"filter from identity, {args.runs} run(s) per row (mean), {elapsed:.0f} s total\n")
-    print("| trajectory | case | mode | gyro scale err [%] | accel scale err [%] | misalign. err [mrad] | "
-          "T_s err RMS [1e-4] | ATE calib [m] | ATE no calib [m] | NEES_x / dof | NEES pos | ms/frame |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    table = []
     for traj_name, case, mode, ons, offs in rows:
-        sm = CASES[case][1].get("calib_imu_intrinsics", False)
-        ts = CASES[case][1].get("calib_g_sensitivity", False)
-        print(f"| {traj_name} | {case} | {mode} | {fmt(mean(ons, 'scale_g') if sm else None)} | "
-              f"{fmt(mean(ons, 'scale_a') if sm else None)} | {fmt(mean(ons, 'mis') if sm else None, '{:.2f}')} | "
-              f"{fmt(mean(ons, 'ts') if ts else None, '{:.2f}')} | {mean(ons, 'ate'):.4f} | {mean(offs, 'ate'):.4f} | "
-              f"{mean(ons, 'nees_x'):.2f} | {mean(ons, 'nees_p'):.2f} | {mean(ons, 'ms'):.1f} |")
+        sm = CASES[case][1].get("calib.imu_intrinsics", False)
+        ts = CASES[case][1].get("calib.g_sensitivity", False)
+        table.append([traj_name, case, mode, fmt(mean(ons, "scale_g") if sm else None),
+                      fmt(mean(ons, "scale_a") if sm else None), fmt(mean(ons, "mis") if sm else None, "{:.2f}"),
+                      fmt(mean(ons, "ts") if ts else None, "{:.2f}"), f"{mean(ons, 'ate'):.4f}",
+                      f"{mean(offs, 'ate'):.4f}", f"{mean(ons, 'nees_x'):.2f}", f"{mean(ons, 'nees_p'):.2f}",
+                      f"{mean(ons, 'ms'):.1f}"])
+    print(markdown_table(["trajectory", "case", "mode", "gyro scale err [%]", "accel scale err [%]",
+                          "misalign. err [mrad]", "T_s err RMS [1e-4]", "ATE calib [m]", "ATE no calib [m]",
+                          "NEES_x / dof", "NEES pos", "ms/frame"], table))
     print("\nInitial errors: scale 1 % (gyro and accel, every axis), misalignment up to 4 mrad, "
           f"T_s RMS {1e4 * np.sqrt(np.mean(T_S ** 2)):.2f}e-4 rad/s/(m/s²).")
     print("ms/frame (no calib) for comparison: " + ", ".join(

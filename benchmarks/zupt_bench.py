@@ -1,6 +1,6 @@
 """Zero-velocity updates on a simulated stop-and-go run: drift over a 10 s standstill, detection, ATE, NEES.
 
-The analytic world of ``backend/synthetic.py`` with a :class:`~backend.synthetic.StopAndGoTrajectory`:
+The analytic world of :mod:`vio.sim.analytic` with a :class:`~vio.sim.analytic.StopAndGoTrajectory`:
 2 s still (static initialisation), 2 s smooth start, moving, a 1.5 s smooth stop ending at 12 s, exactly
 still for 10 s, a 1.5 s smooth restart, moving until 30 s. EuRoC rig (stereo or cam0 only), exact IMU with
 ADIS16448 noise and random-walk biases, 150 features per frame, 1 px track noise.
@@ -24,23 +24,23 @@ Variants: ``on`` (the default ZUPT of ``backend/zupt.py``), ``on+imu`` (plus the
 
 from __future__ import annotations
 
-import argparse
 import os
-import sys
-import time
-from dataclasses import replace
-from pathlib import Path
 
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
 from backend.estimator import EstimatorConfig  # noqa: E402
-from backend.synthetic import StopAndGoTrajectory, generate  # noqa: E402
-from backend.zupt_eval import StopRunResult, run_stop_and_go  # noqa: E402
+from vio.bench.table import markdown_table  # noqa: E402
+from vio.bench.zupt import StopRunResult, run_stop_and_go  # noqa: E402
 from vio.calib import euroc_calibration  # noqa: E402
 from vio.config import load_config  # noqa: E402
+from vio.sim.analytic import StopAndGoTrajectory, generate  # noqa: E402
 
 TRAJ = StopAndGoTrajectory(still_s=2.0, ramp_s=2.0, stop_at_s=12.0, stop_s=10.0, stop_ramp_s=1.5)
 DURATION_S = 30.0
@@ -51,7 +51,7 @@ VARIANTS = {
     "on+imu": {"zupt.imu_update": True},
     "legacy": {"zupt.imu_test": "statistic", "zupt.imu_update": False, "zupt.hold": False,
                "zupt.release_multiplier": 1.0, "zupt.chi2_multiplier": 1e9},
-    "off": {"zupt": False},
+    "off": {"zupt.enabled": False},
     "anchor": {"zupt.hold_to": "anchor"},
     "skip": {"zupt.skip_msckf": True},
 }
@@ -76,7 +76,7 @@ def run_one(case: str, mode: str, variant: str, seed: int) -> StopRunResult:
     return run_stop_and_go(seq, TRAJ, calib, cfg.with_changes(VARIANTS[variant]))
 
 
-def fmt_row(case: str, mode: str, variant: str, rs: list[StopRunResult]) -> str:
+def fmt_row(case: str, mode: str, variant: str, rs: list[StopRunResult]) -> list[str]:
     cm = 100.0
     drift = np.array([r.drift_m for r in rs]) * cm
     dmax = np.array([r.drift_max_m for r in rs]) * cm
@@ -94,18 +94,17 @@ def fmt_row(case: str, mode: str, variant: str, rs: list[StopRunResult]) -> str:
     def lat(v: list[float]) -> str:
         return "never" if not np.all(np.isfinite(v)) else f"{np.mean(v):.2f}"
 
-    return (f"| {case} | {mode} | {variant} | {drift.mean():.2f} / {drift.max():.2f} | {dmax.max():.2f} | "
-            f"{dset.mean():.2f} / {dset.max():.2f} | "
-            f"{e0:.2f} → {e1:.2f} | {fp} / {fpf} | {vmax * 100:.1f} | {missed} / {n_still} | "
-            f"{lat(lon)} / {lat(loff)} | {np.mean([r.ate_m for r in rs]):.4f} | "
-            f"{np.mean([r.nees_p_stop for r in rs]):.2f} / {np.mean([r.nees_th_stop for r in rs]):.2f} | "
-            f"{np.mean([r.ms_per_frame for r in rs]):.1f} | {all(r.spd for r in rs)} |")
+    return [case, mode, variant, f"{drift.mean():.2f} / {drift.max():.2f}", f"{dmax.max():.2f}",
+            f"{dset.mean():.2f} / {dset.max():.2f}", f"{e0:.2f} → {e1:.2f}", f"{fp} / {fpf}", f"{vmax * 100:.1f}",
+            f"{missed} / {n_still}", f"{lat(lon)} / {lat(loff)}", f"{np.mean([r.ate_m for r in rs]):.4f}",
+            f"{np.mean([r.nees_p_stop for r in rs]):.2f} / {np.mean([r.nees_th_stop for r in rs]):.2f}",
+            f"{np.mean([r.ms_per_frame for r in rs]):.1f}", str(all(r.spd for r in rs))]
 
 
-HEADER = ("| case | mode | ZUPT | drift over the stop [cm] mean / max | max excursion [cm] | drift after 2 s [cm] "
-          "mean / max | error start → end [cm] | false pos. (all / >1 cm/s) | max speed flagged [cm/s] "
-          "| missed / still frames | latency on / off [s] | ATE [m] | NEES p / θ (stop) | ms/frame cpu | P SPD |\n"
-          "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+HEADER = ["case", "mode", "ZUPT", "drift over the stop [cm] mean / max", "max excursion [cm]",
+          "drift after 2 s [cm] mean / max", "error start → end [cm]", "false pos. (all / >1 cm/s)",
+          "max speed flagged [cm/s]", "missed / still frames", "latency on / off [s]", "ATE [m]",
+          "NEES p / θ (stop)", "ms/frame cpu", "P SPD"]
 
 
 def plot(results: dict, path: str) -> None:
@@ -148,13 +147,14 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     t0 = time.time()
     results: dict = {}
-    print(HEADER)
+    table = []
     for case in args.cases:
         for mode in args.modes:
             for variant in args.variants:
                 rs = [run_one(case, mode, variant, s) for s in args.seeds]
                 results[(case, mode, variant)] = rs
-                print(fmt_row(case, mode, variant, rs), flush=True)
+                table.append(fmt_row(case, mode, variant, rs))
+    print(markdown_table(HEADER, table))
     print(f"\n{len(args.seeds)} seeds ({', '.join(map(str, args.seeds))}); standstill {TRAJ.stop_interval_s[0]:.0f}–"
           f"{TRAJ.stop_interval_s[1]:.0f} s of a {DURATION_S:.0f} s run; wall time {time.time() - t0:.0f} s")
     if args.plot:

@@ -13,11 +13,13 @@ from backend.config import CalibConfig
 from backend.estimator import Estimator, EstimatorConfig
 from backend.msckf import measurement_jacobians
 from backend.state import ImuState, StateManager
-from backend.synthetic import AnalyticTrajectory, ate, generate
+from vio.bench.runs import record, truth_trajectory
+from vio.bench.score import score
 from vio.calib import euroc_calibration
 from vio.camera import PinholeEquidistant, PinholeRadtan
 from vio.errors import ConfigError
 from vio.geometry import numerical_jacobian, so3_exp, so3_log
+from vio.sim.analytic import AnalyticTrajectory, generate
 
 RNG = np.random.default_rng(7)
 
@@ -112,17 +114,9 @@ def run(seq, calib, cfg, lead_ns=30_000_000):
     """Feed the sequence; the IMU is given ``lead_ns`` past each frame stamp (the image instant on the IMU
     clock is ``t_cam + t_d``), as the pipeline does (``vio.pipeline.imu_lead_ns``)."""
     est = Estimator(calib, cfg)
-    imu, j, ks, ps = seq.imu, 0, [], []
-    for k, fr in enumerate(seq.frames):
-        while j < len(imu) and imu.t_ns[j] <= fr.t_ns + lead_ns:
-            est.feed_imu(imu[j])
-            j += 1
-        e = est.feed_tracks(fr)
-        if e is not None:
-            ks.append(k)
-            ps.append(e.p_IinG)
-    a, _ = ate(np.array(ps), seq.truth_p[ks])
-    return est, a
+    rec = record(est, seq.imu, seq.frames, imu_offset_ns=lead_ns)
+    k = rec.frames
+    return est, score(rec.estimate, truth_trajectory(rec.estimate.t_ns, seq.truth_R[k], seq.truth_p[k])).ate_m
 
 
 def _ext_errors(est, truth):

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from backend.estimator import Estimator, EstimatorConfig
-from backend.synthetic import AnalyticTrajectory, gauge_align, generate, run_synthetic
+from vio.bench.runs import run_synthetic
 from vio.calib import euroc_calibration
 from vio.errors import ConfigError, EstimationError
 from vio.geometry import quat_to_rot
+from vio.sim.analytic import AnalyticTrajectory, generate
 from vio.types import CameraTracks, FrameTracks, ImuSample
 
 GENTLE = AnalyticTrajectory(still_s=2.0, ramp_s=2.0)
@@ -60,9 +61,7 @@ def test_blank_images_then_recovery():
     t = (seq.truth_t_ns[r.frame_idx] - seq.truth_t_ns[0]) * 1e-9
     assert np.all(np.isfinite(r.p))
     assert r.ate_m < 0.08
-    Rt, pt = seq.truth_R[r.frame_idx], seq.truth_p[r.frame_idx]
-    _, pg = gauge_align(Rt, pt, r.R[0], r.p[0], Rt[0], pt[0])
-    err = np.linalg.norm(r.p - pg, axis=1)
+    err = np.linalg.norm(r.p - r.score.truth_in_gauge.positions_xyz, axis=1)
     assert err[t > 12.0].max() < 0.25
     # the covariance grew during the blank and shrank again afterwards
     sig = np.sqrt(np.trace(r.cov_pose[:, :3, :3], axis1=1, axis2=2))

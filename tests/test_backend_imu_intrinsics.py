@@ -18,11 +18,12 @@ from backend.imu_intrinsics import (
 )
 from backend.propagation import propagate
 from backend.state import ImuState, StateManager
-from backend.synthetic import AnalyticTrajectory, generate, run_synthetic
+from vio.bench.runs import run_synthetic
 from vio.calib import euroc_calibration
 from vio.errors import ConfigError
 from vio.geometry import numerical_jacobian, so3_exp, so3_log
 from vio.imu import G_VEC, ImuErrorModel, ImuNoise
+from vio.sim.analytic import AnalyticTrajectory, generate
 
 FULL = IntrinsicsLayout(True, True)
 

@@ -6,11 +6,12 @@ import pytest
 
 from backend.estimator import Estimator, EstimatorConfig
 from backend.slam import anchor_change, anchored_landmark_jacobians, anchored_point, landmark_jacobians
-from backend.synthetic import ate, gauge_align, nees
+from vio.bench.score import score
 from vio.errors import ConfigError
-from vio.geometry import hat, numerical_jacobian, quat_to_rot, so3_exp
+from vio.geometry import hat, numerical_jacobian, so3_exp
 from vio.motion.interpolation import interpolate
 from vio.sim import SimConfig, make_sequence_in_memory
+from vio.trajectory import Trajectory
 
 
 def _rig(rng):
@@ -194,15 +195,9 @@ def _run(sim, config):
         if k % 25 == 0:
             spd.append(est.sm.is_spd(exclude=[next(reversed(est.sm.clones.values()))]))
     t = np.array([e.t_ns for e in out])
-    p = np.array([e.p_IinG for e in out])
-    R = np.stack([quat_to_rot(e.quat_xyzw) for e in out])
-    cov = np.stack([e.cov_pose for e in out])
-    gt = interpolate(sim.groundtruth, t)
-    pt, Rt = gt.positions_xyz, quat_to_rot(gt.quat_xyzw)
-    a, _ = ate(p, pt)
-    Rg, pg = gauge_align(Rt, pt, R[0], p[0], Rt[0], pt[0])
-    n_p, n_t = nees(R, p, Rg, pg, cov)
-    return {"est": est, "ate": a, "nees_p": float(n_p.mean()), "nees_t": float(n_t.mean()), "n_lm": n_lm,
+    traj = Trajectory(t, [e.p_IinG for e in out], [e.quat_xyzw for e in out], covariances=[e.cov_pose for e in out])
+    sc = score(traj, interpolate(sim.groundtruth, t))
+    return {"est": est, "ate": sc.ate_m, "nees_p": sc.nees_pos, "nees_t": sc.nees_rot, "n_lm": n_lm,
             "spd": spd, "statuses": statuses}
 
 

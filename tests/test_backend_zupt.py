@@ -7,13 +7,13 @@ import pytest
 
 from backend.estimator import EstimatorConfig
 from backend.state import ImuState, PoseClone
-from backend.synthetic import AnalyticTrajectory, StopAndGoTrajectory, generate
 from backend.zupt import imu_zero_motion_residual, zero_motion_pose_residual
-from backend.zupt_eval import run_stop_and_go
+from vio.bench.zupt import run_stop_and_go
 from vio.calib import euroc_calibration
 from vio.errors import ConfigError
 from vio.geometry import numerical_jacobian, so3_exp
 from vio.imu import G_VEC, ImuNoise
+from vio.sim.analytic import AnalyticTrajectory, StopAndGoTrajectory, generate
 
 # short run: 2 s still, 2 s start, stop ending at 7 s, 10 s standstill, restart, moving until 19.5 s
 TRAJ = StopAndGoTrajectory(still_s=2.0, ramp_s=2.0, stop_at_s=7.0, stop_s=10.0, stop_ramp_s=1.5)

@@ -1,4 +1,4 @@
-"""A small analytic visual-inertial world for testing the back end (no images).
+"""A small analytic visual-inertial world for testing the back end (no images, exact derivatives).
 
 * Trajectory with exact derivatives: ``p(t) = c + A sin(ω τ(t) + φ)`` per axis and
   ``R_GI(t) = R_0 Exp(B sin(ω_r τ(t) + ψ))``; the time warp ``τ(t)`` holds the device still for
@@ -10,7 +10,8 @@
   cameras, the visible ones (up to ``max_features``) become :class:`~vio.types.FrameTracks` with
   noisy undistorted normalised coordinates; tracks end at random (a new id is drawn) to mimic a front end.
 
-Also: SE(3) trajectory alignment (Umeyama without scale), ATE, and the gauge alignment used for NEES.
+:func:`vio.bench.runs.run_synthetic` feeds a :class:`SyntheticSequence` through the estimator and scores it
+(:mod:`vio.bench.score`, through :mod:`vio.eval`).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from vio.calib import Calibration
 from vio.errors import ConfigError
-from vio.geometry import so3_exp, so3_log, so3_right_jacobian
+from vio.geometry import so3_exp, so3_right_jacobian
 from vio.imu import G_VEC, ImuErrorModel, ImuNoise
 from vio.types import CameraTracks, FrameTracks, ImuData
 
@@ -248,95 +249,3 @@ def generate(calib: Calibration, duration_s: float = 20.0, traj: AnalyticTraject
     stamps = np.array([f.t_ns for f in frames], dtype=np.int64)
     return SyntheticSequence(imu, frames, stamps, trc["R"], trc["p"],
                              trc["v"], bg[idx], ba[idx], pts)
-
-
-# ----------------------------------------------------------------------------------------------
-def align_se3(p_est: Array, p_true: Array) -> tuple[Array, Array]:
-    """``(R, t)`` minimising ``Σ |R p_est + t - p_true|²`` (Umeyama, no scale)."""
-    mu_e, mu_t = p_est.mean(axis=0), p_true.mean(axis=0)
-    C = (p_true - mu_t).T @ (p_est - mu_e)
-    U, _, Vt = np.linalg.svd(C)
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
-    R = U @ D @ Vt
-    return R, mu_t - R @ mu_e
-
-
-def ate(p_est: Array, p_true: Array, R_est: Array | None = None, R_true: Array | None = None
-        ) -> tuple[float, float]:
-    """ATE RMSE [m] after SE(3) alignment and the RMS rotation error [deg] (0 without rotations)."""
-    R, t = align_se3(p_est, p_true)
-    e = (p_est @ R.T + t) - p_true
-    pos = float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
-    rot = 0.0
-    if R_est is not None and R_true is not None:
-        d = so3_log(np.swapaxes(R_true, 1, 2) @ (R @ R_est))
-        rot = float(np.rad2deg(np.sqrt(np.mean(np.sum(d * d, axis=1)))))
-    return pos, rot
-
-
-def gauge_align(R_true: Array, p_true: Array, R_est0: Array, p_est0: Array, R_true0: Array, p_true0: Array
-                ) -> tuple[Array, Array]:
-    """Express the truth in the filter's frame: a yaw rotation and a translation that map the truth at the
-    initialisation time onto the estimate there (roll and pitch errors stay, they are observable)."""
-    M = R_est0 @ R_true0.T
-    psi = np.arctan2(M[1, 0] - M[0, 1], M[0, 0] + M[1, 1])
-    c, s = np.cos(psi), np.sin(psi)
-    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    return Rz @ R_true, (p_true - p_true0) @ Rz.T + p_est0
-
-
-def nees(R_est: Array, p_est: Array, R_true: Array, p_true: Array, cov_pose: Array) -> tuple[Array, Array]:
-    """Position and orientation NEES per sample; ``cov_pose (N,6,6)`` over ``[δp (G), δθ (right)]``."""
-    ep = p_true - p_est
-    et = so3_log(np.swapaxes(R_est, 1, 2) @ R_true)
-    Pp = cov_pose[:, 0:3, 0:3]
-    Pt = cov_pose[:, 3:6, 3:6]
-    n_p = np.einsum("ni,ni->n", ep, np.linalg.solve(Pp, ep[..., None])[..., 0])
-    n_t = np.einsum("ni,ni->n", et, np.linalg.solve(Pt, et[..., None])[..., 0])
-    return n_p, n_t
-
-
-@dataclass
-class RunResult:
-    frame_idx: NDArray[np.int64]   # frames with an estimate
-    R: Array
-    p: Array
-    cov_pose: Array
-    ms_per_frame: Array
-    ate_m: float
-    ate_deg: float
-    nees_p: Array
-    nees_th: Array
-
-
-def run_synthetic(seq: SyntheticSequence, calib: Calibration, config=None) -> RunResult:
-    """Feed a :class:`SyntheticSequence` through :class:`backend.estimator.Estimator`; errors against truth."""
-    import time
-
-    from backend.estimator import Estimator, EstimatorConfig
-    from vio.geometry import quat_to_rot
-
-    est = Estimator(calib, config or EstimatorConfig())
-    imu = seq.imu
-    j, n_imu = 0, len(imu)
-    ks, Rs, ps, covs, tt = [], [], [], [], []
-    for k, fr in enumerate(seq.frames):
-        while j < n_imu and imu.t_ns[j] <= fr.t_ns:
-            est.feed_imu(imu[j])
-            j += 1
-        t0 = time.perf_counter()
-        e = est.feed_tracks(fr)
-        dt = time.perf_counter() - t0
-        if e is not None:
-            ks.append(k)
-            Rs.append(quat_to_rot(e.quat_xyzw))
-            ps.append(e.p_IinG)
-            covs.append(e.cov_pose)
-            tt.append(dt)
-    ks = np.asarray(ks, dtype=np.int64)
-    R, p, cov = np.stack(Rs), np.stack(ps), np.stack(covs)
-    Rt, pt = seq.truth_R[ks], seq.truth_p[ks]
-    a_m, a_d = ate(p, pt, R, Rt)
-    Rg, pg = gauge_align(Rt, pt, R[0], p[0], Rt[0], pt[0])
-    n_p, n_t = nees(R, p, Rg, pg, cov)
-    return RunResult(ks, R, p, cov, np.asarray(tt) * 1e3, a_m, a_d, n_p, n_t)

@@ -1,7 +1,7 @@
 """Evaluation of the zero-velocity update on a simulated stop-and-go run (tests and ``benchmarks/zupt_bench.py``).
 
-Runs a :class:`~backend.synthetic.SyntheticSequence` made with a
-:class:`~backend.synthetic.StopAndGoTrajectory` through the :class:`~backend.estimator.Estimator`, records
+Runs a :class:`~vio.sim.analytic.SyntheticSequence` made with a
+:class:`~vio.sim.analytic.StopAndGoTrajectory` through the :class:`~backend.estimator.Estimator`, records
 per frame whether the ZUPT fired, and measures against the truth:
 
 * position drift over the standstill: ``|p̂(t_end) − p̂(t_start)|`` at the frames nearest the ends of the
@@ -17,15 +17,16 @@ per frame whether the ZUPT fired, and measures against the truth:
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from backend.synthetic import AnalyticTrajectory, StopAndGoTrajectory, SyntheticSequence, ate, gauge_align, nees
+from backend.estimator import Estimator, EstimatorConfig
+from vio.bench.runs import Step, record, truth_trajectory
+from vio.bench.score import score
 from vio.calib import Calibration
-from vio.geometry import quat_to_rot
+from vio.sim.analytic import AnalyticTrajectory, StopAndGoTrajectory, SyntheticSequence
 
 Array = NDArray[np.float64]
 
@@ -63,33 +64,21 @@ def run_stop_and_go(seq: SyntheticSequence, traj: AnalyticTrajectory, calib: Cal
 
     ``traj`` may be any :class:`AnalyticTrajectory`; without a :class:`StopAndGoTrajectory` standstill in
     the run the stop metrics are NaN (the detection counts still apply)."""
-    from backend.estimator import Estimator, EstimatorConfig
-
     est = Estimator(calib, config or EstimatorConfig())
-    imu = seq.imu
-    j, n_imu = 0, len(imu)
-    ks, Rs, ps, covs, flags = [], [], [], [], []
+    flags: list[bool] = []
     spd = True
-    cpu = 0.0
-    for k, fr in enumerate(seq.frames):
-        while j < n_imu and imu.t_ns[j] <= fr.t_ns:
-            est.feed_imu(imu[j])
-            j += 1
-        t0 = time.process_time()
-        e = est.feed_tracks(fr)
-        cpu += time.process_time() - t0
-        if e is None:
-            continue
-        ks.append(k)
-        Rs.append(quat_to_rot(e.quat_xyzw))
-        ps.append(e.p_IinG)
-        covs.append(e.cov_pose)
+
+    def on_step(step: Step) -> None:
+        nonlocal spd
+        if step.estimate is None:
+            return
         flags.append(bool(est.zupt_active))
-        if k % 20 == 0:
+        if step.index % 20 == 0:
             # the newest clone may equal the IMU pose exactly (P only semi-definite): test the rest
             spd &= est.sm.is_spd(exclude=[next(reversed(est.sm.clones.values()))] if est.sm.clones else [])
-    ks = np.asarray(ks, dtype=np.int64)
-    R, p, cov = np.stack(Rs), np.stack(ps), np.stack(covs)
+
+    rec = record(est, seq.imu, seq.frames, on_step=on_step)
+    ks, p = rec.frames, rec.estimate.positions_xyz
     flagged = np.asarray(flags)
     t_s = (seq.truth_t_ns[ks] - seq.truth_t_ns[0]) * 1e-9
     tr = traj.evaluate(t_s)
@@ -100,10 +89,8 @@ def run_stop_and_go(seq: SyntheticSequence, traj: AnalyticTrajectory, calib: Cal
     in_stop = (t_s >= t1 - eps) & (t_s <= t2 + eps)
     i0, i1 = np.flatnonzero(in_stop)[[0, -1]] if in_stop.any() else (None, None)
     nan = float("nan")
-    Rt, pt = seq.truth_R[ks], seq.truth_p[ks]
-    a_m, a_d = ate(p, pt, R, Rt)
-    Rg, pg = gauge_align(Rt, pt, R[0], p[0], Rt[0], pt[0])
-    n_p, n_t = nees(R, p, Rg, pg, cov)
+    sc = score(rec.estimate, truth_trajectory(rec.estimate.t_ns, seq.truth_R[ks], seq.truth_p[ks]))
+    pg, n_p, n_t = sc.truth_in_gauge.positions_xyz, sc.nees.pos, sc.nees.rot
     on = np.flatnonzero(flagged & (t_s >= t1 - eps))
     off = np.flatnonzero(~flagged & (t_s > t2 + eps))
     has_stop = i0 is not None
@@ -121,7 +108,7 @@ def run_stop_and_go(seq: SyntheticSequence, traj: AnalyticTrajectory, calib: Cal
         n_still=int(np.sum(still & in_stop)),
         latency_on_s=float(t_s[on[0]] - t1) if on.size else np.inf,
         latency_off_s=float(t_s[off[0]] - t2) if off.size else np.inf,
-        ate_m=a_m, ate_deg=a_d,
+        ate_m=sc.ate_m, ate_deg=sc.rot_deg,
         nees_p_stop=float(n_p[in_stop].mean()) if has_stop else nan,
         nees_th_stop=float(n_t[in_stop].mean()) if has_stop else nan,
-        spd=bool(spd), ms_per_frame=1e3 * cpu / max(len(seq.frames), 1))
+        spd=bool(spd), ms_per_frame=1e3 * float(rec.cpu_s.sum()) / max(len(seq.frames), 1))
