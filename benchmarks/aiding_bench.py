@@ -26,22 +26,17 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from backend.aiding import AidedEstimator, AidingConfig  # noqa: E402
-from backend.estimator import EstimatorConfig  # noqa: E402
-from vio.geometry import quat_to_rot  # noqa: E402
-from vio.io.aiding import by_arrival  # noqa: E402
-from vio.motion.interpolation import interpolate  # noqa: E402
-from vio.sim import SimConfig, TrackOptions, make_sequence_in_memory  # noqa: E402
-from vio.sim.aiding import (  # noqa: E402
-    GnssSimOptions,
-    UwbSimOptions,
-    default_anchors,
-    simulate_gnss,
-    simulate_ranges,
-)
+from backend.aiding import AidedEstimator, AidingConfig
+from backend.estimator import EstimatorConfig
+from vio.bench.paths import REPO
+from vio.bench.runs import replay
+from vio.bench.table import markdown_table
+from vio.geometry import quat_to_rot
+from vio.io.aiding import by_arrival
+from vio.motion.interpolation import interpolate
+from vio.sim import SimConfig, TrackOptions, make_sequence_in_memory
+from vio.sim.aiding import GnssSimOptions, UwbSimOptions, default_anchors, simulate_gnss, simulate_ranges
+from vio.types import CameraTracks, FrameTracks
 
 GNSS = GnssSimOptions(rate_hz=1.0, sigma_xy=0.5, sigma_z=1.0, latency_s=0.2, latency_jitter_s=0.05,
                       outlier_prob=0.02, outlier_sigma=20.0, dropout_prob=0.02, start_s=3.0)
@@ -78,19 +73,10 @@ def run_variant(name: str, res, fixes, ranges, anchors, checkpoint: Path | None 
     est = AidedEstimator(res.calibration, econf, AidingConfig(), anchors=anchors)
     est.set_initial_pose(quat_to_rot(gt.quat_xyzw[0]), gt.positions_xyz[0], np.radians(1.0), 0.1)
     meas = by_arrival(fixes if name == "vio+fixes" else [], ranges if name == "vio+ranges" else [])
-    imu = res.imu
-    j = mi = 0
     t_out, p_out, sig_out = [], [], []
     t0 = time.perf_counter()
-    for fr in res.tracks:
-        while j < len(imu) and imu.t_ns[j] <= fr.t_ns:
-            est.feed_imu(imu[j])
-            j += 1
-        while mi < len(meas) and meas[mi].arrival <= fr.t_ns:
-            m = meas[mi]
-            est.feed_aiding(m)
-            mi += 1
-        e = est.feed_tracks(fr)
+    for step in replay(est, res.imu, res.tracks, aiding=meas):
+        e = step.estimate
         if e is not None:
             t_out.append(e.t_ns)
             p_out.append(e.p_IinG)
@@ -105,29 +91,17 @@ def run_variant(name: str, res, fixes, ranges, anchors, checkpoint: Path | None 
 # cheap parts: IMU-only propagation (no visual updates) + aiding, to isolate one effect each
 def run_imu_only(res, meas, aiding: AidingConfig, anchors=None, path=None, frame_dt_ns: int = 100_000_000,
                  sigma_yaw_deg: float = 0.5, sigma_p: float = 0.05):
-    from vio.types import CameraTracks, FrameTracks
-
     empty = {0: CameraTracks(0, np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)))}
     gt = res.groundtruth
     est = AidedEstimator(res.calibration, EstimatorConfig().with_changes(
         {"zupt.enabled": False}), aiding, anchors=anchors, path=path)
     est.set_initial_pose(quat_to_rot(gt.quat_xyzw[0]), gt.positions_xyz[0], np.radians(sigma_yaw_deg), sigma_p)
-    meas = by_arrival(meas)
-    imu = res.imu
-    j = mi = 0
+    frames = [FrameTracks(t, empty) for t in range(int(gt.t_ns[0]), int(gt.t_ns[-1]), frame_dt_ns)]
     t_out, p_out = [], []
-    for t in range(int(gt.t_ns[0]), int(gt.t_ns[-1]), frame_dt_ns):
-        while j < len(imu) and imu.t_ns[j] <= t:
-            est.feed_imu(imu[j])
-            j += 1
-        while mi < len(meas) and meas[mi].arrival <= t:
-            m = meas[mi]
-            est.feed_aiding(m)
-            mi += 1
-        e = est.feed_tracks(FrameTracks(t, empty))
-        if e is not None:
-            t_out.append(t)
-            p_out.append(e.p_IinG)
+    for step in replay(est, res.imu, frames, aiding=by_arrival(meas)):
+        if step.estimate is not None:
+            t_out.append(step.frame.t_ns)
+            p_out.append(step.estimate.p_IinG)
     t_out = np.array(t_out, dtype=np.int64)
     p = np.array(p_out)
     return (t_out - gt.t_ns[0]) * 1e-9, p, interpolate(gt, t_out).positions_xyz, est
@@ -151,17 +125,15 @@ def constraints_part(duration_s: float, plot_path: Path | None, seed: int = 0) -
              ("+ planar", AidingConfig(planar=True), None),
              ("+ non-holonomic + planar", AidingConfig(nonholonomic=True, planar=True), None),
              ("+ non-holonomic + path (1 DoF)", AidingConfig(nonholonomic=True), path)]
-    lines = [f"| {duration_s:.0f} s car, IMU only + constraint | final err [m] | RMSE [m] | max height err [m] "
-             "| run time [s] |", "|---|---|---|---|---|"]
-    curves = []
+    rows, curves = [], []
     for name, cfg, pth in cases:
         t0 = time.perf_counter()
         t, p, g, _ = run_imu_only(res, [], cfg, path=pth)
         wall = time.perf_counter() - t0
         e = np.linalg.norm(p - g, axis=1)
         curves.append((name, p, g))
-        lines.append(f"| {name} | {e[-1]:.3f} | {np.sqrt(np.mean(e ** 2)):.3f} | {np.abs(p[:, 2] - g[:, 2]).max():.3f} "
-                     f"| {wall:.1f} |")
+        rows.append([name, f"{e[-1]:.3f}", f"{np.sqrt(np.mean(e ** 2)):.3f}", f"{np.abs(p[:, 2] - g[:, 2]).max():.3f}",
+                     f"{wall:.1f}"])
     if plot_path:
         import matplotlib
 
@@ -181,15 +153,15 @@ def constraints_part(duration_s: float, plot_path: Path | None, seed: int = 0) -
         fig.tight_layout()
         fig.savefig(plot_path, dpi=110)
         plt.close(fig)
-    return "\n".join(lines)
+    return markdown_table([f"{duration_s:.0f} s car, IMU only + constraint", "final err [m]", "RMSE [m]",
+                           "max height err [m]", "run time [s]"], rows)
 
 
 def latency_part(seed: int = 0) -> str:
     """Late fixes (5 Hz, σ = 5 cm) applied at their own time vs at arrival, IMU only, 30 s figure eight."""
     res = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=30.0, static_s=2.0, stereo=False,
                                             seed=seed))
-    lines = ["| latency [s] | RMSE at own time [m] | RMSE at arrival [m] | used / rejected / too old (own time) |",
-             "|---|---|---|---|"]
+    rows = []
     for lat in (0.0, 0.1, 0.2, 0.5, 0.9, 1.5):
         o = GnssSimOptions(rate_hz=5.0, sigma_xy=0.05, sigma_z=0.05, latency_s=lat, latency_jitter_s=0.02 if lat else 0,
                            start_s=2.5)
@@ -203,8 +175,9 @@ def latency_part(seed: int = 0) -> str:
             if timing == "measurement":
                 st = est.aiding_stats["fix"]
                 counts = f"{st.get('used', 0)} / {st.get('rejected', 0)} / {st.get('too_old', 0)}"
-        lines.append("| " + " | ".join(row + [counts]) + " |")
-    return "\n".join(lines)
+        rows.append(row + [counts])
+    return markdown_table(["latency [s]", "RMSE at own time [m]", "RMSE at arrival [m]",
+                           "used / rejected / too old (own time)"], rows)
 
 
 def _bins(duration_s: float) -> list[tuple[float, float]]:
@@ -220,7 +193,7 @@ def table(results: list[dict], duration_s: float, n_fix_out: int | None = None, 
     head = ["variant", "ATE RMSE [m]"] + [f"mean err {a / 60:.0f}-{b / 60:.0f} min [m]" if duration_s >= 300
                                            else f"mean err {a:.0f}-{b:.0f} s [m]" for a, b in bins]
     head += ["final err [m]", "max err [m]", "aiding used / rejected", "run time [s]"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    rows = []
     for r in results:
         t, e = np.array(r["t_s"]), np.array(r["err"])
         cells = [r["name"], f"{np.sqrt(np.mean(e ** 2)):.3f}"]
@@ -230,11 +203,11 @@ def table(results: list[dict], duration_s: float, n_fix_out: int | None = None, 
         st = r["stats"].get("fix") or r["stats"].get("range") or {}
         cells += [f"{e[-1]:.3f}", f"{e.max():.3f}",
                   f"{st.get('used', 0)} / {st.get('rejected', 0)}" if st else "-", f"{r['wall_s']:.0f}"]
-        lines.append("| " + " | ".join(cells) + " |")
+        rows.append(cells)
+    out = markdown_table(head, rows)
     if n_fix_out is not None:
-        lines.append("")
-        lines.append(f"Injected outliers: {n_fix_out} fixes, {n_rng_out} ranges.")
-    return "\n".join(lines)
+        out += f"\n\nInjected outliers: {n_fix_out} fixes, {n_rng_out} ranges."
+    return out
 
 
 def plot(results: list[dict], path: Path, duration_s: float) -> None:
@@ -267,7 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=600.0, help="sequence length [s]")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--variants", default=",".join(VARIANTS))
-    ap.add_argument("--plot", default=str(ROOT / "docs" / "img" / "aiding_ate.png"))
+    ap.add_argument("--plot", default=str(REPO / "docs" / "img" / "aiding_ate.png"))
     ap.add_argument("--json", default=None, help="write the raw results here (also checkpoints while running)")
     ap.add_argument("--combine", nargs="+", default=None, metavar="JSON",
                     help="only print the table and plot from earlier --json outputs (e.g. one per variant)")

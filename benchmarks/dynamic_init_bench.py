@@ -48,14 +48,14 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from backend.dynamic_init import DynamicInitConfig, dynamic_initialize  # noqa: E402
-from vio.geometry import quat_to_rot, so3_exp, so3_log  # noqa: E402
+from vio.bench.paths import EUROC_GT, REPO, SHARED_DATA  # noqa: E402
+from vio.bench.table import table_header, table_row  # noqa: E402
+from vio.geometry import quat_to_rot, rot_z, so3_log, yaw_of  # noqa: E402
 from vio.sim import SimConfig, make_sequence_in_memory  # noqa: E402
 from vio.trajectory import read_trajectory  # noqa: E402
 from vio.types import CameraTracks, FrameTracks  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-EUROC = ROOT.parent / "shared" / "data" / "groundtruth" / "euroc_mav"
-REAL_IMU = ROOT.parent / "shared" / "data" / "euroc" / "V1_01_easy_micro" / "mav0" / "imu0" / "data.csv"
+REAL_IMU = SHARED_DATA / "euroc" / "V1_01_easy_micro" / "mav0" / "imu0" / "data.csv"
 TRAJECTORIES = ["figure8", "handheld", "drone", "V1_01_easy", "V1_02_medium", "V2_01_easy", "MH_01_easy"]
 
 
@@ -106,7 +106,7 @@ def make_window(traj: str, seed: int, stereo: bool, world: str, seconds: float =
 
     rng = np.random.default_rng([seed, 99])
     if world == "hard":
-        path = EUROC / "V1_01_easy.csv"
+        path = EUROC_GT / "V1_01_easy.csv"
         start = moving_start(path, rng, length_s=seconds)
         sim = make_sequence_in_memory(SimConfig(trajectory=str(path), start_s=start, duration_s=seconds + 0.1,
                                                 seed=seed, features_only=True, stereo=stereo, real_imu=str(REAL_IMU),
@@ -118,7 +118,7 @@ def make_window(traj: str, seed: int, stereo: bool, world: str, seconds: float =
     if traj in ("figure8", "handheld", "drone"):
         spec, start = traj, 0.0
     else:
-        path = EUROC / f"{traj}.txt"
+        path = EUROC_GT / f"{traj}.txt"
         spec, start = str(path), moving_start(path, rng, length_s=seconds)
     return make_sequence_in_memory(SimConfig(trajectory=spec, start_s=start, duration_s=seconds, seed=seed,
                                              features_only=True, stereo=stereo)), start
@@ -149,9 +149,7 @@ def errors(res, gt) -> dict:
     R0, p0, _, _ = truth_at(gt, res.frames[0].t_ns)
     z = np.array([0.0, 0.0, 1.0])
     # yaw gauge: rotation about z taking the true G into the estimate's G (from the first frame)
-    D = res.frames[0].R_GI @ R0.T
-    yaw = np.arctan2(D[1, 0] - D[0, 1], D[0, 0] + D[1, 1])
-    Ry = so3_exp(np.array([0.0, 0.0, yaw]))
+    Ry = rot_z(yaw_of(res.frames[0].R_GI @ R0.T))
     e = np.concatenate([so3_log(res.R_GI.T @ Ry @ R), Ry @ v - res.v_IinG])
     C = res.cov[np.ix_(np.r_[0:3, 6:9], np.r_[0:3, 6:9])]
     return {
@@ -290,11 +288,11 @@ def main() -> None:
         rig = "mono" if args.mono else "stereo"
         print(f"\n### Estimator ATE after a dynamic start vs a start from the true state ({args.estimator:g} s, "
               f"{rig}, position+yaw alignment)\n")
-        print("| trajectory | seed | t_init [s] | ATE dynamic [m] | ATE true-state start [m] | ratio |")
-        print("|---|---|---|---|---|---|")
+        print(table_header(["trajectory", "seed", "t_init [s]", "ATE dynamic [m]", "ATE true-state start [m]",
+                            "ratio"]))
         for r in runs:
-            print(f"| {r['traj']} | {r['seed']} | {r.get('t_init_s', float('nan')):.2f} | {r['dynamic']:.4f} | "
-                  f"{r['truth']:.4f} | {r['dynamic'] / r['truth']:.2f} |")
+            print(table_row([r["traj"], r["seed"], f"{r.get('t_init_s', float('nan')):.2f}", f"{r['dynamic']:.4f}",
+                             f"{r['truth']:.4f}", f"{r['dynamic'] / r['truth']:.2f}"]))
         return
     rows = []
     for traj in trajectories:
@@ -310,32 +308,29 @@ def main() -> None:
     rig = "mono" if args.mono else "stereo"
     print(f"\n### Dynamic initialisation, {rig}, {args.world} world, {args.seeds} seeds per trajectory "
           f"(window {cfg.window_s:g} s, stride {cfg.frame_stride})\n")
-    print("| trajectory | start speed min / mean [m/s] | ok | init'd | t_init [s] | v err [m/s] | g err [deg] "
-          "| bg err [rad/s] | ba err [m/s²] | scale err | NEES θ,v (6) | reproj [px] | ms per attempt |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print(table_header(["trajectory", *ROW_COLUMNS]))
     allc = []
     for traj, cases in rows:
         allc += cases
-        print(_row(traj, cases))
-    print(_row("**all**", allc))
+        print(table_row(_row(traj, cases)))
+    print(table_row(_row("**all**", allc)))
     if not args.no_plot:
         suffix = "" if args.world == "ideal" else f"_{args.world}"
-        out = ROOT / "docs" / "img" / f"dynamic_init_errors_{rig}{suffix}.png"
+        out = REPO / "docs" / "img" / f"dynamic_init_errors_{rig}{suffix}.png"
         plot(rows, out)
-        print(f"\nplot: {out.relative_to(ROOT)}")
+        print(f"\nplot: {out.relative_to(REPO)}")
 
 
 def summary(cfg: DynamicInitConfig) -> None:
     """The docs' results table: every world and rig, all trajectories of the world pooled."""
     print(f"\n### Dynamic initialisation (window {cfg.window_s:g} s; all trajectories of each world pooled)\n")
-    print("| world, rig | seeds x trajectories | start speed min / mean [m/s] | ok | init'd | t_init [s] | v err [m/s] "
-          "| g err [deg] | bg err [rad/s] | ba err [m/s²] | scale err | NEES θ,v (6) | reproj [px] | ms per attempt |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print(table_header(["world, rig", "seeds x trajectories", *ROW_COLUMNS]))
     for world, stereo, seeds in (("ideal", True, 5), ("ideal", False, 3), ("hard", True, 8), ("hard", False, 8)):
         trajs = TRAJECTORIES if world == "ideal" else ["V1_01_easy"]
         cases = [run_case(t, s, cfg, stereo, world) for t in trajs for s in range(seeds)]
         name = f"{world}, {'stereo' if stereo else 'mono'}"
-        print(_row(name, cases).replace(f"| {name} |", f"| {name} | {seeds} x {len(trajs)} |", 1), flush=True)
+        cells = _row(name, cases)
+        print(table_row([cells[0], f"{seeds} x {len(trajs)}", *cells[1:]]), flush=True)
 
 
 def timing(cfg: DynamicInitConfig, repeats: int = 5) -> None:
@@ -354,8 +349,7 @@ def timing(cfg: DynamicInitConfig, repeats: int = 5) -> None:
              ("hard world, stereo (60 tracks)", 2.0, lambda: make_window("V1_01_easy", 1, True, "hard")[0]),
              ("hard world, mono (25 tracks)", 2.0, lambda: make_window("V1_01_easy", 1, False, "hard")[0])]
     print(f"\n### CPU time per attempt (median of {repeats})\n")
-    print("| window | length [s] | reason | first call [ms] | cached preintegration [ms] |")
-    print("|---|---|---|---|---|")
+    print(table_header(["window", "length [s]", "reason", "first call [ms]", "cached preintegration [ms]"]))
     for name, length, make in cases:
         sim = make()
         tr = sim.tracks
@@ -367,8 +361,8 @@ def timing(cfg: DynamicInitConfig, repeats: int = 5) -> None:
                 c0 = time.process_time()
                 dynamic_initialize(sim.imu, tr[:k + 1], sim.calibration, cfg, info)
                 out.append(time.process_time() - c0)
-        print(f"| {name} | {length:g} | {info['reason']} | {np.median(cold) * 1e3:.0f} | "
-              f"{np.median(warm) * 1e3:.0f} |", flush=True)
+        print(table_row([name, f"{length:g}", info["reason"], f"{np.median(cold) * 1e3:.0f}",
+                         f"{np.median(warm) * 1e3:.0f}"]), flush=True)
 
 
 def plot(rows: list, out: Path) -> None:
@@ -396,7 +390,11 @@ def plot(rows: list, out: Path) -> None:
     plt.close(fig)
 
 
-def _row(name: str, cases: list[dict]) -> str:
+ROW_COLUMNS = ["start speed min / mean [m/s]", "ok", "init'd", "t_init [s]", "v err [m/s]", "g err [deg]",
+               "bg err [rad/s]", "ba err [m/s²]", "scale err", "NEES θ,v (6)", "reproj [px]", "ms per attempt"]
+
+
+def _row(name: str, cases: list[dict]) -> list[str]:
     ini = [c for c in cases if c["initialised"]]
     n = len(cases)
 
@@ -409,11 +407,10 @@ def _row(name: str, cases: list[dict]) -> str:
     cpu = np.array([w for c in cases for w in c["cpu_s"]]) * 1e3
     nees = f"{np.mean([c['nees'] for c in ini]):.1f}" if ini else "-"
     speeds = [c["speed"] for c in cases]
-    return (f"| {name} | {np.min(speeds):.2f} / {np.mean(speeds):.2f} | "
-            f"{sum(c['ok'] for c in cases)}/{n} | {len(ini)}/{n} | {med('t_init_s', '.2f')} | {med('v_err', '.3f')} | "
-            f"{med('g_err_deg', '.2f')} | {med('bg_err', '.1e')} | {med('ba_err', '.3f')} | "
-            f"{med('scale_err', '+.3f')} | {nees} | {med('reproj_px', '.2f')} | "
-            f"{np.median(cpu):.0f} / {np.max(cpu):.0f} |")
+    return [name, f"{np.min(speeds):.2f} / {np.mean(speeds):.2f}", f"{sum(c['ok'] for c in cases)}/{n}",
+            f"{len(ini)}/{n}", med("t_init_s", ".2f"), med("v_err", ".3f"), med("g_err_deg", ".2f"),
+            med("bg_err", ".1e"), med("ba_err", ".3f"), med("scale_err", "+.3f"), nees, med("reproj_px", ".2f"),
+            f"{np.median(cpu):.0f} / {np.max(cpu):.0f}"]
 
 
 if __name__ == "__main__":

@@ -6,17 +6,18 @@ Prints a Markdown table and writes example plots (V1_02 with SE(3) alignment) to
 
 from __future__ import annotations
 
+import argparse
 import copy
 import time
-from pathlib import Path
 
 import numpy as np
 
+from vio.bench.paths import REPO, SHARED_DATA
+from vio.bench.table import markdown_table
 from vio.eval import evaluate, load_estimate, load_reference
 from vio.eval.plots import write_plots
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / "shared" / "data" / "eval" / "evo"
+DATA = SHARED_DATA / "eval" / "evo"
 CASES = {"V1_02 (EuRoC)": ("V102.txt", "V102_groundtruth.csv"),
          "fr2_desk (TUM RGB-D)": ("fr2_desk_ORB.txt", "fr2_desk_groundtruth.txt"),
          "KITTI 00": ("KITTI_00_ORB.txt", "KITTI_00_gt.txt")}
@@ -44,6 +45,7 @@ def evo_metrics_only(e, r, method):
 
 
 def main() -> None:
+    argparse.ArgumentParser(description=__doc__.split("\n")[0]).parse_args()
     from evo.core import sync
     from evo.tools import file_interface as fi
 
@@ -70,13 +72,10 @@ def main() -> None:
                          f"{abs(res.ate_trans_rmse_m - ape) / ape:.1e}", f"{abs(rpe_vio - rpe) / rpe:.1e}",
                          f"{1e3 * t_vio:.1f}", f"{1e3 * t_evo:.0f}", f"{t_evo / t_vio:.0f}x", f"{1e3 * t_full:.1f}"])
         if label.startswith("V1_02"):
-            write_plots(evaluate(est, ref, align="se3"), ROOT / "docs" / "img", prefix="eval_v102_")
+            write_plots(evaluate(est, ref, align="se3"), REPO / "docs" / "img", prefix="eval_v102_")
     head = ["trajectory", "align", "poses", "ATE RMSE (m)", "rel. diff APE vs evo", "rel. diff RPE(1 fr) vs evo",
             "vio (ms)", "evo (ms)", "speed-up", "vio all metrics (ms)"]
-    print("| " + " | ".join(head) + " |")
-    print("|" + "---|" * len(head))
-    for r in rows:
-        print("| " + " | ".join(r) + " |")
+    print(markdown_table(head, rows))
     print("\nvio (ms): evaluate() with association, alignment, ATE and RPE by 1 frame, on loaded trajectories;"
           "\nevo (ms): alignment, APE and RPE by 1 frame on evo's associated trajectories (association not timed);"
           "\nvio all metrics: plus RPE over 5 distance segments and 1 s, rotation ATE and yaw.")
@@ -89,8 +88,7 @@ def scaling() -> None:
     from vio.geometry import quat_from_rotvec, quat_multiply
     from vio.trajectory import Trajectory
 
-    print("\n| poses | align | evaluate() incl. NEES and 7 RPE sets (s) | µs per pose | NEES pos |")
-    print("|---|---|---|---|---|")
+    rows = []
     rng = np.random.default_rng(0)
     for n in (10_000, 100_000):
         t = np.arange(n, dtype=np.int64) * 5_000_000
@@ -103,7 +101,10 @@ def scaling() -> None:
         est = Trajectory(t, pos - e[:, :3], quat_multiply(q, quat_from_rotvec(-e[:, 3:])), covariances=P)
         for method in ("se3", "posyaw"):
             dt, res = best_of(evaluate, est, truth, align=method, repeat=1)
-            print(f"| {n} | {method} | {dt:.2f} | {1e6 * dt / n:.0f} | {res.to_dict()['nees_pos']:.3f} |")
+            rows.append([n, method, f"{dt:.2f}", f"{1e6 * dt / n:.0f}", f"{res.to_dict()['nees_pos']:.3f}"])
+    print()
+    print(markdown_table(["poses", "align", "evaluate() incl. NEES and 7 RPE sets (s)", "µs per pose", "NEES pos"],
+                         rows))
 
 
 if __name__ == "__main__":

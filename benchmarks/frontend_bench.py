@@ -40,15 +40,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from frontend import Tracker, TrackerConfig
+from vio.calib import Calibration, euroc_calibration
+from vio.types import CameraFrame, FrameTracks, ImuData
+
+#: This checkout: where the pictures go, and the first side of ``--compare`` (its workers import vio from the
+#: PYTHONPATH they are given, so the worker code imports nothing newer than the front end and vio's base).
 ROOT = Path(__file__).resolve().parents[1]
-if "--stage-worker" not in sys.argv:  # a worker measures the checkout on its PYTHONPATH
-    sys.path.insert(0, str(ROOT))
-
-from frontend import Tracker, TrackerConfig  # noqa: E402
-from vio.calib import Calibration, euroc_calibration  # noqa: E402
-from vio.types import CameraFrame, FrameTracks, ImuData  # noqa: E402
-
-DATA = ROOT.parent / "shared" / "data" / "euroc"
 IMG = ROOT / "docs" / "img"
 
 
@@ -124,10 +122,10 @@ def survival(tracks: list[FrameTracks]) -> float:
 
 
 def table(header: list[str], rows: list[list]) -> str:
-    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    for r in rows:
-        lines.append("| " + " | ".join(f"{v:.3g}" if isinstance(v, float) else str(v) for v in r) + " |")
-    return "\n".join(lines)
+    """A Markdown table, floats to 3 significant digits."""
+    from vio.bench.table import markdown_table
+
+    return markdown_table(header, [[f"{v:.3g}" if isinstance(v, float) else v for v in r] for r in rows])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -469,9 +467,10 @@ def main() -> int:
     if args.stage_worker:
         print(json.dumps(stage_worker(**json.loads(args.stage_worker))))
         return 0
+    from vio.bench.paths import EUROC_GT, SHARED_DATA
+
     if args.levels:
-        rows = [r for t in ("figure8", "drone", "handheld", str(ROOT.parent / "shared" / "data" / "groundtruth"
-                                                             / "euroc_mav" / "V1_02_medium.txt"))
+        rows = [r for t in ("figure8", "drone", "handheld", str(EUROC_GT / "V1_02_medium.txt"))
                 for r in levels_study(t, args.sim_duration)]
         print(f"## Prediction and first-pass pyramid levels ({args.sim_duration:g} s rendered mono, seed 1; "
               "the same inputs for every level; error against the true displacement)\n")
@@ -484,7 +483,8 @@ def main() -> int:
         prefetch_effect(args.render, args.frames, args.ab_runs)
 
     # ---- real slices: behaviour
-    slices = {"V1_01_easy_micro": DATA / "V1_01_easy_micro", "V1_01_easy_moving": DATA / "V1_01_easy_moving"}
+    data = SHARED_DATA / "euroc"
+    slices = {"V1_01_easy_micro": data / "V1_01_easy_micro", "V1_01_easy_moving": data / "V1_01_easy_moving"}
     loaded = {}
     for name, path in slices.items():
         if args.no_real:

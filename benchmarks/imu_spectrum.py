@@ -1,6 +1,6 @@
 """IMU vibration spectrum: the recorded EuRoC V1_01 stream (ADIS16448) against the realistic simulator.
 
-Run: ``.venv/bin/python benchmarks/imu_spectrum.py [--write vio/data/imu/euroc_v101_vibration.csv] [--seed 0]``.
+Run: ``.venv/bin/python benchmarks/imu_spectrum.py [--write data/imu/euroc_v101_vibration.csv] [--seed 0]``.
 
 Measures the noise density (Welch, 1 Hz bins, :func:`vio.imu.measure_noise_density`) of the recorded readings
 minus the ideal readings derived from the ground truth (``V1_01_easy.csv``: an ``SE3BSpline`` with 0.1 s knots,
@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from vio.bench.paths import REPO, SHARED_DATA
+from vio.bench.table import markdown_table
 from vio.imu import (
     G_VEC,
     VibrationSpectrum,
@@ -34,10 +36,8 @@ from vio.sim.realism import VibrationOptions
 from vio.trajectory import Trajectory, read_trajectory
 from vio.types import ImuData
 
-ROOT = Path(__file__).resolve().parents[1]
-SHARED = ROOT.parent / "shared" / "data"
-IMU_CSV = SHARED / "euroc" / "V1_01_easy_micro" / "mav0" / "imu0" / "data.csv"
-GT_CSV = SHARED / "groundtruth" / "euroc_mav" / "V1_01_easy.csv"
+IMU_CSV = SHARED_DATA / "euroc" / "V1_01_easy_micro" / "mav0" / "imu0" / "data.csv"
+GT_CSV = SHARED_DATA / "groundtruth" / "euroc_mav" / "V1_01_easy.csv"
 MOTION_BAND_HZ = 5.0
 NPERSEG = 200
 BANDS = [(0.5, 5), (5, 10), (10, 20), (20, 40), (40, 60), (60, 80), (80, 100), (0.5, 100)]
@@ -99,9 +99,7 @@ def simulated(realism: str, seed: int) -> VibrationSpectrum:
 
 
 def table(rec: VibrationSpectrum, real: VibrationSpectrum, ideal: VibrationSpectrum, regime: str) -> list[str]:
-    out = [f"**{regime}** — band RMS, recorded / realistic simulator / ideal simulator "
-           "(gyro in mrad/s, accel in m/s²)", "",
-           "| band [Hz] | gyro x | gyro y | gyro z | accel x | accel y | accel z |", "|---|---|---|---|---|---|---|"]
+    rows = []
     for lo, hi in BANDS:
         r, s, i = (x.band_rms(regime, lo, hi) for x in (rec, real, ideal))
         cells = []
@@ -110,8 +108,10 @@ def table(rec: VibrationSpectrum, real: VibrationSpectrum, ideal: VibrationSpect
             fmt = "{:.2f}" if j < 3 else "{:.3f}"
             cells.append(" / ".join(fmt.format(v[j] * k) for v in (r, s, i)))
         name = f"{lo:g}-{hi:g}" if (lo, hi) != BANDS[-1] else f"**all ({lo:g}-{hi:g})**"
-        out.append(f"| {name} | " + " | ".join(cells) + " |")
-    return out
+        rows.append([name, *cells])
+    return [f"**{regime}** — band RMS, recorded / realistic simulator / ideal simulator "
+            "(gyro in mrad/s, accel in m/s²)", "",
+            markdown_table(["band [Hz]", "gyro x", "gyro y", "gyro z", "accel x", "accel y", "accel z"], rows)]
 
 
 def plot(rec: VibrationSpectrum, real: VibrationSpectrum, ideal: VibrationSpectrum, path: Path) -> None:
@@ -146,7 +146,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--write", metavar="CSV", help="write the measured vibration model to this file")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--plot", default=str(ROOT / "docs" / "img" / "imu_spectrum.png"))
+    ap.add_argument("--plot", default=str(REPO / "docs" / "img" / "imu_spectrum.png"))
     args = ap.parse_args()
     imu, _ = read_imu_csv(IMU_CSV)
     gt = read_trajectory(GT_CSV)
@@ -167,7 +167,7 @@ def main() -> None:
             "the ground ones (the ground truth's errors dominate there).",
             "Noise density in the datasheet (Kalibr) convention: white noise of density s has the value s everywhere;",
             "band variance = integral of 2 s(f)^2 df. Units: gyro rad/s/sqrt(Hz), accel m/s^2/sqrt(Hz).",
-            "Made by: python benchmarks/imu_spectrum.py --write vio/data/imu/euroc_v101_vibration.csv",
+            "Made by: python benchmarks/imu_spectrum.py --write data/imu/euroc_v101_vibration.csv",
         ])
         print(f"wrote {args.write}\n")
     real = simulated("real", args.seed)

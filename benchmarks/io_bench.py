@@ -19,9 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-DATA = ROOT.parent / "shared" / "data" / "euroc"
+from vio.bench.paths import REPO, SHARED_DATA
+from vio.bench.table import markdown_table
+
+DATA = SHARED_DATA / "euroc"
 
 
 def rss_mb() -> float:
@@ -226,30 +227,32 @@ def main() -> int:
     print(f"cv2 {cv2.__version__}, cv2.setNumThreads(1), {os.cpu_count()} CPUs on the machine (shared; "
           f"load average {os.getloadavg()[0]:.1f})\n")
     print("## Decoding stereo 752x480 pairs (one core)\n")
-    print("| slice | reader | pairs/s (CPU time) | pairs/s (wall) | pairs |\n|---|---|---:|---:|---:|")
+    rows = []
     for name in ("V1_01_easy_micro", "V1_01_easy_moving"):
         passes = args.passes if name.endswith("micro") else 10 * args.passes
         kind = "PNG" if name.endswith("micro") else "JPEG"
         for label, cpu, wall, n in bench_decode(DATA / name, passes):
-            print(f"| {name} ({kind}) | {label} | {cpu:.0f} | {wall:.0f} | {n} |")
+            rows.append([f"{name} ({kind})", label, f"{cpu:.0f}", f"{wall:.0f}", n])
     if args.render:
         for label, cpu, wall, n in bench_decode(Path(args.render), 1):
-            print(f"| {Path(args.render).name} (render, PNG) | {label} | {cpu:.0f} | {wall:.0f} | {n} |")
-    print("\n## Opening\n\n| what | ms (CPU time) | ms (wall) |\n|---|---:|---:|")
-    for label, cpu, wall in bench_open():
-        print(f"| {label} | {cpu:.0f} | {wall:.0f} |")
+            rows.append([f"{Path(args.render).name} (render, PNG)", label, f"{cpu:.0f}", f"{wall:.0f}", n])
+    print(markdown_table(["slice", "reader", "pairs/s (CPU time)", "pairs/s (wall)", "pairs"], rows, "llrrr"))
+    print("\n## Opening\n")
+    print(markdown_table(["what", "ms (CPU time)", "ms (wall)"],
+                         [[label, f"{cpu:.0f}", f"{wall:.0f}"] for label, cpu, wall in bench_open()], "lrr"))
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         print("\n## Bags (95 stereo PNG pairs of V1_01_easy_micro + 941 IMU messages)\n")
-        print("| bag | open + index ms (wall) | pairs/s (CPU time) | pairs/s (wall) |\n|---|---:|---:|---:|")
-        for label, ms, cpu, wall in bench_bags(tmp, args.passes):
-            print(f"| {label} | {ms:.0f} | {cpu:.0f} | {wall:.0f} |")
+        print(markdown_table(["bag", "open + index ms (wall)", "pairs/s (CPU time)", "pairs/s (wall)"],
+                             [[label, f"{ms:.0f}", f"{cpu:.0f}", f"{wall:.0f}"]
+                              for label, ms, cpu, wall in bench_bags(tmp, args.passes)], "lrrr"))
         marks, rss, traced = bench_memory(tmp, args.long)
     print(f"\n## Memory over a long sequence ({args.long} stereo frames, {args.long / 20:.0f} s, "
           f"{10 * args.long} IMU samples; events() + decode both images)\n")
-    print("| frame | RSS MB | Python heap (tracemalloc) MB |\n|---:|---:|---:|")
-    for i in sorted({0, len(marks) // 4, len(marks) // 2, 3 * len(marks) // 4, len(marks) - 1}):
-        print(f"| {marks[i]} | {rss[i]:.1f} | {traced[i]:.2f} |")
+    print(markdown_table(["frame", "RSS MB", "Python heap (tracemalloc) MB"],
+                         [[marks[i], f"{rss[i]:.1f}", f"{traced[i]:.2f}"]
+                          for i in sorted({0, len(marks) // 4, len(marks) // 2, 3 * len(marks) // 4, len(marks) - 1})],
+                         "rrr"))
     growth = rss[-1] - rss[len(rss) // 10]
     print(f"\nRSS change from frame {marks[len(rss) // 10]} to {marks[-1]}: {growth:+.1f} MB; "
           f"peak RSS {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
@@ -268,10 +271,10 @@ def main() -> int:
         ax.legend()
         ax.set_title(f"vio I/O memory while streaming {args.long} stereo frames")
         fig.tight_layout()
-        out = ROOT / "docs" / "img" / "io_memory.png"
+        out = REPO / "docs" / "img" / "io_memory.png"
         out.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(out, dpi=100)
-        print(f"\nplot: {out.relative_to(ROOT)}")
+        print(f"\nplot: {out.relative_to(REPO)}")
     except ImportError:
         pass
     return 0

@@ -26,15 +26,14 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from vio.bench.paths import REPO, SHARED_DATA
+from vio.bench.table import markdown_table
+from vio.geometry import quat_to_rot, so3_log
+from vio.motion.extrapolation import extrapolate, min_samples
+from vio.motion.interpolation import interpolate
+from vio.trajectory import Trajectory, read_tum
 
-from vio.geometry import quat_to_rot, so3_log  # noqa: E402
-from vio.motion.extrapolation import extrapolate, min_samples  # noqa: E402
-from vio.motion.interpolation import interpolate  # noqa: E402
-from vio.trajectory import Trajectory, read_tum  # noqa: E402
-
-DATA = ROOT.parent / "shared" / "data" / "groundtruth"
+DATA = SHARED_DATA / "groundtruth"
 FILES = [
     ("EuRoC V1_02_medium", DATA / "euroc_mav" / "V1_02_medium.txt"),
     ("EuRoC V1_01_easy (orig. 200 Hz)", DATA / "euroc_mav" / "V1_01_easy_original.txt"),
@@ -142,48 +141,41 @@ def bench_allan() -> None:
              "accel_noise": np.mean([f.white_noise for f in sl[3:]]),
              "accel_walk": np.mean([f.random_walk for f in sl[3:]])}
     print(f"\n### Allan deviation: synthetic 2 h static recording at 200 Hz ({n} samples/axis, analysis {dt:.1f} s)\n")
-    print("| density | true | fit (mean of 3 axes) | error | slope reading | error |")
-    print("|---|---|---|---|---|---|")
+    rows = []
     for key, unit in (("gyro_noise", "rad/s/√Hz"), ("gyro_walk", "rad/s²/√Hz"), ("accel_noise", "m/s²/√Hz"),
                       ("accel_walk", "m/s³/√Hz")):
         true = getattr(noise, key)
-        print(f"| {key} [{unit}] | {true:.4e} | {fit[key]:.4e} | {100 * (fit[key] / true - 1):+.1f} % "
-              f"| {slope[key]:.4e} | {100 * (slope[key] / true - 1):+.1f} % |")
-    path = ROOT.parent / "shared" / "data" / "euroc" / "V1_01_easy_micro" / "mav0" / "imu0" / "data.csv"
+        rows.append([f"{key} [{unit}]", f"{true:.4e}", f"{fit[key]:.4e}", f"{100 * (fit[key] / true - 1):+.1f} %",
+                     f"{slope[key]:.4e}", f"{100 * (slope[key] / true - 1):+.1f} %"])
+    print(markdown_table(["density", "true", "fit (mean of 3 axes)", "error", "slope reading", "error"], rows))
+    path = SHARED_DATA / "euroc" / "V1_01_easy_micro" / "mav0" / "imu0" / "data.csv"
     if path.exists():
         t, g, a = read_asl_imu_csv(path)
         sel = t < t[0] + 4_500_000_000
         r = analyse_imu(t[sel], g[sel], a[sel])
         s = r.summary()
         print("\n### White-noise level of the static start of EuRoC V1_01_easy (first 4.5 s, rotors running)\n")
-        print("| axis | N (fit) | sensor.yaml | ratio |")
-        print("|---|---|---|---|")
-        names = ("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")
-        for k, name in enumerate(names):
+        rows = []
+        for k, name in enumerate(("gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z")):
             ref = noise.gyro_noise if k < 3 else noise.accel_noise
-            print(f"| {name} | {r.fits[k].white_noise:.3e} | {ref:.3e} | {r.fits[k].white_noise / ref:.1f} |")
-        print(f"| gyro mean | {s['gyro_noise']:.3e} rad/s/√Hz | {noise.gyro_noise:.3e} | "
-              f"{s['gyro_noise'] / noise.gyro_noise:.1f} |")
-        print(f"| accel mean | {s['accel_noise']:.3e} m/s²/√Hz | {noise.accel_noise:.3e} | "
-              f"{s['accel_noise'] / noise.accel_noise:.1f} |")
+            rows.append([name, f"{r.fits[k].white_noise:.3e}", f"{ref:.3e}", f"{r.fits[k].white_noise / ref:.1f}"])
+        rows.append(["gyro mean", f"{s['gyro_noise']:.3e} rad/s/√Hz", f"{noise.gyro_noise:.3e}",
+                     f"{s['gyro_noise'] / noise.gyro_noise:.1f}"])
+        rows.append(["accel mean", f"{s['accel_noise']:.3e} m/s²/√Hz", f"{noise.accel_noise:.3e}",
+                     f"{s['accel_noise'] / noise.accel_noise:.1f}"])
+        print(markdown_table(["axis", "N (fit)", "sensor.yaml", "ratio"], rows))
 
 
 def table(results, rows, cols, col_name, col_unit) -> str:
-    head = "| method | " + " | ".join(f"{c} {col_unit}" for c in cols) + " |"
-    lines = [head, "|---|" + "---|" * len(cols)]
-    for r in rows:
-        cells = []
-        for c in cols:
-            p, q = results[(r, c)]
-            cells.append(f"{p:.3g} mm / {q:.3g}°")
-        lines.append(f"| {r} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+    return markdown_table(["method"] + [f"{c} {col_unit}" for c in cols],
+                          [[r] + [f"{results[(r, c)][0]:.3g} mm / {results[(r, c)][1]:.3g}°" for c in cols]
+                           for r in rows])
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--max-queries", type=int, default=20000, help="dropped samples evaluated per case")
-    ap.add_argument("--plot", default=str(ROOT / "docs" / "img" / "motion_bench.png"))
+    ap.add_argument("--plot", default=str(REPO / "docs" / "img" / "motion_bench.png"))
     ap.add_argument("--no-allan", action="store_true", help="skip the Allan-deviation part")
     args = ap.parse_args(argv)
 

@@ -20,13 +20,12 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
-from vio.reference import ColmapOptions, ReferenceError, ReferenceOptions, build_reference  # noqa: E402
+from vio.bench.paths import EUROC_GT, SHARED_DATA
+from vio.bench.table import markdown_table
+from vio.reference import ColmapOptions, ReferenceError, ReferenceOptions, build_reference
 
 STAGES = ("keyframes", "extraction", "matching", "mapping", "localization")
-SIM_TRAJECTORY = ROOT.parent / "shared" / "data" / "groundtruth" / "euroc_mav" / "V1_02_medium.txt"
+SIM_TRAJECTORY = EUROC_GT / "V1_02_medium.txt"
 
 
 def _ate(ref_dir: Path, gt) -> tuple[float, float, float]:
@@ -64,28 +63,28 @@ def _render(work: Path) -> Path | None:
     return sim
 
 
-def _table(rows: list[dict]) -> list[str]:
-    out = ["| case | frames | keyframes | registered | reproj. [px] (localised) | ATE SE(3) [mm] | "
-           "ATE Sim(3) [mm] (scale) | " + " | ".join(STAGES) + " | total wall / CPU [s] | load |",
-           "|---" * (9 + len(STAGES)) + "|"]
+def _table(rows: list[dict]) -> str:
+    header = ["case", "frames", "keyframes", "registered", "reproj. [px] (localised)", "ATE SE(3) [mm]",
+              "ATE Sim(3) [mm] (scale)", *STAGES, "total wall / CPU [s]", "load"]
+    out = []
     for r in rows:
         if "error" in r:
-            out.append(f"| {r['case']} | failed: {r['error']} |" + " |" * (7 + len(STAGES)))
+            out.append([r["case"], f"failed: {r['error']}"] + [""] * (len(header) - 2))
             continue
         rep = r["rep"]
         t, c = rep["time_s"], rep.get("cpu_s", {})
         loc = rep.get("localized", {})
         loc_err = loc.get("mean_reprojection_error_px")
         reproj = f"{rep['mean_reprojection_error_px']:.3f}" + (f" ({loc_err:.3f})" if loc_err is not None else "")
-        ate = (f"{1000 * r['ate_se3']:.2f} | {1000 * r['ate_sim3']:.2f} ({r['scale']:.4f})" if "ate_se3" in r
-               else "- | -")
+        ate = ([f"{1000 * r['ate_se3']:.2f}", f"{1000 * r['ate_sim3']:.2f} ({r['scale']:.4f})"] if "ate_se3" in r
+               else ["-", "-"])
         deg = " (degenerate motion)" if rep["motion"]["degenerate"] else ""
-        stages = " | ".join(f"{t.get(s, 0):.0f} / {c.get(s, 0):.0f}" for s in STAGES)
         n = rep["frames_given"]
-        out.append(f"| {r['case']}{deg} | {n} | {rep['keyframes']['count']} | {rep['frames_registered']} "
-                   f"({100 * rep['frames_registered'] / n:.0f} %) | {reproj} | {ate} | {stages} | "
-                   f"{t['total']:.0f} / {c.get('total', 0):.0f} | {r['load']:.1f} |")
-    return out
+        out.append([f"{r['case']}{deg}", n, rep["keyframes"]["count"],
+                    f"{rep['frames_registered']} ({100 * rep['frames_registered'] / n:.0f} %)", reproj, *ate,
+                    *(f"{t.get(s, 0):.0f} / {c.get(s, 0):.0f}" for s in STAGES),
+                    f"{t['total']:.0f} / {c.get('total', 0):.0f}", f"{r['load']:.1f}"])
+    return markdown_table(header, out)
 
 
 def main() -> int:
@@ -99,7 +98,7 @@ def main() -> int:
     logging.getLogger("vio.reference.colmap").setLevel(logging.WARNING)   # COLMAP's own log
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
-    shared = ROOT.parent / "shared" / "data" / "euroc"
+    shared = SHARED_DATA / "euroc"
     from vio.io.sequence import open_sequence
 
     colmap = ColmapOptions(max_features=args.max_features)
@@ -116,7 +115,7 @@ def main() -> int:
             rows.append(_case("render V1_02_medium 0-20 s, stereo 20 Hz", sim, work / "ref_sim_v102_20s",
                               ReferenceOptions(colmap=colmap), open_sequence(sim).groundtruth))
     print()
-    print("\n".join(_table(rows)))
+    print(_table(rows))
     print()
     print(f"Stage cells: wall / CPU seconds (CPU of every thread). Machine: {os.cpu_count()} cores. Command: "
           f"`python benchmarks/reference_bench.py {' '.join(sys.argv[1:])}`".rstrip() + ".")

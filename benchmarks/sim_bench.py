@@ -15,9 +15,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from vio.bench.paths import REPO
+from vio.bench.table import markdown_table
 from vio.sim import SimConfig, make_sequence_in_memory
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 def klt_kept(a: np.ndarray, b: np.ndarray, max_corners: int = 400) -> tuple[int, int, np.ndarray, np.ndarray]:
@@ -71,13 +71,11 @@ def main() -> None:
     rows += list(extra.values())
     print(f"Simulator benchmark: {args.frames} stereo frames per shape (EuRoC rig 752x480, TUM-VI rig 512x512 "
           f"fisheye), OpenCV threads = {args.threads}\n")
-    print("| trajectory | frames x cams | set-up [s] | frames/s per camera (CPU) | frames/s per camera (wall) "
-          "| KLT kept min | KLT kept median |")
-    print("|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['shape']} | {r['frames']} x {r['cams']} | {r['setup_s']:.1f} | {r['cpu_fps']:.1f} | "
-              f"{r['wall_fps']:.1f} | {r['klt_min']} | {r['klt_median']:.0f} |")
-    img_dir = ROOT / "docs" / "img"
+    print(markdown_table(["trajectory", "frames x cams", "set-up [s]", "frames/s per camera (CPU)",
+                          "frames/s per camera (wall)", "KLT kept min", "KLT kept median"],
+                         [[r["shape"], f"{r['frames']} x {r['cams']}", f"{r['setup_s']:.1f}", f"{r['cpu_fps']:.1f}",
+                           f"{r['wall_fps']:.1f}", r["klt_min"], f"{r['klt_median']:.0f}"] for r in rows]))
+    img_dir = REPO / "docs" / "img"
     img_dir.mkdir(parents=True, exist_ok=True)
     pair = first["imgs"][len(first["imgs"]) // 2]
     cv2.imwrite(str(img_dir / "sim_frame.png"), np.hstack([pair[0], pair[min(1, len(pair) - 1)]]))

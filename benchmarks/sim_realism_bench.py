@@ -17,6 +17,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from vio.bench.table import markdown_table
+
 PRESET = {"euroc": None, "tumvi": "tumvi-stereo"}
 
 
@@ -70,14 +72,12 @@ def main() -> None:
                     rows.append(one(rig, realism, mode, args, work))
     print(f"vio run on simulated worlds: {args.trajectory}, {args.duration:g} s ({args.static:g} s standing first), "
           f"seed {args.seed}, stereo\n")
-    print("| rig | world | input | config | status | started at [s] | tracks/frame | ATE [m] | ATE rot [deg] "
-          "| NEES pos | NEES rot | CPU sim / run [s] |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['rig']} | {r['realism']} | {r['mode']} | {r['preset']} | {r['status']} "
-              f"| {fmt(r['init_s'], '.2f')} | {fmt(r['tracks'], '.0f')} | {fmt(r.get('ate_trans_rmse_m'), '.4f')} "
-              f"| {fmt(r.get('ate_rot_rmse_deg'), '.3f')} | {fmt(r.get('nees_pos'), '.1f')} "
-              f"| {fmt(r.get('nees_rot'), '.1f')} | {r['sim_cpu']:.0f} / {r['run_cpu']:.0f} |")
+    print(markdown_table(["rig", "world", "input", "config", "status", "started at [s]", "tracks/frame", "ATE [m]",
+                          "ATE rot [deg]", "NEES pos", "NEES rot", "CPU sim / run [s]"],
+                         [[r["rig"], r["realism"], r["mode"], r["preset"], r["status"], fmt(r["init_s"], ".2f"),
+                           fmt(r["tracks"], ".0f"), fmt(r.get("ate_trans_rmse_m"), ".4f"),
+                           fmt(r.get("ate_rot_rmse_deg"), ".3f"), fmt(r.get("nees_pos"), ".1f"),
+                           fmt(r.get("nees_rot"), ".1f"), f"{r['sim_cpu']:.0f} / {r['run_cpu']:.0f}"] for r in rows]))
 
 
 if __name__ == "__main__":

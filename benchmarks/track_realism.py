@@ -16,12 +16,13 @@ Run: ``.venv/bin/python benchmarks/track_realism.py [--seed 0]``.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-STILL = ROOT.parent / "shared" / "data" / "euroc" / "V1_01_easy_micro"
+from vio.bench.paths import SHARED_DATA
+from vio.bench.table import markdown_table
+
+STILL = SHARED_DATA / "euroc" / "V1_01_easy_micro"
 AGES = [(1, 4), (5, 9), (10, 19), (20, 39), (40, 10 ** 9)]
 #: vio's KLT on the rendered `vio demo` sequence, median / rms |e| [px] by age (docs/backend.md)
 KLT_RENDERED = {"median": [0.12, 0.25, 0.40, 0.53, 0.46], "rms": [0.28, 0.62, 0.94, 1.39, 1.48]}
@@ -133,23 +134,21 @@ def main() -> None:
         rows.append((name, structure(as_obs(res)), per))
     print("Standing camera, 95 frames: white noise and drift per frame [px per axis] from the second-difference "
           "structure function (robust: MAD; plain: variance)\n")
-    print("| tracks | tracks/frame | tracks >= 40 frames | white robust | drift robust | white plain | drift plain |")
-    print("|---|---|---|---|---|---|---|")
-    for name, s, per in rows:
-        print(f"| {name} | {per:.0f} | {s['n_tracks']} | {s['robust'][0]:.3f} | {s['robust'][1]:.3f} | "
-              f"{s['plain'][0]:.3f} | {s['plain'][1]:.3f} |")
+    print(markdown_table(["tracks", "tracks/frame", "tracks >= 40 frames", "white robust", "drift robust",
+                          "white plain", "drift plain"],
+                         [[name, f"{per:.0f}", s["n_tracks"], f"{s['robust'][0]:.3f}", f"{s['robust'][1]:.3f}",
+                           f"{s['plain'][0]:.3f}", f"{s['plain'][1]:.3f}"] for name, s, per in rows]))
     print("\nMoving camera (handheld, 20 s, stereo): |error| of the clean observations by track age [frames], "
           "median / rms [px]\n")
-    head = " | ".join(f"{lo}-{hi}" if hi < 10 ** 6 else f"{lo}+" for lo, hi in AGES)
-    print(f"| tracks | {head} | tracks/frame | gross | jumped | bad tracks |")
-    print("|---|" + "---|" * (len(AGES) + 4))
-    klt = " | ".join(f"{m:.2f} / {r:.2f}" for m, r in zip(KLT_RENDERED["median"], KLT_RENDERED["rms"]))
-    print(f"| vio KLT on renders (docs/backend.md; all observations) | {klt} | 196 | - | - | - |")
+    head = [f"{lo}-{hi}" if hi < 10 ** 6 else f"{lo}+" for lo, hi in AGES]
+    klt = [f"{m:.2f} / {r:.2f}" for m, r in zip(KLT_RENDERED["median"], KLT_RENDERED["rms"])]
+    table = [["vio KLT on renders (docs/backend.md; all observations)", *klt, 196, "-", "-", "-"]]
     for name, opt in (("simulated, ideal", TrackOptions()), ("simulated, realistic", TrackOptions.realistic())):
         med, rms, shares, per = by_age(sim_tracks(opt, 20.0, False, args.seed, stereo=True))
-        cells = " | ".join(f"{m:.2f} / {r:.2f}" for m, r in zip(med, rms))
-        print(f"| {name} | {cells} | {per:.0f} | {100 * shares['gross']:.1f} % | {100 * shares['jump']:.1f} % | "
-              f"{100 * shares['bad_track']:.1f} % |")
+        table.append([name, *(f"{m:.2f} / {r:.2f}" for m, r in zip(med, rms)), f"{per:.0f}",
+                      f"{100 * shares['gross']:.1f} %", f"{100 * shares['jump']:.1f} %",
+                      f"{100 * shares['bad_track']:.1f} %"])
+    print(markdown_table(["tracks", *head, "tracks/frame", "gross", "jumped", "bad tracks"], table))
 
 
 if __name__ == "__main__":

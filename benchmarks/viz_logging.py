@@ -16,11 +16,13 @@ from pathlib import Path
 
 import numpy as np
 
+from vio.bench.paths import SHARED_DATA
+from vio.bench.table import markdown_table
 from vio.calib import euroc_calibration
 from vio.types import CameraFrame, CameraTracks, Estimate, FrameTracks
 from vio.viz.rerun_log import STATUS_COLORS, RunLogger
 
-EUROC = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc" / "V1_01_easy_micro"
+EUROC = SHARED_DATA / "euroc" / "V1_01_easy_micro"
 
 
 def load_frames(n: int) -> tuple[list[CameraFrame], str]:
@@ -56,8 +58,7 @@ def main() -> None:
     timing = {"tracking_s": 0.01, "propagation_s": 0.001, "update_s": 0.01, "total_s": 0.021}
     calib = euroc_calibration()
     print(f"{len(frames)} frames, {source}, 2 x 200 features per frame\n")
-    print("| logging | images every | encoding | log_frame [ms/frame] | recording [kB/frame] |")
-    print("|---|---|---|---|---|")
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for every, jq in ((1, 80), (1, None), (5, 80), (None, 80)):
             path = Path(tmp) / "b.rrd"
@@ -67,13 +68,15 @@ def main() -> None:
                 lg.log_frame(f, tr, est, st, timing)
             dt = time.perf_counter() - t
             lg.close()
-            print(f"| on | {every or 'never'} | {'JPEG q=' + str(jq) if jq else 'raw'} | "
-                  f"{1e3 * dt / len(items):.2f} | {path.stat().st_size / 1e3 / len(items):.1f} |")
+            rows.append(["on", every or "never", "JPEG q=" + str(jq) if jq else "raw", f"{1e3 * dt / len(items):.2f}",
+                         f"{path.stat().st_size / 1e3 / len(items):.1f}"])
         lg = RunLogger(calib, enabled=False)
         t = time.perf_counter()
         for f, tr, est, st in items:
             lg.log_frame(f, tr, est, st, timing)
-        print(f"| off | - | - | {1e3 * (time.perf_counter() - t) / len(items):.4f} | 0 |")
+        rows.append(["off", "-", "-", f"{1e3 * (time.perf_counter() - t) / len(items):.4f}", 0])
+    print(markdown_table(["logging", "images every", "encoding", "log_frame [ms/frame]", "recording [kB/frame]"],
+                         rows))
 
 
 if __name__ == "__main__":

@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+from vio.bench.paths import SHARED_DATA
 
 
 def shared_path(*parts: str) -> Path:

@@ -1,7 +1,7 @@
-"""Benchmark scenarios: the shared data and simulated sequences along the EuRoC ground truths.
+"""Benchmark scenarios: simulated sequences along the EuRoC ground truths of the shared data
+(:mod:`vio.bench.paths`).
 
-The shared data (``../shared/data`` beside the checkout; see its README) holds the ground truths of the EuRoC,
-TUM-VI and UZH-FPV sequences and short real slices. :func:`euroc_features` simulates a features-only sequence
+:func:`euroc_features` simulates a features-only sequence
 (EuRoC rig and ADIS16448 noise, 200 features) along one EuRoC ground truth, starting :func:`motion_start_s`
 seconds in: a few seconds before the device first moves off, so that the filter starts static.
 """
@@ -13,25 +13,16 @@ from typing import Any
 
 import numpy as np
 
+from vio.bench.paths import EUROC_GT, REPO, SHARED_DATA, shared_path
 from vio.errors import InputError
 from vio.sim import SimConfig, SimResult, make_sequence_in_memory
 
-#: The checkout this package was imported from (benchmarks run from a checkout).
-REPO = Path(__file__).resolve().parents[2]
-#: The shared data folder beside the checkout.
-SHARED_DATA = REPO.parent / "shared" / "data"
-EUROC_GT = SHARED_DATA / "groundtruth" / "euroc_mav"
+__all__ = ["EUROC_GT", "EUROC_SEQUENCES", "REPO", "SHARED_DATA", "blank_features", "euroc_features",
+           "euroc_groundtruth", "motion_start_s", "shared_path"]
+
 #: The back-end benchmark sequences: short name -> ground-truth file in :data:`EUROC_GT`.
 EUROC_SEQUENCES = {"V1_01": "V1_01_easy.txt", "V1_02": "V1_02_medium.txt", "V2_01": "V2_01_easy.txt",
                    "MH_01": "MH_01_easy.txt"}
-
-
-def shared_path(*parts: str) -> Path:
-    """A file or folder of the shared data; :class:`InputError` naming it when it is not there."""
-    p = SHARED_DATA.joinpath(*parts)
-    if not p.exists():
-        raise InputError("not found (the shared data folder is expected beside the checkout)", file=p)
-    return p
 
 
 def euroc_groundtruth(name: str) -> Path:
