@@ -378,7 +378,7 @@ CASES = [
     Case("eval-binary-file", ["eval", "{tmp}/est.txt", "{seq}/groundtruth.txt"], 2, [r"est\.txt.*not a UTF-8"],
          mutate=lambda s, t: put(t / "est.txt", bytes(range(256))), slow=True),
     Case("eval-no-common-time", ["eval", "{seq}/groundtruth.txt",
-                                 str(ROOT / "vio" / "data" / "trajectories" / "euroc_V1_02_medium_40s.txt")], 2,
+                                 str(ROOT / "data" / "trajectories" / "euroc_V1_02_medium_40s.txt")], 2,
          [r"no matching timestamps between"], slow=True),
     # -- play -------------------------------------------------------------------------------------------
     Case("play-prints-a-rerun-that-exists", ["play", "{tmp}/run"], 0, [r"open it with: \S+ .*play\.rrd"],

@@ -221,7 +221,7 @@ def test_moving_window_stereo(moving, moving_result):
 
 def test_moving_window_recorded_trajectory_mono():
     """A recorded (EuRoC V1_02) trajectory at a moving start, first camera only."""
-    traj = REPO / "vio" / "data" / "trajectories" / "euroc_V1_02_medium_40s.txt"
+    traj = REPO / "data" / "trajectories" / "euroc_V1_02_medium_40s.txt"
     sim = make_sequence_in_memory(SimConfig(trajectory=str(traj), start_s=10.0, duration_s=1.6, seed=1,
                                             features_only=True, stereo=False))
     info: dict = {}
@@ -516,7 +516,7 @@ def test_outlier_tracks_without_robust_alignment_hurt(moving):
 
 def test_sparse_mono_tracks_with_outliers():
     """25 tracks per frame, one camera, 15 % of them jumped: initialises within the bounds."""
-    traj = REPO / "vio" / "data" / "trajectories" / "euroc_V1_02_medium_40s.txt"
+    traj = REPO / "data" / "trajectories" / "euroc_V1_02_medium_40s.txt"
     sim = make_sequence_in_memory(SimConfig(trajectory=str(traj), start_s=10.0, duration_s=2.1, seed=0,
                                             features_only=True, stereo=False, tracks=TrackOptions(max_features=25)))
     frames, _ = _corrupt(_window(sim, 2.0), np.random.default_rng(0))

@@ -9,8 +9,8 @@ A configuration has four sections whose YAML keys equal the dataclass field name
 
 Loading a configuration imports neither OpenCV nor the filters: only the options modules.
 
-Presets (``euroc-mono``, ``euroc-stereo``, ``tumvi-stereo``, ``sim``) are YAML files in
-``vio/data/presets``; a user file may start from one with ``preset: NAME`` and override fields.
+Presets (``euroc-mono``, ``euroc-stereo``, ``tumvi-stereo``, ``sim``) are YAML files in ``data/presets``
+(the package ``vio.data``); a user file may start from one with ``preset: NAME`` and override fields.
 """
 
 from __future__ import annotations
@@ -144,7 +144,7 @@ PRESETS = ("euroc-mono", "euroc-stereo", "tumvi-stereo", "sim")
 def _preset_text(name: str) -> str:
     if name not in PRESETS:
         raise ConfigError(f"unknown preset '{name}' (presets: {', '.join(PRESETS)})")
-    return resources.files("vio").joinpath("data", "presets", f"{name}.yaml").read_text()
+    return (resources.files("vio.data") / "presets" / f"{name}.yaml").read_text()
 
 
 def _preset_dict(name: str) -> dict[str, Any]:

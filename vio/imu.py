@@ -184,7 +184,7 @@ def synthesize_imu(omega_I: NDArray[np.float64], accel_G: NDArray[np.float64], R
 # ----------------------------------------------------------------------------------------------
 #: Columns of a vibration density table: gyroscope x, y, z [rad/s/√Hz], accelerometer x, y, z [m/s²/√Hz].
 VIBRATION_AXES = ("gx", "gy", "gz", "ax", "ay", "az")
-#: Name of the bundled spectrum (EuRoC MAV, ADIS16448, measured on V1_01_easy; ``vio/data/imu/``).
+#: Name of the bundled spectrum (EuRoC MAV, ADIS16448, measured on V1_01_easy; ``data/imu/``).
 EUROC_V101_VIBRATION = "euroc-v101"
 _BUNDLED_VIBRATION = {EUROC_V101_VIBRATION: "euroc_v101_vibration.csv"}
 
@@ -330,8 +330,8 @@ def load_vibration_spectrum(path: str | Path | None = None) -> VibrationSpectrum
         from importlib import resources
 
         name = _BUNDLED_VIBRATION[str(path or EUROC_V101_VIBRATION)]
-        ref = resources.files("vio").joinpath("data", "imu", name)
-        return _parse_vibration(ref.read_text(), f"vio/data/imu/{name}")
+        ref = resources.files("vio.data") / "imu" / name
+        return _parse_vibration(ref.read_text(), f"data/imu/{name}")
     p = Path(path)
     try:
         text = p.read_text()

@@ -31,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def bundled_trajectory() -> str:
     from importlib import resources
 
-    return str(resources.files("vio").joinpath("data", "trajectories", "euroc_V1_02_medium_40s.txt"))
+    return str(resources.files("vio.data") / "trajectories" / "euroc_V1_02_medium_40s.txt")
 
 
 def run(args: argparse.Namespace) -> int:

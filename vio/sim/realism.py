@@ -87,7 +87,7 @@ def rig_calibration(rig: str) -> Calibration:
     from vio.io.calib import read_calibration
 
     if rig == "tumvi":
-        base = resources.files("vio").joinpath("data", "rigs")
+        base = resources.files("vio.data") / "rigs"
         with resources.as_file(base.joinpath("tumvi-512-camchain.yaml")) as chain, \
                 resources.as_file(base.joinpath("tumvi-512-imu.yaml")) as imu:
             return read_calibration(chain, imu)
