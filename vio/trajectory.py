@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vio.errors import ConfigError, InputError
+from vio.files import read_text
 from vio.geometry import make_transform, quat_normalize, quat_to_rot, quat_wxyz_to_xyzw, rot_to_quat
 
 log = logging.getLogger(__name__)
@@ -138,15 +139,7 @@ class Trajectory:
 # ----------------------------------------------------------------------------------------------
 def _data_lines(path: Path, delimiter: str | None) -> Iterator[tuple[int, list[str]]]:
     """Yield ``(line_number, fields)`` of the non-empty, non-comment lines of a text file."""
-    try:
-        text = path.read_text(encoding="utf-8", errors="strict")
-    except FileNotFoundError:
-        raise InputError("file not found", file=path) from None
-    except IsADirectoryError:
-        raise InputError("expected a file, found a directory", file=path) from None
-    except UnicodeDecodeError as e:
-        raise InputError(f"not a UTF-8 text file ({e.reason} at byte {e.start})", file=path) from None
-    for n, line in enumerate(text.splitlines(), start=1):
+    for n, line in enumerate(read_text(path).splitlines(), start=1):
         s = line.strip()
         if not s or s.startswith("#") or s.startswith("%"):
             continue

@@ -52,15 +52,11 @@ def read_times(path: str | Path):
     import numpy as np
 
     from vio.errors import InputError
+    from vio.files import read_text
     from vio.trajectory import parse_time_seconds_to_ns
 
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("file not found", file=p) from None
-    except UnicodeDecodeError:
-        raise InputError("not a UTF-8 text file", file=p) from None
+    text = read_text(p)
     out = []
     for ln, line in enumerate(text.splitlines(), start=1):
         s = line.strip()

@@ -28,6 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vio.errors import InputError
+from vio.files import read_text
 
 Array = NDArray[np.float64]
 
@@ -93,18 +94,15 @@ def by_arrival(*streams: list) -> list:
 
 # ----------------------------------------------------------------------------------------------
 def _rows(path: Path, n_fields: int, names: list[str]):
-    if not path.is_file():
-        raise InputError("file not found", file=path)
-    with open(path, encoding="utf-8") as f:
-        for lineno, raw in enumerate(f, start=1):
-            line = raw.strip()
-            if not line or line.startswith("#"):
-                continue
-            parts = [s.strip() for s in line.split(",")]
-            if len(parts) != n_fields:
-                raise InputError(f"expected {n_fields} comma-separated fields ({', '.join(names)}), got {len(parts)}",
-                                 file=path, line=lineno)
-            yield lineno, parts
+    for lineno, raw in enumerate(read_text(path).splitlines(), start=1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        parts = [s.strip() for s in line.split(",")]
+        if len(parts) != n_fields:
+            raise InputError(f"expected {n_fields} comma-separated fields ({', '.join(names)}), got {len(parts)}",
+                             file=path, line=lineno)
+        yield lineno, parts
 
 
 def _int(tok: str, path: Path, line: int, name: str) -> int:
@@ -230,7 +228,7 @@ def _read_lever(path: Path) -> Array:
     import yaml
 
     try:
-        d = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+        d = yaml.safe_load(read_text(path)) or {}
     except yaml.YAMLError as e:
         raise InputError(f"not valid YAML: {e}", file=path) from None
     v = d.get("p_AinI", [0.0, 0.0, 0.0]) if isinstance(d, dict) else None

@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 
 from vio.calib import Calibration
 from vio.errors import InputError
+from vio.files import read_text
 from vio.io.images import CorruptImageError, file_image_check, read_image_file
 from vio.io.sequence_base import Sequence, SkipReport, check_imu, drop_duplicate_times, match_stereo, report_unmatched
 from vio.trajectory import Trajectory, read_asl_groundtruth, read_trajectory
@@ -33,19 +34,6 @@ from vio.types import CameraFrame, ImuData
 log = logging.getLogger(__name__)
 
 IMU_COLUMNS = ["timestamp", "gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z"]
-
-
-def _read_text(path: Path, what: str) -> str:
-    try:
-        return path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"{what} not found", file=path) from None
-    except IsADirectoryError:
-        raise InputError("expected a file, found a directory", file=path) from None
-    except UnicodeDecodeError as e:
-        raise InputError(f"not a UTF-8 text file ({e.reason} at byte {e.start})", file=path) from None
-    except OSError as e:
-        raise InputError(f"cannot read file: {e.strerror}", file=path) from None
 
 
 def _data_lines(text: str) -> list[tuple[int, str]]:
@@ -93,7 +81,7 @@ def read_imu_csv(path: str | Path, max_gap_s: float | None = None, duplicates: s
     path = Path(path)
     if path.is_dir():
         path = path / "data.csv"
-    text = _read_text(path, "IMU file")
+    text = read_text(path, "IMU file")
     data_lines = None
     if not text.strip():
         raise InputError("empty file (expected a header line and IMU samples t[ns],ω_xyz,a_xyz)", file=path)
@@ -122,7 +110,7 @@ def read_imu_csv(path: str | Path, max_gap_s: float | None = None, duplicates: s
 def read_camera_csv(path: str | Path) -> tuple[NDArray[np.int64], list[str], list[int]]:
     """``cam{k}/data.csv`` -> (times, file names, line numbers)."""
     path = Path(path)
-    text = _read_text(path, "camera list")
+    text = read_text(path, "camera list")
     if not text.strip():
         raise InputError("empty file (expected a header line and rows t[ns],filename)", file=path)
     t, names, lines = [], [], []

@@ -24,6 +24,7 @@ from numpy.typing import NDArray
 from vio.calib import Calibration
 from vio.camera import CameraModel, make_camera
 from vio.errors import InputError
+from vio.files import read_text
 from vio.imu import ImuNoise
 
 log = logging.getLogger(__name__)
@@ -39,17 +40,7 @@ def load_yaml(path: str | Path) -> dict[str, Any]:
     import yaml
 
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError("calibration file not found", file=path) from None
-    except IsADirectoryError:
-        raise InputError("expected a YAML file, found a directory", file=path) from None
-    except UnicodeDecodeError as e:
-        raise InputError(f"not a UTF-8 text file ({e.reason} at byte {e.start})", file=path) from None
-    except OSError as e:
-        raise InputError(f"cannot read file: {e.strerror}", file=path) from None
-    lines = text.splitlines()
+    lines = read_text(path, "calibration file").splitlines()
     # OpenCV writes "%YAML:1.0", which is not a valid YAML directive: blank it (keeps line numbers).
     lines = ["" if ln.lstrip().startswith("%YAML") else _OPENCV_TAG.sub("", ln) for ln in lines]
     try:
