@@ -12,6 +12,7 @@ from vio.cli.common import (
     port,
     positive_int,
     print_serving,
+    serve_until_interrupted,
 )
 
 COMMAND = "play"
@@ -50,7 +51,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import time
     from pathlib import Path
 
     from vio.viz.play import play_run
@@ -92,13 +92,8 @@ def run(args: argparse.Namespace) -> int:
         plot_run(args.run_dir, reference=res.reference_trajectory, out_png=args.plot, align=args.align)
         print(f"report figure in {args.plot}")
     if logger is not None:
-        logger.flush()
-        print_serving(logger, "replay done; still serving", " — Ctrl-C to stop")
         try:
-            while True:
-                time.sleep(1)
-        except KeyboardInterrupt:
-            pass
+            serve_until_interrupted(logger, "replay done")
         finally:
             logger.close()
     return 0

@@ -14,6 +14,7 @@ from vio.cli.common import (
     port,
     positive,
     print_serving,
+    serve_until_interrupted,
 )
 
 COMMAND = "run"
@@ -135,15 +136,7 @@ def run(args: argparse.Namespace) -> int:
         res = run_pipeline(seq, cfg, args.out, force=args.force, tracks_file=args.tracks,
                            tracks_normalized=args.tracks_normalized, rerun=logger)
         if logger is not None and args.rerun_serve:
-            import time
-
-            logger.flush()
-            print_serving(logger, "run finished; still serving", " — Ctrl-C to stop")
-            try:
-                while True:
-                    time.sleep(1)
-            except KeyboardInterrupt:
-                pass
+            serve_until_interrupted(logger, "run finished")
     finally:
         if logger is not None:
             logger.close()

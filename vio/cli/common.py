@@ -66,12 +66,7 @@ def check_output_dir(path: str | Path, option: str = "--out") -> Path:
     if p.exists() and not p.is_dir():
         raise InputError(f"{option} must name a directory (new, or an earlier output with --force), but this "
                          "is a file", file=p)
-    for parent in p.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise InputError(f"{option}: '{parent}' is a file, so no directory can be made under it", file=p)
-            break
-    return p
+    return _check_parents(p, option)
 
 
 def check_output_file(path: str | Path, option: str) -> Path:
@@ -81,6 +76,13 @@ def check_output_file(path: str | Path, option: str) -> Path:
     p = Path(path)
     if p.is_dir():
         raise InputError(f"{option} must name a file, but this is a directory", file=p)
+    return _check_parents(p, option)
+
+
+def _check_parents(p: Path, option: str) -> Path:
+    """``p`` itself when its nearest existing parent is a directory (one can be made under it)."""
+    from vio.errors import InputError
+
     for parent in p.parents:
         if parent.exists():
             if not parent.is_dir():
@@ -140,3 +142,16 @@ def print_serving(logger, what: str, tail: str = "") -> None:
 
     print(f"{what}: web viewer {logger.viewer_url} (native viewer: {rerun_command()} --connect {logger.grpc_url})"
           f"{tail}", file=sys.stderr, flush=True)
+
+
+def serve_until_interrupted(logger, what: str) -> None:
+    """Keep a served recording up after the run (``what``: what is done) until Ctrl-C."""
+    import time
+
+    logger.flush()
+    print_serving(logger, f"{what}; still serving", " — Ctrl-C to stop")
+    try:
+        while True:
+            time.sleep(1)
+    except KeyboardInterrupt:
+        pass
