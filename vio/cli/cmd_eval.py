@@ -14,24 +14,22 @@ DESCRIPTION = """Evaluate EST against REF (TUM/ASL/KITTI files, run directories 
   vio eval --compare runA/ runB/ runC/ --ref V1_02/ --markdown table.md --plot cmp/"""
 
 
-def _floats(text: str) -> list[float]:
-    try:
-        out = [positive(v) for v in text.split(",") if v.strip()]
-    except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated positive numbers, got '{text}'") from None
-    if not out:
-        raise argparse.ArgumentTypeError(f"expected comma-separated positive numbers, got '{text}'")
-    return out
+def _list(parse, what: str):
+    """An argparse type: comma-separated values, each read by ``parse``; at least one."""
+    def read(text: str) -> list:
+        try:
+            out = [parse(v) for v in text.split(",") if v.strip()]
+        except argparse.ArgumentTypeError:
+            out = []
+        if not out:
+            raise argparse.ArgumentTypeError(f"expected comma-separated {what}, got '{text}'")
+        return out
+
+    return read
 
 
-def _ints(text: str) -> list[int]:
-    try:
-        out = [positive_int(v) for v in text.split(",") if v.strip()]
-    except argparse.ArgumentTypeError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got '{text}'") from None
-    if not out:
-        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got '{text}'")
-    return out
+_floats = _list(positive, "positive numbers")
+_ints = _list(positive_int, "positive integers")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
