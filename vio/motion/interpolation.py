@@ -72,17 +72,24 @@ def _rel_seconds(traj: Trajectory, t_q: NDArray[np.int64]) -> tuple[NDArray[np.f
     return (traj.t_ns - t0).astype(np.float64) * 1e-9, (t_q - t0).astype(np.float64) * 1e-9
 
 
+def _splined(traj: Trajectory, t_ns: ArrayLike, extrapolate: bool, position, orientation) -> Trajectory:
+    """Poses at ``t_ns`` from ``position(t, p)`` and ``orientation(t, q)`` splines built on the samples (times in
+    seconds from the first); velocities: the position spline's derivative."""
+    t_q = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+    _check_range(traj.t_ns, t_q, extrapolate)
+    tk, tq = _rel_seconds(traj, t_q)
+    pos_spline = position(tk, traj.positions_xyz)
+    rot_spline = orientation(tk, traj.quat_xyzw)
+    return Trajectory(t_q, pos_spline(tq), rot_spline.quat(tq), velocities=pos_spline(tq, 1), name=traj.name)
+
+
 def interpolate_quadratic(traj: Trajectory, t_ns: ArrayLike, extrapolate: bool = False,
                           closing: str = "first_linear") -> Trajectory:
     """The lecture's C¹ quadratic spline for positions and its SO(3) form for orientations."""
     from vio.motion.splines import QuadraticSpline, SO3QuadraticSpline
 
-    t_q = np.asarray(t_ns, dtype=np.int64).reshape(-1)
-    _check_range(traj.t_ns, t_q, extrapolate)
-    tk, tq = _rel_seconds(traj, t_q)
-    pos_spline = QuadraticSpline(tk, traj.positions_xyz, closing)
-    rot_spline = SO3QuadraticSpline(tk, traj.quat_xyzw, closing)
-    return Trajectory(t_q, pos_spline(tq), rot_spline.quat(tq), velocities=pos_spline(tq, 1), name=traj.name)
+    return _splined(traj, t_ns, extrapolate, lambda t, p: QuadraticSpline(t, p, closing),
+                    lambda t, q: SO3QuadraticSpline(t, q, closing))
 
 
 def interpolate_cubic(traj: Trajectory, t_ns: ArrayLike, extrapolate: bool = False,
@@ -90,12 +97,7 @@ def interpolate_cubic(traj: Trajectory, t_ns: ArrayLike, extrapolate: bool = Fal
     """C² cubic spline for positions (``bc`` natural / not-a-knot), scipy ``RotationSpline`` for orientations."""
     from vio.motion.splines import CubicSpline, SO3CubicSpline
 
-    t_q = np.asarray(t_ns, dtype=np.int64).reshape(-1)
-    _check_range(traj.t_ns, t_q, extrapolate)
-    tk, tq = _rel_seconds(traj, t_q)
-    pos_spline = CubicSpline(tk, traj.positions_xyz, bc)
-    rot_spline = SO3CubicSpline(tk, traj.quat_xyzw)
-    return Trajectory(t_q, pos_spline(tq), rot_spline.quat(tq), velocities=pos_spline(tq, 1), name=traj.name)
+    return _splined(traj, t_ns, extrapolate, lambda t, p: CubicSpline(t, p, bc), SO3CubicSpline)
 
 
 def interpolate_bspline(traj: Trajectory, t_ns: ArrayLike, extrapolate: bool = False, **options) -> Trajectory:
