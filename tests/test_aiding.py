@@ -17,7 +17,7 @@ from backend.aiding import (
 )
 from backend.estimator import EstimatorConfig
 from vio.errors import ConfigError, EstimationError
-from vio.geometry import numerical_jacobian, quat_to_rot, so3_exp, so3_log
+from vio.geometry import numerical_jacobian, quat_to_rot, so3_exp, so3_log, yaw_of
 from vio.io.aiding import PositionFix, RangeMeasurement, by_arrival
 from vio.motion.interpolation import interpolate
 from vio.sim import SimConfig, make_sequence_in_memory
@@ -254,7 +254,7 @@ def test_set_initial_pose_aligns_state_and_prior(seq):
     assert e is not None
     np.testing.assert_allclose(e.p_IinG, gt.positions_xyz[0] + [1.0, -2.0, 0.5], atol=0.01)  # + IMU drift
     R_est = quat_to_rot(e.quat_xyzw)
-    dyaw = np.degrees(np.arctan2(*(R_est @ R_true.T)[[1, 0], [0, 0]]))
+    dyaw = np.degrees(yaw_of(R_est @ R_true.T))
     assert abs(dyaw) < 0.5                                     # heading taken from the given pose
     assert np.degrees(np.arccos(np.clip((R_est @ R_true.T)[2, 2], -1, 1))) < 1.0   # tilt from gravity
     np.testing.assert_allclose(np.sqrt(np.diag(e.cov_pose[:3, :3])), 0.7, rtol=0.05)

@@ -16,7 +16,7 @@ from backend.dynamic_init import DynamicInitConfig, build_state, dynamic_initial
 from backend.preintegration import imu_interval, preintegrate, preintegrate_batch, preintegrate_readings
 from backend.propagation import integrate_mean
 from vio.errors import ConfigError, InputError
-from vio.geometry import numerical_jacobian, quat_to_rot, so3_exp, so3_log
+from vio.geometry import numerical_jacobian, quat_to_rot, rot_z, so3_exp, so3_log, yaw_of
 from vio.imu import G_VEC, ImuErrorModel, ImuNoise
 from vio.sim import SimConfig, make_sequence_in_memory
 from vio.sim.features import TrackOptions
@@ -252,8 +252,7 @@ def test_moving_window_gentle_mono_figure8():
     # NEES of [δθ, δv] at the newest frame (truth rotated into the estimate's yaw gauge): 6 dof, < 99.9 % bound
     R, _, v, _ = _truth(sim.groundtruth, res.t_ns)
     R0 = _truth(sim.groundtruth, res.frames[0].t_ns)[0]
-    D = res.frames[0].R_GI @ R0.T
-    Ry = so3_exp(np.array([0.0, 0.0, np.arctan2(D[1, 0] - D[0, 1], D[0, 0] + D[1, 1])]))
+    Ry = rot_z(yaw_of(res.frames[0].R_GI @ R0.T))
     e = np.concatenate([so3_log(res.R_GI.T @ Ry @ R), Ry @ v - res.v_IinG])
     idx = np.r_[0:3, 6:9]
     assert e @ np.linalg.solve(res.cov[np.ix_(idx, idx)], e) < 22.5
@@ -475,8 +474,7 @@ def _nees(sim, res):
     """NEES of ``[δθ, δv]`` at the newest frame, the truth rotated into the estimate's yaw gauge."""
     R, _, v, _ = _truth(sim.groundtruth, res.t_ns)
     R0 = _truth(sim.groundtruth, res.frames[0].t_ns)[0]
-    D = res.frames[0].R_GI @ R0.T
-    Ry = so3_exp(np.array([0.0, 0.0, np.arctan2(D[1, 0] - D[0, 1], D[0, 0] + D[1, 1])]))
+    Ry = rot_z(yaw_of(res.frames[0].R_GI @ R0.T))
     e = np.concatenate([so3_log(res.R_GI.T @ Ry @ R), Ry @ v - res.v_IinG])
     idx = np.r_[0:3, 6:9]
     return float(e @ np.linalg.solve(res.cov[np.ix_(idx, idx)], e))

@@ -19,7 +19,7 @@ from vio.eval.metrics import (
     pairs_by_time,
     pose_errors_right,
 )
-from vio.geometry import quat_from_rotvec, quat_multiply, so3_exp
+from vio.geometry import make_transform, quat_from_rotvec, quat_multiply, rot_z, so3_exp, yaw_of
 from vio.trajectory import COVARIANCE_HEADER, Trajectory, covariance_line, write_tum
 
 
@@ -33,22 +33,11 @@ def random_trajectory(rng, n: int = 400, dt_ns: int = 50_000_000) -> Trajectory:
     return Trajectory(np.arange(n, dtype=np.int64) * dt_ns + 1_000_000_000, pos, q, name="rand")
 
 
-def yaw_rot(yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-
-
-def T_of(R, t):
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
-
-
 # -- alignment ---------------------------------------------------------------------------------
 def test_known_sim3_is_recovered_exactly(rng):
     est = random_trajectory(rng)
     R, t, s = random_rotation(rng), rng.normal(size=3) * 10, 0.37
-    ref = est.transformed(T_of(R, t), s)
+    ref = est.transformed(make_transform(R, t), s)
     R_, t_, s_ = umeyama(est.positions_xyz, ref.positions_xyz, with_scale=True)
     np.testing.assert_allclose(R_, R, atol=1e-12)
     np.testing.assert_allclose(t_, t, atol=1e-10)
@@ -64,15 +53,15 @@ def test_known_sim3_is_recovered_exactly(rng):
 
 def test_se3_alignment_does_not_fix_scale(rng):
     est = random_trajectory(rng)
-    ref = est.transformed(T_of(random_rotation(rng), rng.normal(size=3)), 0.5)
+    ref = est.transformed(make_transform(random_rotation(rng), rng.normal(size=3)), 0.5)
     assert evaluate(est, ref, align="se3").ate_trans_rmse_m > 0.05
     assert evaluate(est, ref, align="sim3").ate_trans_rmse_m < 1e-10
 
 
 def test_posyaw_recovers_yaw_and_translation(rng):
     est = random_trajectory(rng)
-    R, t = yaw_rot(2.5), np.array([3.0, -4.0, 1.5])
-    ref = est.transformed(T_of(R, t))
+    R, t = rot_z(2.5), np.array([3.0, -4.0, 1.5])
+    ref = est.transformed(make_transform(R, t))
     R_, t_, s_ = align_posyaw(est.positions_xyz, ref.positions_xyz)
     np.testing.assert_allclose(R_, R, atol=1e-12)
     np.testing.assert_allclose(t_, t, atol=1e-10)
@@ -84,24 +73,24 @@ def test_posyaw_recovers_yaw_and_translation(rng):
 
 def test_posyaw_cannot_absorb_roll(rng):
     est = random_trajectory(rng)
-    ref = est.transformed(T_of(so3_exp([0.2, 0.0, 1.0]), np.zeros(3)))
+    ref = est.transformed(make_transform(so3_exp([0.2, 0.0, 1.0]), np.zeros(3)))
     assert evaluate(est, ref, align="posyaw").ate_trans_rmse_m > 0.01
     assert evaluate(est, ref, align="se3").ate_trans_rmse_m < 1e-10
 
 
 def test_posyaw_is_the_least_squares_optimum(rng):
     est = random_trajectory(rng, 200)
-    ref = est.transformed(T_of(yaw_rot(-1.0), [1, 2, 3]))
+    ref = est.transformed(make_transform(rot_z(-1.0), [1, 2, 3]))
     noisy = ref.positions_xyz + rng.normal(size=ref.positions_xyz.shape) * 0.2
     R, t, _ = align_posyaw(est.positions_xyz, noisy)
 
     def cost(yaw):
-        Ry = yaw_rot(yaw)
+        Ry = rot_z(yaw)
         x = est.positions_xyz @ Ry.T
         tt = noisy.mean(0) - x.mean(0)
         return np.sum((x + tt - noisy) ** 2)
 
-    yaw = np.arctan2(R[1, 0], R[0, 0])
+    yaw = yaw_of(R)
     c0 = cost(yaw)
     assert c0 == pytest.approx(np.sum((est.positions_xyz @ R.T + t - noisy) ** 2), rel=1e-12)
     for d in (1e-3, -1e-3, 0.1, -0.1):
@@ -110,15 +99,15 @@ def test_posyaw_is_the_least_squares_optimum(rng):
 
 def test_posyaw_with_scale(rng):
     est = random_trajectory(rng)
-    ref = est.transformed(T_of(yaw_rot(0.7), [1, 0, -2]), 2.0)
+    ref = est.transformed(make_transform(rot_z(0.7), [1, 0, -2]), 2.0)
     R, t, s = align_posyaw(est.positions_xyz, ref.positions_xyz, with_scale=True)
     assert s == pytest.approx(2.0, rel=1e-12)
-    np.testing.assert_allclose(R, yaw_rot(0.7), atol=1e-12)
+    np.testing.assert_allclose(R, rot_z(0.7), atol=1e-12)
 
 
 def test_alignment_on_first_frames(rng):
     est = random_trajectory(rng)
-    ref = est.transformed(T_of(random_rotation(rng), [1, 2, 3]))
+    ref = est.transformed(make_transform(random_rotation(rng), [1, 2, 3]))
     # corrupt the second half of the reference: alignment on the first 100 frames is unaffected
     pos = ref.positions_xyz.copy()
     pos[200:] += 5.0
@@ -281,7 +270,7 @@ def test_nees_after_alignment_rotates_position_covariance(rng):
     est, _ = perturbed_with_covariance(rng, truth, (0.005, 0.02, 0.001, 0.02, 0.05, 0.01))
     base = evaluate(est, truth, align="none").to_dict()
     # the estimate lives in another world frame; SE(3) alignment brings it (and its covariance) back
-    T = T_of(random_rotation(rng), [5, -3, 2])
+    T = make_transform(random_rotation(rng), [5, -3, 2])
     est_other = est.transformed(np.linalg.inv(T))
     res = evaluate(est_other, truth, align="se3").to_dict()
     np.testing.assert_allclose(res["alignment"]["rotation"], T[:3, :3], atol=1e-3)
@@ -322,7 +311,7 @@ def test_cli_eval_run_dir_posyaw_json_and_plots(tmp_path, rng):
 
     truth = random_trajectory(rng, 600)
     est, _ = perturbed_with_covariance(rng, truth)
-    est = est.transformed(T_of(yaw_rot(0.4), [1, 2, 0]))  # unobservable yaw + translation offset
+    est = est.transformed(make_transform(rot_z(0.4), [1, 2, 0]))  # unobservable yaw + translation offset
     write_run_dir(tmp_path / "run", est)
     write_tum(truth, tmp_path / "groundtruth.txt")
     rc = main(["eval", str(tmp_path / "run"), str(tmp_path / "groundtruth.txt"), "--align", "posyaw",
@@ -351,7 +340,7 @@ def test_cli_compare_and_nonmetric_reference(tmp_path, rng, capsys):
     (refdir / "report.json").write_text(json.dumps({"metric_scale": False}))
     runs = []
     for k, s in enumerate((0.5, 2.0)):
-        est = truth.transformed(T_of(random_rotation(rng), rng.normal(size=3)), s)
+        est = truth.transformed(make_transform(random_rotation(rng), rng.normal(size=3)), s)
         write_tum(est, tmp_path / f"run{k}.txt")
         runs.append(str(tmp_path / f"run{k}.txt"))
     rc = main(["eval", "--compare", *runs, "--ref", str(refdir), "--json", str(tmp_path / "c.json"),

@@ -13,6 +13,7 @@ from vio.config import from_dict, load_config
 from vio.errors import ConfigError
 from vio.eval import evaluate
 from vio.eval.align import align_posyaw
+from vio.geometry import yaw_of
 from vio.io.aiding import read_aiding
 from vio.motion.interpolation import interpolate
 from vio.trajectory import read_trajectory
@@ -91,7 +92,7 @@ def test_aided_run_is_in_the_aiding_frame(seqs, kind):
     gt = read_trajectory(seq / "groundtruth.txt")
     est = read_trajectory(root / f"run_{kind}_off" / "trajectory.txt")
     R, _t, _s = align_posyaw(est.positions_xyz, interpolate(gt, est.t_ns, "linear").positions_xyz)
-    yaw_true = np.degrees(np.arctan2(R[1, 0], R[0, 0]))
+    yaw_true = np.degrees(yaw_of(R))
     assert abs((al["yaw_deg"] - yaw_true + 180) % 360 - 180) < 3 * al["sigma_yaw_deg"] + 0.5, (al, yaw_true)
 
     # the poses written before the alignment were rewritten in the aiding frame too
