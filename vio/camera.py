@@ -18,6 +18,7 @@ Jacobians are analytic and tested against numerical ones.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -37,10 +38,17 @@ class CameraModel:
     distortion: Array = field(default_factory=lambda: np.zeros(0))
     model_name: str = "pinhole"
     distortion_name: str = "none"
+    #: The distortion coefficients a model needs, by name, and what the message calls them (empty: any).
+    COEFFICIENTS: ClassVar[tuple[str, ...]] = ()
+    DISTORTION: ClassVar[str] = "distortion"
 
     def __post_init__(self) -> None:
         self.intrinsics = np.asarray(self.intrinsics, dtype=float).reshape(4)
         self.distortion = np.asarray(self.distortion, dtype=float).reshape(-1)
+        n = len(self.COEFFICIENTS)
+        if n and self.distortion.size != n:
+            raise InputError(f"{self.DISTORTION} needs {n} coefficients [{', '.join(self.COEFFICIENTS)}], "
+                             f"got {self.distortion.size}", field="distortion_coefficients")
 
     @property
     def K(self) -> Array:
@@ -154,12 +162,8 @@ class PinholeRadtan(CameraModel):
     ``y_d = y (1 + k1 r² + k2 r⁴) + p1 (r² + 2y²) + 2 p2 x y``."""
 
     distortion_name: str = "radtan"
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.distortion.size != 4:
-            raise InputError(f"radial-tangential distortion needs 4 coefficients [k1, k2, p1, p2], "
-                             f"got {self.distortion.size}", field="distortion_coefficients")
+    COEFFICIENTS = ("k1", "k2", "p1", "p2")
+    DISTORTION = "radial-tangential distortion"
 
     def distort(self, xy: ArrayLike) -> Array:
         xy = np.asarray(xy, dtype=float)
@@ -192,12 +196,8 @@ class PinholeEquidistant(CameraModel):
     ``θ = atan(r)``, ``θ_d = θ (1 + k1 θ² + k2 θ⁴ + k3 θ⁶ + k4 θ⁸)``, ``xy_d = θ_d / r · xy``."""
 
     distortion_name: str = "equidistant"
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if self.distortion.size != 4:
-            raise InputError(f"equidistant distortion needs 4 coefficients [k1, k2, k3, k4], "
-                             f"got {self.distortion.size}", field="distortion_coefficients")
+    COEFFICIENTS = ("k1", "k2", "k3", "k4")
+    DISTORTION = "equidistant distortion"
 
     def distort(self, xy: ArrayLike) -> Array:
         xy = np.asarray(xy, dtype=float)
@@ -260,12 +260,11 @@ class DoubleSphere(CameraModel):
 
     model_name: str = "ds"
     distortion_name: str = "double-sphere"
+    COEFFICIENTS = ("xi", "alpha")
+    DISTORTION = "double sphere"
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.distortion.size != 2:
-            raise InputError(f"double sphere needs 2 parameters [xi, alpha], got {self.distortion.size}",
-                             field="distortion_coefficients")
         if not 0.0 <= self.distortion[1] <= 1.0:
             raise InputError(f"double sphere alpha must be in [0, 1], got {self.distortion[1]}",
                              field="distortion_coefficients")
