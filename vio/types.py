@@ -6,12 +6,12 @@ their own feature tracks. All timestamps are int64 nanoseconds.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 if TYPE_CHECKING:
     from vio.trajectory import Trajectory
@@ -120,6 +120,25 @@ class Estimate:
     ba: NDArray[np.float64]
     cov_pose: NDArray[np.float64] | None = None
     info: dict = field(default_factory=dict)
+
+
+def estimates_trajectory(estimates: Sequence[Estimate], t_ns: ArrayLike | None = None, *, velocities: bool = False,
+                         nan_covariances: bool = False) -> Trajectory:
+    """Estimates as a :class:`vio.trajectory.Trajectory`, at their own times or at ``t_ns``; with their pose
+    covariances when every estimate has one (``nan_covariances``: also otherwise, NaN for those without)."""
+    from vio.trajectory import Trajectory
+
+    es = list(estimates)
+    t = np.array([e.t_ns for e in es] if t_ns is None else t_ns, dtype=np.int64)
+    traj = Trajectory(t, np.array([e.p_IinG for e in es]).reshape(-1, 3),
+                      np.array([e.quat_xyzw for e in es]).reshape(-1, 4),
+                      velocities=np.array([e.v_IinG for e in es]).reshape(-1, 3) if velocities else None)
+    covs = [e.cov_pose for e in es]
+    if es and all(c is not None for c in covs):
+        traj.covariances = np.array(covs)
+    elif es and nan_covariances:
+        traj.covariances = np.array([np.full((6, 6), np.nan) if c is None else c for c in covs])
+    return traj
 
 
 @dataclass(frozen=True)

@@ -3,8 +3,8 @@
 :func:`replay` gives, for every frame, the IMU samples up to the frame's instant on the IMU clock (the stamp
 plus ``imu_offset_ns``), then the aiding measurements that arrived by then, then the tracks, and yields each
 :class:`Step` with the CPU and wall time of ``feed_tracks``. :func:`record` collects the estimates as a
-:class:`vio.trajectory.Trajectory` (with covariances) stamped at those instants. :func:`run_synthetic` does both
-for a :class:`vio.sim.analytic.SyntheticSequence` and scores it.
+:class:`vio.trajectory.Trajectory` (with covariances, :func:`vio.types.estimates_trajectory`) stamped at those
+instants. :func:`run_synthetic` does both for a :class:`vio.sim.analytic.SyntheticSequence` and scores it.
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from vio.calib import Calibration
 from vio.geometry import rot_to_quat
 from vio.sim.analytic import SyntheticSequence
 from vio.trajectory import Trajectory
-from vio.types import Estimate, FrameTracks, ImuData
+from vio.types import Estimate, FrameTracks, ImuData, estimates_trajectory
 
 
 @dataclass
@@ -70,13 +70,6 @@ class Recorded:
     wall_s: NDArray[np.float64]
     estimates: list[Estimate]
 
-    @property
-    def has_estimate(self) -> NDArray[np.bool_]:
-        """Per frame: whether it returned an estimate."""
-        m = np.zeros(len(self.cpu_s), dtype=bool)
-        m[self.frames] = True
-        return m
-
 
 def record(est: Any, imu: ImuData, frames: Sequence[FrameTracks], *, imu_offset_ns: int = 0,
            aiding: Sequence[Any] = (), on_step: Callable[[Step], None] | None = None) -> Recorded:
@@ -91,18 +84,8 @@ def record(est: Any, imu: ImuData, frames: Sequence[FrameTracks], *, imu_offset_
             ks.append(step.index)
             ts.append(step.frame.t_ns + imu_offset_ns)
             ests.append(step.estimate)
-    return Recorded(np.asarray(ks, dtype=np.int64), estimates_trajectory(ts, ests), np.asarray(cpu),
-                    np.asarray(wall), ests)
-
-
-def estimates_trajectory(t_ns: Sequence[int], estimates: Sequence[Estimate]) -> Trajectory:
-    """Estimates as a trajectory stamped ``t_ns``, with their pose covariances (NaN where an estimate has none)."""
-    n = len(estimates)
-    cov = np.stack([e.cov_pose if e.cov_pose is not None else np.full((6, 6), np.nan) for e in estimates]) \
-        if n else np.zeros((0, 6, 6))
-    return Trajectory(np.asarray(t_ns, dtype=np.int64), np.array([e.p_IinG for e in estimates]).reshape(n, 3),
-                      np.array([e.quat_xyzw for e in estimates]).reshape(n, 4),
-                      velocities=np.array([e.v_IinG for e in estimates]).reshape(n, 3), covariances=cov)
+    return Recorded(np.asarray(ks, dtype=np.int64), estimates_trajectory(ests, ts, nan_covariances=True),
+                    np.asarray(cpu), np.asarray(wall), ests)
 
 
 def truth_trajectory(t_ns: NDArray[np.int64], R: NDArray[np.float64], p: NDArray[np.float64]) -> Trajectory:
