@@ -8,7 +8,7 @@ Layout read::
     Kalibr *camchain*.yaml in mav0/, ROOT/ or ROOT/dso/ (TUM-VI) when a sensor.yaml is missing)
     ROOT/mav0/state_groundtruth_estimate0/data.csv or mocap0/data.csv                   (optional)
 
-``ROOT`` may also be the ``mav0`` folder itself. See :mod:`vio.io.sequence` for the policies.
+``ROOT`` may also be the ``mav0`` folder itself. See :mod:`vio.io.sequence_base` for the policies.
 """
 
 from __future__ import annotations
@@ -25,36 +25,15 @@ from numpy.typing import NDArray
 
 from vio.calib import Calibration
 from vio.errors import InputError
-from vio.io.sequence import (
-    CorruptImageError,
-    Sequence,
-    SkipReport,
-    check_imu,
-    drop_duplicate_times,
-    file_image_check,
-    match_stereo,
-    read_image_file,
-    report_unmatched,
-)
+from vio.files import read_text
+from vio.io.images import CorruptImageError, file_image_check, read_image_file
+from vio.io.sequence_base import Sequence, SkipReport, check_imu, drop_duplicate_times, match_stereo, report_unmatched
 from vio.trajectory import Trajectory, read_asl_groundtruth, read_trajectory
 from vio.types import CameraFrame, ImuData
 
 log = logging.getLogger(__name__)
 
 IMU_COLUMNS = ["timestamp", "gyro_x", "gyro_y", "gyro_z", "accel_x", "accel_y", "accel_z"]
-
-
-def _read_text(path: Path, what: str) -> str:
-    try:
-        return path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(f"{what} not found", file=path) from None
-    except IsADirectoryError:
-        raise InputError("expected a file, found a directory", file=path) from None
-    except UnicodeDecodeError as e:
-        raise InputError(f"not a UTF-8 text file ({e.reason} at byte {e.start})", file=path) from None
-    except OSError as e:
-        raise InputError(f"cannot read file: {e.strerror}", file=path) from None
 
 
 def _data_lines(text: str) -> list[tuple[int, str]]:
@@ -102,7 +81,7 @@ def read_imu_csv(path: str | Path, max_gap_s: float | None = None, duplicates: s
     path = Path(path)
     if path.is_dir():
         path = path / "data.csv"
-    text = _read_text(path, "IMU file")
+    text = read_text(path, "IMU file")
     data_lines = None
     if not text.strip():
         raise InputError("empty file (expected a header line and IMU samples t[ns],ω_xyz,a_xyz)", file=path)
@@ -131,7 +110,7 @@ def read_imu_csv(path: str | Path, max_gap_s: float | None = None, duplicates: s
 def read_camera_csv(path: str | Path) -> tuple[NDArray[np.int64], list[str], list[int]]:
     """``cam{k}/data.csv`` -> (times, file names, line numbers)."""
     path = Path(path)
-    text = _read_text(path, "camera list")
+    text = read_text(path, "camera list")
     if not text.strip():
         raise InputError("empty file (expected a header line and rows t[ns],filename)", file=path)
     t, names, lines = [], [], []
@@ -372,9 +351,4 @@ def _load_calib(calib: Calibration | str | Path | None, imu_calib: str | Path | 
     missing = [k for k in cam_ids if k not in c.cameras]
     if missing:
         raise InputError(f"no calibration for camera(s) {missing} (calibration has {c.cam_ids})", file=mav0)
-    return restrict_calibration(c, cam_ids)
-
-
-def restrict_calibration(c: Calibration, cam_ids: list[int]) -> Calibration:
-    return Calibration({k: c.cameras[k] for k in cam_ids}, {k: c.T_IC[k] for k in cam_ids}, c.imu,
-                       c.time_offset_s, c.camera_rate_hz)
+    return c.restrict(cam_ids)

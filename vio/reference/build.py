@@ -31,6 +31,8 @@ from numpy.typing import NDArray
 
 from vio.calib import Calibration
 from vio.errors import InputError
+from vio.geometry import rotation_to_z
+from vio.io.jsonio import json_default
 from vio.reference.colmap import (
     CacheState,
     ColmapOptions,
@@ -235,34 +237,9 @@ def gravity_up(T_GI: NDArray[np.float64], t_ns: NDArray[np.int64], imu_t_ns: NDA
     return up, float(np.median(ang)), len(vs)
 
 
-def rotation_to_z(up: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The smallest rotation ``R`` with ``R @ up = [0, 0, 1]``."""
-    from vio.geometry import so3_exp
-
-    up = np.asarray(up, dtype=float) / np.linalg.norm(up)
-    z = np.array([0.0, 0.0, 1.0])
-    axis = np.cross(up, z)
-    s, c = np.linalg.norm(axis), float(up @ z)
-    if s < 1e-12:
-        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
-    return so3_exp(axis / s * np.arctan2(s, c))
-
-
 # ----------------------------------------------------------------------------------------------
 def _write_report(out_dir: Path, report: dict) -> None:
-    (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=_json_default) + "\n")
-
-
-def _json_default(x):
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.floating,)):
-        return None if not np.isfinite(x) else float(x)
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, Path):
-        return str(x)
-    raise TypeError(type(x))
+    (out_dir / "report.json").write_text(json.dumps(report, indent=2, default=json_default) + "\n")
 
 
 def _fail(out_dir: Path, report: dict, err: ReferenceError, t_start: float) -> ReferenceError:
