@@ -16,7 +16,7 @@ from backend.dynamic_init import DynamicInitConfig, build_state, dynamic_initial
 from backend.preintegration import imu_interval, preintegrate, preintegrate_batch, preintegrate_readings
 from backend.propagation import integrate_mean
 from vio.errors import ConfigError, InputError
-from vio.geometry import numerical_jacobian, quat_to_rot, so3_exp, so3_log
+from vio.geometry import numerical_jacobian, quat_to_rot, rot_z, so3_exp, so3_log, yaw_of
 from vio.imu import G_VEC, ImuErrorModel, ImuNoise
 from vio.sim import SimConfig, make_sequence_in_memory
 from vio.sim.features import TrackOptions
@@ -221,7 +221,7 @@ def test_moving_window_stereo(moving, moving_result):
 
 def test_moving_window_recorded_trajectory_mono():
     """A recorded (EuRoC V1_02) trajectory at a moving start, first camera only."""
-    traj = REPO / "vio" / "data" / "trajectories" / "euroc_V1_02_medium_40s.txt"
+    traj = REPO / "data" / "trajectories" / "euroc_V1_02_medium_40s.txt"
     sim = make_sequence_in_memory(SimConfig(trajectory=str(traj), start_s=10.0, duration_s=1.6, seed=1,
                                             features_only=True, stereo=False))
     info: dict = {}
@@ -252,8 +252,7 @@ def test_moving_window_gentle_mono_figure8():
     # NEES of [δθ, δv] at the newest frame (truth rotated into the estimate's yaw gauge): 6 dof, < 99.9 % bound
     R, _, v, _ = _truth(sim.groundtruth, res.t_ns)
     R0 = _truth(sim.groundtruth, res.frames[0].t_ns)[0]
-    D = res.frames[0].R_GI @ R0.T
-    Ry = so3_exp(np.array([0.0, 0.0, np.arctan2(D[1, 0] - D[0, 1], D[0, 0] + D[1, 1])]))
+    Ry = rot_z(yaw_of(res.frames[0].R_GI @ R0.T))
     e = np.concatenate([so3_log(res.R_GI.T @ Ry @ R), Ry @ v - res.v_IinG])
     idx = np.r_[0:3, 6:9]
     assert e @ np.linalg.solve(res.cov[np.ix_(idx, idx)], e) < 22.5
@@ -475,8 +474,7 @@ def _nees(sim, res):
     """NEES of ``[δθ, δv]`` at the newest frame, the truth rotated into the estimate's yaw gauge."""
     R, _, v, _ = _truth(sim.groundtruth, res.t_ns)
     R0 = _truth(sim.groundtruth, res.frames[0].t_ns)[0]
-    D = res.frames[0].R_GI @ R0.T
-    Ry = so3_exp(np.array([0.0, 0.0, np.arctan2(D[1, 0] - D[0, 1], D[0, 0] + D[1, 1])]))
+    Ry = rot_z(yaw_of(res.frames[0].R_GI @ R0.T))
     e = np.concatenate([so3_log(res.R_GI.T @ Ry @ R), Ry @ v - res.v_IinG])
     idx = np.r_[0:3, 6:9]
     return float(e @ np.linalg.solve(res.cov[np.ix_(idx, idx)], e))
@@ -516,7 +514,7 @@ def test_outlier_tracks_without_robust_alignment_hurt(moving):
 
 def test_sparse_mono_tracks_with_outliers():
     """25 tracks per frame, one camera, 15 % of them jumped: initialises within the bounds."""
-    traj = REPO / "vio" / "data" / "trajectories" / "euroc_V1_02_medium_40s.txt"
+    traj = REPO / "data" / "trajectories" / "euroc_V1_02_medium_40s.txt"
     sim = make_sequence_in_memory(SimConfig(trajectory=str(traj), start_s=10.0, duration_s=2.1, seed=0,
                                             features_only=True, stereo=False, tracks=TrackOptions(max_features=25)))
     frames, _ = _corrupt(_window(sim, 2.0), np.random.default_rng(0))

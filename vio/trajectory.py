@@ -1,4 +1,4 @@
-"""The trajectory type and its file formats (TUM, EuRoC ASL ground truth, KITTI poses).
+"""The trajectory type and its file formats (TUM, EuRoC ASL ground truth, KITTI poses, ``covariance.csv``).
 
 A :class:`Trajectory` holds body poses ``T_GI`` (IMU/body frame I in the world G):
 ``positions_xyz[k] = p_IinG`` and ``quat_xyzw[k]`` of ``R_GI`` at ``t_ns[k]`` (int64 nanoseconds).
@@ -16,11 +16,13 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from decimal import Decimal, InvalidOperation
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 from numpy.typing import NDArray
 
-from vio.errors import InputError
+from vio.errors import ConfigError, InputError
+from vio.files import read_text
 from vio.geometry import make_transform, quat_normalize, quat_to_rot, quat_wxyz_to_xyzw, rot_to_quat
 
 log = logging.getLogger(__name__)
@@ -137,15 +139,7 @@ class Trajectory:
 # ----------------------------------------------------------------------------------------------
 def _data_lines(path: Path, delimiter: str | None) -> Iterator[tuple[int, list[str]]]:
     """Yield ``(line_number, fields)`` of the non-empty, non-comment lines of a text file."""
-    try:
-        text = path.read_text(encoding="utf-8", errors="strict")
-    except FileNotFoundError:
-        raise InputError("file not found", file=path) from None
-    except IsADirectoryError:
-        raise InputError("expected a file, found a directory", file=path) from None
-    except UnicodeDecodeError as e:
-        raise InputError(f"not a UTF-8 text file ({e.reason} at byte {e.start})", file=path) from None
-    for n, line in enumerate(text.splitlines(), start=1):
+    for n, line in enumerate(read_text(path).splitlines(), start=1):
         s = line.strip()
         if not s or s.startswith("#") or s.startswith("%"):
             continue
@@ -154,13 +148,14 @@ def _data_lines(path: Path, delimiter: str | None) -> Iterator[tuple[int, list[s
 
 
 def parse_time_seconds_to_ns(token: str) -> int:
-    """Exact conversion of a decimal seconds string (``1403715273.262142976``, ``1.4e9``) to ns."""
+    """Exact conversion of a decimal seconds string (``1403715273.262142976``, ``1.4e9``) to ns;
+    :class:`InputError` (without a file: the caller's parser names it) when it is not a finite number."""
     try:
         d = Decimal(token)
     except InvalidOperation:
-        raise ValueError(f"'{token}' is not a number") from None
+        raise InputError(f"'{token}' is not a number") from None
     if not d.is_finite():
-        raise ValueError(f"'{token}' is not finite")
+        raise InputError(f"'{token}' is not finite")
     return int((d * 1_000_000_000).to_integral_value())
 
 
@@ -224,7 +219,7 @@ def _check_times(t_ns: NDArray[np.int64], lines: list[int], path: Path, duplicat
                              f"(line {lines[i - 1]})", file=path, line=lines[i], field="timestamp")
         return None
     elif duplicates != "error":
-        raise ValueError(f"duplicates must be 'error', 'drop' or 'keep', not '{duplicates}'")
+        raise ConfigError(f"duplicates must be 'error', 'drop' or 'keep', not '{duplicates}'")
     bad = np.flatnonzero(np.diff(t_ns) <= 0)
     if bad.size:
         i = int(bad[0]) + 1
@@ -258,8 +253,8 @@ def read_tum(path: str | Path, duplicates: str = "error") -> Trajectory:
             raise InputError(f"expected 8 columns (t px py pz qx qy qz qw), found {len(f)}", file=path, line=n)
         try:
             t.append(parse_time_seconds_to_ns(f[0]))
-        except ValueError as e:
-            raise InputError(str(e), file=path, line=n, field="timestamp") from None
+        except InputError as e:
+            raise InputError(e.reason, file=path, line=n, field="timestamp") from None
         vals.append(_floats(f[1:], path, n, _TUM_NAMES[1:]))
         lines.append(n)
     _require_nonempty(len(t), path)
@@ -392,8 +387,8 @@ def read_kitti(path: str | Path, times_path: str | Path | None = None) -> Trajec
         for n, f in _data_lines(tp, None):
             try:
                 t.append(parse_time_seconds_to_ns(f[0]))
-            except ValueError as e:
-                raise InputError(str(e), file=tp, line=n) from None
+            except InputError as e:
+                raise InputError(e.reason, file=tp, line=n) from None
         if len(t) != len(Ts):
             raise InputError(f"{len(t)} timestamps for {len(Ts)} poses in {path}", file=tp)
         t_ns = np.array(t, dtype=np.int64)
@@ -471,8 +466,6 @@ def read_trajectory(path: str | Path, fmt: str = "auto", duplicates: str = "erro
     # Run directories carry covariances beside the trajectory.
     cov = path.parent / "covariance.csv"
     if path.name == "trajectory.txt" and cov.is_file():
-        from vio.io.covariance import read_covariance_csv
-
         traj = attach_covariances(traj, *read_covariance_csv(cov))
     return traj
 
@@ -484,6 +477,50 @@ def attach_covariances(traj: Trajectory, t_ns: NDArray[np.int64], cov: NDArray[n
     ok = (idx < len(traj)) & (traj.t_ns[np.minimum(idx, len(traj) - 1)] == t_ns)
     full[idx[ok]] = cov[ok]
     return replace(traj, covariances=full)
+
+
+# ----------------------------------------------------------------------------------------------
+# covariance.csv: per-frame 6x6 pose covariance over [δp (G), δθ (right, body)], beside a run's trajectory.
+# One line per frame: t_ns then the 21 upper-triangle entries, row by row (c_00, c_01, ..., c_05, c_11, ..., c_55).
+_IU6 = np.triu_indices(6)
+COVARIANCE_HEADER = "#timestamp [ns]," + ",".join(f"c_{i}{j}" for i, j in zip(*_IU6))
+
+
+def covariance_line(t_ns: int, cov: NDArray[np.float64]) -> str:
+    return ",".join([str(int(t_ns))] + [repr(float(v)) for v in np.asarray(cov)[_IU6]])
+
+
+def write_covariance_header(fh: TextIO) -> None:
+    fh.write(COVARIANCE_HEADER + "\n")
+
+
+def read_covariance_csv(path: str | Path) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+    """Return ``(t_ns (N,), cov (N, 6, 6))``."""
+    path = Path(path)
+    t, rows = [], []
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise InputError("file not found", file=path) from None
+    for n, line in enumerate(text.splitlines(), start=1):
+        s = line.strip()
+        if not s or s.startswith("#"):
+            continue
+        f = s.split(",")
+        if len(f) != 22:
+            raise InputError(f"expected 22 columns (t_ns + 21 upper-triangle entries), found {len(f)}",
+                             file=path, line=n)
+        try:
+            t.append(int(f[0]))
+            rows.append([float(v) for v in f[1:]])
+        except ValueError as e:
+            raise InputError(f"non-numeric value ({e})", file=path, line=n) from None
+    cov = np.zeros((len(rows), 6, 6))
+    if rows:
+        a = np.array(rows)
+        cov[:, _IU6[0], _IU6[1]] = a
+        cov[:, _IU6[1], _IU6[0]] = a
+    return np.array(t, dtype=np.int64), cov
 
 
 def write_trajectory(traj: Trajectory, path: str | Path, fmt: str = "tum") -> None:
@@ -500,5 +537,6 @@ def write_trajectory(traj: Trajectory, path: str | Path, fmt: str = "tum") -> No
 __all__ = [
     "Trajectory", "read_tum", "write_tum", "read_asl_groundtruth", "write_asl_groundtruth", "read_kitti",
     "write_kitti", "read_trajectory", "write_trajectory", "detect_format", "tum_line",
-    "format_ns_as_seconds", "parse_time_seconds_to_ns", "quat_normalize",
+    "format_ns_as_seconds", "parse_time_seconds_to_ns", "quat_normalize", "COVARIANCE_HEADER", "covariance_line",
+    "write_covariance_header", "read_covariance_csv", "attach_covariances",
 ]

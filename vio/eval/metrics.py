@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from vio.geometry import quat_conjugate, quat_multiply, quat_to_rot, quat_to_rotvec
+from vio.errors import ConfigError
+from vio.geometry import quat_conjugate, quat_multiply, quat_to_rot, quat_to_rotvec, yaw_of
 from vio.trajectory import Trajectory
 
 STAT_KEYS = ("rmse", "mean", "median", "std", "min", "max")
@@ -48,10 +49,6 @@ def quat_angle(q: NDArray[np.float64]) -> NDArray[np.float64]:
     return 2.0 * np.arctan2(np.linalg.norm(q[..., :3], axis=-1), np.abs(q[..., 3]))
 
 
-def wrap_angle(a: NDArray[np.float64]) -> NDArray[np.float64]:
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
-
-
 def ate_errors(est: Trajectory, ref: Trajectory) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Per-pose translation error (m) and rotation error (deg)."""
     trans = np.linalg.norm(est.positions_xyz - ref.positions_xyz, axis=1)
@@ -71,7 +68,7 @@ def pairs_by_frames(n: int, delta: int, all_pairs: bool = False) -> tuple[NDArra
     """``(i, i + delta)``: consecutive non-overlapping pairs (evo's default) or every start."""
     delta = int(delta)
     if delta < 1:
-        raise ValueError("frame delta must be >= 1")
+        raise ConfigError("frame delta must be >= 1")
     i = np.arange(0, max(n - delta, 0)) if all_pairs else np.arange(0, n, delta)[:-1]
     i = i[i + delta < n]
     return i.astype(np.int64), (i + delta).astype(np.int64)
@@ -83,7 +80,7 @@ def pairs_by_time(t_ns: NDArray[np.int64], delta_s: float, rel_tol: float = 0.1
     t = np.asarray(t_ns, dtype=np.int64)
     d = int(round(delta_s * 1e9))
     if d <= 0:
-        raise ValueError("time delta must be > 0")
+        raise ConfigError("time delta must be > 0")
     if t.size < 2:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     target = t + d
@@ -100,7 +97,7 @@ def pairs_by_distance(dist: NDArray[np.float64], length_m: float, step: int = 1
     """KITTI devkit rule: from every ``step``-th start, the first pose farther along the (reference)
     path than ``length_m``."""
     if length_m <= 0:
-        raise ValueError("segment length must be > 0")
+        raise ConfigError("segment length must be > 0")
     i = np.arange(0, len(dist), max(int(step), 1))
     j = np.searchsorted(dist, dist[i] + length_m, side="right")
     ok = j < len(dist)
@@ -190,9 +187,8 @@ def relative_errors(est: Trajectory, ref: Trajectory, i: NDArray[np.int64], j: N
     rot = np.degrees(quat_angle(quat_multiply(quat_conjugate(q_Q), q_P)))
     # Heading drift: the twist about G's z axis of the world-frame drift D = (R_Pj R_Piᵀ)(R_Qj R_Qiᵀ)ᵀ.
     # Unlike differences of Euler yaws it stays well defined when the body x axis is near vertical.
-    qD = quat_multiply(quat_multiply(g.qe[j], quat_conjugate(g.qe[i])),
-                       quat_conjugate(quat_multiply(g.qr[j], quat_conjugate(g.qr[i]))))
-    yaw = np.degrees(wrap_angle(2.0 * np.arctan2(qD[:, 2], qD[:, 3])))
+    D = (g.Re[j] @ np.swapaxes(g.Re[i], 1, 2)) @ np.swapaxes(g.Rr[j] @ np.swapaxes(g.Rr[i], 1, 2), 1, 2)
+    yaw = np.degrees(yaw_of(D))
     return trans, rot, yaw
 
 
