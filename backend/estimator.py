@@ -36,8 +36,9 @@ from backend.calibration import OnlineCalibration
 from backend.config import EstimatorConfig
 from backend.features import FeatureDatabase
 from backend.imu_intrinsics import ImuIntrinsics, IntrinsicsEstimate, make_intrinsics, prior_covariance
-from backend.init import static_initialize
+from backend.init import StaticInit, static_initialize
 from backend.msckf import REJ_CHI2, REJ_TRI, USED, Extrinsics, MsckfParams, msckf_update
+from backend.noise import NoiseAdapter
 from backend.propagation import ImuBuffer, integrate_mean, propagate
 from backend.state import ImuState, StateManager
 from vio.calib import Calibration
@@ -65,7 +66,8 @@ class Estimator:
         self.noise = calib.imu.scaled(self.config.imu_noise_inflation)
         self.focal = float(np.mean([np.mean(calib.cameras[c].intrinsics[:2]) for c in self.cam_ids]))
         c = self.config
-        self.params = MsckfParams.from_config(c.msckf, self.focal, c.use_fej)
+        self.params = self._params0 = MsckfParams.from_config(c.msckf, self.focal, c.use_fej)
+        self.adapter = NoiseAdapter(c.noise)
         self.offset_ns = int(round(calib.time_offset_s * 1e9))
         self.imu_buf = ImuBuffer()
         #: Online calibration blocks (None unless a ``calib_*`` option is on); ``self.ext`` follows them.
@@ -86,7 +88,12 @@ class Estimator:
         #: Frames kept before initialisation, for the dynamic initialiser.
         self._init_frames: deque[FrameTracks] = deque()
         self.init_info: dict = {}
+        #: the last static-initialisation test (reason, motion ratio, disparity)
+        self.static_info: dict = {}
+        #: white-noise densities read off the static-initialisation window (None before / without one)
+        self.noise_identified: dict | None = None
         self._events: list[Event] = []
+        self._gap_reported: int | None = None
         #: Estimated IMU intrinsics: None unless calib.imu_intrinsics / calib.g_sensitivity.
         self.intrinsics: ImuIntrinsics | None = None
         self._still_means: tuple[Array, Array] | None = None
@@ -97,6 +104,7 @@ class Estimator:
 
             self.slam = SlamManager(SlamParams.from_config(c.slam, c.msckf, self.focal, c.window_size, c.use_fej),
                                     self.ext, self.cam_ids)
+            self._slam_sigma0 = self.slam.params.sigma_norm
             if self.online_calib is not None:
                 self.slam.ext_blocks = self.online_calib.ext_blocks
 
@@ -114,36 +122,103 @@ class Estimator:
 
     # ------------------------------------------------------------------------------------------
     def _try_init(self, t_ns: int) -> bool:
+        """Static initialisation at IMU-clock time ``t_ns`` when the preceding ``init.window_s`` is still (IMU
+        relative to its own noise, and the image: ``backend/init.py``)."""
         c = self.config
         first = self.imu_buf.first_t
         if first is None or t_ns - first < c.init.window_s * 1e9 * 0.95:
             return False
         _, w, a = self.imu_buf.window(t_ns - int(c.init.window_s * 1e9), t_ns)
-        init = static_initialize(w, a, c.init.max_accel_std, c.init.max_gyro_std)
+        disparity, jitter = self._init_disparity_px()
+        init, test = static_initialize(w, a, self.calib.imu.rate_hz, c.init, disparity, jitter)
+        self.static_info = {"reason": test.reason or "still", "motion_ratio": test.motion_ratio,
+                            "gravity_error": test.gravity_error, "disparity_px": test.disparity_px}
         if init is None:
             return False
         self._still_means = (w.mean(axis=0), a.mean(axis=0))  # IMU intrinsics: biases at rest depend on them
-        self._start(t_ns, init.R_GI, np.zeros(3), np.zeros(3), init.bg, init.ba,
-                    self.default_initial_covariance(init.R_GI))
-        log.info("static initialisation at t=%.3f s (accel std %.3g, gyro std %.3g)", t_ns * 1e-9,
-                 init.accel_std, init.gyro_std)
+        self._use_identified_noise(init)
+        P = self.default_initial_covariance(init.R_GI, sigma_tilt=init.sigma_tilt, sigma_bg=init.sigma_bg,
+                                            sigma_ba=init.sigma_ba)
+        self._start(t_ns, init.R_GI, np.zeros(3), np.zeros(3), init.bg, init.ba, P)
+        log.info("static initialisation at t=%.3f s (motion ratio %.2f, disparity %.2f px; noise read off the "
+                 "window: gyro %.3g rad/s/√Hz, accel %.3g m/s²/√Hz)", t_ns * 1e-9, test.motion_ratio,
+                 test.disparity_px, init.gyro_noise, init.accel_noise)
         return True
 
-    def default_initial_covariance(self, R_GI: Array) -> Array:
-        """15x15 initial covariance from the ``init_sigma_*`` options (roll/pitch/yaw given in G)."""
+    def _use_identified_noise(self, init: StaticInit) -> None:
+        """With ``noise.from_still``: the white-noise densities read off the still window where they exceed the
+        calibration's (vibration), the random walks scaled alike (they cannot be read off a short window)."""
         c = self.config
+        base = self.calib.imu.scaled(c.imu_noise_inflation)
+        self.noise_identified = {"gyro_noise": init.gyro_noise, "accel_noise": init.accel_noise}
+        if not c.noise.from_still:
+            return
+        fg = max(1.0, init.gyro_noise / base.gyro_noise)
+        fa = max(1.0, init.accel_noise / base.accel_noise)
+        self.noise = replace(base, gyro_noise=base.gyro_noise * fg, gyro_walk=base.gyro_walk * fg,
+                             accel_noise=base.accel_noise * fa, accel_walk=base.accel_walk * fa)
+
+    def _init_disparity_px(self) -> tuple[float, float]:
+        """Median feature displacement [px] over the static-initialisation window (first camera with tracks):
+        between the newest buffered frame and the oldest one within ``init.window_s`` of it, and between the
+        newest and the one before (the tracks' own frame-to-frame jitter). NaN without any tracks (an IMU-only
+        decision), inf when the frames share too few features (the view changed)."""
+        frames = self._init_frames
+        nan = float("nan")
+        if len(frames) < 2 or not any(len(ct) for ct in frames[-1].cameras.values()):
+            return nan, nan
+        newest = frames[-1]
+        t0 = newest.t_ns - int(self.config.init.window_s * 1e9)
+        oldest = next(f for f in frames if f.t_ns >= t0)
+        if oldest is newest:
+            return nan, nan
+        return self._median_displacement_px(oldest, newest), self._median_displacement_px(frames[-2], newest)
+
+    def _median_displacement_px(self, a: FrameTracks, b: FrameTracks) -> float:
+        for cam, cb in b.cameras.items():
+            ca = a.cameras.get(cam)
+            if ca is None or not len(ca) or not len(cb):
+                continue
+            _, ka, kb = np.intersect1d(ca.ids, cb.ids, assume_unique=True, return_indices=True)
+            d = np.linalg.norm(np.asarray(ca.xy)[ka] - np.asarray(cb.xy)[kb], axis=1)
+            return float(np.median(d) * self.focal) if d.size >= 5 else float("inf")
+        return float("inf")
+
+    def default_initial_covariance(self, R_GI: Array, sigma_tilt: float = 0.0, sigma_bg: float = 0.0,
+                                   sigma_ba: float = 0.0) -> Array:
+        """15x15 initial covariance from the ``init.sigma_*`` options (roll/pitch/yaw given in G); the
+        ``sigma_*`` arguments raise the roll/pitch and bias terms when the data say they are less certain."""
+        c = self.config.init
         P = np.zeros((15, 15))
         # roll/pitch/yaw in G, mapped to the body (right) perturbation: δθ = R_GIᵀ δθ_G
-        Sg = np.diag([c.init.sigma_rollpitch ** 2, c.init.sigma_rollpitch ** 2, c.init.sigma_yaw ** 2])
+        s_rp = max(c.sigma_rollpitch, sigma_tilt)
+        Sg = np.diag([s_rp ** 2, s_rp ** 2, c.sigma_yaw ** 2])
         S = ImuState
         P[S.TH, S.TH] = R_GI.T @ Sg @ R_GI
-        P[S.P, S.P] = np.eye(3) * c.init.sigma_p ** 2
-        P[S.V, S.V] = np.eye(3) * c.init.sigma_v ** 2
-        P[S.BG, S.BG] = np.eye(3) * c.init.sigma_bg ** 2
-        P[S.BA, S.BA] = np.eye(3) * c.init.sigma_ba ** 2
+        P[S.P, S.P] = np.eye(3) * c.sigma_p ** 2
+        P[S.V, S.V] = np.eye(3) * c.sigma_v ** 2
+        P[S.BG, S.BG] = np.eye(3) * max(c.sigma_bg, sigma_bg) ** 2
+        P[S.BA, S.BA] = np.eye(3) * max(c.sigma_ba, sigma_ba) ** 2
         return P
 
+    def _apply_noise_scales(self) -> None:
+        """The noise the adapter asks for (``backend/noise.py``): the initial IMU noise times its scale, never
+        below the calibration's; the pixel noise of the MSCKF and SLAM updates times the square root of its
+        variance scale."""
+        a, base = self.adapter, self.calib.imu.scaled(self.config.imu_noise_inflation)
+        n = self._noise0.scaled(a.imu_scale)
+        self.noise = replace(n, **{k: max(getattr(n, k), getattr(base, k))
+                                   for k in ("gyro_noise", "gyro_walk", "accel_noise", "accel_walk")})
+        f = float(np.sqrt(a.pixel_var_scale))
+        self.params = replace(self._params0, sigma_norm=self._params0.sigma_norm * f,
+                              sigma_pixel=self._params0.sigma_pixel * f)
+        if self.slam is not None:
+            self.slam.params = replace(self.slam.params, sigma_norm=self._slam_sigma0 * f)
+        if getattr(self, "_zupter", None) is not None:
+            self._zupter.noise = self.noise
+
     def _start(self, t_imu_ns: int, R_GI: Array, p: Array, v: Array, bg: Array, ba: Array, P: Array) -> None:
+        self._noise0 = self.noise                     # the noise at initialisation: what the adapter scales
         self.sm = StateManager(ImuState(t_imu_ns, R_GI, p, v, bg, ba), P)
         if self.online_calib is not None:
             self.online_calib.add_to(self.sm)
@@ -187,6 +262,13 @@ class Estimator:
         if self.init_info:
             out["dynamic_init_last_attempt"] = {k: v for k, v in self.init_info.items()
                                                if isinstance(v, (int, float, str, bool))}
+        if self.static_info:
+            out["static_init_last_test"] = dict(self.static_info)
+        n = self.noise
+        out["imu_noise"] = {"gyro_noise": n.gyro_noise, "gyro_walk": n.gyro_walk, "accel_noise": n.accel_noise,
+                            "accel_walk": n.accel_walk, "identified": self.noise_identified,
+                            "adapted_scale": self.adapter.imu_scale, "adaptation_steps": len(self.adapter.history)}
+        out["pixel_noise_px"] = float(self.params.sigma_pixel)
         return out
 
     def _pixel_tracks(self, tracks: FrameTracks) -> FrameTracks:
@@ -256,10 +338,6 @@ class Estimator:
         imu = sm.imu
         if t_ns <= imu.t_ns:
             return
-        last = self.imu_buf.last_t
-        if last is not None and last < t_ns - 0.1e9:
-            log.warning("IMU ends %.3f s before the image at t=%.3f s; holding the last reading",
-                        (t_ns - last) * 1e-9, t_ns * 1e-9)
         dt, w, a = self.imu_buf.interval(imu.t_ns, t_ns)
         res = propagate(imu, dt, w, a, self.noise, use_fej=self.config.use_fej, intrinsics=self.intrinsics)
         if res.Phi_x is None:
@@ -268,6 +346,28 @@ class Estimator:
             sm.propagate_with(res.Phi, res.Phi_x, [self.intrinsics], res.Q)
         imu.R, imu.p, imu.v, imu.t_ns = res.R, res.p, res.v, int(t_ns)
         imu.set_fej()
+        self._bridge_gap(dt, t_ns)
+
+    def _bridge_gap(self, dt: Array, t_ns: int) -> None:
+        """Time without IMU readings in the last propagation (sub-intervals longer than 1.5 sample periods) was
+        bridged by holding a reading: add the uncertainty of the unmeasured motion (``noise.gap_gyro``,
+        ``noise.gap_accel``: rotation rate and acceleration the device may have had) and report the gap once."""
+        gap = float(np.sum(np.maximum(dt - 1.5 / self.calib.imu.rate_hz, 0.0)))
+        if gap <= 0.0:
+            return
+        c, S = self.config.noise, ImuState
+        q = np.zeros(15)
+        q[S.TH] = (c.gap_gyro * gap) ** 2
+        q[S.V] = (c.gap_accel * gap) ** 2
+        q[S.P] = (0.5 * c.gap_accel * gap ** 2) ** 2
+        self.sm.add_noise([self.sm.imu], q)
+        last = self.imu_buf.last_t
+        if gap > 0.05 and last != self._gap_reported:
+            self._gap_reported = last
+            msg = (f"{gap:.3f} s without IMU readings before the image at t={t_ns * 1e-9:.3f} s: bridged with the "
+                   f"uncertainty of {c.gap_gyro:g} rad/s and {c.gap_accel:g} m/s² of unmeasured motion")
+            log.debug("%s", msg)
+            self._event(t_ns, "imu_bridged", msg)
 
     def _disparity_px(self) -> float:
         """Median feature displacement [px] between the newest frame and the one ``zupt_disparity_frames``
@@ -321,28 +421,64 @@ class Estimator:
         return lost, old_ids
 
     def feed_tracks(self, tracks: FrameTracks) -> Estimate | None:
+        """One camera frame's tracks: propagate to it, clone, ZUPT, SLAM and MSCKF updates, slide the window
+        (module docstring). Returns the estimate at the frame, None before initialisation."""
         t_ns = int(tracks.t_ns) + self.offset_ns
         t0 = time.perf_counter()
         self.frames += 1
         if self.sm is None:
-            if not self._try_init(t_ns):
-                self._status = {int(i): "tracked" for ct in tracks.cameras.values() for i in ct.ids}
-                if self._try_dynamic_init(tracks):
-                    self._last = self._estimate()
-                    self.timing = {"propagation": 0.0, "update": time.perf_counter() - t0,
-                                   "total": time.perf_counter() - t0, "features_used": 0}
-                    return self._last
+            if not self._initialise(tracks, t_ns, t0):
                 return None
-            self._init_frames.clear()
+            if self.sm.clones:                  # the dynamic initialiser built the window from this frame
+                return self._last
         sm = self.sm
         if sm.clones and t_ns <= next(reversed(sm.clones)):
             log.warning("frame at t=%.3f s is not after the previous one; ignored", t_ns * 1e-9)
             return self._last
         t_prev = next(reversed(sm.clones)) if sm.clones else None
-        oc = self.online_calib
+        self._add_frame(tracks, t_ns)
+        t1 = time.perf_counter()
+        self.zupt_active = self._zupt(t_prev, t_ns)
+        full = len(sm.clones) > self.config.window_size
+        status: dict[int, str] = {int(i): "tracked" for i in self.db.frame_ids(t_ns)}
+        stats = self._update_window(t_ns, full, status)
+        if full:
+            oldest = sm.oldest_clone
+            sm.marginalize(oldest)
+            self.db.remove_frame(oldest.t_ns)
+        self.imu_buf.discard_before(sm.imu.t_ns - int(2e9))
+        if self.adapter.end_frame(t_ns):
+            self._apply_noise_scales()
+        sm.check(t_ns)
+        t2 = time.perf_counter()
+        self.timing = {"propagation": t1 - t0, "update": t2 - t1, "total": t2 - t0,
+                       "features_used": stats.get("used", 0)}
+        self.timing.update({k[2:]: v for k, v in stats.items() if k.startswith("t_")})
+        self._status = status
+        self._last = self._estimate()
+        return self._last
+
+    def _initialise(self, tracks: FrameTracks, t_ns: int, t0: float) -> bool:
+        """Before initialisation: buffer the frame and try the static, then the dynamic initialiser. True when
+        the filter runs from now on (after a dynamic start, ``_last`` is already the estimate at this frame)."""
+        self._keep_init_frame(tracks)
+        if self._try_init(t_ns):
+            self._init_frames.clear()
+            return True
+        self._status = {int(i): "tracked" for ct in tracks.cameras.values() for i in ct.ids}
+        if not self._try_dynamic_init(tracks):
+            return False
+        self._last = self._estimate()
+        self.timing = {"propagation": 0.0, "update": time.perf_counter() - t0, "total": time.perf_counter() - t0,
+                       "features_used": 0}
+        return True
+
+    def _add_frame(self, tracks: FrameTracks, t_ns: int) -> None:
+        """Propagate to the frame, clone the IMU pose (with the time-offset Jacobian when it is estimated) and
+        enter its tracks into the feature database."""
+        sm, oc = self.sm, self.online_calib
         self._t_cam = int(tracks.t_ns)
         self._propagate_to(int(tracks.t_ns) + self._td_ns())
-        t1 = time.perf_counter()
         extra = None
         if oc is not None and oc.td is not None:
             w_m, a_m = self.imu_buf._interp(sm.imu.t_ns)
@@ -353,59 +489,63 @@ class Estimator:
             tracks = self._pixel_tracks(tracks)
         self.db.add_frame(t_ns, tracks)
         self._history.append(dict(self.db.frames[t_ns]))
-        self.zupt_active = self._zupt(t_prev, t_ns)
-        m = self.config.window_size
-        full = len(sm.clones) > m
-        status: dict[int, str] = {int(i): "tracked" for i in self.db.frame_ids(t_ns)}
-        if self.slam is not None:  # --- SLAM hook 1: update/marginalise landmarks, drop their ids ---
+
+    def _update_window(self, t_ns: int, full: bool, status: dict[int, str]) -> dict:
+        """The frame's SLAM and MSCKF updates; ``status`` gets what happened to each feature. Returns the MSCKF
+        statistics."""
+        sm, oc = self.sm, self.online_calib
+        if self.slam is not None:      # update / marginalise the landmarks seen now, drop their ids
             self.slam.update(sm, t_ns, self.db, status)
             if oc is not None:
                 oc.sync()
         lost, old_ids = self._select_features(t_ns, full)
-        if self.slam is not None and old_ids.size:  # --- SLAM hook 2: long tracks become landmarks ---
+        if self.slam is not None and old_ids.size:     # long tracks become landmarks when there is room
             new = self.slam.initialize(sm, list(sm.clones.values()), self.db, old_ids, status, t_ns=t_ns)
             old_ids = np.setdiff1d(old_ids, new, assume_unique=True)
             if oc is not None:
                 oc.sync()
-        cand = np.union1d(lost, old_ids)
-        clone_list = list(sm.clones.values())
-        stats: dict = {}
-        if cand.size:
-            obs = self.db.gather(cand, list(sm.clones), self.cam_ids)
-            enough = obs.n_clones >= self.config.msckf.min_track_length
-            for i in obs.ids[~enough & np.isin(obs.ids, lost)]:
-                status[int(i)] = "lost"
-            if np.any(enough):
-                use = obs.subset(enough)
-                if len(use) > self.config.msckf.max_features:
-                    order = np.argsort(-use.n_clones, kind="stable")[: self.config.msckf.max_features]
-                    keep = np.zeros(len(use), dtype=bool)
-                    keep[order] = True
-                    use = use.subset(keep)
-                params = self.params
-                if oc is not None and oc.options.extrinsics:
-                    params = replace(params, max_reproj=params.max_reproj + oc.reprojection_slack(sm))
-                outcome, stats = msckf_update(sm, clone_list, use, self.ext, params, t_ns=t_ns, calib=oc)
-                for i, o in zip(use.ids, outcome):
-                    status[int(i)] = _STATUS[int(o)]
-                self.db.remove_features(np.union1d(use.ids, lost))
-            else:
-                self.db.remove_features(lost)
+        stats = self._msckf(t_ns, lost, np.union1d(lost, old_ids), status)
         if oc is not None:
             oc.sync()
-        if full:
-            oldest = sm.oldest_clone
-            sm.marginalize(oldest)
-            self.db.remove_frame(oldest.t_ns)
-        self.imu_buf.discard_before(sm.imu.t_ns - int(2e9))
-        sm.check(t_ns)
-        t2 = time.perf_counter()
-        self.timing = {"propagation": t1 - t0, "update": t2 - t1, "total": t2 - t0,
-                       "features_used": stats.get("used", 0)}
-        self.timing.update({k[2:]: v for k, v in stats.items() if k.startswith("t_")})
-        self._status = status
-        self._last = self._estimate()
-        return self._last
+        return stats
+
+    def _msckf(self, t_ns: int, lost: NDArray[np.int64], cand: NDArray[np.int64], status: dict[int, str]) -> dict:
+        """MSCKF update with the candidate features that have enough clones (longest tracks first, at most
+        ``msckf.max_features``); features lost with too few are dropped."""
+        if not cand.size:
+            return {}
+        sm, oc, c = self.sm, self.online_calib, self.config.msckf
+        obs = self.db.gather(cand, list(sm.clones), self.cam_ids)
+        enough = obs.n_clones >= c.min_track_length
+        for i in obs.ids[~enough & np.isin(obs.ids, lost)]:
+            status[int(i)] = "lost"
+        if not np.any(enough):
+            self.db.remove_features(lost)
+            return {}
+        use = obs.subset(enough)
+        if len(use) > c.max_features:
+            keep = np.zeros(len(use), dtype=bool)
+            keep[np.argsort(-use.n_clones, kind="stable")[: c.max_features]] = True
+            use = use.subset(keep)
+        params = self.params
+        if oc is not None and oc.options.extrinsics:
+            params = replace(params, max_reproj=params.max_reproj + oc.reprojection_slack(sm))
+        outcome, stats = msckf_update(sm, list(sm.clones.values()), use, self.ext, params, t_ns=t_ns, calib=oc)
+        if "innovation" in stats:
+            self.adapter.add(*stats["innovation"])
+        for i, o in zip(use.ids, outcome):
+            status[int(i)] = _STATUS[int(o)]
+        self.db.remove_features(np.union1d(use.ids, lost))
+        return stats
+
+    def _keep_init_frame(self, tracks: FrameTracks) -> None:
+        """Buffer the tracks of a frame before initialisation: the windows of both initialisers."""
+        c = self.config
+        frames = self._init_frames
+        frames.append(tracks)
+        keep_ns = int((max(c.dynamic_init.window_s, c.init.window_s) + 0.5) * 1e9)
+        while frames and tracks.t_ns - frames[0].t_ns > keep_ns:
+            frames.popleft()
 
     def _try_dynamic_init(self, tracks: FrameTracks) -> bool:
         """Visual-inertial alignment over the last frames (the device is moving, so the static
@@ -417,10 +557,6 @@ class Estimator:
         from backend.dynamic_init import build_state, dynamic_initialize
 
         frames = self._init_frames
-        frames.append(tracks)
-        keep_ns = int((c.dynamic_init.window_s + 0.5) * 1e9)
-        while frames and tracks.t_ns - frames[0].t_ns > keep_ns:
-            frames.popleft()
         dcfg = c.dynamic_init
         # (1 ms slack: frame stamps are quantised, a 0.75 s window at 20 Hz may measure 0.7499... s)
         if tracks.t_ns - frames[0].t_ns < dcfg.min_window_s * 1e9 - 1e6 or self.imu_buf.n == 0:
@@ -439,6 +575,7 @@ class Estimator:
             log.debug("dynamic initialisation at t=%.3f s not possible: %s", tracks.t_ns * 1e-9, info.get("reason"))
             return False
         self.sm = build_state(res, max_clones=c.window_size)
+        self._noise0 = self.noise
         if self.online_calib is not None:
             self.online_calib.add_to(self.sm)
         self._t_cam = int(tracks.t_ns)

@@ -82,9 +82,10 @@ def test_short_imu_dropout_is_bridged(imu_cases, tmp_path, caplog):
     from vio.eval import evaluate
 
     rc, s, events = _run_case(imu_cases["dropout_moving"], tmp_path / "run")
-    assert rc == 0 and s["resets"] == 0 and "imu_gap" not in [e["kind"] for e in events]
-    (w,) = _warnings(caplog, "vio.pipeline.stream")
-    assert "IMU dropout of 0.305 s" in w and "2 frame(s)" in w
+    kinds = [e["kind"] for e in events]
+    assert rc == 0 and s["resets"] == 0 and "imu_gap" not in kinds and kinds.count("imu_bridged") == 1, kinds
+    (w,) = _warnings(caplog, "vio.pipeline.stream")           # the one event, logged once
+    assert "without IMU readings" in w and "bridged with the uncertainty" in w
     assert _warnings(caplog, "backend.estimator") == []
     assert s["frames_with_estimate"] == s["frames"] - 10 - 2    # before initialisation, and the dropout
     assert evaluate(tmp_path / "run", imu_cases["clean"] / "groundtruth.txt", align="se3").ate_trans_rmse_m < 0.1

@@ -144,7 +144,7 @@ def estimates_trajectory(estimates: Sequence[Estimate], t_ns: ArrayLike | None =
 @dataclass(frozen=True)
 class Event:
     """Something a run should report with its time: ``kind`` is a short word (``initialised``, ``reset``,
-    ``imu_gap``, ``tracking_lost``, ``diverged``, ``not_initialised``, ``aligned``, ...), ``message`` the
+    ``imu_gap`` (a reset), ``imu_bridged``, ``tracking_lost``, ``diverged``, ``not_initialised``, ``aligned``, ...), ``message`` the
     sentence for the user. The back end emits them, the pipeline writes them to ``events.csv``."""
 
     t_ns: int

@@ -207,8 +207,8 @@ class Pipeline:
                 self._imu_gap(t_ns, f"no IMU sample for {gap_s:.3f} s, from t={last * 1e-9:.3f} s to "
                                     f"t={t_ns * 1e-9:.3f} s")
         elif self._frames_waiting:
-            log.warning("t=%.3f s: IMU dropout of %.3f s: %d frame(s) without IMU not given to the filter, which "
-                        "bridges the dropout (shorter than pipeline.max_imu_gap_s)", t_ns * 1e-9, gap_s,
+            log.info("t=%.3f s: IMU dropout of %.3f s: %d frame(s) without IMU not given to the filter, which "
+                     "bridges the dropout (shorter than pipeline.max_imu_gap_s)", t_ns * 1e-9, gap_s,
                         self._frames_waiting)
         self._in_imu_gap = False
         self._frames_waiting = 0
