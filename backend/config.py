@@ -24,9 +24,10 @@ from typing import Any, ClassVar, Literal
 from vio.errors import ConfigError
 from vio.options import Options
 
-#: Track model of the KLT front end (``slam.track_drift_px`` / ``slam.max_updates`` = -1 with ``vio run``): on
-#: rendered sequences its tracks drift from a fixed surface point by ~0.1 px per sqrt(frame) (median; heavy-tailed,
-#: rms ~0.25), a temporally correlated error that an EKF landmark would otherwise average as if independent.
+#: Track model of the KLT front end (``msckf.track_drift_px``, ``slam.track_drift_px`` / ``slam.max_updates`` = -1
+#: with ``vio run``): on rendered sequences its tracks drift from a fixed surface point by ~0.1 px per sqrt(frame)
+#: (median; heavy-tailed, rms ~0.25), a temporally correlated error that the MSCKF and an EKF landmark would
+#: otherwise average as if independent.
 KLT_TRACK_DRIFT_PX = 0.2
 KLT_SLAM_MAX_UPDATES = 20
 
@@ -36,6 +37,7 @@ HoldTo = Literal["previous", "anchor"]
 SlamParametrization = Literal["global", "anchored_inverse_depth"]
 SlamSelection = Literal["spread", "track_length"]
 RobustLoss = Literal["cauchy", "huber"]
+RobustCost = Literal["none", "huber", "cauchy"]
 
 
 def _positive(section: str, obj: Any, names: tuple[str, ...]) -> None:
@@ -56,6 +58,11 @@ class MsckfConfig:
     max_depth: float = 60.0               # m
     min_parallax_deg: float = 0.3         # largest ray angle a feature must reach
     max_reproj_px: float = 5.0            # triangulation reprojection gate [px]
+    track_drift_px: float = -1.0          # random walk shared by a track's observations [px per sqrt(frame)];
+    #                                       -1 = auto (KLT_TRACK_DRIFT_PX with vio's own front end, else 0)
+    robust: RobustCost = "none"           # after the χ² gate: reweight features by their leave-one-out distance
+    robust_iterations: int = 3            # reweighting passes at most
+    robust_min_weight: float = 0.1        # features weighted below this are rejected
 
     def validate(self) -> None:
         if self.min_track_length < 2:
@@ -65,6 +72,14 @@ class MsckfConfig:
         _positive("msckf", self, ("pixel_noise", "chi2_multiplier", "min_depth", "max_reproj_px"))
         if self.max_depth <= self.min_depth:
             raise ConfigError("backend.msckf.max_depth must be larger than min_depth")
+        if self.track_drift_px < 0 and self.track_drift_px != -1:
+            raise ConfigError("backend.msckf.track_drift_px must be >= 0 or -1 (auto)")
+        if self.robust_iterations < 1 or not 0.0 <= self.robust_min_weight < 1.0:
+            raise ConfigError("backend.msckf: robust_iterations must be >= 1, robust_min_weight in [0, 1)")
+
+    def for_klt_front_end(self) -> MsckfConfig:
+        """The auto (-1) track drift resolved for vio's KLT front end (``KLT_TRACK_DRIFT_PX``)."""
+        return replace(self, track_drift_px=KLT_TRACK_DRIFT_PX) if self.track_drift_px < 0 else self
 
 
 @dataclass(frozen=True)
@@ -190,6 +205,8 @@ class SlamConfig:
     #                                       front end: KLT_SLAM_MAX_UPDATES with vio's own, else 0)
     track_drift_px: float = -1.0          # landmark random walk [px per sqrt(frame)] for drifting tracks; -1 = auto
     #                                       (KLT_TRACK_DRIFT_PX with vio's own front end, else 0)
+    robust: RobustCost = "none"           # after the χ² gate: reweight landmarks by their leave-one-out distance
+    #                                       (passes and minimum weight: backend.msckf.robust_*)
 
     def validate(self) -> None:
         if self.max_features < 0 or self.min_track_length < 0 or self.max_fails < 1:
@@ -197,6 +214,16 @@ class SlamConfig:
         _positive("slam", self, ("pixel_noise",))
         if self.max_updates < -1 or (self.track_drift_px < 0 and self.track_drift_px != -1):
             raise ConfigError("backend.slam: max_updates must be >= 0 or -1 (auto), track_drift_px >= 0 or -1 (auto)")
+
+    def for_klt_front_end(self) -> SlamConfig:
+        """The auto (-1) track model resolved for vio's KLT front end (``KLT_TRACK_DRIFT_PX``,
+        ``KLT_SLAM_MAX_UPDATES``)."""
+        kw: dict[str, Any] = {}
+        if self.track_drift_px < 0:
+            kw["track_drift_px"] = KLT_TRACK_DRIFT_PX
+        if self.max_updates < 0:
+            kw["max_updates"] = KLT_SLAM_MAX_UPDATES
+        return replace(self, **kw) if kw else self
 
 
 @dataclass(frozen=True)
@@ -297,15 +324,10 @@ class EstimatorConfig(Options):
                               "global (anchored landmarks carry no extrinsic Jacobian)")
 
     def for_klt_front_end(self) -> EstimatorConfig:
-        """This configuration with the ``-1`` (auto) SLAM track-model options resolved for the tracks of vio's KLT
-        front end (``frontend/``), whose tracks drift slowly over the surface. The pipeline applies it when it
-        runs the front end itself; external tracks keep 0 (independent errors)."""
-        kw = {}
-        if self.slam.track_drift_px < 0:
-            kw["track_drift_px"] = KLT_TRACK_DRIFT_PX
-        if self.slam.max_updates < 0:
-            kw["max_updates"] = KLT_SLAM_MAX_UPDATES
-        return replace(self, slam=replace(self.slam, **kw)) if kw else self
+        """This configuration with the ``-1`` (auto) track-model options of the MSCKF and the SLAM landmarks
+        resolved for the tracks of vio's KLT front end (``frontend/``), whose tracks drift slowly over the surface.
+        The pipeline applies it when it runs the front end itself; external tracks keep 0 (independent errors)."""
+        return replace(self, msckf=self.msckf.for_klt_front_end(), slam=self.slam.for_klt_front_end())
 
     def with_changes(self, changes: dict[str, Any]) -> EstimatorConfig:
         """A copy with ``changes`` applied, nested sections as mappings or dotted keys:

@@ -1,9 +1,11 @@
 """Feature observations over the sliding window, stored per frame and gathered per feature.
 
 Each frame (keyed by its clone time ``t_ns``) keeps, per camera, the sorted feature ids and their
-undistorted normalised coordinates. :meth:`FeatureDatabase.gather` collects the observations of a set
-of feature ids over the window into padded arrays (:class:`FeatureObs`), vectorised with
-``searchsorted`` per (clone, camera) instead of Python loops over observations.
+undistorted normalised coordinates, and its frame number (frames added so far: the age of a track
+observation, for the track-drift model of :mod:`backend.msckf`, is the difference of frame numbers).
+:meth:`FeatureDatabase.gather` collects the observations of a set of feature ids over the window into padded
+arrays (:class:`FeatureObs`), vectorised with ``searchsorted`` per (clone, camera) instead of Python loops over
+observations.
 """
 
 from __future__ import annotations
@@ -31,14 +33,30 @@ class FeatureObs:
     mask: NDArray[np.bool_]  # (F, M)
     n_clones: IntArray       # (F,) distinct clones observing the feature
     uv: Array | None = None  # (F, M, 2) raw pixel coordinates (only from a database with ``keep_uv``)
+    frame: IntArray | None = None  # (F, M) frame number of each observation (None: the clone index stands in)
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
 
     def subset(self, keep: NDArray[np.bool_]) -> FeatureObs:
-        m = max(int(self.mask[keep].sum(axis=1).max()), 1) if np.any(keep) else 1
-        return FeatureObs(self.ids[keep], self.clone_idx[keep, :m], self.cam_idx[keep, :m], self.xy[keep, :m],
-                          self.mask[keep, :m], self.n_clones[keep], None if self.uv is None else self.uv[keep, :m])
+        """The features where ``keep`` is true (in their order), padding trimmed to the longest."""
+        return self.take(np.flatnonzero(keep))
+
+    def take(self, idx: IntArray) -> FeatureObs:
+        """The features ``idx`` in that order, padding trimmed to the longest."""
+        idx = np.asarray(idx, dtype=np.int64)
+        m = max(int(self.mask[idx].sum(axis=1).max()), 1) if idx.size else 1
+
+        def cut(a: NDArray | None) -> NDArray | None:
+            return None if a is None else a[idx, :m]
+
+        return FeatureObs(self.ids[idx], cut(self.clone_idx), cut(self.cam_idx), cut(self.xy), cut(self.mask),
+                          self.n_clones[idx], cut(self.uv), cut(self.frame))
+
+    def ages(self) -> IntArray:
+        """``(F, M)`` frames since each feature's first (slot 0) observation; 0 in the padding."""
+        t = self.clone_idx if self.frame is None else self.frame
+        return np.where(self.mask, t - t[:, :1], 0)
 
 
 class FeatureDatabase:
@@ -52,6 +70,8 @@ class FeatureDatabase:
         self.frames: OrderedDict[int, dict[int, tuple[IntArray, Array]]] = OrderedDict()
         self.keep_uv = keep_uv
         self.uv_frames: dict[int, dict[int, Array]] = {}
+        self.frame_no: dict[int, int] = {}
+        self._added = 0
 
     def add_frame(self, t_ns: int, tracks: FrameTracks) -> None:
         rec: dict[int, tuple[IntArray, Array]] = {}
@@ -71,12 +91,15 @@ class FeatureDatabase:
             if self.keep_uv:
                 uv_rec[int(cam_id)] = uv
         self.frames[int(t_ns)] = rec
+        self.frame_no[int(t_ns)] = self._added
+        self._added += 1
         if self.keep_uv:
             self.uv_frames[int(t_ns)] = uv_rec
 
     def remove_frame(self, t_ns: int) -> None:
         self.frames.pop(int(t_ns), None)
         self.uv_frames.pop(int(t_ns), None)
+        self.frame_no.pop(int(t_ns), None)
 
     def frame_ids(self, t_ns: int) -> IntArray:
         rec = self.frames.get(int(t_ns), {})
@@ -110,6 +133,7 @@ class FeatureDatabase:
         found = np.zeros((F, K, C), dtype=bool)
         xy = np.zeros((F, K, C, 2))
         uv = np.zeros((F, K, C, 2)) if self.keep_uv else None
+        fno = np.array([self.frame_no.get(int(t), k) for k, t in enumerate(clone_times)], dtype=np.int64)
         for k, t in enumerate(clone_times):
             rec = self.frames.get(int(t))
             if rec is None:
@@ -135,5 +159,6 @@ class FeatureDatabase:
         mask = np.take_along_axis(found2, order, axis=1)
         xy_p = np.take_along_axis(xy2, order[..., None], axis=1)
         uv_p = None if uv is None else np.take_along_axis(uv.reshape(F, K * C, 2), order[..., None], axis=1)
-        return FeatureObs(ids, (order // C).astype(np.int64), (order % C).astype(np.int64), xy_p, mask,
-                          n_clones.astype(np.int64), uv_p)
+        clone_idx = (order // C).astype(np.int64)
+        return FeatureObs(ids, clone_idx, (order % C).astype(np.int64), xy_p, mask, n_clones.astype(np.int64), uv_p,
+                          fno[clone_idx] if K else np.zeros_like(clone_idx))

@@ -7,12 +7,23 @@ cameras ``j``:
 * residual ``r = z - π(R_CI R_GIᵀ (p_f - p_IinG) + p_IinC)``;
 * Jacobians ``H_x`` (w.r.t. each clone's ``[δθ, δp]``) and ``H_f`` (w.r.t. ``p_f``) evaluated at the
   clones' first estimates (FEJ), so that ``H [N_pos, N_yaw] = 0``;
+* whitening with the track's measurement covariance (:func:`track_noise_factor`): white noise ``σ²`` per
+  observation and axis plus the track's drift, a random walk shared by its observations (a KLT track follows a
+  point that moves slowly over the surface; both cameras of a stereo pair see the same drifted point)::
+
+      Cov(n_i, n_j) = σ² δ_ij + q min(a_i, a_j),   a = frames since the feature's first observation,
+
+  per image axis, ``q = track_drift²`` per frame; the system is multiplied by ``L⁻¹`` (``L Lᵀ`` that
+  covariance, per feature, batched), so that its noise is white with unit variance;
 * left null-space projection ``r_o = Nᵀ r``, ``H_o = Nᵀ H_x`` with ``N`` the last columns of the full QR of
   ``H_f`` — removes the feature from the problem;
-* Mahalanobis test ``r_oᵀ (H_o P H_oᵀ + σ² I)⁻¹ r_o < k χ²_{0.95}(2n - 3)``;
+* Mahalanobis test ``r_oᵀ (H_o P H_oᵀ + I)⁻¹ r_o < k χ²_{0.95}(2n - 3)``;
+* robust reweighting (``robust``, :func:`robust_weights`): iteratively reweighted least squares over the
+  accepted features, each weighted by a Huber or Cauchy function of its leave-one-out Mahalanobis distance
+  (its residual against the state estimated from all the other features); features whose weight falls below
+  ``robust_min_weight`` are rejected, the others enter with their weight (noise ``1 / w``);
 * the accepted systems are stacked, compressed (QR-equivalent, :func:`compress`) when taller than the state
-  they touch, and handed to
-  :meth:`backend.state.StateManager.update` with the clone blocks.
+  they touch, and handed to :meth:`backend.state.StateManager.update` with the clone blocks.
 
 Stereo observations (same feature id in two cameras) are just more rows of the same feature.
 """
@@ -22,17 +33,20 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import cho_solve, solve_triangular
 from scipy.linalg.lapack import dpstrf
 from scipy.stats import chi2
 
 from backend.calibration import OnlineCalibration, intrinsic_jacobian
 from backend.config import MsckfConfig
 from backend.features import FeatureObs
-from backend.state import Columns, PoseClone, StateManager
-from backend.triangulation import triangulate
+from backend.state import Block, Columns, PoseClone, StateManager
+from backend.triangulation import TriangulationResult, triangulate
+from vio.errors import ConfigError
 from vio.geometry import hat
 
 Array = NDArray[np.float64]
@@ -59,6 +73,15 @@ def chi2_95(dof: NDArray[np.int64]) -> Array:
     return out
 
 
+class TriangulationGates(Protocol):
+    """The triangulation gates (:class:`MsckfParams`, ``backend.slam.SlamParams``)."""
+
+    min_depth: float
+    max_depth: float
+    min_parallax_rad: float
+    max_reproj: float
+
+
 @dataclass
 class MsckfParams:
     """The update's settings in the units it works in (normalised image coordinates, radians); built from the
@@ -72,13 +95,22 @@ class MsckfParams:
     max_reproj: float = 0.02         # normalised units
     use_fej: bool = True
     sigma_pixel: float = 1.0         # measurement noise std [px] of pixel residuals (online intrinsics)
+    drift_norm: float = 0.0          # track drift per sqrt(frame) and axis, normalised units (0: independent)
+    drift_pixel: float = 0.0         # the same in pixels (pixel residuals)
+    robust: str = "none"             # "none", "huber", "cauchy": reweighting after the χ² gate
+    robust_iterations: int = 3       # reweighting passes at most
+    robust_min_weight: float = 0.1   # features weighted below this are rejected
 
     @classmethod
     def from_config(cls, c: MsckfConfig, focal_px: float, use_fej: bool = True) -> MsckfParams:
-        """Pixels converted with the mean focal length ``focal_px``, degrees to radians."""
+        """Pixels converted with the mean focal length ``focal_px``, degrees to radians; an auto (-1) track drift
+        counts as 0 here (see ``EstimatorConfig.for_klt_front_end``)."""
+        drift = max(c.track_drift_px, 0.0)
         return cls(sigma_norm=c.pixel_noise / focal_px, chi2_multiplier=c.chi2_multiplier, min_depth=c.min_depth,
                    max_depth=c.max_depth, min_parallax_rad=float(np.deg2rad(c.min_parallax_deg)),
-                   max_reproj=c.max_reproj_px / focal_px, use_fej=use_fej, sigma_pixel=c.pixel_noise)
+                   max_reproj=c.max_reproj_px / focal_px, use_fej=use_fej, sigma_pixel=c.pixel_noise,
+                   drift_norm=drift / focal_px, drift_pixel=drift, robust=c.robust,
+                   robust_iterations=c.robust_iterations, robust_min_weight=c.robust_min_weight)
 
 
 @dataclass
@@ -164,6 +196,246 @@ def nullspace_project(A: Array, k: int) -> None:
         sub -= (2.0 * v[:, :, None]) * (v[:, None, :] @ sub)
 
 
+def camera_poses(clones: list[PoseClone], ext: Extrinsics, obs: FeatureObs) -> tuple[Array, Array]:
+    """Camera orientation ``R_GC (F, M, 3, 3)`` and position ``p_CinG (F, M, 3)`` of every observation slot."""
+    R_GI = np.stack([c.R for c in clones])
+    p_I = np.stack([c.p for c in clones])
+    R_IC = np.swapaxes(ext.R_CI, -1, -2)
+    p_CinI = -np.einsum("cij,cj->ci", R_IC, ext.p_IinC)
+    R_GC_kc = R_GI[:, None] @ R_IC[None]                                       # (K, C, 3, 3)
+    p_CinG_kc = p_I[:, None] + np.einsum("kij,cj->kci", R_GI, p_CinI)          # (K, C, 3)
+    return R_GC_kc[obs.clone_idx, obs.cam_idx], p_CinG_kc[obs.clone_idx, obs.cam_idx]
+
+
+def triangulate_features(clones: list[PoseClone], obs: FeatureObs, ext: Extrinsics, params: TriangulationGates
+                         ) -> TriangulationResult:
+    """Triangulate the features of ``obs`` from the current clone estimates with the gates of ``params``."""
+    R_GC, p_CinG = camera_poses(clones, ext, obs)
+    return triangulate(R_GC, p_CinG, obs.xy, obs.mask, min_depth=params.min_depth, max_depth=params.max_depth,
+                       min_parallax_rad=params.min_parallax_rad, max_reproj=params.max_reproj)
+
+
+def track_noise_factor(ages: NDArray[np.int64], mask: NDArray[np.bool_], sigma: float, drift: float
+                       ) -> Array | None:
+    """Lower Cholesky factors ``L (F, M, M)`` of one image axis' measurement covariance of each feature's
+    observations, ``σ² δ_ij + drift² min(a_i, a_j)`` (``ages`` in frames; padding slots uncorrelated with unit
+    variance), or None when ``drift`` is 0 (the covariance is ``σ² I``)."""
+    if drift <= 0.0:
+        return None
+    a = np.where(mask, ages, 0).astype(float)
+    C = drift ** 2 * np.minimum(a[:, :, None], a[:, None, :]) * (mask[:, :, None] & mask[:, None, :])
+    M = mask.shape[1]
+    C[:, np.arange(M), np.arange(M)] += np.where(mask, sigma ** 2, 1.0)
+    return np.linalg.cholesky(C)
+
+
+def whiten(A: Array, L: Array | None, sigma: float) -> None:
+    """In place: ``A (F, M, 2, c)`` (rows: observation slot x image axis) multiplied by ``L⁻¹`` per axis (``L``
+    from :func:`track_noise_factor`), or divided by ``sigma`` when ``L`` is None; the noise becomes unit."""
+    if L is None:
+        A /= sigma
+        return
+    F, M, _, c = A.shape
+    A[:] = np.linalg.solve(L, A.reshape(F, M, 2 * c)).reshape(F, M, 2, c)
+
+
+def _buckets(n_rows: NDArray[np.int64], k: int = 3):
+    """Indices of the systems in ``k`` groups of similar size and each group's largest row count (padding rows
+    cost time, not accuracy)."""
+    order = np.argsort(n_rows, kind="stable")
+    for sel in np.array_split(order, min(k, n_rows.size)):
+        if sel.size:
+            yield sel, int(n_rows[sel].max())
+
+
+def mahalanobis(H: Array, r: Array, n_rows: NDArray[np.int64], P: Array) -> Array:
+    """``γ = rᵀ (H P Hᵀ + I)⁻¹ r`` of each whitened system ``H (F, n, c)``, ``r (F, n)`` (the first ``n_rows``
+    rows real, the rest zero) over a state of covariance ``P``."""
+    gamma = np.empty(H.shape[0])
+    c = H.shape[2]
+    for sel, nr in _buckets(n_rows):
+        Hb, rb = H[sel, :nr], r[sel, :nr]
+        HP = (Hb.reshape(-1, c) @ P).reshape(Hb.shape)             # one large GEMM instead of F small ones
+        S = HP @ np.swapaxes(Hb, 1, 2)
+        S[:, np.arange(nr), np.arange(nr)] += 1.0
+        gamma[sel] = np.einsum("fi,fi->f", rb, np.linalg.solve(S, rb[..., None])[..., 0])
+    return gamma
+
+
+def _weight(x: Array, mode: str) -> Array:
+    """Robust weight of a measurement whose Mahalanobis distance squared is ``x`` times its gate: 1 inside the
+    gate; beyond it ``1/sqrt(x)`` (Huber on the distance: bounded influence) or ``1/x`` (Cauchy's tail: the
+    influence falls off)."""
+    x = np.maximum(x, 1.0)
+    return 1.0 / np.sqrt(x) if mode == "huber" else 1.0 / x
+
+
+def _chol_psd(P: Array) -> Array:
+    """Lower Cholesky factor of a covariance, with a relative jitter if it is only semi-definite."""
+    try:
+        return np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        d = np.maximum(np.diagonal(P), 0.0)
+        return np.linalg.cholesky(P + np.diag(1e-12 * d + 1e-300))
+
+
+def robust_weights(H: Array, r: Array, n_rows: NDArray[np.int64], P: Array, gate: Array, mode: str,
+                   iterations: int = 3, min_weight: float = 0.1) -> tuple[Array, Array]:
+    """Iteratively reweighted least squares over ``F`` independent whitened measurements ``r_f = H_f δx + n_f``
+    (``H (F, n, c)``, ``r (F, n)``, unit noise, zero rows as padding) of a state ``δx ~ N(0, P)``.
+
+    Each pass solves the weighted problem (information form in the prior's whitened coordinates,
+    ``δx = L_P y``) and computes every measurement's leave-one-out Mahalanobis distance ``γ_f`` — of its residual
+    against the estimate from all the *other* measurements, ``eᵀ (I − wA)⁻¹ (I + (1 − w)A)⁻¹ e`` with ``e`` the
+    residual of the weighted estimate and ``A = H_f Σ H_fᵀ`` — then sets ``w_f = weight(γ_f / gate_f)``
+    (:func:`_weight`; 0 below ``min_weight``). Stops when the weights settle. Returns ``w (F,)`` and ``γ (F,)``.
+    """
+    F, _, c = H.shape
+    w = np.ones(F)
+    gamma = np.zeros(F)
+    Ht = (H.reshape(-1, c) @ _chol_psd(P)).reshape(H.shape)
+    for _ in range(max(iterations, 1)):
+        sw = np.sqrt(w)[:, None, None]
+        Hw = (Ht * sw).reshape(-1, c)
+        Lc = np.linalg.cholesky(np.eye(c) + Hw.T @ Hw)
+        y = cho_solve((Lc, True), np.einsum("fnc,fn->c", Ht, r * w[:, None]))
+        e = r - Ht @ y
+        for sel, nr in _buckets(n_rows):
+            X = solve_triangular(Lc, Ht[sel, :nr].reshape(-1, c).T, lower=True, check_finite=False)
+            X = X.T.reshape(sel.size, nr, c)
+            A = X @ np.swapaxes(X, 1, 2)                                  # H_f Σ H_fᵀ
+            wb = w[sel, None, None]
+            eye = np.eye(nr)
+            M = (eye - wb * A) @ (eye + (1.0 - wb) * A)
+            eb = e[sel, :nr]
+            gamma[sel] = np.einsum("fi,fi->f", eb, np.linalg.solve(M, eb[..., None])[..., 0])
+        w_new = _weight(gamma / gate, mode)
+        w_new[w_new < min_weight] = 0.0
+        if np.allclose(w_new, w, rtol=0.0, atol=1e-3):
+            w = w_new
+            break
+        w = w_new
+    return w, gamma
+
+
+def _pixel_space(z: Array, jac: list[Array], cc: NDArray[np.int64], mask: NDArray[np.bool_],
+                 calib: OnlineCalibration, intr_col: NDArray[np.int64]) -> dict[int, Array]:
+    """In place: predicted normalised coordinates ``z`` to pixels and the Jacobians ``jac`` (each ``(..., 2, k)``)
+    chained with ``∂uv/∂xy`` of each camera; returns the intrinsic Jacobians of the estimated cameras."""
+    H_in: dict[int, Array] = {}
+    for c, cam in enumerate(calib.cameras):
+        sel = mask & (cc == c)
+        if not np.any(sel):
+            continue
+        zn = z[sel]
+        J2 = cam.normalized_to_pixel_jacobian(zn)
+        for J in jac:
+            J[sel] = J2 @ J[sel]
+        if intr_col[c] >= 0:
+            H_in[c] = intrinsic_jacobian(cam, zn)
+        z[sel] = cam.normalized_to_pixel(zn)
+    return H_in
+
+
+def calib_columns(H_e: Array | None, H_in: dict[int, Array], cc: NDArray[np.int64], mask: NDArray[np.bool_],
+                  ext_col: NDArray[np.int64], intr_col: NDArray[np.int64], ncal: int) -> Array:
+    """The calibration columns ``(F, M, 2, ncal)`` of each observation: its camera's extrinsic Jacobian ``H_e
+    (F, M, 2, 6)`` at ``ext_col[c]`` and intrinsic Jacobian ``H_in[c] (n_c, 2, k)`` (observations of camera ``c``
+    in mask order) at ``intr_col[c]`` (−1: not estimated)."""
+    out = np.zeros(mask.shape + (2, ncal))
+    for c in range(ext_col.size):
+        sel = mask & (cc == c)
+        if ext_col[c] >= 0 and H_e is not None:
+            out[sel, :, ext_col[c]:ext_col[c] + 6] = H_e[sel]
+        if c in H_in:
+            out[sel, :, intr_col[c]:intr_col[c] + H_in[c].shape[-1]] = H_in[c]
+    return out
+
+
+def assemble(cols: Columns, clones: list[PoseClone], obs: FeatureObs, H_f: Array, H_x: Array, res: Array,
+             H_cal: Array | None = None) -> Array:
+    """The system ``[H_f | H_x | H_calib | r] (F, M, 2, cols.size + 1)`` of padded per-feature observations: ``H_f
+    (F, M, 2, 3)`` in the 3 leading columns, each observation's clone Jacobian ``H_x (F, M, 2, 6)`` in the columns
+    of its clone, ``H_cal (F, M, 2, n)`` in the columns after the clones, residuals last; zero in the padding."""
+    F, M = obs.mask.shape
+    w = obs.mask.astype(float)[..., None, None]
+    A = np.zeros((F, M, 2, cols.size + 1))
+    A[..., 0:3] = H_f * w
+    A[..., -1] = res * w[..., 0]
+    Ax = A[..., cols.span(clones)].reshape(F, M, 2, len(clones), 6)           # a view into A
+    fi, mi = np.nonzero(obs.mask)
+    Ax[fi, mi, :, obs.clone_idx[fi, mi], :] = H_x[fi, mi]
+    if H_cal is not None and H_cal.shape[-1]:
+        A[..., cols.span(clones).stop:cols.size] = H_cal * w
+    return A
+
+
+def clone_jacobians(clones: list[PoseClone], obs: FeatureObs, p_f: Array, ext: Extrinsics, use_fej: bool,
+                    with_extrinsic: bool = False) -> tuple[Array, ...]:
+    """Prediction ``z (F, M, 2)`` of the points ``p_f (F, 3)`` in every observation slot and the Jacobians w.r.t.
+    the observing clone ``[δθ, δp]`` ``(F, M, 2, 6)`` and the point ``(F, M, 2, 3)`` (at the clones' first
+    estimates with ``use_fej``), and with ``with_extrinsic`` w.r.t. the camera's extrinsic ``(F, M, 2, 6)``."""
+    ci, cc = obs.clone_idx, obs.cam_idx
+    R_GI = np.stack([c.R for c in clones])[ci]
+    p_I = np.stack([c.p for c in clones])[ci]
+    R_lin = np.stack([c.R_fej for c in clones])[ci] if use_fej else None
+    p_lin = np.stack([c.p_fej for c in clones])[ci] if use_fej else None
+    out = measurement_jacobians(R_GI, p_I, ext.R_CI[cc], ext.p_IinC[cc], p_f[:, None, :], R_lin, p_lin,
+                                with_extrinsic=with_extrinsic)
+    z, H_th, H_p, H_f = out[:4]
+    return (z, np.concatenate([H_th, H_p], axis=-1), H_f) + tuple(out[4:])
+
+
+def feature_systems(clones: list[PoseClone], sub: FeatureObs, p_f: Array, ext: Extrinsics, params: MsckfParams,
+                    calib: OnlineCalibration | None = None) -> tuple[Array, Columns]:
+    """The whitened system ``[H_f | H_x | H_calib | r]`` of every feature of ``sub`` (triangulated at ``p_f (F, 3)``):
+    ``A (F, M, 2, cols.size + 1)``, rows per observation slot and image axis (zero in the padding), columns
+    ``cols`` over ``[clones, calibration blocks]`` after 3 leading ``H_f`` columns."""
+    cc, mask = sub.cam_idx, sub.mask
+    ext_col, intr_col, ncal = calib.columns() if calib is not None else (np.zeros(0, np.int64), None, 0)
+    cal_blocks: list[Block] = calib.measurement_blocks() if calib is not None else []
+    z, H_x, H_f, *H_e = clone_jacobians(clones, sub, p_f, ext, params.use_fej, with_extrinsic=ncal > 0)
+    meas, sigma, drift, H_in = sub.xy, params.sigma_norm, params.drift_norm, {}
+    if calib is not None and calib.pixel_measurements:
+        if sub.uv is None:
+            raise ConfigError("pixel measurements (backend.calib.intrinsics) need a FeatureDatabase(keep_uv=True)")
+        meas, sigma, drift = sub.uv, params.sigma_pixel, params.drift_pixel
+        H_in = _pixel_space(z, [H_x, H_f, *H_e], cc, mask, calib, intr_col)
+    cols = Columns(list(clones) + cal_blocks, lead=3)
+    H_cal = calib_columns(H_e[0] if H_e else None, H_in, cc, mask, ext_col, intr_col, ncal) if ncal else None
+    A = assemble(cols, clones, sub, H_f, H_x, meas - z, H_cal)
+    whiten(A, track_noise_factor(sub.ages(), mask, sigma, drift), sigma)
+    return A, cols
+
+
+def gate_and_weigh(proj: Array, n_rows: NDArray[np.int64], P: Array, chi2_multiplier: float, robust: str = "none",
+                   iterations: int = 3, min_weight: float = 0.1) -> tuple[Array, Array, Array]:
+    """The χ² gate and the robust weights of whitened systems ``proj (F, n, c + 1)`` (``[H | r]``, the first
+    ``n_rows`` rows real) over a state of covariance ``P``: returns the prior Mahalanobis distances ``γ``, the
+    weights ``w`` (0: rejected; 1 or 0 without ``robust``) and the leave-one-out distances of the systems that
+    passed the gate (``nan`` for the others, and without reweighting)."""
+    gamma = mahalanobis(proj[..., :-1], proj[..., -1], n_rows, P)
+    gate = chi2_multiplier * chi2_95(n_rows)
+    w = (gamma < gate).astype(float)
+    loo = np.full(gamma.shape, np.nan)
+    acc = np.flatnonzero(w > 0)
+    if robust != "none" and acc.size > 1:
+        w[acc], loo[acc] = robust_weights(proj[acc, :, :-1], proj[acc, :, -1], n_rows[acc], P, gate[acc], robust,
+                                          iterations, min_weight)
+    return gamma, w, loo
+
+
+def stacked_update(sm: StateManager, blocks: list[Block], proj: Array, w: Array, t_ns: int | None) -> int:
+    """One EKF update with the whitened systems ``proj (F, n, c + 1)`` weighted by ``w`` (rows times ``sqrt(w)``,
+    unit noise), compressed when taller than wide. Returns the number of rows used."""
+    use = w > 0
+    Ab = (proj[use] * np.sqrt(w[use])[:, None, None]).reshape(-1, proj.shape[-1])   # padded rows add nothing
+    if Ab.shape[0] > Ab.shape[1]:
+        Ab = compress(Ab)
+    sm.update(blocks, Ab[:, :-1], Ab[:, -1], 1.0, t_ns=t_ns)
+    return int(Ab.shape[0])
+
+
 def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext: Extrinsics,
                  params: MsckfParams, t_ns: int | None = None, calib: OnlineCalibration | None = None
                  ) -> tuple[NDArray[np.int64], dict]:
@@ -171,131 +443,44 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
 
     With ``calib`` (online calibration) the Jacobians gain columns for its extrinsic and intrinsic blocks
     and, when it estimates intrinsics, the residuals are raw pixels (``obs.uv``) with ``params.sigma_pixel``.
-    Returns a per-feature outcome code (``USED``, ``REJ_TRI``, ``REJ_CHI2``) and statistics.
+    Returns a per-feature outcome code (``USED``, ``REJ_TRI``, ``REJ_CHI2``: the χ² gate or the robust
+    reweighting) and statistics: counts, stage times, and for the triangulated features ``gamma`` (prior
+    Mahalanobis distance), ``dof``, ``weight`` (0: rejected) and ``gamma_loo`` (leave-one-out distance, ``nan``
+    without reweighting).
     """
     F = len(obs)
     outcome = np.full(F, REJ_TRI, dtype=np.int64)
-    stats = {"features": F, "used": 0, "rows": 0}
+    stats: dict = {"features": F, "used": 0, "rows": 0}
     tick = _clock
     t0 = tick()
     if F == 0:
         return outcome, stats
-    K = len(clones)
-    R_GI = np.stack([c.R for c in clones])
-    p_I = np.stack([c.p for c in clones])
-    ci, cc, mask = obs.clone_idx, obs.cam_idx, obs.mask
-    R_IC = np.swapaxes(ext.R_CI, -1, -2)
-    p_CinI = -np.einsum("cij,cj->ci", R_IC, ext.p_IinC)
-    # camera poses per (clone, camera), then gathered per observation
-    R_GC_kc = R_GI[:, None] @ R_IC[None]                                       # (K, C, 3, 3)
-    p_CinG_kc = p_I[:, None] + np.einsum("kij,cj->kci", R_GI, p_CinI)          # (K, C, 3)
-    R_GC = R_GC_kc[ci, cc]
-    p_CinG = p_CinG_kc[ci, cc]
-    tri = triangulate(R_GC, p_CinG, obs.xy, mask, min_depth=params.min_depth, max_depth=params.max_depth,
-                      min_parallax_rad=params.min_parallax_rad, max_reproj=params.max_reproj)
+    tri = triangulate_features(clones, obs, ext, params)
     good = tri.ok
     stats["t_triangulation"] = tick() - t0
     if not np.any(good):
         return outcome, stats
     sub = obs.subset(good)
-    gidx = np.flatnonzero(good)
-    ci, cc, mask, xy = sub.clone_idx, sub.cam_idx, sub.mask, sub.xy
-    Fg, M = mask.shape
-    p_f = tri.p_G[good][:, None, :]
-    if params.use_fej:
-        R_lin = np.stack([c.R_fej for c in clones])[ci]
-        p_lin = np.stack([c.p_fej for c in clones])[ci]
-    else:
-        R_lin = p_lin = None
-    ncal = 0
-    cal_blocks: list = []
-    if calib is not None:
-        ext_col, intr_col, ncal = calib.columns()
-        cal_blocks = calib.measurement_blocks()
-    out = measurement_jacobians(R_GI[ci], p_I[ci], ext.R_CI[cc], ext.p_IinC[cc], p_f, R_lin, p_lin,
-                                with_extrinsic=ncal > 0)
-    z, H_th, H_p, H_f = out[:4]
-    meas = xy
-    sigma = params.sigma_norm
-    H_in: dict[int, Array] = {}
-    if calib is not None and calib.pixel_measurements:
-        if sub.uv is None:
-            raise ValueError("pixel measurements need a FeatureDatabase(keep_uv=True)")
-        meas, sigma = sub.uv, params.sigma_pixel
-        for c, cam in enumerate(calib.cameras):
-            sel = mask & (cc == c)
-            if not np.any(sel):
-                continue
-            zn = z[sel]
-            J2 = cam.normalized_to_pixel_jacobian(zn)
-            H_th[sel] = J2 @ H_th[sel]
-            H_p[sel] = J2 @ H_p[sel]
-            H_f[sel] = J2 @ H_f[sel]
-            if ncal:
-                out[4][sel] = J2 @ out[4][sel]
-            if intr_col[c] >= 0:
-                H_in[c] = intrinsic_jacobian(cam, zn)
-            z[sel] = cam.normalized_to_pixel(zn)
-    w = mask.astype(float)
-    n_obs = mask.sum(axis=1)
-    upd_blocks = list(clones) + cal_blocks
-    cols = Columns(upd_blocks, lead=3)
-    ncol = cols.state_size
-    # one augmented system per feature: [H_f | H_x | H_calib | r], rows = observation slots x 2
-    A = np.zeros((Fg, M, 2, cols.size + 1))
-    A[..., 0:3] = H_f * w[..., None, None]
-    A[..., -1] = (meas - z) * w[..., None]
-    Ax = A[..., cols.span(clones)].reshape(Fg, M, 2, K, 6)                    # a view into A
-    fi, mi = np.nonzero(mask)
-    kk = ci[fi, mi]
-    Ax[fi, mi, :, kk, 0:3] = H_th[fi, mi]
-    Ax[fi, mi, :, kk, 3:6] = H_p[fi, mi]
-    if ncal:
-        Ac = A[..., cols.span(cal_blocks)]
-        for c in range(ext_col.size):
-            sel = mask & (cc == c)
-            if ext_col[c] >= 0:
-                Ac[sel, :, ext_col[c]:ext_col[c] + 6] = out[4][sel]
-            if c in H_in:
-                Ac[sel, :, intr_col[c]:intr_col[c] + H_in[c].shape[-1]] = H_in[c]
-    A = A.reshape(Fg, 2 * M, -1)
+    A, cols = feature_systems(clones, sub, tri.p_G[good], ext, params, calib)
+    A = A.reshape(len(sub), -1, cols.size + 1)
     t1 = tick()
     stats["t_jacobians"] = t1 - t0 - stats["t_triangulation"]
     nullspace_project(A, 3)
     stats["t_nullspace"] = tick() - t1
     proj = A[:, 3:, 3:]                                                        # (Fg, 2M-3, ncol+1)
-    n_rows = 2 * n_obs - 3
-    # Mahalanobis gating per feature, in buckets of similar size (padding rows cost time, not accuracy)
-    sigma2 = sigma ** 2
-    P_cc = sm.cov(upd_blocks)
-    gamma = np.empty(Fg)
-    order = np.argsort(n_rows, kind="stable")
-    for sel in np.array_split(order, min(3, Fg)):
-        if sel.size == 0:
-            continue
-        nr = int(n_rows[sel].max())
-        Hb = proj[sel, :nr, :-1]
-        rb = proj[sel, :nr, -1]
-        HP = (Hb.reshape(-1, ncol) @ P_cc).reshape(Hb.shape)         # one large GEMM instead of F small ones
-        S = HP @ np.swapaxes(Hb, 1, 2)
-        S[:, np.arange(nr), np.arange(nr)] += sigma2
-        gamma[sel] = np.einsum("fi,fi->f", rb, np.linalg.solve(S, rb[..., None])[..., 0])
-    accept = gamma < params.chi2_multiplier * chi2_95(n_rows)
+    n_rows = 2 * sub.mask.sum(axis=1) - 3
+    P_cc = sm.cov(cols.blocks)
+    gamma, w, loo = gate_and_weigh(proj, n_rows, P_cc, params.chi2_multiplier, params.robust,
+                                   params.robust_iterations, params.robust_min_weight)
+    accept = w > 0
     t2 = tick()
     stats["t_chi2"] = t2 - t1 - stats["t_nullspace"]
-    outcome[gidx] = np.where(accept, USED, REJ_CHI2)
-    stats["gamma"] = gamma
+    outcome[np.flatnonzero(good)] = np.where(accept, USED, REJ_CHI2)
+    stats.update(gamma=gamma, dof=n_rows, weight=w, gamma_loo=loo)
     if not np.any(accept):
         return outcome, stats
-    Ab = proj[accept].reshape(-1, ncol + 1)           # padded rows are exactly zero and add nothing
-    if Ab.shape[0] > Ab.shape[1]:
-        Ab = compress(Ab)
-    H = Ab[:, :-1]
-    res = Ab[:, -1]
     t3 = tick()
-    stats["t_compress"] = t3 - t2
-    sm.update(upd_blocks, H, res, sigma2, t_ns=t_ns)
+    stats["rows"] = stacked_update(sm, cols.blocks, proj, w, t_ns)
     stats["t_ekf"] = tick() - t3
     stats["used"] = int(accept.sum())
-    stats["rows"] = int(H.shape[0])
     return outcome, stats

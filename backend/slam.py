@@ -47,10 +47,22 @@ import numpy as np
 from numpy.typing import NDArray
 
 from backend.config import MsckfConfig, SlamConfig
-from backend.features import FeatureDatabase
-from backend.msckf import Extrinsics, chi2_95, compress, measurement_jacobians
-from backend.state import Columns, PoseClone, StateManager, VectorBlock
-from backend.triangulation import triangulate
+from backend.features import FeatureDatabase, FeatureObs
+from backend.msckf import (
+    Extrinsics,
+    assemble,
+    calib_columns,
+    chi2_95,
+    gate_and_weigh,
+    measurement_jacobians,
+    nullspace_project,
+    robust_weights,
+    stacked_update,
+    track_noise_factor,
+    triangulate_features,
+    whiten,
+)
+from backend.state import Block, Columns, PoseClone, StateManager, VectorBlock
 from vio.geometry import hat, so3_log
 
 log = logging.getLogger(__name__)
@@ -75,12 +87,15 @@ class SlamParams:
     selection: str = "spread"           # which candidates first: "spread" (in the image) or "track_length"
     max_updates: int = 0                # accepted updates after which a landmark is marginalised; 0 = never
     drift_norm: float = 0.0             # track drift per sqrt(frame), normalised units: landmark random walk
+    robust: str = "none"                # "none", "huber", "cauchy": reweighting after the χ² gate
+    robust_iterations: int = 3
+    robust_min_weight: float = 0.1
 
     @classmethod
     def from_config(cls, c: SlamConfig, gates: MsckfConfig, focal_px: float, window_size: int,
                     use_fej: bool = True) -> SlamParams:
-        """The ``backend.slam`` section in normalised units; triangulation gates and the χ² multiplier are the
-        MSCKF's (``backend.msckf``); auto (-1) track-model values count as 0 here (see
+        """The ``backend.slam`` section in normalised units; triangulation gates, the χ² multiplier and the robust
+        passes are the MSCKF's (``backend.msckf``); auto (-1) track-model values count as 0 here (see
         ``EstimatorConfig.for_klt_front_end``)."""
         return cls(max_features=c.max_features, min_track=c.min_track_length or window_size + 1,
                    sigma_norm=c.pixel_noise / focal_px, chi2_multiplier=gates.chi2_multiplier, max_fails=c.max_fails,
@@ -88,7 +103,12 @@ class SlamParams:
                    min_parallax_rad=float(np.deg2rad(gates.min_parallax_deg)),
                    max_reproj=gates.max_reproj_px / focal_px, use_fej=use_fej, parametrization=c.parametrization,
                    window_size=window_size, selection=c.selection, max_updates=max(c.max_updates, 0),
-                   drift_norm=max(c.track_drift_px, 0.0) / focal_px)
+                   drift_norm=max(c.track_drift_px, 0.0) / focal_px, robust=c.robust,
+                   robust_iterations=gates.robust_iterations, robust_min_weight=gates.robust_min_weight)
+
+    def gate_options(self) -> tuple[float, str, int, float]:
+        """``(chi2_multiplier, robust, robust_iterations, robust_min_weight)`` for :func:`gate_and_weigh`."""
+        return self.chi2_multiplier, self.robust, self.robust_iterations, self.robust_min_weight
 
 
 PARAMETRIZATIONS = ("global", "anchored_inverse_depth")
@@ -243,11 +263,9 @@ class SlamManager:
     def _ext_columns(He: Array, cam: NDArray[np.int64], pos: NDArray[np.int64], n_ext: int) -> Array:
         """Per-observation extrinsic Jacobians ``He (n, 2, 6)`` placed in the slot of each observation's camera:
         ``(n, 2, 6 n_ext)``."""
-        out = np.zeros(He.shape[:-1] + (6 * n_ext,))
-        for i in range(He.shape[0]):
-            if pos[cam[i]] >= 0:
-                out[i, :, 6 * pos[cam[i]]:6 * pos[cam[i]] + 6] = He[i]
-        return out
+        col = np.where(pos >= 0, 6 * pos, -1)
+        return calib_columns(He[:, None], {}, cam[:, None], np.ones((cam.size, 1), dtype=bool), col, col,
+                             6 * n_ext)[:, 0]
 
     @property
     def anchored(self) -> bool:
@@ -320,7 +338,8 @@ class SlamManager:
         """Update the landmarks with their observations in frame ``t_ns`` (the newest clone), marginalise
         the lost ones, and drop the SLAM ids from the feature database. Anchored landmarks whose anchor is
         the oldest clone of a full window (it is marginalised at the end of this frame) move to the newest
-        clone first."""
+        clone first. Each landmark is χ²-gated on its own rows, then (``robust``) reweighted by its
+        leave-one-out distance within the frame's stacked update."""
         st = SlamStats()
         if not self.landmarks:
             return st
@@ -330,52 +349,84 @@ class SlamManager:
             self.change_anchors(sm, next(iter(sm.clones.values())), clone)
         if p.drift_norm > 0:
             self.add_drift(sm, clone)
+        li, ca, xy = self._take_observations(db, t_ns)
+        lms, li, ca, xy = self._drop_unseen(sm, clone, li, ca, xy, st)
+        if not lms:
+            return st
+        Hl, rl, n_obs, blocks_l = self._landmark_systems(clone, lms, li, ca, xy)
+        # χ² gate of each landmark on its own rows (its blocks' marginal covariance)
+        Psub = sm.cov_batch(blocks_l)                      # (L, D, D)
+        S = Hl @ Psub @ np.swapaxes(Hl, 1, 2)
+        S[:, np.arange(S.shape[1]), np.arange(S.shape[1])] += 1.0
+        gamma = np.einsum("li,li->l", rl, np.linalg.solve(S, rl[..., None])[..., 0])
+        gate = p.chi2_multiplier * chi2_95(2 * n_obs)
+        w = (gamma <= gate).astype(float)
+        acc = np.flatnonzero(w > 0)
+        if acc.size:
+            blocks, Ab = self._union_system(clone, [blocks_l[j] for j in acc], Hl[acc], rl[acc])
+            if p.robust != "none" and acc.size > 1:
+                w[acc] = robust_weights(Ab[..., :-1], Ab[..., -1], 2 * n_obs[acc], sm.cov(blocks), gate[acc],
+                                        p.robust, p.robust_iterations, p.robust_min_weight)[0]
+            if np.any(w[acc] > 0):
+                stacked_update(sm, blocks, Ab, w[acc], t_ns)
+        if self.diag is not None:
+            self.diag.extend((int(t_ns), lm.fid, lm.updates, float(g), int(2 * n), bool(a))
+                             for lm, g, n, a in zip(lms, gamma, n_obs, w > 0))
+        for fid in self._count_outcomes(lms, w > 0, status, st):
+            self._marginalize(sm, fid)
+            st.marginalized += 1
+            st.lost_ids.append(fid)
+        return st
+
+    def _take_observations(self, db: FeatureDatabase, t_ns: int) -> tuple[IntArray, IntArray, Array]:
+        """The landmarks' observations in frame ``t_ns``: landmark index (into :attr:`ids`), camera index and
+        normalised coordinates; the SLAM ids are removed from that frame of ``db`` (only it holds them)."""
         rec = db.frames.get(int(t_ns), {})
         ids = self.ids
-        lm_i, cam_i, xy_l = [], [], []
+        lm_i, cam_i, xy_l = [np.zeros(0, dtype=np.int64)], [np.zeros(0, dtype=np.int64)], [np.zeros((0, 2))]
         for c, cam in enumerate(self.cam_ids):
-            if cam not in rec:
+            if cam not in rec or rec[cam][0].size == 0:
                 continue
             fid, fxy = rec[cam]
-            if fid.size == 0:
-                continue
             pos = np.minimum(np.searchsorted(fid, ids), fid.size - 1)
             hit = fid[pos] == ids
             lm_i.append(np.flatnonzero(hit))
             cam_i.append(np.full(int(hit.sum()), c))
             xy_l.append(fxy[pos[hit]])
-        for cam, (fid, fxy) in list(rec.items()):       # only this frame holds SLAM ids (see initialize)
+        for cam, (fid, fxy) in list(rec.items()):
             if fid.size:
                 keep = ~np.isin(fid, ids, assume_unique=True)
                 rec[cam] = (fid[keep], fxy[keep])
-        li = np.concatenate(lm_i) if lm_i else np.zeros(0, dtype=np.int64)
-        ca = np.concatenate(cam_i) if cam_i else np.zeros(0, dtype=np.int64)
-        xy = np.concatenate(xy_l) if xy_l else np.zeros((0, 2))
-        # landmarks not seen now, or behind the camera: marginalise
+        return np.concatenate(lm_i), np.concatenate(cam_i), np.concatenate(xy_l)
+
+    def _drop_unseen(self, sm: StateManager, clone: PoseClone, li: IntArray, ca: IntArray, xy: Array,
+                     st: SlamStats) -> tuple[list[Landmark], IntArray, IntArray, Array]:
+        """Marginalise the landmarks not seen in the newest image or behind its camera; returns the others and
+        their observations (landmark index now into that list)."""
+        ids = self.ids
         all_lms = [self.landmarks[int(i)] for i in ids]
         pf = self.positions(all_lms)
-        R_CI, p_IinC = self.ext.R_CI[ca], self.ext.p_IinC[ca]
-        P_C = np.einsum("nij,nj->ni", R_CI @ clone.R.T, pf[li] - clone.p) + p_IinC
-        seen = np.zeros(ids.size, dtype=bool)
-        seen[li] = True
-        behind = np.zeros(ids.size, dtype=bool)
-        behind[li[P_C[:, 2] < 0.5 * p.min_depth]] = True
-        drop = ~seen | behind
+        P_C = np.einsum("nij,nj->ni", self.ext.R_CI[ca] @ clone.R.T, pf[li] - clone.p) + self.ext.p_IinC[ca]
+        drop = np.ones(ids.size, dtype=bool)
+        drop[li] = False
+        drop[li[P_C[:, 2] < 0.5 * self.params.min_depth]] = True
         for fid in ids[drop]:
             self._marginalize(sm, int(fid))
             st.marginalized += 1
             st.lost_ids.append(int(fid))
-        keep_obs = ~drop[li]
-        if not np.any(keep_obs):
-            return st
         live = np.flatnonzero(~drop)                       # indices into ids
         remap = np.full(ids.size, -1)
         remap[live] = np.arange(live.size)
-        li, ca, xy, R_CI, p_IinC = remap[li[keep_obs]], ca[keep_obs], xy[keep_obs], R_CI[keep_obs], p_IinC[keep_obs]
-        lms = [all_lms[i] for i in live]
-        L, C = len(lms), len(self.cam_ids)
-        ext_blocks, ext_pos = self._ext() if not self.anchored else ([], None)
-        # batched Jacobians: columns [clone (6) | anchor clone (6), anchored only | landmark (3)]
+        keep = ~drop[li]
+        return [all_lms[i] for i in live], remap[li[keep]], ca[keep], xy[keep]
+
+    def _observation_jacobians(self, clone: PoseClone, lms: list[Landmark], li: IntArray, ca: IntArray
+                               ) -> tuple[Array, Array, list[Block]]:
+        """Prediction ``z (n, 2)`` and Jacobian ``(n, 2, D)`` of each observation over its landmark's blocks
+        ``[clone, anchor clone | landmark]`` (anchored) or ``[clone, landmark, extrinsics...]`` (global), and the
+        estimated extrinsic blocks."""
+        p = self.params
+        R_CI, p_IinC = self.ext.R_CI[ca], self.ext.p_IinC[ca]
         if self.anchored:
             theta = np.stack([lm.block.value for lm in lms])[li]
             anchors = [lm.anchor for lm in lms]
@@ -387,85 +438,73 @@ class SlamManager:
                        np.stack([a.p_fej for a in anchors])[li])
             z, Hx, HA, Hf = anchored_landmark_jacobians(clone.R, clone.p, R_CI, p_IinC, theta, R_A, p_A,
                                                         self.ext.R_CI[0], self.ext.p_IinC[0], lin)
-            Hobs = np.concatenate([Hx, HA, Hf], axis=-1)
-        else:
-            pfl = pf[live]
-            if p.use_fej:
-                fej = np.stack([lm.block.fej for lm in lms])
-                z, Hx, Hf = landmark_jacobians(clone.R, clone.p, R_CI, p_IinC, pfl[li], clone.R_fej, clone.p_fej,
-                                               fej[li])
-            else:
-                z, Hx, Hf = landmark_jacobians(clone.R, clone.p, R_CI, p_IinC, pfl[li])
-            Hobs = np.concatenate([Hx, Hf], axis=-1)
-            if ext_blocks:
-                R_l, p_l = (clone.R_fej, clone.p_fej) if p.use_fej else (clone.R, clone.p)
-                pf_l = fej[li] if p.use_fej else pfl[li]
-                He = measurement_jacobians(R_l, p_l, R_CI, p_IinC, pf_l, with_extrinsic=True)[4]
-                Hobs = np.concatenate([Hobs, self._ext_columns(He, ca, ext_pos, len(ext_blocks))], axis=-1)
-        D = Hobs.shape[-1]
-        # padded per-landmark systems (L, 2C, D), zero rows where a camera is missing
+            return z, np.concatenate([Hx, HA, Hf], axis=-1), []
+        ext_blocks, ext_pos = self._ext()
+        pf = self.positions(lms)[li]
+        R_l, p_l = (clone.R_fej, clone.p_fej) if p.use_fej else (clone.R, clone.p)
+        pf_l = np.stack([lm.block.fej for lm in lms])[li] if p.use_fej else pf
+        z = measurement_jacobians(clone.R, clone.p, R_CI, p_IinC, pf)[0]
+        _, Hx, Hf = landmark_jacobians(R_l, p_l, R_CI, p_IinC, pf_l)
+        H = np.concatenate([Hx, Hf], axis=-1)
+        if ext_blocks:
+            He = measurement_jacobians(R_l, p_l, R_CI, p_IinC, pf_l, with_extrinsic=True)[4]
+            H = np.concatenate([H, self._ext_columns(He, ca, ext_pos, len(ext_blocks))], axis=-1)
+        return z, H, ext_blocks
+
+    def _landmark_systems(self, clone: PoseClone, lms: list[Landmark], li: IntArray, ca: IntArray, xy: Array
+                          ) -> tuple[Array, Array, IntArray, list[list[Block]]]:
+        """Whitened padded per-landmark systems ``H (L, 2C, D)``, ``r (L, 2C)`` (zero rows where a camera is
+        missing), the observation counts and each landmark's blocks (an anchor equal to the clone repeats its
+        columns: they add up, in the gate as in the stacked update)."""
+        z, Hobs, ext_blocks = self._observation_jacobians(clone, lms, li, ca)
+        L, C, D = len(lms), len(self.cam_ids), Hobs.shape[-1]
         order = np.lexsort((ca, li))
         li, z, Hobs, xy = li[order], z[order], Hobs[order], xy[order]
-        first = np.searchsorted(li, np.arange(L))
-        slot = np.arange(li.size) - first[li]            # rank of each observation within its landmark
+        slot = np.arange(li.size) - np.searchsorted(li, np.arange(L))[li]   # rank within its landmark
         Hl = np.zeros((L, C, 2, D))
         rl = np.zeros((L, C, 2))
         Hl[li, slot] = Hobs
         rl[li, slot] = xy - z
-        Hl = Hl.reshape(L, 2 * C, D)
-        rl = rl.reshape(L, 2 * C)
-        n_obs = np.bincount(li, minlength=L)
-        sigma2 = p.sigma_norm ** 2
-        # per-landmark blocks and state indices (an anchor equal to the clone repeats its indices: the
-        # repeated columns of H then add up, in the gate as in the stacked update)
+        sigma = self.params.sigma_norm
         blocks_l = [[clone, lm.anchor, lm.block] if self.anchored else [clone, lm.block, *ext_blocks] for lm in lms]
-        Psub = sm.cov_batch(blocks_l)                      # (L, D, D)
-        S = Hl @ Psub @ np.swapaxes(Hl, 1, 2)
-        S[:, np.arange(2 * C), np.arange(2 * C)] += sigma2
-        gamma = np.einsum("li,li->l", rl, np.linalg.solve(S, rl[..., None])[..., 0])
-        accept = gamma <= p.chi2_multiplier * chi2_95(2 * n_obs)
-        if self.diag is not None:
-            self.diag.extend((int(t_ns), lm.fid, lm.updates, float(g), int(2 * n), bool(a))
-                             for lm, g, n, a in zip(lms, gamma, n_obs, accept))
-        failed = []
-        for j, lm in enumerate(lms):
-            if accept[j]:
+        return Hl.reshape(L, 2 * C, D) / sigma, rl.reshape(L, 2 * C) / sigma, np.bincount(li, minlength=L), blocks_l
+
+    @staticmethod
+    def _union_system(clone: PoseClone, blocks_l: list[list[Block]], Hl: Array, rl: Array
+                      ) -> tuple[list[Block], Array]:
+        """The landmarks' systems over the union of their blocks ``[clone, anchors, landmarks, extrinsics]``:
+        the blocks and ``[H | r] (L, n, Σ sizes + 1)``."""
+        cols = Columns([clone, *dict.fromkeys(b for bl in blocks_l for b in bl[1:] if b is not clone)])
+        gcol = np.stack([np.concatenate([np.arange(cols[b].start, cols[b].stop) for b in bl]) for bl in blocks_l])
+        nb, n, D = Hl.shape
+        Ab = np.zeros((nb, n, cols.size + 1))
+        jj, rr = np.arange(nb)[:, None], np.arange(n)[None, :]
+        for c in range(D):             # for one local column the target columns differ per landmark
+            Ab[jj, rr, gcol[:, c:c + 1]] += Hl[:, :, c]
+        Ab[..., -1] = rl
+        return cols.blocks, Ab
+
+    def _count_outcomes(self, lms: list[Landmark], accept: NDArray[np.bool_], status: dict[int, str],
+                        st: SlamStats) -> list[int]:
+        """Update counters and statuses; returns the ids to marginalise (failed ``max_fails`` times in a row, or
+        retired after ``max_updates``: the rest of the track becomes a new MSCKF feature)."""
+        p = self.params
+        out = []
+        for lm, a in zip(lms, accept):
+            if a:
                 lm.fails = 0
                 lm.updates += 1
                 status[lm.fid] = "slam"
+                st.updated += 1
                 if p.max_updates and lm.updates >= p.max_updates:
-                    failed.append(lm.fid)   # retired: the rest of its track becomes a new MSCKF feature
+                    out.append(lm.fid)
             else:
                 lm.fails += 1
                 st.rejected += 1
                 status[lm.fid] = "slam_rejected_chi2"
                 if lm.fails >= p.max_fails:
-                    failed.append(lm.fid)
-        acc = np.flatnonzero(accept)
-        if acc.size:
-            # one stacked update over [clone, the other anchors, the landmarks]
-            blocks: list = [clone]
-            col: dict[int, int] = {id(clone): 0}
-            for j in acc:
-                for b in blocks_l[j][1:]:
-                    if id(b) not in col:
-                        col[id(b)] = sum(x.size for x in blocks)
-                        blocks.append(b)
-            gcol = np.stack([np.concatenate([col[id(b)] + np.arange(b.size) for b in blocks_l[j]]) for j in acc])
-            nb = acc.size
-            Hbig = np.zeros((nb, 2 * C, sum(b.size for b in blocks)))
-            jj = np.arange(nb)[:, None]
-            rr = np.arange(2 * C)[None, :]
-            for c in range(D):             # for one local column the target columns differ per landmark
-                Hbig[jj, rr, gcol[:, c:c + 1]] += Hl[acc, :, c]
-            rows = (np.arange(2 * C)[None, :] < 2 * n_obs[acc][:, None]).reshape(-1)
-            sm.update(blocks, Hbig.reshape(nb * 2 * C, -1)[rows], rl[acc].reshape(-1)[rows], sigma2, t_ns=t_ns)
-            st.updated = nb
-        for fid in failed:
-            self._marginalize(sm, fid)
-            st.marginalized += 1
-            st.lost_ids.append(fid)
-        return st
+                    out.append(lm.fid)
+        return out
 
     # ------------------------------------------------------------------------------------------
     def candidates(self, db: FeatureDatabase, t_ns: int | None, cand: IntArray) -> IntArray:
@@ -502,122 +541,115 @@ class SlamManager:
                    status: dict[int, str], t_ns: int | None = None) -> IntArray:
         """Turn up to the free room of the candidate feature ids ``cand`` (long tracks; see
         :meth:`candidates`) into landmarks. Returns the ids that became landmarks (their observations are
-        removed from ``db``). Anchored landmarks are anchored in the first camera of the newest clone."""
+        removed from ``db``). Anchored landmarks are anchored in the first camera of the newest clone.
+
+        Steps: choose candidates, triangulate, build each one's whitened system over ``[landmark | clones |
+        extrinsics]`` (the landmarks' track model over the window: white noise and drift), split it by a QR of
+        the landmark columns, χ²-gate (and reweigh) the null-space rows; the first ``room`` that pass entirely
+        update the clones with those rows and are initialised from their three invertible rows (see the module
+        docstring)."""
         p = self.params
+        none = np.zeros(0, dtype=np.int64)
         room = p.max_features - len(self.landmarks)
         if room <= 0 or np.size(cand) == 0:
-            return np.zeros(0, dtype=np.int64)
-        cand = self.candidates(db, t_ns, cand)
-        if cand.size == 0:
-            return np.zeros(0, dtype=np.int64)
-        obs = db.gather(cand, [c.t_ns for c in clones], self.cam_ids)
-        ok = obs.n_clones >= p.min_track
-        if not np.any(ok):
-            return np.zeros(0, dtype=np.int64)
-        obs = obs.subset(ok)
-        K = len(clones)
-        if len(obs) > 2 * room:  # 2x room: some fail the checks below
-            if p.selection == "spread":
-                order = self._spread_order(obs, clones[-1], K, 2 * room)
-            else:  # longest tracks first, then most observations
-                order = np.lexsort((-obs.mask.sum(axis=1), -obs.n_clones))[:2 * room]
-            keep = np.zeros(len(obs), dtype=bool)
-            keep[order] = True
-            obs = obs.subset(keep)
-            if p.selection == "spread":  # keep the greedy order (subset sorts by id)
-                rank = np.empty(len(order), dtype=np.int64)
-                rank[np.argsort(order)] = np.arange(len(order))
-                perm = np.argsort(rank)
-                obs = type(obs)(obs.ids[perm], obs.clone_idx[perm], obs.cam_idx[perm], obs.xy[perm],
-                                obs.mask[perm], obs.n_clones[perm])
-        ext = self.ext
-        R_GI = np.stack([c.R for c in clones])
-        p_I = np.stack([c.p for c in clones])
-        R_IC = np.swapaxes(ext.R_CI, -1, -2)
-        p_CinI = -np.einsum("cij,cj->ci", R_IC, ext.p_IinC)
-        ci, cc, mask = obs.clone_idx, obs.cam_idx, obs.mask
-        R_GC = (R_GI[:, None] @ R_IC[None])[ci, cc]
-        p_CinG = (p_I[:, None] + np.einsum("kij,cj->kci", R_GI, p_CinI))[ci, cc]
-        tri = triangulate(R_GC, p_CinG, obs.xy, mask, min_depth=p.min_depth, max_depth=p.max_depth,
-                          min_parallax_rad=p.min_parallax_rad, max_reproj=p.max_reproj)
+            return none
+        obs = self._init_candidates(db, clones, t_ns, cand, room)
+        if obs is None:
+            return none
+        tri = triangulate_features(clones, obs, self.ext, p)
         if not np.any(tri.ok):
-            return np.zeros(0, dtype=np.int64)
-        sigma2 = p.sigma_norm ** 2
-        ext_blocks, ext_pos = self._ext() if not self.anchored else ([], None)
-        xblocks = list(clones) + ext_blocks          # the state the window's observations depend on
-        cols = Columns(xblocks, lead=3)              # [H_f | clones | extrinsics]
-        P_cc = sm.cov(xblocks)
-        R_fej = np.stack([c.R_fej for c in clones])
-        p_fej = np.stack([c.p_fej for c in clones])
-        anchor = clones[-1]
-        tops, bottoms, new = [], [], []
-        for f in np.flatnonzero(tri.ok):
-            if len(new) >= room:
-                break
-            m = mask[f]
-            k, c = ci[f][m], cc[f][m]
-            pf = tri.p_G[f]
-            n = int(m.sum())
-            A = np.zeros((2 * n, cols.size + 1))
-            Ax = A[:, cols.span(clones)].reshape(n, 2, K, 6)
-            if self.anchored:
-                P_FinA = ext.R_CI[0] @ (anchor.R.T @ (pf - anchor.p)) + ext.p_IinC[0]
-                if P_FinA[2] < 0.5 * p.min_depth:
-                    continue
-                value, _ = point_inverse_depth(P_FinA)
-                lin = (R_fej[k], p_fej[k], anchor.R_fej, anchor.p_fej) if p.use_fej else None
-                z, Hx, HA, Hf = anchored_landmark_jacobians(R_GI[k], p_I[k], ext.R_CI[c], ext.p_IinC[c], value,
-                                                            anchor.R, anchor.p, ext.R_CI[0], ext.p_IinC[0], lin)
-                Ax[np.arange(n), :, k, :] = Hx
-                Ax[:, :, K - 1, :] += HA
-            else:
-                value = pf
-                if p.use_fej:
-                    z, Hx, Hf = landmark_jacobians(R_GI[k], p_I[k], ext.R_CI[c], ext.p_IinC[c], pf, R_fej[k],
-                                                   p_fej[k])
-                else:
-                    z, Hx, Hf = landmark_jacobians(R_GI[k], p_I[k], ext.R_CI[c], ext.p_IinC[c], pf)
-                Ax[np.arange(n), :, k, :] = Hx
-                if ext_blocks:
-                    R_l, p_l = (R_fej[k], p_fej[k]) if p.use_fej else (R_GI[k], p_I[k])
-                    He = measurement_jacobians(R_l, p_l, ext.R_CI[c], ext.p_IinC[c], pf, with_extrinsic=True)[4]
-                    Ae = self._ext_columns(He, c, ext_pos, len(ext_blocks))
-                    A[:, cols.span(ext_blocks)] = Ae.reshape(2 * n, -1)
-            A[:, 0:3] = Hf.reshape(2 * n, 3)
-            A[:, -1] = (obs.xy[f][m] - z).reshape(-1)
-            Q, _ = np.linalg.qr(A[:, 0:3], mode="complete")
-            A = Q.T @ A
-            Hb, rb = A[3:, 3:-1], A[3:, -1]
-            S = Hb @ P_cc @ Hb.T + sigma2 * np.eye(Hb.shape[0])
-            gamma = float(rb @ np.linalg.solve(S, rb))
-            gate_ok = gamma <= p.chi2_multiplier * float(chi2_95(np.array([Hb.shape[0]]))[0])
-            if self.diag is not None:
-                self.diag.append((int(t_ns or 0), int(obs.ids[f]), -1, gamma, int(Hb.shape[0]), gate_ok))
-            if not gate_ok:
-                continue  # left to the MSCKF, which gates it again
-            tops.append(A[:3])
-            bottoms.append(A[3:, 3:])
-            new.append((int(obs.ids[f]), value))
-        if not new:
-            return np.zeros(0, dtype=np.int64)
+            return none
+        obs = obs.subset(tri.ok)                            # keeps the priority order
+        A, cols, values, ok = self._init_systems(clones, obs, tri.p_G[tri.ok])
+        nullspace_project(A, 3)
+        proj, n_rows = A[:, 3:, 3:], 2 * obs.mask.sum(axis=1) - 3
+        gamma, w, _ = gate_and_weigh(proj, n_rows, sm.cov(cols.blocks), *p.gate_options())
+        ok &= w == 1.0                                      # down-weighted ones are left to the MSCKF
+        if self.diag is not None:
+            self.diag.extend((int(t_ns or 0), int(f), -1, float(g), int(n), bool(o))
+                             for f, g, n, o in zip(obs.ids, gamma, n_rows, ok))
+        sel = np.flatnonzero(ok)[:room]
+        if sel.size == 0:
+            return none
         # 1. the null-space rows update the clones (exactly the MSCKF update of these features)
+        xblocks = cols.blocks
         before = [(c.R.copy(), c.p.copy()) for c in xblocks]
-        Ab = np.concatenate(bottoms, axis=0)
-        if Ab.shape[0] > Ab.shape[1]:
-            Ab = compress(Ab)
-        sm.update(xblocks, Ab[:, :-1], Ab[:, -1], sigma2, t_ns=t_ns)
+        stacked_update(sm, xblocks, proj[sel], np.ones(sel.size), t_ns)
         dth = so3_log(np.stack([R0.T @ c.R for c, (R0, _) in zip(xblocks, before)]))
         dp = np.stack([c.p - p0 for c, (_, p0) in zip(xblocks, before)])
         dx = np.concatenate([dth, dp], axis=1).reshape(-1)
         # 2. the three invertible rows initialise each landmark (P_ff, P_xf), one after the other
-        for (fid, value), top in zip(new, tops):
+        anchor = clones[-1]
+        for j in sel:
+            fid, top = int(obs.ids[j]), A[j, :3]
             Rf, Hx1, r1 = top[:, 0:3], top[:, 3:-1], top[:, -1]
-            value = value + np.linalg.solve(Rf, r1 - Hx1 @ dx)
-            block = VectorBlock(value, name=f"slam_{fid}", world_point=not self.anchored)
-            sm.add_invertible(block, xblocks, Rf, Hx1, r1, sigma2)
+            block = VectorBlock(values[j] + np.linalg.solve(Rf, r1 - Hx1 @ dx), name=f"slam_{fid}",
+                                world_point=not self.anchored)
+            sm.add_invertible(block, xblocks, Rf, Hx1, r1, 1.0)
             self.landmarks[fid] = Landmark(fid, block, anchor=anchor if self.anchored else None)
             status[fid] = "slam"
-        ids = np.array(sorted(f for f, _ in new), dtype=np.int64)
+        ids = np.sort(obs.ids[sel])
         db.remove_features(ids)
         self.total_initialized += len(ids)
         return ids
+
+    def _init_candidates(self, db: FeatureDatabase, clones: list[PoseClone], t_ns: int | None, cand: IntArray,
+                         room: int) -> FeatureObs | None:
+        """The observations of the candidates with tracks of ``min_track`` clones, at most ``2 room`` of them
+        (some fail the checks) in priority order (``selection``); None when there are none."""
+        p = self.params
+        cand = self.candidates(db, t_ns, cand)
+        if cand.size == 0:
+            return None
+        obs = db.gather(cand, [c.t_ns for c in clones], self.cam_ids)
+        ok = obs.n_clones >= p.min_track
+        if not np.any(ok):
+            return None
+        obs = obs.subset(ok)
+        if len(obs) <= 2 * room:
+            return obs
+        if p.selection == "spread":
+            order = self._spread_order(obs, clones[-1], len(clones), 2 * room)
+        else:  # longest tracks first, then most observations
+            order = np.lexsort((-obs.mask.sum(axis=1), -obs.n_clones))[:2 * room]
+        return obs.take(order)
+
+    def _init_systems(self, clones: list[PoseClone], obs: FeatureObs, p_f: Array
+                      ) -> tuple[Array, Columns, Array, NDArray[np.bool_]]:
+        """Whitened systems ``[H_f | H_x | r] (F, 2M, cols.size + 1)`` of the candidates (triangulated at ``p_f``)
+        over ``cols`` = ``[clones, extrinsics]`` after the three landmark columns (``p_FinG``, or ``(α, β, ρ)``
+        in the newest clone's first camera), the landmark values, and which candidates are usable (anchored:
+        in front of the anchor camera)."""
+        p, ext = self.params, self.ext
+        F, M = obs.mask.shape
+        ci, cc = obs.clone_idx, obs.cam_idx
+        R_GI = np.stack([c.R for c in clones])[ci]
+        p_I = np.stack([c.p for c in clones])[ci]
+        R_l = np.stack([c.R_fej for c in clones])[ci] if p.use_fej else R_GI
+        p_l = np.stack([c.p_fej for c in clones])[ci] if p.use_fej else p_I
+        ok = np.ones(F, dtype=bool)
+        if self.anchored:
+            anchor = clones[-1]
+            cols = Columns(list(clones), lead=3)
+            P_FinA = (p_f - anchor.p) @ anchor.R @ ext.R_CI[0].T + ext.p_IinC[0]
+            ok = P_FinA[:, 2] >= 0.5 * p.min_depth
+            values, _ = point_inverse_depth(np.where(ok[:, None], P_FinA, 1.0))
+            lin = (R_l, p_l, anchor.R_fej, anchor.p_fej) if p.use_fej else None
+            z, Hx, HA, Hf = anchored_landmark_jacobians(R_GI, p_I, ext.R_CI[cc], ext.p_IinC[cc], values[:, None],
+                                                        anchor.R, anchor.p, ext.R_CI[0], ext.p_IinC[0], lin)
+            A = assemble(cols, clones, obs, Hf, Hx, obs.xy - z)
+            A[..., cols[anchor]] += HA * obs.mask[..., None, None]
+        else:
+            ext_blocks, ext_pos = self._ext()
+            cols = Columns(list(clones) + ext_blocks, lead=3)
+            values = p_f
+            z = measurement_jacobians(R_GI, p_I, ext.R_CI[cc], ext.p_IinC[cc], p_f[:, None])[0]
+            _, Hx, Hf = landmark_jacobians(R_l, p_l, ext.R_CI[cc], ext.p_IinC[cc], p_f[:, None])
+            H_cal = None
+            if ext_blocks:
+                He = measurement_jacobians(R_l, p_l, ext.R_CI[cc], ext.p_IinC[cc], p_f[:, None], with_extrinsic=True)[4]
+                col = np.where(ext_pos >= 0, 6 * ext_pos, -1)
+                H_cal = calib_columns(He, {}, cc, obs.mask, col, col, 6 * len(ext_blocks))
+            A = assemble(cols, clones, obs, Hf, Hx, obs.xy - z, H_cal)
+        whiten(A, track_noise_factor(obs.ages(), obs.mask, p.sigma_norm, p.drift_norm), p.sigma_norm)
+        return A.reshape(F, 2 * M, -1), cols, values, ok

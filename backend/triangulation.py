@@ -48,14 +48,10 @@ def _project(theta: Array, R_CA: Array, p_AinC: Array) -> Array:
     return np.einsum("fmij,fj->fmi", R_CA, bearing) + theta[:, None, 2:3] * p_AinC
 
 
-def triangulate(R_GC: Array, p_CinG: Array, xy: Array, mask: NDArray[np.bool_], *, min_depth: float = 0.2,
-                max_depth: float = 60.0, min_parallax_rad: float = np.deg2rad(0.5), max_reproj: float = 0.01,
-                iterations: int = 2) -> TriangulationResult:
-    """Triangulate ``F`` features from their padded observations (see the module docstring)."""
-    F = xy.shape[0]
-    w = mask.astype(float)
-    R_CA, p_AinC = _relative(R_GC, p_CinG)
-    # --- linear initialisation: rows [1, 0, -x] and [0, 1, -y] of (R_CA P_A + p_AinC) -----------
+def _linear(R_CA: Array, p_AinC: Array, xy: Array, w: Array, min_depth: float) -> tuple[Array, NDArray[np.bool_]]:
+    """Linear initialisation: rows ``[1, 0, -x]`` and ``[0, 1, -y]`` of ``(R_CA P_A + p_AinC) = 0``, solved for all
+    features at once; returns ``(α, β, ρ) (F, 3)`` (the anchor ray at a nominal 5 m depth where the linear solution
+    is unusable) and which features had a solution."""
     x, y = xy[..., 0:1], xy[..., 1:2]
     A0 = (R_CA[..., 0, :] - x * R_CA[..., 2, :]) * w[..., None]          # (F, M, 3)
     A1 = (R_CA[..., 1, :] - y * R_CA[..., 2, :]) * w[..., None]
@@ -66,19 +62,22 @@ def triangulate(R_GC: Array, p_CinG: Array, xy: Array, mask: NDArray[np.bool_], 
     A2T = np.swapaxes(A2, 1, 2)
     ATA = A2T @ A2
     ATb = A2T @ b2
-    reason = np.zeros(F, dtype=np.int64)
-    det = np.linalg.det(ATA)
-    good = np.abs(det) > 1e-18
+    good = np.abs(np.linalg.det(ATA)) > 1e-18
     ATA[~good] = np.eye(3)
     P_A = np.linalg.solve(ATA, ATb)[..., 0]
     Z = P_A[:, 2]
-    reason[~good] = NO_SOLUTION
-    # fall back to the anchor ray at a nominal depth where the linear solution is unusable
     bad_init = ~good | (Z < min_depth)
     Zs = np.where(bad_init, 5.0, Z)
     theta = np.stack([np.where(bad_init, xy[:, 0, 0], P_A[:, 0] / Zs),
                       np.where(bad_init, xy[:, 0, 1], P_A[:, 1] / Zs), 1.0 / Zs], axis=1)
-    # --- Gauss-Newton in inverse depth (a small damping keeps it safe) ------------------------
+    return theta, good
+
+
+def _refine(theta: Array, R_CA: Array, p_AinC: Array, xy: Array, w: Array, iterations: int
+            ) -> tuple[Array, Array, Array]:
+    """Gauss-Newton in inverse depth (a small damping keeps it safe): returns ``θ``, the projections ``h (F, M, 3)``
+    and the masked residuals ``r (F, M, 2)`` at the result."""
+    F = theta.shape[0]
     Jh = np.stack([R_CA[..., :, 0], R_CA[..., :, 1], p_AinC], axis=-1)     # (F, M, 3, 3) dh/dθ
     damp = 1e-9 * np.eye(3)
     for it in range(iterations + 1):
@@ -100,9 +99,21 @@ def triangulate(R_GC: Array, p_CinG: Array, xy: Array, mask: NDArray[np.bool_], 
         step = np.linalg.solve(JTJ, JTr)[..., 0]
         step[~ok_solve] = 0.0
         theta = theta + step
+    return theta, h, r
+
+
+def triangulate(R_GC: Array, p_CinG: Array, xy: Array, mask: NDArray[np.bool_], *, min_depth: float = 0.2,
+                max_depth: float = 60.0, min_parallax_rad: float = np.deg2rad(0.5), max_reproj: float = 0.01,
+                iterations: int = 2) -> TriangulationResult:
+    """Triangulate ``F`` features from their padded observations (see the module docstring)."""
+    F = xy.shape[0]
+    w = mask.astype(float)
+    R_CA, p_AinC = _relative(R_GC, p_CinG)
+    theta, solved = _linear(R_CA, p_AinC, xy, w, min_depth)
+    theta, h, r = _refine(theta, R_CA, p_AinC, xy, w, iterations)
+    reason = np.where(solved, OK, NO_SOLUTION).astype(np.int64)
     cost = np.einsum("fmi,fmi->f", r, r)
-    n_obs = np.maximum(mask.sum(axis=1), 1)
-    rms = np.sqrt(cost / n_obs)
+    rms = np.sqrt(cost / np.maximum(mask.sum(axis=1), 1))
     rho = theta[:, 2]
     depth_A = 1.0 / np.where(np.abs(rho) < 1e-12, 1e-12, rho)
     depth_all = h[..., 2] * depth_A[:, None]
@@ -113,8 +124,7 @@ def triangulate(R_GC: Array, p_CinG: Array, xy: Array, mask: NDArray[np.bool_], 
     p_G = np.einsum("fij,fj->fi", R_GC[:, 0], bear_A) + p_CinG[:, 0]
     rays = p_G[:, None, :] - p_CinG
     rays /= np.maximum(np.linalg.norm(rays, axis=-1, keepdims=True), 1e-12)
-    cosang = np.einsum("fmi,fi->fm", rays, rays[:, 0])
-    cosang = np.where(mask, cosang, 1.0)
+    cosang = np.where(mask, np.einsum("fmi,fi->fm", rays, rays[:, 0]), 1.0)
     parallax = np.arccos(np.clip(cosang.min(axis=1), -1.0, 1.0))
     reason[(reason == OK) & ~depth_ok] = DEPTH
     reason[(reason == OK) & (parallax < min_parallax_rad)] = PARALLAX
