@@ -279,42 +279,49 @@ def _chol_psd(P: Array) -> Array:
         return np.linalg.cholesky(P + np.diag(1e-12 * d + 1e-300))
 
 
+def leave_one_out(H: Array, r: Array, n_rows: NDArray[np.int64], w: Array) -> Array:
+    """Leave-one-out Mahalanobis distances of ``F`` independent whitened measurements ``r_f = H_f y + n_f`` (``H (F, n,
+    c)``, ``r (F, n)``, unit noise, zero rows as padding) of a state with a unit prior ``y ~ N(0, I)``, weighted by
+    ``w``: ``γ_f = e_fᵀ S_f⁻¹ e_f`` with ``e_f`` the residual against the weighted estimate from all the other
+    measurements and ``S_f = I + H_f Σ_{-f} H_fᵀ``. Computed from the weighted estimate with all of them (``Σ``,
+    residual ``e``): ``γ_f = eᵀ (I − wA)⁻¹ (I + (1 − w)A)⁻¹ e`` with ``A = H_f Σ H_fᵀ`` (Woodbury)."""
+    F, _, c = H.shape
+    Hw = (H * np.sqrt(w)[:, None, None]).reshape(-1, c)
+    Lc = np.linalg.cholesky(np.eye(c) + Hw.T @ Hw)
+    y = cho_solve((Lc, True), np.einsum("fnc,fn->c", H, r * w[:, None]))
+    e = r - H @ y
+    gamma = np.zeros(F)
+    for sel, nr in _buckets(n_rows):
+        X = solve_triangular(Lc, H[sel, :nr].reshape(-1, c).T, lower=True, check_finite=False)
+        X = X.T.reshape(sel.size, nr, c)
+        A = X @ np.swapaxes(X, 1, 2)                                      # H_f Σ H_fᵀ
+        wb = w[sel, None, None]
+        eye = np.eye(nr)
+        M = (eye - wb * A) @ (eye + (1.0 - wb) * A)
+        eb = e[sel, :nr]
+        gamma[sel] = np.einsum("fi,fi->f", eb, np.linalg.solve(M, eb[..., None])[..., 0])
+    return gamma
+
+
 def robust_weights(H: Array, r: Array, n_rows: NDArray[np.int64], P: Array, gate: Array, mode: str,
                    iterations: int = 3, min_weight: float = 0.1) -> tuple[Array, Array]:
     """Iteratively reweighted least squares over ``F`` independent whitened measurements ``r_f = H_f δx + n_f``
-    (``H (F, n, c)``, ``r (F, n)``, unit noise, zero rows as padding) of a state ``δx ~ N(0, P)``.
-
-    Each pass solves the weighted problem (information form in the prior's whitened coordinates,
-    ``δx = L_P y``) and computes every measurement's leave-one-out Mahalanobis distance ``γ_f`` — of its residual
-    against the estimate from all the *other* measurements, ``eᵀ (I − wA)⁻¹ (I + (1 − w)A)⁻¹ e`` with ``e`` the
-    residual of the weighted estimate and ``A = H_f Σ H_fᵀ`` — then sets ``w_f = weight(γ_f / gate_f)``
-    (:func:`_weight`; 0 below ``min_weight``). Stops when the weights settle. Returns ``w (F,)`` and ``γ (F,)``.
-    """
-    F, _, c = H.shape
-    w = np.ones(F)
-    gamma = np.zeros(F)
+    (``H (F, n, c)``, ``r (F, n)``, unit noise, zero rows as padding) of a state ``δx ~ N(0, P)``: each pass
+    computes every measurement's :func:`leave_one_out` distance ``γ_f`` under the current weights (in the prior's
+    whitened coordinates ``δx = L_P y``) and sets ``w_f = weight(γ_f / gate_f)`` (:func:`_weight`; 0 below
+    ``min_weight``); it stops when the weights settle. Returns ``w (F,)`` and ``γ (F,)`` of the last pass."""
+    c = H.shape[2]
+    w = np.ones(H.shape[0])
     Ht = (H.reshape(-1, c) @ _chol_psd(P)).reshape(H.shape)
+    gamma = np.zeros(H.shape[0])
     for _ in range(max(iterations, 1)):
-        sw = np.sqrt(w)[:, None, None]
-        Hw = (Ht * sw).reshape(-1, c)
-        Lc = np.linalg.cholesky(np.eye(c) + Hw.T @ Hw)
-        y = cho_solve((Lc, True), np.einsum("fnc,fn->c", Ht, r * w[:, None]))
-        e = r - Ht @ y
-        for sel, nr in _buckets(n_rows):
-            X = solve_triangular(Lc, Ht[sel, :nr].reshape(-1, c).T, lower=True, check_finite=False)
-            X = X.T.reshape(sel.size, nr, c)
-            A = X @ np.swapaxes(X, 1, 2)                                  # H_f Σ H_fᵀ
-            wb = w[sel, None, None]
-            eye = np.eye(nr)
-            M = (eye - wb * A) @ (eye + (1.0 - wb) * A)
-            eb = e[sel, :nr]
-            gamma[sel] = np.einsum("fi,fi->f", eb, np.linalg.solve(M, eb[..., None])[..., 0])
+        gamma = leave_one_out(Ht, r, n_rows, w)
         w_new = _weight(gamma / gate, mode)
         w_new[w_new < min_weight] = 0.0
-        if np.allclose(w_new, w, rtol=0.0, atol=1e-3):
-            w = w_new
-            break
+        settled = np.allclose(w_new, w, rtol=0.0, atol=1e-3)
         w = w_new
+        if settled:
+            break
     return w, gamma
 
 
@@ -444,9 +451,9 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
     With ``calib`` (online calibration) the Jacobians gain columns for its extrinsic and intrinsic blocks
     and, when it estimates intrinsics, the residuals are raw pixels (``obs.uv``) with ``params.sigma_pixel``.
     Returns a per-feature outcome code (``USED``, ``REJ_TRI``, ``REJ_CHI2``: the χ² gate or the robust
-    reweighting) and statistics: counts, stage times, and for the triangulated features ``gamma`` (prior
-    Mahalanobis distance), ``dof``, ``weight`` (0: rejected) and ``gamma_loo`` (leave-one-out distance, ``nan``
-    without reweighting).
+    reweighting) and statistics: counts, stage times, and per feature of ``obs`` ``gamma`` (prior Mahalanobis
+    distance, ``nan`` if not triangulated), ``dof``, ``weight`` (0: rejected) and ``gamma_loo`` (leave-one-out
+    distance, ``nan`` without reweighting).
     """
     F = len(obs)
     outcome = np.full(F, REJ_TRI, dtype=np.int64)
@@ -475,8 +482,11 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
     accept = w > 0
     t2 = tick()
     stats["t_chi2"] = t2 - t1 - stats["t_nullspace"]
-    outcome[np.flatnonzero(good)] = np.where(accept, USED, REJ_CHI2)
-    stats.update(gamma=gamma, dof=n_rows, weight=w, gamma_loo=loo)
+    outcome[good] = np.where(accept, USED, REJ_CHI2)
+    for name, v in (("gamma", gamma), ("dof", n_rows), ("weight", w), ("gamma_loo", loo)):
+        full = np.zeros(F, dtype=v.dtype) if name in ("dof", "weight") else np.full(F, np.nan)
+        full[good] = v
+        stats[name] = full
     if not np.any(accept):
         return outcome, stats
     t3 = tick()

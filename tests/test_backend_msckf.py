@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from backend.features import FeatureDatabase
 from backend.msckf import USED, Extrinsics, MsckfParams, chi2_95, measurement_jacobians, msckf_update
@@ -168,3 +169,272 @@ def test_msckf_update_reduces_clone_error(rng):
     for c, t in zip(sm.clones.values(), truth):  # errors consistent with the posterior covariance
         assert np.all(np.abs(c.p - t[1]) < 4 * np.sqrt(np.diag(sm.cov([c]))[3:]))
     assert sm.is_spd() or np.all(np.linalg.eigvalsh(sm.P) > -1e-12)
+
+
+# ---- track noise model, robust reweighting --------------------------------------------------------------
+def test_track_noise_factor_is_the_track_covariance(rng):
+    """``L Lᵀ = σ² δ_ij + q min(a_i, a_j)`` on the observations of each feature, unit and uncorrelated in the padding;
+    no factor without drift (isotropic)."""
+    from backend.msckf import track_noise_factor
+
+    ages = np.array([[0, 1, 1, 4, 0], [0, 2, 5, 0, 0]])
+    mask = np.array([[1, 1, 1, 1, 0], [1, 1, 1, 0, 0]], dtype=bool)
+    sigma, q = 0.7, 0.3
+    L = track_noise_factor(ages, mask, sigma, q)
+    for f in range(2):
+        n = int(mask[f].sum())
+        a = ages[f, :n]
+        expect = np.eye(5)
+        expect[:n, :n] = sigma ** 2 * np.eye(n) + q ** 2 * np.minimum.outer(a, a)
+        np.testing.assert_allclose(L[f] @ L[f].T, expect, atol=1e-14)
+    assert track_noise_factor(ages, mask, sigma, 0.0) is None
+
+
+def _track_world(rng, n_clones=6, n_feat=12, drift_px=0.3, pixel_px=0.5, gap=True):
+    """A stereo rig (EuRoC extrinsics) over ``n_clones`` frames; feature ``i`` is tracked from frame ``i % 3`` on
+    with white noise and a drift shared by both cameras. With ``gap`` the database counts one frame (added and
+    removed, as a dropped clone) between the second and third clone, so that ages are frame numbers, not clone
+    indices."""
+    calib = euroc_calibration()
+    ext = Extrinsics.from_T_IC([calib.T_IC[0], calib.T_IC[1]])
+    R_base = np.array([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]])
+    pts = np.column_stack([rng.uniform(4, 6, n_feat), rng.uniform(-2, 2, n_feat), rng.uniform(0, 3, n_feat)])
+    sm = StateManager(ImuState(0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)), np.eye(15) * 1e-6)
+    db = FeatureDatabase()
+    walk = np.zeros((n_feat, 2))
+    f = 458.0
+    for k in range(n_clones):
+        if gap and k == 2:
+            db.add_frame(1, FrameTracks(1, {}))
+            db.remove_frame(1)
+            walk += rng.normal(0, drift_px / f, walk.shape)
+        sm.imu.R = R_base @ so3_exp(rng.normal(0, 0.02, 3))
+        sm.imu.p = np.array([0.0, 0.15 * k, 1.5 + 0.03 * k])
+        sm.imu.set_fej()
+        c = sm.clone_imu(100 * (k + 1))
+        walk += rng.normal(0, drift_px / f, walk.shape)
+        seen = np.flatnonzero(np.arange(n_feat) % 3 <= k)
+        cams = {}
+        for cam in (0, 1):
+            P_C = np.einsum("ij,nj->ni", ext.R_CI[cam], (pts[seen] - c.p) @ c.R) + ext.p_IinC[cam]
+            xy = P_C[:, :2] / P_C[:, 2:3] + walk[seen] + rng.normal(0, pixel_px / f, (seen.size, 2))
+            cams[cam] = CameraTracks(cam, seen, xy * f, xy)
+        db.add_frame(100 * (k + 1), FrameTracks(100 * (k + 1), cams))
+    A = rng.normal(size=(sm.dim, sm.dim)) * 3e-3
+    sm.P = sm.P + A @ A.T
+    return ext, sm, db
+
+
+def test_correlated_noise_update_equals_full_covariance_ekf(rng):
+    """The whitened update (Cholesky of each feature's track covariance, then null-space projection, gate and one
+    stacked update) equals the textbook EKF update of the projected measurements ``Nᵀ r = Nᵀ H_x δx + Nᵀ n`` with
+    the full noise ``Nᵀ R N`` (``N`` any basis of the left null space of ``H_f``, ``R`` built from the definition
+    with ages in frame numbers), and so does each feature's Mahalanobis distance."""
+    from scipy.linalg import block_diag, null_space
+
+    from backend.msckf import triangulate_features
+
+    ext, sm, db = _track_world(rng)
+    f, sigma_px, drift_px = 458.0, 0.8, 0.3
+    clones = list(sm.clones.values())
+    obs = db.gather(db.all_ids(), list(sm.clones), [0, 1])
+    params = MsckfParams(sigma_norm=sigma_px / f, drift_norm=drift_px / f, chi2_multiplier=1e6, use_fej=False)
+    tri = triangulate_features(clones, obs, ext, params)
+    assert tri.ok.all()
+    # brute force, one observation at a time
+    frame_of = {c.t_ns: db.frame_no[c.t_ns] for c in clones}
+    assert frame_of[clones[2].t_ns] - frame_of[clones[1].t_ns] == 2     # the dropped frame counts
+    Hs, rs, Rs, gammas = [], [], [], []
+    P0 = sm.P.copy()
+    for j in range(len(obs)):
+        rows_H, rows_f, res, ages = [], [], [], []
+        for m in np.flatnonzero(obs.mask[j]):
+            c, cam = clones[obs.clone_idx[j, m]], obs.cam_idx[j, m]
+            z, H_th, H_p, H_f = measurement_jacobians(c.R, c.p, ext.R_CI[cam], ext.p_IinC[cam], tri.p_G[j])
+            H = np.zeros((2, sm.dim))
+            H[:, c.slice] = np.hstack([H_th, H_p])
+            rows_H.append(H)
+            rows_f.append(H_f)
+            res.append(obs.xy[j, m] - z)
+            ages.append(frame_of[c.t_ns])
+        ages = np.array(ages) - ages[0]
+        R = np.kron((sigma_px / f) ** 2 * np.eye(len(ages)) + (drift_px / f) ** 2 * np.minimum.outer(ages, ages),
+                    np.eye(2))
+        N = null_space(np.vstack(rows_f).T)
+        Ho, ro, Ro = N.T @ np.vstack(rows_H), N.T @ np.concatenate(res), N.T @ R @ N
+        gammas.append(ro @ np.linalg.solve(Ho @ P0 @ Ho.T + Ro, ro))
+        Hs.append(Ho)
+        rs.append(ro)
+        Rs.append(Ro)
+    H, r, R = np.vstack(Hs), np.concatenate(rs), block_diag(*Rs)
+    K = P0 @ H.T @ np.linalg.inv(H @ P0 @ H.T + R)
+    dx = K @ r
+    P_ref = P0 - K @ H @ P0
+    before = [(c.R.copy(), c.p.copy()) for c in clones]
+    outcome, stats = msckf_update(sm, clones, obs, ext, params)
+    assert np.all(outcome == USED)
+    np.testing.assert_allclose(stats["gamma"], gammas, rtol=1e-9)
+    np.testing.assert_allclose(sm.P, P_ref, atol=1e-9 * np.abs(P0).max())
+    for c, (R0, p0) in zip(clones, before):
+        np.testing.assert_allclose(c.p - p0, dx[c.slice][3:], atol=1e-12)
+        np.testing.assert_allclose(so3_exp(dx[c.slice][:3]), R0.T @ c.R, atol=1e-11)
+
+
+def test_feature_system_jacobians_match_numerical(rng):
+    """The rows of the assembled system are ``-∂r/∂[clones, p_f]`` of the whitened residual (no FEJ)."""
+    from backend.msckf import feature_systems, track_noise_factor, triangulate_features
+
+    ext, sm, db = _track_world(rng, n_feat=4)
+    clones = list(sm.clones.values())
+    obs = db.gather(db.all_ids(), list(sm.clones), [0, 1])
+    params = MsckfParams(sigma_norm=0.8 / 458.0, drift_norm=0.3 / 458.0, use_fej=False)
+    p_f = triangulate_features(clones, obs, ext, params).p_G
+    A, cols = feature_systems(clones, obs, p_f, ext, params)
+    L = track_noise_factor(obs.ages(), obs.mask, params.sigma_norm, params.drift_norm)
+    state0 = [(c.R.copy(), c.p.copy()) for c in clones]
+
+    def residual(x):
+        for c, (R0, p0), d in zip(clones, state0, x[3:].reshape(-1, 6)):
+            c.R, c.p = R0 @ so3_exp(d[:3]), p0 + d[3:]
+        z = np.stack([[measurement_jacobians(clones[k].R, clones[k].p, ext.R_CI[cam], ext.p_IinC[cam],
+                                             p_f[j] + x[:3])[0] for k, cam in zip(obs.clone_idx[j], obs.cam_idx[j])]
+                      for j in range(len(obs))])
+        r = (obs.xy - z) * obs.mask[..., None]
+        return np.linalg.solve(L, r).reshape(len(obs), -1)            # whitened per image axis
+
+    for j in range(len(obs)):
+        J = numerical_jacobian(lambda x, j=j: residual(x)[j], np.zeros(cols.size))
+        np.testing.assert_allclose(A[j].reshape(-1, cols.size + 1)[:, :-1], -J, atol=1e-6 * np.abs(J).max())
+    residual(np.zeros(cols.size))
+
+
+def test_leave_one_out_distance_equals_refit(rng):
+    """``leave_one_out``: for every measurement, the Mahalanobis distance of its residual against the weighted
+    estimate from all the others (computed by refitting without it) — with padding rows and arbitrary weights."""
+    from backend.msckf import leave_one_out
+
+    F, n, c = 7, 6, 5
+    H = rng.normal(size=(F, n, c))
+    r = rng.normal(size=(F, n))
+    n_rows = rng.integers(2, n + 1, F)
+    for j in range(F):
+        H[j, n_rows[j]:] = 0.0
+        r[j, n_rows[j]:] = 0.0
+    w = rng.uniform(0.05, 1.0, F)
+    gamma = leave_one_out(H, r, n_rows, w)
+    for j in range(F):
+        o = np.arange(F) != j
+        Lam = np.eye(c) + np.einsum("f,fni,fnk->ik", w[o], H[o], H[o])
+        y = np.linalg.solve(Lam, np.einsum("f,fni,fn->i", w[o], H[o], r[o]))
+        e = r[j] - H[j] @ y
+        S = np.eye(n) + H[j] @ np.linalg.solve(Lam, H[j].T)
+        assert gamma[j] == pytest.approx(e @ np.linalg.solve(S, e), rel=1e-9)
+
+
+def _outlier_world(seed: int, jump: list[int], n_clones: int = 8, n_feat: int = 60):
+    """Mono EuRoC camera, ``n_feat`` points seen in every frame with 1 px noise; the features ``jump`` follow another
+    point from a random frame after their third on (every later observation shifted by 5-30 px). The prior is
+    conservative (1 deg / 5 cm per clone, the clones' true errors 10x smaller): outliers pass the χ² gate."""
+    rng = np.random.default_rng(seed)
+    rj = np.random.default_rng(seed + 100)
+    calib = euroc_calibration()
+    ext = Extrinsics.from_T_IC([calib.T_IC[0]])
+    R_base = np.array([[0.0, 0.0, 1.0], [0.0, -1.0, 0.0], [1.0, 0.0, 0.0]])
+    pts = np.column_stack([rng.uniform(3, 8, n_feat), rng.uniform(-3, 3, n_feat), rng.uniform(-1, 3, n_feat)])
+    poses = [(R_base @ so3_exp(rng.normal(0, 0.03, 3)), np.array([0.0, 0.12 * k, 1.0 + 0.04 * k]))
+             for k in range(n_clones)]
+    shift = {}
+    for i in jump:
+        a = rj.uniform(0, 2 * np.pi)
+        shift[i] = (int(rj.integers(3, n_clones)), rj.uniform(5, 30) / 458.0 * np.array([np.cos(a), np.sin(a)]))
+    db = FeatureDatabase()
+    sm = StateManager(ImuState(0, poses[0][0], poses[0][1], np.zeros(3), np.zeros(3), np.zeros(3)), np.eye(15) * 1e-8)
+    for k, (R, p) in enumerate(poses):
+        P_C = np.einsum("ij,nj->ni", ext.R_CI[0], (pts - p) @ R) + ext.p_IinC[0]
+        xy = P_C[:, :2] / P_C[:, 2:3] + rng.normal(0, 1.0 / 458.0, (n_feat, 2))
+        for i, (k0, d) in shift.items():
+            xy[i] += d * (k >= k0)
+        db.add_frame(100 * (k + 1), FrameTracks(100 * (k + 1), {0: CameraTracks(0, np.arange(n_feat), xy, xy)}))
+        sm.imu.R, sm.imu.p = R, p
+        sm.imu.set_fej()
+        c = sm.clone_imu(100 * (k + 1))
+        if k:
+            sm.P[c.slice, c.slice] += np.diag([0.017 ** 2] * 3 + [0.05 ** 2] * 3)
+    for k, c in enumerate(sm.clones.values()):
+        if k:
+            c.apply(np.concatenate([rng.normal(0, 0.0017, 3), rng.normal(0, 0.005, 3)]))
+    return ext, sm, db
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_robust_update_rejects_injected_outliers(seed):
+    """5 of 60 tracks jump by 5-30 px: without reweighting the ones that pass triangulation and the χ² gate pull
+    the clones by centimetres; with the Cauchy reweighting every one of them is flagged (rejected), no good feature
+    is lost, the result is within 2 mm of the update with the good features only, and the leave-one-out NIS of
+    the accepted features is in its χ² band."""
+    from scipy.stats import chi2
+
+    jump = [3, 17, 29, 41, 55]
+
+    def run(mode, ids_out=()):
+        ext, sm, db = _outlier_world(seed, jump)
+        clones = list(sm.clones.values())
+        obs = db.gather(np.setdiff1d(db.all_ids(), ids_out), list(sm.clones), [0])
+        params = MsckfParams(sigma_norm=1.0 / 458.0, robust=mode, robust_min_weight=0.5)
+        outcome, stats = msckf_update(sm, clones, obs, ext, params)
+        return np.array([c.p for c in clones]), outcome, stats, obs.ids
+
+    clean, out_c, _, _ = run("none", jump)
+    assert np.all(out_c == USED)
+    plain, out_n, _, ids = run("none")
+    robust, out_r, st, ids = run("cauchy")
+    bad = np.isin(ids, jump)
+    assert np.all(out_r[bad] != USED) and np.all(out_r[~bad] == USED)
+    assert np.abs(robust - clean).max() < 2e-3
+    assert np.abs(plain - clean).max() > 2.5 * np.abs(robust - clean).max()    # the test can fail
+    acc = out_r == USED
+    dof = int(st["dof"][acc].sum())
+    nis = np.sum(st["gamma_loo"][acc]) / dof
+    assert chi2.ppf(0.005, dof) / dof < nis < chi2.ppf(0.995, dof) / dof
+
+
+def test_robust_weights_are_one_for_consistent_data(rng):
+    """Without outliers (data drawn from the model) almost every measurement keeps weight 1 and none is rejected."""
+    from backend.msckf import chi2_95, robust_weights
+
+    F, n, c = 60, 13, 40
+    H = rng.normal(size=(F, n, c)) * 0.3
+    A = rng.normal(size=(c, c))
+    P = A @ A.T / c
+    x = np.linalg.cholesky(P) @ rng.normal(size=c)
+    r = H @ x + rng.normal(size=(F, n))
+    gate = chi2_95(np.full(F, n))
+    for mode in ("huber", "cauchy"):
+        w, gamma = robust_weights(H, r, np.full(F, n), P, gate, mode, min_weight=0.5)
+        assert np.all(w > 0) and np.mean(w == 1.0) > 0.85
+
+
+@pytest.mark.slow
+def test_drifting_tracks_consistent_with_the_track_model():
+    """(~9 s) Tracks that drift 0.2 px/sqrt(frame) (one walk per feature, both cameras) with 0.2 px white noise,
+    modelled
+    with a realistic 0.3 px: treated as independent the position NEES is far above its band and the error
+    doubles;
+    with ``msckf.track_drift_px = 0.2`` the NEES is in [1, 6] and the error lower."""
+    from test_backend_slam import _run
+    from track_testutil import drifted
+
+    from backend.estimator import EstimatorConfig
+    from vio.sim import SimConfig, make_sequence_in_memory
+    from vio.sim.features import TrackOptions
+
+    sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=10, seed=1, features_only=True,
+                                            static_s=1.0, tracks=TrackOptions(pixel_sigma=0.2, mean_track_length=60)))
+    sim.tracks = drifted(sim.tracks, sim.calibration, 0.2, seed=1)
+    base = EstimatorConfig().with_changes({"msckf.pixel_noise": 0.3})
+    iid = _run(sim, base.with_changes({"msckf.track_drift_px": 0.0}))
+    walk = _run(sim, base.with_changes({"msckf.track_drift_px": 0.2}))
+    assert iid["nees_p"] > 10.0
+    assert 1.0 < walk["nees_p"] < 6.0 and walk["nees_t"] < 6.0
+    assert walk["ate"] < 0.75 * iid["ate"]
+    assert all(walk["spd"])
