@@ -417,10 +417,8 @@ def test_robust_weights_are_one_for_consistent_data(rng):
 @pytest.mark.slow
 def test_drifting_tracks_consistent_with_the_track_model():
     """(~9 s) Tracks that drift 0.2 px/sqrt(frame) (one walk per feature, both cameras) with 0.2 px white noise,
-    modelled
-    with a realistic 0.3 px: treated as independent the position NEES is far above its band and the error
-    doubles;
-    with ``msckf.track_drift_px = 0.2`` the NEES is in [1, 6] and the error lower."""
+    modelled with a realistic 0.3 px: treated as independent the position NEES is far above its band and the
+    error doubles; with ``msckf.track_drift_px = 0.2`` the NEES is in [1, 6] and the error lower."""
     from test_backend_slam import _run
     from track_testutil import drifted
 
