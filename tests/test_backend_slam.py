@@ -273,9 +273,11 @@ def _landmark_world(seed: int):
     return rng, ext, sm, db, p_f, observe
 
 
-def test_initialization_equals_batch_posterior():
+@pytest.mark.parametrize("drift", [0.0, 1e-3])
+def test_initialization_equals_batch_posterior(drift):
     """The QR split (null-space rows update the clones, three rows initialise the landmark) gives exactly
-    the joint Gaussian posterior of a flat landmark prior and the linearised observations."""
+    the joint Gaussian posterior of a flat landmark prior and the linearised observations — also with the track
+    drift, whose observations share a random walk (noise ``σ² δ_ij + drift² min(a_i, a_j)`` per axis)."""
     from backend.slam import SlamManager, SlamParams
 
     rng, ext, sm, db, p_f, observe = _landmark_world(5)
@@ -287,7 +289,8 @@ def test_initialization_equals_batch_posterior():
     P0 = sm.P.copy()
     clones = list(sm.clones.values())
     sigma = 1.5e-3
-    slam = SlamManager(SlamParams(max_features=5, min_track=K, sigma_norm=sigma, max_reproj=0.1), ext, [0])
+    slam = SlamManager(SlamParams(max_features=5, min_track=K, sigma_norm=sigma, max_reproj=0.1, drift_norm=drift),
+                       ext, [0])
     status: dict[int, str] = {}
     new = slam.initialize(sm, clones, db, np.array([7]), status)
     assert list(new) == [7] and status[7] == "slam"
@@ -302,12 +305,83 @@ def test_initialization_equals_batch_posterior():
         H[:, lm.block.slice] = Hf[0]
         Hs.append(H)
     H = np.concatenate(Hs)
+    age = np.arange(K)
+    R = np.kron(sigma ** 2 * np.eye(K) + drift ** 2 * np.minimum.outer(age, age), np.eye(2))
     n0 = P0.shape[0]
-    info = H.T @ H / sigma ** 2
+    info = H.T @ np.linalg.solve(R, H)
     info[:n0, :n0] += np.linalg.inv(P0)
     P_batch = np.linalg.inv(info)
     np.testing.assert_allclose(sm.P, P_batch, rtol=1e-5, atol=1e-12)
     assert slam.ids.tolist() == [7] and 7 not in db.all_ids()
+
+
+def _landmarks_world(seed: int, n: int = 12, K: int = 6):
+    """``n`` landmarks initialised from ``K`` clones of exact observations (mono, random extrinsics), and ``observe(k,
+    shift)``: a new clone at time ``k`` (newest clone pose uncertain: 1 deg, 5 cm) whose exact observations (plus
+    ``shift`` per landmark, normalised units) are returned as a feature database."""
+    from backend.features import FeatureDatabase
+    from backend.msckf import Extrinsics
+    from backend.slam import SlamManager, SlamParams
+    from backend.state import ImuState, StateManager
+
+    rng = np.random.default_rng(seed)
+    ext = Extrinsics(so3_exp(0.05 * rng.normal(size=3))[None], 0.03 * rng.normal(size=(1, 3)))
+    sm = StateManager(ImuState(0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)), np.eye(15) * 1e-6)
+    pts = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(3, 6, n)])
+    ids = np.arange(10, 10 + n)
+
+    def frame(k, shift=None):
+        c = sm.clones[k]
+        P_C = (pts - c.p) @ c.R @ ext.R_CI[0].T + ext.p_IinC[0]
+        xy = P_C[:, :2] / P_C[:, 2:3] + (0.0 if shift is None else shift)
+        return (ids, xy)
+
+    db = FeatureDatabase()
+    for k in range(K):
+        sm.imu.R = so3_exp(0.02 * rng.normal(size=3))
+        sm.imu.p = np.array([0.1 * k, 0.05 * k, 0.0])
+        sm.imu.set_fej()
+        sm.clone_imu(k)
+        db.frames[k] = {0: frame(k)}
+    slam = SlamManager(SlamParams(max_features=n, min_track=K, sigma_norm=1e-3, max_reproj=0.1, robust="cauchy",
+                                  robust_min_weight=0.5), ext, [0])
+    assert slam.initialize(sm, list(sm.clones.values()), db, ids, {}).size == n
+
+    def observe(k, shift=None):
+        sm.imu.p = np.array([0.1 * k, 0.05 * k, 0.0])
+        sm.imu.set_fej()
+        c = sm.clone_imu(k)
+        sm.add_noise([c], np.array([0.017 ** 2] * 3 + [0.05 ** 2] * 3))
+        one = FeatureDatabase()
+        one.frames[k] = {0: frame(k, shift)}
+        return c, one
+
+    return sm, slam, ids, observe
+
+
+@pytest.mark.parametrize("mode", ["none", "cauchy"])
+def test_landmark_update_rejects_an_outlier(mode):
+    """One of 12 landmarks' observations is off by 8 px while the clone's pose is uncertain (so it passes its own χ²
+    gate): with the robust reweighting it is rejected and the clone ends where the good observations put it;
+    without it the clone is pulled."""
+    results = {}
+    for bad in (False, True):
+        sm, slam, ids, observe = _landmarks_world(4)
+        slam.params.robust = mode
+        shift = np.zeros((ids.size, 2))
+        if bad:
+            shift[3] = [8e-3 * 0.6, 8e-3 * 0.8]     # 8 px at f = 1000
+        clone, db = observe(6, shift)
+        status: dict[int, str] = {}
+        st = slam.update(sm, 6, db, status)
+        results[bad] = (clone.p.copy(), st, status)
+    (p_good, st_good, _), (p_bad, st_bad, status) = results[False], results[True]
+    assert st_good.updated == 12
+    if mode == "cauchy":
+        assert status[int(ids[3])] == "slam_rejected_chi2" and st_bad.updated == 11
+        assert np.linalg.norm(p_bad - p_good) < 1e-3
+    else:
+        assert st_bad.updated == 12 and np.linalg.norm(p_bad - p_good) > 3e-3
 
 
 @pytest.mark.parametrize("param,selection", [
