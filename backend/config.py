@@ -38,6 +38,7 @@ SlamParametrization = Literal["global", "anchored_inverse_depth"]
 SlamSelection = Literal["spread", "track_length"]
 RobustLoss = Literal["cauchy", "huber"]
 RobustCost = Literal["none", "huber", "cauchy"]
+RobustScale = Literal["model", "median"]
 
 
 def _positive(section: str, obj: Any, names: tuple[str, ...]) -> None:
@@ -63,6 +64,8 @@ class MsckfConfig:
     robust: RobustCost = "none"           # after the χ² gate: reweight features by their leave-one-out distance
     robust_iterations: int = 3            # reweighting passes at most
     robust_min_weight: float = 0.1        # features weighted below this are rejected
+    robust_scale: RobustScale = "median"  # distances in units of the model, or of the frame's median residual
+    #                                       (never more lenient than the model)
 
     def validate(self) -> None:
         if self.min_track_length < 2:
@@ -206,7 +209,7 @@ class SlamConfig:
     track_drift_px: float = -1.0          # landmark random walk [px per sqrt(frame)] for drifting tracks; -1 = auto
     #                                       (KLT_TRACK_DRIFT_PX with vio's own front end, else 0)
     robust: RobustCost = "none"           # after the χ² gate: reweight landmarks by their leave-one-out distance
-    #                                       (passes and minimum weight: backend.msckf.robust_*)
+    #                                       (passes, minimum weight, scale: backend.msckf.robust_*)
 
     def validate(self) -> None:
         if self.max_features < 0 or self.min_track_length < 0 or self.max_fails < 1:

@@ -56,21 +56,26 @@ USED, REJ_TRI, REJ_CHI2 = 0, 1, 2
 _clock = time.perf_counter  # stage timer (benchmarks may swap in time.process_time)
 
 
-@lru_cache(maxsize=1)
-def _chi2_table(max_dof: int = 1000, p: float = 0.95) -> Array:
+@lru_cache(maxsize=4)
+def _chi2_table(p: float, max_dof: int = 1000) -> Array:
     return chi2.ppf(p, np.arange(max_dof + 1)).astype(float)
 
 
-def chi2_95(dof: NDArray[np.int64]) -> Array:
-    """95 % quantile of χ²(dof), from a cached table."""
-    table = _chi2_table()
+def chi2_quantile(dof: NDArray[np.int64], p: float) -> Array:
+    """The ``p`` quantile of χ²(dof), from a cached table."""
+    table = _chi2_table(p)
     dof = np.asarray(dof)
     out = np.empty(dof.shape)
     small = dof < table.shape[0]
     out[small] = table[dof[small]]
     if np.any(~small):
-        out[~small] = chi2.ppf(0.95, dof[~small])
+        out[~small] = chi2.ppf(p, dof[~small])
     return out
+
+
+def chi2_95(dof: NDArray[np.int64]) -> Array:
+    """95 % quantile of χ²(dof), from a cached table."""
+    return chi2_quantile(dof, 0.95)
 
 
 class TriangulationGates(Protocol):
@@ -100,6 +105,7 @@ class MsckfParams:
     robust: str = "none"             # "none", "huber", "cauchy": reweighting after the χ² gate
     robust_iterations: int = 3       # reweighting passes at most
     robust_min_weight: float = 0.1   # features weighted below this are rejected
+    robust_scale: str = "median"     # weights in units of the model ("model") or of the frame's residuals ("median")
 
     @classmethod
     def from_config(cls, c: MsckfConfig, focal_px: float, use_fej: bool = True) -> MsckfParams:
@@ -110,7 +116,8 @@ class MsckfParams:
                    max_depth=c.max_depth, min_parallax_rad=float(np.deg2rad(c.min_parallax_deg)),
                    max_reproj=c.max_reproj_px / focal_px, use_fej=use_fej, sigma_pixel=c.pixel_noise,
                    drift_norm=drift / focal_px, drift_pixel=drift, robust=c.robust,
-                   robust_iterations=c.robust_iterations, robust_min_weight=c.robust_min_weight)
+                   robust_iterations=c.robust_iterations, robust_min_weight=c.robust_min_weight,
+                   robust_scale=c.robust_scale)
 
 
 @dataclass
@@ -229,14 +236,19 @@ def track_noise_factor(ages: NDArray[np.int64], mask: NDArray[np.bool_], sigma: 
     return np.linalg.cholesky(C)
 
 
-def whiten(A: Array, L: Array | None, sigma: float) -> None:
-    """In place: ``A (F, M, 2, c)`` (rows: observation slot x image axis) multiplied by ``L⁻¹`` per axis (``L``
-    from :func:`track_noise_factor`), or divided by ``sigma`` when ``L`` is None; the noise becomes unit."""
-    if L is None:
+def whiten(A: Array, sigma: float, ages: NDArray[np.int64] | None = None, mask: NDArray[np.bool_] | None = None,
+           drift: float = 0.0) -> None:
+    """In place: ``A (F, M, 2, c)`` (rows: observation slot x image axis) multiplied per axis by ``L⁻¹`` of each
+    feature's track covariance (:func:`track_noise_factor`; computed once per distinct pattern of ages), or divided by
+    ``sigma`` without drift; the noise becomes white with unit variance."""
+    if drift <= 0.0 or ages is None or mask is None:
         A /= sigma
         return
     F, M, _, c = A.shape
-    A[:] = np.linalg.solve(L, A.reshape(F, M, 2 * c)).reshape(F, M, 2, c)
+    pattern = np.where(mask, ages, -1)
+    uniq, inv = np.unique(pattern, axis=0, return_inverse=True)
+    L_inv = np.linalg.inv(track_noise_factor(np.maximum(uniq, 0), uniq >= 0, sigma, drift))
+    A[:] = (L_inv[inv.reshape(-1)] @ A.reshape(F, M, 2 * c)).reshape(F, M, 2, c)
 
 
 def _buckets(n_rows: NDArray[np.int64], k: int = 3):
@@ -248,18 +260,22 @@ def _buckets(n_rows: NDArray[np.int64], k: int = 3):
             yield sel, int(n_rows[sel].max())
 
 
-def mahalanobis(H: Array, r: Array, n_rows: NDArray[np.int64], P: Array) -> Array:
-    """``γ = rᵀ (H P Hᵀ + I)⁻¹ r`` of each whitened system ``H (F, n, c)``, ``r (F, n)`` (the first ``n_rows``
-    rows real, the rest zero) over a state of covariance ``P``."""
+def mahalanobis(H: Array, r: Array, n_rows: NDArray[np.int64]) -> Array:
+    """``γ = rᵀ (H Hᵀ + I)⁻¹ r`` of each whitened system ``H (F, n, c)``, ``r (F, n)`` (the first ``n_rows`` rows
+    real, the rest zero) over a state with a unit prior (columns in the prior's whitened coordinates: ``H L_P``
+    for a state of covariance ``P = L_P L_Pᵀ``)."""
     gamma = np.empty(H.shape[0])
-    c = H.shape[2]
     for sel, nr in _buckets(n_rows):
         Hb, rb = H[sel, :nr], r[sel, :nr]
-        HP = (Hb.reshape(-1, c) @ P).reshape(Hb.shape)             # one large GEMM instead of F small ones
-        S = HP @ np.swapaxes(Hb, 1, 2)
+        S = Hb @ np.swapaxes(Hb, 1, 2)
         S[:, np.arange(nr), np.arange(nr)] += 1.0
         gamma[sel] = np.einsum("fi,fi->f", rb, np.linalg.solve(S, rb[..., None])[..., 0])
     return gamma
+
+
+def prior_whitened(H: Array, P: Array) -> Array:
+    """``H L_P`` for ``H (F, n, c)`` and a covariance ``P = L_P L_Pᵀ`` (one large GEMM instead of F small ones)."""
+    return (H.reshape(-1, H.shape[-1]) @ _chol_psd(P)).reshape(H.shape)
 
 
 def _weight(x: Array, mode: str) -> Array:
@@ -296,27 +312,35 @@ def leave_one_out(H: Array, r: Array, n_rows: NDArray[np.int64], w: Array) -> Ar
         X = X.T.reshape(sel.size, nr, c)
         A = X @ np.swapaxes(X, 1, 2)                                      # H_f Σ H_fᵀ
         wb = w[sel, None, None]
-        eye = np.eye(nr)
-        M = (eye - wb * A) @ (eye + (1.0 - wb) * A)
+        M = np.eye(nr) + (1.0 - 2.0 * wb) * A                             # (I − wA)(I + (1 − w)A)
+        part = np.flatnonzero((w[sel] > 0) & (w[sel] < 1))
+        if part.size:
+            M[part] -= (wb[part] * (1.0 - wb[part])) * (A[part] @ A[part])
         eb = e[sel, :nr]
         gamma[sel] = np.einsum("fi,fi->f", eb, np.linalg.solve(M, eb[..., None])[..., 0])
     return gamma
 
 
-def robust_weights(H: Array, r: Array, n_rows: NDArray[np.int64], P: Array, gate: Array, mode: str,
-                   iterations: int = 3, min_weight: float = 0.1) -> tuple[Array, Array]:
+def robust_weights(H: Array, r: Array, n_rows: NDArray[np.int64], P: Array | None, gate: Array, mode: str,
+                   iterations: int = 3, min_weight: float = 0.1, scale: bool = False) -> tuple[Array, Array]:
     """Iteratively reweighted least squares over ``F`` independent whitened measurements ``r_f = H_f δx + n_f``
-    (``H (F, n, c)``, ``r (F, n)``, unit noise, zero rows as padding) of a state ``δx ~ N(0, P)``: each pass
-    computes every measurement's :func:`leave_one_out` distance ``γ_f`` under the current weights (in the prior's
-    whitened coordinates ``δx = L_P y``) and sets ``w_f = weight(γ_f / gate_f)`` (:func:`_weight`; 0 below
-    ``min_weight``); it stops when the weights settle. Returns ``w (F,)`` and ``γ (F,)`` of the last pass."""
-    c = H.shape[2]
+    (``H (F, n, c)``, ``r (F, n)``, unit noise, zero rows as padding) of a state ``δx ~ N(0, P)`` (``P`` None: ``H``
+    is already in the prior's whitened coordinates, :func:`prior_whitened`): each pass computes every measurement's
+    :func:`leave_one_out` distance ``γ_f`` under the current weights and sets ``w_f = weight(γ_f / (s² gate_f))``
+    (:func:`_weight`; 0 below ``min_weight``); it stops when the weights settle. ``s² = 1``, or with ``scale`` (and
+    at least 10 measurements) the robust scale of the residuals: the median of ``γ_f / median(χ²(dof_f))`` of the
+    first pass, within ``[0.05, 1]`` — a noise model more cautious than the data (a pixel σ above the tracks' real
+    error) then does not hide outliers, and is never made more lenient. Returns ``w (F,)`` and ``γ (F,)`` of the
+    last pass."""
+    Ht = H if P is None else prior_whitened(H, P)
     w = np.ones(H.shape[0])
-    Ht = (H.reshape(-1, c) @ _chol_psd(P)).reshape(H.shape)
     gamma = np.zeros(H.shape[0])
-    for _ in range(max(iterations, 1)):
+    s2 = 1.0
+    for it in range(max(iterations, 1)):
         gamma = leave_one_out(Ht, r, n_rows, w)
-        w_new = _weight(gamma / gate, mode)
+        if scale and it == 0 and gamma.size >= 10:
+            s2 = float(np.clip(np.median(gamma / chi2_quantile(n_rows, 0.5)), 0.05, 1.0))
+        w_new = _weight(gamma / (s2 * gate), mode)
         w_new[w_new < min_weight] = 0.0
         settled = np.allclose(w_new, w, rtol=0.0, atol=1e-3)
         w = w_new
@@ -411,24 +435,25 @@ def feature_systems(clones: list[PoseClone], sub: FeatureObs, p_f: Array, ext: E
     cols = Columns(list(clones) + cal_blocks, lead=3)
     H_cal = calib_columns(H_e[0] if H_e else None, H_in, cc, mask, ext_col, intr_col, ncal) if ncal else None
     A = assemble(cols, clones, sub, H_f, H_x, meas - z, H_cal)
-    whiten(A, track_noise_factor(sub.ages(), mask, sigma, drift), sigma)
+    whiten(A, sigma, sub.ages(), mask, drift)
     return A, cols
 
 
 def gate_and_weigh(proj: Array, n_rows: NDArray[np.int64], P: Array, chi2_multiplier: float, robust: str = "none",
-                   iterations: int = 3, min_weight: float = 0.1) -> tuple[Array, Array, Array]:
+                   iterations: int = 3, min_weight: float = 0.1, scale: bool = True) -> tuple[Array, Array, Array]:
     """The χ² gate and the robust weights of whitened systems ``proj (F, n, c + 1)`` (``[H | r]``, the first
     ``n_rows`` rows real) over a state of covariance ``P``: returns the prior Mahalanobis distances ``γ``, the
     weights ``w`` (0: rejected; 1 or 0 without ``robust``) and the leave-one-out distances of the systems that
     passed the gate (``nan`` for the others, and without reweighting)."""
-    gamma = mahalanobis(proj[..., :-1], proj[..., -1], n_rows, P)
+    Ht, r = prior_whitened(proj[..., :-1], P), proj[..., -1]
+    gamma = mahalanobis(Ht, r, n_rows)
     gate = chi2_multiplier * chi2_95(n_rows)
     w = (gamma < gate).astype(float)
     loo = np.full(gamma.shape, np.nan)
     acc = np.flatnonzero(w > 0)
     if robust != "none" and acc.size > 1:
-        w[acc], loo[acc] = robust_weights(proj[acc, :, :-1], proj[acc, :, -1], n_rows[acc], P, gate[acc], robust,
-                                          iterations, min_weight)
+        w[acc], loo[acc] = robust_weights(Ht[acc], r[acc], n_rows[acc], None, gate[acc], robust, iterations,
+                                          min_weight, scale)
     return gamma, w, loo
 
 
@@ -478,7 +503,7 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
     n_rows = 2 * sub.mask.sum(axis=1) - 3
     P_cc = sm.cov(cols.blocks)
     gamma, w, loo = gate_and_weigh(proj, n_rows, P_cc, params.chi2_multiplier, params.robust,
-                                   params.robust_iterations, params.robust_min_weight)
+                                   params.robust_iterations, params.robust_min_weight, params.robust_scale == "median")
     accept = w > 0
     t2 = tick()
     stats["t_chi2"] = t2 - t1 - stats["t_nullspace"]

@@ -58,7 +58,6 @@ from backend.msckf import (
     nullspace_project,
     robust_weights,
     stacked_update,
-    track_noise_factor,
     triangulate_features,
     whiten,
 )
@@ -90,6 +89,7 @@ class SlamParams:
     robust: str = "none"                # "none", "huber", "cauchy": reweighting after the χ² gate
     robust_iterations: int = 3
     robust_min_weight: float = 0.1
+    robust_scale: str = "median"
 
     @classmethod
     def from_config(cls, c: SlamConfig, gates: MsckfConfig, focal_px: float, window_size: int,
@@ -104,11 +104,13 @@ class SlamParams:
                    max_reproj=gates.max_reproj_px / focal_px, use_fej=use_fej, parametrization=c.parametrization,
                    window_size=window_size, selection=c.selection, max_updates=max(c.max_updates, 0),
                    drift_norm=max(c.track_drift_px, 0.0) / focal_px, robust=c.robust,
-                   robust_iterations=gates.robust_iterations, robust_min_weight=gates.robust_min_weight)
+                   robust_iterations=gates.robust_iterations, robust_min_weight=gates.robust_min_weight,
+                   robust_scale=gates.robust_scale)
 
-    def gate_options(self) -> tuple[float, str, int, float]:
-        """``(chi2_multiplier, robust, robust_iterations, robust_min_weight)`` for :func:`gate_and_weigh`."""
-        return self.chi2_multiplier, self.robust, self.robust_iterations, self.robust_min_weight
+    def gate_options(self) -> tuple[float, str, int, float, bool]:
+        """``(chi2_multiplier, robust, robust_iterations, robust_min_weight, scale)`` for :func:`gate_and_weigh`."""
+        return (self.chi2_multiplier, self.robust, self.robust_iterations, self.robust_min_weight,
+                self.robust_scale == "median")
 
 
 PARAMETRIZATIONS = ("global", "anchored_inverse_depth")
@@ -366,7 +368,8 @@ class SlamManager:
             blocks, Ab = self._union_system(clone, [blocks_l[j] for j in acc], Hl[acc], rl[acc])
             if p.robust != "none" and acc.size > 1:
                 w[acc] = robust_weights(Ab[..., :-1], Ab[..., -1], 2 * n_obs[acc], sm.cov(blocks), gate[acc],
-                                        p.robust, p.robust_iterations, p.robust_min_weight)[0]
+                                        p.robust, p.robust_iterations, p.robust_min_weight,
+                                        p.robust_scale == "median")[0]
             if np.any(w[acc] > 0):
                 stacked_update(sm, blocks, Ab, w[acc], t_ns)
         if self.diag is not None:
@@ -651,5 +654,5 @@ class SlamManager:
                 col = np.where(ext_pos >= 0, 6 * ext_pos, -1)
                 H_cal = calib_columns(He, {}, cc, obs.mask, col, col, 6 * len(ext_blocks))
             A = assemble(cols, clones, obs, Hf, Hx, obs.xy - z, H_cal)
-        whiten(A, track_noise_factor(obs.ages(), obs.mask, p.sigma_norm, p.drift_norm), p.sigma_norm)
+        whiten(A, p.sigma_norm, obs.ages(), obs.mask, p.drift_norm)
         return A.reshape(F, 2 * M, -1), cols, values, ok

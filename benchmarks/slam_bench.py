@@ -1,14 +1,19 @@
-"""SLAM-features benchmark: MSCKF only against the hybrid MSCKF + SLAM landmarks (issue 8.1).
+"""Feature-update benchmark: the default back end against variants (SLAM landmarks, track model, robust cost).
 
 The same simulated features-only sequences along the EuRoC ground truths as ``benchmarks/backend_bench.py``
-(EuRoC rig, ADIS16448 noise, 200 features, static start). Each sequence, mode and seed is simulated once and
-run with the default configuration (``slam.max_features=0``, MSCKF only) and with every hybrid variant
-(``--slam N`` landmarks plus the ``--variant`` overrides). Prints a Markdown table per variant: ATE [m]
-(SE(3) alignment), rotation RMSE [deg], NEES, CPU time per frame (median), and the ATE change against MSCKF
-only (per sequence: of the seed means; the **mean** row: the mean of the per-sequence changes and the
-change of the mean ATE).
+(EuRoC rig, ADIS16448 noise, 200 features, static start), optionally with the errors of real tracks added
+(``tests/track_testutil.py``): ``--drift PX`` a random walk per track [px per sqrt(frame)], ``--jumps F`` a
+fraction of the tracks following a wrong point (5-30 px) from some frame on, ``--slides F`` a fraction sliding at
+0.3-2 px per frame, ``--outliers P`` one-frame gross
+outliers per observation (the simulator's), ``--pixel-sigma`` the white noise. Each sequence, mode and seed is
+simulated once and run with the default configuration (``slam.max_features=0``, MSCKF only; ``--baseline``
+overrides) and with every variant (``--slam N`` landmarks plus the ``--variant`` overrides). Prints a Markdown
+table per variant: ATE [m] (SE(3) alignment), rotation RMSE [deg], NEES, CPU time per frame (median), and the ATE
+change against the baseline (per sequence: of the seed means; the **mean** row: the mean of the per-sequence
+changes and the change of the mean ATE).
 
     .venv/bin/python benchmarks/slam_bench.py [--slam 40] [--duration 60] [--runs 1] [--modes stereo mono]
+        [--drift 0.2] [--jumps 0.02] [--outliers 0.01] [--pixel-sigma 0.5] [--baseline key=value,...]
         [--variant NAME:key=value,key=value ...]     # e.g. --variant aid:slam.parametrization=anchored_inverse_depth
 """
 
@@ -22,7 +27,6 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 import argparse  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
-from dataclasses import fields  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -31,7 +35,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "benchmarks"))
 
+sys.path.insert(0, str(ROOT / "tests"))
+
 from backend_bench import GT_DIR, SEQUENCES, motion_start_s, run_one  # noqa: E402
+from track_testutil import drifted, jumped, slid  # noqa: E402
 
 from backend.estimator import EstimatorConfig  # noqa: E402
 
@@ -51,6 +58,18 @@ def parse_variant(text: str, base: EstimatorConfig) -> tuple[str, EstimatorConfi
         raise SystemExit(f"--variant {text!r}: {e}") from None
 
 
+def _differences(cfg: EstimatorConfig, base: EstimatorConfig) -> dict[str, object]:
+    """Dotted keys whose value differs between two configurations."""
+    a, b = cfg.to_dict(), base.to_dict()
+    out: dict[str, object] = {}
+    for k, v in a.items():
+        if isinstance(v, dict):
+            out.update({f"{k}.{kk}": vv for kk, vv in v.items() if vv != b[k].get(kk)})
+        elif v != b.get(k):
+            out[k] = v
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--slam", type=int, default=40, help="slam.max_features of the hybrid runs")
@@ -60,14 +79,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sequences", nargs="*", default=list(SEQUENCES))
     ap.add_argument("--modes", nargs="*", default=["stereo", "mono"])
     ap.add_argument("--variant", nargs="*", default=None,
-                    help="hybrid variants NAME:key=value,... (default: one variant 'hybrid' with --slam only)")
+                    help="variants NAME:key=value,... over the default with slam.max_features=--slam (default: one "
+                         "variant 'hybrid' with --slam only)")
+    ap.add_argument("--baseline", default="", help="key=value,... overrides of the baseline configuration")
+    ap.add_argument("--drift", type=float, default=0.0, help="track random walk [px per sqrt(frame) and axis]")
+    ap.add_argument("--drift-per-camera", action="store_true", help="one walk per camera (default: shared)")
+    ap.add_argument("--jumps", type=float, default=0.0, help="fraction of the tracks that jump 5-30 px once")
+    ap.add_argument("--slides", type=float, default=0.0, help="fraction of the tracks that slide 0.3-2 px per frame")
+    ap.add_argument("--outliers", type=float, default=0.0, help="gross one-frame outliers per observation")
+    ap.add_argument("--pixel-sigma", type=float, default=None, help="white track noise [px] (simulator default)")
+    ap.add_argument("--track-length", type=float, default=None, help="mean track length [frames]")
     args = ap.parse_args(argv)
 
+    from vio.sim.features import TrackOptions
     from vio.sim.simulate import SimConfig, make_sequence_in_memory
 
-    base = EstimatorConfig()
-    hyb = base.with_changes({"slam.max_features": args.slam})
+    base = parse_variant("baseline:" + args.baseline, EstimatorConfig())[1]
+    hyb = EstimatorConfig().with_changes({"slam.max_features": args.slam})
     variants = [parse_variant(v, hyb) for v in (args.variant or ["hybrid:"])]
+    topt = {k: v for k, v in (("pixel_sigma", args.pixel_sigma), ("mean_track_length", args.track_length),
+                              ("outlier_prob", args.outliers)) if v}
     t_start = time.strftime("%H:%M UTC", time.gmtime())
     results: dict[tuple[str, str, str], list[dict]] = {}
     for name in args.sequences:
@@ -76,8 +107,14 @@ def main(argv: list[str] | None = None) -> int:
         for mode in args.modes:
             for seed in range(args.seed0, args.seed0 + args.runs):
                 cfg = SimConfig(trajectory=str(path), start_s=start, duration_s=args.duration, features_only=True,
-                                stereo=(mode == "stereo"), seed=seed)
+                                stereo=(mode == "stereo"), seed=seed, tracks=TrackOptions(**topt))
                 res = make_sequence_in_memory(cfg)
+                if args.drift > 0:
+                    res.tracks = drifted(res.tracks, res.calibration, args.drift, seed, not args.drift_per_camera)
+                if args.jumps > 0:
+                    res.tracks = jumped(res.tracks, res.calibration, args.jumps, seed=seed)[0]
+                if args.slides > 0:
+                    res.tracks = slid(res.tracks, res.calibration, args.slides, seed=seed)[0]
                 for vname, vcfg in [("MSCKF", base), *variants]:
                     r = run_one(res, res.calibration, vcfg)
                     results.setdefault((name, mode, vname), []).append(r)
@@ -88,14 +125,16 @@ def main(argv: list[str] | None = None) -> int:
     def mean(runs, k):
         return float(np.mean([r[k] for r in runs]))
 
+    errors = ", ".join(f"{k} {v:g}" for k, v in (("drift", args.drift), ("jumps", args.jumps), ("slides", args.slides),
+                                                  ("outliers", args.outliers), ("pixel sigma", args.pixel_sigma),
+                                                  ("track length", args.track_length)) if v)
     print(f"\nstarted {t_start}; {args.duration:g} s features-only simulations, seeds {args.seed0}.."
-          f"{args.seed0 + args.runs - 1}, slam.max_features={args.slam}")
+          f"{args.seed0 + args.runs - 1}, track errors: {errors or 'none'}; baseline: `{args.baseline or 'default'}`")
     for vname, vcfg in variants:
-        diff = {f.name: getattr(vcfg, f.name) for f in fields(vcfg)
-                if getattr(vcfg, f.name) != getattr(base, f.name)}
+        diff = _differences(vcfg, base)
         print(f"\n**{vname}**: " + ", ".join(f"`{k}={v}`" for k, v in diff.items()) + "\n")
-        print("| sequence | mode | ATE MSCKF [m] | ATE hybrid [m] | change | rot MSCKF / hybrid [deg] | "
-              "NEES pos/rot MSCKF | NEES pos/rot hybrid | ms/frame cpu MSCKF / hybrid | P SPD |")
+        print("| sequence | mode | ATE base [m] | ATE variant [m] | change | rot base / variant [deg] | "
+              "NEES pos/rot base | NEES pos/rot variant | ms/frame cpu base / variant | P SPD |")
         print("|---|---|---|---|---|---|---|---|---|---|")
         agg: dict[str, list[tuple[float, float]]] = {}
         for name in args.sequences:

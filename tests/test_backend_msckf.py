@@ -331,10 +331,14 @@ def test_leave_one_out_distance_equals_refit(rng):
         assert gamma[j] == pytest.approx(e @ np.linalg.solve(S, e), rel=1e-9)
 
 
-def _outlier_world(seed: int, jump: list[int], n_clones: int = 8, n_feat: int = 60):
-    """Mono EuRoC camera, ``n_feat`` points seen in every frame with 1 px noise; the features ``jump`` follow another
-    point from a random frame after their third on (every later observation shifted by 5-30 px). The prior is
-    conservative (1 deg / 5 cm per clone, the clones' true errors 10x smaller): outliers pass the χ² gate."""
+def _outlier_world(seed: int, bad: list[int], kind: str = "jump", n_clones: int = 8, n_feat: int = 60,
+                   pixel_px: float = 1.0, prior: tuple[float, float] = (0.017, 0.05),
+                   error: tuple[float, float] = (0.0017, 0.005)):
+    """Mono EuRoC camera, ``n_feat`` points seen in every frame with ``pixel_px`` noise; the features ``bad`` jump
+    (``kind="jump"``: follow another point from a random frame after their third on, every later observation
+    shifted by 5-30 px) or slide (``"slide"``: 0.3-2 px per frame from the first). Each clone but the first has the
+    prior std ``prior`` (rad, m) and the true error std ``error``; by default the prior is conservative (10x the
+    error): outliers pass the χ² gate."""
     rng = np.random.default_rng(seed)
     rj = np.random.default_rng(seed + 100)
     calib = euroc_calibration()
@@ -343,27 +347,42 @@ def _outlier_world(seed: int, jump: list[int], n_clones: int = 8, n_feat: int = 
     pts = np.column_stack([rng.uniform(3, 8, n_feat), rng.uniform(-3, 3, n_feat), rng.uniform(-1, 3, n_feat)])
     poses = [(R_base @ so3_exp(rng.normal(0, 0.03, 3)), np.array([0.0, 0.12 * k, 1.0 + 0.04 * k]))
              for k in range(n_clones)]
-    shift = {}
-    for i in jump:
+    move = {}
+    for i in bad:
         a = rj.uniform(0, 2 * np.pi)
-        shift[i] = (int(rj.integers(3, n_clones)), rj.uniform(5, 30) / 458.0 * np.array([np.cos(a), np.sin(a)]))
+        d = np.array([np.cos(a), np.sin(a)]) / 458.0
+        move[i] = (rj.uniform(5, 30) * d, int(rj.integers(3, n_clones))) if kind == "jump" else \
+            (rj.uniform(0.3, 2.0) * d, 0)
     db = FeatureDatabase()
     sm = StateManager(ImuState(0, poses[0][0], poses[0][1], np.zeros(3), np.zeros(3), np.zeros(3)), np.eye(15) * 1e-8)
     for k, (R, p) in enumerate(poses):
         P_C = np.einsum("ij,nj->ni", ext.R_CI[0], (pts - p) @ R) + ext.p_IinC[0]
-        xy = P_C[:, :2] / P_C[:, 2:3] + rng.normal(0, 1.0 / 458.0, (n_feat, 2))
-        for i, (k0, d) in shift.items():
-            xy[i] += d * (k >= k0)
+        xy = P_C[:, :2] / P_C[:, 2:3] + rng.normal(0, pixel_px / 458.0, (n_feat, 2))
+        for i, (d, k0) in move.items():
+            xy[i] += d * (k >= k0) if kind == "jump" else d * k
         db.add_frame(100 * (k + 1), FrameTracks(100 * (k + 1), {0: CameraTracks(0, np.arange(n_feat), xy, xy)}))
         sm.imu.R, sm.imu.p = R, p
         sm.imu.set_fej()
         c = sm.clone_imu(100 * (k + 1))
         if k:
-            sm.P[c.slice, c.slice] += np.diag([0.017 ** 2] * 3 + [0.05 ** 2] * 3)
+            sm.P[c.slice, c.slice] += np.diag([prior[0] ** 2] * 3 + [prior[1] ** 2] * 3)
     for k, c in enumerate(sm.clones.values()):
         if k:
-            c.apply(np.concatenate([rng.normal(0, 0.0017, 3), rng.normal(0, 0.005, 3)]))
+            c.apply(np.concatenate([rng.normal(0, error[0], 3), rng.normal(0, error[1], 3)]))
     return ext, sm, db
+
+
+def _robust_runs(world: dict, bad: list[int], sigma_px: float, **robust):
+    """The update with the good features only, without reweighting, and with ``robust``: clone positions, outcomes,
+    stats and the ids, for each."""
+    def run(ids_out=(), **kw):
+        ext, sm, db = _outlier_world(bad=bad, **world)
+        clones = list(sm.clones.values())
+        obs = db.gather(np.setdiff1d(db.all_ids(), ids_out), list(sm.clones), [0])
+        outcome, stats = msckf_update(sm, clones, obs, ext, MsckfParams(sigma_norm=sigma_px / 458.0, **kw))
+        return np.array([c.p for c in clones]), outcome, stats, obs.ids
+
+    return run(bad), run(), run(**robust)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -375,27 +394,36 @@ def test_robust_update_rejects_injected_outliers(seed):
     from scipy.stats import chi2
 
     jump = [3, 17, 29, 41, 55]
-
-    def run(mode, ids_out=()):
-        ext, sm, db = _outlier_world(seed, jump)
-        clones = list(sm.clones.values())
-        obs = db.gather(np.setdiff1d(db.all_ids(), ids_out), list(sm.clones), [0])
-        params = MsckfParams(sigma_norm=1.0 / 458.0, robust=mode, robust_min_weight=0.5)
-        outcome, stats = msckf_update(sm, clones, obs, ext, params)
-        return np.array([c.p for c in clones]), outcome, stats, obs.ids
-
-    clean, out_c, _, _ = run("none", jump)
+    (clean, out_c, _, _), (plain, _, _, _), (robust, out_r, st, ids) = _robust_runs(
+        {"seed": seed}, jump, 1.0, robust="cauchy", robust_min_weight=0.5)
     assert np.all(out_c == USED)
-    plain, out_n, _, ids = run("none")
-    robust, out_r, st, ids = run("cauchy")
     bad = np.isin(ids, jump)
-    assert np.all(out_r[bad] != USED) and np.all(out_r[~bad] == USED)
+    assert np.all(out_r[bad] != USED) and np.all(out_r[~bad] == out_c)      # the same good features as without
     assert np.abs(robust - clean).max() < 2e-3
     assert np.abs(plain - clean).max() > 2.5 * np.abs(robust - clean).max()    # the test can fail
     acc = out_r == USED
     dof = int(st["dof"][acc].sum())
     nis = np.sum(st["gamma_loo"][acc]) / dof
     assert chi2.ppf(0.005, dof) / dof < nis < chi2.ppf(0.995, dof) / dof
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_robust_scale_finds_outliers_under_a_cautious_noise_model(seed):
+    """The noise model 3x the tracks' real noise (1 px for 0.3 px), a consistent prior, 5 of 60 tracks sliding 0.3-2
+    px per frame: in units of the model the slower ones look good and stay; in units of the frame's median residual
+    (``robust_scale="median"``) at least 4 of 5 are rejected (a very slow one may stay), never fewer than with the
+    model's units, no good feature is lost, and the result moves much less far from the good features'."""
+    slide = [3, 17, 29, 41, 55]
+    world = {"seed": seed, "kind": "slide", "n_clones": 11, "pixel_px": 0.3, "prior": (0.003, 0.01),
+             "error": (0.003, 0.01)}
+    (clean, out_c, _, _), (plain, _, _, ids), (robust, out_r, _, _) = _robust_runs(
+        world, slide, 1.0, robust="cauchy", robust_min_weight=0.5, robust_scale="median")
+    _, _, (_, out_m, _, _) = _robust_runs(world, slide, 1.0, robust="cauchy", robust_min_weight=0.5,
+                                          robust_scale="model")
+    bad = np.isin(ids, slide)
+    assert np.sum(out_r[bad] != USED) >= max(4, np.sum(out_m[bad] != USED))
+    assert np.all(out_r[~bad] == out_c)                                      # the same good features as without
+    assert np.abs(robust - clean).max() < 0.6 * np.abs(plain - clean).max()
 
 
 def test_robust_weights_are_one_for_consistent_data(rng):

@@ -75,3 +75,30 @@ def jumped(tracks: list[FrameTracks], calib: Calibration, fraction: float, px: t
             cams[c] = CameraTracks(c, ct.ids, ct.uv, ct.xy + d, ct.ages)
         out.append(FrameTracks(fr.t_ns, cams, fr.frame_index))
     return out, set(jump)
+
+
+def slid(tracks: list[FrameTracks], calib: Calibration, fraction: float, px: tuple[float, float] = (0.3, 2.0),
+         seed: int = 0) -> tuple[list[FrameTracks], set[int]]:
+    """A ``fraction`` of the tracks slide over the surface at a constant image velocity of ``px`` pixels per frame in
+    a random direction (a feature on an occlusion boundary or a highlight: no static point fits), in every camera.
+    Returns the tracks and the ids that slide."""
+    rng = np.random.default_rng(seed)
+    f = _focal(calib)
+    ids = sorted({i for fr in tracks for ct in fr.cameras.values() for i in ct.ids.tolist()})
+    bad = rng.choice(ids, size=int(round(fraction * len(ids))), replace=False) if ids else []
+    vel = {}
+    for i in np.asarray(bad).tolist():
+        a = rng.uniform(0.0, 2.0 * np.pi)
+        vel[i] = rng.uniform(*px) / f * np.array([np.cos(a), np.sin(a)])
+    first: dict[int, int] = {}
+    out = []
+    for k, fr in enumerate(tracks):
+        cams = {}
+        for c, ct in fr.cameras.items():
+            d = np.zeros((len(ct.ids), 2))
+            for n, i in enumerate(ct.ids.tolist()):
+                if i in vel:
+                    d[n] = vel[i] * (k - first.setdefault(i, k))
+            cams[c] = CameraTracks(c, ct.ids, ct.uv, ct.xy + d, ct.ages)
+        out.append(FrameTracks(fr.t_ns, cams, fr.frame_index))
+    return out, set(vel)
