@@ -66,6 +66,7 @@ class MsckfConfig:
     robust_min_weight: float = 0.1        # features weighted below this are rejected
     robust_scale: RobustScale = "median"  # distances in units of the model, or of the frame's median residual
     #                                       (never more lenient than the model)
+    robust_threshold: float = 1.0         # weights fall off beyond this multiple of the χ² gate (in that scale)
 
     def validate(self) -> None:
         if self.min_track_length < 2:
@@ -77,8 +78,9 @@ class MsckfConfig:
             raise ConfigError("backend.msckf.max_depth must be larger than min_depth")
         if self.track_drift_px < 0 and self.track_drift_px != -1:
             raise ConfigError("backend.msckf.track_drift_px must be >= 0 or -1 (auto)")
-        if self.robust_iterations < 1 or not 0.0 <= self.robust_min_weight < 1.0:
-            raise ConfigError("backend.msckf: robust_iterations must be >= 1, robust_min_weight in [0, 1)")
+        if self.robust_iterations < 1 or not 0.0 <= self.robust_min_weight < 1.0 or not self.robust_threshold > 0:
+            raise ConfigError("backend.msckf: robust_iterations must be >= 1, robust_min_weight in [0, 1), "
+                              "robust_threshold > 0")
 
     def for_klt_front_end(self) -> MsckfConfig:
         """The auto (-1) track drift resolved for vio's KLT front end (``KLT_TRACK_DRIFT_PX``)."""

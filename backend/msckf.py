@@ -106,6 +106,7 @@ class MsckfParams:
     robust_iterations: int = 3       # reweighting passes at most
     robust_min_weight: float = 0.1   # features weighted below this are rejected
     robust_scale: str = "median"     # weights in units of the model ("model") or of the frame's residuals ("median")
+    robust_threshold: float = 1.0    # weights fall off beyond this multiple of the χ² gate
 
     @classmethod
     def from_config(cls, c: MsckfConfig, focal_px: float, use_fej: bool = True) -> MsckfParams:
@@ -117,7 +118,7 @@ class MsckfParams:
                    max_reproj=c.max_reproj_px / focal_px, use_fej=use_fej, sigma_pixel=c.pixel_noise,
                    drift_norm=drift / focal_px, drift_pixel=drift, robust=c.robust,
                    robust_iterations=c.robust_iterations, robust_min_weight=c.robust_min_weight,
-                   robust_scale=c.robust_scale)
+                   robust_scale=c.robust_scale, robust_threshold=c.robust_threshold)
 
 
 @dataclass
@@ -440,11 +441,13 @@ def feature_systems(clones: list[PoseClone], sub: FeatureObs, p_f: Array, ext: E
 
 
 def gate_and_weigh(proj: Array, n_rows: NDArray[np.int64], P: Array, chi2_multiplier: float, robust: str = "none",
-                   iterations: int = 3, min_weight: float = 0.1, scale: bool = True) -> tuple[Array, Array, Array]:
+                   iterations: int = 3, min_weight: float = 0.1, scale: bool = True, threshold: float = 1.0
+                   ) -> tuple[Array, Array, Array]:
     """The χ² gate and the robust weights of whitened systems ``proj (F, n, c + 1)`` (``[H | r]``, the first
     ``n_rows`` rows real) over a state of covariance ``P``: returns the prior Mahalanobis distances ``γ``, the
     weights ``w`` (0: rejected; 1 or 0 without ``robust``) and the leave-one-out distances of the systems that
-    passed the gate (``nan`` for the others, and without reweighting)."""
+    passed the gate (``nan`` for the others, and without reweighting); the reweighting's gate is ``threshold`` times
+    the χ² gate (see :func:`robust_weights`)."""
     Ht, r = prior_whitened(proj[..., :-1], P), proj[..., -1]
     gamma = mahalanobis(Ht, r, n_rows)
     gate = chi2_multiplier * chi2_95(n_rows)
@@ -452,8 +455,8 @@ def gate_and_weigh(proj: Array, n_rows: NDArray[np.int64], P: Array, chi2_multip
     loo = np.full(gamma.shape, np.nan)
     acc = np.flatnonzero(w > 0)
     if robust != "none" and acc.size > 1:
-        w[acc], loo[acc] = robust_weights(Ht[acc], r[acc], n_rows[acc], None, gate[acc], robust, iterations,
-                                          min_weight, scale)
+        w[acc], loo[acc] = robust_weights(Ht[acc], r[acc], n_rows[acc], None, threshold * gate[acc], robust,
+                                          iterations, min_weight, scale)
     return gamma, w, loo
 
 
@@ -503,7 +506,8 @@ def msckf_update(sm: StateManager, clones: list[PoseClone], obs: FeatureObs, ext
     n_rows = 2 * sub.mask.sum(axis=1) - 3
     P_cc = sm.cov(cols.blocks)
     gamma, w, loo = gate_and_weigh(proj, n_rows, P_cc, params.chi2_multiplier, params.robust,
-                                   params.robust_iterations, params.robust_min_weight, params.robust_scale == "median")
+                                   params.robust_iterations, params.robust_min_weight, params.robust_scale == "median",
+                                   params.robust_threshold)
     accept = w > 0
     t2 = tick()
     stats["t_chi2"] = t2 - t1 - stats["t_nullspace"]

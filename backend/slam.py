@@ -90,6 +90,7 @@ class SlamParams:
     robust_iterations: int = 3
     robust_min_weight: float = 0.1
     robust_scale: str = "median"
+    robust_threshold: float = 1.0
 
     @classmethod
     def from_config(cls, c: SlamConfig, gates: MsckfConfig, focal_px: float, window_size: int,
@@ -105,12 +106,13 @@ class SlamParams:
                    window_size=window_size, selection=c.selection, max_updates=max(c.max_updates, 0),
                    drift_norm=max(c.track_drift_px, 0.0) / focal_px, robust=c.robust,
                    robust_iterations=gates.robust_iterations, robust_min_weight=gates.robust_min_weight,
-                   robust_scale=gates.robust_scale)
+                   robust_scale=gates.robust_scale, robust_threshold=gates.robust_threshold)
 
-    def gate_options(self) -> tuple[float, str, int, float, bool]:
-        """``(chi2_multiplier, robust, robust_iterations, robust_min_weight, scale)`` for :func:`gate_and_weigh`."""
+    def gate_options(self) -> tuple[float, str, int, float, bool, float]:
+        """``(chi2_multiplier, robust, robust_iterations, robust_min_weight, scale, threshold)`` for
+        :func:`gate_and_weigh`."""
         return (self.chi2_multiplier, self.robust, self.robust_iterations, self.robust_min_weight,
-                self.robust_scale == "median")
+                self.robust_scale == "median", self.robust_threshold)
 
 
 PARAMETRIZATIONS = ("global", "anchored_inverse_depth")
@@ -367,9 +369,9 @@ class SlamManager:
         if acc.size:
             blocks, Ab = self._union_system(clone, [blocks_l[j] for j in acc], Hl[acc], rl[acc])
             if p.robust != "none" and acc.size > 1:
-                w[acc] = robust_weights(Ab[..., :-1], Ab[..., -1], 2 * n_obs[acc], sm.cov(blocks), gate[acc],
-                                        p.robust, p.robust_iterations, p.robust_min_weight,
-                                        p.robust_scale == "median")[0]
+                w[acc] = robust_weights(Ab[..., :-1], Ab[..., -1], 2 * n_obs[acc], sm.cov(blocks),
+                                        p.robust_threshold * gate[acc], p.robust, p.robust_iterations,
+                                        p.robust_min_weight, p.robust_scale == "median")[0]
             if np.any(w[acc] > 0):
                 stacked_update(sm, blocks, Ab, w[acc], t_ns)
         if self.diag is not None:

@@ -36,6 +36,7 @@ from backend_bench import GT_DIR, SEQUENCES, motion_start_s, score  # noqa: E402
 from slam_bench import parse_variant  # noqa: E402
 
 from backend.estimator import Estimator, EstimatorConfig  # noqa: E402
+from backend.state import ImuState  # noqa: E402
 from vio.geometry import quat_to_rot  # noqa: E402
 
 
@@ -67,13 +68,12 @@ def run_variant(res, cfg: EstimatorConfig) -> None:
         cpu.append(c1 - c0)
         if est.slam is not None:
             sm = est.sm
-            ip = sm.imu.offset + 3
             n_lm.append(len(est.slam.landmarks))
             if cfg.slam.parametrization == "global":
                 for fid, lm in est.slam.landmarks.items():
-                    o = lm.block.offset
-                    rec.append((k, fid, lm.block.value.copy(), sm.P[o:o + 3, o:o + 3].copy(), sm.imu.p.copy(),
-                                sm.P[ip:ip + 3, ip:ip + 3].copy(), sm.P[o:o + 3, ip:ip + 3].copy()))
+                    C = sm.cov([lm.block, sm.imu])         # [p_FinG (3) | IMU (15)]
+                    ip = slice(3 + ImuState.P.start, 3 + ImuState.P.stop)
+                    rec.append((k, fid, lm.block.value.copy(), C[:3, :3], sm.imu.p.copy(), C[ip, ip], C[:3, ip]))
     sc = score(res.spline, ts, Rs, ps, covs)
     a_m, a_d, n_p, n_t, t, R, p, Rt, pt, pg = (sc[k] for k in ("ate", "rot", "n_p", "n_t", "t", "R", "p", "Rt", "pt",
                                                               "pg"))

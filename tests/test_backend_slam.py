@@ -539,37 +539,19 @@ def test_track_model_auto_options():
     assert ext.drift_norm == 0.0 and ext.max_updates == 0
 
 
-def _drifted(tracks, calib, px: float, seed: int = 0):
-    """The tracks with a random walk of ``px`` pixels per sqrt(frame) and axis added to every track (per camera):
-    the slowly growing, temporally correlated error of KLT tracks on rendered images."""
-    from vio.types import CameraTracks, FrameTracks
-
-    rng = np.random.default_rng(seed)
-    f = float(np.mean([np.mean(calib.cameras[c].intrinsics[:2]) for c in calib.cam_ids]))
-    walk: dict[tuple[int, int], np.ndarray] = {}
-    out = []
-    for fr in tracks:
-        cams = {}
-        for c, ct in fr.cameras.items():
-            d = np.array([walk.get((c, int(i)), np.zeros(2)) for i in ct.ids]).reshape(-1, 2)
-            d = d + rng.normal(0.0, px / f, d.shape)
-            walk.update({(c, int(i)): v for i, v in zip(ct.ids, d)})
-            cams[c] = CameraTracks(c, ct.ids, ct.uv, ct.xy + d, ct.ages)
-        out.append(FrameTracks(fr.t_ns, cams, fr.frame_index))
-    return out
-
-
 @pytest.mark.slow
 def test_drifting_tracks_need_the_track_model():
     """The cause of the real front end's problem, reproduced with features-only tracks: long tracks (mean 60
     frames) with a 0.2 px/sqrt(frame) drift. Landmarks that treat every observation as independent are worse
     than MSCKF only and overconfident; with the KLT track model (drift as landmark process noise, life cap)
     they are better than MSCKF only and consistent. (~10 s)"""
+    from track_testutil import drifted
+
     from vio.sim.features import TrackOptions
 
     sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=15, seed=1, features_only=True,
                                             static_s=2.0, tracks=TrackOptions(pixel_sigma=0.2, mean_track_length=60)))
-    sim.tracks = _drifted(sim.tracks, sim.calibration, 0.2)
+    sim.tracks = drifted(sim.tracks, sim.calibration, 0.2, shared=False)
     msckf = _run(sim, EstimatorConfig())
     iid = _run(sim, EstimatorConfig().with_changes({"slam.max_features": 40,
                                                     "slam.track_drift_px": 0.0,
