@@ -61,10 +61,10 @@ class MsckfConfig:
     max_reproj_px: float = 5.0            # triangulation reprojection gate [px]
     track_drift_px: float = -1.0          # random walk shared by a track's observations [px per sqrt(frame)];
     #                                       -1 = auto (KLT_TRACK_DRIFT_PX with vio's own front end, else 0)
-    robust: RobustCost = "none"           # after the χ² gate: reweight features by their leave-one-out distance
+    robust: RobustCost = "cauchy"         # after the χ² gate: reweight features by their leave-one-out distance
     robust_iterations: int = 3            # reweighting passes at most
-    robust_min_weight: float = 0.1        # features weighted below this are rejected
-    robust_scale: RobustScale = "median"  # distances in units of the model, or of the frame's median residual
+    robust_min_weight: float = 0.5        # features weighted below this are rejected (Cauchy: beyond 2x the gate)
+    robust_scale: RobustScale = "model"   # distances in units of the noise model, or of the frame's median residual
     #                                       (never more lenient than the model)
     robust_threshold: float = 1.0         # weights fall off beyond this multiple of the χ² gate (in that scale)
 
@@ -210,7 +210,7 @@ class SlamConfig:
     #                                       front end: KLT_SLAM_MAX_UPDATES with vio's own, else 0)
     track_drift_px: float = -1.0          # landmark random walk [px per sqrt(frame)] for drifting tracks; -1 = auto
     #                                       (KLT_TRACK_DRIFT_PX with vio's own front end, else 0)
-    robust: RobustCost = "none"           # after the χ² gate: reweight landmarks by their leave-one-out distance
+    robust: RobustCost = "cauchy"         # after the χ² gate: reweight landmarks by their leave-one-out distance
     #                                       (passes, minimum weight, scale: backend.msckf.robust_*)
 
     def validate(self) -> None:

@@ -104,8 +104,8 @@ class MsckfParams:
     drift_pixel: float = 0.0         # the same in pixels (pixel residuals)
     robust: str = "none"             # "none", "huber", "cauchy": reweighting after the χ² gate
     robust_iterations: int = 3       # reweighting passes at most
-    robust_min_weight: float = 0.1   # features weighted below this are rejected
-    robust_scale: str = "median"     # weights in units of the model ("model") or of the frame's residuals ("median")
+    robust_min_weight: float = 0.5   # features weighted below this are rejected
+    robust_scale: str = "model"      # weights in units of the model ("model") or of the frame's residuals ("median")
     robust_threshold: float = 1.0    # weights fall off beyond this multiple of the χ² gate
 
     @classmethod

@@ -88,8 +88,8 @@ class SlamParams:
     drift_norm: float = 0.0             # track drift per sqrt(frame), normalised units: landmark random walk
     robust: str = "none"                # "none", "huber", "cauchy": reweighting after the χ² gate
     robust_iterations: int = 3
-    robust_min_weight: float = 0.1
-    robust_scale: str = "median"
+    robust_min_weight: float = 0.5
+    robust_scale: str = "model"
     robust_threshold: float = 1.0
 
     @classmethod

@@ -159,6 +159,11 @@ def test_anchor_change_in_the_state_keeps_position_and_covariance():
 
 
 def test_config_validation():
+    for bad in ({"msckf.robust": "tukey"}, {"msckf.robust_scale": "mad"}, {"msckf.robust_threshold": 0.0},
+                {"msckf.robust_min_weight": 1.0}, {"msckf.robust_iterations": 0}, {"msckf.track_drift_px": -0.5},
+                {"slam.robust": "l1"}):
+        with pytest.raises(ConfigError):
+            EstimatorConfig().with_changes(bad).validate()
     with pytest.raises(ConfigError):
         EstimatorConfig().with_changes({"slam.max_features": -1}).validate()
     with pytest.raises(ConfigError):
@@ -518,25 +523,28 @@ def test_track_model_auto_options():
     from vio.pipeline import Pipeline
 
     c = EstimatorConfig().with_changes({"slam.max_features": 10})
-    assert c.slam.track_drift_px == -1 and c.slam.max_updates == -1
+    assert c.slam.track_drift_px == -1 and c.slam.max_updates == -1 and c.msckf.track_drift_px == -1
     k = c.for_klt_front_end()
     assert (k.slam.track_drift_px, k.slam.max_updates) == (KLT_TRACK_DRIFT_PX, KLT_SLAM_MAX_UPDATES) == (0.2, 20)
+    assert k.msckf.track_drift_px == KLT_TRACK_DRIFT_PX
     kept = EstimatorConfig().with_changes({"slam.max_features": 10,
                                            "slam.track_drift_px": 0.0,
-                                           "slam.max_updates": 7}).for_klt_front_end()
-    assert (kept.slam.track_drift_px, kept.slam.max_updates) == (0.0, 7)
+                                           "slam.max_updates": 7,
+                                           "msckf.track_drift_px": 0.05}).for_klt_front_end()
+    assert (kept.slam.track_drift_px, kept.slam.max_updates, kept.msckf.track_drift_px) == (0.0, 7, 0.05)
     with pytest.raises(ConfigError):
         EstimatorConfig().with_changes({"slam.max_features": 5, "slam.max_updates": -2}).validate()
     with pytest.raises(ConfigError):
         EstimatorConfig().with_changes({"slam.max_features": 5, "slam.track_drift_px": -0.5}).validate()
     sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=1, seed=1, features_only=True))
     est = Estimator(sim.calibration, c)
-    assert est.slam.params.drift_norm == 0.0 and est.slam.params.max_updates == 0
+    assert est.slam.params.drift_norm == 0.0 and est.slam.params.max_updates == 0 and est.params.drift_norm == 0.0
     cfg = load_config(None).replace(backend={"slam": {"max_features": 10}})
-    klt = Pipeline(sim.calibration, cfg).estimator.slam.params
-    assert klt.max_updates == 20 and klt.drift_norm == pytest.approx(0.2 / Estimator(sim.calibration, c).focal)
-    ext = Pipeline(sim.calibration, cfg, tracks_source=iter(sim.tracks)).estimator.slam.params
-    assert ext.drift_norm == 0.0 and ext.max_updates == 0
+    klt = Pipeline(sim.calibration, cfg).estimator
+    assert klt.slam.params.max_updates == 20 and klt.slam.params.drift_norm == pytest.approx(0.2 / est.focal)
+    assert klt.params.drift_norm == pytest.approx(0.2 / est.focal) and klt.params.drift_pixel == 0.2
+    ext = Pipeline(sim.calibration, cfg, tracks_source=iter(sim.tracks)).estimator
+    assert ext.slam.params.drift_norm == 0.0 and ext.slam.params.max_updates == 0 and ext.params.drift_norm == 0.0
 
 
 @pytest.mark.slow
