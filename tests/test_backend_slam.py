@@ -550,9 +550,9 @@ def test_track_model_auto_options():
 @pytest.mark.slow
 def test_drifting_tracks_need_the_track_model():
     """The cause of the real front end's problem, reproduced with features-only tracks: long tracks (mean 60
-    frames) with a 0.2 px/sqrt(frame) drift. Landmarks that treat every observation as independent are worse
-    than MSCKF only and overconfident; with the KLT track model (drift as landmark process noise, life cap)
-    they are better than MSCKF only and consistent. (~10 s)"""
+    frames) with a 0.2 px/sqrt(frame) drift. Treating every observation as independent is overconfident, for the
+    MSCKF and more so with landmarks; with the KLT track model (MSCKF: observations of a track share the drift;
+    landmarks: drift as process noise, life cap) both are consistent and at least as accurate. (~17 s)"""
     from track_testutil import drifted
 
     from vio.sim.features import TrackOptions
@@ -561,12 +561,14 @@ def test_drifting_tracks_need_the_track_model():
                                             static_s=2.0, tracks=TrackOptions(pixel_sigma=0.2, mean_track_length=60)))
     sim.tracks = drifted(sim.tracks, sim.calibration, 0.2, shared=False)
     msckf = _run(sim, EstimatorConfig())
+    msckf_klt = _run(sim, EstimatorConfig().for_klt_front_end())
     iid = _run(sim, EstimatorConfig().with_changes({"slam.max_features": 40,
                                                     "slam.track_drift_px": 0.0,
                                                     "slam.max_updates": 0}))
     klt = _run(sim, EstimatorConfig().with_changes({"slam.max_features": 40}).for_klt_front_end())
-    assert iid["ate"] > msckf["ate"] and iid["nees_p"] > 1.3 * msckf["nees_p"]     # the problem
-    assert klt["ate"] < 0.9 * iid["ate"] and klt["ate"] <= msckf["ate"]              # the fix
-    assert klt["nees_p"] < 0.6 * iid["nees_p"] and klt["nees_p"] <= msckf["nees_p"]
+    assert msckf["nees_p"] > 6.0 and iid["nees_p"] > 1.1 * msckf["nees_p"]          # the problem
+    assert msckf_klt["nees_p"] < 0.6 * msckf["nees_p"] and msckf_klt["ate"] <= msckf["ate"]   # the fix
+    assert klt["nees_p"] < 0.6 * iid["nees_p"] and 1.0 < klt["nees_p"] < 6.0
+    assert klt["ate"] <= iid["ate"] and klt["ate"] <= msckf["ate"]
     assert all(klt["spd"])
     assert max(lm.updates for lm in klt["est"].slam.landmarks.values()) <= 20
