@@ -296,30 +296,39 @@ def _chol_psd(P: Array) -> Array:
         return np.linalg.cholesky(P + np.diag(1e-12 * d + 1e-300))
 
 
-def leave_one_out(H: Array, r: Array, n_rows: NDArray[np.int64], w: Array) -> Array:
+def leave_one_out(H: Array, r: Array, n_rows: NDArray[np.int64], w: Array, which: NDArray[np.int64] | None = None
+                  ) -> Array:
     """Leave-one-out Mahalanobis distances of ``F`` independent whitened measurements ``r_f = H_f y + n_f`` (``H (F, n,
     c)``, ``r (F, n)``, unit noise, zero rows as padding) of a state with a unit prior ``y ~ N(0, I)``, weighted by
     ``w``: ``γ_f = e_fᵀ S_f⁻¹ e_f`` with ``e_f`` the residual against the weighted estimate from all the other
     measurements and ``S_f = I + H_f Σ_{-f} H_fᵀ``. Computed from the weighted estimate with all of them (``Σ``,
-    residual ``e``): ``γ_f = eᵀ (I − wA)⁻¹ (I + (1 − w)A)⁻¹ e`` with ``A = H_f Σ H_fᵀ`` (Woodbury)."""
+    residual ``e``): ``γ_f = eᵀ (I − wA)⁻¹ (I + (1 − w)A)⁻¹ e`` with ``A = H_f Σ H_fᵀ`` (Woodbury). Only for the
+    measurements ``which`` (default all; ``nan`` for the others)."""
     F, _, c = H.shape
     Hw = (H * np.sqrt(w)[:, None, None]).reshape(-1, c)
     Lc = np.linalg.cholesky(np.eye(c) + Hw.T @ Hw)
     y = cho_solve((Lc, True), np.einsum("fnc,fn->c", H, r * w[:, None]))
-    e = r - H @ y
-    gamma = np.zeros(F)
-    for sel, nr in _buckets(n_rows):
+    gamma = np.full(F, np.nan)
+    which = np.arange(F) if which is None else np.asarray(which, dtype=np.int64)
+    for part, nr in _buckets(n_rows[which]):
+        sel = which[part]
         X = solve_triangular(Lc, H[sel, :nr].reshape(-1, c).T, lower=True, check_finite=False)
         X = X.T.reshape(sel.size, nr, c)
         A = X @ np.swapaxes(X, 1, 2)                                      # H_f Σ H_fᵀ
         wb = w[sel, None, None]
         M = np.eye(nr) + (1.0 - 2.0 * wb) * A                             # (I − wA)(I + (1 − w)A)
-        part = np.flatnonzero((w[sel] > 0) & (w[sel] < 1))
-        if part.size:
-            M[part] -= (wb[part] * (1.0 - wb[part])) * (A[part] @ A[part])
-        eb = e[sel, :nr]
+        mid = np.flatnonzero((w[sel] > 0) & (w[sel] < 1))
+        if mid.size:
+            M[mid] -= (wb[mid] * (1.0 - wb[mid])) * (A[mid] @ A[mid])
+        eb = r[sel, :nr] - H[sel, :nr] @ y
         gamma[sel] = np.einsum("fi,fi->f", eb, np.linalg.solve(M, eb[..., None])[..., 0])
     return gamma
+
+
+#: A measurement whose own whitened residual ``rᵀr`` is below this fraction of the reweighting's gate is "quiet":
+#: its weight stays 1 without the leave-one-out test (with ``robust_scale="model"``). It cannot pull the estimate
+#: much, and the test, the costly part of the reweighting, is then computed for the few others only.
+QUIET_FRACTION = 0.5
 
 
 def robust_weights(H: Array, r: Array, n_rows: NDArray[np.int64], P: Array | None, gate: Array, mode: str,
@@ -331,17 +340,22 @@ def robust_weights(H: Array, r: Array, n_rows: NDArray[np.int64], P: Array | Non
     (:func:`_weight`; 0 below ``min_weight``); it stops when the weights settle. ``s² = 1``, or with ``scale`` (and
     at least 10 measurements) the robust scale of the residuals: the median of ``γ_f / median(χ²(dof_f))`` of the
     first pass, within ``[0.05, 1]`` — a noise model more cautious than the data (a pixel σ above the tracks' real
-    error) then does not hide outliers, and is never made more lenient. Returns ``w (F,)`` and ``γ (F,)`` of the
-    last pass."""
+    error) then does not hide outliers, and is never made more lenient. Without ``scale``, quiet measurements
+    (:data:`QUIET_FRACTION`) keep weight 1 untested (``γ`` nan). Returns ``w (F,)`` and ``γ (F,)`` of the last
+    pass."""
     Ht = H if P is None else prior_whitened(H, P)
-    w = np.ones(H.shape[0])
-    gamma = np.zeros(H.shape[0])
+    F = H.shape[0]
+    w = np.ones(F)
+    gamma = np.full(F, np.nan)
+    which = None if scale else np.flatnonzero(np.einsum("fn,fn->f", r, r) >= QUIET_FRACTION * gate)
+    if which is not None and which.size == 0:
+        return w, gamma
     s2 = 1.0
     for it in range(max(iterations, 1)):
-        gamma = leave_one_out(Ht, r, n_rows, w)
-        if scale and it == 0 and gamma.size >= 10:
+        gamma = leave_one_out(Ht, r, n_rows, w, which)
+        if scale and it == 0 and F >= 10:
             s2 = float(np.clip(np.median(gamma / chi2_quantile(n_rows, 0.5)), 0.05, 1.0))
-        w_new = _weight(gamma / (s2 * gate), mode)
+        w_new = np.where(np.isnan(gamma), 1.0, _weight(np.nan_to_num(gamma) / (s2 * gate), mode))
         w_new[w_new < min_weight] = 0.0
         settled = np.allclose(w_new, w, rtol=0.0, atol=1e-3)
         w = w_new

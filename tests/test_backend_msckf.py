@@ -386,12 +386,14 @@ def _robust_runs(world: dict, bad: list[int], sigma_px: float, **robust):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_robust_update_rejects_injected_outliers(seed):
+def test_robust_update_rejects_injected_outliers(seed, monkeypatch):
     """5 of 60 tracks jump by 5-30 px: without reweighting the ones that pass triangulation and the χ² gate pull
     the clones by centimetres; with the Cauchy reweighting every one of them is flagged (rejected), no good feature
     is lost, the result is within 2 mm of the update with the good features only, and the leave-one-out NIS of
-    the accepted features is in its χ² band."""
+    the accepted features is in its χ² band. Skipping the test of quiet features changes nothing."""
     from scipy.stats import chi2
+
+    import backend.msckf as msckf
 
     jump = [3, 17, 29, 41, 55]
     (clean, out_c, _, _), (plain, _, _, _), (robust, out_r, st, ids) = _robust_runs(
@@ -401,7 +403,10 @@ def test_robust_update_rejects_injected_outliers(seed):
     assert np.all(out_r[bad] != USED) and np.all(out_r[~bad] == out_c)      # the same good features as without
     assert np.abs(robust - clean).max() < 2e-3
     assert np.abs(plain - clean).max() > 2.5 * np.abs(robust - clean).max()    # the test can fail
-    acc = out_r == USED
+    monkeypatch.setattr(msckf, "QUIET_FRACTION", 0.0)                        # every feature tested
+    _, _, (every, out_e, st, _) = _robust_runs({"seed": seed}, jump, 1.0, robust="cauchy", robust_min_weight=0.5)
+    assert np.all(out_e == out_r) and np.abs(every - robust).max() < 2e-4
+    acc = out_e == USED
     dof = int(st["dof"][acc].sum())
     nis = np.sum(st["gamma_loo"][acc]) / dof
     assert chi2.ppf(0.005, dof) / dof < nis < chi2.ppf(0.995, dof) / dof
