@@ -7,13 +7,16 @@ fraction of the tracks following a wrong point (5-30 px) from some frame on, ``-
 0.3-2 px per frame, ``--outliers P`` one-frame gross
 outliers per observation (the simulator's), ``--pixel-sigma`` the white noise. Each sequence, mode and seed is
 simulated once and run with the default configuration (``slam.max_features=0``, MSCKF only; ``--baseline``
-overrides) and with every variant (``--slam N`` landmarks plus the ``--variant`` overrides). Prints a Markdown
+overrides) and with every variant (``--slam N`` landmarks plus the ``--variant`` overrides). ``--realistic-tracks``
+uses the simulator's own realistic tracks (``TrackOptions.realistic()``) in the ideal IMU world, ``--realism real``
+its realistic world (tracks and the recorded IMU vibration). Prints a Markdown
 table per variant: ATE [m] (SE(3) alignment), rotation RMSE [deg], NEES, CPU time per frame (median), and the ATE
 change against the baseline (per sequence: of the seed means; the **mean** row: the mean of the per-sequence
 changes and the change of the mean ATE).
 
     .venv/bin/python benchmarks/slam_bench.py [--slam 40] [--duration 60] [--runs 1] [--modes stereo mono]
-        [--drift 0.2] [--jumps 0.02] [--outliers 0.01] [--pixel-sigma 0.5] [--baseline key=value,...]
+        [--drift 0.2] [--jumps 0.02] [--outliers 0.01] [--pixel-sigma 0.5] [--realistic-tracks] [--realism real]
+        [--baseline key=value,...]
         [--variant NAME:key=value,key=value ...]     # e.g. --variant aid:slam.parametrization=anchored_inverse_depth
 """
 
@@ -89,6 +92,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--outliers", type=float, default=0.0, help="gross one-frame outliers per observation")
     ap.add_argument("--pixel-sigma", type=float, default=None, help="white track noise [px] (simulator default)")
     ap.add_argument("--track-length", type=float, default=None, help="mean track length [frames]")
+    ap.add_argument("--realistic-tracks", action="store_true",
+                    help="the simulator's realistic tracks (TrackOptions.realistic(): sparse, drifting, jumps, bad "
+                         "tracks, gross outliers) in the ideal IMU world")
+    ap.add_argument("--realism", default="ideal", choices=["ideal", "real"],
+                    help="the simulator's world (real: realistic tracks and the recorded IMU vibration)")
     args = ap.parse_args(argv)
 
     from vio.sim.features import TrackOptions
@@ -106,8 +114,10 @@ def main(argv: list[str] | None = None) -> int:
         start = motion_start_s(path)
         for mode in args.modes:
             for seed in range(args.seed0, args.seed0 + args.runs):
+                tracks = TrackOptions.realistic(**topt) if args.realistic_tracks else \
+                    (TrackOptions(**topt) if topt or args.realism == "ideal" else None)
                 cfg = SimConfig(trajectory=str(path), start_s=start, duration_s=args.duration, features_only=True,
-                                stereo=(mode == "stereo"), seed=seed, tracks=TrackOptions(**topt))
+                                stereo=(mode == "stereo"), seed=seed, tracks=tracks, realism=args.realism)
                 res = make_sequence_in_memory(cfg)
                 if args.drift > 0:
                     res.tracks = drifted(res.tracks, res.calibration, args.drift, seed, not args.drift_per_camera)
@@ -128,8 +138,10 @@ def main(argv: list[str] | None = None) -> int:
     errors = ", ".join(f"{k} {v:g}" for k, v in (("drift", args.drift), ("jumps", args.jumps), ("slides", args.slides),
                                                   ("outliers", args.outliers), ("pixel sigma", args.pixel_sigma),
                                                   ("track length", args.track_length)) if v)
-    print(f"\nstarted {t_start}; {args.duration:g} s features-only simulations, seeds {args.seed0}.."
-          f"{args.seed0 + args.runs - 1}, track errors: {errors or 'none'}; baseline: `{args.baseline or 'default'}`")
+    world = f"realism {args.realism}" + (", realistic tracks" if args.realistic_tracks else "")
+    print(f"\nstarted {t_start}; {args.duration:g} s features-only simulations ({world}), seeds {args.seed0}.."
+          f"{args.seed0 + args.runs - 1}, track errors added: {errors or 'none'}; baseline: "
+          f"`{args.baseline or 'default'}`")
     for vname, vcfg in variants:
         diff = _differences(vcfg, base)
         print(f"\n**{vname}**: " + ", ".join(f"`{k}={v}`" for k, v in diff.items()) + "\n")
