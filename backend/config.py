@@ -30,6 +30,9 @@ from vio.options import Options
 #: otherwise average as if independent.
 KLT_TRACK_DRIFT_PX = 0.2
 KLT_SLAM_MAX_UPDATES = 20
+#: The same drift for the MSCKF window (``msckf.track_drift_px`` = -1 with ``vio run``): the median of the KLT tracks'
+#: drift; with the default 1 px white noise the rms value (the landmarks') costs mono accuracy (docs/backend.md).
+KLT_MSCKF_TRACK_DRIFT_PX = 0.1
 
 Detector = Literal["both", "imu", "disparity", "either"]
 ImuTest = Literal["chi2", "statistic"]
@@ -60,7 +63,7 @@ class MsckfConfig:
     min_parallax_deg: float = 0.3         # largest ray angle a feature must reach
     max_reproj_px: float = 5.0            # triangulation reprojection gate [px]
     track_drift_px: float = -1.0          # random walk shared by a track's observations [px per sqrt(frame)];
-    #                                       -1 = auto (KLT_TRACK_DRIFT_PX with vio's own front end, else 0)
+    #                                       -1 = auto (KLT_MSCKF_TRACK_DRIFT_PX with vio's own front end, else 0)
     robust: RobustCost = "cauchy"         # after the χ² gate: reweight features by their leave-one-out distance
     robust_iterations: int = 3            # reweighting passes at most
     robust_min_weight: float = 0.5        # features weighted below this are rejected (Cauchy: beyond 2x the gate)
@@ -83,8 +86,8 @@ class MsckfConfig:
                               "robust_threshold > 0")
 
     def for_klt_front_end(self) -> MsckfConfig:
-        """The auto (-1) track drift resolved for vio's KLT front end (``KLT_TRACK_DRIFT_PX``)."""
-        return replace(self, track_drift_px=KLT_TRACK_DRIFT_PX) if self.track_drift_px < 0 else self
+        """The auto (-1) track drift resolved for vio's KLT front end (``KLT_MSCKF_TRACK_DRIFT_PX``)."""
+        return replace(self, track_drift_px=KLT_MSCKF_TRACK_DRIFT_PX) if self.track_drift_px < 0 else self
 
 
 @dataclass(frozen=True)

@@ -518,7 +518,7 @@ def test_max_updates_retires_landmark():
 def test_track_model_auto_options():
     """-1 = auto: the Estimator (external or simulated i.i.d. tracks) uses neither the drift nor the cap; the
     pipeline with its own KLT front end resolves them to the measured KLT values; explicit values stay."""
-    from backend.config import KLT_SLAM_MAX_UPDATES, KLT_TRACK_DRIFT_PX
+    from backend.config import KLT_MSCKF_TRACK_DRIFT_PX, KLT_SLAM_MAX_UPDATES, KLT_TRACK_DRIFT_PX
     from vio.config import load_config
     from vio.pipeline import Pipeline
 
@@ -526,7 +526,7 @@ def test_track_model_auto_options():
     assert c.slam.track_drift_px == -1 and c.slam.max_updates == -1 and c.msckf.track_drift_px == -1
     k = c.for_klt_front_end()
     assert (k.slam.track_drift_px, k.slam.max_updates) == (KLT_TRACK_DRIFT_PX, KLT_SLAM_MAX_UPDATES) == (0.2, 20)
-    assert k.msckf.track_drift_px == KLT_TRACK_DRIFT_PX
+    assert k.msckf.track_drift_px == KLT_MSCKF_TRACK_DRIFT_PX == 0.1
     kept = EstimatorConfig().with_changes({"slam.max_features": 10,
                                            "slam.track_drift_px": 0.0,
                                            "slam.max_updates": 7,
@@ -542,7 +542,7 @@ def test_track_model_auto_options():
     cfg = load_config(None).replace(backend={"slam": {"max_features": 10}})
     klt = Pipeline(sim.calibration, cfg).estimator
     assert klt.slam.params.max_updates == 20 and klt.slam.params.drift_norm == pytest.approx(0.2 / est.focal)
-    assert klt.params.drift_norm == pytest.approx(0.2 / est.focal) and klt.params.drift_pixel == 0.2
+    assert klt.params.drift_norm == pytest.approx(0.1 / est.focal) and klt.params.drift_pixel == 0.1
     ext = Pipeline(sim.calibration, cfg, tracks_source=iter(sim.tracks)).estimator
     assert ext.slam.params.drift_norm == 0.0 and ext.slam.params.max_updates == 0 and ext.params.drift_norm == 0.0
 
@@ -551,8 +551,9 @@ def test_track_model_auto_options():
 def test_drifting_tracks_need_the_track_model():
     """The cause of the real front end's problem, reproduced with features-only tracks: long tracks (mean 60
     frames) with a 0.2 px/sqrt(frame) drift. Treating every observation as independent is overconfident, for the
-    MSCKF and more so with landmarks; with the KLT track model (MSCKF: observations of a track share the drift;
-    landmarks: drift as process noise, life cap) both are consistent and at least as accurate. (~17 s)"""
+    MSCKF and more so with landmarks; with the track model (MSCKF: observations of a track share the drift, given
+    at its true value; landmarks: the KLT model, drift as process noise and a life cap) both are consistent and at
+    least as accurate. (~17 s)"""
     from track_testutil import drifted
 
     from vio.sim.features import TrackOptions
@@ -561,7 +562,7 @@ def test_drifting_tracks_need_the_track_model():
                                             static_s=2.0, tracks=TrackOptions(pixel_sigma=0.2, mean_track_length=60)))
     sim.tracks = drifted(sim.tracks, sim.calibration, 0.2, shared=False)
     msckf = _run(sim, EstimatorConfig())
-    msckf_klt = _run(sim, EstimatorConfig().for_klt_front_end())
+    msckf_klt = _run(sim, EstimatorConfig().with_changes({"msckf.track_drift_px": 0.2}))   # the injected drift
     iid = _run(sim, EstimatorConfig().with_changes({"slam.max_features": 40,
                                                     "slam.track_drift_px": 0.0,
                                                     "slam.max_updates": 0}))
