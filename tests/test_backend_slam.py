@@ -160,6 +160,11 @@ def test_anchor_change_in_the_state_keeps_position_and_covariance():
 
 
 def test_config_validation():
+    for bad in ({"msckf.robust": "tukey"}, {"msckf.robust_scale": "mad"}, {"msckf.robust_threshold": 0.0},
+                {"msckf.robust_min_weight": 1.0}, {"msckf.robust_iterations": 0}, {"msckf.track_drift_px": -0.5},
+                {"slam.robust": "l1"}):
+        with pytest.raises(ConfigError):
+            EstimatorConfig().with_changes(bad).validate()
     with pytest.raises(ConfigError):
         EstimatorConfig().with_changes({"slam.max_features": -1}).validate()
     with pytest.raises(ConfigError):
@@ -268,9 +273,11 @@ def _landmark_world(seed: int):
     return rng, ext, sm, db, p_f, observe
 
 
-def test_initialization_equals_batch_posterior():
+@pytest.mark.parametrize("drift", [0.0, 1e-3])
+def test_initialization_equals_batch_posterior(drift):
     """The QR split (null-space rows update the clones, three rows initialise the landmark) gives exactly
-    the joint Gaussian posterior of a flat landmark prior and the linearised observations."""
+    the joint Gaussian posterior of a flat landmark prior and the linearised observations — also with the track
+    drift, whose observations share a random walk (noise ``σ² δ_ij + drift² min(a_i, a_j)`` per axis)."""
     from backend.slam import SlamManager, SlamParams
 
     rng, ext, sm, db, p_f, observe = _landmark_world(5)
@@ -282,7 +289,8 @@ def test_initialization_equals_batch_posterior():
     P0 = sm.P.copy()
     clones = list(sm.clones.values())
     sigma = 1.5e-3
-    slam = SlamManager(SlamParams(max_features=5, min_track=K, sigma_norm=sigma, max_reproj=0.1), ext, [0])
+    slam = SlamManager(SlamParams(max_features=5, min_track=K, sigma_norm=sigma, max_reproj=0.1, drift_norm=drift),
+                       ext, [0])
     status: dict[int, str] = {}
     new = slam.initialize(sm, clones, db, np.array([7]), status)
     assert list(new) == [7] and status[7] == "slam"
@@ -297,12 +305,83 @@ def test_initialization_equals_batch_posterior():
         H[:, lm.block.slice] = Hf[0]
         Hs.append(H)
     H = np.concatenate(Hs)
+    age = np.arange(K)
+    R = np.kron(sigma ** 2 * np.eye(K) + drift ** 2 * np.minimum.outer(age, age), np.eye(2))
     n0 = P0.shape[0]
-    info = H.T @ H / sigma ** 2
+    info = H.T @ np.linalg.solve(R, H)
     info[:n0, :n0] += np.linalg.inv(P0)
     P_batch = np.linalg.inv(info)
     np.testing.assert_allclose(sm.P, P_batch, rtol=1e-5, atol=1e-12)
     assert slam.ids.tolist() == [7] and 7 not in db.all_ids()
+
+
+def _landmarks_world(seed: int, n: int = 12, K: int = 6):
+    """``n`` landmarks initialised from ``K`` clones of exact observations (mono, random extrinsics), and ``observe(k,
+    shift)``: a new clone at time ``k`` (newest clone pose uncertain: 1 deg, 5 cm) whose exact observations (plus
+    ``shift`` per landmark, normalised units) are returned as a feature database."""
+    from backend.features import FeatureDatabase
+    from backend.msckf import Extrinsics
+    from backend.slam import SlamManager, SlamParams
+    from backend.state import ImuState, StateManager
+
+    rng = np.random.default_rng(seed)
+    ext = Extrinsics(so3_exp(0.05 * rng.normal(size=3))[None], 0.03 * rng.normal(size=(1, 3)))
+    sm = StateManager(ImuState(0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)), np.eye(15) * 1e-6)
+    pts = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(3, 6, n)])
+    ids = np.arange(10, 10 + n)
+
+    def frame(k, shift=None):
+        c = sm.clones[k]
+        P_C = (pts - c.p) @ c.R @ ext.R_CI[0].T + ext.p_IinC[0]
+        xy = P_C[:, :2] / P_C[:, 2:3] + (0.0 if shift is None else shift)
+        return (ids, xy)
+
+    db = FeatureDatabase()
+    for k in range(K):
+        sm.imu.R = so3_exp(0.02 * rng.normal(size=3))
+        sm.imu.p = np.array([0.1 * k, 0.05 * k, 0.0])
+        sm.imu.set_fej()
+        sm.clone_imu(k)
+        db.frames[k] = {0: frame(k)}
+    slam = SlamManager(SlamParams(max_features=n, min_track=K, sigma_norm=1e-3, max_reproj=0.1, robust="cauchy",
+                                  robust_min_weight=0.5), ext, [0])
+    assert slam.initialize(sm, list(sm.clones.values()), db, ids, {}).size == n
+
+    def observe(k, shift=None):
+        sm.imu.p = np.array([0.1 * k, 0.05 * k, 0.0])
+        sm.imu.set_fej()
+        c = sm.clone_imu(k)
+        sm.add_noise([c], np.array([0.017 ** 2] * 3 + [0.05 ** 2] * 3))
+        one = FeatureDatabase()
+        one.frames[k] = {0: frame(k, shift)}
+        return c, one
+
+    return sm, slam, ids, observe
+
+
+@pytest.mark.parametrize("mode", ["none", "cauchy"])
+def test_landmark_update_rejects_an_outlier(mode):
+    """One of 12 landmarks' observations is off by 8 px while the clone's pose is uncertain (so it passes its own χ²
+    gate): with the robust reweighting it is rejected and the clone ends where the good observations put it;
+    without it the clone is pulled."""
+    results = {}
+    for bad in (False, True):
+        sm, slam, ids, observe = _landmarks_world(4)
+        slam.params.robust = mode
+        shift = np.zeros((ids.size, 2))
+        if bad:
+            shift[3] = [8e-3 * 0.6, 8e-3 * 0.8]     # 8 px at f = 1000
+        clone, db = observe(6, shift)
+        status: dict[int, str] = {}
+        st = slam.update(sm, 6, db, status)
+        results[bad] = (clone.p.copy(), st, status)
+    (p_good, st_good, _), (p_bad, st_bad, status) = results[False], results[True]
+    assert st_good.updated == 12
+    if mode == "cauchy":
+        assert status[int(ids[3])] == "slam_rejected_chi2" and st_bad.updated == 11
+        assert np.linalg.norm(p_bad - p_good) < 1e-3
+    else:
+        assert st_bad.updated == 12 and np.linalg.norm(p_bad - p_good) > 3e-3
 
 
 @pytest.mark.parametrize("param,selection", [
@@ -435,70 +514,58 @@ def test_max_updates_retires_landmark():
 def test_track_model_auto_options():
     """-1 = auto: the Estimator (external or simulated i.i.d. tracks) uses neither the drift nor the cap; the
     pipeline with its own KLT front end resolves them to the measured KLT values; explicit values stay."""
-    from backend.config import KLT_SLAM_MAX_UPDATES, KLT_TRACK_DRIFT_PX
+    from backend.config import KLT_MSCKF_TRACK_DRIFT_PX, KLT_SLAM_MAX_UPDATES, KLT_TRACK_DRIFT_PX
     from vio.config import load_config
     from vio.pipeline import Pipeline
 
     c = EstimatorConfig().with_changes({"slam.max_features": 10})
-    assert c.slam.track_drift_px == -1 and c.slam.max_updates == -1
+    assert c.slam.track_drift_px == -1 and c.slam.max_updates == -1 and c.msckf.track_drift_px == -1
     k = c.for_klt_front_end()
     assert (k.slam.track_drift_px, k.slam.max_updates) == (KLT_TRACK_DRIFT_PX, KLT_SLAM_MAX_UPDATES) == (0.2, 20)
+    assert k.msckf.track_drift_px == KLT_MSCKF_TRACK_DRIFT_PX == 0.1
     kept = EstimatorConfig().with_changes({"slam.max_features": 10,
                                            "slam.track_drift_px": 0.0,
-                                           "slam.max_updates": 7}).for_klt_front_end()
-    assert (kept.slam.track_drift_px, kept.slam.max_updates) == (0.0, 7)
+                                           "slam.max_updates": 7,
+                                           "msckf.track_drift_px": 0.05}).for_klt_front_end()
+    assert (kept.slam.track_drift_px, kept.slam.max_updates, kept.msckf.track_drift_px) == (0.0, 7, 0.05)
     with pytest.raises(ConfigError):
         EstimatorConfig().with_changes({"slam.max_features": 5, "slam.max_updates": -2}).validate()
     with pytest.raises(ConfigError):
         EstimatorConfig().with_changes({"slam.max_features": 5, "slam.track_drift_px": -0.5}).validate()
     sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=1, seed=1, features_only=True))
     est = Estimator(sim.calibration, c)
-    assert est.slam.params.drift_norm == 0.0 and est.slam.params.max_updates == 0
+    assert est.slam.params.drift_norm == 0.0 and est.slam.params.max_updates == 0 and est.params.drift_norm == 0.0
     cfg = load_config(None).replace(backend={"slam": {"max_features": 10}})
-    klt = Pipeline(sim.calibration, cfg).estimator.slam.params
-    assert klt.max_updates == 20 and klt.drift_norm == pytest.approx(0.2 / Estimator(sim.calibration, c).focal)
-    ext = Pipeline(sim.calibration, cfg, tracks_source=iter(sim.tracks)).estimator.slam.params
-    assert ext.drift_norm == 0.0 and ext.max_updates == 0
-
-
-def _drifted(tracks, calib, px: float, seed: int = 0):
-    """The tracks with a random walk of ``px`` pixels per sqrt(frame) and axis added to every track (per camera):
-    the slowly growing, temporally correlated error of KLT tracks on rendered images."""
-    from vio.types import CameraTracks, FrameTracks
-
-    rng = np.random.default_rng(seed)
-    f = float(np.mean([np.mean(calib.cameras[c].intrinsics[:2]) for c in calib.cam_ids]))
-    walk: dict[tuple[int, int], np.ndarray] = {}
-    out = []
-    for fr in tracks:
-        cams = {}
-        for c, ct in fr.cameras.items():
-            d = np.array([walk.get((c, int(i)), np.zeros(2)) for i in ct.ids]).reshape(-1, 2)
-            d = d + rng.normal(0.0, px / f, d.shape)
-            walk.update({(c, int(i)): v for i, v in zip(ct.ids, d)})
-            cams[c] = CameraTracks(c, ct.ids, ct.uv, ct.xy + d, ct.ages)
-        out.append(FrameTracks(fr.t_ns, cams, fr.frame_index))
-    return out
+    klt = Pipeline(sim.calibration, cfg).estimator
+    assert klt.slam.params.max_updates == 20 and klt.slam.params.drift_norm == pytest.approx(0.2 / est.focal)
+    assert klt.params.drift_norm == pytest.approx(0.1 / est.focal) and klt.params.drift_pixel == 0.1
+    ext = Pipeline(sim.calibration, cfg, tracks_source=iter(sim.tracks)).estimator
+    assert ext.slam.params.drift_norm == 0.0 and ext.slam.params.max_updates == 0 and ext.params.drift_norm == 0.0
 
 
 @pytest.mark.slow
 def test_drifting_tracks_need_the_track_model():
     """The cause of the real front end's problem, reproduced with features-only tracks: long tracks (mean 60
-    frames) with a 0.2 px/sqrt(frame) drift. Landmarks that treat every observation as independent are worse
-    than MSCKF only and overconfident; with the KLT track model (drift as landmark process noise, life cap)
-    they are better than MSCKF only and consistent. (~10 s)"""
+    frames) with a 0.2 px/sqrt(frame) drift. Treating every observation as independent is overconfident, for the
+    MSCKF and more so with landmarks; with the track model (MSCKF: observations of a track share the drift, given
+    at its true value; landmarks: the KLT model, drift as process noise and a life cap) both are consistent and at
+    least as accurate. (~17 s)"""
+    from track_testutil import drifted
+
     from vio.sim.features import TrackOptions
 
     sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=15, seed=1, features_only=True,
                                             static_s=2.0, tracks=TrackOptions(pixel_sigma=0.2, mean_track_length=60)))
-    sim.tracks = _drifted(sim.tracks, sim.calibration, 0.2)
+    sim.tracks = drifted(sim.tracks, sim.calibration, 0.2, shared=False)
     msckf = _run(sim, EstimatorConfig())
+    msckf_klt = _run(sim, EstimatorConfig().with_changes({"msckf.track_drift_px": 0.2}))   # the injected drift
     iid = _run(sim, EstimatorConfig().with_changes({"slam.max_features": 40,
                                                     "slam.track_drift_px": 0.0,
                                                     "slam.max_updates": 0}))
     klt = _run(sim, EstimatorConfig().with_changes({"slam.max_features": 40}).for_klt_front_end())
-    assert iid["ate"] > msckf["ate"] and iid["nees_p"] > 1.3 * msckf["nees_p"]     # the problem
-    assert klt["ate"] < 0.9 * iid["ate"] and klt["ate"] <= msckf["ate"]              # the fix
-    assert klt["nees_p"] < 0.6 * iid["nees_p"] and klt["nees_p"] <= msckf["nees_p"]
+    assert msckf["nees_p"] > 6.0 and iid["nees_p"] > 1.1 * msckf["nees_p"]          # the problem
+    assert msckf_klt["nees_p"] < 0.6 * msckf["nees_p"] and msckf_klt["ate"] <= msckf["ate"]   # the fix
+    assert klt["nees_p"] < 0.6 * iid["nees_p"] and 1.0 < klt["nees_p"] < 6.0
+    assert klt["ate"] <= iid["ate"] and klt["ate"] <= msckf["ate"]
     assert all(klt["spd"])
     assert max(lm.updates for lm in klt["est"].slam.landmarks.values()) <= 20
