@@ -484,3 +484,23 @@ class Estimator:
         w, a, bg, ba = self._corrected(w, a, imu)
         R, p, v = integrate_mean(imu.R, imu.p, imu.v, bg, ba, dt, w, a)
         return Estimate(int(t_ns), rot_to_quat(R), p, v, imu.bg.copy(), imu.ba.copy(), None, {"predicted": True})
+
+    def predict_many(self, t_ns: NDArray[np.int64]) -> tuple[NDArray[np.int64], Array, Array, Array]:
+        """:meth:`predict` at each of ``t_ns`` in one pass (the IMU readings they share integrated once): the
+        ``t_ns``, ``quat_xyzw (N, 4)``, ``p_IinG (N, 3)`` and ``v_IinG (N, 3)`` of each ``predict(t)``."""
+        from backend.propagation import integrate_mean_many
+
+        t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+        if self.sm is None:
+            raise EstimationError("predict() before initialisation", t_ns=int(t[0]) if t.size else None)
+        imu = self.sm.imu
+        t_imu = t + self._td_ns()
+        ahead = t_imu > imu.t_ns
+        t_out = np.where(ahead, t, self._t_cam if self._t_cam is not None else imu.t_ns - self.offset_ns)
+        R = np.repeat(imu.R[None], t.size, axis=0)
+        p, v = np.repeat(imu.p[None], t.size, axis=0), np.repeat(imu.v[None], t.size, axis=0)
+        if np.any(ahead):
+            dt, w, a, start = self.imu_buf.intervals(imu.t_ns, t_imu[ahead])
+            w, a, bg, ba = self._corrected(w, a, imu)
+            R[ahead], p[ahead], v[ahead] = integrate_mean_many(imu.R, imu.p, imu.v, bg, ba, dt, w, a, start)
+        return t_out, rot_to_quat(R), p, v

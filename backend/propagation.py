@@ -110,6 +110,47 @@ class ImuBuffer:
         a = 0.5 * (nodes_a[1:] + nodes_a[:-1])
         return dt[keep], w[keep], a[keep]
 
+    def intervals(self, t0_ns: int, t1_ns: NDArray[np.int64]) -> tuple[Array, Array, Array, NDArray[np.int64]]:
+        """The intervals ``[t0, t1_j]`` of several end times (each ``> t0``) as shared steps plus one last step each.
+
+        Returns ``dt (M + Q,)``, ``w, a (M + Q, 3)`` and ``start (Q,)``: rows ``0..M-1`` are the steps between
+        ``t0`` and the readings before the latest end, row ``M + j`` the last step of interval ``j``, which
+        follows the first ``start[j]`` shared steps. ``interval(t0, t1_j)`` is rows ``0..start[j]-1`` and
+        ``M + j``, to the bit.
+        """
+        if self.n == 0:
+            raise EstimationError("no IMU data to propagate with", t_ns=int(np.max(t1_ns)))
+        t = self.t[:self.n]
+        t1 = np.asarray(t1_ns, dtype=np.int64).reshape(-1)
+        i0 = int(np.searchsorted(t, t0_ns, side="right"))
+        i1 = np.maximum(np.searchsorted(t, t1, side="left"), i0)
+        i_max = int(i1.max())
+        w0, a0 = self._interp(t0_ns)
+        nodes_t = np.concatenate([[t0_ns], t[i0:i_max]]).astype(np.int64)
+        nodes_w = np.vstack([w0, self.w[i0:i_max]])
+        nodes_a = np.vstack([a0, self.a[i0:i_max]])
+        start = i1 - i0
+        w1, a1 = self._interp_many(t1)
+        dt = np.concatenate([np.diff(nodes_t), t1 - nodes_t[start]]) * 1e-9
+        w = np.vstack([0.5 * (nodes_w[1:] + nodes_w[:-1]), 0.5 * (w1 + nodes_w[start])])
+        a = np.vstack([0.5 * (nodes_a[1:] + nodes_a[:-1]), 0.5 * (a1 + nodes_a[start])])
+        return dt, w, a, start
+
+    def _interp_many(self, t_ns: NDArray[np.int64]) -> tuple[Array, Array]:
+        """:meth:`_interp` at each of ``t_ns``."""
+        t = self.t[:self.n]
+        k = np.searchsorted(t, t_ns, side="right")
+        inner = (k > 0) & (k < self.n)
+        lo = np.clip(k - 1, 0, self.n - 1)
+        hi = np.clip(k, 0, self.n - 1)
+        s = np.zeros(len(k))
+        s[inner] = (t_ns[inner] - t[lo[inner]]) / (t[hi[inner]] - t[lo[inner]]).astype(float)
+        w, a = self.w[hi].copy(), self.a[hi].copy()
+        s1 = s[inner, None]
+        w[inner] = (1 - s1) * self.w[lo[inner]] + s1 * self.w[hi[inner]]
+        a[inner] = (1 - s1) * self.a[lo[inner]] + s1 * self.a[hi[inner]]
+        return w, a
+
     def _interp(self, t_ns: int) -> tuple[Array, Array]:
         t = self.t[:self.n]
         k = int(np.searchsorted(t, t_ns, side="right"))
@@ -132,19 +173,65 @@ class PropagationResult:
     Phi_x: Array | None = None
 
 
-def integrate_mean(R: Array, p: Array, v: Array, bg: Array, ba: Array, dt: Array, w: Array, a: Array,
-                   g: Array = G_VEC) -> tuple[Array, Array, Array]:
-    """Mean only (for IMU-rate prediction): returns ``R, p, v`` at the end of the interval."""
+def _mean_steps(bg: Array, ba: Array, dt: Array, w: Array, a: Array) -> tuple[Array, Array]:
+    """Per step: the rotation increment ``Exp(ω dt)`` and the midpoint specific force ``Exp(ω dt / 2) a``."""
     wh = (w - bg) * dt[:, None]
     dR = so3_exp(wh)
     half = so3_exp(0.5 * wh)
-    b = np.einsum("nij,nj->ni", half, a - ba)
+    return dR, np.einsum("nij,nj->ni", half, a - ba)
+
+
+def _mean_step(R: Array, p: Array, v: Array, dR: Array, b: Array, dt: float, g: Array
+               ) -> tuple[Array, Array, Array]:
+    aG = R @ b + g
+    return R @ dR, p + v * dt + 0.5 * aG * dt ** 2, v + aG * dt
+
+
+def integrate_mean(R: Array, p: Array, v: Array, bg: Array, ba: Array, dt: Array, w: Array, a: Array,
+                   g: Array = G_VEC) -> tuple[Array, Array, Array]:
+    """Mean only (for IMU-rate prediction): returns ``R, p, v`` at the end of the interval."""
+    dR, b = _mean_steps(bg, ba, dt, w, a)
     for k in range(dt.shape[0]):
-        aG = R @ b[k] + g
-        p = p + v * dt[k] + 0.5 * aG * dt[k] ** 2
-        v = v + aG * dt[k]
-        R = R @ dR[k]
+        R, p, v = _mean_step(R, p, v, dR[k], b[k], dt[k], g)
     return R, p, v
+
+
+def integrate_mean_many(R: Array, p: Array, v: Array, bg: Array, ba: Array, dt: Array, w: Array, a: Array,
+                        start: NDArray[np.int64], g: Array = G_VEC) -> tuple[Array, Array, Array]:
+    """:func:`integrate_mean` over several intervals that share their first steps (:meth:`ImuBuffer.intervals`):
+    ``R (Q,3,3), p, v (Q,3)`` at the end of each, equal to integrating each interval on its own.
+
+    The shared steps are integrated once; a last step equal to the next shared step (an interval that ends on
+    a reading) takes the shared result.
+    """
+    nq = start.shape[0]
+    m = dt.shape[0] - nq
+    dR, b = _mean_steps(bg, ba, dt, w, a)
+    Rs, ps, vs = [R], [p], [v]
+    for k in range(m):
+        R, p, v = _mean_step(R, p, v, dR[k], b[k], dt[k], g)
+        Rs.append(R)
+        ps.append(p)
+        vs.append(v)
+    nxt = np.minimum(start, m - 1) if m else start
+    same = (start < m) & _bits_equal(dt[m:], dt[nxt]) & _bits_equal(w[m:], w[nxt]) & _bits_equal(a[m:], a[nxt])
+    R_out = np.empty((nq, 3, 3))
+    p_out = np.empty((nq, 3))
+    v_out = np.empty((nq, 3))
+    for j, s in enumerate(start.tolist()):
+        if same[j]:
+            R_out[j], p_out[j], v_out[j] = Rs[s + 1], ps[s + 1], vs[s + 1]
+        else:
+            k = m + j
+            R_out[j], p_out[j], v_out[j] = _mean_step(Rs[s], ps[s], vs[s], dR[k], b[k], dt[k], g)
+    return R_out, p_out, v_out
+
+
+def _bits_equal(x: Array, y: Array) -> NDArray[np.bool_]:
+    """Row-wise bit equality (``-0.0`` and ``0.0`` differ, as they may in what follows)."""
+    x = np.ascontiguousarray(x).view(np.int64).reshape(len(x), -1)
+    y = np.ascontiguousarray(y).view(np.int64).reshape(len(y), -1)
+    return np.all(x == y, axis=1)
 
 
 def propagate(imu: ImuState, dt: Array, w: Array, a: Array, noise: ImuNoise, use_fej: bool = True,

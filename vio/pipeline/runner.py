@@ -180,8 +180,7 @@ class _SequenceRun:
             self.pipe.feed_aiding(item)
             return
         if self._imu_rate_pending:
-            predicted = [self.pipe.predict(t) for t in self._imu_rate_pending]
-            self.writer.write_imu_rate([e for e in predicted if e is not None])
+            self.writer.write_imu_rate(self.pipe.predict_many(self._imu_rate_pending))
             self._imu_rate_pending.clear()
         r = self.pipe.feed_frame(item)
         self._record(item, r)

@@ -359,6 +359,19 @@ class Pipeline:
         except EstimationError:
             return None
 
+    def predict_many(self, t_ns: list[int] | np.ndarray) -> list[Estimate]:
+        """:meth:`predict` at each of ``t_ns``, in one pass (``Estimator.predict_many``); the times with no
+        prediction are left out."""
+        if self.initialised_at_ns is None or len(t_ns) == 0:
+            return []
+        try:
+            t, q, p, v = self.estimator.predict_many(np.asarray(t_ns, dtype=np.int64))
+        except EstimationError:
+            return [e for e in map(self.predict, t_ns) if e is not None]
+        imu = self.estimator.sm.imu
+        return [Estimate(t_k, q[k], p[k], v[k], imu.bg.copy(), imu.ba.copy(), None, {"predicted": True})
+                for k, t_k in enumerate(t.tolist())]
+
     def landmarks(self) -> tuple[np.ndarray, np.ndarray] | None:
         """``(ids, p_FinG (L, 3))`` of the SLAM landmarks in the state, None when SLAM landmarks are off."""
         return self.estimator.landmarks()

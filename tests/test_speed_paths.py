@@ -1,0 +1,112 @@
+"""The fast paths give the results of the plain ones: batched IMU-rate prediction, the shared IMU intervals."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from backend.config import EstimatorConfig
+from backend.estimator import Estimator
+from backend.propagation import ImuBuffer
+from vio.calib import euroc_calibration
+from vio.geometry import so3_exp
+from vio.types import ImuSample
+
+
+def _bits(x) -> np.ndarray:
+    return np.ascontiguousarray(x, dtype=float).view(np.int64)
+
+
+def _assert_bit_equal(a, b) -> None:
+    np.testing.assert_array_equal(_bits(a), _bits(b))
+
+
+def _buffer(rng: np.random.Generator, n: int = 60, t0: int = 1_000_000_000) -> ImuBuffer:
+    buf = ImuBuffer(capacity=16)            # grows while filled
+    t = t0 + np.cumsum(rng.integers(4_000_000, 6_000_000, n))
+    for k in range(n):
+        buf.append(int(t[k]), rng.normal(0, 1, 3), rng.normal(0, 3, 3))
+    return buf
+
+
+def _queries(rng: np.random.Generator, buf: ImuBuffer, t0: int) -> np.ndarray:
+    """End times after ``t0``: on readings, between readings, beyond the last one; unsorted, with repeats."""
+    t = buf.t[:buf.n]
+    on = t[t > t0][::3]
+    between = t[t > t0][:-1] + rng.integers(1, 4_000_000, (t > t0).sum() - 1)
+    beyond = np.array([t[-1] + 1, t[-1] + 7_000_000])
+    q = np.concatenate([on, between[::4], beyond, on[:2]])
+    return rng.permutation(q)
+
+
+@pytest.mark.parametrize("t0_on_reading", [True, False])
+def test_shared_intervals_are_the_single_ones(rng, t0_on_reading):
+    buf = _buffer(rng)
+    t0 = int(buf.t[10]) + (0 if t0_on_reading else 1_234_567)
+    ends = _queries(rng, buf, t0)
+    dt, w, a, start = buf.intervals(t0, ends)
+    m = dt.shape[0] - ends.shape[0]
+    for j, t1 in enumerate(ends.tolist()):
+        dt1, w1, a1 = buf.interval(t0, t1)
+        rows = np.r_[np.arange(start[j]), m + j]
+        _assert_bit_equal(dt[rows], dt1)
+        _assert_bit_equal(w[rows], w1)
+        _assert_bit_equal(a[rows], a1)
+
+
+def _estimator(rng: np.random.Generator, time_offset_s: float = 0.0, imu_intrinsics: bool = False):
+    calib = replace(euroc_calibration(False), time_offset_s=time_offset_s)
+    cfg = EstimatorConfig()
+    if imu_intrinsics:
+        def near(m: np.ndarray) -> tuple[float, ...]:   # away from the identity, so that the correction matters
+            return tuple((m + np.tril(rng.normal(0, 0.01, (3, 3)))).ravel().tolist())
+
+        cfg = cfg.with_changes({"calib.imu_intrinsics": True, "calib.g_sensitivity": True,
+                                "calib.imu_init_T_g": near(np.eye(3)), "calib.imu_init_T_a": near(np.eye(3)),
+                                "calib.imu_init_T_s": tuple(rng.normal(0, 1e-3, 9).tolist())})
+    est = Estimator(calib, cfg)
+    t = 2_000_000_000 + 5_000_000 * np.arange(80)
+    for tk in t.tolist():
+        est.feed_imu(ImuSample(tk, rng.normal(0, 0.5, 3), np.array([0, 0, 9.81]) + rng.normal(0, 2, 3)))
+    est.initialize(int(t[30]) + 2_100_000, so3_exp(rng.normal(0, 1, 3)), rng.normal(0, 1, 3), rng.normal(0, 1, 3),
+                   rng.normal(0, 0.01, 3), rng.normal(0, 0.1, 3))
+    assert (est.intrinsics is not None) == imu_intrinsics
+    return est, t
+
+
+@pytest.mark.parametrize("time_offset_s", [0.0, 0.0031, -0.0125])
+def test_predict_many_is_predict_to_the_bit(rng, time_offset_s):
+    est, t = _estimator(rng, time_offset_s)
+    # IMU-rate times (on readings), between readings, before the state's time, beyond the last reading
+    q = np.concatenate([t[25:], t[28:60:5] + 1_700_000, [t[-1] + 9_000_000]])
+    q = rng.permutation(q)
+    t_out, quat, p, v = est.predict_many(q)
+    for k, tk in enumerate(q.tolist()):
+        e = est.predict(tk)
+        assert t_out[k] == e.t_ns
+        _assert_bit_equal(quat[k], e.quat_xyzw)
+        _assert_bit_equal(p[k], e.p_IinG)
+        _assert_bit_equal(v[k], e.v_IinG)
+    assert len(est.predict_many(np.zeros(0, dtype=np.int64))[0]) == 0
+
+
+def test_predict_many_with_imu_intrinsics(rng):
+    """With the IMU intrinsics the readings are corrected in one matrix product (rows may round differently)."""
+    est, t = _estimator(rng, 0.002, imu_intrinsics=True)
+    q = np.concatenate([t[31:], t[33:70:7] + 2_300_000])
+    _, quat, p, v = est.predict_many(q)
+    for k, tk in enumerate(q.tolist()):
+        e = est.predict(tk)
+        np.testing.assert_allclose(quat[k], e.quat_xyzw, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(p[k], e.p_IinG, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(v[k], e.v_IinG, rtol=0, atol=1e-12)
+
+
+def test_pipeline_predict_many_before_initialisation():
+    from vio.config import load_config
+    from vio.pipeline import Pipeline
+
+    pipe = Pipeline(euroc_calibration(False), load_config(None), tracks_source=[])
+    assert pipe.predict_many([1, 2, 3]) == []
