@@ -146,3 +146,65 @@ def test_check_track_times(tmp_path, caplog):
         check_track_times(p, np.array([5, 6]))
     assert e.value.field == "timestamp"
     assert check_track_times(write(tmp_path, "1000.5,0,1,10,20\n"), np.array([1000])) == -1  # read_tracks reports
+
+
+def _same_frames(a: list[FrameTracks], b: list[FrameTracks]) -> None:
+    assert len(a) == len(b)
+    for f, g in zip(a, b):
+        assert (f.t_ns, f.frame_index, list(f.cameras)) == (g.t_ns, g.frame_index, list(g.cameras))
+        for k, c in f.cameras.items():
+            d = g.cameras[k]
+            for name in ("ids", "uv", "xy", "ages"):
+                x, y = getattr(c, name), getattr(d, name)
+                assert x.dtype == y.dtype and x.shape == y.shape
+                np.testing.assert_array_equal(x.view(np.int64), y.view(np.int64))   # to the bit
+
+
+@pytest.mark.parametrize("normalized", [False, True])
+@pytest.mark.parametrize("seed", range(4))
+def test_plain_files_are_parsed_in_one_pass_to_the_same_frames(tmp_path, normalized, seed):
+    """A file as TrackWriter writes it takes the vectorised parser; the result is the line-by-line one's."""
+    from vio.io import tracks
+
+    calib = euroc_calibration(True)
+    frames = make_frames(calib, n_frames=12, seed=seed)
+    if seed == 3:   # frames with a single camera, or none, ids in any order, negative zero
+        frames[2] = FrameTracks(frames[2].t_ns, {1: frames[2].cameras[1]}, 2)
+        frames[5] = FrameTracks(frames[5].t_ns, {}, 5)
+        c = frames[7].cameras[0]
+        frames[7].cameras[0] = CameraTracks(0, c.ids[::-1].copy(), c.uv[::-1].copy(), c.xy[::-1].copy())
+    path = tmp_path / "t.csv"
+    write_tracks(path, frames, normalized=normalized)
+    text = path.read_text()
+    if seed == 2:
+        text = text.split("\n", 1)[1]          # no header
+    if seed == 3 and normalized:
+        text = text.replace(",0.0000000000,", ",-0.0000000000,")
+    path.write_text(text)
+    assert tracks._parse_plain(path, calib, normalized) is not None
+    _same_frames(read_tracks(path, calib, normalized=normalized),
+                 tracks._frames(*tracks._parse_lines(path, calib, normalized)))
+
+
+@pytest.mark.parametrize("text", [
+    "1000,0,1,10.0,20.0\n\n2000,0,1,11.0,20.0\n",           # a blank line
+    "1000,0,1,10.0,20.0\n# note\n2000,0,1,11.0,20.0\n",     # a comment between rows
+    "1000,0,1,10.0,20.0\n2000,0,1,11.0,20.0",                # no line end at the end
+    "1000,0,1,10.0,20.0\r\n2000,0,1,11.0,20.0\r\n",          # Windows line ends
+    " 1000,0,1,10.0,20.0\n",                                 # spaces
+    "1000,0,1,1e1,20.0\n",                                   # exponent
+    "+1000,0,1,10.0,20.0\n",                                 # sign
+    "99999999999999999999,0,1,10.0,20.0\n",                  # beyond int64
+])
+def test_other_files_are_read_line_by_line(tmp_path, text):
+    from vio.io import tracks
+
+    calib = euroc_calibration(False)
+    p = write(tmp_path, HEADER_PIXELS + "\n" + text)
+    assert tracks._parse_plain(p, calib, False) is None
+    if "9999" in text:
+        with pytest.raises(InputError, match="outside the range of int64") as e:
+            read_tracks(p, calib)
+        assert e.value.line == 2 and e.value.field == "timestamp"
+    else:
+        assert len(read_tracks(p, calib)) >= 1

@@ -16,6 +16,7 @@ of the calibration, and the ages (the number of frames the feature has been seen
 
 from __future__ import annotations
 
+import io
 import logging
 import math
 from collections.abc import Iterable
@@ -23,6 +24,7 @@ from pathlib import Path
 from types import TracebackType
 
 import numpy as np
+from numpy.typing import NDArray
 
 from vio.calib import Calibration
 from vio.errors import InputError
@@ -32,6 +34,7 @@ log = logging.getLogger(__name__)
 
 HEADER_PIXELS = "#timestamp [ns],cam_id,feature_id,u,v"
 HEADER_NORMALIZED = "#timestamp [ns],cam_id,feature_id,x,y"
+_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
 
 
 class TrackWriter:
@@ -103,6 +106,9 @@ def _parse_row(parts: list[str], path: Path, lineno: int, calib: Calibration, co
     except ValueError:
         raise InputError(f"timestamp must be an integer number of nanoseconds, got '{parts[0].strip()}'",
                          file=path, line=lineno, field="timestamp") from None
+    if not _INT64_MIN <= t <= _INT64_MAX:
+        raise InputError(f"timestamp {t} is outside the range of int64 nanoseconds", file=path, line=lineno,
+                         field="timestamp")
     try:
         cam = int(parts[1])
     except ValueError:
@@ -118,6 +124,9 @@ def _parse_row(parts: list[str], path: Path, lineno: int, calib: Calibration, co
                          line=lineno, field="feature_id") from None
     if fid < 0:
         raise InputError(f"feature_id must be >= 0, got {fid}", file=path, line=lineno, field="feature_id")
+    if fid > _INT64_MAX:
+        raise InputError(f"feature_id {fid} is outside the range of int64", file=path, line=lineno,
+                         field="feature_id")
     vals = []
     for k, name in ((3, coord[0]), (4, coord[1])):
         try:
@@ -153,10 +162,63 @@ def read_tracks(path: str | Path, calib: Calibration, normalized: bool = False) 
     without any observation row is an error. A last line without a line end is taken as cut by an
     interrupted writer when it does not parse or its coordinates have fewer decimals than the row before:
     it is dropped with a warning.
+
+    A file as :class:`TrackWriter` writes it (a header, then plain numbers, every line ended, no error) is
+    parsed in one vectorised pass; any other file line by line, which gives the same result or names the
+    first bad line.
     """
     path = Path(path)
     if not path.is_file():
         raise InputError("track file not found", file=path)
+    rows = _parse_plain(path, calib, normalized)
+    if rows is None:
+        rows = _parse_lines(path, calib, normalized)
+    return _frames(*rows)
+
+
+#: The bytes a plain data row may hold (digits, separators, sign, decimal point).
+_PLAIN = np.zeros(256, dtype=bool)
+_PLAIN[np.frombuffer(b"0123456789,.-\n", dtype=np.uint8)] = True
+_ROW_DTYPE = np.dtype([("t", "i8"), ("cam", "i8"), ("fid", "i8"), ("a", "f8"), ("b", "f8")])
+
+_Rows = tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64],
+              NDArray[np.int64]]
+
+
+def _parse_plain(path: Path, calib: Calibration, normalized: bool) -> _Rows | None:
+    """The rows of a plain file (see :func:`read_tracks`) with their coordinates, or None when the file is not
+    plain or has a problem: then :func:`_parse_lines` reads it (and names the problem)."""
+    raw = path.read_bytes()
+    if not raw.endswith(b"\n"):
+        return None
+    skip = 0
+    if raw.startswith(b"#"):                        # the header
+        skip = raw.index(b"\n") + 1
+        _check_header(raw[:skip].decode("utf-8", errors="replace").strip(), path, 1, normalized)
+    body = np.frombuffer(raw, dtype=np.uint8, offset=skip)
+    if body.size == 0 or not _PLAIN[body].all():
+        return None
+    n_lines = int(np.count_nonzero(body == ord("\n")))
+    try:
+        rows = np.loadtxt(io.StringIO(raw[skip:].decode("ascii")), delimiter=",", dtype=_ROW_DTYPE, ndmin=1)
+    except (ValueError, OverflowError):
+        return None
+    if rows.shape[0] != n_lines:                    # blank lines
+        return None
+    t, cam, fid, a, b = (rows[k] for k in _ROW_DTYPE.names)
+    if (np.any(t[1:] < t[:-1]) or np.any(fid < 0) or not np.all(np.isin(cam, list(calib.cameras)))
+            or not (np.all(np.isfinite(a)) and np.all(np.isfinite(b)))):
+        return None
+    order = np.lexsort((fid, cam, t))               # a feature twice in a camera at one time
+    ts, cs, fs = t[order], cam[order], fid[order]
+    if np.any((ts[1:] == ts[:-1]) & (cs[1:] == cs[:-1]) & (fs[1:] == fs[:-1])):
+        return None
+    lines = np.arange(t.shape[0], dtype=np.int64) + (2 if skip else 1)
+    return _coordinates(path, calib, normalized, t, cam, fid, np.stack([a, b], axis=1), lines)
+
+
+def _parse_lines(path: Path, calib: Calibration, normalized: bool) -> _Rows:
+    """The rows of any track file, line by line; the first problem raises :class:`InputError`."""
     coord = ("x", "y") if normalized else ("u", "v")
     t_list: list[int] = []
     cam_list: list[int] = []
@@ -213,12 +275,16 @@ def read_tracks(path: str | Path, calib: Calibration, normalized: bool = False) 
     if not t_list:
         raise InputError(f"no observations (expected a header line and rows timestamp [ns],cam_id,feature_id,"
                          f"{coord[0]},{coord[1]})", file=path)
-
-    t_arr = np.array(t_list, dtype=np.int64)
-    cam_arr = np.array(cam_list, dtype=np.int64)
-    id_arr = np.array(id_list, dtype=np.int64)
     ab = np.stack([np.array(a_list), np.array(b_list)], axis=1)
-    lines = np.array(line_list, dtype=np.int64)
+    return _coordinates(path, calib, normalized, np.array(t_list, dtype=np.int64), np.array(cam_list, dtype=np.int64),
+                        np.array(id_list, dtype=np.int64), ab, np.array(line_list, dtype=np.int64))
+
+
+def _coordinates(path: Path, calib: Calibration, normalized: bool, t_arr: NDArray[np.int64],
+                 cam_arr: NDArray[np.int64], id_arr: NDArray[np.int64], ab: NDArray[np.float64],
+                 lines: NDArray[np.int64]) -> _Rows:
+    """The rows with both forms of their coordinates, ``(t, cam, id, uv, xy, lines)``; an :class:`InputError`
+    names the first row outside the image or that the camera model cannot map."""
     uv = np.empty_like(ab)
     xy = np.empty_like(ab)
     for cam_id in np.unique(cam_arr):
@@ -249,23 +315,33 @@ def read_tracks(path: str | Path, calib: Calibration, normalized: bool = False) 
             if np.any(bad):
                 raise InputError("the pixel cannot be undistorted with the camera model", file=path,
                                  line=int(lines[m][bad][0]), field="u")
+    return t_arr, cam_arr, id_arr, uv, xy, lines
 
-    # frames: contiguous runs of equal timestamps
-    starts = np.flatnonzero(np.r_[True, t_arr[1:] != t_arr[:-1]])
-    ends = np.r_[starts[1:], len(t_arr)]
-    frames: list[FrameTracks] = []
-    count: dict[int, int] = {}
-    for k, (s, e) in enumerate(zip(starts, ends)):
-        ids_frame = np.unique(id_arr[s:e])
-        for i in ids_frame.tolist():
-            count[i] = count.get(i, 0) + 1
-        cams: dict[int, CameraTracks] = {}
-        for cam_id in np.unique(cam_arr[s:e]).tolist():
-            sel = np.flatnonzero(cam_arr[s:e] == cam_id) + s
-            ids = id_arr[sel].copy()
-            ages = np.array([count[i] for i in ids.tolist()], dtype=np.int64)
-            cams[int(cam_id)] = CameraTracks(int(cam_id), ids, uv[sel].copy(), xy[sel].copy(), ages)
-        frames.append(FrameTracks(int(t_arr[s]), cams, frame_index=k))
+
+def _frames(t_arr: NDArray[np.int64], cam_arr: NDArray[np.int64], id_arr: NDArray[np.int64],
+            uv: NDArray[np.float64], xy: NDArray[np.float64], lines: NDArray[np.int64]) -> list[FrameTracks]:
+    """Frames (contiguous runs of equal timestamps) of the rows, per camera in file order, with the ages: the
+    number of frames so far (this one included) in which the feature was seen by any camera."""
+    n = t_arr.shape[0]
+    new_frame = np.r_[True, t_arr[1:] != t_arr[:-1]]
+    frame = np.cumsum(new_frame) - 1
+    by_id = np.lexsort((frame, id_arr))                 # by id, then frame
+    fid, fr = id_arr[by_id], frame[by_id]
+    first_of_id = np.r_[True, fid[1:] != fid[:-1]]
+    seen = np.cumsum(first_of_id | np.r_[True, fr[1:] != fr[:-1]])   # counts distinct (id, frame) pairs
+    group = np.maximum.accumulate(np.where(first_of_id, np.arange(n), 0))
+    ages = np.empty(n, dtype=np.int64)
+    ages[by_id] = seen - seen[group] + 1
+    order = np.lexsort((cam_arr, frame))                # by frame, then camera, rows in file order
+    f_o, c_o = frame[order], cam_arr[order]
+    cuts = np.flatnonzero(np.r_[True, (f_o[1:] != f_o[:-1]) | (c_o[1:] != c_o[:-1]), True])
+    ids_o, uv_o, xy_o, ages_o = id_arr[order], uv[order], xy[order], ages[order]
+    t_first = t_arr[np.flatnonzero(new_frame)].tolist()
+    frames = [FrameTracks(int(t), {}, frame_index=k) for k, t in enumerate(t_first)]
+    for s, e in zip(cuts[:-1].tolist(), cuts[1:].tolist()):
+        cam_id = int(c_o[s])
+        frames[int(f_o[s])].cameras[cam_id] = CameraTracks(cam_id, ids_o[s:e].copy(), uv_o[s:e].copy(),
+                                                           xy_o[s:e].copy(), ages_o[s:e].copy())
     return frames
 
 
