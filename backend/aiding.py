@@ -60,7 +60,6 @@ from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
 from backend.config import AidingConfig, EstimatorConfig
 from backend.estimator import Estimator
@@ -69,6 +68,7 @@ from vio.calib import Calibration
 from vio.errors import ConfigError, EstimationError
 from vio.geometry import hat, so3_exp, so3_left_jacobian_inv, so3_log, so3_right_jacobian, so3_right_jacobian_inv
 from vio.io.aiding import AidingData, PositionFix, RangeMeasurement
+from vio.stats import chi2
 from vio.types import Estimate, Event, FrameChange, FrameTracks
 
 log = logging.getLogger(__name__)

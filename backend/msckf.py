@@ -26,7 +26,6 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg.lapack import dpstrf
-from scipy.stats import chi2
 
 from backend.calibration import OnlineCalibration, intrinsic_jacobian
 from backend.config import MsckfConfig
@@ -34,6 +33,7 @@ from backend.features import FeatureObs
 from backend.state import Columns, PoseClone, StateManager
 from backend.triangulation import triangulate
 from vio.geometry import hat
+from vio.stats import chi2
 
 Array = NDArray[np.float64]
 

@@ -110,3 +110,32 @@ def test_pipeline_predict_many_before_initialisation():
 
     pipe = Pipeline(euroc_calibration(False), load_config(None), tracks_source=[])
     assert pipe.predict_many([1, 2, 3]) == []
+
+
+def test_chi2_quantiles_are_scipy_stats_to_the_bit():
+    from scipy.stats import chi2 as scipy_chi2
+
+    from vio.stats import chi2
+
+    dof = np.arange(-1, 1100)
+    for p in (0.0, 0.025, 0.5, 0.95, 0.975, 0.999, 1.0, 1.5, -0.1):
+        _assert_bit_equal(chi2.ppf(p, dof), scipy_chi2.ppf(p, dof))
+    _assert_bit_equal(chi2.ppf(np.array([0.1, 0.9]), np.arange(1, 9)[:, None]),
+                      scipy_chi2.ppf(np.array([0.1, 0.9]), np.arange(1, 9)[:, None]))
+    assert chi2.ppf(0.95, 3) == scipy_chi2.ppf(0.95, 3) and np.ndim(chi2.ppf(0.95, 3)) == 0
+
+
+def test_starting_a_run_imports_no_heavy_module():
+    """What ``vio run`` imports before its first frame: no scipy.stats, matplotlib, rerun, open3d, pycolmap,
+    dask, rosbags; OpenCV only with the front end."""
+    import subprocess
+    import sys
+
+    code = ("import sys; from vio.cli import build_parser; build_parser(); "
+            "import vio.pipeline, vio.io.sequence, vio.io.tracks, backend.estimator, backend.msckf; "
+            "from vio.pipeline import Pipeline; from vio.calib import euroc_calibration; "
+            "Pipeline(euroc_calibration(False), tracks_source=[]); "
+            "heavy = ('scipy.stats', 'matplotlib', 'rerun', 'open3d', 'pycolmap', 'dask', 'rosbags', 'cv2'); "
+            "print(sorted({m for m in sys.modules if m.split('.')[0] in heavy or m.startswith(heavy)}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", (out.stdout, out.stderr)
