@@ -181,57 +181,45 @@ def _mean_steps(bg: Array, ba: Array, dt: Array, w: Array, a: Array) -> tuple[Ar
     return dR, np.einsum("nij,nj->ni", half, a - ba)
 
 
-def _mean_step(R: Array, p: Array, v: Array, dR: Array, b: Array, dt: float, g: Array
-               ) -> tuple[Array, Array, Array]:
-    aG = R @ b + g
-    return R @ dR, p + v * dt + 0.5 * aG * dt ** 2, v + aG * dt
+def _mean_states(R: Array, p: Array, v: Array, dR: Array, b: Array, dt: Array, g: Array
+                 ) -> tuple[Array, Array, Array]:
+    """``R, p, v`` at the start and after each step ``(N+1, ...)``: per step ``a_G = R b + g``,
+    ``p' = (p + v dt) + ½ a_G dt²``, ``v' = v + a_G dt``, ``R' = R ΔR`` — the sums as running sums in that order,
+    so that the states are those of the step-by-step recursion to the bit."""
+    N = dt.shape[0]
+    Rk = np.empty((N + 1, 3, 3))
+    Rk[0] = R
+    for k in range(N):
+        Rk[k + 1] = Rk[k] @ dR[k]
+    aG = np.matmul(Rk[:-1], b[:, :, None])[..., 0] + g
+    dt1 = dt[:, None]
+    vk = np.cumsum(np.vstack([v, aG * dt1]), axis=0)
+    terms = np.empty((2 * N + 1, 3))
+    terms[0] = p
+    terms[1::2] = vk[:-1] * dt1
+    terms[2::2] = 0.5 * aG * dt1 ** 2
+    return Rk, np.cumsum(terms, axis=0)[0::2], vk
 
 
 def integrate_mean(R: Array, p: Array, v: Array, bg: Array, ba: Array, dt: Array, w: Array, a: Array,
                    g: Array = G_VEC) -> tuple[Array, Array, Array]:
     """Mean only (for IMU-rate prediction): returns ``R, p, v`` at the end of the interval."""
     dR, b = _mean_steps(bg, ba, dt, w, a)
-    for k in range(dt.shape[0]):
-        R, p, v = _mean_step(R, p, v, dR[k], b[k], dt[k], g)
-    return R, p, v
+    Rk, pk, vk = _mean_states(R, p, v, dR, b, dt, g)
+    return Rk[-1], pk[-1], vk[-1]
 
 
 def integrate_mean_many(R: Array, p: Array, v: Array, bg: Array, ba: Array, dt: Array, w: Array, a: Array,
                         start: NDArray[np.int64], g: Array = G_VEC) -> tuple[Array, Array, Array]:
     """:func:`integrate_mean` over several intervals that share their first steps (:meth:`ImuBuffer.intervals`):
-    ``R (Q,3,3), p, v (Q,3)`` at the end of each, equal to integrating each interval on its own.
-
-    The shared steps are integrated once; a last step equal to the next shared step (an interval that ends on
-    a reading) takes the shared result.
-    """
-    nq = start.shape[0]
-    m = dt.shape[0] - nq
+    ``R (Q,3,3), p, v (Q,3)`` at the end of each, equal to integrating each interval on its own (to the bit).
+    The shared steps are integrated once, then each interval's last step."""
+    m = dt.shape[0] - start.shape[0]
     dR, b = _mean_steps(bg, ba, dt, w, a)
-    Rs, ps, vs = [R], [p], [v]
-    for k in range(m):
-        R, p, v = _mean_step(R, p, v, dR[k], b[k], dt[k], g)
-        Rs.append(R)
-        ps.append(p)
-        vs.append(v)
-    nxt = np.minimum(start, m - 1) if m else start
-    same = (start < m) & _bits_equal(dt[m:], dt[nxt]) & _bits_equal(w[m:], w[nxt]) & _bits_equal(a[m:], a[nxt])
-    R_out = np.empty((nq, 3, 3))
-    p_out = np.empty((nq, 3))
-    v_out = np.empty((nq, 3))
-    for j, s in enumerate(start.tolist()):
-        if same[j]:
-            R_out[j], p_out[j], v_out[j] = Rs[s + 1], ps[s + 1], vs[s + 1]
-        else:
-            k = m + j
-            R_out[j], p_out[j], v_out[j] = _mean_step(Rs[s], ps[s], vs[s], dR[k], b[k], dt[k], g)
-    return R_out, p_out, v_out
-
-
-def _bits_equal(x: Array, y: Array) -> NDArray[np.bool_]:
-    """Row-wise bit equality (``-0.0`` and ``0.0`` differ, as they may in what follows)."""
-    x = np.ascontiguousarray(x).view(np.int64).reshape(len(x), -1)
-    y = np.ascontiguousarray(y).view(np.int64).reshape(len(y), -1)
-    return np.all(x == y, axis=1)
+    Rk, pk, vk = _mean_states(R, p, v, dR[:m], b[:m], dt[:m], g)
+    Rs, ps, vs, dt1 = Rk[start], pk[start], vk[start], dt[m:, None]
+    aG = np.matmul(Rs, b[m:, :, None])[..., 0] + g          # the last steps, as in _mean_states
+    return np.matmul(Rs, dR[m:]), ps + vs * dt1 + 0.5 * aG * dt1 ** 2, vs + aG * dt1
 
 
 def propagate(imu: ImuState, dt: Array, w: Array, a: Array, noise: ImuNoise, use_fej: bool = True,
@@ -244,11 +232,8 @@ def propagate(imu: ImuState, dt: Array, w: Array, a: Array, noise: ImuNoise, use
     ``Phi_x`` holds the columns of the intrinsic parameters (for
     :meth:`backend.state.StateManager.propagate_with`).
     """
-    N = int(dt.shape[0])
-    Phi = np.eye(15)
-    Q = np.zeros((15, 15))
-    if N == 0:
-        return PropagationResult(imu.R.copy(), imu.p.copy(), imu.v.copy(), Phi, Q,
+    if dt.shape[0] == 0:
+        return PropagationResult(imu.R.copy(), imu.p.copy(), imu.v.copy(), np.eye(15), np.zeros((15, 15)),
                                  None if intrinsics is None else np.zeros((15, intrinsics.size)))
     if intrinsics is None:
         ah = a - imu.ba
@@ -258,72 +243,90 @@ def propagate(imu: ImuState, dt: Array, w: Array, a: Array, noise: ImuNoise, use
         wh = wc * dt[:, None]
     half = so3_exp(0.5 * wh)
     dR = half @ half                                    # Exp(φ) = Exp(φ/2)²
-    Jr = so3_right_jacobian(wh)
-    Jr_half = so3_right_jacobian(0.5 * wh)
     b = np.einsum("nij,nj->ni", half, ah)
-    # rotations at the start of each step
-    Rk = np.empty((N + 1, 3, 3))
-    Rk[0] = imu.R
-    for k in range(N):
-        Rk[k + 1] = Rk[k] @ dR[k]
+    Rk, p_end, v_end = _mean_path(imu, dt, dR, b, g)
     Rs = Rk[:-1]
-    aG = np.einsum("nij,nj->ni", Rs, b) + g
-    dt1 = dt[:, None]
-    v_steps = aG * dt1
-    v_cum = np.vstack([np.zeros(3), np.cumsum(v_steps, axis=0)])          # v_k - v_0
-    v_k = imu.v + v_cum
-    p_steps = v_k[:-1] * dt1 + 0.5 * aG * dt1 ** 2
-    p_end = imu.p + p_steps.sum(axis=0)
-    v_end = v_k[-1]
-    R_end = Rk[-1]
-
-    # per-step transitions, all at once
-    F = np.zeros((N, 15, 15))
-    eye = np.eye(3)
-    dtt = dt[:, None, None]
-    F[:, 0:3, 0:3] = np.swapaxes(dR, 1, 2)
-    F[:, 0:3, 9:12] = -Jr * dtt
-    RsB = Rs @ hat(b)                                   # R_k [b]x
-    Rh = Rs @ half                                      # R_k Exp(ω dt/2)
-    dv_dbg = (Rh @ hat(ah) @ Jr_half) * (0.5 * dtt ** 2)
-    F[:, 6:9, 0:3] = -RsB * dtt
-    F[:, 6:9, 6:9] = eye
-    F[:, 6:9, 9:12] = dv_dbg
-    F[:, 6:9, 12:15] = -Rh * dtt
-    F[:, 3:6, 0:3] = -0.5 * RsB * dtt ** 2
-    F[:, 3:6, 3:6] = eye
-    F[:, 3:6, 6:9] = eye * dtt
-    F[:, 3:6, 9:12] = 0.5 * dv_dbg * dtt
-    F[:, 3:6, 12:15] = -0.5 * Rh * dtt ** 2
-    F[:, 9:15, 9:15] = np.eye(6)
-    # discrete noise: white noise (σ_c² / dt per sample) through G, random walks σ_w² dt
-    G = np.zeros((N, 15, 12))
-    G[:, 0:3, 0:3] = -Jr * dtt
-    G[:, 3:6, 3:6] = -0.5 * Rh * dtt ** 2
-    G[:, 6:9, 3:6] = -Rh * dtt
-    G[:, 9:12, 6:9] = eye
-    G[:, 12:15, 9:12] = eye
+    F, G = _step_matrices(dt, dR, half, so3_right_jacobian(wh), so3_right_jacobian(0.5 * wh), Rs, b, ah)
     Ex = Phi_x = None
     if intrinsics is not None:  # bias/noise columns through D_ω, D_a, T_s; columns of the intrinsics
         Ex = intrinsics.chain_step_jacobians(F, G, w, a, imu.bg, imu.ba)
         Phi_x = np.zeros((15, intrinsics.size))
-    qd = np.empty((N, 12))
+    Phi, Q = _compose(F, G, dt, noise)
+    if Ex is not None:
+        for Fk, En in zip(F, Ex):
+            Phi_x = Fk.dot(Phi_x) + En
+    if use_fej:
+        T = float(dt.sum())
+        R0, p0, v0 = imu.R_fej, imu.p_fej, imu.v_fej
+        Phi[0:3, 0:3] = Rk[-1].T @ R0
+        Phi[6:9, 0:3] = -hat(v_end - v0 - g * T) @ R0
+        Phi[3:6, 0:3] = -hat(p_end - p0 - v0 * T - 0.5 * g * T * T) @ R0
+    return PropagationResult(Rk[-1], p_end, v_end, Phi, 0.5 * (Q + Q.T), Phi_x)
+
+
+def _mean_path(imu: ImuState, dt: Array, dR: Array, b: Array, g: Array) -> tuple[Array, Array, Array]:
+    """The rotations at the start of each step and after the last ``(N+1, 3, 3)``, and the end position and
+    velocity (midpoint rule, see the module docstring)."""
+    N = dt.shape[0]
+    Rk = np.empty((N + 1, 3, 3))
+    Rk[0] = imu.R
+    for k in range(N):
+        Rk[k + 1] = Rk[k] @ dR[k]
+    aG = np.einsum("nij,nj->ni", Rk[:-1], b) + g
+    dt1 = dt[:, None]
+    v_k = imu.v + np.vstack([np.zeros(3), np.cumsum(aG * dt1, axis=0)])       # v_0 + (v_k - v_0)
+    p_end = imu.p + (v_k[:-1] * dt1 + 0.5 * aG * dt1 ** 2).sum(axis=0)
+    return Rk, p_end, v_k[-1]
+
+
+#: Indices of the identity diagonal of the per-step transition (δp, δv, δbg, δba rows).
+_DIAG = np.arange(3, 15)
+
+
+def _step_matrices(dt: Array, dR: Array, half: Array, Jr: Array, Jr_half: Array, Rs: Array, b: Array,
+                   ah: Array) -> tuple[Array, Array]:
+    """Per-step error transitions ``F (N, 15, 15)`` and noise inputs ``G (N, 15, 12)``, all steps at once."""
+    N = dt.shape[0]
+    dtt = dt[:, None, None]
+    dtt2 = dtt ** 2
+    RsB = Rs @ hat(b)                                   # R_k [b]x
+    Rh = Rs @ half                                      # R_k Exp(ω dt/2)
+    dv_dbg = (Rh @ hat(ah) @ Jr_half) * (0.5 * dtt2)
+    Jr_dt = -Jr * dtt
+    Rh_dt = -Rh * dtt
+    Rh_dt2 = -0.5 * Rh * dtt2
+    F = np.zeros((N, 15, 15))
+    F[:, _DIAG, _DIAG] = 1.0
+    F[:, 0:3, 0:3] = np.swapaxes(dR, 1, 2)
+    F[:, 0:3, 9:12] = Jr_dt
+    F[:, 6:9, 0:3] = -RsB * dtt
+    F[:, 6:9, 9:12] = dv_dbg
+    F[:, 6:9, 12:15] = Rh_dt
+    F[:, 3:6, 0:3] = -0.5 * RsB * dtt2
+    F[:, [3, 4, 5], [6, 7, 8]] = dt[:, None]
+    F[:, 3:6, 9:12] = 0.5 * dv_dbg * dtt
+    F[:, 3:6, 12:15] = Rh_dt2
+    G = np.zeros((N, 15, 12))
+    G[:, 0:3, 0:3] = Jr_dt
+    G[:, 3:6, 3:6] = Rh_dt2
+    G[:, 6:9, 3:6] = Rh_dt
+    G[:, _DIAG[6:], np.arange(6, 12)] = 1.0
+    return F, G
+
+
+def _compose(F: Array, G: Array, dt: Array, noise: ImuNoise) -> tuple[Array, Array]:
+    """``Φ = F_N ... F_1`` and ``Q`` of the interval: white noise (``σ_c² / dt`` per sample) through ``G``,
+    random walks ``σ_w² dt``."""
+    dt1 = dt[:, None]
+    qd = np.empty((dt.shape[0], 12))
     qd[:, 0:3] = noise.gyro_noise ** 2 / dt1
     qd[:, 3:6] = noise.accel_noise ** 2 / dt1
     qd[:, 6:9] = noise.gyro_walk ** 2 * dt1
     qd[:, 9:12] = noise.accel_walk ** 2 * dt1
     Qk = (G * qd[:, None, :]) @ np.swapaxes(G, 1, 2)
-    for k in range(N):
-        Phi = F[k] @ Phi
-        Q = F[k] @ Q @ F[k].T + Qk[k]
-    if Ex is not None:
-        for k in range(N):
-            Phi_x = F[k] @ Phi_x + Ex[k]
-    if use_fej:
-        T = float(dt.sum())
-        R0, p0, v0 = imu.R_fej, imu.p_fej, imu.v_fej
-        Phi[0:3, 0:3] = R_end.T @ R0
-        Phi[6:9, 0:3] = -hat(v_end - v0 - g * T) @ R0
-        Phi[3:6, 0:3] = -hat(p_end - p0 - v0 * T - 0.5 * g * T * T) @ R0
-    Q = 0.5 * (Q + Q.T)
-    return PropagationResult(R_end, p_end, v_end, Phi, Q, Phi_x)
+    Phi = np.eye(15)
+    Q = np.zeros((15, 15))
+    for Fk, Qn in zip(F, Qk):       # ndarray.dot: the same BLAS products as @, with less call overhead
+        Phi = Fk.dot(Phi)
+        Q = Fk.dot(Q).dot(Fk.T) + Qn
+    return Phi, Q

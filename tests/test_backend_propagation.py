@@ -129,3 +129,104 @@ def test_buffer_interpolates_at_interval_ends():
     # mean readings: trapezoid over [15,20],[20,30],[30,40],[40,42]
     np.testing.assert_allclose(w[:, 0], [1.75, 2.5, 3.5, 4.1])
     np.testing.assert_allclose(a[:, 0], 2 * w[:, 0])
+
+
+def _reference_propagate(imu, dt, w, a, noise, use_fej=True, g=G_VEC, intrinsics=None):
+    """The propagation written out as one function, step by step (the form the vectorised one is checked
+    against, to the bit)."""
+    from vio.geometry import hat, so3_right_jacobian
+
+    N = int(dt.shape[0])
+    Phi, Q = np.eye(15), np.zeros((15, 15))
+    if intrinsics is None:
+        ah, wh = a - imu.ba, (w - imu.bg) * dt[:, None]
+    else:
+        wc, ah = intrinsics.correct(w, a, imu.bg, imu.ba)
+        wh = wc * dt[:, None]
+    half = so3_exp(0.5 * wh)
+    dR = half @ half
+    Jr, Jr_half = so3_right_jacobian(wh), so3_right_jacobian(0.5 * wh)
+    b = np.einsum("nij,nj->ni", half, ah)
+    Rk = np.empty((N + 1, 3, 3))
+    Rk[0] = imu.R
+    for k in range(N):
+        Rk[k + 1] = Rk[k] @ dR[k]
+    Rs = Rk[:-1]
+    aG = np.einsum("nij,nj->ni", Rs, b) + g
+    dt1 = dt[:, None]
+    v_k = imu.v + np.vstack([np.zeros(3), np.cumsum(aG * dt1, axis=0)])
+    p_end = imu.p + (v_k[:-1] * dt1 + 0.5 * aG * dt1 ** 2).sum(axis=0)
+    F, G, eye, dtt = np.zeros((N, 15, 15)), np.zeros((N, 15, 12)), np.eye(3), dt[:, None, None]
+    F[:, 0:3, 0:3] = np.swapaxes(dR, 1, 2)
+    F[:, 0:3, 9:12] = -Jr * dtt
+    RsB, Rh = Rs @ hat(b), Rs @ half
+    dv_dbg = (Rh @ hat(ah) @ Jr_half) * (0.5 * dtt ** 2)
+    F[:, 6:9, 0:3], F[:, 6:9, 6:9], F[:, 6:9, 9:12], F[:, 6:9, 12:15] = -RsB * dtt, eye, dv_dbg, -Rh * dtt
+    F[:, 3:6, 0:3], F[:, 3:6, 3:6], F[:, 3:6, 6:9] = -0.5 * RsB * dtt ** 2, eye, eye * dtt
+    F[:, 3:6, 9:12], F[:, 3:6, 12:15], F[:, 9:15, 9:15] = 0.5 * dv_dbg * dtt, -0.5 * Rh * dtt ** 2, np.eye(6)
+    G[:, 0:3, 0:3], G[:, 3:6, 3:6], G[:, 6:9, 3:6] = -Jr * dtt, -0.5 * Rh * dtt ** 2, -Rh * dtt
+    G[:, 9:12, 6:9], G[:, 12:15, 9:12] = eye, eye
+    Phi_x = Ex = None
+    if intrinsics is not None:
+        Ex = intrinsics.chain_step_jacobians(F, G, w, a, imu.bg, imu.ba)
+        Phi_x = np.zeros((15, intrinsics.size))
+    qd = np.concatenate([np.full((N, 3), noise.gyro_noise ** 2) / dt1, np.full((N, 3), noise.accel_noise ** 2) / dt1,
+                         noise.gyro_walk ** 2 * np.repeat(dt1, 3, 1), noise.accel_walk ** 2 * np.repeat(dt1, 3, 1)], 1)
+    Qk = (G * qd[:, None, :]) @ np.swapaxes(G, 1, 2)
+    for k in range(N):
+        Phi = F[k] @ Phi
+        Q = F[k] @ Q @ F[k].T + Qk[k]
+        if Ex is not None:
+            Phi_x = F[k] @ Phi_x + Ex[k]
+    if use_fej:
+        T = float(dt.sum())
+        R0, p0, v0 = imu.R_fej, imu.p_fej, imu.v_fej
+        Phi[0:3, 0:3] = Rk[-1].T @ R0
+        Phi[6:9, 0:3] = -hat(v_k[-1] - v0 - g * T) @ R0
+        Phi[3:6, 0:3] = -hat(p_end - p0 - v0 * T - 0.5 * g * T * T) @ R0
+    return Rk[-1], p_end, v_k[-1], Phi, 0.5 * (Q + Q.T), Phi_x
+
+
+@pytest.mark.parametrize("use_fej, with_intrinsics, n", [(True, False, 10), (False, False, 3), (True, True, 12),
+                                                          (True, False, 1)])
+def test_propagate_is_the_step_by_step_form_to_the_bit(rng, use_fej, with_intrinsics, n):
+    from backend.config import CalibConfig
+    from backend.imu_intrinsics import make_intrinsics
+
+    x = _state(rng)
+    x.R_fej = x.R @ so3_exp(rng.normal(0, 0.01, 3))
+    dt = rng.uniform(0.004, 0.006, n)
+    w, a = rng.normal(0, 1.0, (n, 3)), rng.normal(0, 3.0, (n, 3)) - G_VEC
+    w[0] = x.bg            # a step without rotation
+    intr = None
+    if with_intrinsics:
+        tri = tuple((np.eye(3) + np.tril(rng.normal(0, 0.01, (3, 3)))).ravel().tolist())
+        intr = make_intrinsics(CalibConfig(imu_intrinsics=True, g_sensitivity=True, imu_init_T_g=tri,
+                                           imu_init_T_a=tri, imu_init_T_s=tuple(rng.normal(0, 1e-3, 9).tolist())))
+    r = propagate(x, dt, w, a, ImuNoise(), use_fej=use_fej, intrinsics=intr)
+    ref = _reference_propagate(x, dt, w, a, ImuNoise(), use_fej=use_fej, intrinsics=intr)
+    for got, want in zip((r.R, r.p, r.v, r.Phi, r.Q, r.Phi_x), ref):
+        if want is None:
+            assert got is None
+        else:
+            np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+
+
+def test_mean_integration_is_the_step_by_step_recursion_to_the_bit(rng):
+    """integrate_mean (running sums) against the recursion it stands for, step by step."""
+    R0, p0, v0 = so3_exp(rng.normal(0, 1, 3)), rng.normal(0, 1, 3), rng.normal(0, 1, 3)
+    bg, ba = rng.normal(0, 0.01, 3), rng.normal(0, 0.1, 3)
+    for n in (1, 2, 11, 40):
+        dt = rng.uniform(0.001, 0.01, n)
+        w, a = rng.normal(0, 1, (n, 3)), rng.normal(0, 3, (n, 3)) - G_VEC
+        wh = (w - bg) * dt[:, None]
+        dR, half = so3_exp(wh), so3_exp(0.5 * wh)
+        b = np.einsum("nij,nj->ni", half, a - ba)
+        R, p, v = R0, p0, v0
+        for k in range(n):
+            aG = R @ b[k] + G_VEC
+            p = p + v * dt[k] + 0.5 * aG * dt[k] ** 2
+            v = v + aG * dt[k]
+            R = R @ dR[k]
+        for got, want in zip(integrate_mean(R0, p0, v0, bg, ba, dt, w, a), (R, p, v)):
+            np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))

@@ -11,6 +11,7 @@ from backend.config import EstimatorConfig
 from backend.estimator import Estimator
 from backend.propagation import ImuBuffer
 from vio.calib import euroc_calibration
+from vio.errors import VioError
 from vio.geometry import so3_exp
 from vio.types import ImuSample
 
@@ -139,3 +140,58 @@ def test_starting_a_run_imports_no_heavy_module():
             "print(sorted({m for m in sys.modules if m.split('.')[0] in heavy or m.startswith(heavy)}))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0 and out.stdout.strip() == "[]", (out.stdout, out.stderr)
+
+
+def _rotations(rng: np.random.Generator, n: int) -> np.ndarray:
+    """Random rotations, the four branches of Shepperd's method (near 180° about each axis), exact ones."""
+    from vio.geometry import quat_to_rot
+
+    q = rng.normal(0, 1, (n, 4))
+    q[: n // 4, :3] *= 1e-3                               # near the identity (w largest)
+    for k in range(3):                                    # near 180° about x, y, z
+        sl = slice((k + 1) * n // 8 + n // 4, (k + 2) * n // 8 + n // 4)
+        q[sl] *= 1e-3
+        q[sl, k] = 1.0
+    R = quat_to_rot(q)
+    exact = np.array([np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1]),
+                      [[0.0, -1, 0], [1, 0, 0], [0, 0, 1]], -np.eye(3), np.zeros((3, 3)) + 0.0])
+    return np.concatenate([R, exact[:-2]])
+
+
+def test_one_rotation_to_quaternion_is_the_batch_one_to_the_bit(rng):
+    from vio.geometry import rot_to_quat
+
+    R = _rotations(rng, 4000)
+    Q = rot_to_quat(R)
+    for k in range(len(R)):
+        _assert_bit_equal(rot_to_quat(R[k]), Q[k])
+    assert rot_to_quat(R[0].tolist()).shape == (4,)
+    # not rotations: the same result (NaN where the batch gives NaN) or the same error
+    odd = [np.zeros((3, 3)), -1e300 * np.eye(3), np.full((3, 3), np.nan), np.diag([np.inf, 1, 1]),
+           np.diag([1e-320, 0, 0]) - np.eye(3), rng.normal(0, 1e3, (3, 3))]
+    for M in odd:
+        with np.errstate(all="ignore"):
+            try:
+                batch = rot_to_quat(M[None])[0]
+            except VioError as e:
+                with pytest.raises(VioError, match=str(e)):
+                    rot_to_quat(M)
+                continue
+            np.testing.assert_array_equal(rot_to_quat(M), batch)
+
+
+@pytest.mark.parametrize("scale", [1e-9, 1e-5, 1e-4, 1e-3, 1.0, 3.0])
+def test_one_rotation_vector_is_the_batch_one_to_the_bit(rng, scale):
+    """so3_exp and J_r of one vector (the float path of the angle terms) against a batch; a batch with only
+    large angles (the closed-form path) against one with a small angle in it (both branches evaluated)."""
+    from vio.geometry import so3_right_jacobian
+
+    phi = rng.normal(0, 1, (500, 3)) * scale
+    E, J = so3_exp(phi), so3_right_jacobian(phi)
+    for k in range(len(phi)):
+        _assert_bit_equal(so3_exp(phi[k]), E[k])
+        _assert_bit_equal(so3_right_jacobian(phi[k]), J[k])
+    mixed = np.concatenate([phi, np.zeros((1, 3))])       # the zero vector takes the series
+    _assert_bit_equal(so3_exp(mixed)[:-1], E)
+    _assert_bit_equal(so3_right_jacobian(mixed)[:-1], J)
+    _assert_bit_equal(so3_exp(np.zeros(3)), np.eye(3))

@@ -19,6 +19,8 @@ leading batch dimensions (``(..., 3)`` etc.), unless it says otherwise.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -56,9 +58,23 @@ def vee(M: ArrayLike) -> Array:
 
 def _angle_terms(phi: Array) -> tuple[Array, Array, Array, Array]:
     """Angle, ``sin(θ)/θ``, ``(1-cos θ)/θ²`` and ``(θ - sin θ)/θ³`` with series near zero."""
+    if phi.shape == (3,):   # one vector: the same operations on floats (numpy's order of the sum)
+        x, y, z = phi.tolist()
+        theta2 = x * x + y * y + z * z
+        theta = math.sqrt(theta2)
+        if theta < 1e-4:
+            return (np.float64(theta), np.float64(1.0 - theta2 / 6.0 + theta2 * theta2 / 120.0),
+                    np.float64(0.5 - theta2 / 24.0 + theta2 * theta2 / 720.0),
+                    np.float64(1.0 / 6.0 - theta2 / 120.0 + theta2 * theta2 / 5040.0))
+        sin, t2 = float(np.sin(theta)), theta * theta
+        return (np.float64(theta), np.float64(sin / theta), np.float64((1.0 - float(np.cos(theta))) / t2),
+                np.float64((theta - sin) / (t2 * theta)))
     theta2 = np.sum(phi * phi, axis=-1)
     theta = np.sqrt(theta2)
     small = theta < 1e-4
+    if not small.any():     # the closed forms only
+        sin, t2 = np.sin(theta), theta * theta
+        return theta, sin / theta, (1.0 - np.cos(theta)) / t2, (theta - sin) / (t2 * theta)
     ts = np.where(small, 1.0, theta)
     t2s = ts * ts
     a = np.where(small, 1.0 - theta2 / 6.0 + theta2 * theta2 / 120.0, np.sin(ts) / ts)
@@ -171,6 +187,29 @@ def quat_to_rot(q_xyzw: ArrayLike) -> Array:
 def rot_to_quat(R: ArrayLike) -> Array:
     """Hamilton quaternion ``[x, y, z, w]`` (w ≥ 0) of a rotation matrix (Shepperd's method)."""
     R = np.asarray(R, dtype=float)
+    if R.shape == (3, 3):   # one rotation: the same operations on floats (numpy's order of the sums)
+        (m00, m01, m02), (m10, m11, m12), (m20, m21, m22) = R.tolist()
+        tr = m00 + m11 + m22
+        diag = [m00, m11, m22, tr]
+        nan = [k for k, d in enumerate(diag) if d != d]
+        k = nan[0] if nan else diag.index(max(diag))
+        if k == 3:
+            s = 2.0 * math.sqrt(max(1.0 + tr, 1e-300))
+            q = [(m21 - m12) / s, (m02 - m20) / s, (m10 - m01) / s, 0.25 * s]
+        elif k == 0:
+            s = 2.0 * math.sqrt(max(1.0 + m00 - m11 - m22, 1e-300))
+            q = [0.25 * s, (m01 + m10) / s, (m02 + m20) / s, (m21 - m12) / s]
+        elif k == 1:
+            s = 2.0 * math.sqrt(max(1.0 + m11 - m00 - m22, 1e-300))
+            q = [(m01 + m10) / s, 0.25 * s, (m12 + m21) / s, (m02 - m20) / s]
+        else:
+            s = 2.0 * math.sqrt(max(1.0 + m22 - m00 - m11, 1e-300))
+            q = [(m02 + m20) / s, (m12 + m21) / s, 0.25 * s, (m10 - m01) / s]
+        n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+        if n < 1e-12:
+            raise VioError("cannot normalise a zero quaternion")
+        q = [c / n for c in q]
+        return np.array([-c for c in q] if q[3] < 0.0 else q)
     batch = R.shape[:-2]
     Rf = R.reshape(-1, 3, 3)
     tr = np.trace(Rf, axis1=1, axis2=2)
