@@ -125,12 +125,12 @@ class ImuBuffer:
         i0 = int(np.searchsorted(t, t0_ns, side="right"))
         i1 = np.maximum(np.searchsorted(t, t1, side="left"), i0)
         i_max = int(i1.max())
-        w0, a0 = self._interp(t0_ns)
+        wi, ai = self._interp_many(np.concatenate([[t0_ns], t1]).astype(np.int64))
+        w1, a1 = wi[1:], ai[1:]
         nodes_t = np.concatenate([[t0_ns], t[i0:i_max]]).astype(np.int64)
-        nodes_w = np.vstack([w0, self.w[i0:i_max]])
-        nodes_a = np.vstack([a0, self.a[i0:i_max]])
+        nodes_w = np.vstack([wi[:1], self.w[i0:i_max]])
+        nodes_a = np.vstack([ai[:1], self.a[i0:i_max]])
         start = i1 - i0
-        w1, a1 = self._interp_many(t1)
         dt = np.concatenate([np.diff(nodes_t), t1 - nodes_t[start]]) * 1e-9
         w = np.vstack([0.5 * (nodes_w[1:] + nodes_w[:-1]), 0.5 * (w1 + nodes_w[start])])
         a = np.vstack([0.5 * (nodes_a[1:] + nodes_a[:-1]), 0.5 * (a1 + nodes_a[start])])

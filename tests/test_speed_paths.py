@@ -165,6 +165,10 @@ def test_one_rotation_to_quaternion_is_the_batch_one_to_the_bit(rng):
     Q = rot_to_quat(R)
     for k in range(len(R)):
         _assert_bit_equal(rot_to_quat(R[k]), Q[k])
+    for n in (0, 1, 5, 16, 17):                         # a few at once (one by one) and the vectorised form
+        _assert_bit_equal(rot_to_quat(R[:n]), Q[:n])
+        assert rot_to_quat(R[:n]).shape == (n, 4)
+    _assert_bit_equal(rot_to_quat(R[:12].reshape(3, 4, 3, 3)), Q[:12].reshape(3, 4, 4))
     assert rot_to_quat(R[0].tolist()).shape == (4,)
     # not rotations: the same result (NaN where the batch gives NaN) or the same error
     odd = [np.zeros((3, 3)), -1e300 * np.eye(3), np.full((3, 3), np.nan), np.diag([np.inf, 1, 1]),

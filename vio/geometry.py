@@ -212,6 +212,8 @@ def rot_to_quat(R: ArrayLike) -> Array:
         return np.array([-c for c in q] if q[3] < 0.0 else q)
     batch = R.shape[:-2]
     Rf = R.reshape(-1, 3, 3)
+    if Rf.shape[0] <= 16:   # a few: one by one is faster than the vectorised form
+        return np.array([rot_to_quat(m) for m in Rf]).reshape(batch + (4,))
     tr = np.trace(Rf, axis1=1, axis2=2)
     diag = np.stack([Rf[:, 0, 0], Rf[:, 1, 1], Rf[:, 2, 2], tr], axis=1)
     k = np.argmax(diag, axis=1)

@@ -133,8 +133,9 @@ class Pipeline:
         self._watch_imu(int(sample.t_ns))
         self.estimator.feed_imu(sample)
         self._imu_history.append(sample)
-        self._gyro_t.append(sample.t_ns)
-        self._gyro.append(sample.gyro)
+        if self.tracker is not None:    # the front end takes the gyro readings since the last frame
+            self._gyro_t.append(sample.t_ns)
+            self._gyro.append(sample.gyro)
 
     def feed_aiding(self, m: PositionFix | RangeMeasurement) -> str:
         """An aiding measurement (in arrival order): the back end's status for it (``"ignored"`` without aiding,
