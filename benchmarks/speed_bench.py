@@ -15,9 +15,11 @@ Each case runs ``--runs`` times on one core (``taskset -c 0``) and on two (``tas
 alternated; the run with the median wall time is reported. Per run: the wall time of the whole process (start
 to exit) and the real-time factor it gives (sequence duration / process wall time), the loop's real-time
 factor (``summary.json``), the time outside the loop (start-up: imports, reading the sequence and the track
-file; the end: closing the run directory, exit), the CPU time of the process (user + system, all threads) and
-its peak memory (``os.wait4``), and from ``timing.csv`` the median and 95th percentile of the ms per frame of
-each stage (tracking, propagation, update, total). Then the start-up of ``vio --help``.
+file; the end: closing the run directory, exit), the CPU time of the process (user + system, all threads), its
+peak memory (``os.wait4``), the other processes' load meanwhile (cores kept busy by anything else, from
+``/proc/stat``: a figure well above 0 means that the wall times were disturbed), and from ``timing.csv`` the
+median and 95th percentile of the ms per frame of each stage (tracking, propagation, update, total). Then the
+start-up of ``vio --help``.
 
 ``--compare ROOT`` runs the same with another checkout of vio (``PYTHONPATH=ROOT``), alternated with this one,
 and prints both tables: on a shared machine only such interleaved figures compare two versions.
@@ -54,6 +56,7 @@ class Run:
     wall_s: float
     cpu_s: float
     peak_mb: float
+    others: float                   # other processes' load during the run [cores]
     summary: dict
     ms: dict[str, tuple[float, float]] = field(default_factory=dict)   # stage -> (median, p95)
 
@@ -73,20 +76,33 @@ def _env(root: Path, work: Path) -> dict[str, str]:
     return env
 
 
+def _busy_s() -> float:
+    """CPU seconds the whole machine has been busy (all cores, all processes; ``/proc/stat``), or nan."""
+    try:
+        with open("/proc/stat") as fh:
+            f = fh.readline().split()[1:]
+    except OSError:
+        return float("nan")
+    user, nice, system, _idle, _iowait, irq, softirq, steal = (int(x) for x in f[:8])
+    return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
+
+
 def _vio(root: Path, work: Path, args: list[str], cores: str | None = None, quiet: bool = True
-         ) -> tuple[float, float, float, int]:
-    """Run ``python -m vio ARGS`` (pinned to ``cores``): wall [s], CPU [s], peak memory [MB], exit code."""
+         ) -> tuple[float, float, float, int, float]:
+    """Run ``python -m vio ARGS`` (pinned to ``cores``): wall [s], CPU [s], peak memory [MB], exit code, and the
+    other processes' load meanwhile (cores busy with something else, on average)."""
     cmd = [sys.executable, "-m", "vio", *args]
     if cores is not None:
         cmd = ["taskset", "-c", cores, *cmd]
     out = subprocess.DEVNULL if quiet else None
-    t0 = time.perf_counter()
+    busy0, t0 = _busy_s(), time.perf_counter()
     # cwd: ``python -m`` puts the working directory first on the path, before PYTHONPATH
     proc = subprocess.Popen(cmd, env=_env(root, work), stdout=out, stderr=out, cwd=root)
     _, status, ru = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t0
+    wall, busy = time.perf_counter() - t0, _busy_s() - busy0
     proc.returncode = os.waitstatus_to_exitcode(status)
-    return wall, ru.ru_utime + ru.ru_stime, ru.ru_maxrss / 1024.0, proc.returncode
+    cpu = ru.ru_utime + ru.ru_stime
+    return wall, cpu, ru.ru_maxrss / 1024.0, proc.returncode, max(busy - cpu, 0.0) / wall
 
 
 def make_sequences(work: Path, duration: float) -> dict[str, Path]:
@@ -102,7 +118,7 @@ def make_sequences(work: Path, duration: float) -> dict[str, Path]:
         args = ["simulate", *common, *extra, "--out", str(out)]
         if not (marker.is_file() and json.loads(marker.read_text()) == args):
             print(f"making {out} ...", file=sys.stderr)
-            wall, _, _, rc = _vio(ROOT, work, [*args, "--force"], quiet=False)
+            wall, _, _, rc, _ = _vio(ROOT, work, [*args, "--force"], quiet=False)
             if rc != 0:
                 sys.exit(f"vio simulate failed ({rc})")
             marker.write_text(json.dumps(args))
@@ -121,12 +137,12 @@ def case_args(case: str, seqs: dict[str, Path], out: Path) -> list[str]:
     return [*base, str(feat), "--tracks", str(feat / "tracks.csv")]
 
 
-def read_run(out: Path, wall: float, cpu: float, peak: float) -> Run:
+def read_run(out: Path, wall: float, cpu: float, peak: float, others: float) -> Run:
     summary = json.loads((out / "summary.json").read_text())
     t = np.genfromtxt(out / "timing.csv", delimiter=",", names=True)
     t = np.atleast_1d(t)
     ms = {s: (float(np.median(t[f"{s}_s"])) * 1e3, float(np.percentile(t[f"{s}_s"], 95)) * 1e3) for s in STAGES}
-    return Run(wall, cpu, peak, summary, ms)
+    return Run(wall, cpu, peak, others, summary, ms)
 
 
 def measure(roots: dict[str, Path], work: Path, cases: list[str], cores: list[int], runs: int,
@@ -139,14 +155,14 @@ def measure(roots: dict[str, Path], work: Path, cases: list[str], cores: list[in
                 for label, root in roots.items():
                     out = work / "runs" / f"{label}_{case}_{n}"
                     pin = ",".join(map(str, range(n)))
-                    wall, cpu, peak, rc = _vio(root, work, case_args(case, seqs, out), cores=pin)
+                    wall, cpu, peak, rc, others = _vio(root, work, case_args(case, seqs, out), cores=pin)
                     if rc != 0:
                         sys.exit(f"{label}: vio run ({case}, {n} cores) failed with exit code {rc}: "
                                  f"{' '.join(case_args(case, seqs, out))}")
-                    run = read_run(out, wall, cpu, peak)
+                    run = read_run(out, wall, cpu, peak, others)
                     res.setdefault((label, case, n), []).append(run)
-                    print(f"  run {r + 1}/{runs} {label} {case} {n} core(s): {wall:.2f} s, {run.rtf:.2f}x",
-                          file=sys.stderr)
+                    print(f"  run {r + 1}/{runs} {label} {case} {n} core(s): {wall:.2f} s, {run.rtf:.2f}x, "
+                          f"others' load {others:.2f}", file=sys.stderr)
     return res
 
 
@@ -157,7 +173,7 @@ def help_time(root: Path, work: Path, n: int = 5) -> float:
 def table(label: str, res: dict[tuple[str, str, int], list[Run]], cases: list[str], cores: list[int]) -> str:
     head = ("| case | cores | frames | process wall s | real time (process) | target | real time (loop) "
             "| outside loop s | " + " | ".join(f"{s} ms med / p95" for s in STAGES)
-            + " | p95 / median | CPU s | peak MB |")
+            + " | p95 / median | CPU s | peak MB | others' load |")
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for case in cases:
         for n in cores:
@@ -168,7 +184,8 @@ def table(label: str, res: dict[tuple[str, str, int], list[Run]], cases: list[st
             ratio = r.ms["total"][1] / r.ms["total"][0] if r.ms["total"][0] > 0 else float("nan")
             lines.append(f"| {case} | {n} | {r.summary['frames']} | {r.wall_s:.2f} | {r.rtf:.2f}x | "
                          f"{f'>= {target:g}x' if target else ''} | {r.summary['real_time_factor']:.2f}x | "
-                         f"{r.outside_s:.2f} | {stages} | {ratio:.2f} | {r.cpu_s:.2f} | {r.peak_mb:.0f} |")
+                         f"{r.outside_s:.2f} | {stages} | {ratio:.2f} | {r.cpu_s:.2f} | {r.peak_mb:.0f} | "
+                         f"{r.others:.2f} |")
     return "\n".join(lines)
 
 
