@@ -80,11 +80,11 @@ def test_python_api_streaming_and_interrupt(sim_dir, tmp_path, monkeypatch):
     calls = {"n": 0}
     orig = Pipeline.feed_frame
 
-    def flaky(self, frame):
+    def flaky(self, frame, *args):
         calls["n"] += 1
         if calls["n"] == 40:
             raise KeyboardInterrupt
-        return orig(self, frame)
+        return orig(self, frame, *args)
 
     monkeypatch.setattr(Pipeline, "feed_frame", flaky)
     with pytest.raises(KeyboardInterrupt):
@@ -270,7 +270,8 @@ def test_prefetch_thread_gives_the_same_run(tmp_path, monkeypatch):
     orig = vio.io.prefetch.Prefetcher.__init__
 
     def spy(self, *a, **k):
-        made.append(k.get("depth"))
+        if k.get("name", "vio-prefetch") == "vio-prefetch":     # (not the front end's thread)
+            made.append(k.get("depth"))
         orig(self, *a, **k)
 
     monkeypatch.setattr(vio.io.prefetch.Prefetcher, "__init__", spy)

@@ -199,3 +199,104 @@ def test_one_rotation_vector_is_the_batch_one_to_the_bit(rng, scale):
     _assert_bit_equal(so3_exp(mixed)[:-1], E)
     _assert_bit_equal(so3_right_jacobian(mixed)[:-1], J)
     _assert_bit_equal(so3_exp(np.zeros(3)), np.eye(3))
+
+
+# -- whole runs: the fast paths give the same run directory ---------------------------------------------------
+_SAME = ("trajectory.txt", "trajectory_imu_rate.txt", "covariance.csv", "tracks.csv", "feature_status.csv",
+         "events.csv")
+
+
+def _same_run_dirs(a, b) -> None:
+    for name in _SAME:
+        assert (a / name).read_bytes() == (b / name).read_bytes(), name
+
+
+@pytest.fixture(scope="module")
+def features_dir(tmp_path_factory):
+    from vio.sim import SimConfig, simulate
+
+    out = tmp_path_factory.mktemp("feat") / "seq"
+    simulate(SimConfig(trajectory="handheld", duration_s=5.0, seed=4, stereo=False, features_only=True,
+                       static_s=1.5), out)
+    return out
+
+
+def test_imu_rate_output_in_one_pass_is_the_per_sample_one(features_dir, tmp_path, monkeypatch):
+    """The run's IMU-rate poses from Pipeline.predict_many, and from predict() sample by sample: the same bytes."""
+    import vio
+    from vio.config import load_config
+    from vio.pipeline import Pipeline
+
+    cfg = load_config(None).replace(pipeline={"progress": False})
+    tracks = features_dir / "tracks.csv"
+    vio.run(features_dir, cfg, tmp_path / "batched", tracks_file=tracks)
+    monkeypatch.setattr(Pipeline, "predict_many",
+                        lambda self, ts: [e for e in map(self.predict, ts) if e is not None])
+    vio.run(features_dir, cfg, tmp_path / "per_sample", tracks_file=tracks)
+    _same_run_dirs(tmp_path / "batched", tmp_path / "per_sample")
+    assert len((tmp_path / "batched" / "trajectory_imu_rate.txt").read_text().splitlines()) > 500
+
+
+def test_tracking_ahead_in_a_thread_gives_the_same_run(tmp_path, monkeypatch):
+    """The front end in the loop (one core) or two frames ahead in a thread (two cores): the same run."""
+    from conftest import shared_path
+
+    import vio
+    import vio.pipeline.runner as runner
+    from vio.config import load_config
+
+    seq = shared_path("euroc", "V1_01_easy_moving")
+    cfg = load_config(None).replace(pipeline={"progress": False})
+    ahead = []
+    orig = vio.pipeline.Pipeline.track_ahead
+
+    def spy(self, *a, **k):
+        ahead.append(1)
+        return orig(self, *a, **k)
+
+    monkeypatch.setattr(vio.pipeline.Pipeline, "track_ahead", spy)
+    for cores in (1, 2):
+        monkeypatch.setattr(runner, "_cores", lambda c=cores: c)
+        vio.run(seq, cfg, tmp_path / f"cores{cores}")
+    assert ahead == [1]
+    _same_run_dirs(tmp_path / "cores1", tmp_path / "cores2")
+    assert len((tmp_path / "cores1" / "tracks.csv").read_text().splitlines()) > 1000
+
+
+def test_a_front_end_error_ahead_stops_the_run_where_it_would_in_the_loop(tmp_path, monkeypatch):
+    from conftest import shared_path
+
+    import vio
+    import vio.pipeline.runner as runner
+    from frontend.tracker import Tracker
+    from vio.config import load_config
+
+    seq = shared_path("euroc", "V1_01_easy_moving")
+    cfg = load_config(None).replace(pipeline={"progress": False})
+    orig = Tracker.track
+
+    def track(self, frame, gyro=None):
+        if frame.index == 4:
+            raise RuntimeError("tracker failed")
+        return orig(self, frame, gyro)
+
+    monkeypatch.setattr(Tracker, "track", track)
+    for cores in (1, 2):
+        monkeypatch.setattr(runner, "_cores", lambda c=cores: c)
+        with pytest.raises(RuntimeError, match="tracker failed"):
+            vio.run(seq, cfg, tmp_path / f"cores{cores}")
+    _same_run_dirs(tmp_path / "cores1", tmp_path / "cores2")
+
+
+def test_track_ahead_needs_the_front_end_and_takes_over_its_input():
+    from vio.config import load_config
+    from vio.pipeline import Pipeline
+    from vio.types import CameraFrame
+
+    with pytest.raises(ValueError, match="external tracks"):
+        Pipeline(euroc_calibration(False), load_config(None), tracks_source=[]).track_ahead([])
+    pipe = Pipeline(euroc_calibration(False), load_config(None))
+    with pipe.track_ahead([]) as items:
+        assert list(items) == []
+    with pytest.raises(ValueError, match="give feed_frame the frame's tracks"):
+        pipe.feed_frame(CameraFrame(0, 0, {}))

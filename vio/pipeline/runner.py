@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import os
 import platform
 import time
 from collections.abc import Iterator
@@ -26,7 +27,7 @@ from vio.config import VioConfig, load_config
 from vio.errors import InputError, OutputError, VioError
 from vio.io.run_writer import RunWriter
 from vio.progress import Progress
-from vio.types import CameraFrame, Estimate, FrameChange, ImuSample
+from vio.types import CameraFrame, Estimate, FrameChange, FrameTracks, ImuSample
 
 from .stream import FrameResult, Pipeline
 
@@ -138,11 +139,13 @@ class _SequenceRun:
             raise KeyboardInterrupt
         return RunResult(self.out_dir, summary, self.estimates)
 
-    def _stream(self) -> Iterator[Any]:
-        """The sequence's events in the run's window, with the aiding measurements in arrival order. When the front
-        end runs, the images are read and decoded ``pipeline.prefetch`` frames ahead in a thread
-        (:class:`vio.io.prefetch.Prefetcher`: decoding releases the GIL; frames with a corrupt image are skipped
-        there, by the reader's policy)."""
+    def _stream(self) -> Iterator[tuple[Any, FrameTracks | None, float]]:
+        """The sequence's events in the run's window, with the aiding measurements in arrival order, as
+        ``(item, tracks, tracking_s)`` (tracks None: the pipeline makes them). When the front end runs, the images
+        are read and decoded ``pipeline.prefetch`` frames ahead in a thread (:class:`vio.io.prefetch.Prefetcher`:
+        decoding releases the GIL; frames with a corrupt image are skipped there, by the reader's policy) and,
+        with two cores or more, the frames are tracked in another thread, two frames ahead
+        (:meth:`Pipeline.track_ahead`: the same tracks)."""
         lead = imu_lead_ns(self.calib, self.pipe.config.backend)
         decode = self.pipe.uses_images and self.opts.prefetch > 0
         events = _events_window(self.seq, self.t_start, self.t_stop, lead, decode=decode)
@@ -151,7 +154,12 @@ class _SequenceRun:
 
             events = Prefetcher(events, depth=self.opts.prefetch, batch_until=_is_frame)
         with closing(events):
-            yield from self._with_aiding(events)
+            if decode and _cores() >= 2:
+                with closing(self.pipe.track_ahead(self._with_aiding(events))) as tracked:
+                    yield from tracked
+            else:
+                for item in self._with_aiding(events):
+                    yield item, None, 0.0
 
     def _with_aiding(self, events: Iterator[Any]) -> Iterator[Any]:
         if self.pipe.aiding is None:
@@ -170,7 +178,8 @@ class _SequenceRun:
                 k += 1
             yield item
 
-    def _feed(self, item: Any, progress: Progress, wall0: float) -> None:
+    def _feed(self, entry: tuple[Any, FrameTracks | None, float], progress: Progress, wall0: float) -> None:
+        item, tracks, tracking_s = entry
         if isinstance(item, ImuSample):
             self.pipe.feed_imu(item)
             if self.writer and self.opts.imu_rate_output and self.t_last is not None:
@@ -182,7 +191,7 @@ class _SequenceRun:
         if self._imu_rate_pending:
             self.writer.write_imu_rate(self.pipe.predict_many(self._imu_rate_pending))
             self._imu_rate_pending.clear()
-        r = self.pipe.feed_frame(item)
+        r = self.pipe.feed_frame(item, tracks, tracking_s)
         self._record(item, r)
         if self.frame_times and len(self.frame_times) % 10 == 0:
             seq_s = (self.t_last - self.t_first) * 1e-9
@@ -328,6 +337,14 @@ def imu_lead_ns(calib: Calibration, backend: Any) -> int:
 
 def _is_frame(item: Any) -> bool:
     return isinstance(item, CameraFrame)
+
+
+def _cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not on Linux
+        return os.cpu_count() or 1
 
 
 def _events_window(seq, t_start: int, t_stop: int | None, lead_ns: int = 0, decode: bool = False

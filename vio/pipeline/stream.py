@@ -28,7 +28,9 @@ from vio.calib import Calibration
 from vio.config import VioConfig, load_config
 from vio.errors import EstimationError
 from vio.io.aiding import AidingData, PositionFix, RangeMeasurement
-from vio.types import CameraFrame, Estimate, Event, FrameChange, FrameTracks, ImuData, ImuSample
+from vio.types import CameraFrame, Estimate, Event, FrameChange, FrameTracks, ImuSample
+
+from .front import FrontEnd
 
 log = logging.getLogger(__name__)
 
@@ -72,22 +74,19 @@ class Pipeline:
                  tracks_source: Iterable[FrameTracks] | None = None, aiding: AidingData | None = None) -> None:
         self.calib = calib
         self.config = config or load_config(None)
+        #: the front end (None with external tracks)
+        self.front: FrontEnd | None = None
         if tracks_source is None:
-            from frontend import Tracker
-
             # our KLT front end: resolve the auto (-1) SLAM track-model options for its drifting tracks
             self.config = _replace(self.config, backend=self.config.backend.for_klt_front_end())
-            self.tracker = Tracker(calib, self.config.frontend)
-        else:
-            self.tracker = None
+            self.front = FrontEnd(calib, self.config.frontend)
+        self._front_ahead = False
         self._external = iter(tracks_source) if tracks_source is not None else None
         self._pending_external: FrameTracks | None = None
         has_aiding = aiding is not None and bool(aiding.fixes or aiding.ranges)
         #: the aiding data the back end uses (None: a plain estimator)
         self.aiding = aiding if has_aiding and self.config.pipeline.use_aiding else None
         self.estimator = self._new_estimator()
-        self._gyro_t: list[int] = []
-        self._gyro: list[np.ndarray] = []
         self._imu_history: deque[ImuSample] = deque(maxlen=4000)
         self.events: list[Event] = []
         self._frame_events: list[Event] = []
@@ -104,7 +103,21 @@ class Pipeline:
     @property
     def uses_images(self) -> bool:
         """Whether the frames' images are used (the front end runs; external tracks need none)."""
-        return self.tracker is not None
+        return self.front is not None
+
+    @property
+    def tracker(self) -> Any:
+        """The front end's ``frontend.Tracker`` (None with external tracks)."""
+        return None if self.front is None else self.front.tracker
+
+    def track_ahead(self, events: Iterable[Any], depth: int = 2) -> Any:
+        """Track the frames of ``events`` in a thread, up to ``depth`` frames ahead (:meth:`FrontEnd.ahead`: the
+        same tracks as in the loop): iterate over the ``(item, tracks, tracking_s)`` it yields and give each item
+        to :meth:`feed_imu`, :meth:`feed_aiding` or, with its tracks, :meth:`feed_frame`. Close it at the end."""
+        if self.front is None:
+            raise ValueError("track_ahead() needs the front end (the pipeline has external tracks)")
+        self._front_ahead = True
+        return self.front.ahead(events, depth)
 
     def _new_estimator(self, carry_from: Any = None) -> Any:
         """A new back end (``carry_from``: the one it replaces after a reset; an aided one continues its counts)."""
@@ -133,9 +146,8 @@ class Pipeline:
         self._watch_imu(int(sample.t_ns))
         self.estimator.feed_imu(sample)
         self._imu_history.append(sample)
-        if self.tracker is not None:    # the front end takes the gyro readings since the last frame
-            self._gyro_t.append(sample.t_ns)
-            self._gyro.append(sample.gyro)
+        if self.front is not None and not self._front_ahead:   # the gyro readings go with the next frame
+            self.front.feed_imu(sample)
 
     def feed_aiding(self, m: PositionFix | RangeMeasurement) -> str:
         """An aiding measurement (in arrival order): the back end's status for it (``"ignored"`` without aiding,
@@ -148,36 +160,36 @@ class Pipeline:
             log.warning("aiding measurement at t=%.3f s not used: %s", m.t_ns * 1e-9, e)
             return "error"
 
-    def feed_frame(self, frame: CameraFrame) -> FrameResult:
+    def feed_frame(self, frame: CameraFrame, tracks: FrameTracks | None = None, tracking_s: float = 0.0
+                   ) -> FrameResult:
+        """One frame through the front end and the back end; ``tracks``: the frame's tracks made already
+        (:meth:`track_ahead`, which took ``tracking_s``), the front end is then skipped. ``timing``: seconds of
+        tracking, propagation, update and their total."""
         t0 = time.perf_counter()
         if self._first_frame_ns is None:
             self._first_frame_ns = frame.t_ns
         self._last_frame_ns = frame.t_ns
-        tracks = self._track(frame)
+        if tracks is None:
+            tracks = self._track(frame)
+            tracking_s = time.perf_counter() - t0
         t1 = time.perf_counter()
         to_backend = self._imu_covers(frame.t_ns)
         estimate = self._update_backend(tracks) if to_backend else None
         t2 = time.perf_counter()
         bt = self.estimator.timing if to_backend else {}
-        timing = {"tracking_s": t1 - t0, "propagation_s": float(bt.get("propagation", 0.0)),
-                  "update_s": float(bt.get("update", t2 - t1)), "total_s": t2 - t0}
+        timing = {"tracking_s": tracking_s, "propagation_s": float(bt.get("propagation", 0.0)),
+                  "update_s": float(bt.get("update", t2 - t1)), "total_s": tracking_s + t2 - t1}
         status = self.estimator.last_feature_status() if to_backend else {}
         self._watch(frame.t_ns, tracks, estimate)
         events, self._frame_events = self._frame_events, []
         return FrameResult(frame.t_ns, frame.index, tracks, estimate, status, timing, events)
 
     def _track(self, frame: CameraFrame) -> FrameTracks:
-        if self.tracker is not None:
-            return self.tracker.track(frame, self._take_gyro())
+        if self.front is not None:
+            if self._front_ahead:
+                raise ValueError("the front end runs ahead (track_ahead): give feed_frame the frame's tracks")
+            return self.front.track(frame)
         return self._next_external(frame.t_ns)
-
-    def _take_gyro(self) -> ImuData | None:
-        if not self._gyro_t:
-            return None
-        d = ImuData(np.array(self._gyro_t, dtype=np.int64), np.array(self._gyro), np.zeros((len(self._gyro), 3)))
-        # keep the last sample: the next interval starts from it
-        self._gyro_t, self._gyro = self._gyro_t[-1:], self._gyro[-1:]
-        return d
 
     def _next_external(self, t_ns: int) -> FrameTracks:
         """The external tracks of frame time ``t_ns`` (empty when the file has none for it)."""
