@@ -373,8 +373,8 @@ class Pipeline:
             return None
 
     def predict_many(self, t_ns: list[int] | np.ndarray) -> list[Estimate]:
-        """:meth:`predict` at each of ``t_ns``, in one pass (``Estimator.predict_many``); the times with no
-        prediction are left out."""
+        """The poses of :meth:`predict` at each of ``t_ns`` (time, orientation, position, velocity, biases; no
+        covariance), in one pass (``Estimator.predict_many``); the times with no prediction are left out."""
         if self.initialised_at_ns is None or len(t_ns) == 0:
             return []
         try:
