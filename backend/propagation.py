@@ -37,13 +37,23 @@ Array = NDArray[np.float64]
 
 
 class ImuBuffer:
-    """IMU readings in time order, as growing arrays; ``interval(t0, t1)`` slices with interpolation."""
+    """IMU readings in time order, as growing arrays; ``interval(t0, t1)`` slices with interpolation.
+
+    ``t (n,)`` and the readings ``wa (n, 6)``, gyro then accelerometer, so that interpolation and means take
+    both at once; ``w`` and ``a`` are views of its columns."""
 
     def __init__(self, capacity: int = 4096) -> None:
         self.t = np.zeros(capacity, dtype=np.int64)
-        self.w = np.zeros((capacity, 3))
-        self.a = np.zeros((capacity, 3))
+        self.wa = np.zeros((capacity, 6))
         self.n = 0
+
+    @property
+    def w(self) -> Array:
+        return self.wa[:, :3]
+
+    @property
+    def a(self) -> Array:
+        return self.wa[:, 3:]
 
     def __len__(self) -> int:
         return self.n
@@ -55,11 +65,11 @@ class ImuBuffer:
             raise EstimationError(f"IMU sample out of order ({t_ns} after {self.t[self.n - 1]})", t_ns=t_ns)
         if self.n == self.t.shape[0]:
             self.t = np.concatenate([self.t, np.zeros_like(self.t)])
-            self.w = np.concatenate([self.w, np.zeros_like(self.w)])
-            self.a = np.concatenate([self.a, np.zeros_like(self.a)])
+            self.wa = np.concatenate([self.wa, np.zeros_like(self.wa)])
         self.t[self.n] = t_ns
-        self.w[self.n] = gyro
-        self.a[self.n] = accel
+        row = self.wa[self.n]
+        row[:3] = gyro
+        row[3:] = accel
         self.n += 1
 
     @property
@@ -76,8 +86,7 @@ class ImuBuffer:
         if k > 256:
             m = self.n - k
             self.t[:m] = self.t[k:self.n]
-            self.w[:m] = self.w[k:self.n]
-            self.a[:m] = self.a[k:self.n]
+            self.wa[:m] = self.wa[k:self.n]
             self.n = m
 
     def window(self, t0_ns: int, t1_ns: int) -> tuple[Array, Array, Array]:
@@ -98,17 +107,15 @@ class ImuBuffer:
         t = self.t[:self.n]
         i0 = int(np.searchsorted(t, t0_ns, side="right"))
         i1 = int(np.searchsorted(t, t1_ns, side="left"))
-        inner_t = t[i0:i1]
-        nodes_t = np.concatenate([[t0_ns], inner_t, [t1_ns]]).astype(np.int64)
-        w0, a0 = self._interp(t0_ns)
-        w1, a1 = self._interp(t1_ns)
-        nodes_w = np.vstack([w0, self.w[i0:i1], w1])
-        nodes_a = np.vstack([a0, self.a[i0:i1], a1])
+        nodes_t = np.concatenate([[t0_ns], t[i0:i1], [t1_ns]]).astype(np.int64)
+        ends = self._interp_many(np.array([t0_ns, t1_ns], dtype=np.int64))
+        nodes = np.vstack([ends[:1], self.wa[i0:i1], ends[1:]])
         dt = np.diff(nodes_t) * 1e-9
         keep = dt > 0
-        w = 0.5 * (nodes_w[1:] + nodes_w[:-1])
-        a = 0.5 * (nodes_a[1:] + nodes_a[:-1])
-        return dt[keep], w[keep], a[keep]
+        mean = 0.5 * (nodes[1:] + nodes[:-1])
+        if not keep.all():
+            dt, mean = dt[keep], mean[keep]
+        return dt, mean[:, :3], mean[:, 3:]
 
     def intervals(self, t0_ns: int, t1_ns: NDArray[np.int64]) -> tuple[Array, Array, Array, NDArray[np.int64]]:
         """The intervals ``[t0, t1_j]`` of several end times (each ``> t0``) as shared steps plus one last step each.
@@ -125,41 +132,32 @@ class ImuBuffer:
         i0 = int(np.searchsorted(t, t0_ns, side="right"))
         i1 = np.maximum(np.searchsorted(t, t1, side="left"), i0)
         i_max = int(i1.max())
-        wi, ai = self._interp_many(np.concatenate([[t0_ns], t1]).astype(np.int64))
-        w1, a1 = wi[1:], ai[1:]
+        ends = self._interp_many(np.concatenate([[t0_ns], t1]).astype(np.int64))
         nodes_t = np.concatenate([[t0_ns], t[i0:i_max]]).astype(np.int64)
-        nodes_w = np.vstack([wi[:1], self.w[i0:i_max]])
-        nodes_a = np.vstack([ai[:1], self.a[i0:i_max]])
+        nodes = np.vstack([ends[:1], self.wa[i0:i_max]])
         start = i1 - i0
         dt = np.concatenate([np.diff(nodes_t), t1 - nodes_t[start]]) * 1e-9
-        w = np.vstack([0.5 * (nodes_w[1:] + nodes_w[:-1]), 0.5 * (w1 + nodes_w[start])])
-        a = np.vstack([0.5 * (nodes_a[1:] + nodes_a[:-1]), 0.5 * (a1 + nodes_a[start])])
-        return dt, w, a, start
+        mean = np.vstack([0.5 * (nodes[1:] + nodes[:-1]), 0.5 * (ends[1:] + nodes[start])])
+        return dt, mean[:, :3], mean[:, 3:], start
 
-    def _interp_many(self, t_ns: NDArray[np.int64]) -> tuple[Array, Array]:
-        """:meth:`_interp` at each of ``t_ns``."""
+    def _interp_many(self, t_ns: NDArray[np.int64]) -> Array:
+        """The readings ``(len(t_ns), 6)`` interpolated linearly at ``t_ns`` (held before the first and after the
+        last reading)."""
         t = self.t[:self.n]
         k = np.searchsorted(t, t_ns, side="right")
+        hi = np.minimum(k, self.n - 1)
+        out = self.wa[hi]
         inner = (k > 0) & (k < self.n)
-        lo = np.clip(k - 1, 0, self.n - 1)
-        hi = np.clip(k, 0, self.n - 1)
-        s = np.zeros(len(k))
-        s[inner] = (t_ns[inner] - t[lo[inner]]) / (t[hi[inner]] - t[lo[inner]]).astype(float)
-        w, a = self.w[hi].copy(), self.a[hi].copy()
-        s1 = s[inner, None]
-        w[inner] = (1 - s1) * self.w[lo[inner]] + s1 * self.w[hi[inner]]
-        a[inner] = (1 - s1) * self.a[lo[inner]] + s1 * self.a[hi[inner]]
-        return w, a
+        if inner.any():
+            lo, hi = k[inner] - 1, k[inner]
+            s = ((t_ns[inner] - t[lo]) / (t[hi] - t[lo]).astype(float))[:, None]
+            out[inner] = (1 - s) * self.wa[lo] + s * self.wa[hi]
+        return out
 
     def _interp(self, t_ns: int) -> tuple[Array, Array]:
-        t = self.t[:self.n]
-        k = int(np.searchsorted(t, t_ns, side="right"))
-        if k == 0:
-            return self.w[0].copy(), self.a[0].copy()
-        if k >= self.n:
-            return self.w[self.n - 1].copy(), self.a[self.n - 1].copy()
-        s = (t_ns - t[k - 1]) / float(t[k] - t[k - 1])
-        return (1 - s) * self.w[k - 1] + s * self.w[k], (1 - s) * self.a[k - 1] + s * self.a[k]
+        """Gyro and accelerometer readings interpolated at ``t_ns`` (see :meth:`_interp_many`)."""
+        r = self._interp_many(np.array([t_ns], dtype=np.int64))[0]
+        return r[:3], r[3:]
 
 
 @dataclass
