@@ -230,3 +230,44 @@ def test_mean_integration_is_the_step_by_step_recursion_to_the_bit(rng):
             R = R @ dR[k]
         for got, want in zip(integrate_mean(R0, p0, v0, bg, ba, dt, w, a), (R, p, v)):
             np.testing.assert_array_equal(got.view(np.int64), want.view(np.int64))
+
+
+def _reference_interval(t, w_m, a_m, t0, t1):
+    """ImuBuffer.interval written out sample by sample (linear interpolation at the ends, held outside)."""
+    def at(tq):
+        k = int(np.searchsorted(t, tq, side="right"))
+        if k == 0:
+            return w_m[0], a_m[0]
+        if k >= len(t):
+            return w_m[-1], a_m[-1]
+        s = (tq - t[k - 1]) / float(t[k] - t[k - 1])
+        return (1 - s) * w_m[k - 1] + s * w_m[k], (1 - s) * a_m[k - 1] + s * a_m[k]
+
+    inner = [k for k in range(len(t)) if t0 < t[k] < t1]
+    nodes_t = [t0] + [int(t[k]) for k in inner] + [t1]
+    (w0, a0), (w1, a1) = at(t0), at(t1)
+    nodes_w = [w0] + [w_m[k] for k in inner] + [w1]
+    nodes_a = [a0] + [a_m[k] for k in inner] + [a1]
+    dt, w, a = [], [], []
+    for k in range(len(nodes_t) - 1):
+        if nodes_t[k + 1] > nodes_t[k]:
+            dt.append((nodes_t[k + 1] - nodes_t[k]) * 1e-9)
+            w.append(0.5 * (nodes_w[k + 1] + nodes_w[k]))
+            a.append(0.5 * (nodes_a[k + 1] + nodes_a[k]))
+    return np.array(dt), np.array(w).reshape(-1, 3), np.array(a).reshape(-1, 3)
+
+
+def test_buffer_intervals_are_the_sample_by_sample_form_to_the_bit(rng):
+    buf = ImuBuffer(capacity=8)                       # grows while filled
+    t = 1_000 + np.cumsum(rng.integers(4_000_000, 6_000_000, 50))
+    w_m, a_m = rng.normal(0, 1, (50, 3)), rng.normal(0, 3, (50, 3))
+    for k in range(50):
+        buf.append(int(t[k]), w_m[k], a_m[k])
+    buf.append(int(t[-1]), w_m[0], a_m[0])            # a repeated time is ignored
+    cases = [(int(t[3]), int(t[9])), (int(t[3]) + 7, int(t[9]) - 5), (0, int(t[2]) + 1),
+             (int(t[-2]), int(t[-1]) + 10**7), (int(t[20]) + 1, int(t[20]) + 2), (int(t[5]), int(t[5]))]
+    for t0, t1 in cases:
+        got, want = buf.interval(t0, t1), _reference_interval(t, w_m, a_m, t0, t1)
+        for x, y in zip(got, want):
+            assert x.shape == y.shape
+            np.testing.assert_array_equal(np.ascontiguousarray(x).view(np.int64), y.view(np.int64))
