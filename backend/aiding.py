@@ -60,7 +60,6 @@ from functools import lru_cache
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.stats import chi2
 
 from backend.config import AidingConfig, EstimatorConfig
 from backend.estimator import Estimator
@@ -69,6 +68,7 @@ from vio.calib import Calibration
 from vio.errors import AlignmentError, ConfigError, EstimationError
 from vio.geometry import align_posyaw, hat, interpolate_pose, rot_z, so3_exp, yaw_of
 from vio.io.aiding import AidingData, PositionFix, RangeMeasurement
+from vio.stats import chi2
 from vio.types import Estimate, Event, FrameChange, FrameTracks
 
 log = logging.getLogger(__name__)

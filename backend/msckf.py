@@ -39,7 +39,6 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.linalg import cho_solve, solve_triangular
 from scipy.linalg.lapack import dpstrf
-from scipy.stats import chi2
 
 from backend.calibration import OnlineCalibration, intrinsic_jacobian
 from backend.config import MsckfConfig
@@ -48,6 +47,7 @@ from backend.state import Block, Columns, PoseClone, StateManager
 from backend.triangulation import TriangulationResult, triangulate
 from vio.errors import ConfigError
 from vio.geometry import hat
+from vio.stats import chi2
 
 Array = NDArray[np.float64]
 

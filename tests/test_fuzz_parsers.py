@@ -129,6 +129,24 @@ def test_tracks_random(tmp_path, rows, junk, normalized, header, end, cut):
             assert len(set(ct.ids.tolist())) == len(ct.ids) and np.all(ct.ages >= 1)
 
 
+@pytest.mark.parametrize("tail", ["\x1f\U000c81ce\U000d94f2øWEó\xa0", "1300,0,3,1.0,2.0é"])
+def test_non_ascii_numbers_are_an_error_not_a_crash(tmp_path, tail):
+    """numpy's number parser (2.x) can kill the process on characters beyond ASCII (found by the fuzzing above):
+    track and IMU files with them give an error that names the file."""
+    from vio.io.asl import read_imu_csv
+    from vio.io.tracks import check_track_times, read_tracks
+
+    p = _write(tmp_path, "tracks.csv", "#t,c\n1200,0,22,1.0,2.0\n1050,2,19,3.0,0.3985\n" + tail)
+    assert check_track_times(p, np.array([1050, 1200], dtype=np.int64)) == -1
+    with pytest.raises(VioError) as e:
+        read_tracks(p, _CALIB, normalized=False)
+    _names_file(e.value, p)
+    imu = _write(tmp_path, "data.csv", "#t,wx,wy,wz,ax,ay,az\n1000,0,0,0,0,0,9.8\n" + tail + ",0,0,0,0,0\n")
+    with pytest.raises(VioError) as e:
+        read_imu_csv(imu)
+    _names_file(e.value, imu)
+
+
 # -- query times, covariance.csv, aiding --------------------------------------------------------------------
 @SETTINGS
 @given(body=_lines)

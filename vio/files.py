@@ -21,3 +21,17 @@ def read_text(path: str | Path, what: str = "file") -> str:
         raise InputError(f"not a UTF-8 text file ({e.reason} at byte {e.start})", file=path) from None
     except OSError as e:
         raise InputError(f"cannot read file: {e.strerror}", file=path) from None
+
+
+def load_numbers(text: str, **kwargs):
+    """``np.loadtxt`` of ``text`` (a string, ``kwargs`` as for ``np.loadtxt``), a ``ValueError`` for text with
+    characters beyond ASCII: numpy's number parser (2.x) can crash the process on them instead of raising."""
+    import io
+
+    import numpy as np
+
+    if not text.isascii():
+        bad = next(i for i, ch in enumerate(text) if not ch.isascii())
+        line = text.count("\n", 0, bad) + 1
+        raise ValueError(f"a character that is not ASCII on line {line} ({text[bad]!r})")
+    return np.loadtxt(io.StringIO(text), **kwargs)

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from vio.calib import Calibration
 from vio.errors import InputError
-from vio.files import read_text
+from vio.files import load_numbers, read_text
 from vio.io.images import CorruptImageError, file_image_check, read_image_file
 from vio.io.sequence_base import Sequence, SkipReport, check_imu, drop_duplicate_times, match_stereo, report_unmatched
 from vio.trajectory import Trajectory, read_asl_groundtruth, read_trajectory
@@ -89,7 +89,7 @@ def read_imu_csv(path: str | Path, max_gap_s: float | None = None, duplicates: s
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            a = np.loadtxt(text.splitlines(), delimiter=",", comments=("#", "%"), dtype=dtype, ndmin=1)
+            a = load_numbers(text, delimiter=",", comments=("#", "%"), dtype=dtype, ndmin=1)
     except (ValueError, OverflowError) as e:
         _scan_numeric_csv(path, text, IMU_COLUMNS)
         raise InputError(f"cannot parse IMU samples: {e}", file=path) from None

@@ -63,6 +63,7 @@ def _open_sequence(path: str | Path | None, notes: list[str]) -> Any:
 
 def _load_points(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
     from vio.errors import InputError
+    from vio.files import load_numbers, read_text
 
     p = Path(path)
     if not p.is_file():
@@ -71,7 +72,11 @@ def _load_points(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
         a = np.load(p)
         return a[:, :3], (a[:, 3:6] if a.shape[1] >= 6 else None)
     if p.suffix.lower() in (".txt", ".xyz", ".csv"):
-        a = np.loadtxt(p, delimiter="," if p.suffix.lower() == ".csv" else None, comments="#", ndmin=2)
+        try:
+            a = load_numbers(read_text(p, "point cloud file"), delimiter="," if p.suffix.lower() == ".csv" else None,
+                             comments="#", ndmin=2)
+        except ValueError as e:
+            raise InputError(f"cannot parse the point cloud: {e}", file=p) from None
         return a[:, :3], (a[:, 3:6] if a.shape[1] >= 6 else None)
     import open3d as o3d
 
