@@ -41,12 +41,10 @@ from vio.bench.scenarios import (  # noqa: E402
 from vio.bench.score import score as score_estimate  # noqa: E402
 from vio.bench.table import markdown_table  # noqa: E402
 from vio.errors import EstimationError  # noqa: E402
-from vio.geometry import rot_to_quat  # noqa: E402
-from vio.trajectory import Trajectory  # noqa: E402
 
-#: the names slam_bench.py and slam_diag.py import from here
+#: the names slam_bench.py imports from here
 GT_DIR, SEQUENCES = EUROC_GT, EUROC_SEQUENCES
-__all__ = ["GT_DIR", "SEQUENCES", "motion_start_s", "run_one", "score"]
+__all__ = ["GT_DIR", "SEQUENCES", "motion_start_s", "run_one"]
 
 
 def run_one(res, calib, config: EstimatorConfig) -> dict:
@@ -68,18 +66,6 @@ def run_one(res, calib, config: EstimatorConfig) -> dict:
     return {"ate": sc.ate_m, "rot": sc.rot_deg, "nees_p": sc.nees_pos, "nees_t": sc.nees_rot,
             "wall_ms": 1e3 * float(np.median(rec.wall_s[k])), "cpu_ms": 1e3 * float(np.median(rec.cpu_s[k])),
             "init_s": (t[0] - res.camera_times_ns[0]) * 1e-9, "spd": spd, "score": sc, "pt": p}
-
-
-def score(spline, t_ns, Rs: list, ps: list, covs: list) -> dict:
-    """Estimates (rotations, positions, 6x6 pose covariances at ``t_ns``) scored against the simulated truth
-    ``spline`` (:func:`vio.bench.score.score`), as the arrays ``slam_diag.py`` reads: ``ate``, ``rot``,
-    per-pose NEES ``n_p``, ``n_t``, and ``t``, ``R``, ``p``, truth ``Rt``, ``pt``, truth in the gauge ``pg``."""
-    t = np.asarray(t_ns, dtype=np.int64)
-    R, p, cov = np.stack(Rs), np.stack(ps), np.stack(covs)
-    Rt, pt = spline.pose(t)
-    sc = score_estimate(Trajectory(t, p, rot_to_quat(R), covariances=cov), truth_trajectory(t, Rt, pt))
-    return {"ate": sc.ate_m, "rot": sc.rot_deg, "n_p": sc.nees.pos, "n_t": sc.nees.rot, "t": t, "R": R, "p": p,
-            "Rt": Rt, "pt": pt, "pg": sc.truth_in_gauge.positions_xyz}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -120,10 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     real_rows = []
     if args.real_imu:
         imu_csv = shared_path("euroc", "V1_01_easy_micro", "mav0", "imu0", "data.csv")
-        # the real drone vibrates on the ground (accelerometer std ≈ 0.2 m/s²): a looser stillness test
-        rcfg = EstimatorConfig().with_changes({"imu_noise_inflation": args.real_imu_inflation,
-                                               "init.max_accel_std": 0.4,
-                                               "init.max_gyro_std": 0.05})
+        # the default stillness test is relative to the readings' own noise, so the rotor vibration on the
+        # ground needs no looser threshold
+        rcfg = EstimatorConfig().with_changes({"imu_noise_inflation": args.real_imu_inflation})
         for mode in args.modes:
             res = euroc_features("V1_01", stereo=mode == "stereo", duration_s=None, seed=200, real_imu=str(imu_csv))
             real_rows.append((mode, (res.camera_times_ns[-1] - res.camera_times_ns[0]) * 1e-9,
