@@ -10,7 +10,7 @@ Run: ``.venv/bin/python benchmarks/track_realism.py [--seed 0]``.
    real slice's).
 2. **Errors by track age** of simulated tracks along a moving camera (handheld, 20 s, stereo; clean
    observations, outliers counted apart), next to the figures of vio's KLT on rendered images (docs/backend.md,
-   "SLAM with the real front end").
+   "SLAM with the real front end", measured with benchmarks/slam_real_diag.py).
 """
 
 from __future__ import annotations
