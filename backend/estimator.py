@@ -62,7 +62,8 @@ class Estimator:
         self.config = config or EstimatorConfig()
         self.config.validate()
         self.cam_ids = calib.cam_ids
-        self.ext = Extrinsics.from_T_IC([np.asarray(calib.T_IC[c], dtype=float) for c in self.cam_ids])
+        self.ext = Extrinsics.from_T_IC([np.asarray(calib.T_IC[c], dtype=float) for c in self.cam_ids],
+                                        [calib.cameras[c] for c in self.cam_ids])
         self.noise = calib.imu.scaled(self.config.imu_noise_inflation)
         self.focal = float(np.mean([np.mean(calib.cameras[c].intrinsics[:2]) for c in self.cam_ids]))
         c = self.config

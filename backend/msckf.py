@@ -7,14 +7,20 @@ cameras ``j``:
 * residual ``r = z - π(R_CI R_GIᵀ (p_f - p_IinG) + p_IinC)``;
 * Jacobians ``H_x`` (w.r.t. each clone's ``[δθ, δp]``) and ``H_f`` (w.r.t. ``p_f``) evaluated at the
   clones' first estimates (FEJ), so that ``H [N_pos, N_yaw] = 0``;
+* the noise is a pixel noise: with the camera models (``Extrinsics.cameras``) each observation's two rows are
+  multiplied by ``J_i / f`` (:func:`noise_jacobians`; ``J_i = ∂uv/∂xy`` of its camera at the measured point,
+  ``f`` the focal length that converts the pixel settings to ``σ``, ``q``), so that the system is in pixels
+  (over ``f``) — on a fisheye ``J_i`` shrinks towards the image edge and a normalised-plane error there is
+  several pixels' worth less; alone this is ``R_i = σ_px² (J_iᵀ J_i)⁻¹``;
 * whitening with the track's measurement covariance (:func:`track_noise_factor`): white noise ``σ²`` per
   observation and axis plus the track's drift, a random walk shared by its observations (a KLT track follows a
   point that moves slowly over the surface; both cameras of a stereo pair see the same drifted point)::
 
       Cov(n_i, n_j) = σ² δ_ij + q min(a_i, a_j),   a = frames since the feature's first observation,
 
-  per image axis, ``q = track_drift²`` per frame; the system is multiplied by ``L⁻¹`` (``L Lᵀ`` that
-  covariance, per feature, batched), so that its noise is white with unit variance;
+  per image axis, ``q = track_drift²`` per frame (both in the pixel domain of the previous step); the system is
+  multiplied by ``L⁻¹`` (``L Lᵀ`` that covariance, per feature, batched), so that its noise is white with unit
+  variance;
 * left null-space projection ``r_o = Nᵀ r``, ``H_o = Nᵀ H_x`` with ``N`` the last columns of the full QR of
   ``H_f`` — removes the feature from the problem;
 * Mahalanobis test ``r_oᵀ (H_o P H_oᵀ + I)⁻¹ r_o < k χ²_{0.95}(2n - 3)``;
@@ -45,6 +51,7 @@ from backend.config import MsckfConfig
 from backend.features import FeatureObs
 from backend.state import Block, Columns, PoseClone, StateManager
 from backend.triangulation import TriangulationResult, triangulate
+from vio.camera import CameraModel
 from vio.errors import ConfigError
 from vio.geometry import hat
 from vio.stats import chi2
@@ -107,6 +114,7 @@ class MsckfParams:
     robust_min_weight: float = 0.5   # features weighted below this are rejected
     robust_scale: str = "model"      # weights in units of the model ("model") or of the frame's residuals ("median")
     robust_threshold: float = 1.0    # weights fall off beyond this multiple of the χ² gate
+    focal_px: float | None = None    # the focal length that converted σ and the drift (None: each camera's own)
 
     @classmethod
     def from_config(cls, c: MsckfConfig, focal_px: float, use_fej: bool = True) -> MsckfParams:
@@ -118,21 +126,50 @@ class MsckfParams:
                    max_reproj=c.max_reproj_px / focal_px, use_fej=use_fej, sigma_pixel=c.pixel_noise,
                    drift_norm=drift / focal_px, drift_pixel=drift, robust=c.robust,
                    robust_iterations=c.robust_iterations, robust_min_weight=c.robust_min_weight,
-                   robust_scale=c.robust_scale, robust_threshold=c.robust_threshold)
+                   robust_scale=c.robust_scale, robust_threshold=c.robust_threshold, focal_px=focal_px)
 
 
 @dataclass
 class Extrinsics:
-    """Per-camera ``R_CI (C,3,3)`` and ``p_IinC (C,3)`` (the inverse of ``T_IC``)."""
+    """The rig: per-camera ``R_CI (C,3,3)`` and ``p_IinC (C,3)`` (the inverse of ``T_IC``) and the camera models
+    (for the pixel noise model of the normalised-plane residuals, :func:`noise_jacobians`; None: one noise
+    ``σ`` in the normalised plane for every observation, right for undistorted pinholes only)."""
 
     R_CI: Array
     p_IinC: Array
+    cameras: list[CameraModel] | None = None
 
     @classmethod
-    def from_T_IC(cls, T_IC: list[Array]) -> Extrinsics:
+    def from_T_IC(cls, T_IC: list[Array], cameras: list[CameraModel] | None = None) -> Extrinsics:
         R_CI = np.stack([T[:3, :3].T for T in T_IC])
         p_IinC = np.stack([-T[:3, :3].T @ T[:3, 3] for T in T_IC])
-        return cls(R_CI, p_IinC)
+        return cls(R_CI, p_IinC, None if cameras is None else list(cameras))
+
+
+def noise_jacobians(cameras: list[CameraModel], xy: Array, cam_idx: NDArray[np.int64],
+                    mask: NDArray[np.bool_] | None = None, focal_px: float | None = None) -> Array:
+    """``J / f (..., 2, 2)`` of each observation ``xy (..., 2)`` (undistorted normalised) of camera
+    ``cameras[cam_idx]``: ``J = ∂uv/∂xy`` (:meth:`vio.camera.CameraModel.normalized_to_pixel_jacobian`) and ``f``
+    = ``focal_px`` (default: the camera's mean focal length); the identity where ``mask`` is false. Rows times
+    it are in pixels over ``f``: a pixel noise ``σ_px`` is white ``σ_px / f`` there, i.e. ``R = σ_px² (Jᵀ J)⁻¹`` in
+    the normalised plane; ≈ I for a pinhole with little distortion."""
+    sel_all = np.ones(xy.shape[:-1], dtype=bool) if mask is None else mask
+    out = np.broadcast_to(np.eye(2), xy.shape[:-1] + (2, 2)).copy()
+    for c, cam in enumerate(cameras):
+        sel = sel_all & (cam_idx == c)
+        if np.any(sel):
+            f = float(np.mean(cam.intrinsics[:2])) if focal_px is None else focal_px
+            out[sel] = cam.normalized_to_pixel_jacobian(xy[sel]) / f
+    return out
+
+
+def to_pixel_domain(A: Array, ext: Extrinsics, xy: Array, cam_idx: NDArray[np.int64], mask: NDArray[np.bool_],
+                    focal_px: float | None) -> None:
+    """In place: the rows of ``A (F, M, 2, c)`` (observation slot x image axis) times each observation's
+    :func:`noise_jacobians` (nothing without ``ext.cameras``), before :func:`whiten` with the pixel noise and
+    drift over ``f``."""
+    if ext.cameras is not None:
+        A[:] = noise_jacobians(ext.cameras, xy, cam_idx, mask, focal_px) @ A
 
 
 def measurement_jacobians(R_GI: Array, p_IinG: Array, R_CI: Array, p_IinC: Array, p_f: Array,
@@ -436,13 +473,15 @@ def feature_systems(clones: list[PoseClone], sub: FeatureObs, p_f: Array, ext: E
                     calib: OnlineCalibration | None = None) -> tuple[Array, Columns]:
     """The whitened system ``[H_f | H_x | H_calib | r]`` of every feature of ``sub`` (triangulated at ``p_f (F, 3)``):
     ``A (F, M, 2, cols.size + 1)``, rows per observation slot and image axis (zero in the padding), columns
-    ``cols`` over ``[clones, calibration blocks]`` after 3 leading ``H_f`` columns."""
+    ``cols`` over ``[clones, calibration blocks]`` after 3 leading ``H_f`` columns; normalised-plane residuals are
+    moved to the pixel domain (:func:`to_pixel_domain`) before the whitening with the pixel noise and drift."""
     cc, mask = sub.cam_idx, sub.mask
     ext_col, intr_col, ncal = calib.columns() if calib is not None else (np.zeros(0, np.int64), None, 0)
     cal_blocks: list[Block] = calib.measurement_blocks() if calib is not None else []
     z, H_x, H_f, *H_e = clone_jacobians(clones, sub, p_f, ext, params.use_fej, with_extrinsic=ncal > 0)
     meas, sigma, drift, H_in = sub.xy, params.sigma_norm, params.drift_norm, {}
-    if calib is not None and calib.pixel_measurements:
+    pixels = calib is not None and calib.pixel_measurements     # raw pixel residuals: already in the pixel domain
+    if pixels:
         if sub.uv is None:
             raise ConfigError("pixel measurements (backend.calib.intrinsics) need a FeatureDatabase(keep_uv=True)")
         meas, sigma, drift = sub.uv, params.sigma_pixel, params.drift_pixel
@@ -450,6 +489,8 @@ def feature_systems(clones: list[PoseClone], sub: FeatureObs, p_f: Array, ext: E
     cols = Columns(list(clones) + cal_blocks, lead=3)
     H_cal = calib_columns(H_e[0] if H_e else None, H_in, cc, mask, ext_col, intr_col, ncal) if ncal else None
     A = assemble(cols, clones, sub, H_f, H_x, meas - z, H_cal)
+    if not pixels:
+        to_pixel_domain(A, ext, sub.xy, cc, mask, params.focal_px)
     whiten(A, sigma, sub.ages(), mask, drift)
     return A, cols
 

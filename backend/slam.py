@@ -55,9 +55,11 @@ from backend.msckf import (
     chi2_95,
     gate_and_weigh,
     measurement_jacobians,
+    noise_jacobians,
     nullspace_project,
     robust_weights,
     stacked_update,
+    to_pixel_domain,
     triangulate_features,
     whiten,
 )
@@ -91,6 +93,7 @@ class SlamParams:
     robust_min_weight: float = 0.5
     robust_scale: str = "model"
     robust_threshold: float = 1.0
+    focal_px: float | None = None       # the focal length that converted σ (None: each camera's own)
 
     @classmethod
     def from_config(cls, c: SlamConfig, gates: MsckfConfig, focal_px: float, window_size: int,
@@ -106,7 +109,7 @@ class SlamParams:
                    window_size=window_size, selection=c.selection, max_updates=max(c.max_updates, 0),
                    drift_norm=max(c.track_drift_px, 0.0) / focal_px, robust=c.robust,
                    robust_iterations=gates.robust_iterations, robust_min_weight=gates.robust_min_weight,
-                   robust_scale=gates.robust_scale, robust_threshold=gates.robust_threshold)
+                   robust_scale=gates.robust_scale, robust_threshold=gates.robust_threshold, focal_px=focal_px)
 
     def gate_options(self) -> tuple[float, str, int, float, bool, float]:
         """``(chi2_multiplier, robust, robust_iterations, robust_min_weight, scale, threshold)`` for
@@ -464,12 +467,16 @@ class SlamManager:
         z, Hobs, ext_blocks = self._observation_jacobians(clone, lms, li, ca)
         L, C, D = len(lms), len(self.cam_ids), Hobs.shape[-1]
         order = np.lexsort((ca, li))
-        li, z, Hobs, xy = li[order], z[order], Hobs[order], xy[order]
+        li, ca, z, Hobs, xy = li[order], ca[order], z[order], Hobs[order], xy[order]
         slot = np.arange(li.size) - np.searchsorted(li, np.arange(L))[li]   # rank within its landmark
+        res = xy - z
+        if self.ext.cameras is not None:              # the pixel noise model (backend.msckf.noise_jacobians)
+            Jn = noise_jacobians(self.ext.cameras, xy, ca, None, self.params.focal_px)
+            Hobs, res = Jn @ Hobs, np.einsum("nij,nj->ni", Jn, res)
         Hl = np.zeros((L, C, 2, D))
         rl = np.zeros((L, C, 2))
         Hl[li, slot] = Hobs
-        rl[li, slot] = xy - z
+        rl[li, slot] = res
         sigma = self.params.sigma_norm
         blocks_l = [[clone, lm.anchor, lm.block] if self.anchored else [clone, lm.block, *ext_blocks] for lm in lms]
         return Hl.reshape(L, 2 * C, D) / sigma, rl.reshape(L, 2 * C) / sigma, np.bincount(li, minlength=L), blocks_l
@@ -656,5 +663,6 @@ class SlamManager:
                 col = np.where(ext_pos >= 0, 6 * ext_pos, -1)
                 H_cal = calib_columns(He, {}, cc, obs.mask, col, col, 6 * len(ext_blocks))
             A = assemble(cols, clones, obs, Hf, Hx, obs.xy - z, H_cal)
+        to_pixel_domain(A, ext, obs.xy, cc, obs.mask, p.focal_px)
         whiten(A, p.sigma_norm, obs.ages(), obs.mask, p.drift_norm)
         return A.reshape(F, 2 * M, -1), cols, values, ok
