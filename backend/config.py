@@ -70,6 +70,8 @@ class MsckfConfig:
     robust_scale: RobustScale = "model"   # distances in units of the noise model, or of the frame's median residual
     #                                       (never more lenient than the model)
     robust_threshold: float = 1.0         # weights fall off beyond this multiple of the χ² gate (in that scale)
+    noise_model: Literal["pixel", "normalized"] = "pixel"   # pixel: σ and drift are pixel noise, mapped per
+    #                                       observation with its camera's ∂uv/∂xy; normalized: one σ/f everywhere
 
     def validate(self) -> None:
         if self.min_track_length < 2:

@@ -92,6 +92,8 @@ class TriangulationGates(Protocol):
     max_depth: float
     min_parallax_rad: float
     max_reproj: float
+    focal_px: float | None
+    noise_model: str
 
 
 @dataclass
@@ -115,6 +117,7 @@ class MsckfParams:
     robust_scale: str = "model"      # weights in units of the model ("model") or of the frame's residuals ("median")
     robust_threshold: float = 1.0    # weights fall off beyond this multiple of the χ² gate
     focal_px: float | None = None    # the focal length that converted σ and the drift (None: each camera's own)
+    noise_model: str = "pixel"       # "pixel": rows times J_i / f with the camera models; "normalized": σ everywhere
 
     @classmethod
     def from_config(cls, c: MsckfConfig, focal_px: float, use_fej: bool = True) -> MsckfParams:
@@ -126,7 +129,8 @@ class MsckfParams:
                    max_reproj=c.max_reproj_px / focal_px, use_fej=use_fej, sigma_pixel=c.pixel_noise,
                    drift_norm=drift / focal_px, drift_pixel=drift, robust=c.robust,
                    robust_iterations=c.robust_iterations, robust_min_weight=c.robust_min_weight,
-                   robust_scale=c.robust_scale, robust_threshold=c.robust_threshold, focal_px=focal_px)
+                   robust_scale=c.robust_scale, robust_threshold=c.robust_threshold, focal_px=focal_px,
+                   noise_model=c.noise_model)
 
 
 @dataclass
@@ -164,11 +168,11 @@ def noise_jacobians(cameras: list[CameraModel], xy: Array, cam_idx: NDArray[np.i
 
 
 def to_pixel_domain(A: Array, ext: Extrinsics, xy: Array, cam_idx: NDArray[np.int64], mask: NDArray[np.bool_],
-                    focal_px: float | None) -> None:
+                    focal_px: float | None, noise_model: str = "pixel") -> None:
     """In place: the rows of ``A (F, M, 2, c)`` (observation slot x image axis) times each observation's
-    :func:`noise_jacobians` (nothing without ``ext.cameras``), before :func:`whiten` with the pixel noise and
-    drift over ``f``."""
-    if ext.cameras is not None:
+    :func:`noise_jacobians` (nothing without ``ext.cameras`` or with ``noise_model="normalized"``), before
+    :func:`whiten` with the pixel noise and drift over ``f``."""
+    if ext.cameras is not None and noise_model == "pixel":
         A[:] = noise_jacobians(ext.cameras, xy, cam_idx, mask, focal_px) @ A
 
 
@@ -254,10 +258,15 @@ def camera_poses(clones: list[PoseClone], ext: Extrinsics, obs: FeatureObs) -> t
 
 def triangulate_features(clones: list[PoseClone], obs: FeatureObs, ext: Extrinsics, params: TriangulationGates
                          ) -> TriangulationResult:
-    """Triangulate the features of ``obs`` from the current clone estimates with the gates of ``params``."""
+    """Triangulate the features of ``obs`` from the current clone estimates with the gates of ``params``; with the
+    camera models (``ext.cameras``) weighted by the pixel noise, the reprojection gate in pixels
+    (:func:`noise_jacobians`)."""
     R_GC, p_CinG = camera_poses(clones, ext, obs)
+    W = None
+    if ext.cameras is not None and params.noise_model == "pixel":
+        W = noise_jacobians(ext.cameras, obs.xy, obs.cam_idx, obs.mask, params.focal_px)
     return triangulate(R_GC, p_CinG, obs.xy, obs.mask, min_depth=params.min_depth, max_depth=params.max_depth,
-                       min_parallax_rad=params.min_parallax_rad, max_reproj=params.max_reproj)
+                       min_parallax_rad=params.min_parallax_rad, max_reproj=params.max_reproj, noise_jac=W)
 
 
 def track_noise_factor(ages: NDArray[np.int64], mask: NDArray[np.bool_], sigma: float, drift: float
@@ -490,7 +499,7 @@ def feature_systems(clones: list[PoseClone], sub: FeatureObs, p_f: Array, ext: E
     H_cal = calib_columns(H_e[0] if H_e else None, H_in, cc, mask, ext_col, intr_col, ncal) if ncal else None
     A = assemble(cols, clones, sub, H_f, H_x, meas - z, H_cal)
     if not pixels:
-        to_pixel_domain(A, ext, sub.xy, cc, mask, params.focal_px)
+        to_pixel_domain(A, ext, sub.xy, cc, mask, params.focal_px, params.noise_model)
     whiten(A, sigma, sub.ages(), mask, drift)
     return A, cols
 

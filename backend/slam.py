@@ -94,6 +94,7 @@ class SlamParams:
     robust_scale: str = "model"
     robust_threshold: float = 1.0
     focal_px: float | None = None       # the focal length that converted σ (None: each camera's own)
+    noise_model: str = "pixel"          # as MsckfParams.noise_model (backend.msckf.noise_model)
 
     @classmethod
     def from_config(cls, c: SlamConfig, gates: MsckfConfig, focal_px: float, window_size: int,
@@ -109,7 +110,8 @@ class SlamParams:
                    window_size=window_size, selection=c.selection, max_updates=max(c.max_updates, 0),
                    drift_norm=max(c.track_drift_px, 0.0) / focal_px, robust=c.robust,
                    robust_iterations=gates.robust_iterations, robust_min_weight=gates.robust_min_weight,
-                   robust_scale=gates.robust_scale, robust_threshold=gates.robust_threshold, focal_px=focal_px)
+                   robust_scale=gates.robust_scale, robust_threshold=gates.robust_threshold, focal_px=focal_px,
+                   noise_model=gates.noise_model)
 
     def gate_options(self) -> tuple[float, str, int, float, bool, float]:
         """``(chi2_multiplier, robust, robust_iterations, robust_min_weight, scale, threshold)`` for
@@ -470,7 +472,7 @@ class SlamManager:
         li, ca, z, Hobs, xy = li[order], ca[order], z[order], Hobs[order], xy[order]
         slot = np.arange(li.size) - np.searchsorted(li, np.arange(L))[li]   # rank within its landmark
         res = xy - z
-        if self.ext.cameras is not None:              # the pixel noise model (backend.msckf.noise_jacobians)
+        if self.ext.cameras is not None and self.params.noise_model == "pixel":   # backend.msckf.noise_jacobians
             Jn = noise_jacobians(self.ext.cameras, xy, ca, None, self.params.focal_px)
             Hobs, res = Jn @ Hobs, np.einsum("nij,nj->ni", Jn, res)
         Hl = np.zeros((L, C, 2, D))
@@ -663,6 +665,6 @@ class SlamManager:
                 col = np.where(ext_pos >= 0, 6 * ext_pos, -1)
                 H_cal = calib_columns(He, {}, cc, obs.mask, col, col, 6 * len(ext_blocks))
             A = assemble(cols, clones, obs, Hf, Hx, obs.xy - z, H_cal)
-        to_pixel_domain(A, ext, obs.xy, cc, obs.mask, p.focal_px)
+        to_pixel_domain(A, ext, obs.xy, cc, obs.mask, p.focal_px, p.noise_model)
         whiten(A, p.sigma_norm, obs.ages(), obs.mask, p.drift_norm)
         return A.reshape(F, 2 * M, -1), cols, values, ok

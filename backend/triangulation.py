@@ -10,6 +10,11 @@ positions ``p_CinG (F, M, 3)`` and undistorted normalised measurements ``xy (F, 
    ``h = R_CA [α, β, 1] + ρ p_AinC``, ``z = h_xy / h_z``.
 3. Rejection: anchor depth outside ``[min_depth, max_depth]`` or behind any camera, maximum ray angle
    (parallax) below ``min_parallax_rad``, reprojection error above ``max_reproj`` (normalised units).
+
+With ``noise_jac (F, M, 2, 2)`` (each observation's ``J / f``, ``backend.msckf.noise_jacobians``) every
+observation's rows — linear, Gauss-Newton and the reprojection error of the gate — are multiplied by it: the
+fit is weighted by the pixel noise and the gate is in pixels (over ``f``), so that a fisheye's edge observations,
+whose normalised-plane error is many times a pixel's, neither dominate the fit nor fail a pixel gate.
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ class TriangulationResult:
     ok: NDArray[np.bool_]  # (F,)
     reason: NDArray[np.int64]  # (F,) OK / NO_SOLUTION / DEPTH / PARALLAX / REPROJECTION
     inv_depth: Array      # (F, 3) (α, β, ρ) in the anchor camera
-    rms: Array            # (F,) RMS reprojection error (normalised units)
+    rms: Array            # (F,) RMS reprojection error (normalised units; times ``noise_jac`` when given)
 
 
 def _relative(R_GC: Array, p_CinG: Array) -> tuple[Array, Array]:
@@ -48,17 +53,21 @@ def _project(theta: Array, R_CA: Array, p_AinC: Array) -> Array:
     return np.einsum("fmij,fj->fmi", R_CA, bearing) + theta[:, None, 2:3] * p_AinC
 
 
-def _linear(R_CA: Array, p_AinC: Array, xy: Array, w: Array, min_depth: float) -> tuple[Array, NDArray[np.bool_]]:
-    """Linear initialisation: rows ``[1, 0, -x]`` and ``[0, 1, -y]`` of ``(R_CA P_A + p_AinC) = 0``, solved for all
-    features at once; returns ``(α, β, ρ) (F, 3)`` (the anchor ray at a nominal 5 m depth where the linear solution
-    is unusable) and which features had a solution."""
+def _linear(R_CA: Array, p_AinC: Array, xy: Array, w: Array, min_depth: float, W: Array | None = None
+            ) -> tuple[Array, NDArray[np.bool_]]:
+    """Linear initialisation: rows ``[1, 0, -x]`` and ``[0, 1, -y]`` of ``(R_CA P_A + p_AinC) = 0`` (each
+    observation's pair times ``W (F, M, 2, 2)`` when given), solved for all features at once; returns ``(α, β, ρ)
+    (F, 3)`` (the anchor ray at a nominal 5 m depth where the linear solution is unusable) and which features had a
+    solution."""
     x, y = xy[..., 0:1], xy[..., 1:2]
     A0 = (R_CA[..., 0, :] - x * R_CA[..., 2, :]) * w[..., None]          # (F, M, 3)
     A1 = (R_CA[..., 1, :] - y * R_CA[..., 2, :]) * w[..., None]
     b0 = -(p_AinC[..., 0:1] - x * p_AinC[..., 2:3]) * w[..., None]
     b1 = -(p_AinC[..., 1:2] - y * p_AinC[..., 2:3]) * w[..., None]
-    A2 = np.concatenate([A0, A1], axis=1)                                  # (F, 2M, 3)
-    b2 = np.concatenate([b0, b1], axis=1)                                  # (F, 2M, 1)
+    A, b = np.stack([A0, A1], axis=2), np.stack([b0, b1], axis=2)         # (F, M, 2, 3), (F, M, 2, 1)
+    if W is not None:
+        A, b = W @ A, W @ b
+    A2, b2 = A.reshape(A.shape[0], -1, 3), b.reshape(b.shape[0], -1, 1)   # (F, 2M, 3), (F, 2M, 1)
     A2T = np.swapaxes(A2, 1, 2)
     ATA = A2T @ A2
     ATb = A2T @ b2
@@ -73,10 +82,11 @@ def _linear(R_CA: Array, p_AinC: Array, xy: Array, w: Array, min_depth: float) -
     return theta, good
 
 
-def _refine(theta: Array, R_CA: Array, p_AinC: Array, xy: Array, w: Array, iterations: int
+def _refine(theta: Array, R_CA: Array, p_AinC: Array, xy: Array, w: Array, iterations: int, W: Array | None = None
             ) -> tuple[Array, Array, Array]:
-    """Gauss-Newton in inverse depth (a small damping keeps it safe): returns ``θ``, the projections ``h (F, M, 3)``
-    and the masked residuals ``r (F, M, 2)`` at the result."""
+    """Gauss-Newton in inverse depth (a small damping keeps it safe), residual and Jacobian rows of each
+    observation times ``W (F, M, 2, 2)`` when given: returns ``θ``, the projections ``h (F, M, 3)`` and the masked
+    (weighted) residuals ``r (F, M, 2)`` at the result."""
     F = theta.shape[0]
     Jh = np.stack([R_CA[..., :, 0], R_CA[..., :, 1], p_AinC], axis=-1)     # (F, M, 3, 3) dh/dθ
     damp = 1e-9 * np.eye(3)
@@ -86,10 +96,14 @@ def _refine(theta: Array, R_CA: Array, p_AinC: Array, xy: Array, w: Array, itera
         iz = (w / hz)[..., None]                                          # (F, M, 1)
         z = h[..., :2] * iz
         r = (xy * w[..., None] - z)                                       # masked residual
+        if W is not None:
+            r = np.einsum("fmij,fmj->fmi", W, r)
         if it == iterations:
             break
         # dz/dθ = (Jh[:2] - z Jh[2]) / h_z
         J = (Jh[..., :2, :] - z[..., None] * Jh[..., 2:3, :]) * iz[..., None]    # (F, M, 2, 3)
+        if W is not None:
+            J = W @ J
         J2 = J.reshape(F, -1, 3)
         J2T = np.swapaxes(J2, 1, 2)
         JTJ = J2T @ J2 + damp
@@ -104,13 +118,13 @@ def _refine(theta: Array, R_CA: Array, p_AinC: Array, xy: Array, w: Array, itera
 
 def triangulate(R_GC: Array, p_CinG: Array, xy: Array, mask: NDArray[np.bool_], *, min_depth: float = 0.2,
                 max_depth: float = 60.0, min_parallax_rad: float = np.deg2rad(0.5), max_reproj: float = 0.01,
-                iterations: int = 2) -> TriangulationResult:
+                iterations: int = 2, noise_jac: Array | None = None) -> TriangulationResult:
     """Triangulate ``F`` features from their padded observations (see the module docstring)."""
     F = xy.shape[0]
     w = mask.astype(float)
     R_CA, p_AinC = _relative(R_GC, p_CinG)
-    theta, solved = _linear(R_CA, p_AinC, xy, w, min_depth)
-    theta, h, r = _refine(theta, R_CA, p_AinC, xy, w, iterations)
+    theta, solved = _linear(R_CA, p_AinC, xy, w, min_depth, noise_jac)
+    theta, h, r = _refine(theta, R_CA, p_AinC, xy, w, iterations, noise_jac)
     reason = np.where(solved, OK, NO_SOLUTION).astype(np.int64)
     cost = np.einsum("fmi,fmi->f", r, r)
     rms = np.sqrt(cost / np.maximum(mask.sum(axis=1), 1))

@@ -19,26 +19,28 @@ from backend.msckf import (
     triangulate_features,
 )
 from backend.state import ImuState, StateManager
+from backend.triangulation import OK, REPROJECTION, triangulate
 from vio.camera import Pinhole
-from vio.geometry import so3_exp
+from vio.geometry import numerical_jacobian, so3_exp
 from vio.sim.realism import rig_calibration
 from vio.types import CameraTracks, FrameTracks
 
 F_TUMVI = 190.7   # the focal length that converts the pixel settings (mean of the TUM-VI pair)
 
 
-def _fisheye_world(rng, n_clones=5, n_feat=10, cameras=None, sigma_px=0.7, drift_px=0.2):
+def _fisheye_world(rng, n_clones=5, n_feat=10, cameras=None, sigma_px=0.7, drift_px=0.2, max_angle=75.0,
+                   points=False):
     """The TUM-VI stereo rig (equidistant fisheye, 512x512) over ``n_clones`` frames looking at points spread up to
-    ~75° off the optical axis (where ``J`` is several times smaller than ``f``); measurements in pixels with white
-    noise and a shared drift, undistorted to normalised coordinates like a track file. Feature ``i`` is tracked from
-    frame ``i % 2`` on."""
+    ``max_angle`` off the optical axis (where ``J`` is several times smaller than ``f``); measurements in pixels with
+    white noise and a shared drift, undistorted to normalised coordinates like a track file. Feature ``i`` is tracked
+    from frame ``i % 2`` on. With ``points`` also the true points."""
     calib = rig_calibration("tumvi")
     cams = [calib.cameras[0], calib.cameras[1]] if cameras is None else cameras
     ext = Extrinsics.from_T_IC([calib.T_IC[0], calib.T_IC[1]], cams)
     sm = StateManager(ImuState(0, np.eye(3), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)), np.eye(15) * 1e-6)
     R0, p0 = np.eye(3), np.zeros(3)
     # points in the first camera of the first clone: directions up to 75° off axis, 2-5 m
-    ang = np.deg2rad(rng.uniform(10, 75, n_feat))
+    ang = np.deg2rad(rng.uniform(10, max_angle, n_feat))
     az = rng.uniform(0, 2 * np.pi, n_feat)
     d = np.column_stack([np.sin(ang) * np.cos(az), np.sin(ang) * np.sin(az), np.cos(ang)])
     d *= rng.uniform(2, 5, n_feat)[:, None]
@@ -62,7 +64,7 @@ def _fisheye_world(rng, n_clones=5, n_feat=10, cameras=None, sigma_px=0.7, drift
         db.add_frame(100 * (k + 1), FrameTracks(100 * (k + 1), tracks))
     A = rng.normal(size=(sm.dim, sm.dim)) * 3e-3
     sm.P = sm.P + A @ A.T
-    return ext, sm, db
+    return (ext, sm, db, pts) if points else (ext, sm, db)
 
 
 def test_noise_jacobians_pinhole_is_identity_and_fisheye_shrinks_at_the_edge():
@@ -191,3 +193,64 @@ def test_slam_systems_use_the_pixel_noise(rng):
         np.testing.assert_allclose(rl[li[n], 2 * slot:2 * slot + 2], expect_r[n], rtol=1e-12)
         np.testing.assert_allclose(Hl[li[n], 2 * slot:2 * slot + 2], expect_H[n], rtol=1e-12, atol=1e-9)
     assert np.all(n_obs == np.bincount(li, minlength=len(lms)))
+
+
+def test_fisheye_triangulation_weighted_by_the_pixel_noise(rng):
+    """With the camera models the triangulation minimises the pixel-domain cost ``Σ |J_i/f (xy_i − π_i)|²`` (its
+    gradient vanishes at the result) and gates the reprojection error in pixels: with 0.7 px noise every feature up
+    to 85° off axis passes a 5 px gate, with errors like the others'; the unweighted fit in the normalised plane
+    rejects a quarter of them (their normalised-plane error is many pixels' worth)."""
+    from backend.msckf import camera_poses
+
+    ext, sm, db, pts = _fisheye_world(rng, n_feat=60, drift_px=0.0, max_angle=85.0, points=True)
+    clones = list(sm.clones.values())
+    obs = db.gather(db.all_ids(), list(sm.clones), [0, 1])
+    params = MsckfParams(sigma_norm=0.7 / F_TUMVI, focal_px=F_TUMVI, max_reproj=5.0 / F_TUMVI)
+    tri = triangulate_features(clones, obs, ext, params)
+    old = triangulate_features(clones, obs, Extrinsics(ext.R_CI, ext.p_IinC), params)
+    assert tri.ok.all()
+    rescued = old.reason == REPROJECTION
+    assert rescued.sum() >= 10
+    err = np.linalg.norm(tri.p_G - pts[obs.ids], axis=1)
+    assert np.median(err[rescued]) < 2.0 * np.median(err[old.reason == OK])
+    # the weighted cost is stationary at the weighted result (more iterations: converged)
+    R_GC, p_CinG = camera_poses(clones, ext, obs)
+    W = noise_jacobians(ext.cameras, obs.xy, obs.cam_idx, obs.mask, F_TUMVI)
+    conv = triangulate(R_GC, p_CinG, obs.xy, obs.mask, max_reproj=1.0, iterations=8, noise_jac=W)
+    for j in range(5):
+        def cost(p, j=j):
+            P_C = np.einsum("mji,mj->mi", R_GC[j], p - p_CinG[j])
+            r = np.einsum("mij,mj->mi", W[j], obs.xy[j] - P_C[:, :2] / P_C[:, 2:3]) * obs.mask[j][:, None]
+            return np.array([np.sum(r ** 2)])
+        g = numerical_jacobian(cost, conv.p_G[j], eps=1e-6)[0]
+        g_old = numerical_jacobian(cost, old.p_G[j], eps=1e-6)[0]
+        assert np.linalg.norm(g) < 1e-3 * max(np.linalg.norm(g_old), 1e-12)
+
+
+def test_normalized_noise_model_is_the_single_sigma(rng):
+    """``msckf.noise_model: normalized`` gives the systems and triangulation of one ``σ/f`` for every observation
+    (camera models ignored), for the MSCKF and the SLAM parameters; a misspelt model is a configuration error."""
+    from dataclasses import replace
+
+    from backend.config import MsckfConfig, SlamConfig
+    from backend.estimator import EstimatorConfig
+    from backend.slam import SlamParams
+    from vio.errors import ConfigError
+
+    ext, sm, db = _fisheye_world(rng)
+    clones = list(sm.clones.values())
+    obs = db.gather(db.all_ids(), list(sm.clones), [0, 1])
+    c = replace(MsckfConfig(), noise_model="normalized", track_drift_px=0.2, max_reproj_px=200.0)
+    params = MsckfParams.from_config(c, F_TUMVI)
+    assert params.noise_model == "normalized"
+    assert SlamParams.from_config(SlamConfig(), c, F_TUMVI, 10).noise_model == "normalized"
+    bare = Extrinsics(ext.R_CI, ext.p_IinC)
+    tri, tri_bare = triangulate_features(clones, obs, ext, params), triangulate_features(clones, obs, bare, params)
+    np.testing.assert_array_equal(tri.p_G, tri_bare.p_G)
+    A, _ = feature_systems(clones, obs, tri.p_G, ext, params)
+    A_bare, _ = feature_systems(clones, obs, tri.p_G, bare, params)
+    np.testing.assert_array_equal(A, A_bare)
+    A_pix, _ = feature_systems(clones, obs, tri.p_G, ext, replace(params, noise_model="pixel"))
+    assert not np.allclose(A_pix, A)
+    with pytest.raises(ConfigError):
+        EstimatorConfig().with_changes({"msckf.noise_model": "pixels"}).validate()
