@@ -64,10 +64,13 @@ def _linear(R_CA: Array, p_AinC: Array, xy: Array, w: Array, min_depth: float, W
     A1 = (R_CA[..., 1, :] - y * R_CA[..., 2, :]) * w[..., None]
     b0 = -(p_AinC[..., 0:1] - x * p_AinC[..., 2:3]) * w[..., None]
     b1 = -(p_AinC[..., 1:2] - y * p_AinC[..., 2:3]) * w[..., None]
-    A, b = np.stack([A0, A1], axis=2), np.stack([b0, b1], axis=2)         # (F, M, 2, 3), (F, M, 2, 1)
-    if W is not None:
-        A, b = W @ A, W @ b
-    A2, b2 = A.reshape(A.shape[0], -1, 3), b.reshape(b.shape[0], -1, 1)   # (F, 2M, 3), (F, 2M, 1)
+    if W is None:
+        A2 = np.concatenate([A0, A1], axis=1)                              # (F, 2M, 3)
+        b2 = np.concatenate([b0, b1], axis=1)                              # (F, 2M, 1)
+    else:
+        A = W @ np.stack([A0, A1], axis=2)                                 # (F, M, 2, 3)
+        b = W @ np.stack([b0, b1], axis=2)
+        A2, b2 = A.reshape(A.shape[0], -1, 3), b.reshape(b.shape[0], -1, 1)
     A2T = np.swapaxes(A2, 1, 2)
     ATA = A2T @ A2
     ATb = A2T @ b2
