@@ -22,11 +22,11 @@ def _focal(calib: Calibration) -> float:
 
 def drifted(tracks: list[FrameTracks], calib: Calibration, px: float, seed: int = 0, shared: bool = True
             ) -> list[FrameTracks]:
-    """The tracks with a random walk of ``px`` pixels per sqrt(frame) and axis added to every track: one walk per
-    feature id for all cameras with ``shared`` (both cameras see the same drifted point, as with a stereo front end
-    that matches the right image from the left), else one per camera."""
+    """The tracks with a random walk of ``px`` pixels per sqrt(frame) and axis added to every track in the image
+    (``uv``; ``xy`` undistorted from it, so the drift is a pixel drift like a KLT template's): one walk per feature
+    id for all cameras with ``shared`` (both cameras see the same drifted point, as with a stereo front end that
+    matches the right image from the left), else one per camera."""
     rng = np.random.default_rng(seed)
-    f = _focal(calib)
     walk: dict[tuple[int, int], np.ndarray] = {}
     out = []
     for fr in tracks:
@@ -37,12 +37,13 @@ def drifted(tracks: list[FrameTracks], calib: Calibration, px: float, seed: int 
             d = np.empty((len(ct.ids), 2))
             for n, i in enumerate(ct.ids.tolist()):
                 if not shared or i not in stepped:
-                    stepped[i] = walk.get((key, i), np.zeros(2)) + rng.normal(0.0, px / f, 2)
+                    stepped[i] = walk.get((key, i), np.zeros(2)) + rng.normal(0.0, px, 2)
                     walk[(key, i)] = stepped[i]
                 d[n] = stepped[i]
             if not shared:
                 stepped = {}
-            cams[c] = CameraTracks(c, ct.ids, ct.uv, ct.xy + d, ct.ages)
+            uv = np.asarray(ct.uv, dtype=float).reshape(-1, 2) + d
+            cams[c] = CameraTracks(c, ct.ids, uv, calib.cameras[c].pixel_to_normalized(uv), ct.ages)
         out.append(FrameTracks(fr.t_ns, cams, fr.frame_index))
     return out
 
