@@ -254,3 +254,25 @@ def test_normalized_noise_model_is_the_single_sigma(rng):
     assert not np.allclose(A_pix, A)
     with pytest.raises(ConfigError):
         EstimatorConfig().with_changes({"msckf.noise_model": "pixels"}).validate()
+
+
+@pytest.mark.slow
+def test_fisheye_render_pixel_model_is_accurate_and_consistent():
+    """(~15 s) A 10 s figure-8 features-only render on the TUM-VI fisheye rig, 0.5 px tracks modelled at 0.5 px: the
+    pixel noise model's ATE is less than half the single-σ model's and its position NEES is in [0.3, 3]; the
+    orientation NEES stays below 10 (7.2 on this seed: the orientation remains somewhat overconfident here, 3.6 with
+    the single σ, whose errors are 4x larger)."""
+    from test_backend_slam import _run
+
+    from backend.estimator import EstimatorConfig
+    from vio.sim import SimConfig, make_sequence_in_memory
+    from vio.sim.features import TrackOptions
+
+    sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=10, seed=1, features_only=True,
+                                            static_s=1.0, rig="tumvi", tracks=TrackOptions(pixel_sigma=0.5)))
+    base = EstimatorConfig().with_changes({"msckf.pixel_noise": 0.5})
+    pix = _run(sim, base)
+    one = _run(sim, base.with_changes({"msckf.noise_model": "normalized"}))
+    assert pix["ate"] < 0.5 * one["ate"]
+    assert 0.3 < pix["nees_p"] < 3.0 and pix["nees_t"] < 10.0
+    assert all(pix["spd"])
