@@ -33,6 +33,16 @@ def random_trajectory(rng, n: int = 400, dt_ns: int = 50_000_000) -> Trajectory:
     return Trajectory(np.arange(n, dtype=np.int64) * dt_ns + 1_000_000_000, pos, q, name="rand")
 
 
+def level_trajectory(rng, n: int = 400, dt_ns: int = 50_000_000) -> Trajectory:
+    """A device that flies around near level (roll and pitch within a few degrees), yawing freely."""
+    pos = np.cumsum(rng.normal(size=(n, 3)) * [0.05, 0.05, 0.01], axis=0)
+    rv = np.zeros((n, 3))
+    rv[:, :2] = 0.05 * np.sin(np.arange(n)[:, None] * [0.01, 0.013])
+    rv[:, 2] = np.cumsum(rng.normal(size=n) * 0.02)
+    q = quat_multiply(quat_from_rotvec(rv * [0, 0, 1]), quat_from_rotvec(rv * [1, 1, 0]))
+    return Trajectory(np.arange(n, dtype=np.int64) * dt_ns + 1_000_000_000, pos, q, name="level")
+
+
 # -- alignment ---------------------------------------------------------------------------------
 def test_known_sim3_is_recovered_exactly(rng):
     est = random_trajectory(rng)
@@ -272,10 +282,50 @@ def test_nees_after_alignment_rotates_position_covariance(rng):
     # the estimate lives in another world frame; SE(3) alignment brings it (and its covariance) back
     T = make_transform(random_rotation(rng), [5, -3, 2])
     est_other = est.transformed(np.linalg.inv(T))
-    res = evaluate(est_other, truth, align="se3").to_dict()
+    res = evaluate(est_other, truth, align="se3", nees_gauge="alignment").to_dict()
     np.testing.assert_allclose(res["alignment"]["rotation"], T[:3, :3], atol=1e-3)
     assert res["nees_pos"] == pytest.approx(base["nees_pos"], rel=0.05)
     assert res["nees_rot"] == pytest.approx(base["nees_rot"], rel=0.05)
+
+
+def drifting_filter(rng, truth: Trajectory, q_pos=1e-4, q_yaw=1e-6, roll_pitch=0.01):
+    """What a VIO filter gives: position and yaw errors that start at zero in its own gauge (a yawed, shifted
+    frame) and random-walk, with the covariance growing to match; roll and pitch errors with a constant one."""
+    n = len(truth)
+    steps = rng.normal(size=(n, 4)) * np.sqrt([q_pos, q_pos, q_pos, q_yaw])
+    steps[0] = 0.0
+    walk = np.cumsum(steps, axis=0)
+    k = np.arange(n, dtype=float)
+    e = np.zeros((n, 6))
+    e[:, :3] = walk[:, :3]
+    e[:, 3:5] = rng.normal(size=(n, 2)) * roll_pitch
+    e[:, 5] = walk[:, 3]
+    P = np.zeros((n, 6, 6))
+    P[:, [0, 1, 2], [0, 1, 2]] = np.maximum(k, 1e-3)[:, None] * q_pos
+    P[:, [3, 4], [3, 4]] = roll_pitch ** 2
+    P[:, 5, 5] = np.maximum(k, 1e-3) * q_yaw
+    pos = truth.positions_xyz - e[:, :3]
+    # small angles in the body frame; the yaw error about body z ~ about gravity for a near-level body
+    q = quat_multiply(truth.quat_xyzw, quat_from_rotvec(-e[:, 3:]))
+    est = Trajectory(truth.t_ns, pos, q, covariances=P, name="filter")
+    return est.transformed(make_transform(rot_z(0.7), [3.0, -2.0, 0.5]))
+
+
+def test_nees_in_the_filter_gauge(rng):
+    """A consistent drifting filter has NEES ~3 in its gauge; a trajectory-wide alignment moves the drift onto
+    the first poses, where the covariance is tiny, and calls the same filter overconfident."""
+    truth = level_trajectory(rng, 2000)
+    est = drifting_filter(rng, truth)
+    res = evaluate(est, truth, align="posyaw").to_dict()
+    assert res["nees_gauge"] == "first_pose"
+    lo, hi = 1.5, 6.0              # errors are correlated in time: wider than the frame-independent bounds
+    assert lo < res["nees_pos"] < hi and lo < res["nees_rot"] < hi, (res["nees_pos"], res["nees_rot"])
+    wide = evaluate(est, truth, align="posyaw", nees_gauge="alignment").to_dict()
+    assert wide["nees_gauge"] == "alignment" and wide["nees_pos"] > 3 * hi
+    overconfident = Trajectory(est.t_ns, est.positions_xyz, est.quat_xyzw, covariances=est.covariances / 10)
+    assert evaluate(overconfident, truth, align="posyaw").to_dict()["nees_pos"] > 3 * hi
+    with pytest.raises(InputError, match="nees_gauge"):
+        evaluate(est, truth, nees_gauge="last_pose")
 
 
 def test_nees_skips_frames_without_covariance(rng):
@@ -309,9 +359,8 @@ REQUIRED_KEYS = {"ate_trans_rmse_m", "ate_trans_mean_m", "ate_trans_median_m", "
 def test_cli_eval_run_dir_posyaw_json_and_plots(tmp_path, rng):
     from vio.cli import main
 
-    truth = random_trajectory(rng, 600)
-    est, _ = perturbed_with_covariance(rng, truth)
-    est = est.transformed(make_transform(rot_z(0.4), [1, 2, 0]))  # unobservable yaw + translation offset
+    truth = level_trajectory(rng, 600)
+    est = drifting_filter(rng, truth)  # a filter in its own gauge: yawed by 0.7 rad and shifted
     write_run_dir(tmp_path / "run", est)
     write_tum(truth, tmp_path / "groundtruth.txt")
     rc = main(["eval", str(tmp_path / "run"), str(tmp_path / "groundtruth.txt"), "--align", "posyaw",
@@ -320,9 +369,9 @@ def test_cli_eval_run_dir_posyaw_json_and_plots(tmp_path, rng):
     d = json.loads((tmp_path / "e.json").read_text())
     assert REQUIRED_KEYS <= d.keys()
     assert d["alignment"]["method"] == "posyaw"
-    assert d["alignment"]["yaw_deg"] == pytest.approx(-np.degrees(0.4), abs=0.5)
+    assert d["alignment"]["yaw_deg"] == pytest.approx(-np.degrees(0.7), abs=5.0)  # less the yaw drift
     assert set(d["alignment"]) >= {"rotation", "translation", "scale", "frames"}
-    assert d["nees_pos"] is not None and 1.0 < d["nees_pos"] < 6.0
+    assert d["nees_pos"] is not None and 1.0 < d["nees_pos"] < 6.0 and d["nees_gauge"] == "first_pose"
     assert d["counts"]["matched"] == 600 and d["association_max_dt_s"] == 0.01
     for name in ("top_view", "error_over_time", "rpe_box", "nees"):
         png = tmp_path / "p" / f"{name}.png"

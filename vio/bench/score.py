@@ -6,7 +6,7 @@
   scale), then the RMSE of the position errors [m] and of the rotation angles [deg]
   (:func:`vio.eval.metrics.ate_errors`);
 * NEES (:func:`vio.eval.metrics.nees`): the truth moved into the filter's gauge — the yaw and translation that
-  put the true pose at the first estimate onto that estimate (:func:`vio.geometry.yaw_transform`); roll and
+  put the true pose at the first estimate onto that estimate (:func:`vio.eval.align.truth_in_gauge`); roll and
   pitch errors stay, they are observable — against the estimate's covariances.
 """
 
@@ -17,9 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from vio.errors import InputError
-from vio.eval.align import fit_alignment
+from vio.eval.align import fit_alignment, truth_in_gauge
 from vio.eval.metrics import Nees, ate_errors, error_stats, nees
-from vio.geometry import make_transform, yaw_transform
 from vio.trajectory import Trajectory
 
 
@@ -44,14 +43,6 @@ class Score:
     def nees_rot(self) -> float:
         """Mean orientation NEES (3 dof)."""
         return float(np.mean(self.nees.rot)) if self.nees is not None else float("nan")
-
-
-def truth_in_gauge(est: Trajectory, truth: Trajectory, index: int = 0) -> Trajectory:
-    """The truth in the filter's gauge: moved by the yaw and translation that put its pose ``index`` onto the
-    estimate's pose ``index``."""
-    R_z, t = yaw_transform(est.rotations[index], est.positions_xyz[index], truth.rotations[index],
-                           truth.positions_xyz[index])
-    return truth.transformed(make_transform(R_z, t))
 
 
 def score(est: Trajectory, truth: Trajectory) -> Score:

@@ -39,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ref", help="reference for --compare")
     p.add_argument("--align", default="auto", choices=["auto", "se3", "sim3", "posyaw", "none"],
                    help="alignment (auto: posyaw, or sim3 when the reference has no metric scale)")
+    p.add_argument("--nees-gauge", default="first_pose", choices=["first_pose", "alignment"],
+                   help="NEES in the estimator's gauge (first_pose: the reference moved onto the estimate's first "
+                        "pose by yaw and translation, right for a filter) or after the ATE alignment")
     p.add_argument("--align-frames", type=positive_int, default=None, metavar="N",
                    help="align on the first N associated poses (default: all)")
     p.add_argument("--max-dt", type=positive, default=0.01, metavar="S",
@@ -87,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
     kw = dict(align=args.align, align_frames=args.align_frames, max_dt_s=args.max_dt,
               association=f"interpolate:{args.interp_method}" if args.interpolate else "nearest",
               rpe_distances_m=args.rpe_distances, rpe_fractions=args.rpe_fractions, rpe_time_deltas_s=args.rpe_times,
-              rpe_frame_deltas=args.rpe_frames, rpe_all_pairs=args.all_pairs, duplicates=args.duplicates)
+              rpe_frame_deltas=args.rpe_frames, rpe_all_pairs=args.all_pairs, duplicates=args.duplicates,
+              nees_gauge=args.nees_gauge)
     results = []
     names = set()
     for e in ests:

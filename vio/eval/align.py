@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from vio.errors import AlignmentError
-from vio.geometry import align_posyaw, make_transform, yaw_of
+from vio.geometry import align_posyaw, make_transform, yaw_of, yaw_transform
 from vio.trajectory import Trajectory
 
 METHODS = ("se3", "sim3", "posyaw", "none")
@@ -107,4 +107,16 @@ def fit_alignment(est_positions: ArrayLike, ref_positions: ArrayLike, method: st
     return Alignment(method, R, t, s, n)
 
 
-__all__ = ["Alignment", "AlignmentError", "METHODS", "align_posyaw", "fit_alignment", "umeyama"]
+def truth_in_gauge(est: Trajectory, truth: Trajectory, index: int = 0) -> Trajectory:
+    """The truth in the filter's gauge: moved by the yaw and translation that put its pose ``index`` onto the
+    estimate's pose ``index`` (``est`` and ``truth`` associated pose by pose).
+
+    A filter fixes the directions it cannot observe, yaw and position, at its first pose: its covariances are
+    relative to that pose (tiny at the start, growing with the drift). NEES is meaningful only in that gauge; a
+    trajectory-wide alignment moves part of the drift into the first poses, where the covariance is small."""
+    R_z, t = yaw_transform(est.rotations[index], est.positions_xyz[index], truth.rotations[index],
+                           truth.positions_xyz[index])
+    return truth.transformed(make_transform(R_z, t))
+
+
+__all__ = ["Alignment", "AlignmentError", "METHODS", "align_posyaw", "fit_alignment", "truth_in_gauge", "umeyama"]

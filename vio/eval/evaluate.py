@@ -16,7 +16,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from vio.errors import InputError
-from vio.eval.align import METHODS, Alignment, fit_alignment
+from vio.eval.align import METHODS, Alignment, fit_alignment, truth_in_gauge
 from vio.eval.associate import Association, associate
 from vio.eval.metrics import Nees, RpeSet, ate_errors, error_stats, nees, rpe
 from vio.trajectory import Trajectory, read_trajectory, resolve_trajectory_path
@@ -73,6 +73,7 @@ class EvalResult:
     reference_poses: int
     metric_reference: bool | None = None
     notes: list[str] = field(default_factory=list)
+    nees_gauge: str = "first_pose"  # or "alignment", "none" (see evaluate)
 
     # -- summary numbers ---------------------------------------------------------------------------
     @property
@@ -125,6 +126,7 @@ class EvalResult:
         d["nees_rot"] = nd["rot"]["mean"] if nd else None
         d["nees_pose"] = nd["pose"]["mean"] if nd else None
         d["nees"] = nd
+        d["nees_gauge"] = self.nees_gauge
         d["rpe_trans_pct"] = self.rpe_mean("distance", "trans_pct")
         d["rpe_rot_deg_per_m"] = self.rpe_mean("distance", "rot_deg_per_m")
         d["rpe"] = {kind: [s.to_dict() for s in self.rpe if s.kind == kind] for kind in ("distance", "time", "frames")}
@@ -188,13 +190,17 @@ def _resolve_alignment(requested: str, metric: bool | None, notes: list[str], gr
     return "posyaw" if requested == "auto" else requested
 
 
+#: How NEES is computed (see :func:`evaluate`).
+NEES_GAUGES = ("first_pose", "alignment")
+
+
 def evaluate(estimate: Trajectory | str | Path, reference: Trajectory | str | Path, *,
              align: str = "auto", align_frames: int | None = None, max_dt_s: float = 0.01,
              association: str = "nearest", rpe_distances_m: Sequence[float] | None = None,
              rpe_fractions: Sequence[float] | None = DEFAULT_FRACTIONS, rpe_distance_step: int = 1,
              rpe_time_deltas_s: Sequence[float] = (1.0,), rpe_frame_deltas: Sequence[int] = (1,),
              rpe_all_pairs: bool = False, metric_reference: bool | None = None,
-             duplicates: str = "keep", name: str | None = None) -> EvalResult:
+             duplicates: str = "keep", nees_gauge: str = "first_pose", name: str | None = None) -> EvalResult:
     """Evaluate an estimate against a reference.
 
     ``estimate``/``reference`` are trajectories or paths (TUM/ASL/KITTI files, run directories with
@@ -205,7 +211,14 @@ def evaluate(estimate: Trajectory | str | Path, reference: Trajectory | str | Pa
     RPE segments: ``rpe_distances_m`` metres, else ``rpe_fractions`` of the reference path length;
     plus time deltas and frame deltas (``rpe_all_pairs`` as evo's ``--all_pairs``).
     ``metric_reference=False`` forces the non-metric handling for a trajectory passed directly.
+    ``nees_gauge``: ``first_pose`` (default) computes NEES in the estimator's gauge, the reference moved by the yaw
+    and translation that put its first pose onto the estimate's (:func:`vio.eval.align.truth_in_gauge`: a
+    filter's covariance is relative to its first pose); ``alignment`` after the ATE alignment (covariances that
+    are absolute in the aligned frame). With ``align="none"`` the estimate is in the reference frame and NEES is
+    computed as it is.
     """
+    if nees_gauge not in NEES_GAUGES:
+        raise InputError(f"nees_gauge must be one of {', '.join(NEES_GAUGES)}, not {nees_gauge!r}", field="nees_gauge")
     notes: list[str] = []
     if isinstance(estimate, Trajectory):
         est, est_src = estimate, estimate.name or "estimate"
@@ -233,14 +246,18 @@ def evaluate(estimate: Trajectory | str | Path, reference: Trajectory | str | Pa
     sets = rpe(est_al, assoc.ref, distances_m=rpe_distances_m, distance_fractions=rpe_fractions,
                distance_step=rpe_distance_step, time_deltas_s=rpe_time_deltas_s, frame_deltas=rpe_frame_deltas,
                all_pairs=rpe_all_pairs)
-    ne = nees(est_al, assoc.ref)
+    gauge = "none" if method == "none" else nees_gauge
+    if gauge == "first_pose" and assoc.est.covariances is not None:
+        ne = nees(assoc.est, truth_in_gauge(assoc.est, assoc.ref))
+    else:
+        ne = nees(est_al, assoc.ref)
     if ne is not None and ne.frames == 0:
         ne = None
     res = EvalResult(name or est.name or Path(est_src).stem, est_src, ref_src, al, assoc, est_al, assoc.ref, ref,
-                     trans, rot, sets, ne, len(est), len(ref), metric, notes)
+                     trans, rot, sets, ne, len(est), len(ref), metric, notes, gauge)
     log.info("%s: %d/%d poses matched, %s alignment, ATE %.4f m", res.name, len(est_al), len(est), method,
              res.ate_trans_rmse_m)
     return res
 
 
-__all__ = ["EvalResult", "SCHEMA", "evaluate", "load_estimate", "load_reference"]
+__all__ = ["EvalResult", "NEES_GAUGES", "SCHEMA", "evaluate", "load_estimate", "load_reference"]
