@@ -9,8 +9,8 @@ import pytest
 
 from vio.bench.runs import record, replay, truth_trajectory
 from vio.bench.score import score
-from vio.eval.align import truth_in_gauge
 from vio.bench.table import markdown_table, table_header, table_row
+from vio.eval.align import truth_in_gauge
 from vio.geometry import make_transform, quat_from_rotvec, rot_to_quat, rot_z, so3_exp
 from vio.trajectory import Trajectory
 from vio.types import Estimate, FrameTracks, ImuData, estimates_trajectory
