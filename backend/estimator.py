@@ -238,6 +238,14 @@ class Estimator:
             return None
         return self.online_calib.estimate(self.sm)
 
+    def noise_estimate(self) -> dict[str, float]:
+        """The noise the filter uses now: IMU densities and random walks (identified at the stand-still and scaled
+        by the adaptation) and the pixel noise [px]."""
+        n = self.noise
+        return {"gyro_noise": float(n.gyro_noise), "gyro_walk": float(n.gyro_walk),
+                "accel_noise": float(n.accel_noise), "accel_walk": float(n.accel_walk),
+                "pixel_noise_px": float(self.params.sigma_pixel)}
+
     def landmarks(self) -> tuple[NDArray[np.int64], Array] | None:
         """``(ids, p_FinG (L, 3))`` of the SLAM landmarks in the state (the filter's world frame), None when SLAM
         landmarks are off (``backend.slam.max_features: 0``)."""
@@ -264,11 +272,10 @@ class Estimator:
                                                if isinstance(v, (int, float, str, bool))}
         if self.static_info:
             out["static_init_last_test"] = dict(self.static_info)
-        n = self.noise
-        out["imu_noise"] = {"gyro_noise": n.gyro_noise, "gyro_walk": n.gyro_walk, "accel_noise": n.accel_noise,
-                            "accel_walk": n.accel_walk, "identified": self.noise_identified,
-                            "adapted_scale": self.adapter.imu_scale, "adaptation_steps": len(self.adapter.history)}
-        out["pixel_noise_px"] = float(self.params.sigma_pixel)
+        noise = self.noise_estimate()
+        out["pixel_noise_px"] = noise.pop("pixel_noise_px")
+        out["imu_noise"] = {**noise, "identified": self.noise_identified, "adapted_scale": self.adapter.imu_scale,
+                            "adaptation_steps": len(self.adapter.history)}
         return out
 
     def _pixel_tracks(self, tracks: FrameTracks) -> FrameTracks:

@@ -84,7 +84,8 @@ def recording(tmp_path: Path) -> tuple[Path, int]:
     lg.log_point_cloud(rng.normal(size=(30, 3)), rng.random((30, 3)))
     for i in range(n):
         frame, tracks, est, status = fake_frame(i, rng)
-        lg.log_frame(frame, tracks, est, status, {"tracking_s": 0.01, "update_s": 0.002})
+        lg.log_frame(frame, tracks, est, status, {"tracking_s": 0.01, "update_s": 0.002},
+                     noise={"gyro_noise": 1e-3, "accel_noise": 0.02 + 0.001 * i, "pixel_noise_px": 1.0})
         lg.log_truth_at(frame.t_ns, 3.0 + i, 2.0)
         if i == 4:
             lg.log_landmarks([1, 2], [[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
@@ -118,6 +119,10 @@ def test_recording_entities_counts_and_timelines(recording: tuple[Path, int]) ->
     np.testing.assert_allclose(np.ravel(column(d["/plots/timing_ms/tracking"], "Scalars:scalars")), 10.0)
     assert np.ravel(column(d["/plots/tracks/total"], "Scalars:scalars")).tolist() == [6.0] * n
     assert np.ravel(column(d["/plots/tracks/msckf"], "Scalars:scalars")).tolist() == [1.0] * n
+    # the noise the filter uses, per frame (identified and adapted)
+    np.testing.assert_allclose(np.ravel(column(d["/plots/noise/accel_noise"], "Scalars:scalars")),
+                               0.02 + 0.001 * np.arange(n))
+    assert np.ravel(column(d["/plots/noise/pixel_noise_px"], "Scalars:scalars")).tolist() == [1.0] * n
     nees = np.array(column(d["/plots/nees"], "Scalars:scalars"))
     np.testing.assert_allclose(nees[:, 0], 3.0 + np.arange(n))
     # landmarks once, the reference as a static line plus a moving marker, the point cloud static

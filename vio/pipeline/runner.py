@@ -221,7 +221,8 @@ class _SequenceRun:
             if self.keep_estimates:
                 self.estimates.append(r.estimate)
         if self.rerun is not None:
-            self.rerun.log_frame(frame, r.tracks, r.estimate, r.feature_status, r.timing)
+            self.rerun.log_frame(frame, r.tracks, r.estimate, r.feature_status, r.timing,
+                                 noise=self.pipe.noise_estimate() if r.estimate is not None else None)
             lms = self.pipe.landmarks()
             if lms is not None and r.estimate is not None:
                 self.rerun.log_landmarks(*lms)

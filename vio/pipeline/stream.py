@@ -393,6 +393,10 @@ class Pipeline:
         """The online-calibration estimate, None when not estimated or not initialised."""
         return self.estimator.calibration_estimate()
 
+    def noise_estimate(self) -> dict[str, float]:
+        """The IMU and pixel noise the back end uses now (identified and adapted)."""
+        return self.estimator.noise_estimate()
+
     def summary(self) -> dict:
         """The back end's figures for ``summary.json`` (SLAM landmarks, aiding counts and alignments, ...)."""
         return self.estimator.summary()

@@ -106,7 +106,12 @@ ENTITY_PATHS = {
     "nees": "plots/nees",
     "tracks": "plots/tracks",
     "timing": "plots/timing_ms",
+    "noise": "plots/noise",
 }
+
+#: The noise series (``log_frame(noise=...)``): key, label.
+NOISE_SERIES = (("gyro_noise", "gyro [rad/s/√Hz]"), ("accel_noise", "accel [m/s²/√Hz]"),
+                ("pixel_noise_px", "pixel [px]"))
 
 _SERIES_NAMES = {
     "velocity": ["vx [m/s]", "vy [m/s]", "vz [m/s]"],
@@ -517,15 +522,16 @@ class RunLogger:
     # ------------------------------------------------------------------------------------------
     def log_frame(self, frame: CameraFrame | None, tracks: FrameTracks | None, estimate: Estimate | None,
                   feature_status: Mapping[int, str] | None = None, timing: Mapping[str, float] | None = None,
-                  *, t_ns: int | None = None, frame_index: int | None = None, num_tracks: int | None = None
-                  ) -> None:
+                  *, t_ns: int | None = None, frame_index: int | None = None, num_tracks: int | None = None,
+                  noise: Mapping[str, float] | None = None) -> None:
         """Log one camera frame: images + features (every ``image_every`` frames), pose, trajectory,
         covariance, velocity/biases and the per-frame counters.
 
         ``frame`` may be ``None`` (replaying a run without images); the time is then taken from ``tracks``,
         ``estimate`` or ``t_ns``. ``feature_status`` maps feature id to one of :data:`STATUS_COLORS`;
         ``timing`` maps stage name to seconds. ``num_tracks`` is logged as the track count when ``tracks``
-        is not given (a replayed run with timing.csv but no tracks.csv).
+        is not given (a replayed run with timing.csv but no tracks.csv). ``noise``: the noise the filter uses
+        (``Estimator.noise_estimate``: identified at the stand-still, adapted from the innovations).
         """
         if not self.enabled:
             return
@@ -572,6 +578,9 @@ class RunLogger:
             for name, sec in timing.items():
                 label = name[:-2] if name.endswith("_s") else name
                 self._series("timing", f"{ENTITY_PATHS['timing']}/{label}", [1e3 * float(sec)], names=[label])
+        for key, label in NOISE_SERIES if noise else ():
+            if key in noise:
+                self._series("noise", f"{ENTITY_PATHS['noise']}/{key}", [float(noise[key])], names=[label])
         if estimate is not None:
             self._log_estimate(estimate)
         if self._frame_counter % SERIES_FLUSH_FRAMES == 0:
