@@ -475,23 +475,16 @@ def simulate(config: SimConfig, out_dir: str | Path, progress: bool = False) -> 
                 for t in res.camera_times_ns:
                     writer.add_image(c, int(t), blank)
         else:
-            bar = None
-            if progress:
-                from tqdm import tqdm
+            from vio.progress import Progress
 
-                bar = tqdm(total=n_frames, unit="frame", desc="rendering")
-            for k in range(n_frames):
-                t0 = time.perf_counter()
-                imgs = res.render_frame(k)
-                t_render += time.perf_counter() - t0
-                for c, img in imgs.items():
-                    writer.add_image(c, int(res.camera_times_ns[k]), img)
-                if bar is not None:
+            with Progress(n_frames, "rendering", "frame", enabled=progress) as bar:
+                for k in range(n_frames):
+                    t0 = time.perf_counter()
+                    imgs = res.render_frame(k)
+                    t_render += time.perf_counter() - t0
+                    for c, img in imgs.items():
+                        writer.add_image(c, int(res.camera_times_ns[k]), img)
                     bar.update(1)
-                elif k % 100 == 0:
-                    log.info("frame %d / %d", k, n_frames)
-            if bar is not None:
-                bar.close()
     write_tum(res.groundtruth, out / "groundtruth.txt")
     write_landmarks(out / "landmarks.csv", res.scene)
     # Kalibr files beside the sequence: the sensor.yaml calibration plus the camera-IMU time offset
