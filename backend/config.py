@@ -62,6 +62,9 @@ class MsckfConfig:
     max_depth: float = 60.0               # m
     min_parallax_deg: float = 0.3         # largest ray angle a feature must reach
     max_reproj_px: float = 5.0            # triangulation reprojection gate [px]
+    first_estimates: bool = False         # feature Jacobians at the clones' first estimates (with use_fej); off:
+    #                                       at the current ones (a clone's first estimate is an IMU prediction,
+    #                                       centimetres off with a vibrating IMU: monocular runs lost their scale)
     track_drift_px: float = -1.0          # random walk shared by a track's observations [px per sqrt(frame)];
     #                                       -1 = auto (KLT_MSCKF_TRACK_DRIFT_PX with vio's own front end, else 0)
     robust: RobustCost = "cauchy"         # after the χ² gate: reweight features by their leave-one-out distance
@@ -347,7 +350,8 @@ class EstimatorConfig(Options):
     MOVED: ClassVar[dict[str, str]] = _moved()
 
     window_size: int = 11                 # m: number of clones kept
-    use_fej: bool = True                  # first-estimate Jacobians (consistency)
+    use_fej: bool = True                  # first-estimate Jacobians (consistency): propagation, SLAM landmarks,
+    #                                       ZUPT, and the MSCKF features with msckf.first_estimates
     imu_noise_inflation: float = 1.0      # multiplies every IMU noise density
     msckf: MsckfConfig = field(default_factory=MsckfConfig)
     init: InitConfig = field(default_factory=InitConfig)

@@ -66,7 +66,8 @@ class Estimator:
         self.noise = calib.imu.scaled(self.config.imu_noise_inflation)
         self.focal = float(np.mean([np.mean(calib.cameras[c].intrinsics[:2]) for c in self.cam_ids]))
         c = self.config
-        self.params = self._params0 = MsckfParams.from_config(c.msckf, self.focal, c.use_fej)
+        self.params = self._params0 = MsckfParams.from_config(c.msckf, self.focal,
+                                                              c.use_fej and c.msckf.first_estimates)
         self.adapter = NoiseAdapter(c.noise)
         self.offset_ns = int(round(calib.time_offset_s * 1e9))
         self.imu_buf = ImuBuffer()
