@@ -10,8 +10,8 @@ YAML keys equal the field names (``vio.options``); a section is a nested mapping
       slam:  {max_features: 40}
       calib: {extrinsics: true, time_offset: true}
 
-Unknown keys and wrong types are errors naming the key; the flat keys of earlier versions (``zupt_sigma_v``,
-``max_slam_features``, ...) are rejected with the name of the key that replaced them (``MOVED``). Each
+Unknown keys and wrong types are errors naming the key; flat keys (``zupt_sigma_v``,
+``max_slam_features``, ...) are rejected with the name of the nested key to use instead (``MOVED``). Each
 component takes its own section (``backend/msckf.py``, ``backend/zupt.py``, ...); nothing copies fields by hand.
 Modes are ``Literal`` types, so a misspelt mode is a configuration error, not a silent default.
 """
@@ -328,7 +328,7 @@ class CalibConfig:
 
 
 def _moved() -> dict[str, str]:
-    """Flat keys of earlier versions -> their place in the nested configuration."""
+    """Flat keys (rejected) -> their place in the nested configuration."""
     out = {"zupt": "zupt.enabled", "dynamic_init": "dynamic_init.enabled",
            "dynamic_init_window_s": "dynamic_init.window_s", "dynamic_init_every": "dynamic_init.every",
            "max_slam_features": "slam.max_features", "max_msckf_features": "msckf.max_features",
