@@ -1,7 +1,7 @@
 """Pyramidal Lucas-Kanade tracking with a forward-backward check (OpenCV ``calcOpticalFlowPyrLK``).
 
 A note on pyramid reuse: OpenCV's C++ API accepts pyramids from ``buildOpticalFlowPyramid``, but its
-Python binding cannot pass them back to ``calcOpticalFlowPyrLK`` (opencv/opencv#4777, open since 2014:
+Python binding cannot pass them back to ``calcOpticalFlowPyrLK`` (OpenCV issue opencv/opencv#4777:
 "prevImg is not a numpy array, neither a scalar"). Each call therefore builds its own pyramids; we
 measured that a hand-made coarse-to-fine loop over reused ``pyrDown`` levels (``maxLevel=0`` per level)
 is no faster, because at 200 features the cost is the per-feature window work, not the pyramids
