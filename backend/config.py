@@ -33,6 +33,8 @@ KLT_SLAM_MAX_UPDATES = 20
 #: The same drift for the MSCKF window (``msckf.track_drift_px`` = -1 with ``vio run``): the median of the KLT tracks'
 #: drift; with the default 1 px white noise the rms value (the landmarks') costs mono accuracy (docs/backend.md).
 KLT_MSCKF_TRACK_DRIFT_PX = 0.1
+#: SLAM landmarks with tracks from another front end (``slam.max_features`` = -1 with ``vio run --tracks``).
+EXTERNAL_SLAM_FEATURES = 40
 
 Detector = Literal["both", "imu", "disparity", "either"]
 ImuTest = Literal["chi2", "statistic"]
@@ -247,9 +249,14 @@ class ZuptConfig:
 
 @dataclass(frozen=True)
 class SlamConfig:
-    """SLAM landmarks in the state (``backend/slam.py``; opt-in: ``max_features: 0`` is MSCKF only)."""
+    """SLAM landmarks in the state (``backend/slam.py``; ``max_features: 0`` is MSCKF only).
 
-    max_features: int = 0                 # landmarks kept in the state (measured choice 40); 0 = off
+    ``max_features: -1`` (auto) lets the pipeline choose by the tracks it runs on: ``EXTERNAL_SLAM_FEATURES``
+    with a track file from another front end (often 20-30 tracks per frame: the landmarks keep the information
+    of the long tracks that the MSCKF window cuts), 0 with vio's own KLT front end (~200 tracks, where the MSCKF
+    alone is as accurate and cheaper). An :class:`backend.estimator.Estimator` made directly reads -1 as 0."""
+
+    max_features: int = -1                # landmarks kept in the state; 0 = off, -1 = auto (see above)
     min_track_length: int = 0             # distinct clones a track needs to become a landmark; 0 = window_size + 1
     pixel_noise: float = 1.0              # measurement std of landmark observations [px]
     max_fails: int = 3                    # consecutive χ² failures before a landmark is marginalised
@@ -264,8 +271,9 @@ class SlamConfig:
     #                                       (passes, minimum weight, scale: backend.msckf.robust_*)
 
     def validate(self) -> None:
-        if self.max_features < 0 or self.min_track_length < 0 or self.max_fails < 1:
-            raise ConfigError("backend.slam: max_features and min_track_length must be >= 0, max_fails >= 1")
+        if self.max_features < -1 or self.min_track_length < 0 or self.max_fails < 1:
+            raise ConfigError("backend.slam: max_features must be >= 0 or -1 (auto), min_track_length >= 0, "
+                              "max_fails >= 1")
         _positive("slam", self, ("pixel_noise",))
         if self.max_updates < -1 or (self.track_drift_px < 0 and self.track_drift_px != -1):
             raise ConfigError("backend.slam: max_updates must be >= 0 or -1 (auto), track_drift_px >= 0 or -1 (auto)")
@@ -274,6 +282,8 @@ class SlamConfig:
         """The auto (-1) track model resolved for vio's KLT front end (``KLT_TRACK_DRIFT_PX``,
         ``KLT_SLAM_MAX_UPDATES``)."""
         kw: dict[str, Any] = {}
+        if self.max_features < 0:
+            kw["max_features"] = 0
         if self.track_drift_px < 0:
             kw["track_drift_px"] = KLT_TRACK_DRIFT_PX
         if self.max_updates < 0:
@@ -380,6 +390,17 @@ class EstimatorConfig(Options):
                 and self.slam.parametrization == "anchored_inverse_depth"):
             raise ConfigError("backend.calib.extrinsics with SLAM features needs backend.slam.parametrization: "
                               "global (anchored landmarks carry no extrinsic Jacobian)")
+
+    def for_external_tracks(self) -> EstimatorConfig:
+        """This configuration with ``slam.max_features: -1`` (auto) resolved for tracks from another front end:
+        ``EXTERNAL_SLAM_FEATURES`` landmarks, unless the online calibration excludes them (intrinsics; extrinsics
+        with anchored landmarks), then 0."""
+        if self.slam.max_features >= 0:
+            return self
+        n = EXTERNAL_SLAM_FEATURES
+        if self.calib.intrinsics or (self.calib.extrinsics and self.slam.parametrization != "global"):
+            n = 0
+        return replace(self, slam=replace(self.slam, max_features=n))
 
     def for_klt_front_end(self) -> EstimatorConfig:
         """This configuration with the ``-1`` (auto) track-model options of the MSCKF and the SLAM landmarks

@@ -543,6 +543,30 @@ def test_track_model_auto_options():
     assert ext.slam.params.drift_norm == 0.0 and ext.slam.params.max_updates == 0 and ext.params.drift_norm == 0.0
 
 
+def test_landmarks_auto_by_track_source():
+    """slam.max_features -1 (auto, the default): an Estimator made directly keeps none; the pipeline keeps none
+    with its own KLT front end (dense tracks) and EXTERNAL_SLAM_FEATURES with another front end's tracks, unless
+    the online calibration excludes landmarks; an explicit value stays."""
+    from backend.config import EXTERNAL_SLAM_FEATURES
+    from vio.config import load_config
+    from vio.pipeline import Pipeline
+
+    c = EstimatorConfig()
+    assert c.slam.max_features == -1
+    assert c.for_klt_front_end().slam.max_features == 0
+    assert c.for_external_tracks().slam.max_features == EXTERNAL_SLAM_FEATURES == 40
+    assert c.with_changes({"calib.intrinsics": True}).for_external_tracks().slam.max_features == 0
+    assert c.with_changes({"slam.max_features": 7}).for_external_tracks().slam.max_features == 7
+    with pytest.raises(ConfigError, match="max_features"):
+        c.with_changes({"slam.max_features": -2})
+    sim = make_sequence_in_memory(SimConfig(trajectory="figure8", duration_s=1, seed=1, features_only=True))
+    assert Estimator(sim.calibration, c).slam is None
+    cfg = load_config(None)
+    assert Pipeline(sim.calibration, cfg).estimator.slam is None
+    ext = Pipeline(sim.calibration, cfg, tracks_source=iter(sim.tracks)).estimator
+    assert ext.slam is not None and ext.slam.params.max_features == 40
+
+
 @pytest.mark.slow
 def test_drifting_tracks_need_the_track_model():
     """The cause of the real front end's problem, reproduced with features-only tracks: long tracks (mean 60

@@ -44,7 +44,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "imu (IMU scale/misalignment), g-sensitivity, or all (sets the backend.calib options)")
     p.add_argument("--slam", type=non_negative_int, default=None, metavar="N",
                    help="keep up to N SLAM landmarks in the state next to the MSCKF features "
-                        "(backend.slam.max_features; 40 is the measured choice, 0 = MSCKF only)")
+                        "(backend.slam.max_features; 0 = MSCKF only; default: 40 with --tracks, 0 with vio's own "
+                        "front end)")
     p.add_argument("--start", type=non_negative, default=None, help="skip this many seconds at the start")
     p.add_argument("--duration", type=positive, default=None, help="process only this many seconds")
     p.add_argument("--force", action="store_true", help="replace an existing run directory")

@@ -80,6 +80,8 @@ class Pipeline:
             # our KLT front end: resolve the auto (-1) SLAM track-model options for its drifting tracks
             self.config = _replace(self.config, backend=self.config.backend.for_klt_front_end())
             self.front = FrontEnd(calib, self.config.frontend)
+        else:   # another front end's tracks: resolve the auto (-1) SLAM landmarks for them
+            self.config = _replace(self.config, backend=self.config.backend.for_external_tracks())
         self._front_ahead = False
         self._external = iter(tracks_source) if tracks_source is not None else None
         self._pending_external: FrameTracks | None = None
