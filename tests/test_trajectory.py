@@ -33,8 +33,15 @@ def test_time_exact():
     assert format_ns_as_seconds(5) == "0.000000005"
 
 
+def _euroc_txt() -> list[Path]:
+    """The 11 EuRoC ground-truth files in TUM format (without the original V1_01 export)."""
+    return [p for p in _all("groundtruth/euroc_mav", "*.txt") if p.name != "V1_01_easy_original.txt"]
+
+
 @pytest.mark.parametrize("path", _all("groundtruth", "**/*.txt"), ids=lambda p: p.name)
 def test_groundtruth_tum_roundtrip(path: Path, tmp_path):
+    """Read and written back: the same stamps (to the ns), positions and quaternions; the EuRoC files
+    (``_euroc_txt``) also give the same numbers as the originals, as text parsed by numpy."""
     traj = read_tum(path)
     assert len(traj) > 100
     out = tmp_path / "t.txt"
@@ -43,22 +50,16 @@ def test_groundtruth_tum_roundtrip(path: Path, tmp_path):
     assert np.array_equal(back.t_ns, traj.t_ns)
     assert np.array_equal(back.positions_xyz, traj.positions_xyz)
     assert np.allclose(back.quat_xyzw, traj.quat_xyzw, rtol=0, atol=1e-15)
+    if path in _euroc_txt():
+        assert np.array_equal(np.loadtxt(path), np.loadtxt(out))
 
 
-def test_euroc_txt_numbers_identical(tmp_path):
-    """The 11 EuRoC ground-truth files read and written back give the same numbers as the originals."""
-    files = [p for p in _all("groundtruth/euroc_mav", "*.txt") if p.name != "V1_01_easy_original.txt"]
+def test_euroc_txt_numbers_identical():
+    """The 11 EuRoC ground-truth files are all there, so the round trip above compares each one's numbers."""
+    files = _euroc_txt()
     if not files:
         pytest.skip("shared data not available")
     assert len(files) == 11
-    for path in files:
-        traj = read_tum(path)
-        out = tmp_path / path.name
-        write_tum(traj, out)
-        a = np.loadtxt(path)
-        b = np.loadtxt(out)
-        assert np.array_equal(a, b)
-        assert np.array_equal(traj.t_ns, read_tum(out).t_ns)
 
 
 @pytest.mark.parametrize("path", _all("groundtruth/euroc_mav", "*.csv") + _all("eval/evo", "*.csv"),
