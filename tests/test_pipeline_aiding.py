@@ -18,14 +18,15 @@ from vio.io.aiding import read_aiding
 from vio.motion.interpolation import interpolate
 from vio.trajectory import read_trajectory
 
-SIM = ["--features-only", "--mono", "--camera-rate", "10", "--duration", "30", "--max-features", "60",
-       "--no-progress", "--seed", "3"]
+SIM = ["--features-only", "--mono", "--camera-rate", "10", "--max-features", "60", "--no-progress", "--seed", "3"]
+GNSS = ["--gnss", "--gnss-sigma", "0.1", "--gnss-rate", "2", "--gnss-latency", "0.2"]
+UWB = ["--uwb", "--anchors", "6"]
 
 
-def _simulate(out, *extra: str) -> None:
+def _simulate(out, *extra: str, seconds: float = 30.0) -> None:
     from vio.cli import main
 
-    assert main(["simulate", *SIM, *extra, "--out", str(out)]) == 0
+    assert main(["simulate", *SIM, "--duration", str(seconds), *extra, "--out", str(out)]) == 0
 
 
 def _run(seq, out, *extra: str) -> dict:
@@ -40,8 +41,8 @@ def _run(seq, out, *extra: str) -> dict:
 def seqs(tmp_path_factory):
     root = tmp_path_factory.mktemp("aid")
     gnss, uwb = root / "gnss", root / "uwb"
-    _simulate(gnss, "--gnss", "--gnss-sigma", "0.1", "--gnss-rate", "2", "--gnss-latency", "0.2")
-    _simulate(uwb, "--uwb", "--anchors", "6")
+    _simulate(gnss, *GNSS)
+    _simulate(uwb, *UWB)
     plain = root / "plain"                      # the same sequence without aiding files
     shutil.copytree(uwb, plain)
     shutil.rmtree(plain / "mav0" / "uwb0")
@@ -50,14 +51,17 @@ def seqs(tmp_path_factory):
     return {"root": root, "gnss": gnss, "uwb": uwb, "plain": plain, "off": off}
 
 
-def test_simulate_writes_aiding(seqs):
-    g = read_aiding(seqs["gnss"])
-    assert len(g.fixes) == 61 and not g.ranges                  # 2 Hz over 30 s
+def test_simulate_writes_aiding(tmp_path):
+    """What `vio simulate --gnss/--uwb` writes, on 10 s sequences (the 30 s ones of ``seqs`` serve the slow runs)."""
+    _simulate(tmp_path / "gnss", *GNSS, seconds=10.0)
+    _simulate(tmp_path / "uwb", *UWB, seconds=10.0)
+    g = read_aiding(tmp_path / "gnss")
+    assert len(g.fixes) == 21 and not g.ranges                  # 2 Hz over 10 s
     lat = np.array([f.arrival - f.t_ns for f in g.fixes]) * 1e-9
     assert np.allclose(lat, 0.2)
     assert np.allclose(np.sqrt(np.diag(g.fixes[0].cov)), [0.1, 0.1, 0.2])
-    u = read_aiding(seqs["uwb"])
-    assert len(u.anchors) == 6 and len(u.ranges) > 250 and not u.fixes
+    u = read_aiding(tmp_path / "uwb")
+    assert len(u.anchors) == 6 and len(u.ranges) > 80 and not u.fixes   # 10 Hz, a few out of range
 
 
 def _ate(run, seq, align):
