@@ -28,15 +28,6 @@ from vio.sim.analytic import AnalyticTrajectory, generate
 FULL = IntrinsicsLayout(True, True)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_blas_thread():
-    """The matrices are small; BLAS threads only contend (10x slower on the shared machine)."""
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(1):
-        yield
-
-
 def _state(rng: np.random.Generator) -> ImuState:
     return ImuState(0, so3_exp(rng.normal(0, 1, 3)), rng.normal(0, 1, 3), rng.normal(0, 1, 3),
                     rng.normal(0, 0.01, 3), rng.normal(0, 0.1, 3))
