@@ -65,6 +65,7 @@ class Estimator:
         self.ext = Extrinsics.from_T_IC([np.asarray(calib.T_IC[c], dtype=float) for c in self.cam_ids],
                                         [calib.cameras[c] for c in self.cam_ids])
         self.noise = calib.imu.scaled(self.config.imu_noise_inflation)
+        self._noise0 = self.noise         # what the noise adapter scales (set again when the filter starts)
         self.focal = float(np.mean([np.mean(calib.cameras[c].intrinsics[:2]) for c in self.cam_ids]))
         c = self.config
         self.params = self._params0 = MsckfParams.from_config(c.msckf, self.focal,
