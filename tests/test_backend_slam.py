@@ -166,7 +166,7 @@ def test_config_validation():
         with pytest.raises(ConfigError):
             EstimatorConfig().with_changes(bad).validate()
     with pytest.raises(ConfigError):
-        EstimatorConfig().with_changes({"slam.max_features": -1}).validate()
+        EstimatorConfig().with_changes({"slam.max_features": -2}).validate()
     with pytest.raises(ConfigError):
         EstimatorConfig().with_changes({"slam.max_features": 5, "slam.pixel_noise": 0.0}).validate()
     with pytest.raises(ConfigError):

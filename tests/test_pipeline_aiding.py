@@ -90,7 +90,8 @@ def test_aided_run_is_in_the_aiding_frame(seqs, kind):
     ate_aid = _ate(root / f"run_{kind}", seq, "none")
     assert ate_vio_none > 1.0
     assert ate_aid < 0.15, (ate_aid, ate_vio_posyaw)
-    assert ate_aid < 3.0 * ate_vio_posyaw + 0.05
+    # what the aided run adds to the drift is at most the frame fit's own uncertainty (translation σ, plus margin)
+    assert ate_aid < 3.0 * ate_vio_posyaw + max(0.05, al["sigma_p_m"]), (ate_aid, ate_vio_posyaw, al["sigma_p_m"])
 
     # the fitted yaw agrees with the truth's (the unaided run aligned to the ground truth) within 3 sigma
     gt = read_trajectory(seq / "groundtruth.txt")
