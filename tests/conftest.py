@@ -26,6 +26,15 @@ from vio.bench.paths import SHARED_DATA  # noqa: E402
 threadpool_limits(limits=1, user_api="blas")
 
 
+def default_sigint() -> None:
+    """``preexec_fn`` of a subprocess that a test interrupts with SIGINT: Ctrl-C's default action even when the
+    test run itself was started with SIGINT ignored (a background job of a shell: ``./dev test &``, which the
+    child would inherit, and Python would then not raise KeyboardInterrupt)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def shared_path(*parts: str) -> Path:
     p = SHARED_DATA.joinpath(*parts)
     if not p.exists():

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import pytest
-from conftest import shared_path
+from conftest import default_sigint, shared_path
 
 ROOT = Path(__file__).resolve().parents[1]
 SIM_SECONDS = 8
@@ -509,7 +509,7 @@ def test_ctrl_c_keeps_every_file_valid(sim_base: Path, tmp_path: Path) -> None:
     with open(tmp_path / "stderr.txt", "w") as err:
         proc = subprocess.Popen([sys.executable, "-m", "vio", "run", str(seq), "--tracks", str(seq / "tracks.csv"),
                                  "--out", str(out)], cwd=tmp_path, env=_env(), stdout=subprocess.PIPE, stderr=err,
-                                text=True)
+                                text=True, preexec_fn=default_sigint)
         t0 = time.monotonic()
         while time.monotonic() - t0 < 120 and proc.poll() is None:  # interrupt once 10 poses are written
             time.sleep(0.02)

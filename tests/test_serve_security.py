@@ -16,6 +16,7 @@ import urllib.request
 from pathlib import Path
 
 import pytest
+from conftest import default_sigint
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -247,7 +248,8 @@ def test_vio_play_serve(tmp_path, host):
     cmd = [sys.executable, "-m", "vio", "play", str(tmp_path / "run"), "--serve", "--rerun-grpc-port", str(g),
            "--rerun-web-port", str(w)] + (["--rerun-host", host] if host else [])
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=default_sigint)
     try:
         text = _wait_for(proc, "still serving")
         assert "still serving" in text, text
@@ -299,7 +301,7 @@ def test_vio_run_rerun_serve(tmp_path):
     proc = subprocess.Popen([sys.executable, "-m", "vio", "run", str(seq), "--tracks", str(seq / "tracks.csv"),
                              "--out", str(tmp_path / "run"), "--rerun-serve", "--rerun-grpc-port", str(g),
                              "--rerun-web-port", str(w)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=env)
+                            env=env, preexec_fn=default_sigint)
     try:
         text = _wait_for(proc, "still serving")
         assert "serving the run live: web viewer http://127.0.0.1:" in text, text

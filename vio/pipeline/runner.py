@@ -27,7 +27,7 @@ from vio.config import VioConfig, load_config
 from vio.errors import InputError, OutputError, VioError
 from vio.io.run_writer import RunWriter
 from vio.progress import Progress
-from vio.types import CameraFrame, Estimate, FrameChange, FrameTracks, ImuSample
+from vio.types import CameraFrame, Estimate, FrameChange, FrameTracks, ImuSample, estimates_trajectory
 
 from .stream import FrameResult, Pipeline
 
@@ -42,7 +42,7 @@ class RunResult:
 
     def trajectory(self):
         """The per-frame estimates as a :class:`vio.trajectory.Trajectory`."""
-        return _trajectory(self.estimates)
+        return estimates_trajectory(self.estimates)
 
 
 def run(sequence: Any, config: VioConfig | str | Path | None = None, out_dir: str | Path | None = None, *,
@@ -282,27 +282,13 @@ def moved_estimates(estimates: list[Estimate], change: FrameChange) -> list[Esti
     """``estimates`` with those ``change`` applies to moved into its new frame (:meth:`FrameChange.apply`)."""
     if not estimates:
         return estimates
-    moved = change.apply(_trajectory(estimates, velocities=True, nan_covariances=True))
+    moved = change.apply(estimates_trajectory(estimates, velocities=True, nan_covariances=True))
     out = []
     for k, e in enumerate(estimates):
         cov = None if e.cov_pose is None else moved.covariances[k]
         out.append(replace(e, p_IinG=moved.positions_xyz[k], quat_xyzw=moved.quat_xyzw[k],
                            v_IinG=moved.velocities[k], cov_pose=cov))
     return out
-
-
-def _trajectory(es: list[Estimate], velocities: bool = False, nan_covariances: bool = False):
-    from vio.trajectory import Trajectory
-
-    traj = Trajectory(np.array([e.t_ns for e in es], dtype=np.int64), np.array([e.p_IinG for e in es]).reshape(-1, 3),
-                      np.array([e.quat_xyzw for e in es]).reshape(-1, 4),
-                      velocities=np.array([e.v_IinG for e in es]).reshape(-1, 3) if velocities else None)
-    covs = [e.cov_pose for e in es]
-    if es and all(c is not None for c in covs):
-        traj.covariances = np.array(covs)
-    elif es and nan_covariances:
-        traj.covariances = np.array([np.full((6, 6), np.nan) if c is None else c for c in covs])
-    return traj
 
 
 # ----------------------------------------------------------------------------------------------
