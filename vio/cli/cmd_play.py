@@ -6,10 +6,9 @@ import argparse
 
 from vio.cli.common import (
     LOOPBACK,
-    bind_address,
+    add_serve_options,
     check_output_file,
     check_serve_options,
-    port,
     positive_int,
     print_serving,
     serve_until_interrupted,
@@ -41,13 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--serve", action="store_true",
                    help="serve the recording (gRPC) and a web viewer on 127.0.0.1 (ports 9876, 9090 unless taken) "
                         "and keep serving until Ctrl-C; the URL is printed")
-    p.add_argument("--rerun-host", "--host", dest="rerun_host", type=bind_address, default=None, metavar="ADDR",
-                   help="with --serve: listen on ADDR instead of 127.0.0.1 (0.0.0.0: every interface); anyone on "
-                        "that network can then watch the run's images and trajectory")
-    p.add_argument("--rerun-grpc-port", type=port, default=None, metavar="PORT",
-                   help="with --serve: gRPC data port (default 9876, or a free one if taken; 0: a free one)")
-    p.add_argument("--rerun-web-port", type=port, default=None, metavar="PORT",
-                   help="with --serve: web viewer port (default 9090, or a free one if taken; 0: a free one)")
+    add_serve_options(p, "--serve", ("--host",))
 
 
 def run(args: argparse.Namespace) -> int:

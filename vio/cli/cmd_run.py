@@ -6,12 +6,11 @@ import argparse
 
 from vio.cli.common import (
     LOOPBACK,
-    bind_address,
+    add_serve_options,
     check_output_dir,
     check_serve_options,
     non_negative,
     non_negative_int,
-    port,
     positive,
     print_serving,
     serve_until_interrupted,
@@ -56,13 +55,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rerun-serve", action="store_true",
                    help="serve the recording live (gRPC) with a web viewer, on this machine only (127.0.0.1) "
                         "unless --rerun-host says otherwise; keeps serving after the run until Ctrl-C")
-    p.add_argument("--rerun-host", type=bind_address, default=None, metavar="ADDR",
-                   help="with --rerun-serve: listen on ADDR instead of 127.0.0.1 (0.0.0.0: every interface); "
-                        "anyone on that network can then watch the images and the trajectory")
-    p.add_argument("--rerun-grpc-port", type=port, default=None, metavar="PORT",
-                   help="with --rerun-serve: gRPC data port (default 9876, or a free one if taken; 0: a free one)")
-    p.add_argument("--rerun-web-port", type=port, default=None, metavar="PORT",
-                   help="with --rerun-serve: web viewer port (default 9090, or a free one if taken; 0: a free one)")
+    add_serve_options(p, "--rerun-serve")
 
 
 _CALIB_PARTS = {"extrinsics": ["calib.extrinsics"], "time-offset": ["calib.time_offset"],

@@ -120,6 +120,18 @@ def warn_if_exposed(host: str, what: str) -> None:
     log.warning("%s listens on %s: anyone on %s can connect, without authentication", what, host, scope)
 
 
+def add_serve_options(p: argparse.ArgumentParser, flag: str, host_aliases: tuple[str, ...] = ()) -> None:
+    """``--rerun-host``, ``--rerun-grpc-port`` and ``--rerun-web-port`` for a command whose ``flag`` serves the
+    recording (checked by :func:`check_serve_options`)."""
+    p.add_argument("--rerun-host", *host_aliases, dest="rerun_host", type=bind_address, default=None, metavar="ADDR",
+                   help=f"with {flag}: listen on ADDR instead of 127.0.0.1 (0.0.0.0: every interface); anyone on "
+                        "that network can then watch the images and the trajectory")
+    p.add_argument("--rerun-grpc-port", type=port, default=None, metavar="PORT",
+                   help=f"with {flag}: gRPC data port (default 9876, or a free one if taken; 0: a free one)")
+    p.add_argument("--rerun-web-port", type=port, default=None, metavar="PORT",
+                   help=f"with {flag}: web viewer port (default 9090, or a free one if taken; 0: a free one)")
+
+
 def check_serve_options(args: argparse.Namespace, serve: bool, flag: str) -> str:
     """The address to serve on; an error for serving options given without ``flag``."""
     from vio.errors import ConfigError
