@@ -19,6 +19,7 @@ from __future__ import annotations
 import io
 import logging
 import math
+import warnings
 from collections.abc import Iterable
 from pathlib import Path
 from types import TracebackType
@@ -201,7 +202,9 @@ def _parse_plain(path: Path, calib: Calibration, normalized: bool) -> _Rows | No
         return None
     n_lines = int(np.count_nonzero(body == ord("\n")))
     try:
-        rows = np.loadtxt(io.StringIO(raw[skip:].decode("ascii")), delimiter=",", dtype=_ROW_DTYPE, ndmin=1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")     # only blank lines: the line-by-line pass says what is wrong
+            rows = np.loadtxt(io.StringIO(raw[skip:].decode("ascii")), delimiter=",", dtype=_ROW_DTYPE, ndmin=1)
     except (ValueError, OverflowError):
         return None
     if rows.shape[0] != n_lines:                    # blank lines
@@ -352,8 +355,6 @@ def check_track_times(path: str | Path, frame_times_ns: np.ndarray) -> int:
     Reads the timestamp column only (fast). An :class:`InputError` when no frame matches (tracks of another
     sequence, or another clock); a warning when fewer than half do. When the column cannot be read this
     way the check is left to :func:`read_tracks` (which names the bad line) and -1 is returned."""
-    import warnings
-
     path = Path(path)
     if not path.is_file():
         raise InputError("track file not found", file=path)
