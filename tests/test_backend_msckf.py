@@ -230,7 +230,7 @@ def test_correlated_noise_update_equals_full_covariance_ekf(rng):
     stacked update) equals the textbook EKF update of the projected measurements ``Nᵀ r = Nᵀ H_x δx + Nᵀ n`` with
     the full noise ``Nᵀ R N`` (``N`` any basis of the left null space of ``H_f``, ``R`` built from the definition
     with ages in frame numbers), and so does each feature's Mahalanobis distance."""
-    from scipy.linalg import block_diag, null_space
+    from msckf_testutil import check_against_textbook_ekf
 
     from backend.msckf import triangulate_features
 
@@ -244,40 +244,12 @@ def test_correlated_noise_update_equals_full_covariance_ekf(rng):
     # brute force, one observation at a time
     frame_of = {c.t_ns: db.frame_no[c.t_ns] for c in clones}
     assert frame_of[clones[2].t_ns] - frame_of[clones[1].t_ns] == 2     # the dropped frame counts
-    Hs, rs, Rs, gammas = [], [], [], []
-    P0 = sm.P.copy()
-    for j in range(len(obs)):
-        rows_H, rows_f, res, ages = [], [], [], []
-        for m in np.flatnonzero(obs.mask[j]):
-            c, cam = clones[obs.clone_idx[j, m]], obs.cam_idx[j, m]
-            z, H_th, H_p, H_f = measurement_jacobians(c.R, c.p, ext.R_CI[cam], ext.p_IinC[cam], tri.p_G[j])
-            H = np.zeros((2, sm.dim))
-            H[:, c.slice] = np.hstack([H_th, H_p])
-            rows_H.append(H)
-            rows_f.append(H_f)
-            res.append(obs.xy[j, m] - z)
-            ages.append(frame_of[c.t_ns])
-        ages = np.array(ages) - ages[0]
-        R = np.kron((sigma_px / f) ** 2 * np.eye(len(ages)) + (drift_px / f) ** 2 * np.minimum.outer(ages, ages),
-                    np.eye(2))
-        N = null_space(np.vstack(rows_f).T)
-        Ho, ro, Ro = N.T @ np.vstack(rows_H), N.T @ np.concatenate(res), N.T @ R @ N
-        gammas.append(ro @ np.linalg.solve(Ho @ P0 @ Ho.T + Ro, ro))
-        Hs.append(Ho)
-        rs.append(ro)
-        Rs.append(Ro)
-    H, r, R = np.vstack(Hs), np.concatenate(rs), block_diag(*Rs)
-    K = P0 @ H.T @ np.linalg.inv(H @ P0 @ H.T + R)
-    dx = K @ r
-    P_ref = P0 - K @ H @ P0
-    before = [(c.R.copy(), c.p.copy()) for c in clones]
-    outcome, stats = msckf_update(sm, clones, obs, ext, params)
-    assert np.all(outcome == USED)
-    np.testing.assert_allclose(stats["gamma"], gammas, rtol=1e-9)
-    np.testing.assert_allclose(sm.P, P_ref, atol=1e-9 * np.abs(P0).max())
-    for c, (R0, p0) in zip(clones, before):
-        np.testing.assert_allclose(c.p - p0, dx[c.slice][3:], atol=1e-12)
-        np.testing.assert_allclose(so3_exp(dx[c.slice][:3]), R0.T @ c.R, atol=1e-11)
+
+    def feature_R(j, ms, ages):
+        return np.kron((sigma_px / f) ** 2 * np.eye(len(ages)) + (drift_px / f) ** 2 * np.minimum.outer(ages, ages),
+                       np.eye(2))
+
+    check_against_textbook_ekf(sm, clones, obs, ext, params, tri.p_G, frame_of, feature_R)
 
 
 def test_feature_system_jacobians_match_numerical(rng):

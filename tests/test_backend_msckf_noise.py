@@ -5,16 +5,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from scipy.linalg import block_diag, null_space
+from msckf_testutil import check_against_textbook_ekf
+from scipy.linalg import block_diag
 
 from backend.features import FeatureDatabase
 from backend.msckf import (
-    USED,
     Extrinsics,
     MsckfParams,
     feature_systems,
-    measurement_jacobians,
-    msckf_update,
     noise_jacobians,
     triangulate_features,
 )
@@ -103,43 +101,17 @@ def test_fisheye_update_equals_textbook_ekf_with_pixel_noise(rng, drift_px):
     tri = triangulate_features(clones, obs, ext, params)
     assert tri.ok.all()
     frame_of = {c.t_ns: db.frame_no[c.t_ns] for c in clones}
-    Hs, rs, Rs, gammas, P0 = [], [], [], [], sm.P.copy()
-    for j in range(len(obs)):
-        rows_H, rows_f, res, ages, Js = [], [], [], [], []
-        for m in np.flatnonzero(obs.mask[j]):
-            c, cam = clones[obs.clone_idx[j, m]], obs.cam_idx[j, m]
-            z, H_th, H_p, H_f = measurement_jacobians(c.R, c.p, ext.R_CI[cam], ext.p_IinC[cam], tri.p_G[j])
-            H = np.zeros((2, sm.dim))
-            H[:, c.slice] = np.hstack([H_th, H_p])
-            rows_H.append(H)
-            rows_f.append(H_f)
-            res.append(obs.xy[j, m] - z)
-            ages.append(frame_of[c.t_ns])
-            Js.append(ext.cameras[cam].normalized_to_pixel_jacobian(obs.xy[j, m]))
-        ages = np.array(ages) - ages[0]
+    def feature_R(j, ms, ages):
+        Js = [ext.cameras[obs.cam_idx[j, m]].normalized_to_pixel_jacobian(obs.xy[j, m]) for m in ms]
         C_px = np.kron(sigma_px ** 2 * np.eye(len(ages)) + drift_px ** 2 * np.minimum.outer(ages, ages), np.eye(2))
         J_inv = np.linalg.inv(block_diag(*Js))
         R = J_inv @ C_px @ J_inv.T
         if drift_px == 0.0:
             np.testing.assert_allclose(R, block_diag(*[sigma_px ** 2 * np.linalg.inv(Ji.T @ Ji) for Ji in Js]),
                                        rtol=1e-10, atol=1e-18)
-        N = null_space(np.vstack(rows_f).T)
-        Ho, ro, Ro = N.T @ np.vstack(rows_H), N.T @ np.concatenate(res), N.T @ R @ N
-        gammas.append(ro @ np.linalg.solve(Ho @ P0 @ Ho.T + Ro, ro))
-        Hs.append(Ho)
-        rs.append(ro)
-        Rs.append(Ro)
-    H, r, R = np.vstack(Hs), np.concatenate(rs), block_diag(*Rs)
-    K = P0 @ H.T @ np.linalg.inv(H @ P0 @ H.T + R)
-    dx, P_ref = K @ r, P0 - K @ H @ P0
-    before = [(c.R.copy(), c.p.copy()) for c in clones]
-    outcome, stats = msckf_update(sm, clones, obs, ext, params)
-    assert np.all(outcome == USED)
-    np.testing.assert_allclose(stats["gamma"], gammas, rtol=1e-9)
-    np.testing.assert_allclose(sm.P, P_ref, atol=1e-9 * np.abs(P0).max())
-    for c, (R0, p0) in zip(clones, before):
-        np.testing.assert_allclose(c.p - p0, dx[c.slice][3:], atol=1e-12)
-        np.testing.assert_allclose(so3_exp(dx[c.slice][:3]), R0.T @ c.R, atol=1e-11)
+        return R
+
+    check_against_textbook_ekf(sm, clones, obs, ext, params, tri.p_G, frame_of, feature_R)
     # the old model (one σ/f for every observation) is a different, overconfident system at the edge
     ext_old = Extrinsics(ext.R_CI, ext.p_IinC)
     A_new, _ = feature_systems(clones, obs, tri.p_G, ext, params)
