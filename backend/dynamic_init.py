@@ -718,7 +718,8 @@ class _Problem:
         self.obs, self.pre, self.rig, self.cfg = obs, pre, rig, cfg
         self.K, self.F = K, F
         self.sigma_xy = rig.sigma_xy
-        self.nxe = 9 * K + 6                                           # extended non-feature columns
+        self.o_v, self.o_b = 6 * K, 9 * K                              # offsets of v and [bg, ba] in them
+        self.nxe = self.o_b + 6                                        # extended non-feature columns
         self.free = np.r_[0:2, 6:self.nxe]
         self.nx = self.free.size
         self.n = self.nx + 3 * F
@@ -825,7 +826,7 @@ class _Problem:
 
     def _other_jacobian(self, s: _State) -> Array:
         """Dense Jacobian of the preintegration and prior rows over the extended non-feature columns."""
-        K, Np = self.K, self.K - 1
+        Np = self.K - 1
         e, r_th, Aq, phi, dvG, dpG = self._preint(s)
         Jri = so3_right_jacobian_inv(r_th)
         Ri, Rj = s.R[:-1], s.R[1:]
@@ -850,12 +851,12 @@ class _Problem:
         E = self.W @ E
         J = np.zeros((9 * Np + 6, self.nxe))
         ii = np.arange(Np)
-        cols = np.concatenate([6 * ii[:, None] + np.arange(12), 6 * K + 3 * ii[:, None] + np.arange(6),
-                               np.broadcast_to(9 * K + np.arange(6), (Np, 6))], axis=1)     # (Np, 24)
+        cols = np.concatenate([6 * ii[:, None] + np.arange(12), self.o_v + 3 * ii[:, None] + np.arange(6),
+                               np.broadcast_to(self.o_b + np.arange(6), (Np, 6))], axis=1)     # (Np, 24)
         rows = 9 * ii[:, None] + np.arange(9)
         J[rows[:, :, None], cols[:, None, :]] = E
-        J[9 * Np + np.arange(3), 9 * K + np.arange(3)] = 1.0 / self.cfg.bg_prior_sigma
-        J[9 * Np + 3 + np.arange(3), 9 * K + 3 + np.arange(3)] = 1.0 / self.cfg.ba_prior_sigma
+        J[9 * Np + np.arange(3), self.o_b + np.arange(3)] = 1.0 / self.cfg.bg_prior_sigma
+        J[9 * Np + 3 + np.arange(3), self.o_b + 3 + np.arange(3)] = 1.0 / self.cfg.ba_prior_sigma
         return J
 
     def jacobian(self, s: _State) -> Array:
@@ -909,7 +910,7 @@ class _Problem:
         Hxx[ik[:, :, None], ik[:, None, :]] += Hpp
         bx[ik] += bp
         Hxf = np.zeros((self.nxe, F, 3))
-        Hxf[:6 * K] = np.swapaxes(Hpf, 1, 2).reshape(6 * K, F, 3)
+        Hxf[:self.o_v] = np.swapaxes(Hpf, 1, 2).reshape(self.o_v, F, 3)
         fr = self.free
         return Hxx[np.ix_(fr, fr)], Hxf[fr], Hff, bx[fr], bf
 
@@ -1010,10 +1011,10 @@ class _Problem:
 
         pose_rows(K - 1, cols.part(imu, ImuState.TH), cols.part(imu, ImuState.P))
         vs = cols.part(imu, ImuState.V)
-        Te[vs, 6 * K + 3 * (K - 1):6 * K + 3 * K] = np.eye(3)
+        Te[vs, self.o_v + 3 * (K - 1):self.o_b] = np.eye(3)
         Ug[vs, 0] = np.cross(ez, v[K - 1])
-        Te[cols.part(imu, ImuState.BG), 9 * K:9 * K + 3] = np.eye(3)
-        Te[cols.part(imu, ImuState.BA), 9 * K + 3:9 * K + 6] = np.eye(3)
+        Te[cols.part(imu, ImuState.BG), self.o_b:self.o_b + 3] = np.eye(3)
+        Te[cols.part(imu, ImuState.BA), self.o_b + 3:self.o_b + 6] = np.eye(3)
         for k, cl in enumerate(clones):        # clone error [δθ, δp] = the first two parts of the IMU's order
             pose_rows(k, cols.part(cl, ImuState.TH), cols.part(cl, ImuState.P))
         return Te[:, self.free], Ug
