@@ -171,7 +171,7 @@ def test_fisheye_triangulation_weighted_by_the_pixel_noise(rng):
     """With the camera models the triangulation minimises the pixel-domain cost ``Σ |J_i/f (xy_i − π_i)|²`` (its
     gradient vanishes at the result) and gates the reprojection error in pixels: with 0.7 px noise every feature up
     to 85° off axis passes a 5 px gate, with errors like the others'; the unweighted fit in the normalised plane
-    rejects a quarter of them (their normalised-plane error is many pixels' worth)."""
+    rejects at least 10 of the 60 (their normalised-plane error is many pixels' worth)."""
     from backend.msckf import camera_poses
 
     ext, sm, db, pts = _fisheye_world(rng, n_feat=60, drift_px=0.0, max_angle=85.0, points=True)
@@ -232,8 +232,7 @@ def test_normalized_noise_model_is_the_single_sigma(rng):
 def test_fisheye_render_pixel_model_is_accurate_and_consistent():
     """(~15 s) A 10 s figure-8 features-only render on the TUM-VI fisheye rig, 0.5 px tracks modelled at 0.5 px: the
     pixel noise model's ATE is less than half the single-σ model's and its position NEES is in [0.3, 3]; the
-    orientation NEES stays below 10 (7.2 on this seed: the orientation remains somewhat overconfident here, 3.6 with
-    the single σ, whose errors are 4x larger)."""
+    orientation NEES stays below 10 (it remains somewhat overconfident here)."""
     from test_backend_slam import _run
 
     from backend.estimator import EstimatorConfig

@@ -10,9 +10,8 @@ from vio.config import load_config
 
 
 def test_real_still_slice_starts_by_itself_and_stays_put():
-    """95 real stereo frames while the MAV stands with its rotors on (0.2-1.1 m/s² of vibration): the default
-    configuration initialises within 2 s of the first frame and the estimate moves less than 2 cm (the ground
-    truth moves 3 mm)."""
+    """95 real stereo frames while the MAV stands with its rotors on: the default configuration initialises within
+    2 s of the first frame (0.95 s: every frame after it has a pose) and the estimate moves less than 2 cm."""
     seq = shared_path("euroc", "V1_01_easy_micro")
     res = vio.run(seq, load_config(None).replace(pipeline={"progress": False}))
     s = res.summary
@@ -20,4 +19,4 @@ def test_real_still_slice_starts_by_itself_and_stays_put():
     assert s["initialised_at_s"] is not None and s["initialised_at_s"] <= 2.0
     traj = res.trajectory()
     moved = np.linalg.norm(traj.positions_xyz - traj.positions_xyz[0], axis=1).max()
-    assert len(traj.t_ns) >= 60 and moved < 0.02
+    assert len(traj.t_ns) >= 70 and moved < 0.02
