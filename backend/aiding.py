@@ -66,7 +66,7 @@ from backend.estimator import Estimator
 from backend.state import Block, ImuState
 from vio.calib import Calibration
 from vio.errors import AlignmentError, ConfigError, EstimationError
-from vio.geometry import align_posyaw, hat, interpolate_pose, rot_z, so3_exp, yaw_of
+from vio.geometry import align_posyaw, hat, interpolate_pose, rot_z, yaw_of
 from vio.io.aiding import AidingData, PositionFix, RangeMeasurement
 from vio.stats import chi2
 from vio.types import Estimate, Event, FrameChange, FrameTracks
@@ -281,7 +281,7 @@ class AidedEstimator(Estimator):
         """Rotate (about z) and translate the whole state onto the requested initial pose, add the prior."""
         R_t, p_t, s_yaw, s_p = self._initial_pose
         imu = self.sm.imu
-        Rz = so3_exp([0.0, 0.0, yaw_of(R_t @ imu.R.T)])
+        Rz = rot_z(yaw_of(R_t @ imu.R.T))
         self.sm.change_frame(Rz, p_t - Rz @ imu.p, np.zeros(3), s_yaw, s_p)
         log.info("aligned the filter frame to the aiding frame (yaw %.2f deg, p %s)",
                  np.degrees(yaw_of(Rz)), np.round(p_t, 3))
@@ -297,7 +297,7 @@ class AidedEstimator(Estimator):
             raise EstimationError("apply_frame_alignment() needs an initialised filter")
         if sigma_yaw_rad < 0 or sigma_p < 0:
             raise ConfigError("prior standard deviations must not be negative")
-        Rz = so3_exp([0.0, 0.0, yaw_of(np.asarray(R_z, dtype=float))])
+        Rz = rot_z(yaw_of(np.asarray(R_z, dtype=float)))
         t = np.asarray(t, dtype=float).reshape(3)
         self.sm.change_frame(Rz, t, np.zeros(3) if pivot is None else np.asarray(pivot, dtype=float).reshape(3),
                              float(sigma_yaw_rad), float(sigma_p))

@@ -68,7 +68,7 @@ from backend.preintegration import Preintegrated, imu_interval, preintegrate_bat
 from backend.state import Columns, ImuState, PoseClone, StateManager
 from vio.calib import Calibration
 from vio.errors import InputError
-from vio.geometry import hat, so3_exp, so3_log, so3_right_jacobian, so3_right_jacobian_inv
+from vio.geometry import hat, rot_z, so3_exp, so3_log, so3_right_jacobian, so3_right_jacobian_inv
 from vio.imu import G_VEC, GRAVITY, ImuNoise
 from vio.types import FrameTracks, ImuData
 
@@ -1059,7 +1059,7 @@ def _refine(prob: _Problem, state: _State, obs: _Obs, feat_ids: NDArray[np.int64
     # back to the gauge "first frame yaw 0" (the refinement moves the first frame in roll/pitch about G's
     # axes, which changes its heading slightly); residuals are invariant to a rotation about G z
     x_G = state.R[0] @ np.array([1.0, 0.0, 0.0])
-    Rz = so3_exp(np.array([0.0, 0.0, -np.arctan2(x_G[1], x_G[0])]))
+    Rz = rot_z(-np.arctan2(x_G[1], x_G[0]))
     state = _State(Rz @ state.R, state.p @ Rz.T, state.v @ Rz.T, state.bg, state.ba, state.P @ Rz.T)
     return prob, state, feat_ids
 

@@ -169,8 +169,9 @@ def preintegrate_batch(intervals: list[tuple[Array, Array, Array]], bg: Array, b
     dp = np.sum(V[:, :-1] * dt[..., None] + 0.5 * Rb * dt[..., None] ** 2, axis=1)
     S = before(Rc[:, 1:] @ Jr * h)
     J_Rk = -np.swapaxes(Rc, -1, -2) @ S                # J_R before each step, and the final one
-    dRb_g = -R @ hat(b) @ J_Rk[:, :-1] + R @ half @ hat(ah) @ Jr_half * (0.5 * h)
-    dRb_a = -R @ half
+    Rh = R @ half
+    dRb_g = -R @ hat(b) @ J_Rk[:, :-1] + Rh @ hat(ah) @ Jr_half * (0.5 * h)
+    dRb_a = -Rh
     Jvg, Jva = before(dRb_g * h), before(dRb_a * h)
     J_pg = np.sum(Jvg[:, :-1] * h + 0.5 * dRb_g * h * h, axis=1)
     J_pa = np.sum(Jva[:, :-1] * h + 0.5 * dRb_a * h * h, axis=1)

@@ -454,11 +454,10 @@ class SlamManager:
         R_l, p_l = (clone.R_fej, clone.p_fej) if p.use_fej else (clone.R, clone.p)
         pf_l = np.stack([lm.block.fej for lm in lms])[li] if p.use_fej else pf
         z = measurement_jacobians(clone.R, clone.p, R_CI, p_IinC, pf)[0]
-        _, Hx, Hf = landmark_jacobians(R_l, p_l, R_CI, p_IinC, pf_l)
-        H = np.concatenate([Hx, Hf], axis=-1)
+        _, H_th, H_p, Hf, *He = measurement_jacobians(R_l, p_l, R_CI, p_IinC, pf_l, with_extrinsic=bool(ext_blocks))
+        H = np.concatenate([H_th, H_p, Hf], axis=-1)
         if ext_blocks:
-            He = measurement_jacobians(R_l, p_l, R_CI, p_IinC, pf_l, with_extrinsic=True)[4]
-            H = np.concatenate([H, self._ext_columns(He, ca, ext_pos, len(ext_blocks))], axis=-1)
+            H = np.concatenate([H, self._ext_columns(He[0], ca, ext_pos, len(ext_blocks))], axis=-1)
         return z, H, ext_blocks
 
     def _landmark_systems(self, clone: PoseClone, lms: list[Landmark], li: IntArray, ca: IntArray, xy: Array
@@ -658,12 +657,13 @@ class SlamManager:
             cols = Columns(list(clones) + ext_blocks, lead=3)
             values = p_f
             z = measurement_jacobians(R_GI, p_I, ext.R_CI[cc], ext.p_IinC[cc], p_f[:, None])[0]
-            _, Hx, Hf = landmark_jacobians(R_l, p_l, ext.R_CI[cc], ext.p_IinC[cc], p_f[:, None])
+            _, H_th, H_p, Hf, *He = measurement_jacobians(R_l, p_l, ext.R_CI[cc], ext.p_IinC[cc], p_f[:, None],
+                                                          with_extrinsic=bool(ext_blocks))
+            Hx = np.concatenate([H_th, H_p], axis=-1)
             H_cal = None
             if ext_blocks:
-                He = measurement_jacobians(R_l, p_l, ext.R_CI[cc], ext.p_IinC[cc], p_f[:, None], with_extrinsic=True)[4]
                 col = np.where(ext_pos >= 0, 6 * ext_pos, -1)
-                H_cal = calib_columns(He, {}, cc, obs.mask, col, col, 6 * len(ext_blocks))
+                H_cal = calib_columns(He[0], {}, cc, obs.mask, col, col, 6 * len(ext_blocks))
             A = assemble(cols, clones, obs, Hf, Hx, obs.xy - z, H_cal)
         to_pixel_domain(A, ext, obs.xy, cc, obs.mask, p.focal_px, p.noise_model)
         whiten(A, p.sigma_norm, obs.ages(), obs.mask, p.drift_norm)

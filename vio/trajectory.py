@@ -498,10 +498,7 @@ def read_covariance_csv(path: str | Path) -> tuple[NDArray[np.int64], NDArray[np
     """Return ``(t_ns (N,), cov (N, 6, 6))``."""
     path = Path(path)
     t, rows = [], []
-    try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise InputError("file not found", file=path) from None
+    text = read_text(path, "covariance file")
     for n, line in enumerate(text.splitlines(), start=1):
         s = line.strip()
         if not s or s.startswith("#"):

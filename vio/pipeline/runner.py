@@ -220,11 +220,11 @@ class _SequenceRun:
             self.with_estimate += 1
             if self.keep_estimates:
                 self.estimates.append(r.estimate)
-        if self.rerun is not None:
+        if self.rerun is not None and self.rerun.enabled:
             self.rerun.log_frame(frame, r.tracks, r.estimate, r.feature_status, r.timing,
                                  noise=self.pipe.noise_estimate() if r.estimate is not None else None)
-            lms = self.pipe.landmarks()
-            if lms is not None and r.estimate is not None:
+            lms = self.pipe.landmarks() if r.estimate is not None else None
+            if lms is not None:
                 self.rerun.log_landmarks(*lms)
 
     # -- summary.json ---------------------------------------------------------------------------
